@@ -1,0 +1,38 @@
+# Two commands on a fresh machine: `make run` and `make test`. Everything else is set up on demand.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+MODEL  ?= models/nanodet-m/nanodet-m.onnx
+
+.PHONY: venv model run test bench lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+$(MODEL): | $(STAMP)
+	$(BIN)/mohe models fetch
+
+model: $(STAMP)
+	$(BIN)/mohe models fetch
+
+run: $(STAMP) $(MODEL)
+	$(BIN)/mohe serve
+
+test: $(STAMP) $(MODEL)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP) $(MODEL)
+	$(BIN)/python -m bench
+
+lint: $(STAMP)
+	$(BIN)/ruff check app tests bench
+	$(BIN)/mypy app
+
+clean:
+	rm -rf $(VENV) .build-venv models

@@ -1,0 +1,1 @@
+"""OD-Net: ONNX Runtime detectors and model layouts. Knows nothing of heights."""

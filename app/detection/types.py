@@ -1,0 +1,76 @@
+"""The one value type every detector returns."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float32]
+IntArray = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Boxes of one frame in original-image pixels.
+
+    xyxy: (N, 4) float32, x1 y1 x2 y2 in pixels of the frame given to the detector.
+    confidence: (N,) float32 in [0, 1].
+    class_id: (N,) int64 indices into ``class_names``.
+    class_names: the model's label list (COCO-80 for the embedded model).
+    """
+
+    xyxy: FloatArray
+    confidence: FloatArray
+    class_id: IntArray
+    class_names: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        xyxy = np.asarray(self.xyxy, dtype=np.float32)
+        if xyxy.size == 0:
+            xyxy = xyxy.reshape(0, 4)
+        if xyxy.ndim != 2 or xyxy.shape[1] != 4:
+            raise ValueError(f"xyxy must have shape (N, 4), got {xyxy.shape}")
+        n = xyxy.shape[0]
+        confidence = np.asarray(self.confidence, dtype=np.float32).reshape(-1)
+        class_id = np.asarray(self.class_id, dtype=np.int64).reshape(-1)
+        if confidence.shape != (n,):
+            raise ValueError(f"confidence must have shape ({n},), got {confidence.shape}")
+        if class_id.shape != (n,):
+            raise ValueError(f"class_id must have shape ({n},), got {class_id.shape}")
+        if self.class_names and n and (class_id.min() < 0 or class_id.max() >= len(self.class_names)):
+            raise ValueError(
+                f"class_id must lie in [0, {len(self.class_names)}), "
+                f"got values {class_id.min()}..{class_id.max()}"
+            )
+        object.__setattr__(self, "xyxy", xyxy)
+        object.__setattr__(self, "confidence", confidence)
+        object.__setattr__(self, "class_id", class_id)
+        object.__setattr__(self, "class_names", tuple(self.class_names))
+
+    @classmethod
+    def empty(cls, class_names: Sequence[str] = ()) -> Detections:
+        """No boxes: xyxy (0, 4)."""
+        return cls(
+            np.zeros((0, 4), np.float32),
+            np.zeros((0,), np.float32),
+            np.zeros((0,), np.int64),
+            tuple(class_names),
+        )
+
+    def __len__(self) -> int:
+        return int(self.xyxy.shape[0])
+
+    @property
+    def labels(self) -> list[str]:
+        """Class name of each box (the id as text where the model has no names)."""
+        names = self.class_names
+        return [names[i] if i < len(names) else str(i) for i in self.class_id.tolist()]
+
+    def __getitem__(self, index: npt.NDArray[np.bool_] | npt.NDArray[np.int64] | slice) -> Detections:
+        """Select boxes by a boolean mask or an index array."""
+        return Detections(
+            self.xyxy[index], self.confidence[index], self.class_id[index], self.class_names
+        )
