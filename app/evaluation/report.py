@@ -1,0 +1,221 @@
+"""Per-object scores, the per-class error table (the paper's Table 2 shape) and the CSV."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from app.evaluation.matching import KITTI_FAMILY
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+B = npt.NDArray[np.bool_]
+
+CSV_COLUMNS: tuple[str, ...] = (
+    "frame", "type", "truncated", "occluded", "gt_height_m", "gt_distance_m", "matched", "iou",
+    "label", "confidence", "est_height_m", "height_sigma_m", "est_distance_m",
+)
+TRACK_COLUMNS: tuple[str, ...] = ("gt_track_id", "track_id", "track_height_m")
+# Table rows in this order; types without a COCO family (Tram, Misc) cannot be matched.
+TYPE_ORDER: tuple[str, ...] = tuple(KITTI_FAMILY)
+
+
+@dataclass(frozen=True)
+class ObjectScores:
+    """One entry per labelled object (N), matched or not, index-aligned arrays.
+
+    Heights and distances in metres; NaN where the object was not matched or not measurable.
+    ``label``/``confidence`` describe the matched detection ("" / NaN when unmatched).
+    Tracking runs fill ``gt_track_id`` (the label's), ``track_id`` (the tracker's, -1 when
+    none) and ``track_height_m`` (the track's robust height at that frame).
+    """
+
+    frame: I64
+    type: tuple[str, ...]
+    truncated: F64
+    occluded: I64
+    clean: B
+    gt_height_m: F64
+    gt_distance_m: F64
+    matched: B
+    iou: F64
+    label: tuple[str, ...]
+    confidence: F64
+    est_height_m: F64
+    height_sigma_m: F64
+    est_distance_m: F64
+    gt_track_id: I64
+    track_id: I64
+    track_height_m: F64
+
+    def __len__(self) -> int:
+        return len(self.type)
+
+    @property
+    def error_m(self) -> F64:
+        """(N,) signed per-frame height error estimate − truth in metres (NaN if unmeasured)."""
+        return self.est_height_m - self.gt_height_m
+
+    @property
+    def track_error_m(self) -> F64:
+        """(N,) signed per-track height error in metres (NaN where no track height)."""
+        return self.track_height_m - self.gt_height_m
+
+    @classmethod
+    def concat(cls, parts: Sequence[ObjectScores]) -> ObjectScores:
+        """All objects of several frames, in order."""
+        template = cls.empty()
+        values: dict[str, object] = {}
+        for f in fields(cls):
+            items = [getattr(p, f.name) for p in (template, *parts)]
+            if f.name in ("type", "label"):
+                values[f.name] = tuple(x for item in items for x in item)
+            else:
+                values[f.name] = np.concatenate(items).astype(getattr(template, f.name).dtype)
+        return cls(**values)  # type: ignore[arg-type]
+
+    @classmethod
+    def empty(cls) -> ObjectScores:
+        """No objects."""
+        f0, i0, b0 = np.zeros(0, np.float64), np.zeros(0, np.int64), np.zeros(0, np.bool_)
+        return cls(
+            frame=i0, type=(), truncated=f0, occluded=i0, clean=b0, gt_height_m=f0,
+            gt_distance_m=f0, matched=b0, iou=f0, label=(), confidence=f0, est_height_m=f0,
+            height_sigma_m=f0, est_distance_m=f0, gt_track_id=i0, track_id=i0,
+            track_height_m=f0,
+        )
+
+
+@dataclass(frozen=True)
+class ClassStats:
+    """Height error of one class over its clean objects (metres unless ``_pct``).
+
+    objects: clean labelled objects; matched: of those, matched to a box (recall =
+    matched / objects); measured: matched with a finite height (the errors use these).
+    std is the population standard deviation of the signed error; p90 is the 90th
+    percentile of |error|. NaN where nothing was measured.
+    """
+
+    name: str
+    objects: int
+    matched: int
+    measured: int
+    recall: float
+    mae_m: float
+    mae_pct: float
+    bias_m: float
+    std_m: float
+    min_error_m: float
+    max_error_m: float
+    p90_abs_error_m: float
+
+
+def error_stats(name: str, objects: int, matched: int, error_m: F64, truth_m: F64) -> ClassStats:
+    """Statistics of signed errors (K,) against true heights (K,), both in metres."""
+    e = np.asarray(error_m, dtype=np.float64)
+    nan = float("nan")
+    recall = matched / objects if objects else nan
+    if e.size == 0:
+        return ClassStats(name, objects, matched, 0, recall, nan, nan, nan, nan, nan, nan, nan)
+    abs_e = np.abs(e)
+    return ClassStats(
+        name=name,
+        objects=objects,
+        matched=matched,
+        measured=int(e.size),
+        recall=recall,
+        mae_m=float(abs_e.mean()),
+        mae_pct=float((abs_e / truth_m).mean() * 100.0),
+        bias_m=float(e.mean()),
+        std_m=float(e.std()),
+        min_error_m=float(e.min()),
+        max_error_m=float(e.max()),
+        p90_abs_error_m=float(np.percentile(abs_e, 90)),
+    )
+
+
+def class_statistics(scores: ObjectScores, *, track: bool = False) -> list[ClassStats]:
+    """One row per KITTI type that has clean objects (families only), then "all".
+
+    ``track=True`` scores the per-track height instead of the per-frame one.
+    """
+    error = scores.track_error_m if track else scores.error_m
+    types = np.array(scores.type, dtype=object)
+    rows: list[ClassStats] = []
+    scored = np.zeros(len(scores), np.bool_)
+    for name in TYPE_ORDER:
+        of_type = scores.clean & (types == name)
+        if not of_type.any():
+            continue
+        scored |= of_type
+        rows.append(_stats_of(name, of_type, scores, error))
+    if rows:
+        rows.append(_stats_of("all", scored, scores, error))
+    return rows
+
+
+def _stats_of(name: str, mask: B, scores: ObjectScores, error: F64) -> ClassStats:
+    measured = mask & scores.matched & np.isfinite(error)
+    return error_stats(
+        name, int(mask.sum()), int((mask & scores.matched).sum()), error[measured],
+        scores.gt_height_m[measured],
+    )
+
+
+def format_table(rows: Sequence[ClassStats], title: str = "") -> str:
+    """The statistics as an aligned text table (errors in metres, MAE also in %)."""
+    header = ("class", "objects", "matched", "recall", "measured", "MAE m", "MAE %", "bias m",
+              "std m", "min m", "max m", "p90 |e| m")
+    lines = [
+        (r.name, str(r.objects), str(r.matched), _fmt(r.recall * 100, "{:.0f}%"),
+         str(r.measured), _fmt(r.mae_m, "{:.3f}"), _fmt(r.mae_pct, "{:.1f}"),
+         _fmt(r.bias_m, "{:+.3f}"), _fmt(r.std_m, "{:.3f}"), _fmt(r.min_error_m, "{:+.3f}"),
+         _fmt(r.max_error_m, "{:+.3f}"), _fmt(r.p90_abs_error_m, "{:.3f}"))
+        for r in rows
+    ]
+    widths = [max(len(h), *(len(line[i]) for line in lines)) for i, h in enumerate(header)]
+    out = [title] if title else []
+    out.append("  ".join(h.rjust(w) if i else h.ljust(w) for i, (h, w) in
+                         enumerate(zip(header, widths, strict=True))))
+    out.extend(
+        "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in
+                  enumerate(zip(line, widths, strict=True)))
+        for line in lines
+    )
+    return "\n".join(out)
+
+
+def _fmt(value: float, pattern: str) -> str:
+    return "-" if not np.isfinite(value) else pattern.format(value)
+
+
+def write_csv(scores: ObjectScores, path: str | Path, *, tracking: bool = False) -> None:
+    """One row per labelled object with :data:`CSV_COLUMNS` (plus :data:`TRACK_COLUMNS`).
+
+    Unmeasured numbers are written as empty cells so that a spreadsheet reads them as blank.
+    """
+    columns = CSV_COLUMNS + (TRACK_COLUMNS if tracking else ())
+    with Path(path).open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(columns)
+        for i in range(len(scores)):
+            writer.writerow([_cell(scores, name, i) for name in columns])
+
+
+def _cell(scores: ObjectScores, name: str, i: int) -> str:
+    if name == "matched":
+        return str(int(scores.matched[i]))
+    value = getattr(scores, name)[i]
+    if isinstance(value, str):
+        return value
+    if isinstance(value, np.integer):
+        return str(int(value))
+    number = float(value)
+    if not np.isfinite(number):
+        return ""
+    return f"{number:.4f}" if name != "truncated" else f"{number:g}"
