@@ -1,1 +1,1 @@
-"""pipeline."""
+"""The pipeline: bytes -> Frame -> Detector -> filter -> HE-Net -> FrameResult."""

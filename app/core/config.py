@@ -1,0 +1,74 @@
+"""The one place settings are read: environment variables prefixed ``MOHE_``."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from app.detection.provision import DEFAULT_MODEL_PATH
+
+
+class Settings(BaseSettings):
+    """Service settings; every field maps to ``MOHE_<NAME>`` (e.g. ``MOHE_PORT``)."""
+
+    model_config = SettingsConfigDict(env_prefix="MOHE_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=1, le=65535)
+    calibrations: Path = Path("calibrations")
+    default_camera: str | None = None
+    model: Path = DEFAULT_MODEL_PATH
+    api_key: str | None = None
+    max_upload_mb: float = Field(20.0, gt=0)
+    max_pixels: int = Field(50_000_000, gt=0)
+    threads: int | None = Field(None, ge=1, description="ONNX Runtime intra-op threads")
+    inference_workers: int = Field(1, ge=1, le=64, description="frames processed at once")
+    log_level: Literal["debug", "info", "warning", "error", "critical"] = "info"
+    cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    strict: bool = False
+    environment: Literal["development", "production"] = "development"
+    sigma_px: float = Field(1.0, gt=0)
+    stream_max_message_mb: float = Field(20.0, gt=0)
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [o.strip() for o in value.split(",") if o.strip()]
+        return value
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower_level(cls, value: object) -> object:
+        return value.lower() if isinstance(value, str) else value
+
+    @field_validator("api_key")
+    @classmethod
+    def _key_not_blank(cls, value: str | None) -> str | None:
+        if value is not None and len(value) < 8:
+            raise ValueError("MOHE_API_KEY must be at least 8 characters (or unset)")
+        return value
+
+    @model_validator(mode="after")
+    def _safe_outside_development(self) -> Settings:
+        if self.environment == "production":
+            if self.api_key is None:
+                raise ValueError("MOHE_ENVIRONMENT=production requires MOHE_API_KEY")
+            if "*" in self.cors_origins:
+                raise ValueError("MOHE_CORS_ORIGINS='*' is refused in production")
+        return self
+
+    @property
+    def max_upload_bytes(self) -> int:
+        """The upload limit in bytes."""
+        return int(self.max_upload_mb * 1024 * 1024)
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """Settings read once from the environment."""
+    return Settings()
