@@ -1,0 +1,64 @@
+"""Polygon tests for the ROI, vectorised over points and edges."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+F64 = npt.NDArray[np.float64]
+
+
+def points_in_polygon(points: F64, polygon: F64) -> npt.NDArray[np.bool_]:
+    """Even-odd rule: which of the (N, 2) points lie inside the (M, 2) polygon.
+
+    Points exactly on an edge may fall either side. NaN points are outside.
+    Returns (N,) bool. Cost is one (N, M) array, no loop.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    a = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)
+    b = np.roll(a, -1, axis=0)
+    px, py = pts[:, :1], pts[:, 1:]
+    # Edges that straddle the horizontal line through each point (half-open, so a vertex
+    # on the line is counted once), and whether the crossing lies to the point's right.
+    straddles = (a[:, 1] > py) != (b[:, 1] > py)
+    dy = np.where(b[:, 1] == a[:, 1], 1.0, b[:, 1] - a[:, 1])
+    x_cross = a[:, 0] + (py - a[:, 1]) * (b[:, 0] - a[:, 0]) / dy
+    crossings = np.count_nonzero(straddles & (px < x_cross), axis=1)
+    inside: npt.NDArray[np.bool_] = (crossings % 2) == 1
+    return inside
+
+
+def polygon_self_intersects(polygon: F64) -> bool:
+    """True where two non-adjacent edges of the closed (M, 2) polygon touch or cross."""
+    a = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)
+    m = len(a)
+    b = np.roll(a, -1, axis=0)
+    i, j = np.triu_indices(m, k=2)
+    # Edge 0 and edge m-1 share the first vertex.
+    keep = ~((i == 0) & (j == m - 1))
+    i, j = i[keep], j[keep]
+    p, r = a[i], b[i] - a[i]
+    q, s = a[j], b[j] - a[j]
+
+    def cross(u: F64, v: F64) -> F64:
+        out: F64 = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+        return out
+
+    # Orientation signs of each segment's end points relative to the other segment.
+    d1, d2 = cross(r, q - p), cross(r, q + s - p)
+    d3, d4 = cross(s, p - q), cross(s, p + r - q)
+    proper = (d1 * d2 < 0) & (d3 * d4 < 0)
+
+    def on_segment(o: F64, d: F64, x: F64, orient: F64) -> npt.NDArray[np.bool_]:
+        lo, hi = np.minimum(o, o + d), np.maximum(o, o + d)
+        within = np.all((x >= lo) & (x <= hi), axis=1)
+        result: npt.NDArray[np.bool_] = (orient == 0) & within
+        return result
+
+    touching = (
+        on_segment(p, r, q, d1)
+        | on_segment(p, r, q + s, d2)
+        | on_segment(q, s, p, d3)
+        | on_segment(q, s, p + r, d4)
+    )
+    return bool(np.any(proper | touching))

@@ -1,0 +1,412 @@
+"""Camera profiles: one JSON file per camera (``calibrations/<id>.json``).
+
+A profile holds the intrinsics, lens distortion, the ground (exactly one of a homography,
+ground markers, a mount or a plane), the ROI and the detection options of one camera.
+`CameraProfile.geometry()` compiles it to the numpy `CameraGeometry` HE-Net runs on.
+
+Files are written in one canonical form so that loading and saving gives the same bytes:
+the model's field order, two-space indentation, lists and objects of plain values on one
+line, floats as Python's shortest round-trip repr, absent (None) fields left out, the
+``id`` left out when it equals the file's stem, and a final newline.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Annotated, Any, Literal, Self
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator, model_validator
+
+from app.geometry.camera import CameraGeometry, DistortionModel, apply_homography, undistort_points
+from app.geometry.fitting import check_marker_layout, fit_markers
+from app.geometry.polygon import polygon_self_intersects
+from app.geometry.pose import GroundPose
+
+F64 = npt.NDArray[np.float64]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Point = tuple[float, float]
+
+_STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+_COEFFICIENT_COUNT: dict[str, int] = {"none": 0, "plumb_bob": 5, "fisheye": 4}
+
+
+def _matrix3(value: list[list[float]], name: str) -> list[list[float]]:
+    if len(value) != 3 or any(len(row) != 3 for row in value):
+        shape = [len(row) for row in value]
+        raise ValueError(f"{name} must be 3x3, got rows of lengths {shape}")
+    return value
+
+
+class Intrinsics(BaseModel):
+    """Either fx, fy, cx, cy (pixels) or a full 3x3 K (which may carry a skew K[0][1])."""
+
+    model_config = _STRICT
+
+    fx: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    fy: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    cx: Finite | None = None
+    cy: Finite | None = None
+    K: list[list[Finite]] | None = None
+
+    @field_validator("K")
+    @classmethod
+    def _check_k(cls, value: list[list[float]] | None) -> list[list[float]] | None:
+        if value is None:
+            return None
+        K = _matrix3(value, "K")
+        if K[0][0] <= 0 or K[1][1] <= 0:
+            raise ValueError(f"K focal lengths must be > 0, got fx={K[0][0]}, fy={K[1][1]}")
+        if K[1][0] != 0 or K[2] != [0, 0, 1]:
+            raise ValueError(
+                f"K must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {value}"
+            )
+        return value
+
+    @model_validator(mode="after")
+    def _one_form(self) -> Self:
+        parts = {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
+        given = [k for k, v in parts.items() if v is not None]
+        if self.K is not None and given:
+            raise ValueError(f"give either K or fx/fy/cx/cy, not both (also got {given})")
+        if self.K is None and len(given) != 4:
+            missing = [k for k in parts if k not in given]
+            raise ValueError(f"intrinsics need fx, fy, cx and cy (or K); missing {missing}")
+        return self
+
+    def matrix(self) -> F64:
+        """The 3x3 camera matrix K, pixels."""
+        if self.K is not None:
+            return np.array(self.K, dtype=np.float64)
+        assert self.fx is not None and self.fy is not None
+        assert self.cx is not None and self.cy is not None
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+class Distortion(BaseModel):
+    """Lens model: none; plumb_bob (k1 k2 p1 p2 k3, OpenCV's 5 coefficients, as the paper);
+    fisheye (OpenCV's k1 k2 k3 k4)."""
+
+    model_config = _STRICT
+
+    model: DistortionModel = "none"
+    coefficients: list[Finite] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _count(self) -> Self:
+        expected = _COEFFICIENT_COUNT[self.model]
+        if len(self.coefficients) != expected:
+            raise ValueError(
+                f"coefficients: model {self.model!r} takes {expected} coefficients, "
+                f"got {len(self.coefficients)}: {self.coefficients}"
+            )
+        return self
+
+
+class Marker(BaseModel):
+    """One ground marker: pixel (u, v) in the original image, ground (x right, z forward) m."""
+
+    model_config = _STRICT
+
+    u: Finite
+    v: Finite
+    x: Finite
+    z: Finite
+
+
+class Mount(BaseModel):
+    """A camera ``height_m`` above flat ground, pitched down by ``pitch_deg`` and rolled by
+    ``roll_deg`` (positive = image content turns clockwise); see GroundPose.from_mount."""
+
+    model_config = _STRICT
+
+    height_m: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    pitch_deg: Annotated[float, Field(gt=-90, lt=90, allow_inf_nan=False)] = 0.0
+    roll_deg: Annotated[float, Field(gt=-90, lt=90, allow_inf_nan=False)] = 0.0
+
+
+class Ground(BaseModel):
+    """Exactly one of:
+
+    homography: 3x3 image -> ground (x, y_fwd) in metres, applied to undistorted pixels,
+        with camera_position = the paper's A0 [x, y_fwd]: the depth of a foot is
+        z = y_fwd / w + A0[1] (default [0, 0]);
+    markers: ground markers, fitted at load both as a free homography (RANSAC threshold
+        ransac_threshold_m on the ground) and as a rigid pose (PnP, threshold pnp_threshold_px);
+        camera_position then defaults to minus the fitted camera position in their frame;
+    mount: height, pitch and roll over flat ground;
+    plane: [a, b, c, d] with a·x + b·y + c·z + d = 0 in camera coordinates (y down).
+    """
+
+    model_config = _STRICT
+
+    homography: list[list[Finite]] | None = None
+    camera_position: list[Finite] | None = None
+    markers: list[Marker] | None = None
+    ransac_threshold_m: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    pnp_threshold_px: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    mount: Mount | None = None
+    plane: list[Finite] | None = None
+
+    @field_validator("homography")
+    @classmethod
+    def _check_homography(cls, value: list[list[float]] | None) -> list[list[float]] | None:
+        if value is None:
+            return None
+        H = np.array(_matrix3(value, "homography"), dtype=np.float64)
+        sv = np.linalg.svd(H, compute_uv=False)
+        if sv[0] == 0 or sv[2] / sv[0] < 1e-12:
+            raise ValueError(f"homography must be invertible, got {value}")
+        return value
+
+    @field_validator("camera_position")
+    @classmethod
+    def _check_position(cls, value: list[float] | None) -> list[float] | None:
+        if value is not None and len(value) != 2:
+            raise ValueError(f"camera_position must be [x, y_fwd] in metres, got {value}")
+        return value
+
+    @field_validator("markers")
+    @classmethod
+    def _check_markers(cls, value: list[Marker] | None) -> list[Marker] | None:
+        if value is not None:
+            check_marker_layout(np.array([[m.u, m.v] for m in value]).reshape(-1, 2), "(u, v)")
+            check_marker_layout(np.array([[m.x, m.z] for m in value]).reshape(-1, 2), "(x, z)")
+        return value
+
+    @field_validator("plane")
+    @classmethod
+    def _check_plane(cls, value: list[float] | None) -> list[float] | None:
+        if value is None:
+            return None
+        if len(value) != 4:
+            raise ValueError(f"plane must be [a, b, c, d], got {value}")
+        if math.hypot(*value[:3]) == 0:
+            raise ValueError(f"plane normal (a, b, c) must be non-zero, got {value}")
+        if value[3] == 0:
+            raise ValueError(f"plane passes through the camera (d = 0), got {value}")
+        return value
+
+    @model_validator(mode="after")
+    def _exactly_one(self) -> Self:
+        kinds = {
+            "homography": self.homography, "markers": self.markers,
+            "mount": self.mount, "plane": self.plane,
+        }
+        given = [k for k, v in kinds.items() if v is not None]
+        if len(given) != 1:
+            raise ValueError(
+                f"ground needs exactly one of homography, markers, mount, plane; got {given}"
+            )
+        if self.camera_position is not None and given[0] not in ("homography", "markers"):
+            raise ValueError(f"camera_position applies to homography or markers, not {given[0]}")
+        thresholds = [self.ransac_threshold_m, self.pnp_threshold_px]
+        if given[0] != "markers" and any(t is not None for t in thresholds):
+            raise ValueError("ransac_threshold_m / pnp_threshold_px apply to markers only")
+        return self
+
+    @property
+    def kind(self) -> Literal["homography", "markers", "mount", "plane"]:
+        """Which of the four ground forms this is."""
+        if self.homography is not None:
+            return "homography"
+        if self.markers is not None:
+            return "markers"
+        return "mount" if self.mount is not None else "plane"
+
+
+class DetectorOptions(BaseModel):
+    """Per-camera detector settings; None means the service's default."""
+
+    model_config = _STRICT
+
+    model: str | None = None
+    input_mode: Literal["fixed", "native", "tiles"] | None = None
+    input_size: Annotated[int, Field(gt=0)] | None = None
+
+
+class CameraProfile(BaseModel):
+    """One camera: see the module docstring for the file form and Ground for the ground.
+
+    image_size: [width, height] px. roi: polygon in undistorted pixels (≥ 3 vertices, not
+    self-intersecting), None = the whole frame. classes: COCO names to measure, None = all.
+    confidence: the detector threshold c0. sigma_px: image noise for height_sigma_m.
+    """
+
+    model_config = _STRICT
+
+    id: str = ""
+    description: str | None = None
+    image_size: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]]
+    intrinsics: Intrinsics
+    distortion: Distortion = Field(default_factory=Distortion)
+    ground: Ground
+    roi: list[tuple[Finite, Finite]] | None = None
+    classes: list[str] | None = None
+    confidence: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.25
+    detector: DetectorOptions | None = None
+    sigma_px: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 1.0
+
+    _geometry: CameraGeometry | None = PrivateAttr(default=None)
+
+    @field_validator("roi")
+    @classmethod
+    def _check_roi(cls, value: list[Point] | None) -> list[Point] | None:
+        if value is None:
+            return None
+        if len(value) < 3:
+            raise ValueError(f"roi needs at least 3 vertices, got {len(value)}: {value}")
+        if polygon_self_intersects(np.array(value, dtype=np.float64)):
+            raise ValueError(f"roi polygon intersects itself: {value}")
+        return value
+
+    @field_validator("classes")
+    @classmethod
+    def _check_classes(cls, value: list[str] | None) -> list[str] | None:
+        if value is not None and (not value or any(not c.strip() for c in value)):
+            raise ValueError(f"classes must be non-empty names (or null for all), got {value}")
+        return value
+
+    @model_validator(mode="after")
+    def _ground_ahead(self) -> Self:
+        # The bottom centre of the frame must see the ground in front of the camera;
+        # otherwise the ground (or its sign convention) is wrong for this camera.
+        K = self.intrinsics.matrix()
+        w, h = self.image_size
+        bottom = undistort_points(
+            np.array([[0.5 * (w - 1), h - 1.0]]), K, self.distortion.model,
+            np.array(self.distortion.coefficients, dtype=np.float64),
+        )
+        g = self.ground
+        if g.homography is not None:
+            mapped = apply_homography(np.array(g.homography), bottom)[0]
+            a0 = g.camera_position or [0.0, 0.0]
+            z = mapped[1] / mapped[2] + a0[1] if mapped[2] != 0 else -math.inf
+            if not z > 0:
+                raise ValueError(
+                    f"ground.homography: the image bottom centre maps to y_fwd/w + A0[1] = "
+                    f"{z:.4g} m, not in front of the camera; got {g.homography}"
+                )
+        elif g.mount is not None or g.plane is not None:
+            pose = self._pose()
+            assert pose is not None
+            ray = np.linalg.solve(K, np.array([bottom[0, 0], bottom[0, 1], 1.0]))
+            if not ray @ pose.up < 0:
+                field, value = ("mount", g.mount) if g.mount is not None else ("plane", g.plane)
+                raise ValueError(
+                    f"ground.{field}: the image bottom centre does not see the ground "
+                    f"ahead of the camera; got {value}"
+                )
+        else:
+            # Fitting is the only full check of a marker table; the result is rebuilt (and
+            # cached) by geometry(), since private attributes are reset after validation.
+            try:
+                self._compile()
+            except ValueError as exc:
+                raise ValueError(f"ground.markers: {exc}") from exc
+        return self
+
+    def _pose(self) -> GroundPose | None:
+        g = self.ground
+        if g.mount is not None:
+            return GroundPose.from_mount(g.mount.height_m, g.mount.pitch_deg, g.mount.roll_deg)
+        if g.plane is not None:
+            return GroundPose.from_plane(np.array(g.plane, dtype=np.float64))
+        return None
+
+    def geometry(self) -> CameraGeometry:
+        """The compiled numpy form (markers are fitted here), built once per profile."""
+        if self._geometry is None:
+            self._geometry = self._compile()
+        return self._geometry
+
+    def _compile(self) -> CameraGeometry:
+        K = self.intrinsics.matrix()
+        model = self.distortion.model
+        coeffs = np.array(self.distortion.coefficients, dtype=np.float64)
+        g = self.ground
+        position = None if g.camera_position is None else np.array(g.camera_position, float)
+        pose = self._pose()
+        if g.homography is not None:
+            H = np.array(g.homography, dtype=np.float64)
+        elif g.markers is not None:
+            fit = fit_markers(
+                np.array([[m.u, m.v] for m in g.markers]),
+                np.array([[m.x, m.z] for m in g.markers]),
+                K, model, coeffs,
+                threshold_m=g.ransac_threshold_m or 0.1,
+                threshold_px=g.pnp_threshold_px or 4.0,
+            )
+            H, pose = fit.homography.homography, fit.pose.ground
+            if position is None:
+                position = -fit.pose.camera_xz_m
+        else:
+            assert pose is not None
+            H = pose.image_to_ground(K)
+        return CameraGeometry(
+            image_size=self.image_size,
+            K=K,
+            distortion_model=model,
+            distortion=coeffs,
+            homography=H,
+            camera_position=np.zeros(2) if position is None else position,
+            pose=pose,
+            roi=None if self.roi is None else np.array(self.roi, dtype=np.float64),
+            sigma_px=self.sigma_px,
+        )
+
+    def model_copy(self, *, update: Mapping[str, Any] | None = None, deep: bool = False) -> Self:
+        """A validated copy with ``update`` applied (the compiled geometry is rebuilt)."""
+        data = self.model_dump()
+        data.update(update or {})
+        return type(self).model_validate(data)
+
+    @classmethod
+    def load(cls, path: str | Path) -> CameraProfile:
+        """Read a profile file; its id is the file stem unless the file names one."""
+        p = Path(path)
+        data = json.loads(p.read_text(encoding="utf-8"))
+        if not isinstance(data, dict):
+            raise ValueError(f"{p}: a camera profile must be a JSON object")
+        data.setdefault("id", p.stem)
+        return cls.model_validate(data)
+
+    def to_json(self, stem: str | None = None) -> str:
+        """The canonical file text (``id`` omitted when it equals ``stem``)."""
+        data = self.model_dump(mode="json", exclude_none=True)
+        if not self.id or self.id == stem:
+            data.pop("id")
+        return _format(data, 0) + "\n"
+
+    def save(self, path: str | Path) -> None:
+        """Write the canonical form to ``path`` (creating its folder)."""
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(self.to_json(p.stem), encoding="utf-8")
+
+
+def _format(value: Any, level: int) -> str:
+    """JSON with containers of plain values on one line, nested ones indented by two."""
+    if isinstance(value, dict):
+        items = [(json.dumps(k), v) for k, v in value.items()]
+        if all(_plain(v) for _, v in items):
+            return "{" + ", ".join(f"{k}: {_format(v, 0)}" for k, v in items) + "}"
+        pad = "  " * (level + 1)
+        body = ",\n".join(f"{pad}{k}: {_format(v, level + 1)}" for k, v in items)
+        return "{\n" + body + "\n" + "  " * level + "}"
+    if isinstance(value, list):
+        if all(_plain(v) for v in value):
+            return "[" + ", ".join(_format(v, 0) for v in value) + "]"
+        pad = "  " * (level + 1)
+        body = ",\n".join(pad + _format(v, level + 1) for v in value)
+        return "[\n" + body + "\n" + "  " * level + "]"
+    return json.dumps(value, ensure_ascii=False, allow_nan=False)
+
+
+def _plain(value: Any) -> bool:
+    """A scalar or an empty container: written inline inside its parent."""
+    return not isinstance(value, dict | list) or not value
