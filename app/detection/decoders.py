@@ -1,0 +1,217 @@
+"""Raw ONNX outputs -> candidate boxes in model-input pixels, one decoder per model layout.
+
+Layouts (B = batch; C = classes; N = anchors or cells):
+
+- ``nanodet``: for each stride s in {8, 16, 32}, class scores (B, g², C) with the sigmoid
+  already applied and box distributions (B, g², 4·K) (left, top, right, bottom, K bins each);
+  softmax over the bins, the expectation times s is the distance of that side from the cell
+  centre ((i mod gw) + 0.5)·s, (⌊i / gw⌋ + 0.5)·s. Outputs are matched by shape, never by name.
+- ``yolov5``: (B, N, 5 + C): cx, cy, w, h, objectness, class scores.
+- ``yolov8`` (also YOLO11): (B, 4 + C, N): cx, cy, w, h, class scores.
+- ``nms`` (end-to-end exports): (B, K, 6): x1, y1, x2, y2, score, class.
+
+Every decoder keeps, per cell/anchor, the best class only, and only where its score exceeds
+the confidence threshold, before any per-box work: that filter is what keeps decoding cheap.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float32]
+IndexArray = npt.NDArray[np.int64]
+Dim = int | str | None
+
+LAYOUTS = ("nanodet", "yolov5", "yolov8", "nms")
+NANODET_REG_DIMS = (44, 32)  # 4 sides x 11 bins (this model), 4 x 8 (upstream reg_max 7)
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Boxes that passed the confidence threshold, before NMS.
+
+    batch: (M,) int64 index of the image in the batch; xyxy: (M, 4) float32 model-input px;
+    score: (M,) float32; class_id: (M,) int64.
+    """
+
+    batch: IndexArray
+    xyxy: FloatArray
+    score: FloatArray
+    class_id: IndexArray
+
+    def __len__(self) -> int:
+        return int(self.score.shape[0])
+
+
+def _is_int(d: Dim) -> bool:
+    return isinstance(d, int) and d > 0
+
+
+def detect_layout(shapes: Sequence[Sequence[Dim]], num_classes: int | None = None) -> str:
+    """Name the layout of a model from its output shapes (symbolic dims may be str/None).
+
+    Raises ValueError naming the shapes when none fits.
+    """
+    if len(shapes) >= 2 and len(shapes) % 2 == 0 and all(len(s) == 3 for s in shapes):
+        return "nanodet"
+    if len(shapes) >= 1 and len(shapes[0]) == 3:
+        _, a, b = shapes[0]
+        if b == 6 and (not _is_int(a) or int(a) <= 1000):  # type: ignore[arg-type]
+            return "nms"
+        if _is_int(a) and _is_int(b):
+            return "yolov8" if int(a) < int(b) else "yolov5"  # type: ignore[arg-type]
+        if _is_int(a) and (num_classes is None or a == 4 + num_classes):
+            return "yolov8"  # channels fixed, anchors dynamic
+        if _is_int(b) and (num_classes is None or b == 5 + num_classes):
+            return "yolov5"
+    raise ValueError(
+        f"cannot tell the model layout from its output shapes {[list(s) for s in shapes]}; "
+        f"pass layout= one of {LAYOUTS}"
+    )
+
+
+def _cxcywh_to_xyxy(b: FloatArray) -> FloatArray:
+    half = b[:, 2:4] * 0.5
+    return np.concatenate([b[:, :2] - half, b[:, :2] + half], axis=1).astype(np.float32)
+
+
+def _best_class(
+    scores: FloatArray, conf: float
+) -> tuple[IndexArray, IndexArray, FloatArray, IndexArray]:
+    """scores (B, N, C) -> batch (M,), anchor (M,), best score (M,), best class (M,) where the
+    best class score exceeds ``conf``."""
+    best = scores.max(axis=2)
+    b, n = np.nonzero(best > conf)
+    cls = scores[b, n].argmax(axis=1)
+    return (
+        b.astype(np.int64), n.astype(np.int64), best[b, n].astype(np.float32),
+        cls.astype(np.int64),
+    )
+
+
+def decode_yolov5(out: FloatArray, conf: float) -> Candidates:
+    """(B, N, 5 + C) -> Candidates; score = objectness × class score."""
+    obj = out[..., 4]
+    b, n = np.nonzero(obj > conf)  # a box can only pass if its objectness alone does
+    rows = out[b, n]
+    scores = rows[:, 5:] * rows[:, 4:5]
+    cls = scores.argmax(axis=1)
+    score = scores[np.arange(len(cls)), cls].astype(np.float32)
+    ok = score > conf
+    return Candidates(
+        b[ok].astype(np.int64), _cxcywh_to_xyxy(rows[ok, :4]), score[ok], cls[ok].astype(np.int64)
+    )
+
+
+def decode_yolov8(out: FloatArray, conf: float) -> Candidates:
+    """(B, 4 + C, N) -> Candidates."""
+    cls_scores = out[:, 4:, :].transpose(0, 2, 1)
+    b, n, score, cls = _best_class(cls_scores, conf)
+    boxes = out[b, :4, n]
+    return Candidates(b, _cxcywh_to_xyxy(boxes), score, cls)
+
+
+def decode_nms(out: FloatArray, conf: float) -> Candidates:
+    """(B, K, 6) -> Candidates (already suppressed by the model; NMS again is harmless)."""
+    b, k = np.nonzero(out[..., 4] > conf)
+    rows = out[b, k]
+    return Candidates(
+        b.astype(np.int64),
+        rows[:, :4].astype(np.float32),
+        rows[:, 4].astype(np.float32),
+        rows[:, 5].astype(np.int64),
+    )
+
+
+@lru_cache(maxsize=32)
+def _nanodet_cells(
+    height: int, width: int, counts: tuple[int, ...]
+) -> tuple[FloatArray, FloatArray, tuple[int, ...]]:
+    """Cell centres (Σg², 2) px and strides (Σg²,) px of all levels, for an input size.
+
+    ``counts`` are the cells per level in output order; the stride of a level is the one
+    whose grid (H/s)·(W/s) has that many cells.
+    """
+    centres, strides, level_strides = [], [], []
+    for count in counts:
+        stride = round(((height * width) / count) ** 0.5)
+        gh, gw = height // stride, width // stride
+        if gh * gw != count:
+            raise ValueError(f"{count} NanoDet cells do not fit a {width}x{height} input")
+        i = np.arange(count)
+        centres.append(np.stack([(i % gw + 0.5) * stride, (i // gw + 0.5) * stride], axis=1))
+        strides.append(np.full(count, stride, np.float32))
+        level_strides.append(stride)
+    return (
+        np.concatenate(centres).astype(np.float32),
+        np.concatenate(strides),
+        tuple(level_strides),
+    )
+
+
+def split_nanodet_outputs(
+    outs: Sequence[FloatArray], num_classes: int | None
+) -> tuple[list[FloatArray], list[FloatArray]]:
+    """Pair score and distribution outputs by their cell count; returns (scores, regs) lists
+    in the same level order. The distribution is the output whose last dim is not the class
+    count (or, without a class count, is one of NANODET_REG_DIMS)."""
+    by_cells: dict[int, list[FloatArray]] = {}
+    for o in outs:
+        by_cells.setdefault(o.shape[1], []).append(o)
+    scores, regs = [], []
+    for cells in sorted(by_cells, reverse=True):
+        pair = by_cells[cells]
+        if len(pair) != 2:
+            raise ValueError(f"NanoDet outputs {[o.shape for o in outs]}: no pair for {cells}")
+        a, b = pair
+        if num_classes is not None and a.shape[2] != b.shape[2]:
+            a_is_cls = a.shape[2] == num_classes
+        else:
+            a_is_cls = b.shape[2] in NANODET_REG_DIMS
+        scores.append(a if a_is_cls else b)
+        regs.append(b if a_is_cls else a)
+    return scores, regs
+
+
+def decode_nanodet(
+    outs: Sequence[FloatArray], input_hw: tuple[int, int], conf: float, num_classes: int | None
+) -> Candidates:
+    """NanoDet multi-output -> Candidates, for an input of ``input_hw`` (H, W) px."""
+    scores, regs = split_nanodet_outputs(outs, num_classes)
+    counts = tuple(s.shape[1] for s in scores)
+    centres, strides, _ = _nanodet_cells(input_hw[0], input_hw[1], counts)
+    all_scores = np.concatenate(scores, axis=1)
+    b, n, score, cls = _best_class(all_scores, conf)
+    bins = regs[0].shape[2] // 4
+    dist = np.concatenate(regs, axis=1)[b, n].reshape(-1, 4, bins)
+    # Softmax over the bins, then the expected bin index = distance in strides.
+    dist = np.exp(dist - dist.max(axis=2, keepdims=True))
+    dist /= dist.sum(axis=2, keepdims=True)
+    ltrb = (dist @ np.arange(bins, dtype=np.float32)) * strides[n, None]
+    c = centres[n]
+    xyxy = np.concatenate([c - ltrb[:, :2], c + ltrb[:, 2:]], axis=1).astype(np.float32)
+    return Candidates(b, xyxy, score, cls)
+
+
+def decode(
+    layout: str,
+    outs: Sequence[FloatArray],
+    input_hw: tuple[int, int],
+    conf: float,
+    num_classes: int | None,
+) -> Candidates:
+    """Dispatch to the decoder of ``layout``; boxes in model-input px."""
+    if layout == "nanodet":
+        return decode_nanodet(outs, input_hw, conf, num_classes)
+    if layout == "yolov5":
+        return decode_yolov5(outs[0], conf)
+    if layout == "yolov8":
+        return decode_yolov8(outs[0], conf)
+    if layout == "nms":
+        return decode_nms(outs[0], conf)
+    raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")

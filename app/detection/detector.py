@@ -1,0 +1,438 @@
+"""ONNX Runtime detector: one interface for the embedded NanoDet-m and users' YOLO exports.
+
+Input modes (``input_mode``):
+
+- ``fixed``: the whole frame letterboxed into one model-size input. Letterbox for NanoDet
+  too, by measurement: on the 10 KITTI 1242x375 frames in ../shared (13 clean, unoccluded
+  objects >= 25 px tall), letterbox found 12/13 and stretching to 416x416 6/13.
+- ``native``: the frame at its own resolution, padded right/bottom to a multiple of the
+  stride (the paper's "OST" setting). Needs a model with dynamic height/width (the embedded
+  NanoDet-m has them, see ``nanodet_export``); a fixed-size model raises ValueError naming
+  its size instead of silently resizing.
+- ``tiles`` (default): overlapping squares at the model size in native pixels (larger,
+  downscaled squares when the frame would need more than two rows), all in one
+  ``session.run`` when the batch dim is dynamic; boxes merged by ``tiling.merge_tile_boxes``.
+  When the grid has more than one row, one letterboxed whole-frame pass joins the batch so
+  objects taller than a tile are seen whole. Measured: without it the astronaut (512x512,
+  2x2 tiles) came out as person 0.25 at IoU 0.70, with it 0.73 at IoU 0.99; on the KITTI
+  frames (one row of tiles) it found nothing more and added 11 unmatched boxes, so a
+  one-row grid skips it.
+
+Thread-safe: the ONNX Runtime session is, and input buffers are per thread.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import math
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from app.detection.coco import COCO80
+from app.detection.decoders import LAYOUTS, Candidates, decode, detect_layout
+from app.detection.letterbox import Placement, place
+from app.detection.nms import nms
+from app.detection.tiling import (
+    TileGrid,
+    merge_tile_boxes,
+    tile_grid,
+    tile_side_px,
+    touches_interior_edge,
+)
+from app.detection.types import Detections
+
+FloatArray = npt.NDArray[np.float32]
+UInt8Image = npt.NDArray[np.uint8]
+
+INPUT_MODES = ("fixed", "native", "tiles")
+_DEFAULT_DYNAMIC_SIZE_PX = 640
+_EDGE_MARGIN_PX = 8.0  # model-input px: a box this close to an interior tile edge is cut
+_BUFFERS_PER_THREAD = 4
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What a loaded model is. input_size: side px of ``fixed`` mode (model size)."""
+
+    name: str
+    path: str
+    layout: str
+    input_size: int
+    sha256: str
+    providers: tuple[str, ...]
+    dynamic_hw: bool = False
+    dynamic_batch: bool = False
+    stride: int = 32
+
+
+@dataclass(frozen=True)
+class DetectorOutput:
+    """Detections of one frame and where the time went.
+
+    timings_ms: "preprocess" (resize, pad, normalise), "inference" (the session.run calls
+    alone), "postprocess" (decode, un-map, NMS, tile merge), all in milliseconds.
+    """
+
+    detections: Detections
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _Normalise:
+    """tensor = (pixel[channel order] - mean) * inv_scale, NCHW float32."""
+
+    to_rgb: bool
+    mean: FloatArray
+    inv_scale: FloatArray
+
+
+# NanoDet: BGR, the ImageNet statistics in BGR order (measured: RGB/255 is clearly worse).
+_NANODET_NORM = _Normalise(
+    False,
+    np.array([103.53, 116.28, 123.675], np.float32),
+    1.0 / np.array([57.375, 57.12, 58.395], np.float32),
+)
+_YOLO_NORM = _Normalise(True, np.zeros(3, np.float32), np.full(3, 1 / 255, np.float32))
+
+
+def parse_names(text: str) -> tuple[str, ...]:
+    """Class names from ONNX metadata: Ultralytics' dict literal ``{0: 'person', ...}`` or a
+    list literal. Raises ValueError for anything else."""
+    value = ast.literal_eval(text)
+    if isinstance(value, dict):
+        keys = sorted(value)
+        if keys != list(range(len(keys))):
+            raise ValueError(f"names metadata keys must be 0..N-1, got {keys[:5]}...")
+        return tuple(str(value[k]) for k in keys)
+    if isinstance(value, list | tuple):
+        return tuple(str(v) for v in value)
+    raise ValueError(f"names metadata must be a dict or list literal, got {type(value).__name__}")
+
+
+def load_labels(path: str | Path) -> tuple[str, ...]:
+    """A labels file: one class name per line, blank lines ignored."""
+    lines = Path(path).read_text(encoding="utf-8").splitlines()
+    return tuple(line.strip() for line in lines if line.strip())
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(2**20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+class Detector:
+    """A loaded ONNX detector. Build with ``Detector.from_path``; call ``detect``."""
+
+    def __init__(
+        self,
+        session: Any,
+        *,
+        info: ModelInfo,
+        class_names: tuple[str, ...],
+        input_mode: str,
+        conf: float,
+        iou: float,
+        max_det: int,
+        fixed_hw: tuple[int, int],
+    ) -> None:
+        self._session = session
+        self._input_name: str = session.get_inputs()[0].name
+        self.info = info
+        self.class_names = class_names
+        self.input_mode = _check_mode(input_mode, info)
+        self.conf = conf
+        self.iou = iou
+        self.max_det = max_det
+        self._fixed_hw = fixed_hw
+        self._norm = _NANODET_NORM if info.layout == "nanodet" else _YOLO_NORM
+        self._local = threading.local()
+
+    @classmethod
+    def from_path(
+        cls,
+        path: str | Path,
+        *,
+        layout: str = "auto",
+        input_mode: str = "tiles",
+        input_size: int | None = None,
+        conf: float = 0.25,
+        iou: float = 0.45,
+        max_det: int = 300,
+        providers: Sequence[str] | None = None,
+        intra_op_threads: int | None = None,
+        labels: Sequence[str] | None = None,
+    ) -> Detector:
+        """Load an ONNX model and work out its layout, size and class names.
+
+        layout: auto|nanodet|yolov5|yolov8|nms (auto: from the output shapes).
+        input_size: side px for ``fixed`` mode and tiles; only for models with dynamic
+        height/width (default: metadata ``imgsz``, else the model's fixed size, else 640).
+        labels: class names; default: metadata ``names``, else ``<model>.names`` or
+        ``<model>.txt`` beside the model, else COCO-80 for 80 classes, else "0", "1", ...
+        Raises FileNotFoundError or ValueError naming the bad argument and what is allowed.
+        """
+        import onnxruntime as ort
+
+        model_path = Path(path)
+        if not model_path.is_file():
+            raise FileNotFoundError(
+                f"no model at {model_path} (the embedded one is provisioned by "
+                "`mohe models fetch`)"
+            )
+        if layout != "auto" and layout not in LAYOUTS:
+            raise ValueError(f"layout must be 'auto' or one of {LAYOUTS}, got {layout!r}")
+        options = ort.SessionOptions()
+        if intra_op_threads is not None:
+            options.intra_op_num_threads = intra_op_threads
+        chosen = list(providers) if providers else ["CPUExecutionProvider"]
+        session = ort.InferenceSession(str(model_path), options, providers=chosen)
+        meta = session.get_modelmeta().custom_metadata_map
+
+        (inp,) = session.get_inputs()
+        if len(inp.shape) != 4:
+            raise ValueError(f"{model_path}: input {inp.name} must be NCHW, has {inp.shape}")
+        batch_dim, _, h_dim, w_dim = inp.shape
+        dynamic_hw = not (isinstance(h_dim, int) and isinstance(w_dim, int))
+        dynamic_batch = not isinstance(batch_dim, int)
+        stride = int(meta.get("stride", 32))
+        if not dynamic_hw:
+            if input_size is not None and (input_size, input_size) != (h_dim, w_dim):
+                raise ValueError(
+                    f"input_size={input_size}, but {model_path.name} has a fixed "
+                    f"{w_dim}x{h_dim} input; leave input_size unset or re-export it"
+                )
+            fixed_hw = (int(h_dim), int(w_dim))
+        else:
+            size = input_size or _metadata_size(meta) or _DEFAULT_DYNAMIC_SIZE_PX
+            if size % stride:
+                raise ValueError(f"input_size must be a multiple of {stride}, got {size}")
+            fixed_hw = (size, size)
+
+        # One warm-up run at the model size gives concrete output shapes (exports often
+        # leave them symbolic) and takes the first-call cost out of the first frame.
+        zeros = np.zeros((1, 3, *fixed_hw), np.float32)
+        shapes = [o.shape for o in session.run(None, {inp.name: zeros})]
+        names = _class_names(labels, meta, model_path)
+        chosen_layout = detect_layout(shapes, len(names) or None) if layout == "auto" else layout
+        num_classes = _num_classes(chosen_layout, shapes, len(names) or None)
+        if not names:
+            names = COCO80 if num_classes in (80, None) else tuple(map(str, range(num_classes)))
+        elif num_classes is not None and num_classes != len(names):
+            raise ValueError(
+                f"{model_path.name} predicts {num_classes} classes but {len(names)} class "
+                "names were given"
+            )
+        info = ModelInfo(
+            name=model_path.stem,
+            path=str(model_path),
+            layout=chosen_layout,
+            input_size=max(fixed_hw),
+            sha256=_sha256(model_path),
+            providers=tuple(session.get_providers()),
+            dynamic_hw=dynamic_hw,
+            dynamic_batch=dynamic_batch,
+            stride=stride,
+        )
+        return cls(session, info=info, class_names=names, input_mode=input_mode, conf=conf,
+                   iou=iou, max_det=max_det, fixed_hw=fixed_hw)
+
+    @property
+    def input_description(self) -> str:
+        """One line: input name, shape, normalisation (for `mohe models info`)."""
+        inp = self._session.get_inputs()[0]
+        order = "RGB" if self._norm.to_rgb else "BGR"
+        h, w = self._fixed_hw
+        return (
+            f"{inp.name} {inp.shape} float32 NCHW {order}, model size {w}x{h}, "
+            f"stride {self.info.stride}, dynamic height/width: {self.info.dynamic_hw}, "
+            f"dynamic batch: {self.info.dynamic_batch}"
+        )
+
+    @property
+    def output_descriptions(self) -> list[str]:
+        """One line per output: name and shape as declared in the model."""
+        return [f"{o.name} {o.shape}" for o in self._session.get_outputs()]
+
+    def detect(
+        self,
+        image_bgr: UInt8Image,
+        *,
+        input_mode: str | None = None,
+        conf: float | None = None,
+    ) -> DetectorOutput:
+        """Detect objects in one frame.
+
+        image_bgr: (H, W, 3) uint8 BGR, as ``cv2.imdecode`` gives.
+        Returns Detections in frame px and timings_ms (preprocess, inference, postprocess).
+        """
+        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
+            raise ValueError(
+                f"image_bgr must be (H, W, 3) uint8, got {image_bgr.shape} {image_bgr.dtype}"
+            )
+        mode = _check_mode(input_mode or self.input_mode, self.info)
+        threshold = self.conf if conf is None else conf
+        t0 = time.perf_counter()
+        height, width = image_bgr.shape[:2]
+        grid: TileGrid | None = None
+        if mode == "fixed":
+            canvas, tensor = self._buffers(1, *self._fixed_hw)
+            placements = [place(image_bgr, canvas[0])]
+        elif mode == "native":
+            s = self.info.stride
+            canvas, tensor = self._buffers(1, math.ceil(height / s) * s, math.ceil(width / s) * s)
+            placements = [place(image_bgr, canvas[0], center=False, max_scale=1.0)]
+        else:
+            grid, placements, canvas, tensor = self._tile_inputs(image_bgr)
+        self._normalise(canvas, tensor)
+        t1 = time.perf_counter()
+        outs = self._run(tensor)
+        t2 = time.perf_counter()
+        cand = decode(self.info.layout, outs, tensor.shape[2:], threshold, len(self.class_names))
+        detections = self._postprocess(cand, placements, grid, width, height)
+        t3 = time.perf_counter()
+        timings = {
+            "preprocess": (t1 - t0) * 1e3,
+            "inference": (t2 - t1) * 1e3,
+            "postprocess": (t3 - t2) * 1e3,
+        }
+        return DetectorOutput(detections, timings)
+
+    def _tile_inputs(
+        self, image: UInt8Image
+    ) -> tuple[TileGrid, list[Placement], UInt8Image, FloatArray]:
+        """Tiles (plus the whole-frame pass when there is more than one row) into one batch."""
+        height, width = image.shape[:2]
+        model_px = min(self._fixed_hw)
+        grid = tile_grid(width, height, tile_side_px(width, height, model_px))
+        whole_pass = bool(grid.interior[:, 1].any())
+        canvas, tensor = self._buffers(len(grid) + whole_pass, *self._fixed_hw)
+        placements = []
+        for k, (x0, y0, x1, y1) in enumerate(grid.xyxy_px.tolist()):
+            placements.append(
+                place(image[y0:y1, x0:x1], canvas[k], center=False,
+                      max_scale=model_px / grid.side_px, origin_px=(float(x0), float(y0)))
+            )
+        if whole_pass:
+            placements.append(place(image, canvas[len(grid)]))
+        return grid, placements, canvas, tensor
+
+    def _buffers(self, batch: int, height: int, width: int) -> tuple[UInt8Image, FloatArray]:
+        """This thread's preallocated (B, H, W, 3) uint8 canvas and (B, 3, H, W) tensor."""
+        cache: dict[tuple[int, int, int], tuple[UInt8Image, FloatArray]] | None = getattr(
+            self._local, "buffers", None
+        )
+        if cache is None:
+            cache = self._local.buffers = {}
+        key = (batch, height, width)
+        if key not in cache:
+            if len(cache) >= _BUFFERS_PER_THREAD:  # native mode on ever new frame sizes
+                cache.pop(next(iter(cache)))
+            cache[key] = (
+                np.empty((batch, height, width, 3), np.uint8),
+                np.empty((batch, 3, height, width), np.float32),
+            )
+        return cache[key]
+
+    def _normalise(self, canvas: UInt8Image, tensor: FloatArray) -> None:
+        """canvas (B, H, W, 3) uint8 -> tensor (B, 3, H, W) float32, in place."""
+        src = canvas.transpose(0, 3, 1, 2)
+        if self._norm.to_rgb:
+            src = src[:, ::-1]
+        np.subtract(src, self._norm.mean[:, None, None], out=tensor, dtype=np.float32)
+        np.multiply(tensor, self._norm.inv_scale[:, None, None], out=tensor)
+
+    def _run(self, tensor: FloatArray) -> list[FloatArray]:
+        """One session.run for the whole batch, or one per image for a fixed batch of 1."""
+        if tensor.shape[0] == 1 or self.info.dynamic_batch:
+            outs: list[FloatArray] = self._session.run(None, {self._input_name: tensor})
+            return outs
+        runs = [self._session.run(None, {self._input_name: tensor[k : k + 1]})
+                for k in range(tensor.shape[0])]
+        return [np.concatenate(parts) for parts in zip(*runs, strict=True)]
+
+    def _postprocess(
+        self,
+        cand: Candidates,
+        placements: Sequence[Placement],
+        grid: TileGrid | None,
+        width: int,
+        height: int,
+    ) -> Detections:
+        """Candidates (input px, per batch item) -> merged Detections in frame px."""
+        origin = np.array([p.origin_px * 2 for p in placements], np.float32)
+        scale = np.array([p.scale * 2 for p in placements], np.float32)
+        pad = np.array([p.pad_px * 2 for p in placements], np.float32)
+        b = cand.batch
+        xyxy = (cand.xyxy - pad[b]) / scale[b] + origin[b]
+        xyxy = np.clip(xyxy, 0, np.array([width, height, width, height], np.float32))
+        if grid is None:
+            keep = nms(xyxy, cand.score, cand.class_id, iou=self.iou, max_det=self.max_det)
+            return Detections(xyxy[keep], cand.score[keep], cand.class_id[keep], self.class_names)
+        tile_index = np.where(b < len(grid), b, -1)
+        margin_px = _EDGE_MARGIN_PX * grid.side_px / min(self._fixed_hw)
+        cut = touches_interior_edge(xyxy, tile_index, grid, margin_px)
+        boxes, score, cls = merge_tile_boxes(
+            xyxy, cand.score, cand.class_id, cut, iou=self.iou, max_det=self.max_det
+        )
+        return Detections(boxes, score, cls, self.class_names)
+
+
+def _check_mode(mode: str, info: ModelInfo) -> str:
+    if mode not in INPUT_MODES:
+        raise ValueError(f"input_mode must be one of {INPUT_MODES}, got {mode!r}")
+    if mode == "native" and not info.dynamic_hw:
+        raise ValueError(
+            f"input_mode 'native' needs a model with dynamic height/width; {info.name} has a "
+            f"fixed {info.input_size} px input: use 'tiles' or 'fixed', or re-export the "
+            "model with dynamic axes"
+        )
+    return mode
+
+
+def _metadata_size(meta: dict[str, str]) -> int | None:
+    """Square model size from Ultralytics' ``imgsz`` metadata ("[640, 640]"), if present."""
+    if "imgsz" not in meta:
+        return None
+    value = ast.literal_eval(meta["imgsz"])
+    sizes = [int(v) for v in (value if isinstance(value, list | tuple) else [value])]
+    return max(sizes)
+
+
+def _class_names(
+    labels: Sequence[str] | None, meta: dict[str, str], model_path: Path
+) -> tuple[str, ...]:
+    if labels is not None:
+        return tuple(labels)
+    if "names" in meta:
+        return parse_names(meta["names"])
+    for suffix in (".names", ".txt"):
+        candidate = model_path.with_suffix(suffix)
+        if candidate.is_file():
+            return load_labels(candidate)
+    return ()
+
+
+def _num_classes(layout: str, shapes: Sequence[Sequence[Any]], known: int | None) -> int | None:
+    """Class count implied by the concrete output shapes (None for ``nms``: not in a shape)."""
+    if layout == "yolov5":
+        return int(shapes[0][2]) - 5
+    if layout == "yolov8":
+        return int(shapes[0][1]) - 4
+    if layout == "nanodet":
+        last = {int(s[2]) for s in shapes}
+        if known is not None and known in last:
+            return known
+        others = sorted(last - {44, 32})
+        return others[0] if len(others) == 1 else None
+    return None

@@ -1,0 +1,91 @@
+"""Where a frame region lands in a model input, and the exact way back.
+
+Boxes use edge coordinates (pixel i covers [i, i+1)), in which ``cv2.resize`` is a pure scale:
+a region resized from w to w' px maps x to x·w'/w. Un-mapping therefore divides by the scale
+actually used (the rounded size over the original), not by the nominal ratio.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float32]
+UInt8Image = npt.NDArray[np.uint8]
+
+PAD_VALUE = 114  # Ultralytics' letterbox grey; also a neutral value after NanoDet's mean/std
+
+
+@dataclass(frozen=True)
+class Placement:
+    """``input_px = (frame_px - origin_px) * scale + pad_px`` per axis (x, then y).
+
+    origin_px: top-left of the frame region used (0, 0 for the whole frame; a tile's corner).
+    scale: input px per frame px along x and y.
+    pad_px: where the region's top-left lands in the model input.
+    """
+
+    origin_px: tuple[float, float]
+    scale: tuple[float, float]
+    pad_px: tuple[float, float]
+
+    def to_frame(self, xyxy: FloatArray) -> FloatArray:
+        """Model-input boxes (N, 4) px -> frame boxes (N, 4) px."""
+        ox, oy = self.origin_px
+        sx, sy = self.scale
+        px, py = self.pad_px
+        offset = np.array([px, py, px, py], np.float32)
+        scale = np.array([sx, sy, sx, sy], np.float32)
+        origin = np.array([ox, oy, ox, oy], np.float32)
+        return ((xyxy - offset) / scale + origin).astype(np.float32)
+
+    def to_input(self, xyxy: FloatArray) -> FloatArray:
+        """Frame boxes (N, 4) px -> model-input boxes (N, 4) px (the inverse of ``to_frame``)."""
+        ox, oy = self.origin_px
+        sx, sy = self.scale
+        px, py = self.pad_px
+        out = (xyxy - np.array([ox, oy, ox, oy], np.float32)) * np.array(
+            [sx, sy, sx, sy], np.float32
+        ) + np.array([px, py, px, py], np.float32)
+        return out.astype(np.float32)
+
+
+def place(
+    region: UInt8Image,
+    canvas: UInt8Image,
+    *,
+    keep_ratio: bool = True,
+    center: bool = True,
+    max_scale: float | None = None,
+    origin_px: tuple[float, float] = (0.0, 0.0),
+) -> Placement:
+    """Resize ``region`` (h, w, 3) into ``canvas`` (H, W, 3) in place; returns its Placement.
+
+    keep_ratio: letterbox (one scale, padding) instead of stretching to the canvas.
+    center: pad equally on both sides (Ultralytics) instead of right/bottom only.
+    max_scale: never enlarge beyond this (1.0 keeps native pixels for tiles and native mode).
+    The canvas outside the placed region is filled with PAD_VALUE.
+    """
+    h, w = region.shape[:2]
+    H, W = canvas.shape[:2]
+    if keep_ratio:
+        r = min(W / w, H / h)
+        if max_scale is not None:
+            r = min(r, max_scale)
+        new_w, new_h = max(1, round(w * r)), max(1, round(h * r))
+    else:
+        new_w, new_h = W, H
+    pad_x = (W - new_w) // 2 if center else 0
+    pad_y = (H - new_h) // 2 if center else 0
+    canvas[...] = PAD_VALUE
+    target = canvas[pad_y : pad_y + new_h, pad_x : pad_x + new_w]
+    if (new_w, new_h) == (w, h):
+        target[...] = region
+    else:
+        # INTER_AREA when shrinking avoids aliasing small objects away; LINEAR when enlarging.
+        interp = cv2.INTER_AREA if new_w < w else cv2.INTER_LINEAR
+        cv2.resize(region, (new_w, new_h), dst=target, interpolation=interp)
+    return Placement(origin_px, (new_w / w, new_h / h), (float(pad_x), float(pad_y)))

@@ -1,0 +1,163 @@
+"""Overlapping square tiles over a frame, and merging their boxes so no object counts twice.
+
+A tile is a square of ``side_px`` frame pixels; neighbours overlap by at least ``overlap``
+of a side. An object cut by an interior tile edge appears as a fragment in one tile and (when
+it fits in the overlap) whole in the next. Merging, in frame pixels:
+
+1. class-aware NMS in which boxes that do not touch an interior edge ("whole") outrank every
+   fragment, so a confident fragment can never suppress the whole box;
+2. each surviving fragment links to the same-class box that contains most of it
+   (intersection over the fragment's area ≥ ``contain``);
+3. per linked group: the whole boxes if the group has any, else the union of the fragments
+   (an object larger than the overlap, cut in every tile, is reassembled).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from app.detection.nms import box_area, nms, pairwise_intersection
+
+FloatArray = npt.NDArray[np.float32]
+IndexArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class TileGrid:
+    """Tiles of one frame.
+
+    xyxy_px: (T, 4) int64 frame px of each tile, clipped to the frame (edge tiles of a frame
+    smaller than a tile are smaller than ``side_px``). interior: (T, 4) bool, whether the
+    left, top, right, bottom edge of each tile lies inside the frame (another tile covers
+    beyond it). side_px: tile side in frame px.
+    """
+
+    xyxy_px: IndexArray
+    interior: BoolArray
+    side_px: int
+
+    def __len__(self) -> int:
+        return int(self.xyxy_px.shape[0])
+
+
+def _starts(length: int, side: int, overlap_px: int) -> list[int]:
+    """Evenly spread tile starts along an axis so every gap is ≤ side - overlap_px."""
+    if length <= side:
+        return [0]
+    n = math.ceil((length - overlap_px) / (side - overlap_px))
+    return [round(v) for v in np.linspace(0, length - side, n)]
+
+
+def tile_side_px(width: int, height: int, model_px: int, *, max_rows: int = 2,
+                 overlap: float = 0.25) -> int:
+    """Tile side in frame px: the model size (native pixels) unless the frame's short side
+    needs more than ``max_rows`` tiles, then larger tiles (downscaled into the model) so the
+    tile count stays bounded for 1080p and 4K frames."""
+    short = min(width, height)
+    needed = short / (max_rows - (max_rows - 1) * overlap)
+    return max(model_px, math.ceil(needed))
+
+
+def tile_grid(width: int, height: int, side_px: int, *, overlap: float = 0.25) -> TileGrid:
+    """Row-major grid of square tiles of ``side_px`` covering a width x height frame."""
+    overlap_px = round(side_px * overlap)
+    xs = _starts(width, side_px, overlap_px)
+    ys = _starts(height, side_px, overlap_px)
+    x0, y0 = np.meshgrid(np.array(xs), np.array(ys))
+    x0, y0 = x0.reshape(-1), y0.reshape(-1)
+    x1, y1 = np.minimum(x0 + side_px, width), np.minimum(y0 + side_px, height)
+    xyxy = np.stack([x0, y0, x1, y1], axis=1).astype(np.int64)
+    interior = np.stack([x0 > 0, y0 > 0, x1 < width, y1 < height], axis=1)
+    return TileGrid(xyxy, interior, side_px)
+
+
+def touches_interior_edge(
+    xyxy: FloatArray, tile_index: IndexArray, grid: TileGrid, margin_px: float
+) -> BoolArray:
+    """(N,) whether each box (frame px) lies within ``margin_px`` of an interior edge of the
+    tile it was found in (``tile_index`` (N,); -1 = not from a tile, never cut)."""
+    from_tile = tile_index >= 0
+    t = np.where(from_tile, tile_index, 0)
+    edges = grid.xyxy_px[t].astype(np.float32)
+    near = np.stack(
+        [
+            xyxy[:, 0] <= edges[:, 0] + margin_px,
+            xyxy[:, 1] <= edges[:, 1] + margin_px,
+            xyxy[:, 2] >= edges[:, 2] - margin_px,
+            xyxy[:, 3] >= edges[:, 3] - margin_px,
+        ],
+        axis=1,
+    )
+    return from_tile & (near & grid.interior[t]).any(axis=1)
+
+
+def _components(n: int, a: IndexArray, b: IndexArray) -> IndexArray:
+    """Connected-component label (n,) of an undirected graph given by edges a[k]-b[k]."""
+    label = np.arange(n)
+    while True:
+        low = np.minimum(label[a], label[b])
+        new = label.copy()
+        np.minimum.at(new, a, low)
+        np.minimum.at(new, b, low)
+        new = new[new]  # jump to the root's label
+        if np.array_equal(new, label):
+            return label
+        label = new
+
+
+def merge_tile_boxes(
+    xyxy: FloatArray,
+    score: FloatArray,
+    class_id: IndexArray,
+    cut: BoolArray,
+    *,
+    iou: float = 0.45,
+    contain: float = 0.5,
+    max_det: int = 300,
+) -> tuple[FloatArray, FloatArray, IndexArray]:
+    """Merge boxes from all tiles (frame px, (N, 4)); ``cut`` (N,) marks fragments.
+
+    Returns xyxy (K, 4), score (K,), class_id (K,), best score first, K ≤ max_det.
+    """
+    # Whole boxes outrank fragments whatever their scores (scores are ≤ 1).
+    keep = nms(xyxy, score + (~cut).astype(np.float32) * 2.0, class_id, iou=iou,
+               max_det=len(score))
+    xyxy, score, class_id, cut = xyxy[keep], score[keep], class_id[keep], cut[keep]
+    n = len(score)
+    if n == 0 or not cut.any():
+        return xyxy[:max_det], score[:max_det], class_id[:max_det]
+
+    frag = np.flatnonzero(cut)
+    share = pairwise_intersection(xyxy[frag], xyxy) / np.maximum(box_area(xyxy[frag]), 1e-9)[
+        :, None
+    ]
+    share[np.arange(len(frag)), frag] = 0.0  # not itself
+    share[class_id[frag][:, None] != class_id[None, :]] = 0.0
+    partner = share.argmax(axis=1)
+    linked = share[np.arange(len(frag)), partner] >= contain
+    label = _components(n, frag[linked], partner[linked])
+
+    group_has_whole = np.zeros(n, bool)
+    np.logical_or.at(group_has_whole, label, ~cut)
+    # Groups with a whole box keep their whole boxes; fragment-only groups become one union.
+    is_whole_member = ~cut
+    union_groups = np.unique(label[~group_has_whole[label]])
+    lo = np.full((n, 2), np.inf, np.float32)
+    hi = np.full((n, 2), -np.inf, np.float32)
+    best = np.zeros(n, np.float32)
+    np.minimum.at(lo, label, xyxy[:, :2])
+    np.maximum.at(hi, label, xyxy[:, 2:])
+    np.maximum.at(best, label, score)
+    out_xyxy = np.concatenate(
+        [xyxy[is_whole_member], np.concatenate([lo, hi], axis=1)[union_groups]]
+    ).astype(np.float32)
+    out_score = np.concatenate([score[is_whole_member], best[union_groups]]).astype(np.float32)
+    out_cls = np.concatenate([class_id[is_whole_member], class_id[union_groups]]).astype(np.int64)
+    # A reassembled union can now overlap another box: one last plain NMS.
+    final = nms(out_xyxy, out_score, out_cls, iou=iou, max_det=max_det)
+    return out_xyxy[final], out_score[final], out_cls[final]
