@@ -18,7 +18,8 @@ class MoheError(Exception):
             self.status = status
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(status={self.status}, code={self.code!r}, detail={self.detail!r})"
+        name = type(self).__name__
+        return f"{name}(status={self.status}, code={self.code!r}, detail={self.detail!r})"
 
     def to_dict(self) -> dict[str, str]:
         """The JSON error body every endpoint returns: {"error": code, "detail": message}."""

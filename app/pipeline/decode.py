@@ -163,7 +163,7 @@ def decode_image(data: bytes, *, max_pixels: int) -> Frame:
             code="too_many_pixels",
         )
     buf = np.frombuffer(data, dtype=np.uint8)
-    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    bgr: npt.NDArray[np.uint8] | None = cv2.imdecode(buf, cv2.IMREAD_COLOR)  # type: ignore[assignment]
     if bgr is None or bgr.size == 0:
         raise ImageError(f"the {fmt} image is corrupt or truncated and could not be decoded")
     if bgr.shape[1] != width or bgr.shape[0] != height:

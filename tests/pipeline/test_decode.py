@@ -32,8 +32,7 @@ def photo() -> np.ndarray:
 @pytest.mark.parametrize("ext,fmt", [(".jpg", "jpeg"), (".png", "png"), (".webp", "webp"),
                                      (".bmp", "bmp")])
 def test_each_format_decodes_with_its_header_size(photo: np.ndarray, ext: str, fmt: str) -> None:
-    ok, buf = cv2.imencode(ext, photo)
-    data = buf.tobytes()
+    data = cv2.imencode(ext, photo)[1].tobytes()
     assert sniff_format(data) == fmt
     assert header_size(data, fmt) == (200, 120)
     frame = decode_image(data, max_pixels=10**6)

@@ -1,0 +1,57 @@
+"""FastAPI dependencies as Annotated aliases."""
+
+from __future__ import annotations
+
+import hmac
+from typing import Annotated
+
+from fastapi import Depends, Request
+from starlette.requests import HTTPConnection
+
+from app.api.state import ServiceState
+from app.core.errors import MoheError
+
+
+class Unauthorized(MoheError):
+    """Missing or wrong API key (401)."""
+
+    status = 401
+    code = "unauthorized"
+
+
+def get_state(request: HTTPConnection) -> ServiceState:
+    """The app's ServiceState (set by the lifespan)."""
+    state: ServiceState = request.app.state.mohe
+    return state
+
+
+def presented_key(conn: HTTPConnection) -> str | None:
+    """The key from ``X-API-Key`` or ``Authorization: Bearer …``."""
+    key = conn.headers.get("x-api-key")
+    if key:
+        return key
+    auth = conn.headers.get("authorization", "")
+    scheme, _, token = auth.partition(" ")
+    if scheme.lower() == "bearer" and token.strip():
+        return token.strip()
+    return None
+
+
+def check_api_key(conn: HTTPConnection, expected: str | None) -> None:
+    """Raise 401 unless the key matches; compared in constant time. No key set: open."""
+    if expected is None:
+        return
+    key = presented_key(conn)
+    if key is None:
+        raise Unauthorized("missing API key: send X-API-Key or Authorization: Bearer <key>")
+    if not hmac.compare_digest(key.encode("utf-8"), expected.encode("utf-8")):
+        raise Unauthorized("wrong API key")
+
+
+def require_api_key(request: Request) -> None:
+    """Dependency for every route but /healthz and /readyz."""
+    check_api_key(request, get_state(request).settings.api_key)
+
+
+State = Annotated[ServiceState, Depends(get_state)]
+Authorized = Depends(require_api_key)

@@ -1,0 +1,54 @@
+"""Prometheus metrics, one registry per app so several apps can live in one process."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
+
+_LATENCY_BUCKETS_S = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0)
+
+
+class Metrics:
+    """Every series the service exports on GET /metrics."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        r = self.registry
+        self.requests = Counter(
+            "mohe_requests", "HTTP requests by route template, method and status",
+            ["route", "method", "status"], registry=r,
+        )
+        self.request_seconds = Histogram(
+            "mohe_request_duration_seconds", "HTTP request latency by route template",
+            ["route"], buckets=_LATENCY_BUCKETS_S, registry=r,
+        )
+        self.stage_seconds = Histogram(
+            "mohe_stage_duration_seconds",
+            "Pipeline stage latency (decode, preprocess, inference, postprocess, geometry, total)",
+            ["stage"], buckets=_LATENCY_BUCKETS_S, registry=r,
+        )
+        self.inference_seconds = Histogram(
+            "mohe_detector_inference_seconds", "ONNX session run time per frame",
+            ["model"], buckets=_LATENCY_BUCKETS_S, registry=r,
+        )
+        self.frames = Counter(
+            "mohe_frames_processed", "Frames measured per camera", ["camera"], registry=r,
+        )
+        self.dropped = Counter(
+            "mohe_frames_dropped", "Stream frames replaced by a newer one (latest frame wins)",
+            ["camera"], registry=r,
+        )
+        self.objects = Counter(
+            "mohe_objects_measured", "Objects with a height, per camera and class",
+            ["camera", "label"], registry=r,
+        )
+        self.failures = Counter(
+            "mohe_inference_failures", "Frames whose detector run failed", ["camera"], registry=r,
+        )
+        self.active_streams = Gauge(
+            "mohe_active_streams", "Open /stream WebSocket connections", registry=r,
+        )
+        self.camera_up = Gauge(
+            "mohe_camera_up", "1 when the camera's profile loaded, 0 when it is in error",
+            ["camera"], registry=r,
+        )
+        self.model_info = Info("mohe_model", "Detector models loaded", ["path"], registry=r)

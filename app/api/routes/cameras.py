@@ -1,0 +1,73 @@
+"""GET /cameras…: what fleet dashboards read."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import orjson
+from fastapi import APIRouter
+from fastapi.responses import Response
+
+from app.api.deps import Authorized, State
+from app.api.routes.estimate import _ERRORS
+from app.api.schemas import CameraList, CameraSummary, EstimateResponse
+from app.api.state import CameraEntry
+from app.core.errors import MoheError
+
+router = APIRouter(prefix="/cameras", tags=["cameras"], dependencies=[Authorized])
+
+
+class NoResultYet(MoheError):
+    status = 404
+    code = "no_result_yet"
+
+
+def summarise(entry: CameraEntry) -> CameraSummary:
+    """A camera's profile summary, status and counters."""
+    profile = entry.profile
+    base: dict[str, Any] = {
+        "id": entry.id,
+        "status": entry.status,
+        "error": entry.error,
+        "frames_processed": entry.frames_processed,
+        "frames_dropped": entry.frames_dropped,
+        "fps_recent": entry.fps_recent(),
+        "model": entry.model_name,
+    }
+    if profile is not None:
+        base.update(
+            image_size=list(profile.image_size),
+            ground=profile.ground.kind,
+            default_method=profile.geometry().default_method,
+            classes=list(profile.classes) if profile.classes is not None else None,
+            confidence=profile.confidence,
+            input_mode=profile.detector.input_mode if profile.detector else None,
+        )
+    return CameraSummary(**base)
+
+
+@router.get("", response_model=CameraList, summary="Every camera with its status")
+async def list_cameras(state: State) -> CameraList:
+    return CameraList(
+        default_camera=state.default_camera,
+        cameras=[summarise(e) for e in state.cameras.values()],
+    )
+
+
+@router.get(
+    "/{camera_id}", response_model=CameraSummary, responses={404: _ERRORS[404]},
+    summary="One camera's profile summary, status, frames processed and recent fps",
+)
+async def get_camera(camera_id: str, state: State) -> CameraSummary:
+    return summarise(state.lookup(camera_id))
+
+
+@router.get(
+    "/{camera_id}/latest", response_model=EstimateResponse, responses={404: _ERRORS[404]},
+    summary="The most recent result of this camera (from /estimate or /stream)",
+)
+async def latest(camera_id: str, state: State) -> Response:
+    entry = state.camera(camera_id)
+    if entry.latest is None:
+        raise NoResultYet(f"camera {camera_id!r} has processed no frame yet")
+    return Response(orjson.dumps(entry.latest), media_type="application/json")

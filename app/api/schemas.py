@@ -1,0 +1,90 @@
+"""Response models: the OpenAPI document's description of what each endpoint returns."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+
+class FrameSize(BaseModel):
+    width: int = Field(description="frame width in pixels")
+    height: int = Field(description="frame height in pixels")
+
+
+class MeasuredObject(BaseModel):
+    label: str = Field(description="class name, e.g. 'person'")
+    class_id: int
+    confidence: float = Field(ge=0, le=1)
+    box: list[float] = Field(description="[x1, y1, x2, y2] in pixels of the frame sent")
+    foot_px: list[float] = Field(description="undistorted foot point (bottom middle) [u, v], px")
+    head_px: list[float] = Field(description="undistorted head point (top middle) [u, v], px")
+    in_roi: bool = Field(description="whether the foot lies inside the camera's ROI")
+    distance_m: float | None = Field(description="depth of the foot along the optical axis, m")
+    ground_xz_m: list[float] | None = Field(description="foot on the ground [x right, z fwd], m")
+    height_m: float | None = Field(description="object height, m; null when not measurable")
+    height_sigma_m: float | None = Field(description="1-σ height uncertainty from pixel noise, m")
+    reason: str | None = Field(description="why height_m is null (outside_roi, …)")
+    track_id: int | None = Field(None, description="stable track id (streams only)")
+    track_height_m: float | None = Field(None, description="robust height over the track, m")
+
+
+class Timings(BaseModel):
+    decode: float = 0.0
+    preprocess: float = 0.0
+    inference: float = Field(0.0, description="ONNX session run alone, ms")
+    postprocess: float = 0.0
+    geometry: float = 0.0
+    total: float = 0.0
+
+
+class EstimateResponse(BaseModel):
+    camera: str
+    frame: FrameSize
+    objects: list[MeasuredObject]
+    timings_ms: Timings
+    model: str
+    method: Literal["mohe", "vertical"]
+
+
+class StreamMessage(EstimateResponse):
+    seq: int = Field(description="the client's frame number (sent or counted from 1)")
+    dropped: int = Field(description="frames replaced by newer ones so far (latest frame wins)")
+
+
+class ErrorResponse(BaseModel):
+    error: str = Field(description="stable machine-readable code")
+    detail: str = Field(description="what was wrong and what is allowed")
+
+
+class CameraSummary(BaseModel):
+    id: str
+    status: Literal["ready", "error"]
+    error: str | None = None
+    image_size: list[int] | None = None
+    ground: str | None = Field(None, description="homography | markers | mount | plane")
+    default_method: str | None = None
+    classes: list[str] | None = None
+    confidence: float | None = None
+    model: str | None = None
+    input_mode: str | None = None
+    frames_processed: int = 0
+    frames_dropped: int = 0
+    fps_recent: float = Field(0.0, description="frames per second over the last 10 s")
+
+
+class CameraList(BaseModel):
+    default_camera: str | None
+    cameras: list[CameraSummary]
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Readiness(BaseModel):
+    ready: bool
+    cameras_ready: int
+    cameras_error: int
+    models: list[str]
+    detail: str | None = None

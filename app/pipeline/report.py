@@ -1,0 +1,71 @@
+"""FrameResult to the JSON shape of /estimate, /stream and `mohe estimate --json`."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from app.pipeline.estimate import FrameResult
+
+
+def _finite_or_none(values: np.ndarray, digits: int) -> list[float | None]:
+    rounded = np.round(values.astype(np.float64), digits)
+    return [None if not math.isfinite(v) else v for v in rounded.tolist()]
+
+
+def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
+    """The response body: camera, frame, objects[], timings_ms, model, method.
+
+    Heights are null where not measurable (outside the ROI, foot above the horizon, …),
+    with ``reason`` saying why; every number is in metres or pixels as its name says.
+    """
+    det, h = result.detections, result.heights
+    n = len(det)
+    boxes = np.round(det.xyxy.astype(np.float64), 2).tolist()
+    feet = np.round(h.foot_px, 2).tolist()
+    heads = np.round(h.head_px, 2).tolist()
+    ground = np.round(h.ground_xz_m, 4)
+    ground_ok = list(map(bool, np.isfinite(ground).all(axis=1)))
+    ground_list = ground.tolist()
+    heights = _finite_or_none(h.height_m, 4)
+    sigmas = _finite_or_none(np.where(np.isfinite(h.height_m), h.height_sigma_m, np.nan), 4)
+    distances = _finite_or_none(h.distance_m, 4)
+    confidence = np.round(det.confidence.astype(np.float64), 4).tolist()
+    labels = det.labels
+    class_ids = det.class_id.tolist()
+    in_roi = h.in_roi.tolist()
+    tracks = result.track_id.tolist() if result.track_id is not None else [None] * n
+    track_heights = (
+        _finite_or_none(result.track_height_m, 4)
+        if result.track_height_m is not None
+        else [None] * n
+    )
+    objects = [
+        {
+            "label": labels[i],
+            "class_id": class_ids[i],
+            "confidence": confidence[i],
+            "box": boxes[i],
+            "foot_px": feet[i],
+            "head_px": heads[i],
+            "in_roi": in_roi[i],
+            "distance_m": distances[i],
+            "ground_xz_m": ground_list[i] if ground_ok[i] else None,
+            "height_m": heights[i],
+            "height_sigma_m": sigmas[i],
+            "reason": h.reason[i],
+            "track_id": tracks[i],
+            "track_height_m": track_heights[i],
+        }
+        for i in range(n)
+    ]
+    return {
+        "camera": result.camera,
+        "frame": {"width": result.width, "height": result.height},
+        "objects": objects,
+        "timings_ms": {k: round(v, 3) for k, v in result.timings_ms.items()},
+        "model": model,
+        "method": result.method,
+    }

@@ -1,0 +1,95 @@
+"""Synthetic frames whose truth is known: a textured ground plane and scikit-image's
+astronaut cut out and stood upright at a known distance with a known height."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+from skimage import data as skdata
+
+from app.geometry.profile import CameraProfile
+
+#: The person box NanoDet finds in the astronaut photo (issue 3), used as the cut-out.
+ASTRONAUT_BOX = (14, 14, 364, 507)
+
+
+def astronaut_bgr() -> npt.NDArray[np.uint8]:
+    """The 512×512 astronaut photo (public-domain NASA image bundled with scikit-image)."""
+    return cv2.cvtColor(skdata.astronaut(), cv2.COLOR_RGB2BGR)
+
+
+def _ground_texture(size_px: int, metres: float) -> tuple[npt.NDArray[np.uint8], float]:
+    """A grey checkerboard with noise: ``size_px`` square covering ``metres`` of ground."""
+    rng = np.random.default_rng(7)
+    cells = 40
+    board = (np.indices((cells, cells)).sum(axis=0) % 2).astype(np.uint8) * 60 + 80
+    tex = cv2.resize(board, (size_px, size_px), interpolation=cv2.INTER_NEAREST)
+    tex = np.clip(tex + rng.normal(0, 12, tex.shape), 0, 255).astype(np.uint8)
+    return cv2.cvtColor(tex, cv2.COLOR_GRAY2BGR), size_px / metres
+
+
+def render_person(
+    profile: CameraProfile, *, distance_m: float, height_m: float, lateral_m: float = 0.0
+) -> npt.NDArray[np.uint8]:
+    """A frame of ``profile``'s camera (rigid ground, no distortion) with the astronaut
+    cut-out standing on the ground ``distance_m`` ahead and ``lateral_m`` right, ``height_m``
+    tall. Returns BGR (H, W, 3) uint8."""
+    geo = profile.geometry()
+    assert geo.pose is not None and geo.distortion_model == "none"
+    width, height = geo.image_size
+    K = geo.K
+    # Ground: texture pixel (i, j) <-> ground (x, z) = ((i - c) / s, j_from_far / s).
+    span = 80.0
+    tex, s = _ground_texture(2000, span)
+    n = tex.shape[0]
+    tex_to_ground = np.array([[1 / s, 0, -span / 2], [0, -1 / s, span], [0, 0, 1]])
+    ground_to_image = K @ np.column_stack(
+        [geo.pose.right, geo.pose.forward, -geo.pose.height_m * geo.pose.up]
+    )
+    frame = np.full((height, width, 3), (200, 170, 120), np.uint8)  # sky
+    ground = cv2.warpPerspective(tex, ground_to_image @ tex_to_ground, (width, height))
+    mask = cv2.warpPerspective(
+        np.full((n, n), 255, np.uint8), ground_to_image @ tex_to_ground, (width, height)
+    )
+    frame[mask > 0] = ground[mask > 0]
+    # The billboard: a vertical plane facing the camera, spanning the cut-out's aspect.
+    x1, y1, x2, y2 = ASTRONAUT_BOX
+    cut = astronaut_bgr()[y1:y2, x1:x2]
+    half_w = 0.5 * height_m * cut.shape[1] / cut.shape[0]
+    foot = geo.pose.ground_to_camera(np.array([[lateral_m, distance_m]]))[0]
+    right, up = geo.pose.right, geo.pose.up
+    corners_3d = np.array([
+        foot - half_w * right + height_m * up,  # top-left
+        foot + half_w * right + height_m * up,  # top-right
+        foot + half_w * right,                  # bottom-right
+        foot - half_w * right,                  # bottom-left
+    ])
+    proj = corners_3d @ K.T
+    corners_px = (proj[:, :2] / proj[:, 2:]).astype(np.float32)
+    src = np.array([[0, 0], [cut.shape[1], 0], [cut.shape[1], cut.shape[0]], [0, cut.shape[0]]],
+                   np.float32)
+    warp = cv2.getPerspectiveTransform(src, corners_px)
+    person = cv2.warpPerspective(cut, warp, (width, height), flags=cv2.INTER_AREA)
+    pmask = cv2.warpPerspective(np.full(cut.shape[:2], 255, np.uint8), warp, (width, height))
+    frame[pmask > 127] = person[pmask > 127]
+    return frame
+
+
+def scene_profile(pitch_deg: float = 4.0) -> CameraProfile:
+    """A 1280×720 camera 1.5 m above flat ground, pitched down by ``pitch_deg``."""
+    return CameraProfile.model_validate({
+        "id": "scene",
+        "image_size": [1280, 720],
+        "intrinsics": {"fx": 1000.0, "fy": 1000.0, "cx": 640.0, "cy": 360.0},
+        "distortion": {"model": "none", "coefficients": []},
+        "ground": {"mount": {"height_m": 1.5, "pitch_deg": pitch_deg, "roll_deg": 0.0}},
+        "classes": ["person"],
+    })
+
+
+def encode(bgr: npt.NDArray[np.uint8], ext: str = ".jpg") -> bytes:
+    """Encoded image bytes."""
+    ok, buf = cv2.imencode(ext, bgr)
+    assert ok
+    return bytes(buf)
