@@ -102,14 +102,28 @@ class CameraGeometry:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "K_inv", np.linalg.inv(self.K))
-        # The sign of w for ground points in front of the camera: taken at the bottom centre
-        # of the frame, which the profile validation guarantees lies on the ground ahead.
+        sign = float(np.sign(apply_homography(self.homography, self._ground_ahead_px())[0, 2]))
+        object.__setattr__(self, "homography_sign", sign)
+
+    def _ground_ahead_px(self) -> F64:
+        """(1, 2) undistorted pixel of some ground point in front of the camera.
+
+        The sign of w there is the sign for every point below the homography's horizon.
+        With a pose it is a point straight ahead, far enough to be in front even for an
+        upward-looking camera; without one it is the bottom centre of the frame, which the
+        profile validation guarantees lies on the ground ahead.
+        """
+        if self.pose is not None:
+            up_z, fwd_z = float(self.pose.up[2]), float(self.pose.forward[2])
+            ahead = 2.0 * self.pose.height_m * (1.0 + abs(up_z) / fwd_z)
+            point = self.pose.ground_to_camera(np.array([[0.0, ahead]]))[0]
+            pixel = self.K @ point
+            ahead_px: F64 = (pixel[:2] / pixel[2]).reshape(1, 2)
+            return ahead_px
         w, h = self.image_size
-        bottom = undistort_points(
+        return undistort_points(
             np.array([[0.5 * (w - 1), h - 1.0]]), self.K, self.distortion_model, self.distortion
         )
-        sign = float(np.sign(apply_homography(self.homography, bottom)[0, 2]))
-        object.__setattr__(self, "homography_sign", sign)
 
     @property
     def default_method(self) -> Method:

@@ -6,7 +6,8 @@ position (x right, z forward, metres, any origin) are known. Two fits are made:
 * `fit_homography_ransac`: normalised DLT (Hartley) inside RANSAC, the consensus threshold
   in metres on the ground — the paper's H (image -> ground, on undistorted pixels).
 * `fit_pose_pnp`: the camera's rotation and translation with the intrinsics known
-  (cv2.solvePnPRansac on the undistorted markers, then Levenberg-Marquardt on the inliers).
+  (cv2.solvePnPRansac on the undistorted markers for the inliers, then IPPE and
+  Levenberg-Marquardt on them).
 """
 
 from __future__ import annotations
@@ -279,9 +280,12 @@ def _fit_pose(
     threshold_px: float,
 ) -> PoseFit:
     world = np.column_stack([xz[:, 0], np.zeros(len(xz)), xz[:, 1]])
-    ok, rvec, tvec, idx = cv2.solvePnPRansac(
+    # The markers are coplanar. RANSAC's default minimal solver (EPnP) and the refit OpenCV
+    # runs after AP3P both break down on a plane, so RANSAC (AP3P) picks the inliers only;
+    # the pose is then solved on them with IPPE (made for planes) and polished by LM.
+    ok, _, _, idx = cv2.solvePnPRansac(
         world, undist, K, None, reprojectionError=threshold_px, iterationsCount=500,
-        confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE,
+        confidence=0.999, flags=cv2.SOLVEPNP_AP3P,
     )
     if not ok or idx is None or len(idx) < MIN_MARKERS:
         raise ValueError(
@@ -289,6 +293,7 @@ def _fit_pose(
         )
     inl = np.zeros(len(xz), dtype=bool)
     inl[np.asarray(idx).reshape(-1)] = True
+    _, rvec, tvec = cv2.solvePnP(world[inl], undist[inl], K, None, flags=cv2.SOLVEPNP_IPPE)
     rvec, tvec = cv2.solvePnPRefineLM(world[inl], undist[inl], K, None, rvec, tvec)
     R = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
     t = np.asarray(tvec, dtype=np.float64).reshape(3)
