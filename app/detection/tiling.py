@@ -7,7 +7,9 @@ it fits in the overlap) whole in the next. Merging, in frame pixels:
 1. class-aware NMS in which boxes that do not touch an interior edge ("whole") outrank every
    fragment, so a confident fragment can never suppress the whole box;
 2. each surviving fragment links to the same-class box that contains most of it
-   (intersection over the fragment's area ≥ ``contain``);
+   (intersection over the fragment's area ≥ ``contain``), or to another fragment it
+   intersects whose extent along the cut edge agrees (1-D IoU ≥ 0.7): the two halves of an
+   object wider than the overlap;
 3. per linked group: the whole boxes if the group has any, else the union of the fragments
    (an object larger than the overlap, cut in every tile, is reassembled).
 """
@@ -96,6 +98,16 @@ def touches_interior_edge(
     return from_tile & (near & grid.interior[t]).any(axis=1)
 
 
+def _extent_iou(a: FloatArray, b: FloatArray, axis: int) -> FloatArray:
+    """(N, M) IoU of the boxes' 1-D extents along x (axis 0) or y (axis 1)."""
+    lo_a, hi_a = a[:, None, axis], a[:, None, axis + 2]
+    lo_b, hi_b = b[None, :, axis], b[None, :, axis + 2]
+    inter = np.clip(np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b), 0, None)
+    union = np.maximum(hi_a, hi_b) - np.minimum(lo_a, lo_b)
+    iou: FloatArray = inter / np.maximum(union, 1e-9)
+    return iou
+
+
 def _components(n: int, a: IndexArray, b: IndexArray) -> IndexArray:
     """Connected-component label (n,) of an undirected graph given by edges a[k]-b[k]."""
     label = np.arange(n)
@@ -133,9 +145,12 @@ def merge_tile_boxes(
         return xyxy[:max_det], score[:max_det], class_id[:max_det]
 
     frag = np.flatnonzero(cut)
-    share = pairwise_intersection(xyxy[frag], xyxy) / np.maximum(box_area(xyxy[frag]), 1e-9)[
-        :, None
-    ]
+    inter = pairwise_intersection(xyxy[frag], xyxy)
+    share = inter / np.maximum(box_area(xyxy[frag]), 1e-9)[:, None]
+    # Two fragments of one object cut by the same edge: they intersect (in the overlap) and
+    # agree on their extent along the edge, though neither holds most of the other.
+    along = np.maximum(_extent_iou(xyxy[frag], xyxy, 0), _extent_iou(xyxy[frag], xyxy, 1))
+    share = np.where(cut[None, :] & (inter > 0) & (along >= 0.7), 1.0, share)
     share[np.arange(len(frag)), frag] = 0.0  # not itself
     share[class_id[frag][:, None] != class_id[None, :]] = 0.0
     partner = share.argmax(axis=1)
