@@ -6,6 +6,7 @@ import math
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from app.pipeline.estimate import FrameResult
 
@@ -27,7 +28,7 @@ def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
     feet = np.round(h.foot_px, 2).tolist()
     heads = np.round(h.head_px, 2).tolist()
     ground = np.round(h.ground_xz_m, 4)
-    ground_ok = list(map(bool, np.isfinite(ground).all(axis=1)))
+    ground_ok: npt.NDArray[np.bool_] = np.all(np.isfinite(ground), axis=1)
     ground_list = ground.tolist()
     heights = _finite_or_none(h.height_m, 4)
     sigmas = _finite_or_none(np.where(np.isfinite(h.height_m), h.height_sigma_m, np.nan), 4)
@@ -52,7 +53,7 @@ def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
             "head_px": heads[i],
             "in_roi": in_roi[i],
             "distance_m": distances[i],
-            "ground_xz_m": ground_list[i] if ground_ok[i] else None,
+            "ground_xz_m": ground_list[i] if bool(ground_ok[i]) else None,
             "height_m": heights[i],
             "height_sigma_m": sigmas[i],
             "reason": h.reason[i],

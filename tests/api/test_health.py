@@ -1,0 +1,94 @@
+"""Liveness, readiness (503 while warming up), Prometheus metrics and the OpenAPI document."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+from scenes import encode, render_person, scene_profile
+
+from app.core.config import Settings
+from app.detection.detector import Detector, DetectorOutput
+
+
+class GatedDetector:
+    """The real detector whose first run (the warm-up) waits for a gate to open."""
+
+    def __init__(self, inner: Detector) -> None:
+        self.inner = inner
+        self.gate = threading.Event()
+
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        return self.inner.class_names
+
+    def detect(self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
+               conf: float | None = None) -> DetectorOutput:
+        self.gate.wait(timeout=30)
+        return self.inner.detect(image_bgr, input_mode=input_mode, conf=conf)
+
+
+def test_healthz(client: TestClient) -> None:
+    assert client.get("/healthz").json() == {"status": "ok"}
+
+
+def test_readyz_is_503_until_warmed_up(app_for: Callable[..., FastAPI],
+                                       detector: Detector) -> None:
+    gated = GatedDetector(detector)
+
+    def loader(path: Path, settings: Settings) -> GatedDetector:
+        return gated
+
+    with TestClient(app_for(loader=loader)) as client:
+        assert client.get("/healthz").status_code == 200
+        waiting = client.get("/readyz")
+        assert waiting.status_code == 503 and waiting.json()["ready"] is False
+        refused = client.post("/estimate", content=b"\xff\xd8\xff")
+        assert refused.status_code == 503 and refused.json()["error"] == "not_ready"
+        gated.gate.set()
+        deadline = time.monotonic() + 30
+        while client.get("/readyz").status_code != 200:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        ready = client.get("/readyz").json()
+        assert ready["cameras_ready"] == 2 and ready["cameras_error"] == 0
+
+
+def test_metrics_after_a_request(client: TestClient) -> None:
+    frame = encode(render_person(scene_profile(), distance_m=8.0, height_m=1.8))
+    assert client.post("/estimate", content=frame).status_code == 200
+    client.post("/estimate", content=b"nope")
+    text = client.get("/metrics").text
+    assert 'mohe_requests_total{method="POST",route="/estimate",status="200"} 1.0' in text
+    assert 'mohe_requests_total{method="POST",route="/estimate",status="400"} 1.0' in text
+    assert 'mohe_frames_processed_total{camera="scene"} 1.0' in text
+    assert 'mohe_objects_measured_total{camera="scene",label="person"}' in text
+    assert 'mohe_stage_duration_seconds_count{stage="inference"} 1.0' in text
+    assert "mohe_detector_inference_seconds_bucket" in text
+    assert 'mohe_camera_up{camera="mohe-paper-00"} 1.0' in text
+    assert "mohe_model_info" in text
+    assert "mohe_active_streams 0.0" in text
+
+
+def test_openapi_document(client: TestClient) -> None:
+    doc = client.get("/openapi.json").json()
+    assert doc["openapi"].startswith("3.")
+    estimate = doc["paths"]["/estimate"]["post"]
+    assert set(estimate["requestBody"]["content"]) == {
+        "image/jpeg", "image/png", "image/webp", "image/bmp", "multipart/form-data",
+        "application/json",
+    }
+    params = {p["name"] for p in estimate["parameters"]}
+    assert params == {"camera", "conf", "classes", "method", "input_mode", "annotate"}
+    assert {"400", "404", "413", "415", "422", "503"} <= set(estimate["responses"])
+    schema = doc["components"]["schemas"]["MeasuredObject"]["properties"]
+    assert {"height_m", "height_sigma_m", "distance_m", "in_roi", "foot_px"} <= set(schema)
+    for path in ("/cameras", "/cameras/{camera_id}", "/cameras/{camera_id}/latest",
+                 "/healthz", "/readyz", "/metrics"):
+        assert path in doc["paths"]

@@ -1,0 +1,171 @@
+"""WS /stream on a real uvicorn over loopback: results, latest-frame-wins, errors, closes."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import numpy.typing as npt
+import pytest
+from conftest import live_server
+from fastapi import FastAPI
+from scenes import encode, render_person, scene_profile
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import ClientConnection, connect
+
+from app.core.config import Settings
+from app.detection.detector import Detector, DetectorOutput
+
+
+class SlowDetector:
+    """The real detector, made slow so frames pile up behind the one being processed."""
+
+    def __init__(self, inner: Detector, delay_s: float) -> None:
+        self.inner = inner
+        self.delay_s = delay_s
+
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        return self.inner.class_names
+
+    def detect(self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
+               conf: float | None = None) -> DetectorOutput:
+        time.sleep(self.delay_s)
+        return self.inner.detect(image_bgr, input_mode=input_mode, conf=conf)
+
+
+@pytest.fixture(scope="module")
+def frame_jpeg() -> bytes:
+    return encode(render_person(scene_profile(), distance_m=7.0, height_m=1.75))
+
+
+@pytest.fixture
+def slow_url(app_for: Callable[..., FastAPI], detector: Detector) -> Iterator[str]:
+    def loader(path: Path, settings: Settings) -> SlowDetector:
+        return SlowDetector(detector, 0.5)
+
+    with live_server(app_for(loader=loader)) as url:
+        yield url
+
+
+@pytest.fixture
+def url(app_for: Callable[..., FastAPI]) -> Iterator[str]:
+    with live_server(app_for(stream_max_message_mb=0.5)) as base:
+        yield base
+
+
+def _ws(base: str, query: str = "camera=scene") -> ClientConnection:
+    return connect(base.replace("http://", "ws://") + f"/stream?{query}", max_size=None,
+                   open_timeout=10)
+
+
+def _recv(ws: ClientConnection, timeout: float = 30.0) -> dict[str, Any]:
+    message: dict[str, Any] = json.loads(ws.recv(timeout=timeout))
+    return message
+
+
+def test_each_frame_gets_heights(url: str, frame_jpeg: bytes) -> None:
+    with _ws(url) as ws:
+        ws.send(frame_jpeg)
+        first = _recv(ws)
+        ws.send(frame_jpeg)
+        second = _recv(ws)
+    assert (first["seq"], second["seq"]) == (1, 2)
+    assert first["dropped"] == 0
+    person = max(first["objects"], key=lambda o: o["confidence"])
+    assert person["label"] == "person"
+    assert person["height_m"] == pytest.approx(1.75, rel=0.05)
+    assert first["timings_ms"]["inference"] > 0
+    # The per-track seam: a stable track with a robust height across frames.
+    track = max(second["objects"], key=lambda o: o["confidence"])
+    assert track["track_id"] == person["track_id"] is not None
+    assert track["track_height_m"] == pytest.approx(1.75, rel=0.05)
+
+
+def test_latest_frame_wins_and_drops_are_counted(slow_url: str, frame_jpeg: bytes) -> None:
+    sent = 9
+    with _ws(slow_url) as ws:
+        for _ in range(sent - 1):
+            ws.send(frame_jpeg)
+        ws.send(json.dumps({"seq": 100}))
+        ws.send(frame_jpeg)
+        results = [_recv(ws)]
+        while results[-1]["seq"] != 100:
+            results.append(_recv(ws))
+        with httpx.Client(base_url=slow_url) as http:
+            metrics = http.get("/metrics").text
+            camera = http.get("/cameras/scene").json()
+    seqs = [r["seq"] for r in results]
+    dropped = results[-1]["dropped"]
+    assert seqs[0] == 1 and seqs[-1] == 100
+    assert seqs == sorted(seqs)
+    assert len(results) + dropped == sent  # nothing lost silently, nothing queued
+    assert dropped >= sent - 3
+    assert f'mohe_frames_dropped_total{{camera="scene"}} {float(dropped)}' in metrics
+    assert camera["frames_dropped"] == dropped
+
+
+def test_undecodable_frame_gets_an_error_and_the_stream_goes_on(url: str,
+                                                                frame_jpeg: bytes) -> None:
+    with _ws(url) as ws:
+        ws.send(b"definitely not an image")
+        bad = _recv(ws)
+        ws.send(frame_jpeg)
+        good = _recv(ws)
+    assert bad["seq"] == 1 and bad["error"]["error"] == "not_an_image"
+    assert good["seq"] == 2 and good["objects"]
+
+
+def test_first_text_message_sets_options(url: str, frame_jpeg: bytes) -> None:
+    with _ws(url) as ws:
+        ws.send(json.dumps({"classes": ["car"], "method": "mohe"}))
+        ws.send(frame_jpeg)
+        result = _recv(ws)
+    assert result["objects"] == [] and result["method"] == "mohe"
+
+
+@pytest.mark.parametrize(
+    "message,code",
+    [
+        ("this is not json", 1007),
+        ("[1, 2, 3]", 1003),
+        (json.dumps({"colour": "red"}), 1007),
+        (json.dumps({"conf": 7}), 1007),
+        (b"\xff\xd8" + bytes(600 * 1024), 1009),
+    ],
+)
+def test_protocol_violations_close_with_a_reason(url: str, message: str | bytes,
+                                                 code: int) -> None:
+    with _ws(url) as ws:
+        ws.send(message)
+        with pytest.raises(ConnectionClosed) as info:
+            _recv(ws, timeout=10)
+    assert info.value.rcvd is not None
+    assert info.value.rcvd.code == code
+    assert info.value.rcvd.reason
+    with httpx.Client(base_url=url) as http:
+        assert http.get("/healthz").status_code == 200
+
+
+def test_unknown_camera_is_refused(url: str) -> None:
+    with _ws(url, "camera=nope") as ws, pytest.raises(ConnectionClosed) as info:
+        _recv(ws, timeout=10)
+    assert info.value.rcvd is not None and info.value.rcvd.code == 4404
+    assert "nope" in info.value.rcvd.reason
+
+
+def test_active_streams_gauge(url: str, frame_jpeg: bytes) -> None:
+    with httpx.Client(base_url=url) as http:
+        with _ws(url) as ws:
+            ws.send(frame_jpeg)
+            _recv(ws)
+            assert "mohe_active_streams 1.0" in http.get("/metrics").text
+        deadline = time.monotonic() + 5
+        while "mohe_active_streams 0.0" not in http.get("/metrics").text:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
