@@ -136,13 +136,14 @@ class KittiLabels:
         return self[self.frame == frame]
 
     def distance_m(self, cam2_offset_m: F64) -> F64:
-        """(N,) ground distance from camera 2 to each object's bottom centre, in metres.
+        """(N,) depth in metres of each object's bottom centre along camera 2's optical axis.
 
-        The horizontal range sqrt(x² + z²) in camera-2 coordinates (X_cam2 = X_cam0 + t),
-        the same quantity as ``HeightEstimates.distance_m`` measures to the foot point.
+        z in camera-2 coordinates (X_cam2 = X_cam0 + t), the quantity
+        ``HeightEstimates.distance_m`` reports for the foot point. The foot point (the 2D
+        box's bottom middle) lies on the object's near side, so for long objects the
+        estimated depth is expected to fall short of this by up to half their length.
         """
-        location = self.location_m + cam2_offset_m.reshape(1, 3)
-        return np.asarray(np.hypot(location[:, 0], location[:, 2]), dtype=np.float64)
+        return np.asarray(self.location_m[:, 2] + cam2_offset_m[2], dtype=np.float64)
 
 
 _OBJECT_FIELDS = 15  # type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y
@@ -249,3 +250,37 @@ def png_size(path: str | Path) -> tuple[int, int]:
         raise KittiFormatError(f"{path}: not a PNG file")
     width, height = struct.unpack(">II", header[16:24])
     return int(width), int(height)
+
+
+def mean_plane(planes: npt.ArrayLike) -> F64:
+    """(4,) average of planes (K, 4): mean unit normal (renormalised) and mean d."""
+    p = np.asarray(planes, dtype=np.float64).reshape(-1, 4)
+    if p.shape[0] == 0:
+        raise ValueError("mean_plane needs at least one plane")
+    normals = p[:, :3] / np.linalg.norm(p[:, :3], axis=1, keepdims=True)
+    d = p[:, 3] / np.linalg.norm(p[:, :3], axis=1)
+    normal = normals.mean(axis=0)
+    scale = float(np.linalg.norm(normal))
+    return np.concatenate([normal / scale, [d.mean() / scale]])
+
+
+def fit_label_plane(labels: KittiLabels) -> F64:
+    """(4,) least-squares road plane y = α·x + β·z + γ through the labels' bottom centres.
+
+    Uses the ground truth, so it is only fit for geometry-only upper bounds, never for a
+    run that pretends to be what a user without labels would get. Needs ≥ 3 objects.
+    """
+    xyz = labels.location_m
+    if xyz.shape[0] < 3:
+        raise ValueError(f"fit_label_plane needs at least 3 labelled objects, got {xyz.shape[0]}")
+    A = np.column_stack([xyz[:, 0], xyz[:, 2], np.ones(xyz.shape[0])])
+    (alpha, beta, gamma), *_ = np.linalg.lstsq(A, xyz[:, 1], rcond=None)
+    plane = np.array([alpha, -1.0, beta, gamma])
+    return np.asarray(plane / np.linalg.norm(plane[:3]), dtype=np.float64)
+
+
+def flat_plane(mount_height_m: float) -> F64:
+    """(4,) a level road ``mount_height_m`` below camera 0: y = h, i.e. [0, -1, 0, h]."""
+    if not mount_height_m > 0:
+        raise ValueError(f"mount height must be > 0 m, got {mount_height_m}")
+    return np.array([0.0, -1.0, 0.0, float(mount_height_m)])

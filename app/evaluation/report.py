@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import csv
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -139,17 +139,36 @@ def error_stats(name: str, objects: int, matched: int, error_m: F64, truth_m: F6
     )
 
 
-def class_statistics(scores: ObjectScores, *, track: bool = False) -> list[ClassStats]:
+def whole_track_heights(scores: ObjectScores) -> ObjectScores:
+    """The scores with ``track_height_m`` replaced by each track's median over its whole life.
+
+    The causal running median (what ``/stream`` returns at a frame) only knows the past; a
+    consumer that keeps a track to its end knows every frame's height. Tracks are the
+    tracker's ids (``track_id`` ≥ 0) over the measured objects.
+    """
+    out = np.full(len(scores), np.nan)
+    measured = (scores.track_id >= 0) & np.isfinite(scores.est_height_m)
+    ids, inverse = np.unique(scores.track_id[measured], return_inverse=True)
+    heights = scores.est_height_m[measured]
+    medians = np.array([np.median(heights[inverse == k]) for k in range(ids.size)])
+    out[measured] = medians[inverse] if ids.size else np.nan
+    return replace(scores, track_height_m=out)
+
+
+def class_statistics(
+    scores: ObjectScores, *, track: bool = False, types: Sequence[str] | None = None
+) -> list[ClassStats]:
     """One row per KITTI type that has clean objects (families only), then "all".
 
-    ``track=True`` scores the per-track height instead of the per-frame one.
+    ``track=True`` scores the per-track height instead of the per-frame one; ``types``
+    limits the rows (and "all") to those KITTI types.
     """
     error = scores.track_error_m if track else scores.error_m
-    types = np.array(scores.type, dtype=object)
+    kinds = np.array(scores.type, dtype=object)
     rows: list[ClassStats] = []
     scored = np.zeros(len(scores), np.bool_)
-    for name in TYPE_ORDER:
-        of_type = scores.clean & (types == name)
+    for name in TYPE_ORDER if types is None else [t for t in TYPE_ORDER if t in types]:
+        of_type = scores.clean & (kinds == name)
         if not of_type.any():
             continue
         scored |= of_type

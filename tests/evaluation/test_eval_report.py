@@ -59,7 +59,8 @@ def test_class_statistics_hand_computed() -> None:
     assert (car.min_error_m, car.max_error_m) == pytest.approx((-0.08, 0.15))
     assert car.p90_abs_error_m == pytest.approx(0.08 + 0.9 * 0.07)
     ped = rows["Pedestrian"]
-    assert (ped.objects, ped.matched, ped.mae_m) == (1, 1, pytest.approx(0.09))
+    assert (ped.objects, ped.matched) == (1, 1)
+    assert ped.mae_m == pytest.approx(0.09)
     assert rows["all"].objects == 4
     assert rows["all"].mae_m == pytest.approx((0.15 + 0.08 + 0.09) / 3)
 

@@ -37,7 +37,7 @@ def test_object_calib_gives_k_and_camera2_offset(tmp_path: Path) -> None:
         f"R0_rect: {_row(np.eye(3))}\nTr_velo_to_cam: {_row(np.eye(3, 4))}\n\n"
     )
     calib = read_calib(path)
-    np.testing.assert_allclose(calib.intrinsics, [[FX, 0, CX], [0, FX, CY], [0, 0, 1]])
+    np.testing.assert_allclose(calib.intrinsics, np.array([[FX, 0, CX], [0, FX, CY], [0, 0, 1]]))
     np.testing.assert_allclose(calib.cam2_offset_m, T_CAM2, atol=1e-12)
 
 
@@ -80,10 +80,8 @@ def test_object_labels_parse_fields_and_clean_rule(tmp_path: Path) -> None:
     # truncated 0.34 and occluded 2 are not clean; DontCare (-1, -1) is filtered by objects().
     np.testing.assert_array_equal(labels.clean[:4], [True, True, False, False])
     assert labels.objects().type == ("Car", "Pedestrian", "Car", "Cyclist")
-    # Ground distance from camera 2: (3.0 + 0.06, 12.0 + 0.005) -> hypot.
-    np.testing.assert_allclose(
-        labels.distance_m(T_CAM2)[1], np.hypot(3.06, 12.005), rtol=1e-12
-    )
+    # Depth from camera 2, which sits 5 mm ahead of camera 0 in this calibration.
+    np.testing.assert_allclose(labels.distance_m(T_CAM2)[:2], [58.495, 12.005], rtol=1e-12)
 
 
 def test_short_label_line_is_an_error_with_line_number(tmp_path: Path) -> None:

@@ -1,0 +1,203 @@
+"""``mohe eval``: height accuracy on KITTI-format data (object split and tracking sequences).
+
+    mohe eval kitti DIR [--boxes gt|detector] [--ground plane|flat] [--mount-height 1.65]
+                        [--classes Car Pedestrian ...] [--mode fixed|native|tiles]
+                        [--method mohe|vertical|auto] [--out report.csv] [--plot report.png]
+    mohe eval kitti-tracking DIR --seq 0001 [--boxes gt|detector]
+                        [--ground mean-plane|flat|labels] [--planes DIR] [--window 15] ...
+
+Both run the pipeline ``/estimate`` runs and print the per-class table over clean objects
+(truncated 0, occluded ≤ 1); the tracking one prints it per frame and per track.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
+    import numpy.typing as npt
+
+    from app.detection.detector import Detector
+    from app.evaluation.runner import KittiFrame
+
+# The paper's formula is the default, as the issue's targets are stated for it.
+DEFAULT_METHOD = "mohe"
+TRACKING_GROUNDS = ("flat", "mean-plane", "labels")
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``mohe eval kitti`` and ``mohe eval kitti-tracking``."""
+    parser = subparsers.add_parser(
+        "eval", help="measure height accuracy on labelled data (KITTI format)",
+        description="Height accuracy on KITTI-format data, through the /estimate pipeline.",
+    )
+    kinds = parser.add_subparsers(dest="dataset", required=True, metavar="DATASET")
+
+    obj = kinds.add_parser("kitti", help="KITTI object layout (image_2, calib, label_2, planes)")
+    obj.add_argument("dir", type=Path, help="folder with image_2/, calib/, label_2/[, planes/]")
+    obj.add_argument("--ground", choices=("plane", "flat"), default="plane",
+                     help="per-frame road plane from planes/ (default) or a level mount")
+    _common(obj)
+    obj.set_defaults(func=_run_object)
+
+    trk = kinds.add_parser("kitti-tracking", help="one KITTI tracking sequence, with tracks")
+    trk.add_argument("dir", type=Path, help="folder with image_02/, calib/, label_02/")
+    trk.add_argument("--seq", required=True, help="sequence number, e.g. 0001")
+    trk.add_argument(
+        "--ground", choices=TRACKING_GROUNDS, default="mean-plane",
+        help="mean-plane (default): the average of the plane files in --planes, the rig's "
+             "mount calibrated on other drives; flat: the nominal level mount; labels: a plane "
+             "fitted to this sequence's labels, a geometry-only upper bound (--boxes gt only)",
+    )
+    trk.add_argument("--planes", type=Path, default=None,
+                     help="plane files for --ground mean-plane (default: DIR/../object/planes)")
+    trk.add_argument("--window", type=int, default=15,
+                     help="heights per track in the running median (default 15)")
+    _common(trk)
+    trk.set_defaults(func=_run_tracking)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--boxes", choices=("gt", "detector"), default="detector",
+                   help="labelled 2D boxes (geometry alone) or the detector's (default)")
+    p.add_argument("--mount-height", type=float, default=1.65, metavar="M",
+                   help="camera height above a level road for --ground flat (default 1.65)")
+    p.add_argument("--classes", nargs="+", default=None, metavar="TYPE",
+                   help="KITTI types to score (default: Car Van Truck Pedestrian "
+                        "Person_sitting Cyclist)")
+    p.add_argument("--mode", choices=("fixed", "native", "tiles"), default="tiles",
+                   help="detector input mode (default tiles)")
+    p.add_argument("--method", choices=("mohe", "vertical", "auto"), default=DEFAULT_METHOD,
+                   help="height method (default mohe, the paper's formula)")
+    p.add_argument("--model", type=Path, default=None,
+                   help="ONNX model (default: the embedded NanoDet-m)")
+    p.add_argument("--conf", type=float, default=None, help="detector confidence c0 (0.25)")
+    p.add_argument("--frames", type=int, default=None, metavar="N",
+                   help="only the first N frames")
+    p.add_argument("--out", type=Path, default=None, help="CSV, one row per labelled object")
+    p.add_argument("--plot", type=Path, default=None,
+                   help="PNG: estimated vs true height, error vs distance")
+
+
+def _run_object(args: argparse.Namespace) -> int:
+    from app.evaluation.kitti import flat_plane
+    from app.evaluation.runner import object_frames
+
+    frames = object_frames(args.dir)[: args.frames]
+    if args.ground == "plane":
+        missing = [f.index for f in frames if f.plane_cam0 is None]
+        if missing:
+            print(f"error: --ground plane but no planes/ file for frames {missing[:5]}; "
+                  "use --ground flat")
+            return 2
+        planes = [f.plane_cam0 for f in frames if f.plane_cam0 is not None]
+    else:
+        planes = [flat_plane(args.mount_height)] * len(frames)
+    title = (f"KITTI object {args.dir} · {len(frames)} frames · boxes {args.boxes}"
+             f"{'' if args.boxes == 'gt' else ' (' + args.mode + ')'} · ground {args.ground}"
+             f" · method {args.method}")
+    return _evaluate(args, frames, planes, title, tracking=False)
+
+
+def _run_tracking(args: argparse.Namespace) -> int:
+    from app.evaluation.kitti import (
+        fit_label_plane,
+        flat_plane,
+        mean_plane,
+        read_plane,
+        read_tracking_labels,
+    )
+    from app.evaluation.runner import tracking_frames
+
+    frames = tracking_frames(args.dir, args.seq)[: args.frames]
+    if args.ground == "labels":
+        if args.boxes != "gt":
+            print("error: --ground labels fits the road to the labels, which a user does not "
+                  "have; it is allowed only with --boxes gt (a geometry-only upper bound)")
+            return 2
+        labels = read_tracking_labels(args.dir / "label_02" / f"{args.seq}.txt").objects()
+        plane = fit_label_plane(labels)
+    elif args.ground == "mean-plane":
+        folder = args.planes or args.dir.parent / "object" / "planes"
+        files = sorted(Path(folder).glob("*.txt"))
+        if not files:
+            print(f"error: no plane files in {folder}; pass --planes DIR or --ground flat")
+            return 2
+        plane = mean_plane([read_plane(f) for f in files])
+    else:
+        plane = flat_plane(args.mount_height)
+    title = (f"KITTI tracking {args.seq} · {len(frames)} frames · boxes {args.boxes}"
+             f"{'' if args.boxes == 'gt' else ' (' + args.mode + ')'} · ground {args.ground}"
+             f" [{', '.join(f'{v:+.4f}' for v in plane)}] · method {args.method}")
+    return _evaluate(args, frames, [plane] * len(frames), title, tracking=True)
+
+
+def _evaluate(
+    args: argparse.Namespace,
+    frames: list[KittiFrame],
+    planes: list[npt.NDArray[np.float64]],
+    title: str,
+    *,
+    tracking: bool,
+) -> int:
+    import numpy as np
+
+    from app.evaluation.matching import KITTI_FAMILY
+    from app.evaluation.report import (
+        ObjectScores,
+        class_statistics,
+        format_table,
+        whole_track_heights,
+        write_csv,
+    )
+    from app.evaluation.runner import detector_options, score_frames
+    from app.pipeline.estimate import EstimateOptions
+    from app.tracking.tracker import HeightTracker
+
+    if args.classes is not None:
+        unknown = [c for c in args.classes if c not in KITTI_FAMILY]
+        if unknown:
+            print(f"error: unknown KITTI type {', '.join(unknown)}; "
+                  f"choose from {' '.join(KITTI_FAMILY)}")
+            return 2
+    options = EstimateOptions(method=args.method, conf=args.conf, input_mode=args.mode)
+    detector = None
+    if args.boxes == "detector":
+        detector = _load_detector(args.model, args.mode)
+        options = detector_options(options)
+    tracker = HeightTracker(window=args.window) if tracking else None
+    results = list(score_frames(frames, planes, options, detector=detector, tracker=tracker,
+                                input_mode=args.mode))
+    scores = ObjectScores.concat([r.scores for r in results])
+    ms = np.array([r.pipeline_ms for r in results])
+    print(title)
+    print(format_table(class_statistics(scores, types=args.classes), title="per frame"))
+    if tracking:
+        print(format_table(class_statistics(scores, track=True, types=args.classes),
+                           title=f"per track, causal (running median of the last {args.window}"
+                                 " heights, as /stream returns)"))
+        print(format_table(class_statistics(whole_track_heights(scores), track=True,
+                                            types=args.classes),
+                           title="per track, whole track (median over all its frames)"))
+    if ms.size:
+        print(f"pipeline time per frame: mean {ms.mean():.1f} ms, median {np.median(ms):.1f} ms")
+    if args.out is not None:
+        write_csv(scores, args.out, tracking=tracking)
+        print(f"wrote {args.out} ({len(scores)} objects)")
+    if args.plot is not None:
+        from app.evaluation.plot import save_report_plot
+
+        save_report_plot(scores, args.plot, title=title.split(" · ", 1)[-1])
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def _load_detector(model: Path | None, mode: str) -> Detector:
+    from app.detection.detector import Detector
+    from app.detection.provision import DEFAULT_MODEL_PATH, ensure_default_model
+
+    path = model if model is not None else ensure_default_model(DEFAULT_MODEL_PATH)
+    return Detector.from_path(path, input_mode=mode)

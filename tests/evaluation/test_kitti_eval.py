@@ -1,0 +1,105 @@
+"""End to end on the real KITTI development split (skipped when ../shared/data/kitti is absent)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.evaluation.kitti import fit_label_plane, flat_plane, read_tracking_labels
+from app.evaluation.report import ObjectScores, class_statistics, whole_track_heights
+from app.evaluation.runner import object_frames, score_frames, tracking_frames
+from app.pipeline.estimate import EstimateOptions
+from app.tracking.tracker import HeightTracker
+
+KITTI = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti"
+pytestmark = [
+    pytest.mark.kitti,
+    pytest.mark.skipif(not (KITTI / "object").is_dir(), reason=f"no KITTI data at {KITTI}"),
+]
+MOHE = EstimateOptions(method="mohe")
+
+
+def _object_scores(ground: str) -> ObjectScores:
+    frames = object_frames(KITTI / "object")
+    planes = [
+        f.plane_cam0 if ground == "plane" and f.plane_cam0 is not None else flat_plane(1.65)
+        for f in frames
+    ]
+    return ObjectScores.concat([r.scores for r in score_frames(frames, planes, MOHE)])
+
+
+def test_labelled_boxes_with_per_frame_plane() -> None:
+    rows = {r.name: r for r in class_statistics(_object_scores("plane"))}
+    # The README's clean objects of these 10 frames.
+    assert {k: rows[k].objects for k in ("Car", "Truck", "Pedestrian", "Cyclist")} == {
+        "Car": 17, "Truck": 1, "Pedestrian": 2, "Cyclist": 1,
+    }
+    assert rows["Car"].recall == 1.0
+    assert rows["Car"].mae_m < 0.10
+    assert rows["Pedestrian"].mae_m < 0.12
+
+
+def test_per_frame_plane_beats_a_level_mount() -> None:
+    plane = class_statistics(_object_scores("plane"))[-1]
+    flat = class_statistics(_object_scores("flat"))[-1]
+    assert plane.mae_m < 0.5 * flat.mae_m
+
+
+def test_cli_writes_csv_with_every_object_and_plot(tmp_path: Path) -> None:
+    out, plot = tmp_path / "r.csv", tmp_path / "r.png"
+    code = main(["eval", "kitti", str(KITTI / "object"), "--boxes", "gt",
+                 "--out", str(out), "--plot", str(plot)])
+    assert code == 0
+    with out.open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 27  # every labelled object of the 10 frames except DontCare regions
+    assert plot.read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.model
+def test_detector_tiles_recall_and_error_on_cars_and_pedestrians() -> None:
+    from app.detection.detector import Detector
+    from app.detection.provision import DEFAULT_MODEL_PATH
+    from app.evaluation.runner import detector_options
+
+    frames = object_frames(KITTI / "object")
+    detector = Detector.from_path(DEFAULT_MODEL_PATH, input_mode="tiles")
+    options = detector_options(EstimateOptions(method="mohe", input_mode="tiles"))
+    scores = ObjectScores.concat([r.scores for r in score_frames(
+        frames, [f.plane_cam0 for f in frames if f.plane_cam0 is not None], options,
+        detector=detector, input_mode="tiles",
+    )])
+    rows = {r.name: r for r in class_statistics(scores, types=("Car", "Pedestrian"))}
+    assert rows["all"].recall >= 0.9
+    assert rows["Car"].mae_pct <= 5.0
+    assert rows["Pedestrian"].mae_m < 0.15
+
+
+def test_tracking_ids_and_whole_track_heights_on_0001() -> None:
+    frames = tracking_frames(KITTI / "tracking", "0001")
+    labels = read_tracking_labels(KITTI / "tracking" / "label_02" / "0001.txt").objects()
+    # A labels-fitted plane: geometry-only upper bound, labelled boxes only.
+    plane = fit_label_plane(labels)
+    scores = ObjectScores.concat([r.scores for r in score_frames(
+        frames, [plane] * len(frames), MOHE, tracker=HeightTracker(),
+    )])
+    assert len(scores) == 247
+    # Most ground-truth tracks keep one tracker id from start to end.
+    clean = scores.clean
+    stable = [np.unique(scores.track_id[clean & (scores.gt_track_id == g)]).size == 1
+              for g in np.unique(scores.gt_track_id[clean])]
+    assert np.mean(stable) >= 0.8
+    per_frame = class_statistics(scores, types=("Car",))[-1]
+    whole = class_statistics(whole_track_heights(scores), track=True, types=("Car",))[-1]
+    assert whole.mae_m <= 0.7 * per_frame.mae_m
+
+
+def test_labels_ground_is_refused_on_the_detector_path(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["eval", "kitti-tracking", str(KITTI / "tracking"), "--seq", "0001",
+                 "--ground", "labels"])
+    assert code == 2
+    assert "a user does not have" in capsys.readouterr().out

@@ -1,0 +1,60 @@
+"""HeightTracker.update on real pipeline results (measure() with a level-mount camera)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.detection.types import Detections
+from app.geometry.profile import CameraProfile, Ground, Intrinsics, Mount
+from app.pipeline.estimate import EstimateOptions, measure
+from app.tracking.tracker import HeightTracker
+
+NAMES = ("person", "car")
+
+
+def _profile(roi: list[tuple[float, float]] | None = None) -> CameraProfile:
+    return CameraProfile(
+        id="test",
+        image_size=(640, 480),
+        intrinsics=Intrinsics(fx=500.0, fy=500.0, cx=320.0, cy=240.0),
+        ground=Ground(mount=Mount(height_m=1.5)),
+        roi=roi,
+    )
+
+
+def _frame(profile: CameraProfile, x: float) -> Detections:
+    # A 1.5 m tall object 10 m ahead: foot at v = 240 + 500·1.5/10 = 315, head at v = 240.
+    return Detections(np.array([[x, 240.0, x + 30.0, 315.0]], np.float32),
+                      np.array([0.9], np.float32), np.array([1]), NAMES)
+
+
+def test_update_fills_track_fields_without_touching_the_rest() -> None:
+    profile, tracker = _profile(), HeightTracker()
+    ids = []
+    for t in range(4):
+        result = measure(_frame(profile, 300.0 + 4 * t), profile, EstimateOptions(),
+                         width=640, height=480)
+        tracked = tracker.update(result)
+        assert tracked.track_id is not None and tracked.track_height_m is not None
+        assert tracked.heights is result.heights
+        ids.append(int(tracked.track_id[0]))
+        assert tracked.track_height_m[0] == pytest.approx(1.5, abs=1e-6)
+    assert len(set(ids)) == 1
+
+
+def test_update_ignores_heights_outside_the_roi() -> None:
+    # An ROI over the left half only: the box's foot at u ≈ 515 lies outside it.
+    profile = _profile(roi=[(0.0, 240.0), (320.0, 240.0), (320.0, 480.0), (0.0, 480.0)])
+    result = measure(_frame(profile, 500.0), profile, EstimateOptions(), width=640, height=480)
+    assert not result.heights.in_roi[0]
+    tracked = HeightTracker().update(result)
+    assert tracked.track_id is not None and tracked.track_id[0] >= 1
+    assert tracked.track_height_m is not None and np.isnan(tracked.track_height_m[0])
+
+
+def test_update_on_an_empty_frame() -> None:
+    profile = _profile()
+    result = measure(Detections.empty(NAMES), profile, EstimateOptions(), width=640, height=480)
+    tracked = HeightTracker().update(result)
+    assert tracked.track_id is not None and tracked.track_id.shape == (0,)
