@@ -308,14 +308,23 @@ class Detector:
         }
         return DetectorOutput(detections, timings)
 
+    def tile_batch(self, width: int, height: int) -> int:
+        """How many model inputs ``tiles`` mode runs for a width x height frame."""
+        grid, whole_pass = self._tile_plan(width, height)
+        return len(grid) + whole_pass
+
+    def _tile_plan(self, width: int, height: int) -> tuple[TileGrid, bool]:
+        """The tile grid of a frame, and whether a whole-frame pass joins it (> 1 row)."""
+        grid = tile_grid(width, height, tile_side_px(width, height, min(self._fixed_hw)))
+        return grid, bool(grid.interior[:, 1].any())
+
     def _tile_inputs(
         self, image: UInt8Image
     ) -> tuple[TileGrid, list[Placement], UInt8Image, FloatArray]:
         """Tiles (plus the whole-frame pass when there is more than one row) into one batch."""
         height, width = image.shape[:2]
         model_px = min(self._fixed_hw)
-        grid = tile_grid(width, height, tile_side_px(width, height, model_px))
-        whole_pass = bool(grid.interior[:, 1].any())
+        grid, whole_pass = self._tile_plan(width, height)
         canvas, tensor = self._buffers(len(grid) + whole_pass, *self._fixed_hw)
         placements = []
         for k, (x0, y0, x1, y1) in enumerate(grid.xyxy_px.tolist()):
