@@ -21,8 +21,9 @@ $(MODEL): | $(STAMP)
 model: $(STAMP)
 	$(BIN)/mohe models fetch
 
+# The embedded default: the shipped profiles, the paper's scene-00 camera when none is named.
 run: $(STAMP) $(MODEL)
-	$(BIN)/mohe serve
+	MOHE_DEFAULT_CAMERA=$${MOHE_DEFAULT_CAMERA:-mohe-paper-00} $(BIN)/mohe serve
 
 test: $(STAMP) $(MODEL)
 	$(BIN)/python -m pytest -q

@@ -1,0 +1,74 @@
+"""`mohe estimate`: in process, and through a running server with --url."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import pytest
+from conftest import REPO, live_server
+from fastapi import FastAPI
+from scenes import encode, render_person, scene_profile
+
+from app.cli import main
+
+
+@pytest.fixture
+def images(tmp_path: Path) -> list[Path]:
+    paths = []
+    for i, (distance, height) in enumerate([(7.0, 1.75), (10.0, 1.6)]):
+        path = tmp_path / f"frame{i}.jpg"
+        path.write_bytes(encode(render_person(scene_profile(), distance_m=distance,
+                                              height_m=height)))
+        paths.append(path)
+    return paths
+
+
+def _best(line: str) -> float:
+    body = json.loads(line)
+    height: float = max(body["objects"], key=lambda o: o["confidence"])["height_m"]
+    return height
+
+
+def test_in_process_json_lines(images: list[Path], calibrations: Path, tmp_path: Path,
+                               capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "annotated"
+    code = main(["estimate", *map(str, images), "--camera", "scene", "--calibrations",
+                 str(calibrations), "--model", str(REPO / "models/nanodet-m/nanodet-m.onnx"),
+                 "--json", "--annotate", str(out)])
+    assert code == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 2
+    assert _best(lines[0]) == pytest.approx(1.75, rel=0.05)
+    assert _best(lines[1]) == pytest.approx(1.6, rel=0.05)
+    assert cv2.imread(str(out / "frame0.annotated.jpg")).shape == (720, 1280, 3)
+
+
+def test_url_mode_matches_in_process(images: list[Path], calibrations: Path,
+                                     app_for: Callable[..., FastAPI],
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    main(["estimate", str(images[0]), "--camera", "scene", "--calibrations", str(calibrations),
+          "--json"])
+    local = capsys.readouterr().out.strip()
+    with live_server(app_for()) as url:
+        assert main(["estimate", str(images[0]), "--camera", "scene", "--url", url,
+                     "--json"]) == 0
+    remote = capsys.readouterr().out.strip()
+    assert json.loads(local)["objects"] == json.loads(remote)["objects"]
+
+
+def test_human_table_and_errors(images: list[Path], calibrations: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.jpg"
+    bad.write_bytes(b"not an image")
+    run = subprocess.run(
+        [sys.executable, "-m", "app", "estimate", str(images[0]), str(bad), "--camera", "scene",
+         "--calibrations", str(calibrations)],
+        capture_output=True, text=True, cwd=REPO, timeout=120,
+    )
+    assert run.returncode == 1
+    assert "person" in run.stdout and " m" in run.stdout
+    assert "bad.jpg" in run.stderr and "not a JPEG" in run.stderr

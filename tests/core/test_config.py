@@ -1,0 +1,54 @@
+"""Settings from MOHE_* variables: defaults, parsing, and refusals with the key named."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from pydantic import ValidationError
+
+from app.core.config import Settings
+
+
+def test_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
+    for key in ("MOHE_HOST", "MOHE_PORT", "MOHE_API_KEY", "MOHE_CORS_ORIGINS"):
+        monkeypatch.delenv(key, raising=False)
+    s = Settings()
+    assert (s.host, s.port, s.api_key, s.cors_origins) == ("127.0.0.1", 8000, None, [])
+    assert s.max_upload_bytes == 20 * 1024 * 1024 and s.max_pixels == 50_000_000
+    assert s.calibrations == Path("calibrations")
+
+
+def test_environment_is_read(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MOHE_PORT", "9001")
+    monkeypatch.setenv("MOHE_CORS_ORIGINS", "https://a.example, https://b.example")
+    monkeypatch.setenv("MOHE_MAX_UPLOAD_MB", "1.5")
+    monkeypatch.setenv("MOHE_LOG_LEVEL", "WARNING")
+    s = Settings()
+    assert s.port == 9001 and s.log_level == "warning"
+    assert s.cors_origins == ["https://a.example", "https://b.example"]
+    assert s.max_upload_bytes == int(1.5 * 1024 * 1024)
+
+
+@pytest.mark.parametrize(
+    "key,value,field",
+    [("MOHE_PORT", "0", "port"), ("MOHE_PORT", "http", "port"),
+     ("MOHE_MAX_UPLOAD_MB", "-1", "max_upload_mb"), ("MOHE_API_KEY", "short", "api_key"),
+     ("MOHE_LOG_LEVEL", "loud", "log_level")],
+)
+def test_bad_values_name_the_field(monkeypatch: pytest.MonkeyPatch, key: str, value: str,
+                                   field: str) -> None:
+    monkeypatch.setenv(key, value)
+    with pytest.raises(ValidationError, match=field):
+        Settings()
+
+
+def test_production_refuses_unsafe_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MOHE_ENVIRONMENT", "production")
+    monkeypatch.delenv("MOHE_API_KEY", raising=False)
+    with pytest.raises(ValidationError, match="MOHE_API_KEY"):
+        Settings()
+    monkeypatch.setenv("MOHE_API_KEY", "a-long-enough-key")
+    monkeypatch.setenv("MOHE_CORS_ORIGINS", "*")
+    with pytest.raises(ValidationError, match="CORS"):
+        Settings()

@@ -1,0 +1,67 @@
+"""app.client against a real uvicorn on loopback: sync, async and the stream helper."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import live_server
+from fastapi import FastAPI
+from scenes import encode, render_person, scene_profile
+
+from app.client import AsyncMoheClient, MoheAPIError, MoheClient
+
+
+@pytest.fixture(scope="module")
+def frame_jpeg() -> bytes:
+    return encode(render_person(scene_profile(), distance_m=7.0, height_m=1.75))
+
+
+@pytest.fixture
+def url(app_for: Callable[..., FastAPI]) -> Iterator[str]:
+    with live_server(app_for()) as base:
+        yield base
+
+
+def test_sync_client(url: str, frame_jpeg: bytes, tmp_path: Path) -> None:
+    path = tmp_path / "frame.jpg"
+    path.write_bytes(frame_jpeg)
+    with MoheClient(url) as client:
+        client.wait_ready()
+        from_path = client.estimate(path, camera="scene")
+        from_bytes = client.estimate(frame_jpeg, camera="scene", classes=["person"], conf=0.3)
+        jpeg, annotated = client.estimate_annotated(path)
+        assert {c["id"] for c in client.cameras()["cameras"]} == {"scene", "mohe-paper-00"}
+        assert client.latest("scene")["camera"] == "scene"
+        with pytest.raises(MoheAPIError) as info:
+            client.estimate(frame_jpeg, camera="nope")
+    assert info.value.status == 404 and info.value.code == "unknown_camera"
+    heights = [max(r["objects"], key=lambda o: o["confidence"])["height_m"]
+               for r in (from_path, from_bytes, annotated)]
+    assert heights[0] == heights[1] == heights[2] == pytest.approx(1.75, rel=0.05)
+    assert cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR).shape == (720, 1280, 3)
+
+
+def test_stream_helper(url: str, frame_jpeg: bytes) -> None:
+    with MoheClient(url) as client, client.stream(camera="scene", method="mohe") as session:
+        session.send(frame_jpeg, seq=41)
+        result = session.recv(timeout=30)
+    assert result["seq"] == 41 and result["method"] == "mohe"
+
+
+def test_async_client(url: str, frame_jpeg: bytes) -> None:
+    async def go() -> tuple[dict, dict]:
+        async with AsyncMoheClient(url) as client:
+            one = await client.estimate(frame_jpeg, camera="scene")
+            async with client.stream(camera="scene") as session:
+                await session.send(frame_jpeg)
+                streamed = await session.recv()
+            return one, streamed
+
+    one, streamed = asyncio.run(go())
+    assert streamed["seq"] == 1
+    assert [o["height_m"] for o in one["objects"]] == [o["height_m"] for o in streamed["objects"]]
