@@ -1,0 +1,67 @@
+"""Ground markers from a CSV file (u, v, x, z) and the text report of their two fits."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from app.calibration.chessboard import CalibrationError
+from app.geometry.fitting import MarkerFit
+
+F64 = npt.NDArray[np.float64]
+COLUMNS = ("u", "v", "x", "z")
+
+
+def read_marker_csv(path: str | Path) -> tuple[F64, F64]:
+    """Pixels (N, 2) in the original image and ground positions (N, 2) in metres.
+
+    The file has a header naming the columns u, v, x, z (any order, extra columns
+    ignored) or no header and those four columns first.
+    """
+    p = Path(path)
+    rows = [r for r in csv.reader(p.read_text(encoding="utf-8").splitlines()) if any(r)]
+    if not rows:
+        raise CalibrationError(f"{p}: no markers")
+    header = [c.strip().lower() for c in rows[0]]
+    if set(COLUMNS) <= set(header):
+        index = [header.index(c) for c in COLUMNS]
+        rows = rows[1:]
+    else:
+        index = [0, 1, 2, 3]
+    try:
+        table = np.array([[float(r[i]) for i in index] for r in rows], dtype=np.float64)
+    except (ValueError, IndexError) as exc:
+        raise CalibrationError(f"{p}: every row needs numbers for u, v, x, z ({exc})") from exc
+    table = table.reshape(-1, 4)
+    return table[:, :2], table[:, 2:]
+
+
+def format_marker_report(fit: MarkerFit, pixels_px: F64, ground_xz_m: F64) -> str:
+    """A table of both fits: inlier flag and residuals on the ground (m) and image (px)."""
+    h, p = fit.homography, fit.pose
+    lines = [
+        f"homography: {int(h.inliers.sum())}/{len(h.inliers)} inliers; "
+        f"pose (PnP): {int(p.inliers.sum())}/{len(p.inliers)} inliers, camera "
+        f"{p.ground.height_m:.3f} m above the ground, pitch {p.ground.pitch_deg:.2f}°, "
+        f"roll {p.ground.roll_deg:.2f}°",
+        f"{'#':>3} {'u':>8} {'v':>8} {'x':>7} {'z':>7} | {'H in':>4} {'H m':>7} {'H px':>7} | "
+        f"{'P in':>4} {'P m':>7} {'P px':>7}",
+    ]
+    for i in range(len(pixels_px)):
+        lines.append(
+            f"{i:>3} {pixels_px[i, 0]:8.1f} {pixels_px[i, 1]:8.1f} {ground_xz_m[i, 0]:7.3f} "
+            f"{ground_xz_m[i, 1]:7.3f} | {'yes' if h.inliers[i] else 'no':>4} "
+            f"{h.ground_residual_m[i]:7.3f} {h.image_residual_px[i]:7.2f} | "
+            f"{'yes' if p.inliers[i] else 'no':>4} {p.ground_residual_m[i]:7.3f} "
+            f"{p.image_residual_px[i]:7.2f}"
+        )
+    for name, part in (("homography", h), ("pose", p)):
+        inl = part.inliers
+        if inl.any():
+            rms_m = np.sqrt(np.mean(part.ground_residual_m[inl] ** 2))
+            rms_px = np.sqrt(np.mean(part.image_residual_px[inl] ** 2))
+            lines.append(f"{name} RMS over inliers: {rms_m:.3f} m, {rms_px:.2f} px")
+    return "\n".join(lines)
