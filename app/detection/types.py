@@ -40,9 +40,10 @@ class Detections:
             raise ValueError(f"confidence must have shape ({n},), got {confidence.shape}")
         if class_id.shape != (n,):
             raise ValueError(f"class_id must have shape ({n},), got {class_id.shape}")
-        if self.class_names and n and (class_id.min() < 0 or class_id.max() >= len(self.class_names)):
+        known = len(self.class_names)
+        if known and n and (class_id.min() < 0 or class_id.max() >= known):
             raise ValueError(
-                f"class_id must lie in [0, {len(self.class_names)}), "
+                f"class_id must lie in [0, {known}), "
                 f"got values {class_id.min()}..{class_id.max()}"
             )
         object.__setattr__(self, "xyxy", xyxy)
@@ -69,7 +70,9 @@ class Detections:
         names = self.class_names
         return [names[i] if i < len(names) else str(i) for i in self.class_id.tolist()]
 
-    def __getitem__(self, index: npt.NDArray[np.bool_] | npt.NDArray[np.int64] | slice) -> Detections:
+    def __getitem__(
+        self, index: npt.NDArray[np.bool_] | npt.NDArray[np.int64] | slice
+    ) -> Detections:
         """Select boxes by a boolean mask or an index array."""
         return Detections(
             self.xyxy[index], self.confidence[index], self.class_id[index], self.class_names

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -18,6 +19,7 @@ from app.core.errors import MoheError
 from app.pipeline.estimate import EstimateOptions
 
 router = APIRouter()
+log = logging.getLogger("mohe")
 
 #: Close codes: RFC 6455 for protocol problems, 4000 + HTTP status for service refusals.
 CLOSE_UNSUPPORTED = 1003
@@ -141,6 +143,23 @@ async def _process(
         await websocket.send_text(orjson.dumps(message).decode())
 
 
+async def _process_or_close(
+    websocket: WebSocket, box: Mailbox, session: dict[str, Any], state: ServiceState,
+    entry: CameraEntry,
+) -> None:
+    """Run the processor; a bug in it ends this stream with 1011, never the server."""
+    try:
+        await _process(websocket, box, session, state, entry)
+    except (WebSocketDisconnect, asyncio.CancelledError):
+        raise
+    except Exception:
+        if websocket.client_state != WebSocketState.CONNECTED:
+            return  # the client left while a result was being sent
+        log.exception("stream processor for camera %s failed", entry.id)
+        with contextlib.suppress(Exception):
+            await websocket.close(code=1011, reason="internal error (see the server log)")
+
+
 @router.websocket("/stream")
 async def stream(websocket: WebSocket, camera: str | None = None) -> None:
     """Stream frames (binary messages); an optional first text message carries JSON options."""
@@ -156,7 +175,7 @@ async def stream(websocket: WebSocket, camera: str | None = None) -> None:
     session: dict[str, Any] = {"options": EstimateOptions()}
     limit = int(state.settings.stream_max_message_mb * 1024 * 1024)
     state.metrics.active_streams.inc()
-    worker = asyncio.create_task(_process(websocket, box, session, state, entry))
+    worker = asyncio.create_task(_process_or_close(websocket, box, session, state, entry))
     try:
         await _receive(websocket, box, session, limit, state, entry)
     except ProtocolViolation as exc:
