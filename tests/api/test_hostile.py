@@ -22,8 +22,8 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from conftest import live_server, make_settings
 from scenes import encode, render_person, scene_profile
+from support import live_server, make_settings
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
