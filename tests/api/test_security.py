@@ -1,0 +1,105 @@
+"""CORS off unless MOHE_CORS_ORIGINS is set; request ids echoed and written to the logs."""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+from scenes import scene_profile
+from support import make_settings, serving
+
+from app.api.app import create_app
+from app.core.config import Settings
+from app.detection.detector import Detector
+
+DASHBOARD = "https://dashboard.example"
+PREFLIGHT = {"Access-Control-Request-Method": "POST", "Access-Control-Request-Headers": "x-api-key"}
+
+
+@pytest.fixture(scope="module")
+def build(tmp_path_factory: pytest.TempPathFactory, detector: Detector) -> Callable[..., FastAPI]:
+    folder: Path = tmp_path_factory.mktemp("calibrations")
+    scene_profile().save(folder / "scene.json")
+
+    def make(**overrides: Any) -> FastAPI:
+        return create_app(make_settings(folder, **overrides), loader=lambda p, s: detector)
+
+    return make
+
+
+@pytest.fixture(scope="module")
+def plain(build: Callable[..., FastAPI]) -> Iterator[TestClient]:
+    with serving(build()) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def with_cors(build: Callable[..., FastAPI]) -> Iterator[TestClient]:
+    with serving(build(cors_origins=[DASHBOARD])) as client:
+        yield client
+
+
+def test_cors_is_off_by_default(plain: TestClient) -> None:
+    pre = plain.options("/estimate", headers={"Origin": DASHBOARD, **PREFLIGHT})
+    assert "access-control-allow-origin" not in pre.headers
+    assert pre.status_code == 405
+    get = plain.get("/cameras", headers={"Origin": DASHBOARD})
+    assert get.status_code == 200 and "access-control-allow-origin" not in get.headers
+
+
+def test_cors_allows_only_the_configured_origins(with_cors: TestClient) -> None:
+    pre = with_cors.options("/estimate", headers={"Origin": DASHBOARD, **PREFLIGHT})
+    assert pre.status_code == 200
+    assert pre.headers["access-control-allow-origin"] == DASHBOARD
+    get = with_cors.get("/cameras", headers={"Origin": DASHBOARD})
+    assert get.headers["access-control-allow-origin"] == DASHBOARD
+    assert "X-Request-ID" in get.headers["access-control-expose-headers"]
+    other = with_cors.options("/estimate", headers={"Origin": "https://evil.example", **PREFLIGHT})
+    assert other.status_code == 400 and "access-control-allow-origin" not in other.headers
+    stranger = with_cors.get("/cameras", headers={"Origin": "https://evil.example"})
+    assert "access-control-allow-origin" not in stranger.headers
+
+
+def test_cors_origins_read_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MOHE_CORS_ORIGINS", f" {DASHBOARD} , http://localhost:3000,")
+    assert Settings(_env_file=None).cors_origins == [DASHBOARD, "http://localhost:3000"]
+    monkeypatch.delenv("MOHE_CORS_ORIGINS")
+    assert Settings(_env_file=None).cors_origins == []
+
+
+def test_wildcard_cors_refused_in_production(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MOHE_ENVIRONMENT", "production")
+    monkeypatch.setenv("MOHE_API_KEY", "a-long-enough-key")
+    monkeypatch.setenv("MOHE_CORS_ORIGINS", "*")
+    with pytest.raises(ValueError, match="MOHE_CORS_ORIGINS"):
+        Settings(_env_file=None)
+
+
+@pytest.mark.parametrize("path,status", [("/cameras", 200), ("/cameras/nope", 404),
+                                         ("/no/such/route", 404)])
+def test_request_id_is_echoed_and_logged(
+    path: str, status: int, plain: TestClient, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO, logger="mohe")
+    r = plain.get(path, headers={"X-Request-ID": "cam-7f3a-0001"})
+    assert r.status_code == status
+    assert r.headers["X-Request-ID"] == "cam-7f3a-0001"
+    assert any(
+        f"request_id=cam-7f3a-0001 GET {path} {status}" in rec.getMessage()
+        for rec in caplog.records
+    )
+
+
+def test_request_id_made_when_missing_or_unfit(plain: TestClient) -> None:
+    made = {plain.get("/healthz").headers["X-Request-ID"] for _ in range(3)}
+    assert len(made) == 3 and all(re.fullmatch(r"[0-9a-f]{32}", m) for m in made)
+    # Too long or unprintable ids are replaced, so logs cannot be flooded or forged.
+    for bad in ("x" * 65, "a\tb"):
+        echoed = plain.get("/healthz", headers={"X-Request-ID": bad}).headers["X-Request-ID"]
+        assert re.fullmatch(r"[0-9a-f]{32}", echoed)
