@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import statistics
 import time
 from typing import Any
 
@@ -132,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
         ["sent", "processed", "fps", "dropped", "errors", "p50 ms", "p95 ms", "p99 ms",
          "frame ms", "frame p95", "p95/frame", "RSS warm MiB", "RSS end MiB", "growth MiB"],
         [[s["sent"], s["processed"], s["processed_fps"], s["dropped_reported"], s["errors"],
-          s["p50"], s["p95"], s["p99"], s["processing_ms_p50"], s["processing_ms_p95"], s["p95_over_processing"],
+          s["p50"], s["p95"], s["p99"], s["processing_ms_p50"], s["processing_ms_p95"],
+          s["p95_over_processing"],
           s["rss_warm_mib"], s["rss_end_mib"], s["rss_growth_mib"]]],
     )
     print(f"  targets: p95 <= 2x frame time: {s['p95_over_processing']:.2f}x "
