@@ -1,36 +1,44 @@
-"""Fixtures shared by the service tests: the real detector, apps, a live uvicorn."""
+"""Fixtures shared by the service tests: the real detector and apps built on it."""
 
 from __future__ import annotations
 
-import socket
-import threading
-import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import httpx
+import numpy as np
+import numpy.typing as npt
 import pytest
-import uvicorn
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
-from scenes import scene_profile
+from scenes import astronaut_bgr, scene_profile
+from support import REPO, make_settings, serving
 
 from app.api.app import create_app
 from app.core.config import Settings
 from app.detection.detector import Detector
-from app.detection.provision import DEFAULT_MODEL_PATH
+from app.detection.provision import DEFAULT_MODEL_PATH, ensure_default_model
 from app.pipeline.estimate import DetectorLike
 
-REPO = Path(__file__).resolve().parents[1]
-KITTI = REPO.parent / "shared" / "data" / "kitti"
+Loader = Callable[[Path, Settings], DetectorLike]
 
 
 @pytest.fixture(scope="session")
-def detector() -> Detector:
-    """The embedded NanoDet-m, provisioned by `make model` before the tests run."""
-    return Detector.from_path(REPO / DEFAULT_MODEL_PATH)
+def nanodet_path() -> Path:
+    """The embedded model; provisioned here only when a bare `pytest` runs before `make model`."""
+    return ensure_default_model(REPO / DEFAULT_MODEL_PATH)
+
+
+@pytest.fixture(scope="session")
+def detector(nanodet_path: Path) -> Detector:
+    """The embedded NanoDet-m: one ONNX Runtime session shared by every test."""
+    return Detector.from_path(nanodet_path)
+
+
+@pytest.fixture(scope="session")
+def astronaut() -> npt.NDArray[np.uint8]:
+    """scikit-image's bundled public-domain NASA photo (512×512), BGR like cv2.imdecode."""
+    return astronaut_bgr()
 
 
 @pytest.fixture
@@ -45,37 +53,8 @@ def calibrations(tmp_path: Path) -> Path:
     return folder
 
 
-def make_settings(calibrations: Path, **overrides: Any) -> Settings:
-    """Settings for a test app: no environment involved."""
-    values: dict[str, Any] = {
-        "calibrations": calibrations, "model": REPO / DEFAULT_MODEL_PATH,
-        "default_camera": "scene", **overrides,
-    }
-    return Settings(_env_file=None, **values)
-
-
-Loader = Callable[[Path, Settings], DetectorLike]
-
-
-def wait_ready(client: TestClient | httpx.Client, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while client.get("/readyz").status_code != 200:
-        assert time.monotonic() < deadline, "service never became ready"
-        time.sleep(0.05)
-
-
-@contextmanager
-def serving(app: FastAPI) -> Iterator[TestClient]:
-    """An in-process client of a ready app."""
-    with TestClient(app, raise_server_exceptions=False) as client:
-        wait_ready(client)
-        yield client
-
-
 @pytest.fixture
-def app_for(
-    calibrations: Path, detector: Detector
-) -> Callable[..., FastAPI]:
+def app_for(calibrations: Path, detector: Detector) -> Callable[..., FastAPI]:
     """Build an app on the test calibrations sharing the one real detector session."""
 
     def build(loader: Loader | None = None, **overrides: Any) -> FastAPI:
@@ -91,34 +70,3 @@ def app_for(
 def client(app_for: Callable[..., FastAPI]) -> Iterator[TestClient]:
     with serving(app_for()) as c:
         yield c
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-@contextmanager
-def live_server(app: FastAPI, **config: Any) -> Iterator[str]:
-    """Run ``app`` under a real uvicorn on a free loopback port; yields the base URL."""
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(
-        app, host="127.0.0.1", port=port, log_level="warning", lifespan="on", **config
-    ))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while not server.started:
-            assert thread.is_alive(), "uvicorn exited during startup"
-            assert time.monotonic() < deadline, "uvicorn did not start"
-            time.sleep(0.05)
-        with httpx.Client(base_url=url) as http:
-            wait_ready(http)
-        yield url
-    finally:
-        server.should_exit = True
-        thread.join(timeout=10)

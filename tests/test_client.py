@@ -9,9 +9,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import live_server
 from fastapi import FastAPI
 from scenes import encode, render_person, scene_profile
+from support import live_server
 
 from app.client import AsyncMoheClient, MoheAPIError, MoheClient
 

@@ -361,18 +361,10 @@ WS_CLOSES: dict[str, tuple[list[str | bytes], int, str]] = {
 }
 
 
-_CLASSES_NOT_STRINGS = pytest.param(
-    "classes not strings",
-    marks=pytest.mark.xfail(
-        strict=True,
-        reason="stream.parse_text passes non-string classes to split_classes, whose "
-        "AttributeError escapes; the finally block then closes with 1000 OK, not 1007",
-    ),
-)
 WS_CLOSES["classes not strings"] = (['{"classes": [1, 2]}'], 1007, "classes")
 
 
-@pytest.mark.parametrize("name", [*list(WS_CLOSES)[:-1], _CLASSES_NOT_STRINGS])
+@pytest.mark.parametrize("name", list(WS_CLOSES))
 def test_stream_protocol_violation_closes_with_code(
     name: str, server: str, http: httpx.Client, valid_jpeg: bytes
 ) -> None:

@@ -12,9 +12,9 @@ import httpx
 import numpy as np
 import numpy.typing as npt
 import pytest
-from conftest import live_server
 from fastapi import FastAPI
 from scenes import encode, render_person, scene_profile
+from support import live_server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 

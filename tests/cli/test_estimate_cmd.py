@@ -10,9 +10,9 @@ from pathlib import Path
 
 import cv2
 import pytest
-from conftest import REPO, live_server
 from fastapi import FastAPI
 from scenes import encode, render_person, scene_profile
+from support import REPO, live_server
 
 from app.cli import main
 

@@ -28,9 +28,9 @@ def _best_person(det_xyxy: npt.NDArray[np.float32], labels: list[str],
 
 @pytest.mark.parametrize("mode", ["fixed", "tiles"])
 def test_astronaut_is_a_person(
-    nanodet: Detector, astronaut_bgr: npt.NDArray[np.uint8], mode: str
+    detector: Detector, astronaut: npt.NDArray[np.uint8], mode: str
 ) -> None:
-    out = nanodet.detect(astronaut_bgr, input_mode=mode)
+    out = detector.detect(astronaut, input_mode=mode)
     conf, iou = _best_person(out.detections.xyxy, out.detections.labels, out.detections.confidence)
     assert conf >= 0.5
     assert iou >= 0.8
@@ -38,32 +38,32 @@ def test_astronaut_is_a_person(
 
 
 def test_native_mode_runs_at_the_frames_own_size(
-    nanodet: Detector, astronaut_bgr: npt.NDArray[np.uint8]
+    detector: Detector, astronaut: npt.NDArray[np.uint8]
 ) -> None:
     # The converted graph has dynamic height/width, so 512x512 goes in unscaled.
-    assert nanodet.info.dynamic_hw and nanodet.info.dynamic_batch
-    out = nanodet.detect(astronaut_bgr, input_mode="native")
+    assert detector.info.dynamic_hw and detector.info.dynamic_batch
+    out = detector.detect(astronaut, input_mode="native")
     conf, iou = _best_person(out.detections.xyxy, out.detections.labels, out.detections.confidence)
     assert conf >= 0.5
     assert iou >= 0.6
 
 
-def test_model_info(nanodet: Detector) -> None:
-    assert nanodet.info.layout == "nanodet"
-    assert nanodet.info.input_size == 416
-    assert len(nanodet.class_names) == 80 and nanodet.class_names[0] == "person"
-    assert nanodet.info.providers == ("CPUExecutionProvider",)
-    assert len(nanodet.info.sha256) == 64
+def test_model_info(detector: Detector) -> None:
+    assert detector.info.layout == "nanodet"
+    assert detector.info.input_size == 416
+    assert len(detector.class_names) == 80 and detector.class_names[0] == "person"
+    assert detector.info.providers == ("CPUExecutionProvider",)
+    assert len(detector.info.sha256) == 64
 
 
 def test_boxes_in_original_pixels_of_a_wide_frame(
-    nanodet: Detector, astronaut_bgr: npt.NDArray[np.uint8]
+    detector: Detector, astronaut: npt.NDArray[np.uint8]
 ) -> None:
     # The photo pasted at x=700 into a grey 1280x720 frame: the person moves by exactly that.
     frame = np.full((720, 1280, 3), 114, np.uint8)
-    frame[100:612, 700:1212] = astronaut_bgr
+    frame[100:612, 700:1212] = astronaut
     for mode in ("fixed", "native", "tiles"):
-        det = nanodet.detect(frame, input_mode=mode).detections
+        det = detector.detect(frame, input_mode=mode).detections
         shifted = det.xyxy - np.array([700, 100, 700, 100], np.float32)
         conf, iou = _best_person(shifted, det.labels, det.confidence)
         assert conf >= 0.5, mode
@@ -71,14 +71,14 @@ def test_boxes_in_original_pixels_of_a_wide_frame(
 
 
 def test_detect_from_several_threads(
-    nanodet: Detector, astronaut_bgr: npt.NDArray[np.uint8]
+    detector: Detector, astronaut: npt.NDArray[np.uint8]
 ) -> None:
-    reference = nanodet.detect(astronaut_bgr, input_mode="fixed").detections
+    reference = detector.detect(astronaut, input_mode="fixed").detections
     results: list[npt.NDArray[np.float32]] = []
 
     def work() -> None:
         for _ in range(3):
-            results.append(nanodet.detect(astronaut_bgr, input_mode="fixed").detections.xyxy)
+            results.append(detector.detect(astronaut, input_mode="fixed").detections.xyxy)
 
     threads = [threading.Thread(target=work) for _ in range(3)]
     for t in threads:
@@ -90,8 +90,8 @@ def test_detect_from_several_threads(
         np.testing.assert_allclose(xyxy, reference.xyxy, atol=1e-3)
 
 
-def test_rejects_a_non_bgr_image(nanodet: Detector) -> None:
+def test_rejects_a_non_bgr_image(detector: Detector) -> None:
     with pytest.raises(ValueError, match=r"\(H, W, 3\) uint8"):
-        nanodet.detect(np.zeros((100, 100), np.uint8))
+        detector.detect(np.zeros((100, 100), np.uint8))
     with pytest.raises(ValueError, match="input_mode must be one of"):
-        nanodet.detect(np.zeros((100, 100, 3), np.uint8), input_mode="huge")
+        detector.detect(np.zeros((100, 100, 3), np.uint8), input_mode="huge")

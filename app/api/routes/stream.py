@@ -90,7 +90,14 @@ def parse_text(text: str, options: EstimateOptions) -> tuple[EstimateOptions, in
         raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, f"seq must be an integer, got {seq!r}")
     if "classes" in payload:
         classes = payload["classes"]
-        payload["classes"] = split_classes([classes] if isinstance(classes, str) else classes)
+        if isinstance(classes, str):
+            classes = [classes]
+        if classes is not None and not (
+            isinstance(classes, list) and all(isinstance(c, str) for c in classes)
+        ):
+            detail = f"classes must be a string or a list of strings, got {classes!r}"
+            raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, detail[:120])
+        payload["classes"] = split_classes(classes)
     try:
         return replace(options, **payload), seq
     except (MoheError, TypeError) as exc:
@@ -183,6 +190,10 @@ async def stream(websocket: WebSocket, camera: str | None = None) -> None:
             await websocket.close(code=exc.code, reason=exc.reason[:120])
     except WebSocketDisconnect:
         pass
+    except Exception:
+        log.exception("stream receiver for camera %s failed", entry.id)
+        with contextlib.suppress(Exception):
+            await websocket.close(code=1011, reason="internal error (see the server log)")
     finally:
         # Nobody is listening any more: stop processing rather than finish the waiting frame.
         box.close()

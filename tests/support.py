@@ -1,0 +1,79 @@
+"""Helpers shared by the service tests: settings, readiness, a live uvicorn on loopback."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import httpx
+import uvicorn
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+
+from app.core.config import Settings
+from app.detection.provision import DEFAULT_MODEL_PATH
+
+REPO = Path(__file__).resolve().parents[1]
+KITTI = REPO.parent / "shared" / "data" / "kitti"
+
+
+def make_settings(calibrations: Path, **overrides: Any) -> Settings:
+    """Settings for a test app: no environment involved."""
+    values: dict[str, Any] = {
+        "calibrations": calibrations, "model": REPO / DEFAULT_MODEL_PATH,
+        "default_camera": "scene", **overrides,
+    }
+    return Settings(_env_file=None, **values)
+
+
+def wait_ready(client: TestClient | httpx.Client, timeout_s: float = 60.0) -> None:
+    """Poll /readyz until 200."""
+    deadline = time.monotonic() + timeout_s
+    while client.get("/readyz").status_code != 200:
+        assert time.monotonic() < deadline, "service never became ready"
+        time.sleep(0.05)
+
+
+@contextmanager
+def serving(app: FastAPI) -> Iterator[TestClient]:
+    """An in-process client of a ready app."""
+    with TestClient(app, raise_server_exceptions=False) as client:
+        wait_ready(client)
+        yield client
+
+
+def free_port() -> int:
+    """A free TCP port on the loopback interface."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@contextmanager
+def live_server(app: FastAPI, **config: Any) -> Iterator[str]:
+    """Run ``app`` under a real uvicorn on a free loopback port; yields the base URL."""
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(
+        app, host="127.0.0.1", port=port, log_level="warning", lifespan="on", **config
+    ))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while not server.started:
+            assert thread.is_alive(), "uvicorn exited during startup"
+            assert time.monotonic() < deadline, "uvicorn did not start"
+            time.sleep(0.05)
+        with httpx.Client(base_url=url) as http:
+            wait_ready(http)
+        yield url
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
