@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from app.geometry.polygon import PolygonEdges
 from app.geometry.pose import GroundPose
 
 F64 = npt.NDArray[np.float64]
@@ -32,9 +33,11 @@ def undistort_points(points_px: F64, K: F64, model: DistortionModel, coefficient
     points_px: (N, 2) pixels of the original (distorted) image.
     Returns (N, 2) pixels of the ideal pinhole camera with the same K.
     """
+    if model == "none":
+        return np.array(points_px, dtype=np.float64).reshape(-1, 2)
     pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 1, 2)
-    if pts.shape[0] == 0 or model == "none":
-        return pts.reshape(-1, 2).copy()
+    if pts.shape[0] == 0:
+        return pts.reshape(0, 2)
     if model == "fisheye":
         out = cv2.fisheye.undistortPoints(
             pts, K, coefficients, P=K, criteria=_UNDISTORT_CRITERIA
@@ -86,6 +89,7 @@ class CameraGeometry:
     pose: the rigid camera pose over a flat ground, or None for a free homography.
     roi: (M, 2) polygon in undistorted pixels, or None for the whole frame.
     sigma_px: image noise on the box points used for ``height_sigma_m``.
+    Derived: K_inv; ray_to_ground (3, 3) = ±H·K; roi_edges, the ROI ready for tests.
     """
 
     image_size: tuple[int, int]
@@ -98,12 +102,17 @@ class CameraGeometry:
     roi: F64 | None = None
     sigma_px: float = 1.0
     K_inv: F64 = field(init=False, repr=False)
-    homography_sign: float = field(init=False, repr=False)
+    ray_to_ground: F64 = field(init=False, repr=False)
+    roi_edges: PolygonEdges | None = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "K_inv", np.linalg.inv(self.K))
+        # H·K maps a ray K⁻¹(u, v, 1)ᵀ straight to the ground; its sign is chosen so that
+        # w > 0 for ground points in front of the camera (H is defined up to scale).
         sign = float(np.sign(apply_homography(self.homography, self._ground_ahead_px())[0, 2]))
-        object.__setattr__(self, "homography_sign", sign)
+        object.__setattr__(self, "ray_to_ground", sign * self.homography @ self.K)
+        edges = None if self.roi is None else PolygonEdges.from_vertices(self.roi)
+        object.__setattr__(self, "roi_edges", edges)
 
     def _ground_ahead_px(self) -> F64:
         """(1, 2) undistorted pixel of some ground point in front of the camera.

@@ -19,16 +19,17 @@ ground distance for the depth and measures along the tilted image axis, so it pa
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 import numpy.typing as npt
 
-from app.geometry.camera import CameraGeometry, Method, apply_homography
-from app.geometry.polygon import points_in_polygon
+from app.geometry.camera import CameraGeometry, Method
 
 F64 = npt.NDArray[np.float64]
+Mask = npt.NDArray[np.bool_]
 MethodChoice = Literal["auto", "mohe", "vertical"]
 
 # Why a height is null, in order of precedence (the first that applies is reported).
@@ -42,8 +43,11 @@ REASONS: tuple[str, ...] = (
     "not_measurable",
 )
 _REASON_TABLE = np.array((None, *REASONS), dtype=object)
-# Finite-difference step for height_sigma_m, pixels (heights are smooth at this scale).
+_CODE = {name: i + 1 for i, name in enumerate(REASONS)}
+# Finite-difference step for height_sigma_m, pixels (heights are smooth at this scale), and
+# the offsets of the base point and its ±u, ±v copies.
 _FD_STEP_PX = 0.05
+_FD_OFFSETS = _FD_STEP_PX * np.array([[0.0, 0.0], [1, 0], [-1, 0], [0, 1], [0, -1]])
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,13 +81,24 @@ class HeightEstimates:
 
 def foot_head_from_boxes(boxes_xyxy: npt.ArrayLike) -> tuple[F64, F64]:
     """Bottom-middle and top-middle points of (N, 4) x1 y1 x2 y2 boxes -> two (N, 2) arrays."""
+    points = _box_points(boxes_xyxy)
+    n = len(points) // 2
+    return points[:n], points[n:]
+
+
+def _box_points(boxes_xyxy: npt.ArrayLike) -> F64:
+    """(2N, 2): the N feet ((x1 + x2) / 2, y2), then the N heads ((x1 + x2) / 2, y1)."""
     boxes = np.asarray(boxes_xyxy, dtype=np.float64)
     if boxes.size == 0:
         boxes = boxes.reshape(0, 4)
     if boxes.ndim != 2 or boxes.shape[1] != 4:
         raise ValueError(f"boxes_xyxy must have shape (N, 4), got {boxes.shape}")
-    u = 0.5 * (boxes[:, 0] + boxes[:, 2])
-    return np.column_stack([u, boxes[:, 3]]), np.column_stack([u, boxes[:, 1]])
+    n = len(boxes)
+    points = np.empty((2 * n, 2))
+    points[:n, 0] = points[n:, 0] = 0.5 * (boxes[:, 0] + boxes[:, 2])
+    points[:n, 1] = boxes[:, 3]
+    points[n:, 1] = boxes[:, 1]
+    return points
 
 
 def estimate_heights(
@@ -100,8 +115,7 @@ def estimate_heights(
         free homography); "vertical" needs a rigid ground pose.
     sigma_px: image noise on foot and head (default: the profile's sigma_px); 0 skips it.
     """
-    foot, head = foot_head_from_boxes(boxes_xyxy)
-    return estimate_heights_from_points(foot, head, geometry, method=method, sigma_px=sigma_px)
+    return _estimate(_box_points(boxes_xyxy), geometry, method, sigma_px)
 
 
 def estimate_heights_from_points(
@@ -117,66 +131,89 @@ def estimate_heights_from_points(
     head = np.asarray(head_px, dtype=np.float64).reshape(-1, 2)
     if foot.shape != head.shape:
         raise ValueError(f"foot_px {foot.shape} and head_px {head.shape} must have equal shapes")
+    return _estimate(np.concatenate([foot, head]), geometry, method, sigma_px)
+
+
+def _estimate(
+    points: F64, geometry: CameraGeometry, method: MethodChoice, sigma_px: float | None
+) -> HeightEstimates:
+    """points: (2N, 2) original pixels, N feet then N heads (a fresh array, changed here)."""
     used = _resolve_method(geometry, method)
     sigma = geometry.sigma_px if sigma_px is None else float(sigma_px)
-    if not (np.isfinite(sigma) and sigma >= 0.0):
+    if not (math.isfinite(sigma) and sigma >= 0.0):
         raise ValueError(f"sigma_px must be a finite number >= 0, got {sigma_px}")
-    n = len(foot)
-    invalid = ~(np.all(np.isfinite(foot), axis=1) & np.all(np.isfinite(head), axis=1))
-    foot = np.where(invalid[:, None], 0.0, foot)
-    head = np.where(invalid[:, None], 0.0, head)
+    n = len(points) // 2
 
-    # One undistortion call for the points and, when sigma is wanted, their ±step copies.
-    steps = _fd_offsets() if sigma > 0.0 else np.zeros((1, 2))
-    k = len(steps)
-    raw = np.concatenate([(foot[None] + steps[:, None]).reshape(-1, 2),
-                          (head[None] + steps[:, None]).reshape(-1, 2)])
-    und = geometry.undistort(raw).reshape(2, k, n, 2)
-    foot_u, head_u = und[0, 0], und[1, 0]
-
+    finite = cast(Mask, np.isfinite(points).all(axis=1))
+    invalid: Mask | None = None
+    if not finite.all():
+        # Bad boxes get a harmless point now and their reason at the end.
+        invalid = ~(finite[:n] & finite[n:])
+        points[np.concatenate([invalid, invalid])] = 0.0
     if sigma > 0.0:
-        # Pairs (foot variant i, head 0) for i = 1..4, then (foot 0, head variant j).
-        f_var = np.concatenate([und[0, 1:], np.broadcast_to(und[0, 0], (k - 1, n, 2))])
-        h_var = np.concatenate([np.broadcast_to(und[1, 0], (k - 1, n, 2)), und[1, 1:]])
-        f_all = np.concatenate([foot_u[None], f_var]).reshape(-1, 2)
-        h_all = np.concatenate([head_u[None], h_var]).reshape(-1, 2)
+        # One undistortion call for the points and their ±step copies: (5·2N, 2).
+        points = (points[None] + _FD_OFFSETS[:, None]).reshape(-1, 2)
+    undistorted = geometry.undistort(points)
+    # Rays K⁻¹ (u, v, 1)ᵀ of every point, one matrix product: (2N or 5·2N, 3), z = 1.
+    K_inv = geometry.K_inv
+    rays = undistorted @ K_inv[:, :2].T + K_inv[:, 2]
+    if sigma > 0.0:
+        # Pairs: (foot, head), then (foot ±u/±v, head), then (foot, head ±u/±v).
+        r = rays.reshape(5, 2 * n, 3)
+        foot0, head0 = r[0, :n], r[0, n:]
+        r_foot = np.concatenate([foot0, *r[1:, :n], foot0, foot0, foot0, foot0])
+        r_head = np.concatenate([head0, head0, head0, head0, head0, *r[1:, n:]])
     else:
-        f_all, h_all = foot_u, head_u
+        r_foot, r_head = rays[:n], rays[n:]
+
     core = _mohe if used == "mohe" else _vertical
-    height_all, distance_all, ground_all, above_all, behind_all, head_behind_all = core(
-        f_all, h_all, geometry
-    )
+    height_all, distance, ground, above, second = core(r_foot, r_head, geometry, n)
     height = height_all[:n]
     if sigma > 0.0:
         pairs = height_all[n:].reshape(4, 2, n)  # (foot u, foot v, head u, head v) × (+, −)
-        jac = (pairs[:, 0] - pairs[:, 1]) / (2.0 * _FD_STEP_PX)
-        height_sigma = sigma * np.sqrt(np.sum(jac * jac, axis=0))
+        jac = (pairs[:, 0] - pairs[:, 1]) * (0.5 / _FD_STEP_PX)
+        height_sigma = sigma * np.sqrt(np.einsum("kn,kn->n", jac, jac))
     else:
         height_sigma = np.zeros(n)
 
-    in_roi = np.ones(n, dtype=bool) if geometry.roi is None else points_in_polygon(
-        foot_u, geometry.roi
-    )
-    above, behind, head_behind = above_all[:n], behind_all[:n], head_behind_all[:n]
-    with np.errstate(invalid="ignore"):
-        negative = height < 0.0
-    conditions = np.stack(
-        [invalid, above, behind, head_behind, ~in_roi, negative, ~np.isfinite(height)]
-    )
-    code = np.where(conditions.any(axis=0), conditions.argmax(axis=0) + 1, 0)
-    valid = code == 0
-    off_ground = invalid | above | behind
-    distance = np.where(off_ground, np.nan, distance_all[:n])
-    ground = np.where(off_ground[:, None], np.nan, ground_all[:n])
+    foot_u, head_u = undistorted[:n], undistorted[n : 2 * n]
+    roi = geometry.roi_edges
+    in_roi = np.ones(n, dtype=bool) if roi is None else roi.contains(foot_u)
+    fine = height >= 0.0  # False for negative and NaN heights
+    all_in_roi = roi is None or bool(in_roi.all())
+    if invalid is None and all_in_roi and fine.all() and not (above | second).any():
+        reason: tuple[str | None, ...] = (None,) * n
+    else:
+        second_code = _CODE["behind_camera" if used == "mohe" else "head_behind_camera"]
+        code = np.where(
+            above, _CODE["foot_above_horizon"],
+            np.where(second, second_code,
+                     np.where(~in_roi, _CODE["outside_roi"],
+                              np.where(height < 0.0, _CODE["negative_height"],
+                                       np.where(fine, 0, _CODE["not_measurable"])))),
+        )
+        if invalid is not None:
+            code[invalid] = _CODE["invalid_box"]
+            in_roi = in_roi & ~invalid
+            foot_u = np.where(invalid[:, None], np.nan, foot_u)
+            head_u = np.where(invalid[:, None], np.nan, head_u)
+        valid = code == 0
+        # Where the foot is not on the ground ahead, distance and position mean nothing.
+        off_ground = (code > 0) & (code <= _CODE["behind_camera"])
+        height = np.where(valid, height, np.nan)
+        height_sigma = np.where(valid, height_sigma, np.nan)
+        distance = np.where(off_ground, np.nan, distance)
+        ground = np.where(off_ground[:, None], np.nan, ground)
+        reason = tuple(_REASON_TABLE[code].tolist())
     return HeightEstimates(
-        foot_px=np.where(invalid[:, None], np.nan, foot_u),
-        head_px=np.where(invalid[:, None], np.nan, head_u),
-        in_roi=in_roi & ~invalid,
+        foot_px=foot_u,
+        head_px=head_u,
+        in_roi=in_roi,
         distance_m=distance,
         ground_xz_m=ground,
-        height_m=np.where(valid, height, np.nan),
-        height_sigma_m=np.where(valid, height_sigma, np.nan),
-        reason=tuple(_REASON_TABLE[code].tolist()),
+        height_m=height,
+        height_sigma_m=height_sigma,
+        reason=reason,
         method=used,
     )
 
@@ -194,54 +231,40 @@ def _resolve_method(geometry: CameraGeometry, method: MethodChoice) -> Method:
     return method
 
 
-def _fd_offsets() -> F64:
-    """Base point then ±step in u and ±step in v: (5, 2)."""
-    s = _FD_STEP_PX
-    return np.array([[0.0, 0.0], [s, 0.0], [-s, 0.0], [0.0, s], [0.0, -s]])
+# height (M,), then for the first n pairs: distance (n,), ground_xz (n, 2), foot above the
+# horizon (n,), and the method's second failure (behind camera / head behind camera) (n,).
+_Core = tuple[F64, F64, F64, Mask, Mask]
 
 
-def _rays(points_px: F64, geometry: CameraGeometry) -> F64:
-    """(N, 2) undistorted pixels -> (N, 3) rays K⁻¹ (u, v, 1)ᵀ (z component 1)."""
-    return np.column_stack([points_px, np.ones(len(points_px))]) @ geometry.K_inv.T
-
-
-_Core = tuple[F64, F64, F64, npt.NDArray[np.bool_], npt.NDArray[np.bool_], npt.NDArray[np.bool_]]
-
-
-def _mohe(foot_u: F64, head_u: F64, geometry: CameraGeometry) -> _Core:
-    """The paper's equations on M foot/head pairs: height, depth, ground xz and failures."""
-    mapped = apply_homography(geometry.homography, foot_u)
+def _mohe(r_foot: F64, r_head: F64, geometry: CameraGeometry, n: int) -> _Core:
+    """The paper's equations on M foot/head ray pairs (the first n are the boxes)."""
+    # (x, y_fwd, w) = H (u, v, 1)ᵀ = H K ray, with the sign making w > 0 ahead of the camera.
+    mapped = r_foot @ geometry.ray_to_ground.T
     w = mapped[:, 2]
-    # Points on or beyond the horizon line of H map with the other sign of w.
-    above = ~(w * geometry.homography_sign > 0.0)
-    w_safe = np.where(above, 1.0, w)
-    ground = mapped[:, :2] / w_safe[:, None] + geometry.camera_position
+    above = ~(w > 0.0)  # on or beyond the horizon line of H
+    ground = mapped[:, :2] / np.where(above, 1.0, w)[:, None] + geometry.camera_position
     z = ground[:, 1]
-    behind = ~above & ~(z > 0.0)
-    p_foot = z[:, None] * _rays(foot_u, geometry)
-    p_head = z[:, None] * _rays(head_u, geometry)
-    height = p_foot[:, 1] - p_head[:, 1]
-    no_head = np.zeros(len(z), dtype=bool)
-    return height, z, ground, above, behind, no_head
+    # P = z K⁻¹ (u, v, 1)ᵀ for foot and head; height = P_foot.y − P_head.y.
+    height = z * r_foot[:, 1] - z * r_head[:, 1]
+    zn = z[:n]
+    # Behind the camera: the foot's depth is not positive (checked after `above`).
+    return height, zn, ground[:n], above[:n], ~(zn > 0.0)
 
 
-def _vertical(foot_u: F64, head_u: F64, geometry: CameraGeometry) -> _Core:
+def _vertical(r_foot: F64, r_head: F64, geometry: CameraGeometry, n: int) -> _Core:
     """Foot on the ground plane, height along the normal to the head ray's closest point."""
     pose = geometry.pose
     assert pose is not None  # _resolve_method only picks vertical with a pose
     up, h = pose.up, pose.height_m
-    r_f, r_h = _rays(foot_u, geometry), _rays(head_u, geometry)
-    down = r_f @ up
-    above = ~(down < 0.0)
-    s_f = -h / np.where(above, -1.0, down)
-    x_f = s_f[:, None] * r_f
-    # Minimise |s·r_h − (X_f + λ·up)|² over (s, λ); up·X_f = −h on the ground.
-    b = r_h @ up
-    denom = np.einsum("ij,ij->i", r_h, r_h) - b * b
-    s_h = (np.einsum("ij,ij->i", r_h, x_f) + b * h) / np.where(denom > 0.0, denom, np.nan)
-    height = b * s_h + h
-    head_behind = ~above & ~(s_h > 0.0)
-    on_ground = x_f + h * up
-    ground = np.column_stack([on_ground @ pose.right, on_ground @ pose.forward])
-    behind = np.zeros(len(s_f), dtype=bool)
-    return height, x_f[:, 2], ground, above, behind, head_behind
+    down = r_foot @ up
+    above = down >= 0.0
+    x_foot = (h / np.where(above, -1.0, -down))[:, None] * r_foot
+    # Minimise |s·r_h − (X_f + λ·up)|² over (s, λ), using up·X_f = −h on the ground;
+    # the denominator |r_h|² − (r_h·up)² is > 0 unless the head ray runs along the normal.
+    b = r_head @ up
+    denom = np.einsum("ij,ij->i", r_head, r_head) - b * b
+    s_head = (np.einsum("ij,ij->i", r_head, x_foot) + b * h) / np.where(denom > 0, denom, np.nan)
+    height = b * s_head + h
+    ground = (x_foot[:n] + h * up) @ pose.ground_axes
+    # Head behind the camera: the closest point on its ray has s <= 0 (checked after `above`).
+    return height, x_foot[:n, 2], ground, above[:n], ~(s_head[:n] > 0.0)

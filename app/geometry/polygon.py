@@ -2,30 +2,54 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import numpy.typing as npt
 
 F64 = npt.NDArray[np.float64]
 
 
-def points_in_polygon(points: F64, polygon: F64) -> npt.NDArray[np.bool_]:
-    """Even-odd rule: which of the (N, 2) points lie inside the (M, 2) polygon.
+@dataclass(frozen=True, eq=False)
+class PolygonEdges:
+    """A closed polygon's edges, prepared once for many `contains` calls.
 
-    Points exactly on an edge may fall either side. NaN points are outside.
-    Returns (N,) bool. Cost is one (N, M) array, no loop.
+    ax, ay: (M,) edge start points; by: (M,) end y; slope: (M,) dx/dy (0 for horizontal
+    edges, which never straddle a horizontal line anyway).
     """
+
+    ax: F64
+    ay: F64
+    by: F64
+    slope: F64
+
+    @classmethod
+    def from_vertices(cls, polygon: F64) -> PolygonEdges:
+        """From (M, 2) vertices in order (closed implicitly)."""
+        a = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)
+        b = np.roll(a, -1, axis=0)
+        dy = b[:, 1] - a[:, 1]
+        slope = np.divide(b[:, 0] - a[:, 0], dy, out=np.zeros(len(a)), where=dy != 0)
+        return cls(ax=a[:, 0].copy(), ay=a[:, 1].copy(), by=b[:, 1].copy(), slope=slope)
+
+    def contains(self, points: F64) -> npt.NDArray[np.bool_]:
+        """Even-odd rule for (N, 2) points -> (N,) bool; one (N, M) array, no loop.
+
+        Points exactly on an edge may fall either side. NaN points are outside.
+        """
+        px, py = points[:, :1], points[:, 1:2]
+        # Edges that straddle the horizontal line through each point (half-open, so a
+        # vertex on the line is counted once), and whether the crossing lies to the right.
+        straddles = (self.ay > py) != (self.by > py)
+        right = px < self.ax + (py - self.ay) * self.slope
+        inside: npt.NDArray[np.bool_] = ((straddles & right).sum(axis=1) & 1) == 1
+        return inside
+
+
+def points_in_polygon(points: F64, polygon: F64) -> npt.NDArray[np.bool_]:
+    """Even-odd rule: which of the (N, 2) points lie inside the (M, 2) polygon -> (N,) bool."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    a = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)
-    b = np.roll(a, -1, axis=0)
-    px, py = pts[:, :1], pts[:, 1:]
-    # Edges that straddle the horizontal line through each point (half-open, so a vertex
-    # on the line is counted once), and whether the crossing lies to the point's right.
-    straddles = (a[:, 1] > py) != (b[:, 1] > py)
-    dy = np.where(b[:, 1] == a[:, 1], 1.0, b[:, 1] - a[:, 1])
-    x_cross = a[:, 0] + (py - a[:, 1]) * (b[:, 0] - a[:, 0]) / dy
-    crossings = np.count_nonzero(straddles & (px < x_cross), axis=1)
-    inside: npt.NDArray[np.bool_] = (crossings % 2) == 1
-    return inside
+    return PolygonEdges.from_vertices(polygon).contains(pts)
 
 
 def polygon_self_intersects(polygon: F64) -> bool:

@@ -23,13 +23,15 @@ F64 = npt.NDArray[np.float64]
 class GroundPose:
     """up: (3,) unit normal of the ground in camera coordinates, towards the camera.
     height_m: camera height above the ground plane (> 0).
-    right, forward: (3,) unit axes of the ground frame in camera coordinates (derived).
+    right, forward: (3,) unit axes of the ground frame in camera coordinates (derived);
+    ground_axes: (3, 2) the two as columns.
     """
 
     up: F64
     height_m: float
     right: F64 = field(init=False, repr=False)
     forward: F64 = field(init=False, repr=False)
+    ground_axes: F64 = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         up = np.asarray(self.up, dtype=np.float64).reshape(3)
@@ -47,6 +49,8 @@ class GroundPose:
         object.__setattr__(self, "up", up)
         object.__setattr__(self, "forward", forward)
         object.__setattr__(self, "right", np.cross(forward, up))
+        # (3, 2): camera vector -> (x right, z forward) on the ground, one product.
+        object.__setattr__(self, "ground_axes", np.column_stack([self.right, forward]))
 
     @classmethod
     def from_mount(cls, height_m: float, pitch_deg: float, roll_deg: float) -> GroundPose:
