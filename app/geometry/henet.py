@@ -12,9 +12,15 @@ Two methods, both on the *undistorted* foot (bottom middle) and head (top middle
 ``vertical`` — exact for any pitch and roll when the camera's pose over the ground is
 known: the foot ray meets the ground plane ``up · X = −h`` at X_f; the height is the
 distance along ``up`` from X_f to the point of the vertical line X_f + λ·up closest to
-the head ray. For a level camera both agree; under pitch ``mohe`` takes the forward
-ground distance for the depth and measures along the tilted image axis, so it parts from
-``vertical`` (see tests/geometry/test_henet.py for the measured amounts).
+the head ray. For a level camera both agree (to 1e-9 in the tests); under pitch ``mohe``
+takes the forward ground distance for the depth and measures along the tilted image axis,
+so it parts from ``vertical``. Measured (tests/geometry/test_henet.py) for a camera 1.5 m
+up, f = 1000 px, a 1.75 m person straight ahead at 5 / 10 / 20 / 40 m, mohe's error is
+−1.4 / −0.3 / +0.2 / +0.5 % at 5° pitch, −1.2 / +0.9 / +2.0 / +2.5 % at 10° and
++0.6 / +3.7 / +5.4 / +6.3 % at 15°; vertical is exact.
+
+``ground_xz_m``: for a rigid ground, x right and z forward on the ground from the point
+below the camera; for a free homography, H's output plus A0 (the paper's frame).
 """
 
 from __future__ import annotations
