@@ -4,7 +4,8 @@
                         [--classes Car Pedestrian ...] [--mode fixed|native|tiles]
                         [--method mohe|vertical|auto] [--out report.csv] [--plot report.png]
     mohe eval kitti-tracking DIR --seq 0001 [--boxes gt|detector]
-                        [--ground mean-plane|flat|labels] [--planes DIR] [--window 15] ...
+                        [--ground mean-plane|flat|labels] [--planes DIR]
+                        [--track-height weighted|median] [--history 300] ...
 
 Both run the pipeline ``/estimate`` runs and print the per-class table over clean objects
 (truncated 0, occluded ≤ 1); the tracking one prints it per frame and per track.
@@ -15,6 +16,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from app.tracking.defaults import DEFAULT_HISTORY, DEFAULT_PITCH_SIGMA_DEG, TRACK_ESTIMATORS
 
 if TYPE_CHECKING:
     import numpy as np
@@ -54,8 +57,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     trk.add_argument("--planes", type=Path, default=None,
                      help="plane files for --ground mean-plane (default: DIR/../object/planes)")
-    trk.add_argument("--window", type=int, default=15,
-                     help="heights per track in the running median (default 15)")
+    trk.add_argument("--track-height", choices=TRACK_ESTIMATORS, default="weighted",
+                     help="per-track height: weighted (σ-weighted Huber, default) or median")
+    trk.add_argument("--history", type=int, default=DEFAULT_HISTORY,
+                     help=f"most recent heights a track keeps (default {DEFAULT_HISTORY})")
+    trk.add_argument("--pitch-sigma", type=float, default=DEFAULT_PITCH_SIGMA_DEG,
+                     metavar="DEG", help="ground pitch uncertainty for the weights "
+                                         f"(default {DEFAULT_PITCH_SIGMA_DEG}°)")
     _common(trk)
     trk.set_defaults(func=_run_tracking)
 
@@ -168,7 +176,14 @@ def _evaluate(
     if args.boxes == "detector":
         detector = _load_detector(args.model, args.mode)
         options = detector_options(options)
-    tracker = HeightTracker(window=args.window) if tracking else None
+    tracker = None
+    if tracking:
+        # The camera's height above the (single) plane used for every frame of the sequence.
+        a, b, c, d = planes[0]
+        tracker = HeightTracker(
+            history=args.history, estimator=args.track_height,
+            pitch_sigma_deg=args.pitch_sigma, camera_height_m=abs(d) / np.hypot(np.hypot(a, b), c),
+        )
     results = list(score_frames(frames, planes, options, detector=detector, tracker=tracker,
                                 input_mode=args.mode))
     scores = ObjectScores.concat([r.scores for r in results])
@@ -177,11 +192,12 @@ def _evaluate(
     print(format_table(class_statistics(scores, types=args.classes), title="per frame"))
     if tracking:
         print(format_table(class_statistics(scores, track=True, types=args.classes),
-                           title=f"per track, causal (running median of the last {args.window}"
-                                 " heights, as /stream returns)"))
+                           title=f"per track, causal ({_estimator_words(args)}, as /stream "
+                                 "returns)"))
         print(format_table(class_statistics(whole_track_heights(scores), track=True,
                                             types=args.classes),
-                           title="per track, whole track (median over all its frames)"))
+                           title="per track, whole track (the track's height at its last "
+                                 "frame)"))
     if ms.size:
         print(f"pipeline time per frame: mean {ms.mean():.1f} ms, median {np.median(ms):.1f} ms")
     if args.out is not None:
@@ -193,6 +209,13 @@ def _evaluate(
         save_report_plot(scores, args.plot, title=title.split(" · ", 1)[-1])
         print(f"wrote {args.plot}")
     return 0
+
+
+def _estimator_words(args: argparse.Namespace) -> str:
+    if args.track_height == "median":
+        return f"median of the last {args.history} heights"
+    return (f"σ-weighted Huber over the last {args.history} heights, "
+            f"σθ {args.pitch_sigma}°")
 
 
 def _load_detector(model: Path | None, mode: str) -> Detector:

@@ -140,18 +140,23 @@ def error_stats(name: str, objects: int, matched: int, error_m: F64, truth_m: F6
 
 
 def whole_track_heights(scores: ObjectScores) -> ObjectScores:
-    """The scores with ``track_height_m`` replaced by each track's median over its whole life.
+    """The scores with ``track_height_m`` replaced by each track's height at its last frame.
 
-    The causal running median (what ``/stream`` returns at a frame) only knows the past; a
-    consumer that keeps a track to its end knows every frame's height. Tracks are the
-    tracker's ids (``track_id`` ≥ 0) over the measured objects.
+    The causal height (what ``/stream`` returns at a frame) only knows the past; a consumer
+    that keeps a track to its end knows every frame's height, and the tracker's estimate
+    at the track's last scored frame is its estimate over all of them (up to its history).
+    Tracks are the tracker's ids (``track_id`` ≥ 0) over objects with a track height.
     """
     out = np.full(len(scores), np.nan)
-    measured = (scores.track_id >= 0) & np.isfinite(scores.est_height_m)
-    ids, inverse = np.unique(scores.track_id[measured], return_inverse=True)
-    heights = scores.est_height_m[measured]
-    medians = np.array([np.median(heights[inverse == k]) for k in range(ids.size)])
-    out[measured] = medians[inverse] if ids.size else np.nan
+    has = (scores.track_id >= 0) & np.isfinite(scores.track_height_m)
+    index = np.flatnonzero(has)
+    ids = scores.track_id[index]
+    # Rows are in frame order: the last row of an id is its last frame.
+    order = np.lexsort((scores.frame[index], ids))
+    ids_sorted = ids[order]
+    last = np.flatnonzero(np.append(ids_sorted[1:] != ids_sorted[:-1], True))
+    final_ids, final_height = ids_sorted[last], scores.track_height_m[index[order][last]]
+    out[index] = final_height[np.searchsorted(final_ids, ids)]
     return replace(scores, track_height_m=out)
 
 

@@ -3,8 +3,27 @@
 Per-frame heights of one physical object scatter with the detector's box jitter (a box
 edge a few pixels off moves the foot point and so the depth); the object's height does
 not change. The tracker associates boxes across frames and returns, beside each per-frame
-height, the running median of that track's last ``window`` measured heights, which a
-single bad frame (a cut-off box, a merged box) cannot move far.
+height, the track's best height so far: a σ-weighted Huber estimate over its last
+``history`` measured heights (:mod:`app.tracking.robust`), or their plain median.
+
+Why weighted: a per-frame height has two errors. Pixel noise on foot and head (HE-Net's
+``height_sigma_m``) and the ground model's: a ground pitch error δθ moves the horizon, and
+the height's relative error is about z·δθ/H (z the foot's distance, H the camera height),
+so its absolute error is about h·z·δθ/H. Per frame
+
+    σ² = height_sigma_m² + (h · z · tan σθ / H)²
+
+with σθ = ``pitch_sigma_deg`` a documented pitch uncertainty; near frames, where the ground
+model matters least, dominate the track. The Huber loss bounds what a bad frame (a cut-off
+box, a merged box, a frame of another object after an id switch) can pull.
+
+The weights shrink a distance-dependent ground error; they cannot remove an error that is
+the same in every frame of a track (the road under the object offset from the modelled
+plane: height and distance then read short by the same ratio), and where the ground is off
+they lean towards frames that read near, which also read short. The weighted estimate is
+the better one when the ground fits (KITTI tracking 0001, labelled boxes, fitted plane: cars
+0.045 m vs the median's 0.054 m); ``estimator="median"`` is kept for cameras whose ground
+is known to be rough.
 
 Association, per frame (all steps vectorised over tracks × boxes):
 1. predict each track's box one frame ahead with its smoothed velocity (constant velocity,
@@ -27,6 +46,8 @@ import numpy as np
 import numpy.typing as npt
 
 from app.tracking.association import box_iou, greedy_match
+from app.tracking.defaults import DEFAULT_HISTORY, DEFAULT_PITCH_SIGMA_DEG, TRACK_ESTIMATORS
+from app.tracking.robust import huber_location
 
 if TYPE_CHECKING:
     from app.pipeline.estimate import FrameResult
@@ -37,6 +58,11 @@ I64 = npt.NDArray[np.int64]
 # COCO vehicle classes one object flips between from frame to frame (a van is "car" in one
 # frame and "truck" in the next); they share tracks. Other classes only pair with themselves.
 DEFAULT_CLASS_GROUPS: Mapping[str, str] = {"truck": "car", "bus": "car"}
+# A nominal vehicle mount (KITTI's 1.65 m); only its ratio to σθ·z matters next to the
+# pixel noise, so a camera a few decimetres higher or lower weights nearly the same.
+DEFAULT_CAMERA_HEIGHT_M = 1.65
+# No frame is trusted to better than 1 cm: keeps weights finite when σ is 0 (sigma_px 0).
+MIN_SIGMA_M = 0.01
 
 
 class HeightTracker:
@@ -45,7 +71,10 @@ class HeightTracker:
     iou_threshold: least IoU between a predicted track box and a detection to pair them.
     centroid_gate: greatest centroid distance, in predicted-box diagonals, for the fallback.
     max_missed: frames a track survives without a detection (it coasts on its velocity).
-    window: how many of a track's most recent measured heights its median uses.
+    history: how many of a track's most recent measured heights it keeps (memory per track).
+    estimator: "weighted" (σ-weighted Huber, the default) or "median" of the kept heights.
+    pitch_sigma_deg: ground pitch uncertainty σθ in degrees for the weights.
+    camera_height_m: camera height above the ground H in metres for the weights.
     class_groups: class name -> group name; classes of one group may share a track.
     """
 
@@ -55,31 +84,44 @@ class HeightTracker:
         iou_threshold: float = 0.3,
         centroid_gate: float = 0.5,
         max_missed: int = 5,
-        window: int = 15,
+        history: int = DEFAULT_HISTORY,
+        estimator: str = "weighted",
+        pitch_sigma_deg: float = DEFAULT_PITCH_SIGMA_DEG,
+        camera_height_m: float = DEFAULT_CAMERA_HEIGHT_M,
         class_groups: Mapping[str, str] = DEFAULT_CLASS_GROUPS,
     ) -> None:
         if not 0.0 < iou_threshold <= 1.0:
             raise ValueError(f"iou_threshold must lie in (0, 1], got {iou_threshold}")
         if centroid_gate < 0.0:
             raise ValueError(f"centroid_gate must be ≥ 0, got {centroid_gate}")
-        if max_missed < 0 or window < 1:
-            raise ValueError(f"need max_missed ≥ 0 and window ≥ 1, got {max_missed}, {window}")
+        if max_missed < 0 or history < 1:
+            raise ValueError(f"need max_missed ≥ 0 and history ≥ 1, got {max_missed}, {history}")
+        if estimator not in TRACK_ESTIMATORS:
+            raise ValueError(f"estimator must be one of {TRACK_ESTIMATORS}, got {estimator!r}")
+        if not (np.isfinite(pitch_sigma_deg) and pitch_sigma_deg >= 0.0):
+            raise ValueError(f"pitch_sigma_deg must be a finite number ≥ 0, got {pitch_sigma_deg}")
+        if not (np.isfinite(camera_height_m) and camera_height_m > 0.0):
+            raise ValueError(f"camera_height_m must be a finite number > 0, got {camera_height_m}")
         self.iou_threshold = iou_threshold
         self.centroid_gate = centroid_gate
         self.max_missed = max_missed
-        self.window = window
+        self.history = history
+        self.estimator = estimator
+        self.pitch_sigma_deg = pitch_sigma_deg
+        self.camera_height_m = camera_height_m
         self.class_groups = dict(class_groups)
         self._next_id = 1
         # Track state, T rows: box (T, 4) px, velocity (T, 4) px/frame, id (T,), group (T,),
-        # frames missed in a row (T,), times paired (T,), and a ring buffer of measured
-        # heights (T, window) m.
+        # frames missed in a row (T,), times paired (T,), and ring buffers of measured
+        # heights (T, history) m and their standard deviations (T, history) m.
         self._box = np.zeros((0, 4), np.float64)
         self._velocity = np.zeros((0, 4), np.float64)
         self._id = np.zeros(0, np.int64)
         self._group = np.zeros(0, dtype=object)
         self._missed = np.zeros(0, np.int64)
         self._pairings = np.zeros(0, np.int64)
-        self._heights = np.zeros((0, window), np.float64)
+        self._heights = np.zeros((0, history), np.float64)
+        self._sigma = np.zeros((0, history), np.float64)
         self._count = np.zeros(0, np.int64)
 
     def __len__(self) -> int:
@@ -89,12 +131,14 @@ class HeightTracker:
     def update(self, result: FrameResult) -> FrameResult:
         """The next frame of this stream -> a copy with ``track_id`` and ``track_height_m``.
 
-        Only heights of boxes whose foot lies in the ROI and that are finite enter a track.
+        Only heights of boxes whose foot lies in the ROI and that are finite enter a track;
+        each is weighted by its ``height_sigma_m`` and ``distance_m``.
         """
-        names = result.detections.labels
-        valid = result.heights.in_roi & np.isfinite(result.heights.height_m)
+        h = result.heights
+        valid = h.in_roi & np.isfinite(h.height_m)
         track_id, track_height = self.step(
-            result.detections.xyxy, names, result.heights.height_m, valid
+            result.detections.xyxy, result.detections.labels, h.height_m, valid,
+            height_sigma_m=h.height_sigma_m, distance_m=h.distance_m,
         )
         return dataclasses.replace(result, track_id=track_id, track_height_m=track_height)
 
@@ -104,23 +148,36 @@ class HeightTracker:
         class_names: list[str] | tuple[str, ...],
         height_m: npt.ArrayLike,
         valid: npt.ArrayLike,
+        *,
+        height_sigma_m: npt.ArrayLike | None = None,
+        distance_m: npt.ArrayLike | None = None,
     ) -> tuple[I64, F64]:
         """Advance one frame.
 
         xyxy: (N, 4) boxes in px; class_names: N class names; height_m: (N,) per-frame
-        heights in metres; valid: (N,) bool, which heights may enter their track.
-        Returns (N,) int64 track ids and (N,) float64 track heights (NaN until the track
-        has a valid height).
+        heights in metres; valid: (N,) bool, which heights may enter their track;
+        height_sigma_m: (N,) pixel-noise standard deviations in metres (None: 0);
+        distance_m: (N,) foot distances in metres for the ground term (None: 0, i.e. no
+        ground term). Returns (N,) int64 track ids and (N,) float64 track heights (NaN
+        until the track has a valid height).
         """
         boxes = np.asarray(xyxy, dtype=np.float64).reshape(-1, 4)
         heights = np.asarray(height_m, dtype=np.float64).reshape(-1)
         ok = np.asarray(valid, dtype=np.bool_).reshape(-1) & np.isfinite(heights)
         n = boxes.shape[0]
-        if len(class_names) != n or heights.shape != (n,) or ok.shape != (n,):
+        pixel_sigma = _per_box(height_sigma_m, n)
+        distance = _per_box(distance_m, n)
+        if len(class_names) != n or heights.shape != (n,) or ok.shape != (n,) or (
+            pixel_sigma.shape != (n,) or distance.shape != (n,)
+        ):
             raise ValueError(
-                f"need one class name, height and valid flag per box: {n} boxes, "
-                f"{len(class_names)} names, {heights.shape[0]} heights, {ok.shape[0]} flags"
+                f"need one class name, height, valid flag, sigma and distance per box: {n} "
+                f"boxes, {len(class_names)} names, {heights.shape[0]} heights, "
+                f"{ok.shape[0]} flags, {pixel_sigma.shape[0]} sigmas, "
+                f"{distance.shape[0]} distances"
             )
+        sigma = self._frame_sigma(heights, pixel_sigma, distance)
+        ok &= np.isfinite(sigma)
         groups = np.array([self.class_groups.get(c, c) for c in class_names], dtype=object)
         track_of_box = self._associate(boxes, groups)
 
@@ -136,7 +193,7 @@ class HeightTracker:
         self._box[rows] = boxes[matched]
         self._missed[rows] = 0
         self._pairings[rows] += 1
-        self._push_heights(rows[ok[matched]], heights[matched & ok])
+        self._push_heights(rows[ok[matched]], heights[matched & ok], sigma[matched & ok])
 
         # Unpaired tracks coast; the ones missed too long are dropped (rows renumbered).
         missed = np.ones(len(self), np.bool_)
@@ -151,7 +208,7 @@ class HeightTracker:
         first = len(self)
         self._add_tracks(boxes[new], groups[new])
         track_of_box[new] = np.arange(first, first + int(new.sum()))
-        self._push_heights(track_of_box[new & ok], heights[new & ok])
+        self._push_heights(track_of_box[new & ok], heights[new & ok], sigma[new & ok])
 
         ids = self._id[track_of_box] if n else np.zeros(0, np.int64)
         return ids.astype(np.int64), self._track_heights(track_of_box)
@@ -181,17 +238,29 @@ class HeightTracker:
         track_of_box[cols] = rows
         return track_of_box
 
-    def _push_heights(self, rows: I64, heights: F64) -> None:
-        """Append heights (K,) in metres to the ring buffers of tracks ``rows`` (K,), unique."""
-        self._heights[rows, self._count[rows] % self.window] = heights
+    def _frame_sigma(self, heights: F64, pixel_sigma: F64, distance: F64) -> F64:
+        """(N,) standard deviation in metres of each per-frame height (module docstring)."""
+        slope = np.tan(np.radians(self.pitch_sigma_deg)) / self.camera_height_m
+        ground = heights * distance * slope
+        return np.asarray(np.maximum(np.hypot(pixel_sigma, ground), MIN_SIGMA_M), np.float64)
+
+    def _push_heights(self, rows: I64, heights: F64, sigma: F64) -> None:
+        """Append heights (K,) and their sigmas (K,) in metres to tracks ``rows`` (K,), unique."""
+        slot = self._count[rows] % self.history
+        self._heights[rows, slot] = heights
+        self._sigma[rows, slot] = sigma
         self._count[rows] += 1
 
     def _track_heights(self, rows: I64) -> F64:
-        """(K,) median of each track's buffered heights, NaN for a track with none yet."""
+        """(K,) robust height of each track's kept heights, NaN for a track with none yet."""
         out = np.full(rows.shape[0], np.nan)
         has = self._count[rows] > 0
         if has.any():
-            out[has] = np.nanmedian(self._heights[rows[has]], axis=1)
+            kept = self._heights[rows[has]]
+            if self.estimator == "median":
+                out[has] = np.nanmedian(kept, axis=1)
+            else:
+                out[has] = huber_location(kept, self._sigma[rows[has]])
         return out
 
     def _keep(self, keep: npt.NDArray[np.bool_]) -> None:
@@ -202,6 +271,7 @@ class HeightTracker:
         self._missed = self._missed[keep]
         self._pairings = self._pairings[keep]
         self._heights = self._heights[keep]
+        self._sigma = self._sigma[keep]
         self._count = self._count[keep]
 
     def _add_tracks(self, boxes: F64, groups: npt.NDArray[np.object_]) -> None:
@@ -213,5 +283,13 @@ class HeightTracker:
         self._group = np.concatenate([self._group, groups])
         self._missed = np.concatenate([self._missed, np.zeros(k, np.int64)])
         self._pairings = np.concatenate([self._pairings, np.zeros(k, np.int64)])
-        self._heights = np.concatenate([self._heights, np.full((k, self.window), np.nan)])
+        self._heights = np.concatenate([self._heights, np.full((k, self.history), np.nan)])
+        self._sigma = np.concatenate([self._sigma, np.full((k, self.history), np.nan)])
         self._count = np.concatenate([self._count, np.zeros(k, np.int64)])
+
+
+def _per_box(values: npt.ArrayLike | None, n: int) -> F64:
+    """(N,) float64 of an optional per-box array; zeros when None."""
+    if values is None:
+        return np.zeros(n, np.float64)
+    return np.asarray(values, dtype=np.float64).reshape(-1)

@@ -14,6 +14,7 @@ from app.evaluation.report import (
     ObjectScores,
     class_statistics,
     format_table,
+    whole_track_heights,
     write_csv,
 )
 
@@ -71,6 +72,21 @@ def test_track_statistics_use_track_heights() -> None:
     assert car.measured == 2
     assert car.mae_m == pytest.approx((0.05 + 0.05) / 2)
     assert class_statistics(scores, track=True)[1].mae_m == pytest.approx(0.0)
+
+
+def test_whole_track_height_is_the_track_height_at_its_last_frame() -> None:
+    # Track 7 over frames 0, 1, 2 (rows out of track order), track 3 in frames 0 and 1;
+    # the untracked row and the one without a track height stay NaN.
+    scores = replace(
+        _scores(),
+        frame=np.array([0, 0, 1, 1, 2, 2]),
+        track_id=np.array([7, 3, 7, 3, 7, -1]),
+        track_height_m=np.array([1.9, 1.4, 1.7, NAN, 1.6, 1.0]),
+    )
+    whole = whole_track_heights(scores).track_height_m
+    assert whole[[0, 2, 4]] == pytest.approx([1.6, 1.6, 1.6])
+    assert whole[1] == pytest.approx(1.4)  # frame 1 of track 3 had no height: frame 0 is last
+    assert np.isnan(whole[3]) and np.isnan(whole[5])
 
 
 def test_class_with_nothing_measured_has_no_errors() -> None:

@@ -93,9 +93,13 @@ def test_tracking_ids_and_whole_track_heights_on_0001() -> None:
     stable = [np.unique(scores.track_id[clean & (scores.gt_track_id == g)]).size == 1
               for g in np.unique(scores.gt_track_id[clean])]
     assert np.mean(stable) >= 0.8
+    # With a ground that fits the road, the σ-weighted track height meets the issue's
+    # target (per-track MAE ≤ 70% of per-frame) even causally, as /stream returns it.
     per_frame = class_statistics(scores, types=("Car",))[-1]
+    causal = class_statistics(scores, track=True, types=("Car",))[-1]
     whole = class_statistics(whole_track_heights(scores), track=True, types=("Car",))[-1]
-    assert whole.mae_m <= 0.7 * per_frame.mae_m
+    assert causal.mae_m <= 0.7 * per_frame.mae_m
+    assert whole.mae_m <= 0.6 * per_frame.mae_m
 
 
 def test_labels_ground_is_refused_on_the_detector_path(capsys: pytest.CaptureFixture[str]) -> None:

@@ -58,3 +58,19 @@ def test_update_on_an_empty_frame() -> None:
     result = measure(Detections.empty(NAMES), profile, EstimateOptions(), width=640, height=480)
     tracked = HeightTracker().update(result)
     assert tracked.track_id is not None and tracked.track_id.shape == (0,)
+
+
+def test_update_weights_each_frame_by_its_distance() -> None:
+    # One box seen through two ground models: a 1.5 m mount puts it 10 m away and 1.5 m
+    # tall, a 3 m mount 20 m away and 3 m tall. The near reading's ground term is 4× smaller,
+    # so it carries 16× the weight: the track sits near 1.5 m, not at the median 2.25 m.
+    near, far = _profile(), _profile()
+    far = far.model_copy(update={"ground": Ground(mount=Mount(height_m=3.0))})
+    tracker = HeightTracker()
+    for profile in (near, far):
+        result = measure(_frame(profile, 300.0), profile, EstimateOptions(),
+                         width=640, height=480)
+        tracked = tracker.update(result)
+    assert result.heights.height_m[0] == pytest.approx(3.0, rel=1e-3)
+    assert tracked.track_height_m is not None
+    assert 1.5 < tracked.track_height_m[0] < 1.65
