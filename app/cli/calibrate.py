@@ -65,7 +65,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.set_defaults(func=_mount)
 
     p = sub.add_parser("plane", parents=[common], help="ground plane a b c d, camera frame")
-    p.add_argument("coefficients", type=float, nargs=4, metavar=("A", "B", "C", "D"))
+    p.add_argument("coefficients", type=float, nargs=4, metavar="COEF",
+                   help="a b c d of a·x + b·y + c·z + d = 0 in camera coordinates (y down), m")
     p.set_defaults(func=_plane)
 
     p = sub.add_parser("roi", parents=[common], help="ROI polygon in undistorted pixels")
