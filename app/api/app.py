@@ -25,6 +25,7 @@ from app.api.routes import cameras, estimate, health, stream
 from app.api.state import DetectorLoader, ServiceState, TrackerLike, load_cameras
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError
+from app.geometry.profile import CameraProfile
 from app.pipeline.estimate import DetectorLike
 
 log = logging.getLogger("mohe")
@@ -42,11 +43,12 @@ def load_detector(path: Path, settings: Settings) -> DetectorLike:
     return Detector.from_path(path, intra_op_threads=settings.threads)
 
 
-def default_tracker() -> TrackerLike:
-    """A fresh per-stream height tracker."""
-    from app.tracking.tracker import HeightTracker
+def default_tracker(profile: CameraProfile) -> TrackerLike:
+    """A fresh per-stream height tracker, weighting frames by this camera's height."""
+    from app.tracking.tracker import DEFAULT_CAMERA_HEIGHT_M, HeightTracker
 
-    return HeightTracker()
+    pose = profile.geometry().pose
+    return HeightTracker(camera_height_m=pose.height_m if pose else DEFAULT_CAMERA_HEIGHT_M)
 
 
 def build_state(settings: Settings, loader: DetectorLoader) -> ServiceState:

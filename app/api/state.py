@@ -103,7 +103,7 @@ class ServiceState:
     executor: ThreadPoolExecutor | None = None
     ready: bool = False
     default_camera: str | None = None
-    tracker_factory: Callable[[], TrackerLike] | None = None
+    tracker_factory: Callable[[CameraProfile], TrackerLike] | None = None
 
     def lookup(self, camera_id: str | None) -> CameraEntry:
         """The entry for ``camera_id`` (or the default camera), whatever its status; 404 else."""

@@ -137,7 +137,9 @@ async def _process(
     websocket: WebSocket, box: Mailbox, session: dict[str, Any], state: ServiceState,
     entry: CameraEntry,
 ) -> None:
-    tracker = state.tracker_factory() if state.tracker_factory is not None else None
+    assert entry.profile is not None
+    factory = state.tracker_factory
+    tracker = factory(entry.profile) if factory is not None else None
     while (item := await box.take()) is not None:
         seq, data = item
         try:
