@@ -24,7 +24,6 @@ Thread-safe: the ONNX Runtime session is, and input buffers are per thread.
 from __future__ import annotations
 
 import ast
-import hashlib
 import math
 import threading
 import time
@@ -40,6 +39,7 @@ from app.detection.coco import COCO80
 from app.detection.decoders import LAYOUTS, Candidates, decode, detect_layout
 from app.detection.letterbox import Placement, place
 from app.detection.nms import nms
+from app.detection.provision import sha256_file
 from app.detection.tiling import (
     TileGrid,
     merge_tile_boxes,
@@ -121,14 +121,6 @@ def load_labels(path: str | Path) -> tuple[str, ...]:
     """A labels file: one class name per line, blank lines ignored."""
     lines = Path(path).read_text(encoding="utf-8").splitlines()
     return tuple(line.strip() for line in lines if line.strip())
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(2**20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 class Detector:
@@ -238,7 +230,7 @@ class Detector:
             path=str(model_path),
             layout=chosen_layout,
             input_size=max(fixed_hw),
-            sha256=_sha256(model_path),
+            sha256=sha256_file(model_path),
             providers=tuple(session.get_providers()),
             dynamic_hw=dynamic_hw,
             dynamic_batch=dynamic_batch,
