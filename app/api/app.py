@@ -5,9 +5,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
-import time
-import uuid
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -16,11 +14,12 @@ import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import __version__
 from app.api.metrics import Metrics
+from app.api.observe import ObserveMiddleware
 from app.api.routes import cameras, estimate, health, stream
 from app.api.state import DetectorLoader, ServiceState, TrackerLike, load_cameras
 from app.core.config import Settings, get_settings
@@ -148,37 +147,19 @@ def create_app(
             allow_headers=["*"], expose_headers=["X-Mohe-Result", "X-Request-ID"],
         )
 
-    @app.middleware("http")
-    async def observe(
-        request: Request, call_next: Callable[[Request], Awaitable[Response]]
-    ) -> Response:
-        request_id = request.headers.get("x-request-id") or uuid.uuid4().hex
-        if not (0 < len(request_id) <= 64 and request_id.isascii() and request_id.isprintable()):
-            request_id = uuid.uuid4().hex
-        start = time.perf_counter()
-        status = 500
-        try:
-            response = await call_next(request)
-            status = response.status_code
-            response.headers["X-Request-ID"] = request_id
-            return response
-        finally:
-            elapsed = time.perf_counter() - start
-            route = request.scope.get("route")
-            template = getattr(route, "path", "unmatched")
-            state = metrics_holder.get("state")
-            if state is not None:
-                state.metrics.requests.labels(template, request.method, str(status)).inc()
-                state.metrics.request_seconds.labels(template).observe(elapsed)
-            # The path only: query strings may carry options, never a key, but stay out anyway.
-            log.info(
-                "request_id=%s %s %s %d %.1fms",
-                request_id, request.method, request.url.path, status, elapsed * 1000,
-            )
+    def current_metrics() -> Metrics | None:
+        state = metrics_holder.get("state")
+        return state.metrics if state is not None else None
+
+    app.add_middleware(ObserveMiddleware, metrics=current_metrics)
 
     @app.exception_handler(MoheError)
     async def mohe_error(request: Request, exc: MoheError) -> JSONResponse:
-        return _error(exc.status, exc.code, exc.detail)
+        response = _error(exc.status, exc.code, exc.detail)
+        if exc.status == 401:
+            # RFC 9110 §11.6.1: a 401 names the scheme to retry with (X-API-Key works too).
+            response.headers["WWW-Authenticate"] = 'Bearer realm="mohe"'
+        return response
 
     @app.exception_handler(RequestValidationError)
     async def invalid_option(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -19,10 +19,15 @@ class Unauthorized(MoheError):
     code = "unauthorized"
 
 
-def get_state(request: HTTPConnection) -> ServiceState:
+def state_of(conn: HTTPConnection) -> ServiceState:
     """The app's ServiceState (set by the lifespan)."""
-    state: ServiceState = request.app.state.mohe
+    state: ServiceState = conn.app.state.mohe
     return state
+
+
+async def get_state(request: Request) -> ServiceState:
+    """Dependency form of `state_of` (async: no thread-pool hop per request)."""
+    return state_of(request)
 
 
 def presented_key(conn: HTTPConnection) -> str | None:
@@ -48,9 +53,9 @@ def check_api_key(conn: HTTPConnection, expected: str | None) -> None:
         raise Unauthorized("wrong API key")
 
 
-def require_api_key(request: Request) -> None:
+async def require_api_key(request: Request) -> None:
     """Dependency for every route but /healthz and /readyz."""
-    check_api_key(request, get_state(request).settings.api_key)
+    check_api_key(request, state_of(request).settings.api_key)
 
 
 State = Annotated[ServiceState, Depends(get_state)]

@@ -12,7 +12,7 @@ import orjson
 from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from app.api.deps import check_api_key, get_state
+from app.api.deps import check_api_key, state_of
 from app.api.routes.estimate import run_frame, split_classes
 from app.api.state import CameraEntry, ServiceState
 from app.core.errors import MoheError
@@ -172,7 +172,7 @@ async def _process_or_close(
 @router.websocket("/stream")
 async def stream(websocket: WebSocket, camera: str | None = None) -> None:
     """Stream frames (binary messages); an optional first text message carries JSON options."""
-    state = get_state(websocket)
+    state = state_of(websocket)
     await websocket.accept()
     try:
         check_api_key(websocket, state.settings.api_key)

@@ -1,0 +1,69 @@
+"""Request ids, access log lines and HTTP metrics, as a plain ASGI middleware.
+
+A plain ASGI wrapper rather than Starlette's BaseHTTPMiddleware: it adds no task group or
+body streaming per request, so the service's own cost per frame stays small.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from collections.abc import Callable
+
+from starlette.datastructures import MutableHeaders
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from app.api.metrics import Metrics
+
+log = logging.getLogger("mohe")
+
+
+def _request_id(scope: Scope) -> str:
+    """The client's X-Request-ID when it is short printable ASCII, else a fresh one."""
+    for name, value in scope.get("headers", ()):
+        if name == b"x-request-id":
+            text: str = bytes(value).decode("latin-1")
+            if 0 < len(text) <= 64 and text.isascii() and text.isprintable():
+                return text
+            break
+    return uuid.uuid4().hex
+
+
+class ObserveMiddleware:
+    """Echo X-Request-ID, count requests by route template and status, log one line each."""
+
+    def __init__(self, app: ASGIApp, metrics: Callable[[], Metrics | None]) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        request_id = _request_id(scope)
+        status = 500
+        start = time.perf_counter()
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                MutableHeaders(scope=message).append("X-Request-ID", request_id)
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_with_id)
+        finally:
+            elapsed = time.perf_counter() - start
+            # The router writes the matched route into this same scope.
+            template = getattr(scope.get("route"), "path", "unmatched")
+            metrics = self.metrics()
+            if metrics is not None:
+                metrics.requests.labels(template, scope["method"], str(status)).inc()
+                metrics.request_seconds.labels(template).observe(elapsed)
+            # The path only: no query string, no headers, so no key can reach the log.
+            log.info(
+                "request_id=%s %s %s %d %.1fms",
+                request_id, scope["method"], scope["path"], status, elapsed * 1000,
+            )
