@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import functools
+import time
 from typing import Annotated, Any, Literal
 
 import orjson
@@ -15,7 +17,8 @@ from app.api.schemas import ErrorResponse, EstimateResponse
 from app.api.state import CameraEntry, ServiceState, TrackerLike
 from app.core.errors import InferenceFailed
 from app.pipeline.annotate import draw_result, encode_jpeg
-from app.pipeline.estimate import EstimateOptions, estimate_bytes
+from app.pipeline.decode import decode_image
+from app.pipeline.estimate import EstimateOptions, FrameResult, estimate_frame
 from app.pipeline.report import result_to_dict
 
 router = APIRouter(dependencies=[Authorized])
@@ -78,28 +81,39 @@ async def run_frame(
     annotate: bool,
     tracker: TrackerLike | None = None,
 ) -> tuple[dict[str, Any], bytes | None]:
-    """Decode, detect and measure off the event loop; count it; the JSON body (+ JPEG)."""
+    """Decode, detect and measure off the event loop; count it; the JSON body (+ JPEG).
+
+    Decoding and drawing run on the shared thread pool and the detector on the inference
+    executor, so one frame's decode overlaps another frame's session run.
+    """
     assert entry.profile is not None
     profile = entry.profile
     detector = state.detector_for(entry)
-    max_pixels = state.settings.max_pixels
+    start = time.perf_counter()
+    frame = await asyncio.to_thread(decode_image, data, max_pixels=state.settings.max_pixels)
+    decode_ms = (time.perf_counter() - start) * 1000.0
+    loop = asyncio.get_running_loop()
+    try:
+        result = await loop.run_in_executor(
+            state.executor,
+            functools.partial(
+                estimate_frame, frame.bgr, profile, detector, options, decode_ms=decode_ms
+            ),
+        )
+    except InferenceFailed:
+        state.metrics.failures.labels(entry.id).inc()
+        raise
 
-    def work() -> tuple[dict[str, Any], bytes | None, Any]:
-        bgr, result = estimate_bytes(data, profile, detector, options, max_pixels=max_pixels)
+    def finish(result: FrameResult) -> tuple[dict[str, Any], bytes | None, FrameResult]:
         if tracker is not None:
             result = tracker.update(result)
         body = result_to_dict(result, model=entry.model_name or "")
         jpeg = None
         if annotate:
-            jpeg = encode_jpeg(draw_result(bgr, result, profile.geometry().roi))
+            jpeg = encode_jpeg(draw_result(frame.bgr, result, profile.geometry().roi))
         return body, jpeg, result
 
-    loop = asyncio.get_running_loop()
-    try:
-        body, jpeg, result = await loop.run_in_executor(state.executor, work)
-    except InferenceFailed:
-        state.metrics.failures.labels(entry.id).inc()
-        raise
+    body, jpeg, result = await asyncio.to_thread(finish, result)
     state.count_result(entry, result, body)
     return body, jpeg
 
