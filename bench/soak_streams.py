@@ -62,7 +62,9 @@ async def one_stream(
     slow = read_delay_s > 0
     ws_url = url.replace("http://", "ws://", 1) + "/stream"
     # The slow consumer's own queue is kept small so backpressure reaches the server quickly.
-    async with connect(ws_url, max_size=None, max_queue=2 if slow else 64) as ws:
+    # No client keepalive: a stream that ends early is then the server's doing, not ours.
+    async with connect(ws_url, max_size=None, max_queue=2 if slow else 64,
+                       ping_interval=None) as ws:
 
         async def receive() -> None:
             async for message in ws:
@@ -193,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     })
     slow_p99 = percentiles_ms(slow.latencies_s, (99,))["p99"]
     print(f"\n{'PASS' if ok else 'FAIL'}: RSS growth {growth:.1f} MiB (bar < "
-          f"{args.max_growth_mb:.0f}), fast streams answered >= {fast_answered:.0%}, "
+          f"{args.max_growth_mb:.0f}), fast streams answered >= {fast_answered:.1%}, "
           f"{int(dropped_total)} drops counted, {int(active_after)} streams left open; "
           f"the slow consumer's results were up to {slow_p99 / 1e3:.1f} s stale; wrote {path}")
     return 0 if ok else 1
