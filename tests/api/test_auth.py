@@ -75,6 +75,7 @@ def test_protected_routes_refuse_without_the_right_key(
     r = http.request(method, path, content=content, headers=BAD_HEADERS[name])
     assert r.status_code == 401, r.text
     assert r.json()["error"] == "unauthorized"
+    assert r.headers["WWW-Authenticate"] == 'Bearer realm="mohe"'
     assert WRONG not in r.text and KEY not in r.text
 
 

@@ -356,12 +356,12 @@ WS_CLOSES: dict[str, tuple[list[str | bytes], int, str]] = {
     "conf over 1": (['{"conf": 2}'], 1007, "conf"),
     "unknown method": (['{"method": "magic"}'], 1007, "method"),
     "seq not an integer": (['{"seq": "one"}'], 1007, "seq"),
+    "classes not strings": (['{"classes": [1, 2]}'], 1007, "classes"),
+    "classes a number": (['{"classes": 5}'], 1007, "classes"),
+    "sigma_px a string": (['{"sigma_px": "wide"}'], 1007, ""),
     "oversized binary message": ([b"\xff\xd8\xff" + b"\0" * int(WS_MB * 1024 * 1024)], 1009,
                                  "limit"),
 }
-
-
-WS_CLOSES["classes not strings"] = (['{"classes": [1, 2]}'], 1007, "classes")
 
 
 @pytest.mark.parametrize("name", list(WS_CLOSES))
