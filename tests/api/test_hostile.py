@@ -101,7 +101,8 @@ def multipart(boundary: str, parts: list[tuple[str, str, bytes]]) -> bytes:
 def valid_jpeg() -> bytes:
     """A 640×360 frame of the scene camera (same aspect) with a person 7 m ahead."""
     frame = render_person(scene_profile(), distance_m=7.0, height_m=1.75)
-    data: bytes = encode(cv2.resize(frame, (640, 360), interpolation=cv2.INTER_AREA))
+    small = cv2.resize(frame, (640, 360), interpolation=cv2.INTER_AREA)
+    data: bytes = encode(np.ascontiguousarray(small, dtype=np.uint8))
     return data
 
 
