@@ -16,7 +16,8 @@ ASTRONAUT_BOX = (14, 14, 364, 507)
 
 def astronaut_bgr() -> npt.NDArray[np.uint8]:
     """The 512×512 astronaut photo (public-domain NASA image bundled with scikit-image)."""
-    return cv2.cvtColor(skdata.astronaut(), cv2.COLOR_RGB2BGR)
+    rgb: npt.NDArray[np.uint8] = skdata.astronaut()  # type: ignore[no-untyped-call]
+    return np.ascontiguousarray(rgb[:, :, ::-1])
 
 
 def _ground_texture(size_px: int, metres: float) -> tuple[npt.NDArray[np.uint8], float]:

@@ -79,6 +79,7 @@ def build_state(settings: Settings, loader: DetectorLoader) -> ServiceState:
     state.executor = ThreadPoolExecutor(
         max_workers=settings.inference_workers, thread_name_prefix="mohe-infer"
     )
+    state.admission = asyncio.Semaphore(settings.inference_workers + 1)
     return state
 
 
@@ -109,15 +110,21 @@ def _error(status: int, code: str, detail: str) -> JSONResponse:
 
 
 def create_app(
-    settings: Settings | None = None, *, loader: DetectorLoader | None = None
+    settings: Settings | None = None,
+    *,
+    loader: DetectorLoader | None = None,
+    state: ServiceState | None = None,
 ) -> FastAPI:
-    """The service. ``loader`` builds a detector per model file (tests pass stand-ins)."""
+    """The service. ``loader`` builds a detector per model file (tests pass stand-ins);
+    ``state`` is one already built by `build_state` (`mohe serve` builds it before uvicorn
+    starts, so a startup failure is one clear line and an exit code, not a traceback)."""
     settings = settings or get_settings()
     metrics_holder: dict[str, ServiceState] = {}
+    prepared = state
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        state = build_state(settings, loader or load_detector)
+        state = prepared or build_state(settings, loader or load_detector)
         app.state.mohe = state
         metrics_holder["state"] = state
         loaded = sum(e.profile is not None for e in state.cameras.values())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from collections import deque
@@ -101,6 +102,9 @@ class ServiceState:
     cameras: dict[str, CameraEntry] = field(default_factory=dict)
     detectors: dict[Path, DetectorLike] = field(default_factory=dict)
     executor: ThreadPoolExecutor | None = None
+    #: Frames decoded or in the detector at once (inference workers + 1): bounds the decoded
+    #: pixels held in memory whatever the number of concurrent requests and streams.
+    admission: asyncio.Semaphore = field(default_factory=lambda: asyncio.Semaphore(2))
     ready: bool = False
     default_camera: str | None = None
     tracker_factory: Callable[[CameraProfile], TrackerLike] | None = None

@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
 
-    from app.api.app import create_app
+    from app.api.app import build_state, create_app, load_detector
     from app.core.config import Settings
 
     try:
@@ -39,15 +39,13 @@ def run(args: argparse.Namespace) -> int:
         level=settings.log_level.upper(),
         format="%(asctime)s %(levelname)s %(name)s %(message)s",
     )
-    if not settings.model.is_file():
-        print(
-            f"mohe: detector model {str(settings.model)!r} not found (MOHE_MODEL); "
-            "run `make model` or `mohe models fetch`",
-            file=sys.stderr,
-        )
+    try:
+        state = build_state(settings, load_detector)
+    except Exception as exc:  # every startup failure: one line and a non-zero exit
+        print(f"mohe: cannot start: {exc}", file=sys.stderr)
         return 2
     try:
-        app = create_app(settings)
+        app = create_app(settings, state=state)
         config = uvicorn.Config(
             app, host=settings.host, port=settings.port, log_level=settings.log_level,
             access_log=False, ws_max_size=int(settings.stream_max_message_mb * 1024 * 1024),

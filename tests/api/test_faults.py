@@ -132,6 +132,7 @@ def test_strict_serve_exits_non_zero_naming_the_profile(folder: Path) -> None:
     done = _serve({"MOHE_CALIBRATIONS": str(folder), "MOHE_STRICT": "1"})
     assert done.returncode != 0
     assert re.search(r"camera profile \S+(bad-field|empty|not-json)\.json is invalid", done.stderr)
+    assert "Traceback" not in done.stderr
 
 
 def test_missing_per_camera_model_refuses_to_start(tmp_path: Path) -> None:

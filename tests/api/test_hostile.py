@@ -408,12 +408,17 @@ def test_stream_bad_frame_gets_an_error_and_goes_on(
     assert "error" not in good and any(o["label"] == "person" for o in good["objects"])
 
 
-def test_stream_unknown_class_is_a_frame_error(server: str, valid_jpeg: bytes) -> None:
+def test_stream_unknown_class_closes_before_any_frame_is_run(
+    server: str, http: httpx.Client, valid_jpeg: bytes
+) -> None:
+    # Like any bad option value: refused when the options arrive, before a detector run.
     with _ws(server) as ws:
         ws.send('{"classes": "unicorn"}')
-        ws.send(valid_jpeg)
-        bad = json.loads(ws.recv(timeout=20))
-        assert bad["error"]["error"] == "invalid_option" and "unicorn" in bad["error"]["detail"]
+        with pytest.raises(ConnectionClosed) as info:
+            ws.recv(timeout=20)
+    assert info.value.rcvd is not None and info.value.rcvd.code == 1007
+    assert "unicorn" in info.value.rcvd.reason
+    with _ws(server) as ws:
         ws.send('{"classes": "person"}')
         ws.send(valid_jpeg)
         good = json.loads(ws.recv(timeout=30))

@@ -18,7 +18,7 @@ from app.api.state import CameraEntry, ServiceState, TrackerLike
 from app.core.errors import InferenceFailed
 from app.pipeline.annotate import draw_result, encode_jpeg
 from app.pipeline.decode import decode_image
-from app.pipeline.estimate import EstimateOptions, FrameResult, estimate_frame
+from app.pipeline.estimate import EstimateOptions, FrameResult, estimate_frame, resolve_classes
 from app.pipeline.report import result_to_dict
 
 router = APIRouter(dependencies=[Authorized])
@@ -84,36 +84,38 @@ async def run_frame(
     """Decode, detect and measure off the event loop; count it; the JSON body (+ JPEG).
 
     Decoding and drawing run on the shared thread pool and the detector on the inference
-    executor, so one frame's decode overlaps another frame's session run.
+    executor, so one frame's decode overlaps another frame's session run; ``state.admission``
+    bounds how many frames are decoded at once.
     """
     assert entry.profile is not None
     profile = entry.profile
     detector = state.detector_for(entry)
-    start = time.perf_counter()
-    frame = await asyncio.to_thread(decode_image, data, max_pixels=state.settings.max_pixels)
-    decode_ms = (time.perf_counter() - start) * 1000.0
-    loop = asyncio.get_running_loop()
-    try:
-        result = await loop.run_in_executor(
-            state.executor,
-            functools.partial(
-                estimate_frame, frame.bgr, profile, detector, options, decode_ms=decode_ms
-            ),
-        )
-    except InferenceFailed:
-        state.metrics.failures.labels(entry.id).inc()
-        raise
+    async with state.admission:
+        start = time.perf_counter()
+        frame = await asyncio.to_thread(decode_image, data, max_pixels=state.settings.max_pixels)
+        decode_ms = (time.perf_counter() - start) * 1000.0
+        loop = asyncio.get_running_loop()
+        try:
+            result = await loop.run_in_executor(
+                state.executor,
+                functools.partial(
+                    estimate_frame, frame.bgr, profile, detector, options, decode_ms=decode_ms
+                ),
+            )
+        except InferenceFailed:
+            state.metrics.failures.labels(entry.id).inc()
+            raise
 
-    def finish(result: FrameResult) -> tuple[dict[str, Any], bytes | None, FrameResult]:
-        if tracker is not None:
-            result = tracker.update(result)
-        body = result_to_dict(result, model=entry.model_name or "")
-        jpeg = None
-        if annotate:
-            jpeg = encode_jpeg(draw_result(frame.bgr, result, profile.geometry().roi))
-        return body, jpeg, result
+        def finish(result: FrameResult) -> tuple[dict[str, Any], bytes | None, FrameResult]:
+            if tracker is not None:
+                result = tracker.update(result)
+            body = result_to_dict(result, model=entry.model_name or "")
+            jpeg = None
+            if annotate:
+                jpeg = encode_jpeg(draw_result(frame.bgr, result, profile.geometry().roi))
+            return body, jpeg, result
 
-    body, jpeg, result = await asyncio.to_thread(finish, result)
+        body, jpeg, result = await asyncio.to_thread(finish, result)
     state.count_result(entry, result, body)
     return body, jpeg
 
@@ -154,6 +156,8 @@ async def estimate(
     options = EstimateOptions(
         conf=conf, classes=split_classes(classes), method=method, input_mode=input_mode
     )
+    # An unknown class is refused before the body is read or the detector runs.
+    resolve_classes(options.classes, state.detector_for(entry).class_names)
     data = await image_bytes(request, state.settings.max_upload_bytes)
     wants_jpeg = annotate or "image/jpeg" in request.headers.get("accept", "")
     body, jpeg = await run_frame(state, entry, data, options, annotate=wants_jpeg)

@@ -16,7 +16,7 @@ from app.api.deps import check_api_key, state_of
 from app.api.routes.estimate import run_frame, split_classes
 from app.api.state import CameraEntry, ServiceState
 from app.core.errors import MoheError
-from app.pipeline.estimate import EstimateOptions
+from app.pipeline.estimate import EstimateOptions, resolve_classes
 
 router = APIRouter()
 log = logging.getLogger("mohe")
@@ -117,6 +117,10 @@ async def _receive(
         text, data = message.get("text"), message.get("bytes")
         if text is not None:
             session["options"], seq = parse_text(text, session["options"])
+            try:
+                resolve_classes(session["options"].classes, state.detector_for(entry).class_names)
+            except MoheError as exc:
+                raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, exc.detail[:120]) from exc
             next_seq = seq if seq is not None else next_seq
             continue
         if data is None:
