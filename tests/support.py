@@ -11,11 +11,14 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
+import numpy.typing as npt
 import uvicorn
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from app.core.config import Settings
+from app.detection.detector import Detector, DetectorOutput
 from app.detection.provision import DEFAULT_MODEL_PATH
 
 REPO = Path(__file__).resolve().parents[1]
@@ -77,3 +80,33 @@ def live_server(app: FastAPI, **config: Any) -> Iterator[str]:
     finally:
         server.should_exit = True
         thread.join(timeout=10)
+
+
+class StandInDetector:
+    """The real detector with test knobs: ``delay_s`` before each run, a ``gate`` each run
+    waits for (closed when ``gated``), ``fail_next`` to raise once as a failing ONNX session
+    would, and ``runs``, the number of detect calls."""
+
+    def __init__(self, inner: Detector, *, delay_s: float = 0.0, gated: bool = False) -> None:
+        self.inner = inner
+        self.delay_s = delay_s
+        self.gate = threading.Event()
+        if not gated:
+            self.gate.set()
+        self.fail_next = False
+        self.runs = 0
+
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        return self.inner.class_names
+
+    def detect(self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
+               conf: float | None = None) -> DetectorOutput:
+        self.runs += 1
+        self.gate.wait(timeout=30)
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        if self.fail_next:
+            self.fail_next = False
+            raise RuntimeError("[ONNXRuntimeError] : 6 : RUNTIME_EXCEPTION : simulated")
+        return self.inner.detect(image_bgr, input_mode=input_mode, conf=conf)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import base64
 import json
 import threading
-import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -13,15 +12,14 @@ from typing import Any
 import cv2
 import httpx
 import numpy as np
-import numpy.typing as npt
 import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from scenes import ASTRONAUT_BOX, astronaut_bgr, encode, render_person, scene_profile
-from support import live_server, serving
+from support import StandInDetector, live_server, serving
 
 import app.api.routes.estimate as estimate_route
-from app.detection.detector import Detector, DetectorOutput
+from app.detection.detector import Detector
 
 TRUE_HEIGHT_M = 1.75
 TRUE_DISTANCE_M = 7.0
@@ -122,29 +120,10 @@ def test_outside_roi_gets_null_height(client: TestClient) -> None:
     assert all(o["distance_m"] is not None for o in body["objects"])
 
 
-class CountingDetector:
-    """The real detector, counting its runs and holding each for a while."""
-
-    def __init__(self, inner: Detector, delay_s: float = 0.0) -> None:
-        self.inner = inner
-        self.delay_s = delay_s
-        self.runs = 0
-
-    @property
-    def class_names(self) -> tuple[str, ...]:
-        return self.inner.class_names
-
-    def detect(self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
-               conf: float | None = None) -> DetectorOutput:
-        self.runs += 1
-        time.sleep(self.delay_s)
-        return self.inner.detect(image_bgr, input_mode=input_mode, conf=conf)
-
-
 def test_unknown_class_refused_before_the_detector_runs(
     app_for: Callable[..., FastAPI], detector: Detector, person_jpeg: bytes
 ) -> None:
-    counting = CountingDetector(detector)
+    counting = StandInDetector(detector)
     with serving(app_for(loader=lambda path, settings: counting)) as client:
         warm_runs = counting.runs
         r = client.post("/estimate?classes=person,unicorn", content=person_jpeg)
@@ -179,7 +158,7 @@ def test_decoded_frames_in_memory_are_bounded(
     original_finish = estimate_route.result_to_dict
     monkeypatch.setattr(estimate_route, "decode_image", tracked)
     monkeypatch.setattr(estimate_route, "result_to_dict", release)
-    slow = CountingDetector(detector, delay_s=0.2)
+    slow = StandInDetector(detector, delay_s=0.2)
     with live_server(app_for(loader=lambda path, settings: slow)) as url:
 
         def post(_: int) -> int:

@@ -15,43 +15,21 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
-import numpy as np
-import numpy.typing as npt
 import pytest
 from fastapi.testclient import TestClient
 from scenes import encode, render_person, scene_profile
-from support import REPO, free_port, live_server, make_settings, serving
+from support import REPO, StandInDetector, free_port, live_server, make_settings, serving
 from websockets.sync.client import connect
 
 from app.api.app import create_app
 from app.core.config import Settings
-from app.detection.detector import Detector, DetectorOutput
+from app.detection.detector import Detector
 
 BROKEN_PROFILES = {
     "not-json": "{ this is not json",
     "bad-field": json.dumps({**scene_profile().model_dump(mode="json"), "image_size": [-5, 0]}),
     "empty": "",
 }
-
-
-class FailingDetector:
-    """The real detector, raising once each time ``fail_next`` is set: an ONNX session
-    failure on one frame."""
-
-    def __init__(self, inner: Detector) -> None:
-        self.inner = inner
-        self.fail_next = False
-
-    @property
-    def class_names(self) -> tuple[str, ...]:
-        return self.inner.class_names
-
-    def detect(self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
-               conf: float | None = None) -> DetectorOutput:
-        if self.fail_next:
-            self.fail_next = False
-            raise RuntimeError("[ONNXRuntimeError] : 6 : RUNTIME_EXCEPTION : simulated")
-        return self.inner.detect(image_bgr, input_mode=input_mode, conf=conf)
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +128,7 @@ def test_warm_up_failure_leaves_the_service_alive_but_not_ready(
     folder: Path, detector: Detector, frame_jpeg: bytes, caplog: pytest.LogCaptureFixture
 ) -> None:
     caplog.set_level(logging.ERROR, logger="mohe")
-    broken = FailingDetector(detector)
+    broken = StandInDetector(detector)
     broken.fail_next = True
     app = create_app(make_settings(folder), loader=lambda p, s: broken)
     with TestClient(app, raise_server_exceptions=False) as client:
@@ -168,15 +146,15 @@ def test_warm_up_failure_leaves_the_service_alive_but_not_ready(
 # --- run time --------------------------------------------------------------------------------
 
 @pytest.fixture
-def failing(folder: Path, detector: Detector) -> Iterator[tuple[str, FailingDetector]]:
-    stand_in = FailingDetector(detector)
+def failing(folder: Path, detector: Detector) -> Iterator[tuple[str, StandInDetector]]:
+    stand_in = StandInDetector(detector)
     app = create_app(make_settings(folder), loader=lambda p, s: stand_in)
     with live_server(app) as url:
         yield url, stand_in
 
 
 def test_detector_failure_is_a_503_counted_and_the_next_request_served(
-    failing: tuple[str, FailingDetector], frame_jpeg: bytes
+    failing: tuple[str, StandInDetector], frame_jpeg: bytes
 ) -> None:
     url, stand_in = failing
     with httpx.Client(base_url=url, timeout=30) as http:
@@ -195,7 +173,7 @@ def test_detector_failure_is_a_503_counted_and_the_next_request_served(
 
 
 def test_detector_failure_in_a_stream_is_a_frame_error(
-    failing: tuple[str, FailingDetector], frame_jpeg: bytes
+    failing: tuple[str, StandInDetector], frame_jpeg: bytes
 ) -> None:
     url, stand_in = failing
     with connect(url.replace("http://", "ws://") + "/stream", open_timeout=10) as ws:

@@ -2,36 +2,17 @@
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-import numpy.typing as npt
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from scenes import encode, render_person, scene_profile
+from support import StandInDetector
 
 from app.core.config import Settings
-from app.detection.detector import Detector, DetectorOutput
-
-
-class GatedDetector:
-    """The real detector whose first run (the warm-up) waits for a gate to open."""
-
-    def __init__(self, inner: Detector) -> None:
-        self.inner = inner
-        self.gate = threading.Event()
-
-    @property
-    def class_names(self) -> tuple[str, ...]:
-        return self.inner.class_names
-
-    def detect(self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
-               conf: float | None = None) -> DetectorOutput:
-        self.gate.wait(timeout=30)
-        return self.inner.detect(image_bgr, input_mode=input_mode, conf=conf)
+from app.detection.detector import Detector
 
 
 def test_healthz(client: TestClient) -> None:
@@ -40,9 +21,9 @@ def test_healthz(client: TestClient) -> None:
 
 def test_readyz_is_503_until_warmed_up(app_for: Callable[..., FastAPI],
                                        detector: Detector) -> None:
-    gated = GatedDetector(detector)
+    gated = StandInDetector(detector, gated=True)
 
-    def loader(path: Path, settings: Settings) -> GatedDetector:
+    def loader(path: Path, settings: Settings) -> StandInDetector:
         return gated
 
     with TestClient(app_for(loader=loader)) as client:

@@ -9,34 +9,15 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import numpy as np
-import numpy.typing as npt
 import pytest
 from fastapi import FastAPI
 from scenes import encode, render_person, scene_profile
-from support import live_server
+from support import StandInDetector, live_server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
 from app.core.config import Settings
-from app.detection.detector import Detector, DetectorOutput
-
-
-class SlowDetector:
-    """The real detector, made slow so frames pile up behind the one being processed."""
-
-    def __init__(self, inner: Detector, delay_s: float) -> None:
-        self.inner = inner
-        self.delay_s = delay_s
-
-    @property
-    def class_names(self) -> tuple[str, ...]:
-        return self.inner.class_names
-
-    def detect(self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
-               conf: float | None = None) -> DetectorOutput:
-        time.sleep(self.delay_s)
-        return self.inner.detect(image_bgr, input_mode=input_mode, conf=conf)
+from app.detection.detector import Detector
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +27,8 @@ def frame_jpeg() -> bytes:
 
 @pytest.fixture
 def slow_url(app_for: Callable[..., FastAPI], detector: Detector) -> Iterator[str]:
-    def loader(path: Path, settings: Settings) -> SlowDetector:
-        return SlowDetector(detector, 0.5)
+    def loader(path: Path, settings: Settings) -> StandInDetector:
+        return StandInDetector(detector, delay_s=0.5)
 
     with live_server(app_for(loader=loader)) as url:
         yield url
