@@ -185,10 +185,18 @@ def decode_nanodet(
     scores, regs = split_nanodet_outputs(outs, num_classes)
     counts = tuple(s.shape[1] for s in scores)
     centres, strides, _ = _nanodet_cells(input_hw[0], input_hw[1], counts)
-    all_scores = np.concatenate(scores, axis=1)
-    b, n, score, cls = _best_class(all_scores, conf)
+    # Threshold level by level: concatenating the (B, Σg², C) scores first would copy them all
+    # (tens of MB for a batch of tiles) only to keep a few hundred cells.
+    offsets = np.cumsum((0, *counts[:-1]))
+    picked = [
+        (_best_class(s, conf), r, int(o)) for s, r, o in zip(scores, regs, offsets, strict=True)
+    ]
+    b = np.concatenate([p[0] for p, _, _ in picked])
+    n = np.concatenate([p[1] + o for p, _, o in picked])
+    score = np.concatenate([p[2] for p, _, _ in picked])
+    cls = np.concatenate([p[3] for p, _, _ in picked])
     bins = regs[0].shape[2] // 4
-    dist = np.concatenate(regs, axis=1)[b, n].reshape(-1, 4, bins)
+    dist = np.concatenate([r[p[0], p[1]] for p, r, _ in picked]).reshape(-1, 4, bins)
     # Softmax over the bins, then the expected bin index = distance in strides.
     dist = np.exp(dist - dist.max(axis=2, keepdims=True))
     dist /= dist.sum(axis=2, keepdims=True)
