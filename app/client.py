@@ -92,6 +92,10 @@ class StreamSession:
         result: dict[str, Any] = json.loads(message)
         return result
 
+    def ack(self, seq: int) -> None:
+        """Acknowledge a result (streams opened with ``wait_for_ack=True``)."""
+        self._ws.send(json.dumps({"ack": seq}))
+
 
 class MoheClient:
     """Synchronous client. Every method raises MoheAPIError on a non-2xx answer."""
@@ -161,7 +165,8 @@ class MoheClient:
 
     @contextmanager
     def stream(self, *, camera: str | None = None, **options: Any) -> Iterator[StreamSession]:
-        """A /stream session; options (conf, classes, method, input_mode) go first, as JSON."""
+        """A /stream session; options (conf, classes, method, input_mode, sigma_px,
+        wait_for_ack) go first, as JSON."""
         headers = _headers(self.api_key)
         with connect(_ws_url(self.base_url, camera), additional_headers=headers,
                      max_size=None) as ws:
@@ -185,6 +190,10 @@ class AsyncStreamSession:
     async def recv(self) -> dict[str, Any]:
         result: dict[str, Any] = json.loads(await self._ws.recv())
         return result
+
+    async def ack(self, seq: int) -> None:
+        """Acknowledge a result (streams opened with ``wait_for_ack=True``)."""
+        await self._ws.send(json.dumps({"ack": seq}))
 
 
 class AsyncMoheClient:

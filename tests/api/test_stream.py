@@ -150,3 +150,41 @@ def test_active_streams_gauge(url: str, frame_jpeg: bytes) -> None:
         while "mohe_active_streams 0.0" not in http.get("/metrics").text:
             assert time.monotonic() < deadline
             time.sleep(0.05)
+
+
+def _fresh_results(base: str, frame_jpeg: bytes, *, ack: bool) -> list[tuple[int, int]]:
+    """A producer at ~25 fps whose reader takes one result every 0.3 s for 3 s: the pairs
+    (seq of the result, newest seq sent when it was read)."""
+    seen: list[tuple[int, int]] = []
+    with _ws(base) as ws:
+        # Fixed input mode: the server keeps up with the producer, the reader does not.
+        ws.send(json.dumps({"input_mode": "fixed", "wait_for_ack": ack}))
+        sent = 0
+        last_read = time.monotonic()
+        deadline = last_read + 3.0
+        while time.monotonic() < deadline:
+            sent += 1
+            ws.send(frame_jpeg)
+            time.sleep(0.04)
+            if time.monotonic() - last_read >= 0.3:
+                result = _recv(ws)
+                seen.append((result["seq"], sent))
+                if ack:
+                    ws.send(json.dumps({"ack": result["seq"]}))
+                last_read = time.monotonic()
+    return seen
+
+
+def test_wait_for_ack_keeps_a_slow_readers_results_fresh(
+    app_for: Callable[..., FastAPI], detector: Detector, frame_jpeg: bytes
+) -> None:
+    fast = StandInDetector(detector)
+    with live_server(app_for(loader=lambda path, settings: fast)) as base:
+        queued = _fresh_results(base, frame_jpeg, ack=False)
+        acked = _fresh_results(base, frame_jpeg, ack=True)
+    lag_queued = queued[-1][1] - queued[-1][0]
+    lag_acked = acked[-1][1] - acked[-1][0]
+    # Without acks results wait in socket buffers and fall ever further behind the frames
+    # sent; with acks each result read is one of the newest frames.
+    assert lag_queued > 20
+    assert lag_acked <= 10

@@ -26,6 +26,7 @@ CLOSE_UNSUPPORTED = 1003
 CLOSE_INVALID_PAYLOAD = 1007
 CLOSE_TOO_BIG = 1009
 _OPTION_KEYS = frozenset({"conf", "classes", "method", "input_mode", "sigma_px"})
+_MESSAGE_KEYS = _OPTION_KEYS | {"seq", "ack", "wait_for_ack"}
 
 
 class ProtocolViolation(Exception):
@@ -70,24 +71,55 @@ class Mailbox:
         return frame
 
 
-def parse_text(text: str, options: EstimateOptions) -> tuple[EstimateOptions, int | None]:
-    """A text message: a JSON object of options and/or the next frame's ``seq``."""
+@dataclass
+class StreamSession:
+    """One connection's options and flow control.
+
+    wait_for_ack: after each result, send no other until the client answers ``{"ack": n}``;
+    frames that arrive meanwhile replace each other, so a slow reader gets fresh results
+    rather than ones queued in socket buffers.
+    """
+
+    options: EstimateOptions = field(default_factory=EstimateOptions)
+    wait_for_ack: bool = False
+    acked: asyncio.Event = field(default_factory=asyncio.Event)
+
+
+def _integer(payload: dict[str, Any], key: str) -> int | None:
+    value = payload.pop(key, None)
+    if value is not None and (not isinstance(value, int) or isinstance(value, bool)):
+        raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, f"{key} must be an integer, got {value!r}")
+    return value
+
+
+def parse_text(text: str, session: StreamSession) -> int | None:
+    """Apply a text message — a JSON object of options, ``wait_for_ack``, an ``ack`` and/or
+    the next frame's ``seq`` — to the session; returns that ``seq``."""
     try:
         payload = orjson.loads(text)
     except orjson.JSONDecodeError as exc:
         raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, f"text message is not JSON: {exc}") from exc
     if not isinstance(payload, dict):
         raise ProtocolViolation(CLOSE_UNSUPPORTED, "text messages must be JSON objects")
-    unknown = set(payload) - _OPTION_KEYS - {"seq"}
+    unknown = set(payload) - _MESSAGE_KEYS
     if unknown:
         raise ProtocolViolation(
             CLOSE_INVALID_PAYLOAD,
             f"unknown key(s) {', '.join(sorted(unknown))}; allowed: "
-            f"{', '.join(sorted(_OPTION_KEYS | {'seq'}))}",
+            f"{', '.join(sorted(_MESSAGE_KEYS))}",
         )
-    seq = payload.pop("seq", None)
-    if seq is not None and (not isinstance(seq, int) or isinstance(seq, bool)):
-        raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, f"seq must be an integer, got {seq!r}")
+    seq = _integer(payload, "seq")
+    if _integer(payload, "ack") is not None:
+        session.acked.set()
+    if "wait_for_ack" in payload:
+        wait = payload.pop("wait_for_ack")
+        if not isinstance(wait, bool):
+            raise ProtocolViolation(
+                CLOSE_INVALID_PAYLOAD, f"wait_for_ack must be true or false, got {wait!r}"
+            )
+        session.wait_for_ack = wait
+        if not wait:
+            session.acked.set()
     if "classes" in payload:
         classes = payload["classes"]
         if isinstance(classes, str):
@@ -99,14 +131,15 @@ def parse_text(text: str, options: EstimateOptions) -> tuple[EstimateOptions, in
             raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, detail[:120])
         payload["classes"] = split_classes(classes)
     try:
-        return replace(options, **payload), seq
+        session.options = replace(session.options, **payload)
     except (MoheError, TypeError) as exc:
         raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, str(exc)[:120]) from exc
+    return seq
 
 
 async def _receive(
-    websocket: WebSocket, box: Mailbox, session: dict[str, Any], limit: int, state: ServiceState,
-    entry: CameraEntry,
+    websocket: WebSocket, box: Mailbox, session: StreamSession, limit: int,
+    state: ServiceState, entry: CameraEntry,
 ) -> None:
     counted = 0
     next_seq: int | None = None
@@ -116,9 +149,9 @@ async def _receive(
             return
         text, data = message.get("text"), message.get("bytes")
         if text is not None:
-            session["options"], seq = parse_text(text, session["options"])
+            seq = parse_text(text, session)
             try:
-                resolve_classes(session["options"].classes, state.detector_for(entry).class_names)
+                resolve_classes(session.options.classes, state.detector_for(entry).class_names)
             except MoheError as exc:
                 raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, exc.detail[:120]) from exc
             next_seq = seq if seq is not None else next_seq
@@ -138,7 +171,7 @@ async def _receive(
 
 
 async def _process(
-    websocket: WebSocket, box: Mailbox, session: dict[str, Any], state: ServiceState,
+    websocket: WebSocket, box: Mailbox, session: StreamSession, state: ServiceState,
     entry: CameraEntry,
 ) -> None:
     assert entry.profile is not None
@@ -148,16 +181,19 @@ async def _process(
         seq, data = item
         try:
             body, _ = await run_frame(
-                state, entry, data, session["options"], annotate=False, tracker=tracker
+                state, entry, data, session.options, annotate=False, tracker=tracker
             )
             message = {"seq": seq, **body, "dropped": box.dropped}
         except MoheError as exc:
             message = {"seq": seq, "error": exc.to_dict(), "dropped": box.dropped}
+        session.acked.clear()
         await websocket.send_text(orjson.dumps(message).decode())
+        if session.wait_for_ack:
+            await session.acked.wait()
 
 
 async def _process_or_close(
-    websocket: WebSocket, box: Mailbox, session: dict[str, Any], state: ServiceState,
+    websocket: WebSocket, box: Mailbox, session: StreamSession, state: ServiceState,
     entry: CameraEntry,
 ) -> None:
     """Run the processor; a bug in it ends this stream with 1011, never the server."""
@@ -185,7 +221,7 @@ async def stream(websocket: WebSocket, camera: str | None = None) -> None:
         await websocket.close(code=4000 + exc.status, reason=exc.detail[:120])
         return
     box = Mailbox()
-    session: dict[str, Any] = {"options": EstimateOptions()}
+    session = StreamSession()
     limit = int(state.settings.stream_max_message_mb * 1024 * 1024)
     state.metrics.active_streams.inc()
     worker = asyncio.create_task(_process_or_close(websocket, box, session, state, entry))
