@@ -15,12 +15,13 @@ from scenes import astronaut_bgr, scene_profile
 from support import REPO, make_settings, serving
 
 from app.api.app import create_app
+from app.api.state import DetectorSpec
 from app.core.config import Settings
 from app.detection.detector import Detector
 from app.detection.provision import DEFAULT_MODEL_PATH, ensure_default_model
 from app.pipeline.estimate import DetectorLike
 
-Loader = Callable[[Path, Settings], DetectorLike]
+Loader = Callable[[DetectorSpec, Settings], DetectorLike]
 
 
 @pytest.fixture(scope="session")

@@ -21,7 +21,13 @@ from app import __version__
 from app.api.metrics import Metrics
 from app.api.observe import ObserveMiddleware
 from app.api.routes import cameras, estimate, health, stream
-from app.api.state import DetectorLoader, ServiceState, TrackerLike, load_cameras
+from app.api.state import (
+    DetectorLoader,
+    DetectorSpec,
+    ServiceState,
+    TrackerLike,
+    load_cameras,
+)
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError
 from app.geometry.profile import CameraProfile
@@ -30,16 +36,19 @@ from app.pipeline.estimate import DetectorLike
 log = logging.getLogger("mohe")
 
 
-def load_detector(path: Path, settings: Settings) -> DetectorLike:
-    """The real ONNX Runtime detector for a model file (the default loader)."""
+def load_detector(spec: DetectorSpec, settings: Settings) -> DetectorLike:
+    """The real ONNX Runtime detector for a spec (the default loader)."""
     from app.detection.detector import Detector
 
-    if not path.is_file():
+    if not spec.model.is_file():
         raise FileNotFoundError(
-            f"detector model {str(path)!r} not found (MOHE_MODEL); run `make model` "
+            f"detector model {str(spec.model)!r} not found (MOHE_MODEL); run `make model` "
             "or `mohe models fetch` to provision the embedded NanoDet model"
         )
-    return Detector.from_path(path, intra_op_threads=settings.threads)
+    return Detector.from_path(
+        spec.model, input_size=spec.input_size, intra_op_threads=settings.threads,
+        providers=settings.providers or None,
+    )
 
 
 def default_tracker(profile: CameraProfile) -> TrackerLike:
@@ -64,12 +73,13 @@ def build_state(settings: Settings, loader: DetectorLoader) -> ServiceState:
             continue
         options = entry.profile.detector
         model = Path(options.model) if options is not None and options.model else settings.model
-        if model not in state.detectors:
-            state.detectors[model] = loader(model, settings)
+        spec = DetectorSpec(model, options.input_size if options is not None else None)
+        if spec not in state.detectors:
+            state.detectors[spec] = loader(spec, settings)
             state.metrics.model_info.labels(str(model)).info(
                 {"name": model.stem, "version": __version__}
             )
-        entry.model_path = model
+        entry.detector = spec
         entry.model_name = model.stem
     if settings.default_camera is not None:
         state.lookup(settings.default_camera)

@@ -10,7 +10,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -29,8 +29,15 @@ class TrackerLike(Protocol):
 
 log = logging.getLogger("mohe")
 
-#: Builds a detector for a model file; tests swap in stand-ins (a slow one, a failing one).
-DetectorLoader = Callable[[Path, Settings], DetectorLike]
+class DetectorSpec(NamedTuple):
+    """One detector session: the model file and, for dynamic models, the fixed-mode size."""
+
+    model: Path
+    input_size: int | None = None
+
+
+#: Builds the detector for a spec; tests swap in stand-ins (a slow one, a failing one).
+DetectorLoader = Callable[[DetectorSpec, Settings], DetectorLike]
 
 _FPS_WINDOW_S = 10.0
 
@@ -43,7 +50,7 @@ class CameraEntry:
     path: Path
     profile: CameraProfile | None = None
     error: str | None = None
-    model_path: Path | None = None
+    detector: DetectorSpec | None = None
     model_name: str | None = None
     frames_processed: int = 0
     frames_dropped: int = 0
@@ -100,7 +107,7 @@ class ServiceState:
     settings: Settings
     metrics: Metrics
     cameras: dict[str, CameraEntry] = field(default_factory=dict)
-    detectors: dict[Path, DetectorLike] = field(default_factory=dict)
+    detectors: dict[DetectorSpec, DetectorLike] = field(default_factory=dict)
     executor: ThreadPoolExecutor | None = None
     #: Frames decoded or in the detector at once (inference workers + 1): bounds the decoded
     #: pixels held in memory whatever the number of concurrent requests and streams.
@@ -134,8 +141,8 @@ class ServiceState:
 
     def detector_for(self, entry: CameraEntry) -> DetectorLike:
         """The shared detector session serving this camera."""
-        assert entry.model_path is not None
-        return self.detectors[entry.model_path]
+        assert entry.detector is not None
+        return self.detectors[entry.detector]
 
     def count_result(self, entry: CameraEntry, result: FrameResult, body: dict[str, Any]) -> None:
         """Update the camera's counters and the Prometheus series for one frame."""
@@ -144,7 +151,8 @@ class ServiceState:
         m.frames.labels(entry.id).inc()
         for stage, ms in result.timings_ms.items():
             m.stage_seconds.labels(stage).observe(ms / 1000.0)
-        m.inference_seconds.labels(str(entry.model_path)).observe(
+        assert entry.detector is not None
+        m.inference_seconds.labels(str(entry.detector.model)).observe(
             result.timings_ms.get("inference", 0.0) / 1000.0
         )
         measured = np.isfinite(result.heights.height_m)

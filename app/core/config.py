@@ -26,6 +26,9 @@ class Settings(BaseSettings):
     max_upload_mb: float = Field(20.0, gt=0)
     max_pixels: int = Field(50_000_000, gt=0)
     threads: int | None = Field(None, ge=1, description="ONNX Runtime intra-op threads")
+    providers: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="ONNX Runtime execution providers, in order"
+    )
     inference_workers: int = Field(1, ge=1, le=64, description="frames processed at once")
     log_level: Literal["debug", "info", "warning", "error", "critical"] = "info"
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
@@ -34,7 +37,7 @@ class Settings(BaseSettings):
     sigma_px: float = Field(1.0, gt=0)
     stream_max_message_mb: float = Field(20.0, gt=0)
 
-    @field_validator("cors_origins", mode="before")
+    @field_validator("cors_origins", "providers", mode="before")
     @classmethod
     def _split_origins(cls, value: object) -> object:
         if isinstance(value, str):

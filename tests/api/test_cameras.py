@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from fastapi.testclient import TestClient
 from scenes import encode, render_person, scene_profile
+from support import REPO, make_settings, serving
+
+from app.api.app import create_app
+from app.detection.provision import DEFAULT_MODEL_PATH
+from app.geometry.profile import DetectorOptions
 
 
 @pytest.fixture(scope="module")
@@ -44,3 +51,20 @@ def test_unknown_camera(client: TestClient, camera_id: str) -> None:
     r = client.get(f"/cameras/{camera_id}")
     assert r.status_code == 404
     assert r.json()["error"] in ("unknown_camera", "not_found")
+
+
+def test_profiles_choosing_a_detector_size_get_their_own_session(tmp_path: Path) -> None:
+    folder = tmp_path / "calibrations"
+    folder.mkdir()
+    scene_profile().save(folder / "scene.json")
+    small = scene_profile().model_copy(update={"detector": DetectorOptions(input_size=320,
+                                                                           input_mode="fixed")})
+    small.save(folder / "small.json")
+    with serving(create_app(make_settings(folder))) as client:
+        state = client.app.state.mohe  # type: ignore[attr-defined]
+        sizes = sorted(d.info.input_size for d in state.detectors.values())
+        assert sizes == [320, 416]
+        assert client.get("/readyz").json()["models"] == [str(REPO / DEFAULT_MODEL_PATH)]
+        frame = encode(render_person(scene_profile(), distance_m=7.0, height_m=1.75))
+        body = client.post("/estimate?camera=small", content=frame).json()
+        assert body["objects"] and client.get("/cameras/small").json()["input_mode"] == "fixed"

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from scenes import encode, render_person, scene_profile
 from support import StandInDetector
 
+from app.api.state import DetectorSpec
 from app.core.config import Settings
 from app.detection.detector import Detector
 
@@ -23,7 +23,7 @@ def test_readyz_is_503_until_warmed_up(app_for: Callable[..., FastAPI],
                                        detector: Detector) -> None:
     gated = StandInDetector(detector, gated=True)
 
-    def loader(path: Path, settings: Settings) -> StandInDetector:
+    def loader(spec: DetectorSpec, settings: Settings) -> StandInDetector:
         return gated
 
     with TestClient(app_for(loader=loader)) as client:

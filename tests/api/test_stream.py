@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import httpx
@@ -16,6 +15,7 @@ from support import StandInDetector, live_server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
+from app.api.state import DetectorSpec
 from app.core.config import Settings
 from app.detection.detector import Detector
 
@@ -27,7 +27,7 @@ def frame_jpeg() -> bytes:
 
 @pytest.fixture
 def slow_url(app_for: Callable[..., FastAPI], detector: Detector) -> Iterator[str]:
-    def loader(path: Path, settings: Settings) -> StandInDetector:
+    def loader(spec: DetectorSpec, settings: Settings) -> StandInDetector:
         return StandInDetector(detector, delay_s=0.5)
 
     with live_server(app_for(loader=loader)) as url:

@@ -24,7 +24,9 @@ def test_environment_is_read(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MOHE_CORS_ORIGINS", "https://a.example, https://b.example")
     monkeypatch.setenv("MOHE_MAX_UPLOAD_MB", "1.5")
     monkeypatch.setenv("MOHE_LOG_LEVEL", "WARNING")
+    monkeypatch.setenv("MOHE_PROVIDERS", "CUDAExecutionProvider,CPUExecutionProvider")
     s = Settings()
+    assert s.providers == ["CUDAExecutionProvider", "CPUExecutionProvider"]
     assert s.port == 9001 and s.log_level == "warning"
     assert s.cors_origins == ["https://a.example", "https://b.example"]
     assert s.max_upload_bytes == int(1.5 * 1024 * 1024)

@@ -27,7 +27,7 @@ async def readyz(state: State) -> JSONResponse:
         ready=state.ready,
         cameras_ready=ready_count,
         cameras_error=len(state.cameras) - ready_count,
-        models=[str(p) for p in state.detectors],
+        models=sorted({str(spec.model) for spec in state.detectors}),
         detail=None if state.ready else "loading profiles and warming detector sessions",
     )
     return JSONResponse(body.model_dump(), status_code=200 if state.ready else 503)
