@@ -40,11 +40,12 @@ def render_person(
     assert geo.pose is not None and geo.distortion_model == "none"
     width, height = geo.image_size
     K = geo.K
-    # Ground: texture pixel (i, j) <-> ground (x, z) = ((i - c) / s, j_from_far / s).
+    # Ground: texture pixel (i, j) <-> ground (x, z) = (i / s - span / 2, span + 1 - j / s).
     span = 80.0
     tex, s = _ground_texture(2000, span)
     n = tex.shape[0]
-    tex_to_ground = np.array([[1 / s, 0, -span / 2], [0, -1 / s, span], [0, 0, 1]])
+    # From 1 m ahead: the ground point right below the camera has no image for a level camera.
+    tex_to_ground = np.array([[1 / s, 0, -span / 2], [0, -1 / s, span + 1.0], [0, 0, 1]])
     ground_to_image = K @ np.column_stack(
         [geo.pose.right, geo.pose.forward, -geo.pose.height_m * geo.pose.up]
     )
