@@ -271,6 +271,13 @@ class CameraProfile(BaseModel):
             raise ValueError(f"classes must be non-empty names (or null for all), got {value}")
         return value
 
+    def _camera_summary(self) -> str:
+        """The other fields a ground check depends on, for its error message."""
+        return (
+            f"image_size {list(self.image_size)}, intrinsics K {self.intrinsics.matrix().tolist()}"
+            f" and distortion {self.distortion.model} {list(self.distortion.coefficients)}"
+        )
+
     @model_validator(mode="after")
     def _ground_ahead(self) -> Self:
         # The bottom centre of the frame must see the ground in front of the camera;
@@ -289,7 +296,8 @@ class CameraProfile(BaseModel):
             if not z > 0:
                 raise ValueError(
                     f"ground.homography: the image bottom centre maps to y_fwd/w + A0[1] = "
-                    f"{z:.4g} m, not in front of the camera; got {g.homography}"
+                    f"{z:.4g} m, not in front of the camera; got {g.homography} "
+                    f"with {self._camera_summary()}"
                 )
         elif g.mount is not None or g.plane is not None:
             pose = self._pose()
@@ -299,7 +307,7 @@ class CameraProfile(BaseModel):
                 field, value = ("mount", g.mount) if g.mount is not None else ("plane", g.plane)
                 raise ValueError(
                     f"ground.{field}: the image bottom centre does not see the ground "
-                    f"ahead of the camera; got {value}"
+                    f"ahead of the camera; got {value} with {self._camera_summary()}"
                 )
         else:
             # Fitting is the only full check of a marker table; the result is rebuilt (and

@@ -20,6 +20,9 @@ MEDIA_TYPES: dict[str, str] = {
     "image/bmp": "bmp",
     "image/x-ms-bmp": "bmp",
 }
+#: Smallest frame side measured: one stride of the usual detectors; a smaller frame holds
+#: nothing a detector could find, so it is refused rather than answered empty.
+MIN_SIDE_PX = 32
 #: Declared types that carry no format claim; the bytes are sniffed instead.
 GENERIC_TYPES = frozenset({"application/octet-stream", ""})
 
@@ -157,6 +160,11 @@ def decode_image(data: bytes, *, max_pixels: int) -> Frame:
     width, height = header_size(data, fmt)
     if width <= 0 or height <= 0:
         raise ImageError(f"{fmt} header declares a zero-sized image ({width}×{height})")
+    if width < MIN_SIDE_PX or height < MIN_SIDE_PX:
+        raise ImageError(
+            f"image is {width}×{height} px; frames must be at least {MIN_SIDE_PX} px on each side",
+            code="image_too_small", status=422,
+        )
     if width * height > max_pixels:
         raise PayloadTooLarge(
             f"image is {width}×{height} = {width * height} pixels; the limit is {max_pixels}",

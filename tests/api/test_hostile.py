@@ -245,13 +245,13 @@ def test_hostile_request_gets_a_json_4xx(
      (encode(np.zeros((1, 1, 3), np.uint8), ".bmp"), "image/bmp")],
     ids=["1x1 png", "1x1 jpeg", "1x1 bmp"],
 )
-def test_tiny_images_are_measured_as_empty_frames(
+def test_tiny_images_are_refused(
     data: bytes, content_type: str, http: httpx.Client, valid_jpeg: bytes
 ) -> None:
-    # A tiny frame is still an image: nothing is found in it, and nothing breaks.
+    # A 1×1 image decodes, but holds nothing to measure: 422, named, and nothing breaks.
     r = http.post("/estimate", content=data, headers={"Content-Type": content_type})
-    assert r.status_code == 200, r.text
-    assert r.json()["objects"] == []
+    assert r.status_code == 422, r.text
+    assert r.json()["error"] == "image_too_small" and "1×1" in r.json()["detail"]
     assert_still_serving(http, valid_jpeg)
 
 

@@ -65,9 +65,18 @@ def test_not_images(data: bytes, code: str) -> None:
     assert info.value.code == code
 
 
-def test_one_pixel_image_decodes() -> None:
-    data = cv2.imencode(".png", np.zeros((1, 1, 3), np.uint8))[1].tobytes()
-    assert decode_image(data, max_pixels=10).width == 1
+@pytest.mark.parametrize("shape", [(1, 1), (31, 640), (480, 31)])
+def test_frames_under_32_px_a_side_are_refused(shape: tuple[int, int]) -> None:
+    data = cv2.imencode(".png", np.zeros((*shape, 3), np.uint8))[1].tobytes()
+    with pytest.raises(ImageError) as info:
+        decode_image(data, max_pixels=10**6)
+    assert info.value.status == 422 and info.value.code == "image_too_small"
+    assert f"{shape[1]}×{shape[0]}" in info.value.detail
+
+
+def test_smallest_frame_decodes() -> None:
+    data = cv2.imencode(".png", np.zeros((32, 32, 3), np.uint8))[1].tobytes()
+    assert decode_image(data, max_pixels=10**6).width == 32
 
 
 @pytest.mark.parametrize("declared,fmt", [("image/jpeg", "jpeg"), ("image/png; q=1", "png"),
