@@ -8,7 +8,6 @@ import logging
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
-from pathlib import Path
 
 import numpy as np
 from fastapi import FastAPI, Request
@@ -26,6 +25,7 @@ from app.api.state import (
     DetectorSpec,
     ServiceState,
     TrackerLike,
+    detector_spec,
     load_cameras,
 )
 from app.core.config import Settings, get_settings
@@ -71,16 +71,14 @@ def build_state(settings: Settings, loader: DetectorLoader) -> ServiceState:
         state.metrics.camera_up.labels(entry.id).set(1 if entry.profile is not None else 0)
         if entry.profile is None:
             continue
-        options = entry.profile.detector
-        model = Path(options.model) if options is not None and options.model else settings.model
-        spec = DetectorSpec(model, options.input_size if options is not None else None)
+        spec = detector_spec(entry.profile, settings.model)
         if spec not in state.detectors:
             state.detectors[spec] = loader(spec, settings)
-            state.metrics.model_info.labels(str(model)).info(
-                {"name": model.stem, "version": __version__}
+            state.metrics.model_info.labels(str(spec.model)).info(
+                {"name": spec.model.stem, "version": __version__}
             )
         entry.detector = spec
-        entry.model_name = model.stem
+        entry.model_name = spec.model.stem
     if settings.default_camera is not None:
         state.lookup(settings.default_camera)
         state.default_camera = settings.default_camera

@@ -36,6 +36,13 @@ class DetectorSpec(NamedTuple):
     input_size: int | None = None
 
 
+def detector_spec(profile: CameraProfile, default_model: Path) -> DetectorSpec:
+    """The session a camera uses: its profile's model (or the default) and input size."""
+    options = profile.detector
+    model = Path(options.model) if options is not None and options.model else default_model
+    return DetectorSpec(model, options.input_size if options is not None else None)
+
+
 #: Builds the detector for a spec; tests swap in stand-ins (a slow one, a failing one).
 DetectorLoader = Callable[[DetectorSpec, Settings], DetectorLike]
 

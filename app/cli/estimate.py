@@ -82,11 +82,11 @@ def _remote(args: argparse.Namespace) -> int:
 
 
 def _local(args: argparse.Namespace) -> int:
+    from app.api.app import load_detector
     from app.api.routes.estimate import split_classes
-    from app.api.state import load_cameras
+    from app.api.state import detector_spec, load_cameras
     from app.core.config import Settings
     from app.core.errors import MoheError
-    from app.detection.detector import Detector
     from app.pipeline.annotate import draw_result, encode_jpeg
     from app.pipeline.estimate import EstimateOptions, estimate_bytes
     from app.pipeline.report import result_to_dict
@@ -106,14 +106,14 @@ def _local(args: argparse.Namespace) -> int:
         print(f"mohe: camera {wanted!r} failed to load: {entry.error}", file=sys.stderr)
         return 2
     profile = entry.profile
-    model = args.model or (
-        Path(profile.detector.model) if profile.detector and profile.detector.model
-        else settings.model
-    )
-    if not model.is_file():
-        print(f"mohe: model {str(model)!r} not found; run `mohe models fetch`", file=sys.stderr)
+    spec = detector_spec(profile, settings.model)
+    if args.model is not None:
+        spec = spec._replace(model=args.model)
+    try:
+        detector = load_detector(spec, settings)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"mohe: {exc}", file=sys.stderr)
         return 2
-    detector = Detector.from_path(model, intra_op_threads=settings.threads)
     try:
         options = EstimateOptions(
             conf=args.conf, classes=split_classes([args.classes] if args.classes else None),
@@ -132,7 +132,7 @@ def _local(args: argparse.Namespace) -> int:
             print(f"mohe: {image}: {getattr(exc, 'detail', exc)}", file=sys.stderr)
             code = 1
             continue
-        body = result_to_dict(result, model=model.stem)
+        body = result_to_dict(result, model=spec.model.stem)
         if args.annotate is not None:
             out = _annotate_path(args.annotate, image, many)
             out.write_bytes(encode_jpeg(draw_result(bgr, result, profile.geometry().roi)))

@@ -178,9 +178,7 @@ def estimate_bytes(
 
     Returns the decoded BGR frame (H, W, 3) uint8 and its result.
     """
-    from app.pipeline.decode import decode_image
+    from app.pipeline.decode import decode_timed
 
-    start = time.perf_counter()
-    frame = decode_image(data, max_pixels=max_pixels)
-    decode_ms = (time.perf_counter() - start) * 1000.0
+    frame, decode_ms = decode_timed(data, max_pixels=max_pixels)
     return frame.bgr, estimate_frame(frame.bgr, profile, detector, options, decode_ms=decode_ms)

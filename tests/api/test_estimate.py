@@ -139,7 +139,7 @@ def test_decoded_frames_in_memory_are_bounded(
     live = 0
     peak = 0
     lock = threading.Lock()
-    original = estimate_route.decode_image
+    original = estimate_route.decode_timed
 
     def tracked(data: bytes, *, max_pixels: int) -> Any:
         nonlocal live, peak
@@ -156,7 +156,7 @@ def test_decoded_frames_in_memory_are_bounded(
         return out
 
     original_finish = estimate_route.result_to_dict
-    monkeypatch.setattr(estimate_route, "decode_image", tracked)
+    monkeypatch.setattr(estimate_route, "decode_timed", tracked)
     monkeypatch.setattr(estimate_route, "result_to_dict", release)
     slow = StandInDetector(detector, delay_s=0.2)
     with live_server(app_for(loader=lambda path, settings: slow)) as url:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import functools
-import time
 from typing import Annotated, Any, Literal
 
 import orjson
@@ -17,7 +16,7 @@ from app.api.schemas import ErrorResponse, EstimateResponse
 from app.api.state import CameraEntry, ServiceState, TrackerLike
 from app.core.errors import InferenceFailed
 from app.pipeline.annotate import draw_result, encode_jpeg
-from app.pipeline.decode import decode_image
+from app.pipeline.decode import decode_timed
 from app.pipeline.estimate import EstimateOptions, FrameResult, estimate_frame, resolve_classes
 from app.pipeline.report import result_to_dict
 
@@ -91,9 +90,9 @@ async def run_frame(
     profile = entry.profile
     detector = state.detector_for(entry)
     async with state.admission:
-        start = time.perf_counter()
-        frame = await asyncio.to_thread(decode_image, data, max_pixels=state.settings.max_pixels)
-        decode_ms = (time.perf_counter() - start) * 1000.0
+        frame, decode_ms = await asyncio.to_thread(
+            decode_timed, data, max_pixels=state.settings.max_pixels
+        )
         loop = asyncio.get_running_loop()
         try:
             result = await loop.run_in_executor(
