@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from app.calibration.store import load_profile
 from app.geometry.camera import CameraGeometry
 from app.geometry.henet import MethodChoice, estimate_heights
-from app.geometry.profile import CameraProfile
 from bench._common import print_table, write_json
 
 REPO = Path(__file__).resolve().parents[1]
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     results = []
     for name, method, loop in cases:
-        g = CameraProfile.load(REPO / "calibrations" / f"{name}.json").geometry()
+        g = load_profile(REPO / "calibrations" / f"{name}.json").geometry()
         rows = []
         for n in SIZES:
             boxes = random_boxes(n, g.image_size)

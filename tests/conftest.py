@@ -16,6 +16,7 @@ from support import REPO, make_settings, serving
 
 from app.api.app import create_app
 from app.api.state import DetectorSpec
+from app.calibration.store import save_profile
 from app.core.config import Settings
 from app.detection.detector import Detector
 from app.detection.provision import DEFAULT_MODEL_PATH, ensure_default_model
@@ -47,7 +48,7 @@ def calibrations(tmp_path: Path) -> Path:
     """A profiles folder: the synthetic scene camera and the shipped paper camera 00."""
     folder = tmp_path / "calibrations"
     folder.mkdir()
-    scene_profile().save(folder / "scene.json")
+    save_profile(scene_profile(), folder / "scene.json")
     (folder / "mohe-paper-00.json").write_bytes(
         (REPO / "calibrations" / "mohe-paper-00.json").read_bytes()
     )

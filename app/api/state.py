@@ -15,6 +15,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 
 from app.api.metrics import Metrics
+from app.calibration.store import load_profile
 from app.core.config import Settings
 from app.core.errors import CameraUnavailable, NotReady, UnknownCamera
 from app.geometry.profile import CameraProfile
@@ -96,7 +97,7 @@ def load_cameras(folder: Path, *, strict: bool) -> dict[str, CameraEntry]:
     for path in sorted(folder.glob("*.json")):
         entry = CameraEntry(id=path.stem, path=path)
         try:
-            entry.profile = CameraProfile.load(path)
+            entry.profile = load_profile(path)
             entry.profile.geometry()
         except Exception as exc:
             if strict:

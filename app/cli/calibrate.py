@@ -21,6 +21,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from app.calibration.store import load_profile, save_profile
+
 Handler = Callable[[argparse.Namespace], int]
 
 
@@ -86,7 +88,7 @@ def _run(args: argparse.Namespace, change: dict[str, Any], note: str = "") -> in
 
     path: Path = args.profile
     if path.exists():
-        data = CameraProfile.load(path).model_dump(mode="json", exclude_none=True)
+        data = load_profile(path).model_dump(mode="json", exclude_none=True)
     else:
         data = {}
         if args.intrinsics is not None:
@@ -102,7 +104,7 @@ def _run(args: argparse.Namespace, change: dict[str, Any], note: str = "") -> in
         profile = CameraProfile.model_validate(data)
     except ValidationError as exc:
         raise _UsageError(str(exc)) from exc
-    profile.save(path)
+    save_profile(profile, path)
     if note:
         print(note)
     print(f"wrote {path}")
@@ -150,9 +152,8 @@ def _intrinsics_section(K: Any, model: str, coefficients: Any) -> dict[str, Any]
 
 def _intrinsics_from_file(path: Path) -> dict[str, Any]:
     if path.suffix.lower() == ".json":
-        from app.geometry.profile import CameraProfile
 
-        other = CameraProfile.load(path).model_dump(mode="json", exclude_none=True)
+        other = load_profile(path).model_dump(mode="json", exclude_none=True)
         return {k: other[k] for k in ("image_size", "intrinsics", "distortion")}
     from app.calibration.importers import read_intrinsics
 
@@ -194,7 +195,6 @@ def _markers(args: argparse.Namespace) -> int:
 
     from app.calibration.markers import format_marker_report, read_marker_csv
     from app.geometry.fitting import fit_markers
-    from app.geometry.profile import CameraProfile
 
     pixels, ground = read_marker_csv(args.csv)
     change = {"ground": {
@@ -203,7 +203,7 @@ def _markers(args: argparse.Namespace) -> int:
         "ransac_threshold_m": args.threshold_m, "pnp_threshold_px": args.threshold_px,
     }}
     status = _run(args, change)
-    geometry = CameraProfile.load(args.profile).geometry()
+    geometry = load_profile(args.profile).geometry()
     fit = fit_markers(pixels, ground, geometry.K, geometry.distortion_model, geometry.distortion,
                       threshold_m=args.threshold_m, threshold_px=args.threshold_px)
     print(format_marker_report(fit, np.asarray(pixels), np.asarray(ground)))

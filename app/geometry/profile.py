@@ -2,20 +2,15 @@
 
 A profile holds the intrinsics, lens distortion, the ground (exactly one of a homography,
 ground markers, a mount or a plane), the ROI and the detection options of one camera.
-`CameraProfile.geometry()` compiles it to the numpy `CameraGeometry` HE-Net runs on.
-
-Files are written in one canonical form so that loading and saving gives the same bytes:
-the model's field order, two-space indentation, lists and objects of plain values on one
-line, floats as Python's shortest round-trip repr, absent (None) fields left out, the
-``id`` left out when it equals the file's stem, and a final newline.
+`CameraProfile.geometry()` compiles it (app.geometry.compile) to the numpy `CameraGeometry`
+HE-Net runs on. This module is the schema and its validation only: files are read and
+written by app.calibration.store.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
 import numpy as np
@@ -23,9 +18,9 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator, model_validator
 
 from app.geometry.camera import CameraGeometry, DistortionModel, apply_homography, undistort_points
-from app.geometry.fitting import check_marker_layout, fit_markers
+from app.geometry.compile import compile_profile, ground_pose
+from app.geometry.fitting import check_marker_layout
 from app.geometry.polygon import polygon_self_intersects
-from app.geometry.pose import GroundPose
 
 F64 = npt.NDArray[np.float64]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -300,7 +295,7 @@ class CameraProfile(BaseModel):
                     f"with {self._camera_summary()}"
                 )
         elif g.mount is not None or g.plane is not None:
-            pose = self._pose()
+            pose = ground_pose(g)
             assert pose is not None
             ray = np.linalg.solve(K, np.array([bottom[0, 0], bottom[0, 1], 1.0]))
             if not ray @ pose.up < 0:
@@ -310,111 +305,23 @@ class CameraProfile(BaseModel):
                     f"ahead of the camera; got {value} with {self._camera_summary()}"
                 )
         else:
-            # Fitting is the only full check of a marker table; the result is rebuilt (and
-            # cached) by geometry(), since private attributes are reset after validation.
+            # Fitting is the only full check of a marker table: its result is kept, so a
+            # profile's markers are fitted once per load.
             try:
-                self._compile()
+                self._geometry = compile_profile(self)
             except ValueError as exc:
                 raise ValueError(f"ground.markers: {exc}") from exc
         return self
 
-    def _pose(self) -> GroundPose | None:
-        g = self.ground
-        if g.mount is not None:
-            return GroundPose.from_mount(g.mount.height_m, g.mount.pitch_deg, g.mount.roll_deg)
-        if g.plane is not None:
-            return GroundPose.from_plane(np.array(g.plane, dtype=np.float64))
-        return None
-
     def geometry(self) -> CameraGeometry:
-        """The compiled numpy form (markers are fitted here), built once per profile."""
+        """The compiled numpy form, built once per profile (a marker table is fitted once,
+        by validation, and kept)."""
         if self._geometry is None:
-            self._geometry = self._compile()
+            self._geometry = compile_profile(self)
         return self._geometry
-
-    def _compile(self) -> CameraGeometry:
-        K = self.intrinsics.matrix()
-        model = self.distortion.model
-        coeffs = np.array(self.distortion.coefficients, dtype=np.float64)
-        g = self.ground
-        position = None if g.camera_position is None else np.array(g.camera_position, float)
-        pose = self._pose()
-        if g.homography is not None:
-            H = np.array(g.homography, dtype=np.float64)
-        elif g.markers is not None:
-            fit = fit_markers(
-                np.array([[m.u, m.v] for m in g.markers]),
-                np.array([[m.x, m.z] for m in g.markers]),
-                K, model, coeffs,
-                threshold_m=g.ransac_threshold_m or 0.1,
-                threshold_px=g.pnp_threshold_px or 4.0,
-            )
-            H, pose = fit.homography.homography, fit.pose.ground
-            if position is None:
-                position = -fit.pose.camera_xz_m
-        else:
-            assert pose is not None
-            H = pose.image_to_ground(K)
-        return CameraGeometry(
-            image_size=self.image_size,
-            K=K,
-            distortion_model=model,
-            distortion=coeffs,
-            homography=H,
-            camera_position=np.zeros(2) if position is None else position,
-            pose=pose,
-            roi=None if self.roi is None else np.array(self.roi, dtype=np.float64),
-            sigma_px=self.sigma_px,
-        )
 
     def model_copy(self, *, update: Mapping[str, Any] | None = None, deep: bool = False) -> Self:
         """A validated copy with ``update`` applied (the compiled geometry is rebuilt)."""
         data = self.model_dump()
         data.update(update or {})
         return type(self).model_validate(data)
-
-    @classmethod
-    def load(cls, path: str | Path) -> CameraProfile:
-        """Read a profile file; its id is the file stem unless the file names one."""
-        p = Path(path)
-        data = json.loads(p.read_text(encoding="utf-8"))
-        if not isinstance(data, dict):
-            raise ValueError(f"{p}: a camera profile must be a JSON object")
-        data.setdefault("id", p.stem)
-        return cls.model_validate(data)
-
-    def to_json(self, stem: str | None = None) -> str:
-        """The canonical file text (``id`` omitted when it equals ``stem``)."""
-        data = self.model_dump(mode="json", exclude_none=True)
-        if not self.id or self.id == stem:
-            data.pop("id")
-        return _format(data, 0) + "\n"
-
-    def save(self, path: str | Path) -> None:
-        """Write the canonical form to ``path`` (creating its folder)."""
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(self.to_json(p.stem), encoding="utf-8")
-
-
-def _format(value: Any, level: int) -> str:
-    """JSON with containers of plain values on one line, nested ones indented by two."""
-    if isinstance(value, dict):
-        items = [(json.dumps(k), v) for k, v in value.items()]
-        if all(_plain(v) for _, v in items):
-            return "{" + ", ".join(f"{k}: {_format(v, 0)}" for k, v in items) + "}"
-        pad = "  " * (level + 1)
-        body = ",\n".join(f"{pad}{k}: {_format(v, level + 1)}" for k, v in items)
-        return "{\n" + body + "\n" + "  " * level + "}"
-    if isinstance(value, list):
-        if all(_plain(v) for v in value):
-            return "[" + ", ".join(_format(v, 0) for v in value) + "]"
-        pad = "  " * (level + 1)
-        body = ",\n".join(pad + _format(v, level + 1) for v in value)
-        return "[\n" + body + "\n" + "  " * level + "]"
-    return json.dumps(value, ensure_ascii=False, allow_nan=False)
-
-
-def _plain(value: Any) -> bool:
-    """A scalar or an empty container: written inline inside its parent."""
-    return not isinstance(value, dict | list) or not value

@@ -18,6 +18,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from app.api.app import create_app
+from app.calibration.store import save_profile
 from app.detection.detector import Detector
 
 KEY = "k3y-for-the-tests-0123456789"
@@ -35,7 +36,7 @@ def keyed_app(
     tmp_path_factory: pytest.TempPathFactory, detector: Detector
 ) -> Callable[[], FastAPI]:
     folder: Path = tmp_path_factory.mktemp("calibrations")
-    scene_profile().save(folder / "scene.json")
+    save_profile(scene_profile(), folder / "scene.json")
     return lambda: create_app(
         make_settings(folder, api_key=KEY), loader=lambda path, settings: detector
     )

@@ -10,6 +10,7 @@ from scenes import encode, render_person, scene_profile
 from support import REPO, make_settings, serving
 
 from app.api.app import create_app
+from app.calibration.store import save_profile
 from app.detection.provision import DEFAULT_MODEL_PATH
 from app.geometry.profile import DetectorOptions
 
@@ -56,10 +57,10 @@ def test_unknown_camera(client: TestClient, camera_id: str) -> None:
 def test_profiles_choosing_a_detector_size_get_their_own_session(tmp_path: Path) -> None:
     folder = tmp_path / "calibrations"
     folder.mkdir()
-    scene_profile().save(folder / "scene.json")
+    save_profile(scene_profile(), folder / "scene.json")
     small = scene_profile().model_copy(update={"detector": DetectorOptions(input_size=320,
                                                                            input_mode="fixed")})
-    small.save(folder / "small.json")
+    save_profile(small, folder / "small.json")
     with serving(create_app(make_settings(folder))) as client:
         state = client.app.state.mohe  # type: ignore[attr-defined]
         sizes = sorted(d.info.input_size for d in state.detectors.values())

@@ -22,6 +22,7 @@ from support import REPO, StandInDetector, free_port, live_server, make_settings
 from websockets.sync.client import connect
 
 from app.api.app import create_app
+from app.calibration.store import save_profile
 from app.core.config import Settings
 from app.detection.detector import Detector
 
@@ -43,7 +44,7 @@ def folder(tmp_path: Path) -> Path:
     """The scene camera beside three broken profiles."""
     out = tmp_path / "calibrations"
     out.mkdir()
-    scene_profile().save(out / "scene.json")
+    save_profile(scene_profile(), out / "scene.json")
     for name, text in BROKEN_PROFILES.items():
         (out / f"{name}.json").write_text(text)
     return out

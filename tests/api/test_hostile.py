@@ -28,6 +28,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
 from app.api.app import create_app
+from app.calibration.store import save_profile
 from app.detection.detector import Detector
 
 #: Small limits so "over the limit" is cheap to send; the valid frame stays well under them.
@@ -110,7 +111,7 @@ def valid_jpeg() -> bytes:
 def server(tmp_path_factory: pytest.TempPathFactory, detector: Detector) -> Iterator[str]:
     """One uvicorn for the whole corpus: the scene camera, small upload and message limits."""
     folder: Path = tmp_path_factory.mktemp("calibrations")
-    scene_profile().save(folder / "scene.json")
+    save_profile(scene_profile(), folder / "scene.json")
     settings = make_settings(folder, max_upload_mb=UPLOAD_MB, stream_max_message_mb=WS_MB)
     app = create_app(settings, loader=lambda path, s: detector)
     with live_server(app) as url:

@@ -17,6 +17,7 @@ from schemathesis.python.asgi import get_client
 from support import make_settings, wait_ready
 
 from app.api.app import create_app
+from app.calibration.store import save_profile
 from app.detection.detector import Detector
 
 EXAMPLES_PER_MODE = 60
@@ -27,7 +28,7 @@ Operation = schemathesis.APIOperation[Any, Any, Any, Any]
 def app(tmp_path_factory: pytest.TempPathFactory, detector: Detector) -> FastAPI:
     """The service on the scene camera and a corrupt one (so error paths are reachable)."""
     folder: Path = tmp_path_factory.mktemp("calibrations")
-    scene_profile().save(folder / "scene.json")
+    save_profile(scene_profile(), folder / "scene.json")
     (folder / "broken.json").write_text("{")
     return create_app(make_settings(folder), loader=lambda p, s: detector)
 

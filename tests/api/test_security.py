@@ -15,6 +15,7 @@ from scenes import scene_profile
 from support import make_settings, serving
 
 from app.api.app import create_app
+from app.calibration.store import save_profile
 from app.core.config import Settings
 from app.detection.detector import Detector
 
@@ -25,7 +26,7 @@ PREFLIGHT = {"Access-Control-Request-Method": "POST", "Access-Control-Request-He
 @pytest.fixture(scope="module")
 def build(tmp_path_factory: pytest.TempPathFactory, detector: Detector) -> Callable[..., FastAPI]:
     folder: Path = tmp_path_factory.mktemp("calibrations")
-    scene_profile().save(folder / "scene.json")
+    save_profile(scene_profile(), folder / "scene.json")
 
     def make(**overrides: Any) -> FastAPI:
         return create_app(make_settings(folder, **overrides), loader=lambda p, s: detector)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from app.calibration.markers import read_marker_csv
+from app.calibration.store import load_profile
 from app.cli import main
 from app.geometry.pose import GroundPose
-from app.geometry.profile import CameraProfile
 
 K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
 D = np.array([-0.05, 0.01, 0.0, 0.0, 0.0])
@@ -34,12 +34,12 @@ def test_mount_then_roi_then_plane(tmp_path: Path, opencv_yaml: Path) -> None:
     assert main(["calibrate", "mount", str(cam), "--intrinsics", str(opencv_yaml),
                  "--height-m", "2.5", "--pitch-deg", "8"]) == 0
     assert main(["calibrate", "roi", str(cam), "0,720", "0,420", "1280,420", "1280,720"]) == 0
-    profile = CameraProfile.load(cam)
+    profile = load_profile(cam)
     assert profile.id == "gate" and profile.roi is not None and len(profile.roi) == 4
     assert profile.ground.mount is not None and profile.ground.mount.pitch_deg == 8.0
     assert profile.distortion.model == "plumb_bob"
     assert main(["calibrate", "plane", str(cam), "0", "1", "0", "-2.5"]) == 0
-    again = CameraProfile.load(cam)
+    again = load_profile(cam)
     assert again.ground.plane == [0.0, 1.0, 0.0, -2.5] and again.roi == profile.roi
 
 
@@ -50,7 +50,7 @@ def test_import_into_new_profile_needs_a_ground(
     assert main(["calibrate", "import", str(cam), str(opencv_yaml)]) == 2
     assert "--mount" in capsys.readouterr().err and not cam.exists()
     assert main(["calibrate", "import", str(cam), str(opencv_yaml), "--mount", "1.6,2"]) == 0
-    profile = CameraProfile.load(cam)
+    profile = load_profile(cam)
     assert profile.intrinsics.fx == 1000.0 and profile.image_size == (1280, 720)
     assert profile.ground.mount is not None and profile.ground.mount.pitch_deg == 2.0
 
@@ -84,7 +84,7 @@ def test_markers_csv_fits_and_reports_both(
     out = capsys.readouterr().out
     assert "homography: 15/16 inliers; pose (PnP): 15/16 inliers" in out
     assert "3.000 m above the ground, pitch 20.00°" in out
-    g = CameraProfile.load(cam).geometry()
+    g = load_profile(cam).geometry()
     assert g.default_method == "vertical" and g.pose is not None
     assert g.pose.height_m == pytest.approx(3.0, abs=1e-3)
 
@@ -98,6 +98,6 @@ def test_intrinsics_from_rendered_chessboards(tmp_path: Path) -> None:
             "--square-m", str(SQUARE_M), "--mount", "1.5", "--quiet"]
     assert PATTERN == (9, 6)
     assert main(args) == 0
-    profile = CameraProfile.load(cam)
+    profile = load_profile(cam)
     assert profile.image_size == (800, 600)
     assert profile.intrinsics.fx == pytest.approx(700.0, rel=0.01)

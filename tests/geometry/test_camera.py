@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.calibration.store import load_profile
 from app.geometry.camera import distort_points, undistort_points
 from app.geometry.henet import estimate_heights
-from app.geometry.profile import CameraProfile
 
 CALIBRATIONS = Path(__file__).resolve().parents[2] / "calibrations"
 K = np.array([[900.0, 0, 640], [0, 905.0, 360], [0, 0, 1]])
@@ -30,7 +30,7 @@ def test_undistort_inverts_distort(model: str, coefficients: list[float]) -> Non
 
 @pytest.mark.parametrize("name", ["mohe-paper-00", "kitti"])
 def test_scaled_geometry_gives_the_same_heights(name: str) -> None:
-    g = CameraProfile.load(CALIBRATIONS / f"{name}.json").geometry()
+    g = load_profile(CALIBRATIONS / f"{name}.json").geometry()
     w, h = g.image_size
     boxes = np.array([[0.45, 0.3, 0.5, 0.85], [0.6, 0.5, 0.62, 0.7]]) * [w, h, w, h]
     half = g.scaled_to(w // 2, round(h / 2))
@@ -45,6 +45,6 @@ def test_scaled_geometry_gives_the_same_heights(name: str) -> None:
 
 
 def test_scaled_to_refuses_another_aspect_ratio() -> None:
-    g = CameraProfile.load(CALIBRATIONS / "kitti.json").geometry()
+    g = load_profile(CALIBRATIONS / "kitti.json").geometry()
     with pytest.raises(ValueError, match=r"640x480.*1242x375"):
         g.scaled_to(640, 480)

@@ -11,6 +11,7 @@ from geometry_synthetic import make_geometry, random_scene
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from app.calibration.store import load_profile
 from app.geometry.camera import CameraGeometry
 from app.geometry.henet import (
     REASONS,
@@ -19,7 +20,6 @@ from app.geometry.henet import (
     foot_head_from_boxes,
 )
 from app.geometry.pose import GroundPose
-from app.geometry.profile import CameraProfile
 
 CALIBRATIONS = Path(__file__).resolve().parents[2] / "calibrations"
 CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
@@ -103,7 +103,7 @@ def test_how_far_mohe_parts_from_vertical_under_pitch(pitch: float) -> None:
 
 
 def test_paper_scene_00_profile_reproduces_hand_checked_boxes() -> None:
-    profile = CameraProfile.load(CALIBRATIONS / "mohe-paper-00.json")
+    profile = load_profile(CALIBRATIONS / "mohe-paper-00.json")
     boxes = np.array([[600.0, 250.0, 680.0, 600.0], [900.0, 330.0, 940.0, 450.0],
                       [300.0, 200.0, 360.0, 500.0]])
     est = estimate_heights(boxes, profile.geometry(), sigma_px=0)
@@ -157,7 +157,7 @@ def test_sigma_matches_the_analytic_derivative_for_a_level_pinhole() -> None:
 
 
 def test_sigma_grows_with_distance_and_is_zero_without_noise() -> None:
-    g = CameraProfile.load(CALIBRATIONS / "kitti.json").geometry()
+    g = load_profile(CALIBRATIONS / "kitti.json").geometry()
     boxes = np.array([[600.0, 100.0, 640.0, 300.0], [600.0, 150.0, 640.0, 220.0]])
     est = estimate_heights(boxes, g)
     assert est.height_sigma_m[1] > est.height_sigma_m[0] > 0
@@ -165,7 +165,7 @@ def test_sigma_grows_with_distance_and_is_zero_without_noise() -> None:
 
 
 def _kitti() -> CameraGeometry:
-    return CameraProfile.load(CALIBRATIONS / "kitti.json").geometry()
+    return load_profile(CALIBRATIONS / "kitti.json").geometry()
 
 
 def test_reasons_for_unmeasurable_boxes() -> None:
@@ -183,7 +183,7 @@ def test_reasons_for_unmeasurable_boxes() -> None:
 
 
 def test_outside_roi_keeps_distance_but_no_height() -> None:
-    g = CameraProfile.load(CALIBRATIONS / "mohe-paper-00.json").geometry()
+    g = load_profile(CALIBRATIONS / "mohe-paper-00.json").geometry()
     # Foot at v = 380 on the left is below the horizon (v ≈ 325) but above the ROI edge.
     est = estimate_heights(np.array([[80.0, 200.0, 120.0, 380.0]]), g)
     assert est.reason == ("outside_roi",)
@@ -210,7 +210,7 @@ def test_head_ray_behind_camera_is_reported() -> None:
 
 
 def test_vertical_refused_for_a_free_homography() -> None:
-    g = CameraProfile.load(CALIBRATIONS / "mohe-paper-01.json").geometry()
+    g = load_profile(CALIBRATIONS / "mohe-paper-01.json").geometry()
     with pytest.raises(ValueError, match="vertical"):
         estimate_heights(np.zeros((1, 4)), g, method="vertical")
 
@@ -218,7 +218,7 @@ def test_vertical_refused_for_a_free_homography() -> None:
 @pytest.mark.parametrize("name", ["mohe-paper-00", "mohe-paper-01", "kitti"])
 @pytest.mark.parametrize("method", ["auto", "mohe"])
 def test_empty_input_gives_empty_arrays(name: str, method: str) -> None:
-    g = CameraProfile.load(CALIBRATIONS / f"{name}.json").geometry()
+    g = load_profile(CALIBRATIONS / f"{name}.json").geometry()
     for sigma in (None, 0.0):
         est = estimate_heights(np.zeros((0, 4)), g, method=method, sigma_px=sigma)  # type: ignore[arg-type]
         assert len(est) == 0 and est.reason == ()
@@ -245,7 +245,7 @@ maybe_bad = st.one_of(coordinate, st.sampled_from([np.nan, np.inf, -np.inf]))
 def test_heights_are_finite_and_non_negative_or_null_with_a_reason(
     boxes: list[tuple[float, float, float, float]], name: str, method: str
 ) -> None:
-    g = CameraProfile.load(CALIBRATIONS / f"{name}.json").geometry()
+    g = load_profile(CALIBRATIONS / f"{name}.json").geometry()
     arr = np.array(boxes, dtype=np.float64).reshape(-1, 4)
     est = estimate_heights(arr, g, method=method)  # type: ignore[arg-type]
     valid = np.array([r is None for r in est.reason], dtype=bool)

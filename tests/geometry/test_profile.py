@@ -13,6 +13,7 @@ import pytest
 from geometry_synthetic import project
 from pydantic import ValidationError
 
+from app.calibration.store import load_profile, save_profile
 from app.geometry.henet import estimate_heights
 from app.geometry.pose import GroundPose
 from app.geometry.profile import CameraProfile
@@ -113,9 +114,9 @@ def test_invalid_field_is_rejected_naming_it(path: str, value: Any, loc: str, te
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_profiles_round_trip_byte_for_byte(name: str, tmp_path: Path) -> None:
     source = CALIBRATIONS / f"{name}.json"
-    profile = CameraProfile.load(source)
+    profile = load_profile(source)
     assert profile.id == name
-    profile.save(tmp_path / f"{name}.json")
+    save_profile(profile, tmp_path / f"{name}.json")
     assert (tmp_path / f"{name}.json").read_bytes() == source.read_bytes()
     assert profile.detector is None or profile.detector.model is None
 
@@ -129,10 +130,10 @@ def test_round_trip_keeps_every_form(tmp_path: Path) -> None:
     data["detector"] = {"model": "models/x.onnx", "input_mode": "native", "input_size": 640}
     data["id"] = "other-name"
     first = CameraProfile.model_validate(data)
-    first.save(tmp_path / "cam.json")
-    again = CameraProfile.load(tmp_path / "cam.json")
+    save_profile(first, tmp_path / "cam.json")
+    again = load_profile(tmp_path / "cam.json")
     assert again == first and again.id == "other-name"
-    again.save(tmp_path / "cam2.json")
+    save_profile(again, tmp_path / "cam2.json")
     assert (tmp_path / "cam2.json").read_bytes() == (tmp_path / "cam.json").read_bytes()
     text = (tmp_path / "cam.json").read_text()
     assert text.endswith("}\n") and '"id": "other-name"' in text
@@ -140,17 +141,17 @@ def test_round_trip_keeps_every_form(tmp_path: Path) -> None:
 
 def test_id_defaults_to_the_file_stem_and_is_not_written(tmp_path: Path) -> None:
     (tmp_path / "gate-3.json").write_text(json.dumps(base()))
-    profile = CameraProfile.load(tmp_path / "gate-3.json")
+    profile = load_profile(tmp_path / "gate-3.json")
     assert profile.id == "gate-3"
-    profile.save(tmp_path / "gate-3.json")
+    save_profile(profile, tmp_path / "gate-3.json")
     assert '"id"' not in (tmp_path / "gate-3.json").read_text()
 
 
 def test_paper_profiles_use_mohe_and_kitti_uses_vertical() -> None:
-    methods = {n: CameraProfile.load(CALIBRATIONS / f"{n}.json").geometry().default_method
+    methods = {n: load_profile(CALIBRATIONS / f"{n}.json").geometry().default_method
                for n in SHIPPED}
     assert methods == {"mohe-paper-00": "mohe", "mohe-paper-01": "mohe", "kitti": "vertical"}
-    kitti = CameraProfile.load(CALIBRATIONS / "kitti.json")
+    kitti = load_profile(CALIBRATIONS / "kitti.json")
     assert kitti.image_size == (1242, 375) and kitti.ground.mount is not None
     assert kitti.ground.mount.height_m == 1.65
     expected_K = np.array([[721.5377, 0, 609.5593], [0, 721.5377, 172.8540], [0, 0, 1]])
@@ -192,3 +193,38 @@ def test_markers_profile_fits_both_ways_and_defaults_to_vertical() -> None:
     assert vertical.height_m[0] == pytest.approx(1.8, rel=2e-3)
     assert mohe.height_m[0] == pytest.approx(1.8, rel=0.02)
     assert mohe.distance_m[0] == pytest.approx(10.0, rel=1e-6)
+
+
+def test_markers_are_fitted_once_per_load(monkeypatch: pytest.MonkeyPatch) -> None:
+    import app.geometry.compile as compile_module
+
+    K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
+    pose = GroundPose.from_mount(2.0, 10.0, 0.0)
+    gx, gz = np.meshgrid(np.linspace(-3, 3, 4), np.linspace(5, 15, 4))
+    ground = np.column_stack([gx.ravel(), gz.ravel()])
+    pixels = project(pose.ground_to_camera(ground), K, np.zeros(5))
+    data = base()
+    data["distortion"] = {"model": "none", "coefficients": []}
+    del data["roi"]
+    data["ground"] = {"markers": [{"u": u, "v": v, "x": x, "z": z}
+                                  for (u, v), (x, z) in zip(pixels, ground, strict=True)]}
+    calls = []
+    real = compile_module.fit_markers
+    monkeypatch.setattr(compile_module, "fit_markers",
+                        lambda *a, **k: calls.append(1) or real(*a, **k))
+    profile = CameraProfile.model_validate(data)
+    profile.geometry()
+    profile.geometry()
+    assert len(calls) == 1
+
+
+def test_save_is_atomic_and_keeps_a_backup(tmp_path: Path) -> None:
+    path = tmp_path / "cam.json"
+    first = CameraProfile.model_validate(base())
+    assert save_profile(first, path, backup=True) is None  # nothing to keep yet
+    second = first.model_copy(update={"confidence": 0.5})
+    kept = save_profile(second, path, backup=True)
+    assert kept == tmp_path / "cam.json.bak"
+    assert load_profile(kept).confidence == 0.25
+    assert load_profile(path).confidence == 0.5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cam.json", "cam.json.bak"]

@@ -12,6 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
+from app.calibration.store import profile_json
 from app.geometry.profile import CameraProfile
 
 BASE: dict[str, Any] = {
@@ -69,5 +70,5 @@ def test_any_field_value_loads_or_is_refused_by_name(field: tuple[Any, ...], val
         return
     geometry = profile.geometry()
     assert all(math.isfinite(v) for v in geometry.K.ravel())
-    again = CameraProfile.model_validate(json.loads(profile.to_json()))
-    assert again.to_json() == profile.to_json()
+    again = CameraProfile.model_validate(json.loads(profile_json(profile)))
+    assert profile_json(again) == profile_json(profile)

@@ -1,0 +1,65 @@
+"""A camera profile compiled to the numpy `CameraGeometry` HE-Net runs on.
+
+This is where a marker table is fitted (the free homography and the rigid PnP pose); a
+homography, mount or plane ground is turned into matrices directly.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from app.geometry.camera import CameraGeometry
+from app.geometry.fitting import fit_markers
+from app.geometry.pose import GroundPose
+
+if TYPE_CHECKING:
+    from app.geometry.profile import CameraProfile, Ground
+
+
+def ground_pose(ground: Ground) -> GroundPose | None:
+    """The rigid ground pose of a mount or plane ground (None for the other two kinds)."""
+    if ground.mount is not None:
+        m = ground.mount
+        return GroundPose.from_mount(m.height_m, m.pitch_deg, m.roll_deg)
+    if ground.plane is not None:
+        return GroundPose.from_plane(np.array(ground.plane, dtype=np.float64))
+    return None
+
+
+def compile_profile(profile: CameraProfile) -> CameraGeometry:
+    """Fit or convert the profile's ground and build its geometry (raises ValueError)."""
+    K = profile.intrinsics.matrix()
+    model = profile.distortion.model
+    coeffs = np.array(profile.distortion.coefficients, dtype=np.float64)
+    g = profile.ground
+    position = None if g.camera_position is None else np.array(g.camera_position, float)
+    pose = ground_pose(g)
+    if g.homography is not None:
+        H = np.array(g.homography, dtype=np.float64)
+    elif g.markers is not None:
+        fit = fit_markers(
+            np.array([[m.u, m.v] for m in g.markers]),
+            np.array([[m.x, m.z] for m in g.markers]),
+            K, model, coeffs,
+            threshold_m=g.ransac_threshold_m or 0.1,
+            threshold_px=g.pnp_threshold_px or 4.0,
+        )
+        H, pose = fit.homography.homography, fit.pose.ground
+        if position is None:
+            position = -fit.pose.camera_xz_m
+    else:
+        assert pose is not None
+        H = pose.image_to_ground(K)
+    return CameraGeometry(
+        image_size=profile.image_size,
+        K=K,
+        distortion_model=model,
+        distortion=coeffs,
+        homography=H,
+        camera_position=np.zeros(2) if position is None else position,
+        pose=pose,
+        roi=None if profile.roi is None else np.array(profile.roi, dtype=np.float64),
+        sigma_px=profile.sigma_px,
+    )
