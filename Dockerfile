@@ -6,6 +6,7 @@ RUN apt-get update \
  && apt-get install -y --no-install-recommends npm \
  && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
+ENV MOHE_HOME=/src
 COPY pyproject.toml README.md ./
 COPY app ./app
 RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir .
@@ -15,7 +16,7 @@ RUN /opt/venv/bin/mohe models fetch
 FROM python:3.11-slim AS runtime
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
     MOHE_HOST=0.0.0.0 MOHE_PORT=8000 \
-    MOHE_CALIBRATIONS=/app/calibrations MOHE_MODEL=/app/models/nanodet-m/nanodet-m.onnx
+    MOHE_HOME=/app
 RUN useradd --create-home --uid 10001 mohe
 WORKDIR /app
 COPY --from=model /opt/venv /opt/venv

@@ -22,8 +22,9 @@ import numpy as np
 import numpy.typing as npt
 import onnxruntime as ort
 
-from app.detection.detector import INPUT_MODES, Detector
-from app.detection.provision import DEFAULT_MODEL_PATH
+from app.core.config import Settings
+from app.core.names import INPUT_MODES
+from app.detection.detector import Detector
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI_FRAME = REPO.parent / "shared" / "data" / "kitti" / "object" / "image_2" / "000000.png"
@@ -80,7 +81,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark; returns the exit code."""
     parser = argparse.ArgumentParser(prog="python -m bench.bench_detector", description=__doc__)
     parser.add_argument("--quick", action="store_true", help="5 frames per cell instead of 30")
-    parser.add_argument("--model", type=Path, default=DEFAULT_MODEL_PATH)
+    parser.add_argument("--model", type=Path, default=Settings().model)
     parser.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
     args = parser.parse_args(argv)
     if not args.model.is_file():

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-MODES = ("fixed", "native", "tiles")
+from app.core.names import INPUT_MODES
+
+MODES = INPUT_MODES
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti"
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -35,11 +37,17 @@ def main(argv: list[str] | None = None) -> int:
                         help="timed passes per mode after one warm-up pass (default 2)")
     args = parser.parse_args(argv)
 
-    from app.detection.detector import Detector
-    from app.detection.provision import DEFAULT_MODEL_PATH, ensure_default_model
+    from app.core.config import Settings
+    from app.detection.provision import ensure_default_model
     from app.evaluation.report import ObjectScores, class_statistics
-    from app.evaluation.runner import detector_options, object_frames, score_frames
-    from app.pipeline.estimate import EstimateOptions
+    from app.evaluation.runner import (
+        detector_options,
+        frame_profile,
+        object_frames,
+        score_frames,
+    )
+    from app.pipeline.options import EstimateOptions
+    from app.pipeline.service import MeasureService
 
     root = args.data / "object"
     if not root.is_dir():
@@ -50,13 +58,15 @@ def main(argv: list[str] | None = None) -> int:
     if len(planes) != len(frames):
         print(f"{root}: every frame needs a planes/ file for this benchmark")
         return 2
-    detector = Detector.from_path(ensure_default_model(DEFAULT_MODEL_PATH),
-                                  intra_op_threads=args.threads)
+    settings = Settings(threads=args.threads)
+    ensure_default_model(settings.model)
+    service = MeasureService(settings)
+    detector = service.detector_for(service.resolve(frame_profile(frames[0], planes[0])))
     repeat = 1 if args.quick else max(1, args.repeat)
     rows: list[dict[str, float | str | int]] = []
     for mode in MODES:
         options = detector_options(EstimateOptions(method=args.method, input_mode=mode))
-        passes = [list(score_frames(frames, planes, options, detector=detector, input_mode=mode))
+        passes = [list(score_frames(frames, planes, options, service=service, input_mode=mode))
                   for _ in range(repeat + (0 if args.quick else 1))]
         timed = passes if args.quick else passes[1:]  # the first pass warms ONNX Runtime up
         ms = np.array([[r.pipeline_ms for r in p] for p in timed])

@@ -26,8 +26,9 @@ import numpy as np
 import numpy.typing as npt
 
 from app.calibration.store import load_profile
+from app.core.names import MethodChoice
 from app.geometry.camera import CameraGeometry
-from app.geometry.henet import MethodChoice, estimate_heights
+from app.geometry.henet import estimate_heights
 from bench._common import print_table, write_json
 
 REPO = Path(__file__).resolve().parents[1]

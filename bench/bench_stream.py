@@ -24,6 +24,7 @@ from typing import Any
 import orjson
 from websockets.asyncio.client import connect
 
+from app.core.names import INPUT_MODES
 from bench._common import percentiles_ms, print_table, serve, write_json
 from bench._frames import bench_profile, encode_jpeg, render_frame
 
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=None,
                         help="stream length (default 300; --quick 30)")
     parser.add_argument("--fps", type=float, default=20.0, help="producer rate (default 20)")
-    parser.add_argument("--input-mode", default="fixed", choices=("fixed", "native", "tiles"),
+    parser.add_argument("--input-mode", default="fixed", choices=INPUT_MODES,
                         help="detector input mode of the stream (default fixed: real time)")
     parser.add_argument("--threads", type=int, default=None, help="MOHE_THREADS (default unset)")
     parser.add_argument("--workers", type=int, default=1, help="MOHE_INFERENCE_WORKERS")

@@ -15,12 +15,12 @@ from scenes import astronaut_bgr, scene_profile
 from support import REPO, make_settings, serving
 
 from app.api.app import create_app
-from app.api.state import DetectorSpec
 from app.calibration.store import save_profile
 from app.core.config import Settings
 from app.detection.detector import Detector
 from app.detection.provision import DEFAULT_MODEL_PATH, ensure_default_model
 from app.pipeline.estimate import DetectorLike
+from app.pipeline.service import DetectorSpec
 
 Loader = Callable[[DetectorSpec, Settings], DetectorLike]
 

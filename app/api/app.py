@@ -6,101 +6,40 @@ import asyncio
 import functools
 import logging
 from collections.abc import AsyncIterator
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 
-import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import JSONResponse
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import __version__
-from app.api.metrics import Metrics
 from app.api.observe import ObserveMiddleware
 from app.api.routes import cameras, estimate, health, stream
-from app.api.state import (
-    DetectorLoader,
-    DetectorSpec,
-    ServiceState,
-    TrackerLike,
-    detector_spec,
-    load_cameras,
-)
 from app.core.config import Settings, get_settings
-from app.core.errors import MoheError
-from app.geometry.profile import CameraProfile
-from app.pipeline.estimate import DetectorLike
+from app.core.errors import MoheError, error_body, validation_detail
+from app.core.metrics import Metrics
+from app.pipeline.service import DetectorLoader, MeasureService, load_detector
 
 log = logging.getLogger("mohe")
 
-
-def load_detector(spec: DetectorSpec, settings: Settings) -> DetectorLike:
-    """The real ONNX Runtime detector for a spec (the default loader)."""
-    from app.detection.detector import Detector
-
-    if not spec.model.is_file():
-        raise FileNotFoundError(
-            f"detector model {str(spec.model)!r} not found (MOHE_MODEL); run `make model` "
-            "or `mohe models fetch` to provision the embedded NanoDet model"
-        )
-    return Detector.from_path(
-        spec.model, input_size=spec.input_size, intra_op_threads=settings.threads,
-        providers=settings.providers or None,
-    )
+DOCS_ASSETS = "/docs-assets"
 
 
-def default_tracker(profile: CameraProfile) -> TrackerLike:
-    """A fresh per-stream height tracker, weighting frames by this camera's height."""
-    from app.tracking.tracker import DEFAULT_CAMERA_HEIGHT_M, HeightTracker
-
-    pose = profile.geometry().pose
-    return HeightTracker(camera_height_m=pose.height_m if pose else DEFAULT_CAMERA_HEIGHT_M)
-
-
-def build_state(settings: Settings, loader: DetectorLoader) -> ServiceState:
+def build_service(settings: Settings, loader: DetectorLoader = load_detector) -> MeasureService:
     """Load profiles and one detector session per distinct model (not yet warmed).
 
     Raises on a missing or broken model, and on a bad profile with MOHE_STRICT=1, so the
     server refuses to start with a clear message and a non-zero exit.
     """
-    state = ServiceState(settings=settings, metrics=Metrics(), tracker_factory=default_tracker)
-    state.cameras = load_cameras(settings.calibrations, strict=settings.strict)
-    for entry in state.cameras.values():
-        state.metrics.camera_up.labels(entry.id).set(1 if entry.profile is not None else 0)
-        if entry.profile is None:
-            continue
-        spec = detector_spec(entry.profile, settings.model)
-        if spec not in state.detectors:
-            state.detectors[spec] = loader(spec, settings)
-            state.metrics.model_info.labels(str(spec.model)).info(
-                {"name": spec.model.stem, "version": __version__}
-            )
-        entry.detector = spec
-        entry.model_name = spec.model.stem
-    if settings.default_camera is not None:
-        state.lookup(settings.default_camera)
-        state.default_camera = settings.default_camera
-    elif len(state.cameras) == 1:
-        state.default_camera = next(iter(state.cameras))
-    state.executor = ThreadPoolExecutor(
-        max_workers=settings.inference_workers, thread_name_prefix="mohe-infer"
-    )
-    state.admission = asyncio.Semaphore(settings.inference_workers + 1)
-    return state
-
-
-def warm_up(state: ServiceState) -> None:
-    """One detector run per camera at its own frame size and input mode; then ready."""
-    for entry in state.cameras.values():
-        if entry.profile is None:
-            continue
-        width, height = entry.profile.image_size
-        mode = entry.profile.detector.input_mode if entry.profile.detector else None
-        blank = np.zeros((height, width, 3), np.uint8)
-        state.detector_for(entry).detect(blank, input_mode=mode)
-    state.ready = True
+    service = MeasureService(settings, loader=loader)
+    report = service.load()
+    log.info("mohe loaded %s, %d model(s), default camera %s",
+             report.summary(), len(service.detectors), service.default_camera)
+    return service
 
 
 def _report_warm_up(url: str, future: asyncio.Future[None]) -> None:
@@ -114,48 +53,62 @@ def _report_warm_up(url: str, future: asyncio.Future[None]) -> None:
 
 
 def _error(status: int, code: str, detail: str) -> JSONResponse:
-    return JSONResponse({"error": code, "detail": detail}, status_code=status)
+    return JSONResponse(error_body(code, detail), status_code=status)
+
+
+def _offline_docs(app: FastAPI) -> None:
+    """Swagger UI from the assets the swagger-ui-bundle package ships: /docs works on a
+    camera network without internet access (FastAPI's default loads it from a CDN)."""
+    from swagger_ui_bundle import swagger_ui_path
+
+    app.mount(DOCS_ASSETS, StaticFiles(directory=str(swagger_ui_path)), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=app.openapi_url or "/openapi.json",
+            title=f"{app.title} — API",
+            swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+            swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+            swagger_favicon_url=f"{DOCS_ASSETS}/favicon-32x32.png",
+        )
 
 
 def create_app(
     settings: Settings | None = None,
     *,
     loader: DetectorLoader | None = None,
-    state: ServiceState | None = None,
+    service: MeasureService | None = None,
 ) -> FastAPI:
     """The service. ``loader`` builds a detector per model file (tests pass stand-ins);
-    ``state`` is one already built by `build_state` (`mohe serve` builds it before uvicorn
-    starts, so a startup failure is one clear line and an exit code, not a traceback)."""
+    ``service`` is one already built by `build_service` (`mohe serve` builds it before
+    uvicorn starts, so a startup failure is one clear line and an exit code)."""
     settings = settings or get_settings()
-    metrics_holder: dict[str, ServiceState] = {}
-    prepared = state
+    holder: dict[str, MeasureService] = {}
+    prepared = service
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        state = prepared or build_state(settings, loader or load_detector)
-        app.state.mohe = state
-        metrics_holder["state"] = state
-        loaded = sum(e.profile is not None for e in state.cameras.values())
-        log.info(
-            "mohe loaded %d camera(s) (%d in error), %d model(s), default camera %s; warming up",
-            loaded, len(state.cameras) - loaded, len(state.detectors), state.default_camera,
-        )
+        service = prepared or build_service(settings, loader or load_detector)
+        app.state.mohe = service
+        holder["service"] = service
         # /healthz answers at once; /readyz says 503 until every session has run once.
-        warming = asyncio.get_running_loop().run_in_executor(state.executor, warm_up, state)
+        warming = asyncio.get_running_loop().run_in_executor(service.executor, service.warm_up)
         url = f"http://{settings.host}:{settings.port}"
         warming.add_done_callback(functools.partial(_report_warm_up, url))
         try:
             yield
         finally:
-            if state.executor is not None:
-                state.executor.shutdown(wait=False, cancel_futures=True)
+            service.close()
 
     app = FastAPI(
         title="mohe",
         version=__version__,
         summary="Metric height of objects from a single camera (MOHE-Net).",
         lifespan=lifespan,
+        docs_url=None,
     )
+    _offline_docs(app)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
@@ -163,8 +116,8 @@ def create_app(
         )
 
     def current_metrics() -> Metrics | None:
-        state = metrics_holder.get("state")
-        return state.metrics if state is not None else None
+        service = holder.get("service")
+        return service.metrics if service is not None else None
 
     app.add_middleware(ObserveMiddleware, metrics=current_metrics)
 
@@ -178,11 +131,7 @@ def create_app(
 
     @app.exception_handler(RequestValidationError)
     async def invalid_option(request: Request, exc: RequestValidationError) -> JSONResponse:
-        parts = []
-        for err in exc.errors():
-            where = ".".join(str(p) for p in err.get("loc", ()) if p not in ("query", "path"))
-            parts.append(f"{where}: {err.get('msg')} (got {err.get('input')!r})")
-        return _error(422, "invalid_option", "; ".join(parts) or "invalid request")
+        return _error(422, "invalid_option", validation_detail(exc.errors()))
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:

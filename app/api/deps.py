@@ -8,8 +8,8 @@ from typing import Annotated
 from fastapi import Depends, Request
 from starlette.requests import HTTPConnection
 
-from app.api.state import ServiceState
 from app.core.errors import MoheError
+from app.pipeline.service import MeasureService
 
 
 class Unauthorized(MoheError):
@@ -19,15 +19,15 @@ class Unauthorized(MoheError):
     code = "unauthorized"
 
 
-def state_of(conn: HTTPConnection) -> ServiceState:
-    """The app's ServiceState (set by the lifespan)."""
-    state: ServiceState = conn.app.state.mohe
-    return state
+def service_of(conn: HTTPConnection) -> MeasureService:
+    """The app's MeasureService (set by the lifespan)."""
+    service: MeasureService = conn.app.state.mohe
+    return service
 
 
-async def get_state(request: Request) -> ServiceState:
-    """Dependency form of `state_of` (async: no thread-pool hop per request)."""
-    return state_of(request)
+async def get_service(request: Request) -> MeasureService:
+    """Dependency form of `service_of` (async: no thread-pool hop per request)."""
+    return service_of(request)
 
 
 def presented_key(conn: HTTPConnection) -> str | None:
@@ -55,8 +55,8 @@ def check_api_key(conn: HTTPConnection, expected: str | None) -> None:
 
 async def require_api_key(request: Request) -> None:
     """Dependency for every route but /healthz and /readyz."""
-    check_api_key(request, state_of(request).settings.api_key)
+    check_api_key(request, service_of(request).settings.api_key)
 
 
-State = Annotated[ServiceState, Depends(get_state)]
+Service = Annotated[MeasureService, Depends(get_service)]
 Authorized = Depends(require_api_key)

@@ -47,11 +47,6 @@ class EstimateResponse(BaseModel):
     method: Literal["mohe", "vertical"]
 
 
-class StreamMessage(EstimateResponse):
-    seq: int = Field(description="the client's frame number (sent or counted from 1)")
-    dropped: int = Field(description="frames replaced by newer ones so far (latest frame wins)")
-
-
 class ErrorResponse(BaseModel):
     error: str = Field(description="stable machine-readable code")
     detail: str = Field(description="what was wrong and what is allowed")

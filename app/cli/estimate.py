@@ -8,18 +8,20 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from app.core.names import INPUT_MODES, METHODS
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("estimate", help="measure the objects in images (no server needed)")
     p.add_argument("images", nargs="+", type=Path, help="JPEG/PNG/WebP/BMP files")
-    p.add_argument("--camera", help="camera id (profile file stem); default: the only or "
-                   "MOHE_DEFAULT_CAMERA")
+    p.add_argument("--camera", help="camera id (profile file stem) or a profile file path; "
+                   "default: the only camera or MOHE_DEFAULT_CAMERA")
     p.add_argument("--calibrations", type=Path, help="profiles folder (MOHE_CALIBRATIONS)")
     p.add_argument("--model", type=Path, help="ONNX model (MOHE_MODEL)")
     p.add_argument("--conf", type=float, help="confidence threshold c0")
     p.add_argument("--classes", help="comma-separated COCO class names")
-    p.add_argument("--method", choices=("auto", "mohe", "vertical"), default="auto")
-    p.add_argument("--input-mode", choices=("fixed", "native", "tiles"))
+    p.add_argument("--method", choices=METHODS, help="height method (default auto)")
+    p.add_argument("--input-mode", choices=INPUT_MODES, help="detector input mode")
     p.add_argument("--annotate", type=Path, metavar="OUT",
                    help="write the annotated JPEG (a folder when several images are given)")
     p.add_argument("--json", action="store_true",
@@ -52,16 +54,17 @@ def _print_table(image: Path, body: dict[str, Any]) -> None:
 
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
-    return {"conf": args.conf, "classes": args.classes, "method": args.method,
-            "input_mode": args.input_mode}
+    """The per-frame options given on the command line (absent ones left out)."""
+    given = {"conf": args.conf, "classes": args.classes, "method": args.method,
+             "input_mode": args.input_mode}
+    return {k: v for k, v in given.items() if v is not None}
 
 
 def _remote(args: argparse.Namespace) -> int:
-    import os
-
     from app.client import MoheAPIError, MoheClient
+    from app.core.config import Settings
 
-    key = args.api_key or os.environ.get("MOHE_API_KEY")
+    key = args.api_key or Settings().api_key
     many = len(args.images) > 1
     code = 0
     with MoheClient(args.url, api_key=key) as client:
@@ -82,61 +85,37 @@ def _remote(args: argparse.Namespace) -> int:
 
 
 def _local(args: argparse.Namespace) -> int:
-    from app.api.app import load_detector
-    from app.api.routes.estimate import split_classes
-    from app.api.state import detector_spec, load_cameras
     from app.core.config import Settings
     from app.core.errors import MoheError
-    from app.pipeline.annotate import draw_result, encode_jpeg
-    from app.pipeline.estimate import EstimateOptions, estimate_bytes
-    from app.pipeline.report import result_to_dict
+    from app.pipeline.options import EstimateOptions
+    from app.pipeline.service import MeasureService
 
-    settings = Settings()
-    folder = args.calibrations or settings.calibrations
-    cameras = load_cameras(folder, strict=False)
-    wanted = args.camera or settings.default_camera or (
-        next(iter(cameras)) if len(cameras) == 1 else None
-    )
-    if wanted is None or wanted not in cameras:
-        print(f"mohe: choose --camera from {', '.join(sorted(cameras)) or '(none)'} "
-              f"(profiles in {folder})", file=sys.stderr)
-        return 2
-    entry = cameras[wanted]
-    if entry.profile is None:
-        print(f"mohe: camera {wanted!r} failed to load: {entry.error}", file=sys.stderr)
-        return 2
-    profile = entry.profile
-    spec = detector_spec(profile, settings.model)
-    if args.model is not None:
-        spec = spec._replace(model=args.model)
+    overrides = {k: v for k, v in (("calibrations", args.calibrations), ("model", args.model))
+                 if v is not None}
+    settings = Settings(**overrides)
+    service = MeasureService(settings)
     try:
-        detector = load_detector(spec, settings)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"mohe: {exc}", file=sys.stderr)
-        return 2
-    try:
-        options = EstimateOptions(
-            conf=args.conf, classes=split_classes([args.classes] if args.classes else None),
-            method=args.method, input_mode=args.input_mode,
-        )
-    except MoheError as exc:
-        print(f"mohe: {exc.detail}", file=sys.stderr)
+        options = EstimateOptions.parse(_options(args))
+        service.load()
+        entry = service.resolve(args.camera)
+        service.detector_for(entry)
+    except (MoheError, FileNotFoundError, ValueError) as exc:
+        print(f"mohe: {getattr(exc, 'detail', exc)}", file=sys.stderr)
         return 2
     many = len(args.images) > 1
     code = 0
     for image in args.images:
         try:
-            bgr, result = estimate_bytes(image.read_bytes(), profile, detector, options,
-                                         max_pixels=settings.max_pixels)
+            measured = service.run(image.read_bytes(), entry, options, annotate=args.annotate
+                                   is not None)
         except (MoheError, OSError) as exc:
             print(f"mohe: {image}: {getattr(exc, 'detail', exc)}", file=sys.stderr)
             code = 1
             continue
-        body = result_to_dict(result, model=spec.model.stem)
-        if args.annotate is not None:
-            out = _annotate_path(args.annotate, image, many)
-            out.write_bytes(encode_jpeg(draw_result(bgr, result, profile.geometry().roi)))
-        print(json.dumps(body)) if args.json else _print_table(image, body)
+        if measured.jpeg is not None:
+            _annotate_path(args.annotate, image, many).write_bytes(measured.jpeg)
+        print(json.dumps(measured.body)) if args.json else _print_table(image, measured.body)
+    service.close()
     return code
 
 

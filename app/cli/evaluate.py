@@ -17,14 +17,15 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from app.core.names import INPUT_MODES
 from app.tracking.defaults import DEFAULT_HISTORY, DEFAULT_PITCH_SIGMA_DEG, TRACK_ESTIMATORS
 
 if TYPE_CHECKING:
     import numpy as np
     import numpy.typing as npt
 
-    from app.detection.detector import Detector
     from app.evaluation.runner import KittiFrame
+    from app.pipeline.service import MeasureService
 
 # The paper's formula is the default, as the issue's targets are stated for it.
 DEFAULT_METHOD = "mohe"
@@ -76,7 +77,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--classes", nargs="+", default=None, metavar="TYPE",
                    help="KITTI types to score (default: Car Van Truck Pedestrian "
                         "Person_sitting Cyclist)")
-    p.add_argument("--mode", choices=("fixed", "native", "tiles"), default="tiles",
+    p.add_argument("--mode", choices=INPUT_MODES, default="tiles",
                    help="detector input mode (default tiles)")
     p.add_argument("--method", choices=("mohe", "vertical", "auto"), default=DEFAULT_METHOD,
                    help="height method (default mohe, the paper's formula)")
@@ -162,7 +163,7 @@ def _evaluate(
         write_csv,
     )
     from app.evaluation.runner import detector_options, score_frames
-    from app.pipeline.estimate import EstimateOptions
+    from app.pipeline.options import EstimateOptions
     from app.tracking.tracker import HeightTracker
 
     if args.classes is not None:
@@ -172,9 +173,8 @@ def _evaluate(
                   f"choose from {' '.join(KITTI_FAMILY)}")
             return 2
     options = EstimateOptions(method=args.method, conf=args.conf, input_mode=args.mode)
-    detector = None
+    service = _service(args.model) if args.boxes == "detector" else _service(None)
     if args.boxes == "detector":
-        detector = _load_detector(args.model, args.mode)
         options = detector_options(options)
     tracker = None
     if tracking:
@@ -184,7 +184,8 @@ def _evaluate(
             history=args.history, estimator=args.track_height,
             pitch_sigma_deg=args.pitch_sigma, camera_height_m=abs(d) / np.hypot(np.hypot(a, b), c),
         )
-    results = list(score_frames(frames, planes, options, detector=detector, tracker=tracker,
+    results = list(score_frames(frames, planes, options, service=service,
+                                use_detector=args.boxes == "detector", tracker=tracker,
                                 input_mode=args.mode))
     scores = ObjectScores.concat([r.scores for r in results])
     ms = np.array([r.pipeline_ms for r in results])
@@ -218,9 +219,14 @@ def _estimator_words(args: argparse.Namespace) -> str:
             f"σθ {args.pitch_sigma}°")
 
 
-def _load_detector(model: Path | None, mode: str) -> Detector:
-    from app.detection.detector import Detector
-    from app.detection.provision import DEFAULT_MODEL_PATH, ensure_default_model
+def _service(model: Path | None) -> MeasureService:
+    """The measuring service on the given model, or on the embedded one (provisioned here
+    when missing), with MOHE_PROVIDERS / MOHE_THREADS as the server would use them."""
+    from app.core.config import Settings
+    from app.detection.provision import ensure_default_model
+    from app.pipeline.service import MeasureService
 
-    path = model if model is not None else ensure_default_model(DEFAULT_MODEL_PATH)
-    return Detector.from_path(path, input_mode=mode)
+    settings = Settings() if model is None else Settings(model=model)
+    if model is None:
+        ensure_default_model(settings.model)
+    return MeasureService(settings)

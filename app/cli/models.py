@@ -17,8 +17,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     fetch.add_argument("--force", action="store_true", help="provision again even if up to date")
     fetch.add_argument(
         "--dir", type=Path, default=None,
-        help="folder for nanodet-m.onnx and its sidecar (default: models/nanodet-m, or the "
-        "folder of $MOHE_MODEL)",
+        help="folder for nanodet-m.onnx and its sidecar (default: the folder of MOHE_MODEL, "
+        "MOHE_HOME/models/nanodet-m)",
     )
     fetch.add_argument(
         "--tarball", type=Path, default=None,
@@ -38,9 +38,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def _fetch(args: argparse.Namespace) -> int:
+    from app.core.config import Settings
     from app.detection import provision
 
-    path = provision.DEFAULT_MODEL_PATH if args.dir is None else args.dir / "nanodet-m.onnx"
+    path = Settings().model if args.dir is None else args.dir / "nanodet-m.onnx"
     try:
         provision.ensure_default_model(
             path,
@@ -55,10 +56,11 @@ def _fetch(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
+    from app.core.config import Settings
     from app.detection import provision
     from app.detection.detector import Detector
 
-    path = args.path or provision.DEFAULT_MODEL_PATH
+    path = args.path or Settings().model
     if not Path(path).is_file():
         print(f"mohe models info: no model at {path} (run `mohe models fetch`)", file=sys.stderr)
         return 1

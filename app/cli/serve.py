@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
+from typing import Any
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -18,34 +18,34 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    for flag, env in (("host", "MOHE_HOST"), ("port", "MOHE_PORT"),
-                      ("calibrations", "MOHE_CALIBRATIONS"), ("model", "MOHE_MODEL")):
-        value = getattr(args, flag)
-        if value is not None:
-            os.environ[env] = str(value)
-
     import uvicorn
     from pydantic import ValidationError
 
-    from app.api.app import build_state, create_app, load_detector
+    from app.api.app import build_service, create_app
     from app.core.config import Settings
+    from app.core.errors import validation_detail
 
+    flags: dict[str, Any] = {
+        name: value for name in ("host", "port", "calibrations", "model")
+        if (value := getattr(args, name)) is not None
+    }
     try:
-        settings = Settings()
+        # Flags win over MOHE_* variables: init values take precedence in pydantic-settings.
+        settings = Settings(**flags)
     except ValidationError as exc:
-        print(f"mohe: invalid settings:\n{exc}", file=sys.stderr)
+        print(f"mohe: invalid settings: {validation_detail(exc)}", file=sys.stderr)
         return 2
     logging.basicConfig(
         level=settings.log_level.upper(),
         format="%(asctime)s %(levelname)s %(name)s %(message)s",
     )
     try:
-        state = build_state(settings, load_detector)
+        service = build_service(settings)
     except Exception as exc:  # every startup failure: one line and a non-zero exit
         print(f"mohe: cannot start: {exc}", file=sys.stderr)
         return 2
     try:
-        app = create_app(settings, state=state)
+        app = create_app(settings, service=service)
         config = uvicorn.Config(
             app, host=settings.host, port=settings.port, log_level=settings.log_level,
             access_log=False, ws_max_size=int(settings.stream_max_message_mb * 1024 * 1024),

@@ -11,6 +11,18 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from app.detection.provision import DEFAULT_MODEL_PATH
 
+#: The folder the package was installed from: a source checkout (or the Docker image's
+#: /app) holds models/ and calibrations/ beside app/.
+_PACKAGE_ROOT = Path(__file__).resolve().parents[2]
+
+
+def default_home() -> Path:
+    """Where models/ and calibrations/ live when MOHE_HOME is not set: the checkout the
+    package runs from when it has them, else ~/.local/share/mohe."""
+    if (_PACKAGE_ROOT / "pyproject.toml").is_file() or (_PACKAGE_ROOT / "models").is_dir():
+        return _PACKAGE_ROOT
+    return Path.home() / ".local" / "share" / "mohe"
+
 
 class Settings(BaseSettings):
     """Service settings; every field maps to ``MOHE_<NAME>`` (e.g. ``MOHE_PORT``)."""
@@ -19,9 +31,21 @@ class Settings(BaseSettings):
 
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
-    calibrations: Path = Path("calibrations")
+    home: Path = Field(
+        default_factory=default_home,
+        description="folder holding models/ and calibrations/ (default: the checkout)",
+    )
+    # Relative paths given keep their meaning (the working directory); the defaults come
+    # from the home folder, so `mohe` works from any directory.
+    calibrations: Path = Field(
+        default_factory=lambda data: data["home"] / "calibrations",
+        description="profiles folder (default HOME/calibrations)",
+    )
     default_camera: str | None = None
-    model: Path = DEFAULT_MODEL_PATH
+    model: Path = Field(
+        default_factory=lambda data: data["home"] / DEFAULT_MODEL_PATH,
+        description="ONNX model (default HOME/models/nanodet-m/nanodet-m.onnx)",
+    )
     api_key: str | None = None
     max_upload_mb: float = Field(20.0, gt=0)
     max_pixels: int = Field(50_000_000, gt=0)

@@ -2,6 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+from pydantic import ValidationError
+
+#: Where FastAPI says a value came from: not part of the field's name for the user.
+_SOURCES = frozenset({"query", "path", "body", "header"})
+_SECRET_WORDS = ("key", "password", "secret", "token")
+
 
 class MoheError(Exception):
     """Base error: ``status`` (HTTP), ``code`` (stable, machine-readable), ``detail`` (human)."""
@@ -23,7 +32,7 @@ class MoheError(Exception):
 
     def to_dict(self) -> dict[str, str]:
         """The JSON error body every endpoint returns: {"error": code, "detail": message}."""
-        return {"error": self.code, "detail": self.detail}
+        return error_body(self.code, self.detail)
 
 
 class ImageError(MoheError):
@@ -80,3 +89,33 @@ class InferenceFailed(MoheError):
 
     status = 503
     code = "inference_failed"
+
+
+def validation_detail(
+    errors: ValidationError | Iterable[Mapping[str, Any]], *, allowed: Iterable[str] = ()
+) -> str:
+    """One line per problem, ``field: reason (got value)``, without pydantic's doc links.
+
+    Takes a pydantic ValidationError or the ``errors()`` list of one (FastAPI's
+    RequestValidationError gives the same dicts). ``allowed`` names the keys a model
+    takes, for the message about an unknown one.
+    """
+    items = errors.errors() if isinstance(errors, ValidationError) else errors
+    known = ", ".join(sorted(allowed))
+    parts = []
+    for err in items:
+        where = ".".join(str(p) for p in err.get("loc", ()) if p not in _SOURCES)
+        message = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+        if err.get("type") == "extra_forbidden":
+            message = "unknown key" + (f"; allowed: {known}" if known else "")
+        got = repr(err.get("input"))
+        got = got if len(got) <= 60 else got[:57] + "..."
+        if any(word in where.lower() for word in _SECRET_WORDS):
+            got = "a hidden value"  # a key or password never reaches a log or a terminal
+        parts.append(f"{where or 'value'}: {message} (got {got})")
+    return "; ".join(parts) or "invalid value"
+
+
+def error_body(code: str, detail: str) -> dict[str, str]:
+    """The JSON error body every endpoint and stream message carries."""
+    return {"error": code, "detail": detail}

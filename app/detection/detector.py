@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from app.core.names import INPUT_MODES
 from app.detection.coco import COCO80
 from app.detection.decoders import LAYOUTS, Candidates, decode, detect_layout
 from app.detection.letterbox import Placement, place
@@ -52,7 +53,6 @@ from app.detection.types import Detections
 FloatArray = npt.NDArray[np.float32]
 UInt8Image = npt.NDArray[np.uint8]
 
-INPUT_MODES = ("fixed", "native", "tiles")
 _DEFAULT_DYNAMIC_SIZE_PX = 640
 _EDGE_MARGIN_PX = 8.0  # model-input px: a box this close to an interior tile edge is cut
 _BUFFERS_PER_THREAD = 4

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -41,7 +41,9 @@ from app.evaluation.report import ObjectScores
 
 if TYPE_CHECKING:
     from app.geometry.profile import CameraProfile
-    from app.pipeline.estimate import DetectorLike, EstimateOptions, FrameResult
+    from app.pipeline.estimate import FrameResult
+    from app.pipeline.options import EstimateOptions
+    from app.pipeline.service import MeasureService
     from app.tracking.tracker import HeightTracker
 
 F64 = npt.NDArray[np.float64]
@@ -125,27 +127,27 @@ def score_frames(
     planes_cam0: Sequence[F64],
     options: EstimateOptions,
     *,
-    detector: DetectorLike | None = None,
+    service: MeasureService,
+    use_detector: bool = True,
     tracker: HeightTracker | None = None,
     input_mode: str | None = None,
 ) -> Iterator[FrameScore]:
-    """Measure and score each frame in order (``detector`` None: the labelled boxes).
+    """Measure and score each frame in order through ``service`` (the code /estimate runs):
+    the detector's boxes, or with ``use_detector`` False the labelled boxes.
 
     planes_cam0: one (4,) road plane per frame in camera-0 coordinates. ``tracker``, when
     given, sees every frame's result (feed one sequence to one tracker).
     """
     import cv2
 
-    from app.pipeline.estimate import estimate_frame, measure
-
     for frame, plane in zip(frames, planes_cam0, strict=True):
         profile = frame_profile(frame, plane, input_mode=input_mode)
         width, height = profile.image_size
-        if detector is None:
+        if not use_detector:
             start = time.perf_counter()
-            result = measure(
-                _label_detections(frame.labels), profile, replace(options, classes=None),
-                width=width, height=height,
+            result = service.measure_boxes(
+                _label_detections(frame.labels), profile,
+                options.model_copy(update={"classes": None}), width=width, height=height,
             )
             elapsed_ms = (time.perf_counter() - start) * 1000.0
             if tracker is not None:
@@ -159,17 +161,15 @@ def score_frames(
                 raise FileNotFoundError(f"{frame.image_path}: cannot read the image")
             bgr: npt.NDArray[np.uint8] = np.asarray(image, dtype=np.uint8)
             start = time.perf_counter()
-            result = estimate_frame(bgr, profile, detector, options)
+            result = service.run(bgr, profile, options, tracker=tracker).result
             elapsed_ms = (time.perf_counter() - start) * 1000.0
-            if tracker is not None:
-                result = tracker.update(result)
-            cand = _detector_candidates(result, profile, options)
-        yield FrameScore(_score(frame, cand, gt_boxes=detector is None), elapsed_ms)
+            cand = _detector_candidates(result, profile, options, service)
+        yield FrameScore(_score(frame, cand, gt_boxes=not use_detector), elapsed_ms)
 
 
 def detector_options(options: EstimateOptions) -> EstimateOptions:
     """The options with the classes the families need (vehicles, people and bicycles)."""
-    return replace(options, classes=DETECTOR_CLASSES)
+    return options.model_copy(update={"classes": DETECTOR_CLASSES})
 
 
 def _label_detections(labels: KittiLabels) -> Detections:
@@ -231,12 +231,11 @@ class _Candidates:
 
 
 def _detector_candidates(
-    result: FrameResult, profile: CameraProfile, options: EstimateOptions
+    result: FrameResult, profile: CameraProfile, options: EstimateOptions,
+    service: MeasureService,
 ) -> _Candidates:
     """The detections by family, plus riders: a person on a bicycle measured as one box,
     the union of both (riders are not tracked; the person box is no pedestrian then)."""
-    from app.pipeline.estimate import measure
-
     det = result.detections
     names = np.array(det.labels, dtype=object)
     person, bicycle = np.flatnonzero(names == "person"), np.flatnonzero(names == "bicycle")
@@ -247,8 +246,8 @@ def _detector_candidates(
         det.class_id[person[p_idx]],
         det.class_names,
     )
-    measured = measure(
-        riders, profile, replace(options, classes=("person",), conf=0.0),
+    measured = service.measure_boxes(
+        riders, profile, options.model_copy(update={"classes": ("person",), "conf": 0.0}),
         width=result.width, height=result.height,
     )
     riding = set(person[p_idx].tolist())

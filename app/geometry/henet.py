@@ -27,16 +27,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, cast
+from typing import cast
 
 import numpy as np
 import numpy.typing as npt
 
+from app.core.names import METHODS, MethodChoice
 from app.geometry.camera import CameraGeometry, Method
 
 F64 = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]
-MethodChoice = Literal["auto", "mohe", "vertical"]
 
 # Why a height is null, in order of precedence (the first that applies is reported).
 REASONS: tuple[str, ...] = (
@@ -232,8 +232,8 @@ def _resolve_method(geometry: CameraGeometry, method: MethodChoice) -> Method:
             "method 'vertical' needs a rigid ground (mount, plane or markers); this profile "
             "has only a free homography, use 'mohe' or 'auto'"
         )
-    if method not in ("mohe", "vertical"):
-        raise ValueError(f"method must be 'auto', 'mohe' or 'vertical', got {method!r}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     return method
 
 

@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator, model_validator
 
+from app.core.names import InputMode
 from app.geometry.camera import CameraGeometry, DistortionModel, apply_homography, undistort_points
 from app.geometry.compile import compile_profile, ground_pose
 from app.geometry.fitting import check_marker_layout
@@ -220,7 +221,7 @@ class DetectorOptions(BaseModel):
     model_config = _STRICT
 
     model: str | None = None
-    input_mode: Literal["fixed", "native", "tiles"] | None = None
+    input_mode: InputMode | None = None
     input_size: Annotated[int, Field(gt=0)] | None = None
 
 

@@ -14,10 +14,15 @@ _LINE = (0, 200, 255)
 
 
 def draw_result(
-    bgr: npt.NDArray[np.uint8], result: FrameResult, roi: npt.NDArray[np.float64] | None = None
+    result: FrameResult, bgr: npt.NDArray[np.uint8] | None = None
 ) -> npt.NDArray[np.uint8]:
-    """A copy of ``bgr`` (H, W, 3) with every object drawn; ``roi`` (M, 2) px is outlined."""
-    canvas = bgr.copy()
+    """A copy of the frame (H, W, 3) with every object drawn and the camera's ROI outlined,
+    both at this frame's scale. ``bgr`` defaults to the frame the result was measured on."""
+    frame = result.image_bgr if bgr is None else bgr
+    if frame is None:
+        raise ValueError("draw_result needs the frame: this result carries none")
+    canvas = frame.copy()
+    roi = result.geometry.roi
     scale = max(canvas.shape[0], canvas.shape[1]) / 1280.0
     thick = max(1, round(2 * scale))
     font = max(0.4, 0.6 * scale)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -15,12 +15,10 @@ from app.detection.types import Detections
 
 if TYPE_CHECKING:
     from app.detection.detector import DetectorOutput
-    from app.geometry.henet import HeightEstimates, MethodChoice
+    from app.geometry.camera import CameraGeometry
+    from app.geometry.henet import HeightEstimates
     from app.geometry.profile import CameraProfile
-
-METHODS = ("auto", "mohe", "vertical")
-INPUT_MODES = ("fixed", "native", "tiles")
-
+    from app.pipeline.options import EstimateOptions
 
 class DetectorLike(Protocol):
     """What the pipeline needs of a detector (app.detection.detector.Detector is one)."""
@@ -35,31 +33,13 @@ class DetectorLike(Protocol):
 
 
 @dataclass(frozen=True)
-class EstimateOptions:
-    """Per-request options; None falls back to the camera profile's value."""
-
-    conf: float | None = None
-    classes: tuple[str, ...] | None = None
-    method: MethodChoice = "auto"
-    input_mode: str | None = None
-    sigma_px: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.conf is not None and not (0.0 <= self.conf <= 1.0):
-            raise InvalidOption(f"conf must lie in [0, 1], got {self.conf}")
-        if self.method not in METHODS:
-            raise InvalidOption(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
-        if self.input_mode is not None and self.input_mode not in INPUT_MODES:
-            raise InvalidOption(
-                f"input_mode must be one of {', '.join(INPUT_MODES)}, got {self.input_mode!r}"
-            )
-        if self.sigma_px is not None and not (self.sigma_px > 0 and np.isfinite(self.sigma_px)):
-            raise InvalidOption(f"sigma_px must be a positive number, got {self.sigma_px}")
-
-
-@dataclass(frozen=True)
 class FrameResult:
-    """Heights of one frame; ``detections`` and ``heights`` are index-aligned (N boxes)."""
+    """Heights of one frame; ``detections`` and ``heights`` are index-aligned (N boxes).
+
+    geometry: the camera geometry the heights were measured with, scaled to this frame's
+    ``width`` × ``height`` (so its ROI is the one ``heights.in_roi`` was decided with).
+    image_bgr: the decoded frame (H, W, 3) uint8 when the pipeline decoded it, for drawing.
+    """
 
     camera: str
     width: int
@@ -67,9 +47,11 @@ class FrameResult:
     detections: Detections
     heights: HeightEstimates
     method: str
+    geometry: CameraGeometry
     timings_ms: dict[str, float] = field(default_factory=dict)
     track_id: npt.NDArray[np.int64] | None = None
     track_height_m: npt.NDArray[np.float64] | None = None
+    image_bgr: npt.NDArray[np.uint8] | None = field(default=None, repr=False)
 
 
 def resolve_classes(
@@ -86,6 +68,23 @@ def resolve_classes(
             f"{len(class_names)} classes, e.g. {', '.join(class_names[:5])}"
         )
     return np.array([index[name] for name in wanted], dtype=np.int64)
+
+
+def check_options(
+    options: EstimateOptions, profile: CameraProfile, class_names: Sequence[str]
+) -> npt.NDArray[np.int64] | None:
+    """Refuse options this camera cannot serve (InvalidOption, 422), before any work.
+
+    Returns the class ids to keep (None = every class), from the options or the profile.
+    """
+    if options.method == "vertical" and profile.geometry().pose is None:
+        raise InvalidOption(
+            f"method 'vertical' needs a rigid ground pose, and camera {profile.id!r} has a "
+            f"{profile.ground.kind} ground (a free homography, no pose); allowed methods for "
+            "this camera: auto, mohe"
+        )
+    wanted = options.classes if options.classes is not None else profile.classes
+    return resolve_classes(wanted, class_names)
 
 
 def measure(
@@ -106,10 +105,9 @@ def measure(
 
     timings = dict(timings_ms or {})
     start = time.perf_counter()
+    class_ids = check_options(options, profile, detections.class_names)
     conf = profile.confidence if options.conf is None else options.conf
-    wanted = options.classes if options.classes is not None else profile.classes
     keep = detections.confidence >= conf
-    class_ids = resolve_classes(wanted, detections.class_names)
     if class_ids is not None:
         keep &= np.isin(detections.class_id, class_ids)
     kept = detections[keep]
@@ -122,7 +120,6 @@ def measure(
     sigma = options.sigma_px if options.sigma_px is not None else profile.sigma_px
     heights = estimate_heights(kept.xyxy, geometry, method=options.method, sigma_px=sigma)
     timings["geometry"] = (time.perf_counter() - start) * 1000.0
-    timings["total"] = sum(v for k, v in timings.items() if k != "total")
     return FrameResult(
         camera=profile.id,
         width=width,
@@ -130,6 +127,7 @@ def measure(
         detections=kept,
         heights=heights,
         method=heights.method,
+        geometry=geometry,
         timings_ms=timings,
     )
 
@@ -147,7 +145,6 @@ def estimate_frame(
     input_mode = options.input_mode
     if input_mode is None and profile.detector is not None:
         input_mode = profile.detector.input_mode
-    start = time.perf_counter()
     try:
         output = detector.detect(image_bgr, input_mode=input_mode, conf=conf)
     except MoheError:
@@ -162,23 +159,4 @@ def estimate_frame(
         output.detections, profile, options,
         width=int(image_bgr.shape[1]), height=int(image_bgr.shape[0]), timings_ms=timings,
     )
-    result.timings_ms["total"] = decode_ms + (time.perf_counter() - start) * 1000.0
-    return result
-
-
-def estimate_bytes(
-    data: bytes,
-    profile: CameraProfile,
-    detector: DetectorLike,
-    options: EstimateOptions,
-    *,
-    max_pixels: int,
-) -> tuple[npt.NDArray[np.uint8], FrameResult]:
-    """Decode an encoded image (size checked from its header) and measure it.
-
-    Returns the decoded BGR frame (H, W, 3) uint8 and its result.
-    """
-    from app.pipeline.decode import decode_timed
-
-    frame, decode_ms = decode_timed(data, max_pixels=max_pixels)
-    return frame.bgr, estimate_frame(frame.bgr, profile, detector, options, decode_ms=decode_ms)
+    return replace(result, image_bgr=image_bgr)

@@ -7,11 +7,10 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 from scenes import encode, render_person, scene_profile
-from support import REPO, make_settings, serving
+from support import make_settings, serving
 
 from app.api.app import create_app
 from app.calibration.store import save_profile
-from app.detection.provision import DEFAULT_MODEL_PATH
 from app.geometry.profile import DetectorOptions
 
 
@@ -65,7 +64,7 @@ def test_profiles_choosing_a_detector_size_get_their_own_session(tmp_path: Path)
         state = client.app.state.mohe  # type: ignore[attr-defined]
         sizes = sorted(d.info.input_size for d in state.detectors.values())
         assert sizes == [320, 416]
-        assert client.get("/readyz").json()["models"] == [str(REPO / DEFAULT_MODEL_PATH)]
+        assert client.get("/readyz").json()["models"] == ["nanodet-m"]
         frame = encode(render_person(scene_profile(), distance_m=7.0, height_m=1.75))
         body = client.post("/estimate?camera=small", content=frame).json()
         assert body["objects"] and client.get("/cameras/small").json()["input_mode"] == "fixed"

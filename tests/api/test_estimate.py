@@ -18,7 +18,7 @@ from fastapi.testclient import TestClient
 from scenes import ASTRONAUT_BOX, astronaut_bgr, encode, render_person, scene_profile
 from support import StandInDetector, live_server, serving
 
-import app.api.routes.estimate as estimate_route
+import app.pipeline.service as service_module
 from app.detection.detector import Detector
 
 TRUE_HEIGHT_M = 1.75
@@ -139,7 +139,7 @@ def test_decoded_frames_in_memory_are_bounded(
     live = 0
     peak = 0
     lock = threading.Lock()
-    original = estimate_route.decode_timed
+    original = service_module.decode_image
 
     def tracked(data: bytes, *, max_pixels: int) -> Any:
         nonlocal live, peak
@@ -155,9 +155,9 @@ def test_decoded_frames_in_memory_are_bounded(
             live -= 1
         return out
 
-    original_finish = estimate_route.result_to_dict
-    monkeypatch.setattr(estimate_route, "decode_timed", tracked)
-    monkeypatch.setattr(estimate_route, "result_to_dict", release)
+    original_finish = service_module.result_to_dict
+    monkeypatch.setattr(service_module, "decode_image", tracked)
+    monkeypatch.setattr(service_module, "result_to_dict", release)
     slow = StandInDetector(detector, delay_s=0.2)
     with live_server(app_for(loader=lambda path, settings: slow)) as url:
 

@@ -10,9 +10,9 @@ from fastapi.testclient import TestClient
 from scenes import encode, render_person, scene_profile
 from support import StandInDetector
 
-from app.api.state import DetectorSpec
 from app.core.config import Settings
 from app.detection.detector import Detector
+from app.pipeline.service import DetectorSpec
 
 
 def test_healthz(client: TestClient) -> None:
@@ -66,7 +66,7 @@ def test_openapi_document(client: TestClient) -> None:
         "application/json",
     }
     params = {p["name"] for p in estimate["parameters"]}
-    assert params == {"camera", "conf", "classes", "method", "input_mode", "annotate"}
+    assert params == {"camera", "conf", "classes", "method", "input_mode", "sigma_px", "annotate"}
     assert {"400", "404", "413", "415", "422", "503"} <= set(estimate["responses"])
     schema = doc["components"]["schemas"]["MeasuredObject"]["properties"]
     assert {"height_m", "height_sigma_m", "distance_m", "in_roi", "foot_px"} <= set(schema)

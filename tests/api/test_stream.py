@@ -15,9 +15,9 @@ from support import StandInDetector, live_server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
-from app.api.state import DetectorSpec
 from app.core.config import Settings
 from app.detection.detector import Detector
+from app.pipeline.service import DetectorSpec
 
 
 @pytest.fixture(scope="module")

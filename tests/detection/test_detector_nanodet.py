@@ -8,6 +8,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
+from app.core.names import INPUT_MODES
 from app.detection.detector import Detector
 from app.detection.nms import pairwise_iou
 
@@ -62,7 +63,7 @@ def test_boxes_in_original_pixels_of_a_wide_frame(
     # The photo pasted at x=700 into a grey 1280x720 frame: the person moves by exactly that.
     frame = np.full((720, 1280, 3), 114, np.uint8)
     frame[100:612, 700:1212] = astronaut
-    for mode in ("fixed", "native", "tiles"):
+    for mode in INPUT_MODES:
         det = detector.detect(frame, input_mode=mode).detections
         shifted = det.xyxy - np.array([700, 100, 700, 100], np.float32)
         conf, iou = _best_person(shifted, det.labels, det.confidence)

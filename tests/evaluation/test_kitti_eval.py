@@ -7,12 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import REPO, make_settings
 
 from app.cli import main
 from app.evaluation.kitti import fit_label_plane, flat_plane, read_tracking_labels
 from app.evaluation.report import ObjectScores, class_statistics, whole_track_heights
 from app.evaluation.runner import object_frames, score_frames, tracking_frames
-from app.pipeline.estimate import EstimateOptions
+from app.pipeline.options import EstimateOptions
+from app.pipeline.service import MeasureService
 from app.tracking.tracker import HeightTracker
 
 KITTI = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti"
@@ -21,6 +23,7 @@ pytestmark = [
     pytest.mark.skipif(not (KITTI / "object").is_dir(), reason=f"no KITTI data at {KITTI}"),
 ]
 MOHE = EstimateOptions(method="mohe")
+SERVICE = MeasureService(make_settings(REPO / "calibrations"))
 
 
 def _object_scores(ground: str) -> ObjectScores:
@@ -29,7 +32,8 @@ def _object_scores(ground: str) -> ObjectScores:
         f.plane_cam0 if ground == "plane" and f.plane_cam0 is not None else flat_plane(1.65)
         for f in frames
     ]
-    return ObjectScores.concat([r.scores for r in score_frames(frames, planes, MOHE)])
+    scored = score_frames(frames, planes, MOHE, service=SERVICE, use_detector=False)
+    return ObjectScores.concat([r.scores for r in scored])
 
 
 def test_labelled_boxes_with_per_frame_plane() -> None:
@@ -62,16 +66,13 @@ def test_cli_writes_csv_with_every_object_and_plot(tmp_path: Path) -> None:
 
 @pytest.mark.model
 def test_detector_tiles_recall_and_error_on_cars_and_pedestrians() -> None:
-    from app.detection.detector import Detector
-    from app.detection.provision import DEFAULT_MODEL_PATH
     from app.evaluation.runner import detector_options
 
     frames = object_frames(KITTI / "object")
-    detector = Detector.from_path(DEFAULT_MODEL_PATH, input_mode="tiles")
     options = detector_options(EstimateOptions(method="mohe", input_mode="tiles"))
     scores = ObjectScores.concat([r.scores for r in score_frames(
         frames, [f.plane_cam0 for f in frames if f.plane_cam0 is not None], options,
-        detector=detector, input_mode="tiles",
+        service=SERVICE, input_mode="tiles",
     )])
     rows = {r.name: r for r in class_statistics(scores, types=("Car", "Pedestrian"))}
     assert rows["all"].recall >= 0.9
@@ -85,7 +86,8 @@ def test_tracking_ids_and_whole_track_heights_on_0001() -> None:
     # A labels-fitted plane: geometry-only upper bound, labelled boxes only.
     plane = fit_label_plane(labels)
     scores = ObjectScores.concat([r.scores for r in score_frames(
-        frames, [plane] * len(frames), MOHE, tracker=HeightTracker(),
+        frames, [plane] * len(frames), MOHE, service=SERVICE, use_detector=False,
+        tracker=HeightTracker(),
     )])
     assert len(scores) == 247
     # Most ground-truth tracks keep one tracker id from start to end.

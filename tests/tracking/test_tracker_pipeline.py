@@ -7,7 +7,8 @@ import pytest
 
 from app.detection.types import Detections
 from app.geometry.profile import CameraProfile, Ground, Intrinsics, Mount
-from app.pipeline.estimate import EstimateOptions, measure
+from app.pipeline.estimate import measure
+from app.pipeline.options import EstimateOptions
 from app.tracking.tracker import HeightTracker
 
 NAMES = ("person", "car")

@@ -8,11 +8,11 @@ import orjson
 from fastapi import APIRouter
 from fastapi.responses import Response
 
-from app.api.deps import Authorized, State
-from app.api.routes.estimate import _ERRORS
+from app.api.deps import Authorized, Service
+from app.api.routes.estimate import ERRORS
 from app.api.schemas import CameraList, CameraSummary, EstimateResponse
-from app.api.state import CameraEntry
 from app.core.errors import MoheError
+from app.pipeline.service import CameraEntry
 
 router = APIRouter(prefix="/cameras", tags=["cameras"], dependencies=[Authorized])
 
@@ -47,27 +47,27 @@ def summarise(entry: CameraEntry) -> CameraSummary:
 
 
 @router.get("", response_model=CameraList, summary="Every camera with its status")
-async def list_cameras(state: State) -> CameraList:
+async def list_cameras(service: Service) -> CameraList:
     return CameraList(
-        default_camera=state.default_camera,
-        cameras=[summarise(e) for e in state.cameras.values()],
+        default_camera=service.default_camera,
+        cameras=[summarise(e) for e in service.cameras.values()],
     )
 
 
 @router.get(
-    "/{camera_id}", response_model=CameraSummary, responses={404: _ERRORS[404]},
+    "/{camera_id}", response_model=CameraSummary, responses={404: ERRORS[404]},
     summary="One camera's profile summary, status, frames processed and recent fps",
 )
-async def get_camera(camera_id: str, state: State) -> CameraSummary:
-    return summarise(state.lookup(camera_id))
+async def get_camera(camera_id: str, service: Service) -> CameraSummary:
+    return summarise(service.lookup(camera_id))
 
 
 @router.get(
-    "/{camera_id}/latest", response_model=EstimateResponse, responses={404: _ERRORS[404]},
+    "/{camera_id}/latest", response_model=EstimateResponse, responses={404: ERRORS[404]},
     summary="The most recent result of this camera (from /estimate or /stream)",
 )
-async def latest(camera_id: str, state: State) -> Response:
-    entry = state.camera(camera_id)
+async def latest(camera_id: str, service: Service) -> Response:
+    entry = service.camera(camera_id)
     if entry.latest is None:
         raise NoResultYet(f"camera {camera_id!r} has processed no frame yet")
     return Response(orjson.dumps(entry.latest), media_type="application/json")

@@ -5,18 +5,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from dataclasses import dataclass, field, replace
-from typing import Any
+from dataclasses import dataclass, field
 
 import orjson
 from fastapi import APIRouter, WebSocket
+from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from app.api.deps import check_api_key, state_of
-from app.api.routes.estimate import run_frame, split_classes
-from app.api.state import CameraEntry, ServiceState
-from app.core.errors import MoheError
-from app.pipeline.estimate import EstimateOptions, resolve_classes
+from app.api.deps import check_api_key, service_of
+from app.core.errors import MoheError, validation_detail
+from app.pipeline.options import EstimateOptions, StreamMessage
+from app.pipeline.service import CameraEntry, MeasureService
 
 router = APIRouter()
 log = logging.getLogger("mohe")
@@ -25,8 +24,6 @@ log = logging.getLogger("mohe")
 CLOSE_UNSUPPORTED = 1003
 CLOSE_INVALID_PAYLOAD = 1007
 CLOSE_TOO_BIG = 1009
-_OPTION_KEYS = frozenset({"conf", "classes", "method", "input_mode", "sigma_px"})
-_MESSAGE_KEYS = _OPTION_KEYS | {"seq", "ack", "wait_for_ack"}
 
 
 class ProtocolViolation(Exception):
@@ -85,61 +82,38 @@ class StreamSession:
     acked: asyncio.Event = field(default_factory=asyncio.Event)
 
 
-def _integer(payload: dict[str, Any], key: str) -> int | None:
-    value = payload.pop(key, None)
-    if value is not None and (not isinstance(value, int) or isinstance(value, bool)):
-        raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, f"{key} must be an integer, got {value!r}")
-    return value
-
-
 def parse_text(text: str, session: StreamSession) -> int | None:
     """Apply a text message — a JSON object of options, ``wait_for_ack``, an ``ack`` and/or
-    the next frame's ``seq`` — to the session; returns that ``seq``."""
+    the next frame's ``seq`` (`StreamMessage`, parsed strictly) — to the session; returns
+    that ``seq``."""
     try:
-        payload = orjson.loads(text)
-    except orjson.JSONDecodeError as exc:
-        raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, f"text message is not JSON: {exc}") from exc
-    if not isinstance(payload, dict):
-        raise ProtocolViolation(CLOSE_UNSUPPORTED, "text messages must be JSON objects")
-    unknown = set(payload) - _MESSAGE_KEYS
-    if unknown:
-        raise ProtocolViolation(
-            CLOSE_INVALID_PAYLOAD,
-            f"unknown key(s) {', '.join(sorted(unknown))}; allowed: "
-            f"{', '.join(sorted(_MESSAGE_KEYS))}",
-        )
-    seq = _integer(payload, "seq")
-    if _integer(payload, "ack") is not None:
-        session.acked.set()
-    if "wait_for_ack" in payload:
-        wait = payload.pop("wait_for_ack")
-        if not isinstance(wait, bool):
+        message = StreamMessage.model_validate_json(text, strict=True)
+    except ValidationError as exc:
+        errors = exc.errors()
+        if errors and errors[0].get("type") == "json_invalid":
             raise ProtocolViolation(
-                CLOSE_INVALID_PAYLOAD, f"wait_for_ack must be true or false, got {wait!r}"
-            )
-        session.wait_for_ack = wait
-        if not wait:
+                CLOSE_INVALID_PAYLOAD, f"text message is not JSON: {errors[0].get('msg')}"
+            ) from exc
+        if errors and errors[0].get("type") == "model_type":
+            detail = "text messages must be JSON objects"
+            raise ProtocolViolation(CLOSE_UNSUPPORTED, detail) from exc
+        detail = validation_detail(exc, allowed=StreamMessage.model_fields)
+        raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, detail[:120]) from exc
+    if message.ack is not None:
+        session.acked.set()
+    if message.wait_for_ack is not None:
+        session.wait_for_ack = message.wait_for_ack
+        if not message.wait_for_ack:
             session.acked.set()
-    if "classes" in payload:
-        classes = payload["classes"]
-        if isinstance(classes, str):
-            classes = [classes]
-        if classes is not None and not (
-            isinstance(classes, list) and all(isinstance(c, str) for c in classes)
-        ):
-            detail = f"classes must be a string or a list of strings, got {classes!r}"
-            raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, detail[:120])
-        payload["classes"] = split_classes(classes)
-    try:
-        session.options = replace(session.options, **payload)
-    except (MoheError, TypeError) as exc:
-        raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, str(exc)[:120]) from exc
-    return seq
+    updates = message.updates()
+    if updates:
+        session.options = session.options.model_copy(update=updates)
+    return message.seq
 
 
 async def _receive(
     websocket: WebSocket, box: Mailbox, session: StreamSession, limit: int,
-    state: ServiceState, entry: CameraEntry,
+    service: MeasureService, entry: CameraEntry,
 ) -> None:
     counted = 0
     next_seq: int | None = None
@@ -151,7 +125,7 @@ async def _receive(
         if text is not None:
             seq = parse_text(text, session)
             try:
-                resolve_classes(session.options.classes, state.detector_for(entry).class_names)
+                service.check(entry, session.options)
             except MoheError as exc:
                 raise ProtocolViolation(CLOSE_INVALID_PAYLOAD, exc.detail[:120]) from exc
             next_seq = seq if seq is not None else next_seq
@@ -167,23 +141,19 @@ async def _receive(
         next_seq = None
         if box.put(seq, data):
             entry.frames_dropped += 1
-            state.metrics.dropped.labels(entry.id).inc()
+            service.metrics.dropped.labels(entry.id).inc()
 
 
 async def _process(
-    websocket: WebSocket, box: Mailbox, session: StreamSession, state: ServiceState,
+    websocket: WebSocket, box: Mailbox, session: StreamSession, service: MeasureService,
     entry: CameraEntry,
 ) -> None:
-    assert entry.profile is not None
-    factory = state.tracker_factory
-    tracker = factory(entry.profile) if factory is not None else None
+    tracker = service.new_tracker(entry)
     while (item := await box.take()) is not None:
         seq, data = item
         try:
-            body, _ = await run_frame(
-                state, entry, data, session.options, annotate=False, tracker=tracker
-            )
-            message = {"seq": seq, **body, "dropped": box.dropped}
+            measured = await service.run_async(data, entry, session.options, tracker=tracker)
+            message = {"seq": seq, **measured.body, "dropped": box.dropped}
         except MoheError as exc:
             message = {"seq": seq, "error": exc.to_dict(), "dropped": box.dropped}
         session.acked.clear()
@@ -193,12 +163,12 @@ async def _process(
 
 
 async def _process_or_close(
-    websocket: WebSocket, box: Mailbox, session: StreamSession, state: ServiceState,
+    websocket: WebSocket, box: Mailbox, session: StreamSession, service: MeasureService,
     entry: CameraEntry,
 ) -> None:
     """Run the processor; a bug in it ends this stream with 1011, never the server."""
     try:
-        await _process(websocket, box, session, state, entry)
+        await _process(websocket, box, session, service, entry)
     except (WebSocketDisconnect, asyncio.CancelledError):
         raise
     except Exception:
@@ -212,21 +182,21 @@ async def _process_or_close(
 @router.websocket("/stream")
 async def stream(websocket: WebSocket, camera: str | None = None) -> None:
     """Stream frames (binary messages); an optional first text message carries JSON options."""
-    state = state_of(websocket)
+    service = service_of(websocket)
     await websocket.accept()
     try:
-        check_api_key(websocket, state.settings.api_key)
-        entry = state.camera(camera)
+        check_api_key(websocket, service.settings.api_key)
+        entry = service.camera(camera)
     except MoheError as exc:
         await websocket.close(code=4000 + exc.status, reason=exc.detail[:120])
         return
     box = Mailbox()
     session = StreamSession()
-    limit = int(state.settings.stream_max_message_mb * 1024 * 1024)
-    state.metrics.active_streams.inc()
-    worker = asyncio.create_task(_process_or_close(websocket, box, session, state, entry))
+    limit = int(service.settings.stream_max_message_mb * 1024 * 1024)
+    service.metrics.active_streams.inc()
+    worker = asyncio.create_task(_process_or_close(websocket, box, session, service, entry))
     try:
-        await _receive(websocket, box, session, limit, state, entry)
+        await _receive(websocket, box, session, limit, service, entry)
     except ProtocolViolation as exc:
         with contextlib.suppress(Exception):
             await websocket.close(code=exc.code, reason=exc.reason[:120])
@@ -242,7 +212,7 @@ async def stream(websocket: WebSocket, camera: str | None = None) -> None:
         worker.cancel()
         with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
             await worker
-        state.metrics.active_streams.dec()
+        service.metrics.active_streams.dec()
         if websocket.client_state == WebSocketState.CONNECTED:
             with contextlib.suppress(Exception):
                 await websocket.close()

@@ -1,0 +1,521 @@
+"""The measuring service: the one orchestration of cameras, detector sessions and frames.
+
+Everything that measures goes through `MeasureService`: the HTTP routes, ``/stream``,
+``mohe estimate``, ``mohe eval`` and the benchmarks. It owns
+
+* the cameras: profiles loaded (and reloaded) from the calibrations folder, each with its
+  counters and latest result; a profile file or object can also be measured ad hoc;
+* the detector sessions: one per distinct (model, input size), shared by the cameras;
+* the frame path: bytes or a BGR array → decode → detect → measure → FrameResult, with
+  ``run`` (synchronous, for the CLI and eval) and ``run_async`` (the service's path: frames
+  admitted up to ``inference_workers + 1`` at once, decoding on a worker thread, the
+  detector on the inference executor);
+* listeners: callables told of every measured frame of a registered camera.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import logging
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from app.calibration.store import load_profile
+from app.core.config import Settings
+from app.core.errors import (
+    CameraUnavailable,
+    InferenceFailed,
+    NotReady,
+    UnknownCamera,
+    validation_detail,
+)
+from app.core.metrics import Metrics
+from app.detection.types import Detections
+from app.geometry.profile import CameraProfile
+from app.pipeline.decode import decode_image
+from app.pipeline.estimate import DetectorLike, FrameResult, check_options, estimate_frame, measure
+from app.pipeline.options import EstimateOptions
+from app.pipeline.report import result_to_dict
+
+log = logging.getLogger("mohe")
+
+_FPS_WINDOW_S = 10.0
+
+
+class TrackerLike(Protocol):
+    """Per-stream smoothing seam: fills track_id / track_height_m of each result."""
+
+    def update(self, result: FrameResult) -> FrameResult: ...
+
+
+class DetectorSpec(NamedTuple):
+    """One detector session: the model file and, for dynamic models, the fixed-mode size."""
+
+    model: Path
+    input_size: int | None = None
+
+
+def detector_spec(profile: CameraProfile, default_model: Path) -> DetectorSpec:
+    """The session a camera uses: its profile's model (or the default) and input size."""
+    options = profile.detector
+    model = Path(options.model) if options is not None and options.model else default_model
+    return DetectorSpec(model, options.input_size if options is not None else None)
+
+
+#: Builds the detector for a spec; tests swap in stand-ins (a slow one, a failing one).
+DetectorLoader = Callable[[DetectorSpec, Settings], DetectorLike]
+
+
+def load_detector(spec: DetectorSpec, settings: Settings) -> DetectorLike:
+    """The real ONNX Runtime detector for a spec (the default loader)."""
+    from app.detection.detector import Detector
+
+    if not spec.model.is_file():
+        raise FileNotFoundError(
+            f"detector model {str(spec.model)!r} not found (MOHE_MODEL); run `make model` "
+            "or `mohe models fetch` to provision the embedded NanoDet model"
+        )
+    return Detector.from_path(
+        spec.model, input_size=spec.input_size, intra_op_threads=settings.threads,
+        providers=settings.providers or None,
+    )
+
+
+def default_tracker(profile: CameraProfile) -> TrackerLike:
+    """A fresh per-stream height tracker, weighting frames by this camera's height."""
+    from app.tracking.tracker import DEFAULT_CAMERA_HEIGHT_M, HeightTracker
+
+    pose = profile.geometry().pose
+    return HeightTracker(camera_height_m=pose.height_m if pose else DEFAULT_CAMERA_HEIGHT_M)
+
+
+@dataclass
+class CameraEntry:
+    """One camera: its profile (or why it failed to load) and its live counters."""
+
+    id: str
+    path: Path | None
+    profile: CameraProfile | None = None
+    error: str | None = None
+    detector: DetectorSpec | None = None
+    frames_processed: int = 0
+    frames_dropped: int = 0
+    latest: dict[str, Any] | None = None
+    _stamps: deque[float] = field(default_factory=lambda: deque(maxlen=512))
+
+    @property
+    def status(self) -> str:
+        return "ready" if self.profile is not None else "error"
+
+    @property
+    def model_name(self) -> str | None:
+        """The detector model's name (its file stem)."""
+        return self.detector.model.stem if self.detector is not None else None
+
+    def record(self, body: dict[str, Any]) -> None:
+        """Count a processed frame and keep its response body as the latest result."""
+        self.frames_processed += 1
+        self.latest = body
+        self._stamps.append(time.monotonic())
+
+    def fps_recent(self) -> float:
+        """Frames per second over the last 10 s."""
+        now = time.monotonic()
+        recent = [t for t in self._stamps if now - t <= _FPS_WINDOW_S]
+        if len(recent) < 2:
+            return 0.0
+        span = max(now - recent[0], 1e-6)
+        return round(len(recent) / span, 2)
+
+
+def _load_error(exc: Exception) -> str:
+    """A profile's load failure in one line: the field and the reason, no doc links."""
+    from pydantic import ValidationError
+
+    if isinstance(exc, ValidationError):
+        return validation_detail(exc)
+    return f"{type(exc).__name__}: {exc}"
+
+
+def load_entry(path: Path, *, strict: bool = False) -> CameraEntry:
+    """One profile file as a camera entry; a bad file gives an entry in error.
+
+    With ``strict`` a bad file raises ValueError instead (MOHE_STRICT=1).
+    """
+    entry = CameraEntry(id=path.stem, path=path)
+    try:
+        entry.profile = load_profile(path)
+        entry.profile.geometry()
+    except Exception as exc:
+        if strict:
+            raise ValueError(f"camera profile {path} is invalid: {_load_error(exc)}") from exc
+        entry.error = _load_error(exc)
+    return entry
+
+
+@dataclass(frozen=True)
+class LoadReport:
+    """What a (re)load of the calibrations folder found."""
+
+    cameras: tuple[str, ...]
+    errors: dict[str, str]
+    added: tuple[str, ...] = ()
+    changed: tuple[str, ...] = ()
+    removed: tuple[str, ...] = ()
+
+    def summary(self) -> str:
+        """E.g. ``4 cameras, 1 in error: gate: ground.mount.height_m: …``."""
+        n = len(self.cameras)
+        text = f"{n} camera{'s' if n != 1 else ''}"
+        if self.errors:
+            details = "; ".join(f"{name}: {why}" for name, why in sorted(self.errors.items()))
+            text += f", {len(self.errors)} in error: {details}"
+        return text
+
+
+@dataclass(frozen=True, eq=False)
+class Measured:
+    """One frame through the service: the result, its JSON body and, when asked, the
+    annotated JPEG."""
+
+    result: FrameResult
+    body: dict[str, Any]
+    jpeg: bytes | None = None
+
+
+#: Told of every measured frame of a registered camera, on the thread that measured it:
+#: keep it quick and thread-safe (hand work to your own queue or loop).
+ResultListener = Callable[[CameraEntry, Measured], None]
+
+Camera = str | Path | CameraProfile | CameraEntry | None
+
+
+class MeasureService:
+    """Cameras, detector sessions and the frame path; see the module docstring.
+
+    ``loader`` builds a detector per spec (tests pass stand-ins); ``tracker_factory``
+    makes the per-stream tracker (`new_tracker`).
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        *,
+        loader: DetectorLoader = load_detector,
+        tracker_factory: Callable[[CameraProfile], TrackerLike] = default_tracker,
+        metrics: Metrics | None = None,
+    ) -> None:
+        self.settings = settings
+        self.loader = loader
+        self.tracker_factory = tracker_factory
+        self.metrics = metrics or Metrics()
+        self.cameras: dict[str, CameraEntry] = {}
+        self.detectors: dict[DetectorSpec, DetectorLike] = {}
+        self.default_camera: str | None = None
+        self.ready = False
+        self.executor = ThreadPoolExecutor(
+            max_workers=settings.inference_workers, thread_name_prefix="mohe-infer"
+        )
+        #: Frames decoded or in the detector at once (inference workers + 1): bounds the
+        #: decoded pixels held in memory whatever the number of requests and streams.
+        self.admission = asyncio.Semaphore(settings.inference_workers + 1)
+        self._listeners: list[ResultListener] = []
+
+    # -- cameras --------------------------------------------------------------------------
+
+    def load(self) -> LoadReport:
+        """Load every ``*.json`` profile of the calibrations folder and their detectors.
+
+        Raises on a missing folder or model, and on a bad profile with MOHE_STRICT=1, so a
+        server refuses to start with one clear line.
+        """
+        report = self.reload()
+        wanted = self.settings.default_camera
+        if wanted is not None:
+            self.lookup(wanted)
+            self.default_camera = wanted
+        elif len(self.cameras) == 1:
+            self.default_camera = next(iter(self.cameras))
+        return report
+
+    def reload(self) -> LoadReport:
+        """Read the calibrations folder again: new files are added, changed ones replaced
+        (counters kept), removed ones dropped. A file that no longer loads keeps the
+        camera's previous profile running and reports the error."""
+        folder = self.settings.calibrations
+        if not folder.is_dir():
+            raise FileNotFoundError(f"MOHE_CALIBRATIONS={str(folder)!r} is not a folder")
+        found = {p.stem: p for p in sorted(folder.glob("*.json"))}
+        added, changed, errors = [], [], {}
+        for camera_id, path in found.items():
+            fresh = load_entry(path, strict=self.settings.strict)
+            old = self.cameras.get(camera_id)
+            if fresh.error is not None:
+                errors[camera_id] = fresh.error
+                log.warning("camera %s: %s", camera_id, fresh.error)
+                if old is not None and old.profile is not None:
+                    continue  # keep serving the last good profile
+            if old is None:
+                added.append(camera_id)
+            elif old.profile != fresh.profile or old.error != fresh.error:
+                changed.append(camera_id)
+                fresh.frames_processed, fresh.frames_dropped = (
+                    old.frames_processed, old.frames_dropped
+                )
+                fresh.latest, fresh._stamps = old.latest, old._stamps
+            else:
+                continue
+            self.install(fresh)
+        removed = [c for c in self.cameras if c not in found]
+        for camera_id in removed:
+            self.remove(camera_id)
+        return LoadReport(
+            cameras=tuple(found), errors=errors, added=tuple(added), changed=tuple(changed),
+            removed=tuple(removed),
+        )
+
+    def install(self, entry: CameraEntry) -> None:
+        """Register (or replace) a camera, loading its detector session if new."""
+        if entry.profile is not None:
+            entry.detector = self._spec(entry.profile)
+            self._session(entry.detector)
+        self.cameras[entry.id] = entry
+        self.metrics.camera_up.labels(entry.id).set(1 if entry.profile is not None else 0)
+
+    def remove(self, camera_id: str) -> CameraEntry:
+        """Unregister a camera (its detector session stays for the others)."""
+        entry = self.cameras.pop(camera_id)
+        self.metrics.camera_up.remove(camera_id)
+        if self.default_camera == camera_id:
+            self.default_camera = None
+        return entry
+
+    def lookup(self, camera_id: str | None) -> CameraEntry:
+        """The entry for ``camera_id`` (or the default camera), whatever its status; 404 else."""
+        wanted = camera_id or self.default_camera
+        known = ", ".join(sorted(self.cameras)) or "(none loaded)"
+        if wanted is None:
+            raise UnknownCamera(
+                f"no camera given and no default camera; pass ?camera= one of {known}"
+            )
+        entry = self.cameras.get(wanted)
+        if entry is None:
+            shown = wanted if len(wanted) <= 64 else wanted[:64] + "…"
+            raise UnknownCamera(f"unknown camera {shown!r}; known: {known}")
+        return entry
+
+    def camera(self, camera_id: str | None) -> CameraEntry:
+        """The entry that serves ``camera_id``: 503 not ready or in error, 404 unknown."""
+        if not self.ready:
+            raise NotReady("the service is still loading profiles and detector sessions")
+        entry = self.lookup(camera_id)
+        if entry.profile is None:
+            raise CameraUnavailable(f"camera {entry.id!r} failed to load: {entry.error}")
+        return entry
+
+    def resolve(self, camera: Camera) -> CameraEntry:
+        """A registered camera by id (or the default), or an ad-hoc one from a profile file
+        path or a profile object (not registered: no counters, no listeners)."""
+        if isinstance(camera, CameraEntry):
+            return camera
+        if isinstance(camera, CameraProfile):
+            entry = CameraEntry(id=camera.id or "adhoc", path=None, profile=camera)
+        elif isinstance(camera, Path) or (
+            isinstance(camera, str) and camera not in self.cameras and camera.endswith(".json")
+        ):
+            path = Path(camera)
+            if not path.is_file():
+                raise UnknownCamera(f"no camera profile file at {str(path)!r}")
+            entry = load_entry(path)
+            if entry.profile is None:
+                raise CameraUnavailable(f"camera profile {path} is invalid: {entry.error}")
+        else:
+            entry = self.lookup(camera)
+            if entry.profile is None:
+                raise CameraUnavailable(f"camera {entry.id!r} failed to load: {entry.error}")
+            return entry
+        assert entry.profile is not None
+        entry.detector = self._spec(entry.profile)
+        return entry
+
+    def _spec(self, profile: CameraProfile) -> DetectorSpec:
+        return detector_spec(profile, self.settings.model)
+
+    def _session(self, spec: DetectorSpec) -> DetectorLike:
+        detector = self.detectors.get(spec)
+        if detector is None:
+            from app import __version__
+
+            detector = self.detectors[spec] = self.loader(spec, self.settings)
+            self.metrics.model_info.labels(spec.model.stem).info(
+                {"name": spec.model.stem, "version": __version__}
+            )
+        return detector
+
+    def detector_for(self, entry: CameraEntry) -> DetectorLike:
+        """The shared detector session serving this camera (loaded on first use)."""
+        assert entry.detector is not None, f"camera {entry.id!r} has no profile"
+        return self._session(entry.detector)
+
+    def new_tracker(self, entry: CameraEntry) -> TrackerLike:
+        """A fresh tracker for one stream of this camera."""
+        assert entry.profile is not None
+        return self.tracker_factory(entry.profile)
+
+    def warm_up(self) -> None:
+        """One detector run per camera at its own frame size and input mode; then ready."""
+        for entry in list(self.cameras.values()):
+            if entry.profile is None:
+                continue
+            width, height = entry.profile.image_size
+            mode = entry.profile.detector.input_mode if entry.profile.detector else None
+            blank = np.zeros((height, width, 3), np.uint8)
+            self.detector_for(entry).detect(blank, input_mode=mode)
+        self.ready = True
+
+    # -- frames ---------------------------------------------------------------------------
+
+    def add_listener(self, listener: ResultListener) -> None:
+        """Call ``listener(entry, measured)`` after every frame of a registered camera."""
+        self._listeners.append(listener)
+
+    def check(self, entry: CameraEntry, options: EstimateOptions) -> None:
+        """Refuse options this camera cannot serve (422) before the body is read."""
+        assert entry.profile is not None
+        check_options(options, entry.profile, self.detector_for(entry).class_names)
+
+    def run(
+        self,
+        image: bytes | npt.NDArray[np.uint8],
+        camera: Camera = None,
+        options: EstimateOptions | None = None,
+        *,
+        tracker: TrackerLike | None = None,
+        annotate: bool = False,
+    ) -> Measured:
+        """Measure one frame here and now: encoded bytes (size checked from the header) or
+        a BGR array (H, W, 3) uint8. Registered cameras count it and tell the listeners."""
+        entry = self.resolve(camera)
+        options = options or EstimateOptions()
+        self.check(entry, options)
+        start = time.perf_counter()
+        bgr, decode_ms = self._decode(image)
+        result = self._detect(bgr, entry, options, decode_ms)
+        return self._finish(entry, result, start, tracker=tracker, annotate=annotate)
+
+    def measure_boxes(
+        self,
+        detections: Detections,
+        camera: Camera,
+        options: EstimateOptions | None = None,
+        *,
+        width: int,
+        height: int,
+    ) -> FrameResult:
+        """Heights of given boxes (no detector): ``detections`` in pixels of a ``width`` ×
+        ``height`` frame of this camera (labelled boxes, riders in eval)."""
+        entry = self.resolve(camera)
+        assert entry.profile is not None
+        start = time.perf_counter()
+        result = measure(
+            detections, entry.profile, options or EstimateOptions(), width=width, height=height
+        )
+        result.timings_ms["total"] = (time.perf_counter() - start) * 1000.0
+        return result
+
+    async def run_async(
+        self,
+        data: bytes,
+        entry: CameraEntry,
+        options: EstimateOptions,
+        *,
+        tracker: TrackerLike | None = None,
+        annotate: bool = False,
+    ) -> Measured:
+        """The service's path for encoded bytes: decode on a worker thread, detect on the
+        inference executor, so one frame's decode overlaps another's session run."""
+        self.check(entry, options)
+        async with self.admission:
+            start = time.perf_counter()
+            bgr, decode_ms = await asyncio.to_thread(self._decode, data)
+            loop = asyncio.get_running_loop()
+            result = await loop.run_in_executor(
+                self.executor, functools.partial(self._detect, bgr, entry, options, decode_ms)
+            )
+            return await asyncio.to_thread(
+                self._finish, entry, result, start, tracker=tracker, annotate=annotate
+            )
+
+    def _decode(self, image: bytes | npt.NDArray[np.uint8]) -> tuple[npt.NDArray[np.uint8], float]:
+        if isinstance(image, np.ndarray):
+            return image, 0.0
+        start = time.perf_counter()
+        frame = decode_image(image, max_pixels=self.settings.max_pixels)
+        return frame.bgr, (time.perf_counter() - start) * 1000.0
+
+    def _detect(
+        self, bgr: npt.NDArray[np.uint8], entry: CameraEntry, options: EstimateOptions,
+        decode_ms: float,
+    ) -> FrameResult:
+        assert entry.profile is not None
+        try:
+            return estimate_frame(
+                bgr, entry.profile, self.detector_for(entry), options, decode_ms=decode_ms
+            )
+        except InferenceFailed:
+            self.metrics.failures.labels(entry.id).inc()
+            raise
+
+    def _finish(
+        self, entry: CameraEntry, result: FrameResult, start: float, *,
+        tracker: TrackerLike | None, annotate: bool,
+    ) -> Measured:
+        if tracker is not None:
+            result = tracker.update(result)
+        jpeg = None
+        if annotate:
+            from app.pipeline.annotate import draw_result, encode_jpeg
+
+            jpeg = encode_jpeg(draw_result(result))
+        result.timings_ms["total"] = (time.perf_counter() - start) * 1000.0
+        body = result_to_dict(result, model=entry.model_name or "")
+        measured = Measured(result, body, jpeg)
+        if self.cameras.get(entry.id) is entry:
+            self._count(entry, measured)
+        return measured
+
+    def _count(self, entry: CameraEntry, measured: Measured) -> None:
+        """Update the camera's counters and Prometheus series; tell the listeners."""
+        result = measured.result
+        entry.record(measured.body)
+        m = self.metrics
+        m.frames.labels(entry.id).inc()
+        for stage, ms in result.timings_ms.items():
+            m.stage_seconds.labels(stage).observe(ms / 1000.0)
+        m.inference_seconds.labels(entry.model_name or "").observe(
+            result.timings_ms.get("inference", 0.0) / 1000.0
+        )
+        measured_mask = np.isfinite(result.heights.height_m)
+        if measured_mask.any():
+            labels = np.asarray(result.detections.labels, dtype=object)[measured_mask]
+            names, counts = np.unique(labels.astype(str), return_counts=True)
+            for name, count in zip(names.tolist(), counts.tolist(), strict=True):
+                m.objects.labels(entry.id, name).inc(count)
+        for listener in self._listeners:
+            try:
+                listener(entry, measured)
+            except Exception:
+                log.exception("result listener %r failed on camera %s", listener, entry.id)
+
+    def close(self) -> None:
+        """Stop the inference executor (frames in flight are cancelled)."""
+        self.executor.shutdown(wait=False, cancel_futures=True)
