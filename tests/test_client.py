@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -35,12 +36,13 @@ def test_sync_client(url: str, frame_jpeg: bytes, tmp_path: Path) -> None:
         from_path = client.estimate(path, camera="scene")
         from_bytes = client.estimate(frame_jpeg, camera="scene", classes=["person"], conf=0.3)
         jpeg, annotated = client.estimate_annotated(path)
-        assert {c["id"] for c in client.cameras()["cameras"]} == {"scene", "mohe-paper-00"}
-        assert client.latest("scene")["camera"] == "scene"
+        assert {c.id for c in client.cameras().cameras} == {"scene", "mohe-paper-00"}
+        assert client.camera("scene").frames_processed == 3
+        assert client.latest("scene").camera == "scene"
         with pytest.raises(MoheAPIError) as info:
             client.estimate(frame_jpeg, camera="nope")
     assert info.value.status == 404 and info.value.code == "unknown_camera"
-    heights = [max(r["objects"], key=lambda o: o["confidence"])["height_m"]
+    heights = [max(r.objects, key=lambda o: o.confidence).height_m
                for r in (from_path, from_bytes, annotated)]
     assert heights[0] == heights[1] == heights[2] == pytest.approx(1.75, rel=0.05)
     assert cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR).shape == (720, 1280, 3)
@@ -50,18 +52,42 @@ def test_stream_helper(url: str, frame_jpeg: bytes) -> None:
     with MoheClient(url) as client, client.stream(camera="scene", method="mohe") as session:
         session.send(frame_jpeg, seq=41)
         result = session.recv(timeout=30)
-    assert result["seq"] == 41 and result["method"] == "mohe"
+    assert result.seq == 41 and result.error is None
+    assert result.frame is not None and result.frame.method == "mohe"
 
 
-def test_async_client(url: str, frame_jpeg: bytes) -> None:
-    async def go() -> tuple[dict, dict]:
+def test_async_client_has_every_method_of_the_sync_one(url: str, frame_jpeg: bytes) -> None:
+    async def go() -> tuple[Any, ...]:
         async with AsyncMoheClient(url) as client:
+            await client.wait_ready()
             one = await client.estimate(frame_jpeg, camera="scene")
+            jpeg, annotated = await client.estimate_annotated(frame_jpeg, camera="scene")
+            cameras = await client.cameras()
+            camera = await client.camera("scene")
+            latest = await client.latest("scene")
             async with client.stream(camera="scene") as session:
                 await session.send(frame_jpeg)
-                streamed = await session.recv()
-            return one, streamed
+                streamed = await session.recv(timeout=30)
+            with pytest.raises(MoheAPIError) as info:
+                await client.latest("nope")
+            return one, annotated, cameras, camera, latest, streamed, info.value, jpeg
 
-    one, streamed = asyncio.run(go())
-    assert streamed["seq"] == 1
-    assert [o["height_m"] for o in one["objects"]] == [o["height_m"] for o in streamed["objects"]]
+    one, annotated, cameras, camera, latest, streamed, error, jpeg = asyncio.run(go())
+    public = {n for n in dir(MoheClient) if not n.startswith("_")} - {"close"}
+    assert public == {n for n in dir(AsyncMoheClient) if not n.startswith("_")} - {"aclose"}
+    assert streamed.seq == 1 and streamed.frame is not None
+    heights = [o.height_m for o in one.objects]
+    assert heights == [o.height_m for o in streamed.frame.objects]
+    assert heights == [o.height_m for o in annotated.objects]
+    assert heights == [o.height_m for o in latest.objects]
+    assert {c.id for c in cameras.cameras} == {"scene", "mohe-paper-00"}
+    assert camera.frames_processed == 2 and error.status == 404
+    assert jpeg[:2] == b"\xff\xd8"
+
+
+def test_stream_errors_come_back_as_error_results(url: str) -> None:
+    with MoheClient(url) as client, client.stream(camera="scene") as session:
+        session.send(b"not an image", seq=7)
+        result = session.recv(timeout=30)
+    assert result.seq == 7 and result.frame is None
+    assert result.error is not None and result.error.error == "not_an_image"

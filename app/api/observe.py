@@ -30,6 +30,19 @@ def _request_id(scope: Scope) -> str:
     return uuid.uuid4().hex
 
 
+def _route_template(scope: Scope) -> str:
+    """The matched route's template for the metrics label, from what the router wrote into
+    this scope: an API route names itself; a plain route (/openapi.json) has a fixed path;
+    a mount (/docs-assets) is its prefix; nothing matched is "unmatched"."""
+    route = scope.get("route")
+    if route is not None:
+        return str(getattr(route, "path", "unmatched"))
+    if scope.get("endpoint") is None:
+        return "unmatched"
+    mount = scope.get("root_path", "")
+    return f"{mount}/{{path}}" if mount else str(scope["path"])
+
+
 class ObserveMiddleware:
     """Echo X-Request-ID, count requests by route template and status, log one line each."""
 
@@ -56,8 +69,7 @@ class ObserveMiddleware:
             await self.app(scope, receive, send_with_id)
         finally:
             elapsed = time.perf_counter() - start
-            # The router writes the matched route into this same scope.
-            template = getattr(scope.get("route"), "path", "unmatched")
+            template = _route_template(scope)
             metrics = self.metrics()
             if metrics is not None:
                 metrics.requests.labels(template, scope["method"], str(status)).inc()

@@ -71,11 +71,12 @@ def _remote(args: argparse.Namespace) -> int:
         for image in args.images:
             try:
                 if args.annotate is not None:
-                    jpeg, body = client.estimate_annotated(image, camera=args.camera,
-                                                           **_options(args))
+                    jpeg, result = client.estimate_annotated(image, camera=args.camera,
+                                                             **_options(args))
                     _annotate_path(args.annotate, image, many).write_bytes(jpeg)
                 else:
-                    body = client.estimate(image, camera=args.camera, **_options(args))
+                    result = client.estimate(image, camera=args.camera, **_options(args))
+                body = result.model_dump(mode="json")
             except (MoheAPIError, OSError) as exc:
                 print(f"mohe: {image}: {exc}", file=sys.stderr)
                 code = 1

@@ -38,7 +38,7 @@ import numpy.typing as npt
 from app.core.names import INPUT_MODES
 from app.detection.coco import COCO80
 from app.detection.decoders import LAYOUTS, Candidates, decode, detect_layout
-from app.detection.letterbox import Placement, place
+from app.detection.letterbox import Placement, boxes_to_frame, place
 from app.detection.nms import nms
 from app.detection.provision import sha256_file
 from app.detection.tiling import (
@@ -48,7 +48,7 @@ from app.detection.tiling import (
     tile_side_px,
     touches_interior_edge,
 )
-from app.detection.types import Detections
+from app.detection.types import NANODET_MEAN_BGR, NANODET_STD_BGR, Detections
 
 FloatArray = npt.NDArray[np.float32]
 UInt8Image = npt.NDArray[np.uint8]
@@ -96,9 +96,7 @@ class _Normalise:
 
 # NanoDet: BGR, the ImageNet statistics in BGR order (measured: RGB/255 is clearly worse).
 _NANODET_NORM = _Normalise(
-    False,
-    np.array([103.53, 116.28, 123.675], np.float32),
-    1.0 / np.array([57.375, 57.12, 58.395], np.float32),
+    False, np.array(NANODET_MEAN_BGR, np.float32), 1.0 / np.array(NANODET_STD_BGR, np.float32)
 )
 _YOLO_NORM = _Normalise(True, np.zeros(3, np.float32), np.full(3, 1 / 255, np.float32))
 
@@ -371,11 +369,8 @@ class Detector:
         height: int,
     ) -> Detections:
         """Candidates (input px, per batch item) -> merged Detections in frame px."""
-        origin = np.array([p.origin_px * 2 for p in placements], np.float32)
-        scale = np.array([p.scale * 2 for p in placements], np.float32)
-        pad = np.array([p.pad_px * 2 for p in placements], np.float32)
         b = cand.batch
-        xyxy = (cand.xyxy - pad[b]) / scale[b] + origin[b]
+        xyxy = boxes_to_frame(cand.xyxy, placements, b)
         xyxy = np.clip(xyxy, 0, np.array([width, height, width, height], np.float32))
         if grid is None:
             keep = nms(xyxy, cand.score, cand.class_id, iou=self.iou, max_det=self.max_det)

@@ -7,6 +7,7 @@ actually used (the rounded size over the original), not by the nominal ratio.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -32,25 +33,17 @@ class Placement:
     scale: tuple[float, float]
     pad_px: tuple[float, float]
 
-    def to_frame(self, xyxy: FloatArray) -> FloatArray:
-        """Model-input boxes (N, 4) px -> frame boxes (N, 4) px."""
-        ox, oy = self.origin_px
-        sx, sy = self.scale
-        px, py = self.pad_px
-        offset = np.array([px, py, px, py], np.float32)
-        scale = np.array([sx, sy, sx, sy], np.float32)
-        origin = np.array([ox, oy, ox, oy], np.float32)
-        return ((xyxy - offset) / scale + origin).astype(np.float32)
 
-    def to_input(self, xyxy: FloatArray) -> FloatArray:
-        """Frame boxes (N, 4) px -> model-input boxes (N, 4) px (the inverse of ``to_frame``)."""
-        ox, oy = self.origin_px
-        sx, sy = self.scale
-        px, py = self.pad_px
-        out = (xyxy - np.array([ox, oy, ox, oy], np.float32)) * np.array(
-            [sx, sy, sx, sy], np.float32
-        ) + np.array([px, py, px, py], np.float32)
-        return out.astype(np.float32)
+def boxes_to_frame(
+    xyxy: FloatArray, placements: Sequence[Placement], batch: npt.NDArray[np.int64]
+) -> FloatArray:
+    """Model-input boxes (N, 4) px -> frame boxes (N, 4) px, box k through
+    ``placements[batch[k]]`` (the inverse of each placement, vectorised over boxes)."""
+    origin = np.array([p.origin_px * 2 for p in placements], np.float32).reshape(-1, 4)
+    scale = np.array([p.scale * 2 for p in placements], np.float32).reshape(-1, 4)
+    pad = np.array([p.pad_px * 2 for p in placements], np.float32).reshape(-1, 4)
+    out: FloatArray = ((xyxy - pad[batch]) / scale[batch] + origin[batch]).astype(np.float32)
+    return out
 
 
 def place(

@@ -1,4 +1,4 @@
-"""Class-aware non-maximum suppression and the box overlap measures it and tile merging use."""
+"""Class-aware non-maximum suppression."""
 
 from __future__ import annotations
 
@@ -8,30 +8,6 @@ import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float32]
 IndexArray = npt.NDArray[np.int64]
-
-
-def pairwise_intersection(a: FloatArray, b: FloatArray) -> FloatArray:
-    """Intersection areas (N, M) px² of boxes a (N, 4) and b (M, 4), xyxy px."""
-    w = np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0])
-    h = np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1])
-    inter: FloatArray = np.clip(w, 0, None) * np.clip(h, 0, None)
-    return inter
-
-
-def box_area(xyxy: FloatArray) -> FloatArray:
-    """Areas (N,) px² of boxes (N, 4) xyxy px; zero for degenerate boxes."""
-    area: FloatArray = np.clip(xyxy[:, 2] - xyxy[:, 0], 0, None) * np.clip(
-        xyxy[:, 3] - xyxy[:, 1], 0, None
-    )
-    return area
-
-
-def pairwise_iou(a: FloatArray, b: FloatArray) -> FloatArray:
-    """Intersection over union (N, M) of boxes a (N, 4) and b (M, 4), xyxy px."""
-    inter = pairwise_intersection(a, b)
-    union = box_area(a)[:, None] + box_area(b)[None, :] - inter
-    iou: FloatArray = inter / np.maximum(union, 1e-9)
-    return iou
 
 
 def nms(

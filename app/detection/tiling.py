@@ -22,7 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from app.detection.nms import box_area, nms, pairwise_intersection
+from app.detection.boxes import box_area, box_intersection
+from app.detection.nms import nms
 
 FloatArray = npt.NDArray[np.float32]
 IndexArray = npt.NDArray[np.int64]
@@ -145,7 +146,7 @@ def merge_tile_boxes(
         return xyxy[:max_det], score[:max_det], class_id[:max_det]
 
     frag = np.flatnonzero(cut)
-    inter = pairwise_intersection(xyxy[frag], xyxy)
+    inter = box_intersection(xyxy[frag], xyxy)
     share = inter / np.maximum(box_area(xyxy[frag]), 1e-9)[:, None]
     # Two fragments of one object cut by the same edge: they intersect (in the overlap) and
     # agree on their extent along the edge, though neither holds most of the other.

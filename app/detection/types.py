@@ -11,6 +11,11 @@ import numpy.typing as npt
 FloatArray = npt.NDArray[np.float32]
 IntArray = npt.NDArray[np.int64]
 
+#: NanoDet's input normalisation, (pixel - mean) / std per BGR channel: the ImageNet
+#: statistics in BGR order, as the model was trained.
+NANODET_MEAN_BGR = (103.53, 116.28, 123.675)
+NANODET_STD_BGR = (57.375, 57.12, 58.395)
+
 
 @dataclass(frozen=True)
 class Detections:

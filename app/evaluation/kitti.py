@@ -7,7 +7,6 @@ with ``t = K⁻¹ · P2[:, 3]`` (about 6 cm to the right).
 
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -243,13 +242,18 @@ def plane_in_cam2(plane_cam0: F64, cam2_offset_m: F64) -> F64:
 
 def png_size(path: str | Path) -> tuple[int, int]:
     """(width, height) of a PNG from its header, without decoding the image."""
+    from app.core.errors import ImageError
+    from app.pipeline.decode import header_size, sniff_format
+
     path = Path(path)
     with path.open("rb") as handle:
         header = handle.read(24)
-    if len(header) < 24 or header[:8] != b"\x89PNG\r\n\x1a\n" or header[12:16] != b"IHDR":
-        raise KittiFormatError(f"{path}: not a PNG file")
-    width, height = struct.unpack(">II", header[16:24])
-    return int(width), int(height)
+    try:
+        if sniff_format(header) != "png":
+            raise ImageError("not a PNG")
+        return header_size(header, "png")
+    except ImageError as exc:
+        raise KittiFormatError(f"{path}: not a PNG file ({exc.detail})") from exc
 
 
 def mean_plane(planes: npt.ArrayLike) -> F64:

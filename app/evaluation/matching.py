@@ -17,7 +17,8 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from app.tracking.association import box_area, box_intersection, box_iou, greedy_match
+from app.detection.boxes import box_area, box_intersection, box_iou
+from app.tracking.association import greedy_match
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]

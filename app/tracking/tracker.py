@@ -45,7 +45,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from app.tracking.association import box_iou, greedy_match
+from app.detection.boxes import box_iou
+from app.tracking.association import greedy_match
 from app.tracking.defaults import DEFAULT_HISTORY, DEFAULT_PITCH_SIGMA_DEG, TRACK_ESTIMATORS
 from app.tracking.robust import huber_location
 

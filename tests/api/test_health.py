@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable
 
@@ -73,3 +74,20 @@ def test_openapi_document(client: TestClient) -> None:
     for path in ("/cameras", "/cameras/{camera_id}", "/cameras/{camera_id}/latest",
                  "/healthz", "/readyz", "/metrics"):
         assert path in doc["paths"]
+
+
+def test_docs_work_offline_and_are_counted_by_route(client: TestClient) -> None:
+    page = client.get("/docs")
+    assert page.status_code == 200
+    # Every asset the page loads is served by mohe itself: no CDN on a camera network.
+    assets = re.findall(r'(?:src|href)="([^"]+)"', page.text)
+    assert assets and all(a.startswith("/") for a in assets), assets
+    for asset in assets:
+        assert client.get(asset).status_code == 200, asset
+    client.get("/openapi.json")
+    text = client.get("/metrics").text
+    assert 'route="/docs"' in text and 'route="/openapi.json"' in text
+    assert 'route="/docs-assets/{path}"' in text
+    client.get("/no-such-page")
+    assert 'mohe_requests_total{method="GET",route="unmatched",status="404"}' in client.get(
+        "/metrics").text

@@ -9,8 +9,8 @@ import numpy.typing as npt
 import pytest
 
 from app.core.names import INPUT_MODES
+from app.detection.boxes import box_iou
 from app.detection.detector import Detector
-from app.detection.nms import pairwise_iou
 
 pytestmark = pytest.mark.model
 
@@ -22,7 +22,7 @@ def _best_person(det_xyxy: npt.NDArray[np.float32], labels: list[str],
     """(confidence, IoU with the reference box) of the person that overlaps it most."""
     person = np.array([label == "person" for label in labels])
     assert person.any(), f"no person among {labels}"
-    iou = pairwise_iou(det_xyxy[person], ASTRONAUT_PERSON_XYXY)[:, 0]
+    iou = box_iou(det_xyxy[person], ASTRONAUT_PERSON_XYXY)[:, 0]
     best = int(iou.argmax())
     return float(conf[person][best]), float(iou[best])
 

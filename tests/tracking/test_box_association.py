@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.tracking.association import box_iou, greedy_match
+from app.detection.boxes import box_iou
+from app.tracking.association import greedy_match
 
 
 def test_iou_matrix_values_and_shape() -> None:

@@ -10,9 +10,9 @@ from fastapi.responses import Response
 
 from app.api.deps import Authorized, Service
 from app.api.routes.estimate import ERRORS
-from app.api.schemas import CameraList, CameraSummary, EstimateResponse
 from app.core.errors import MoheError
 from app.pipeline.service import CameraEntry
+from app.schemas import CameraList, CameraSummary, EstimateResponse
 
 router = APIRouter(prefix="/cameras", tags=["cameras"], dependencies=[Authorized])
 

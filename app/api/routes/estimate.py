@@ -10,8 +10,8 @@ from fastapi.responses import Response
 
 from app.api.body import image_bytes
 from app.api.deps import Authorized, Service
-from app.api.schemas import ErrorResponse, EstimateResponse
 from app.pipeline.options import EstimateQuery
+from app.schemas import ErrorResponse, EstimateResponse
 
 router = APIRouter(dependencies=[Authorized])
 

@@ -7,7 +7,7 @@ from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from app.api.deps import Authorized, Service
-from app.api.schemas import Health, Readiness
+from app.schemas import Health, Readiness
 
 router = APIRouter(tags=["health"])
 

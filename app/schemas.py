@@ -1,4 +1,5 @@
-"""Response models: the OpenAPI document's description of what each endpoint returns."""
+"""The wire format: what each endpoint returns (the OpenAPI document's models), shared by
+the server and app.client."""
 
 from __future__ import annotations
 
@@ -83,3 +84,13 @@ class Readiness(BaseModel):
     cameras_error: int
     models: list[str]
     detail: str | None = None
+
+
+class StreamResult(BaseModel):
+    """One /stream message as the client reads it: the frame's ``seq``, the frames dropped
+    so far, and either the measured frame or the error that frame got."""
+
+    seq: int = Field(description="the client's frame number (sent or counted from 1)")
+    dropped: int = Field(description="frames replaced by newer ones so far (latest frame wins)")
+    frame: EstimateResponse | None = None
+    error: ErrorResponse | None = None
