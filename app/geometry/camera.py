@@ -89,6 +89,9 @@ class CameraGeometry:
     pose: the rigid camera pose over a flat ground, or None for a free homography.
     roi: (M, 2) polygon in undistorted pixels, or None for the whole frame.
     sigma_px: image noise on the box points used for ``height_sigma_m``.
+    survey_homography: (3, 3) undistorted pixels -> the surveyed ground frame (a markers
+        profile's own x, z, as measured on site), or None: ground positions are then
+        reported relative to the camera.
     Derived: K_inv; ray_to_ground (3, 3) = ±H·K; roi_edges, the ROI ready for tests.
     """
 
@@ -101,6 +104,7 @@ class CameraGeometry:
     pose: GroundPose | None
     roi: F64 | None = None
     sigma_px: float = 1.0
+    survey_homography: F64 | None = None
     K_inv: F64 = field(init=False, repr=False)
     ray_to_ground: F64 = field(init=False, repr=False)
     roi_edges: PolygonEdges | None = field(init=False, repr=False)
@@ -173,4 +177,8 @@ class CameraGeometry:
             pose=self.pose,
             roi=roi,
             sigma_px=self.sigma_px,
+            survey_homography=(
+                None if self.survey_homography is None
+                else self.survey_homography @ np.linalg.inv(S)
+            ),
         )

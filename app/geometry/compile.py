@@ -36,6 +36,7 @@ def compile_profile(profile: CameraProfile) -> CameraGeometry:
     g = profile.ground
     position = None if g.camera_position is None else np.array(g.camera_position, float)
     pose = ground_pose(g)
+    survey = None
     if g.homography is not None:
         H = np.array(g.homography, dtype=np.float64)
     elif g.markers is not None:
@@ -47,6 +48,7 @@ def compile_profile(profile: CameraProfile) -> CameraGeometry:
             threshold_px=g.pnp_threshold_px or 4.0,
         )
         H, pose = fit.homography.homography, fit.pose.ground
+        survey = H
         if position is None:
             position = -fit.pose.camera_xz_m
     else:
@@ -62,4 +64,5 @@ def compile_profile(profile: CameraProfile) -> CameraGeometry:
         pose=pose,
         roi=None if profile.roi is None else np.array(profile.roi, dtype=np.float64),
         sigma_px=profile.sigma_px,
+        survey_homography=survey,
     )

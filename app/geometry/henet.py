@@ -19,8 +19,9 @@ up, f = 1000 px, a 1.75 m person straight ahead at 5 / 10 / 20 / 40 m, mohe's er
 −1.4 / −0.3 / +0.2 / +0.5 % at 5° pitch, −1.2 / +0.9 / +2.0 / +2.5 % at 10° and
 +0.6 / +3.7 / +5.4 / +6.3 % at 15°; vertical is exact.
 
-``ground_xz_m``: for a rigid ground, x right and z forward on the ground from the point
-below the camera; for a free homography, H's output plus A0 (the paper's frame).
+``ground_xz_m``: for a mount or plane ground, x right and z forward on the ground from the
+point below the camera; for a free homography, H's output plus A0 (the paper's frame); for
+ground markers, the markers' own frame, as surveyed (the foot through their homography).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.core.names import METHODS, MethodChoice
-from app.geometry.camera import CameraGeometry, Method
+from app.geometry.camera import CameraGeometry, Method, apply_homography
 
 F64 = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]
@@ -83,13 +84,6 @@ class HeightEstimates:
 
     def __len__(self) -> int:
         return int(self.height_m.shape[0])
-
-
-def foot_head_from_boxes(boxes_xyxy: npt.ArrayLike) -> tuple[F64, F64]:
-    """Bottom-middle and top-middle points of (N, 4) x1 y1 x2 y2 boxes -> two (N, 2) arrays."""
-    points = _box_points(boxes_xyxy)
-    n = len(points) // 2
-    return points[:n], points[n:]
 
 
 def _box_points(boxes_xyxy: npt.ArrayLike) -> F64:
@@ -183,6 +177,11 @@ def _estimate(
         height_sigma = np.zeros(n)
 
     foot_u, head_u = undistorted[:n], undistorted[n : 2 * n]
+    if geometry.survey_homography is not None:
+        # A markers profile reports positions in the markers' own frame, as surveyed.
+        mapped = apply_homography(geometry.survey_homography, foot_u)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ground = mapped[:, :2] / mapped[:, 2:]
     roi = geometry.roi_edges
     in_roi = np.ones(n, dtype=bool) if roi is None else roi.contains(foot_u)
     fine = height >= 0.0  # False for negative and NaN heights

@@ -46,12 +46,6 @@ class PolygonEdges:
         return inside
 
 
-def points_in_polygon(points: F64, polygon: F64) -> npt.NDArray[np.bool_]:
-    """Even-odd rule: which of the (N, 2) points lie inside the (M, 2) polygon -> (N,) bool."""
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    return PolygonEdges.from_vertices(polygon).contains(pts)
-
-
 def polygon_self_intersects(polygon: F64) -> bool:
     """True where two non-adjacent edges of the closed (M, 2) polygon touch or cross."""
     a = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import struct
-import time
 from dataclasses import dataclass
 
 import cv2
@@ -181,10 +180,3 @@ def decode_image(data: bytes, *, max_pixels: int) -> Frame:
             "its header declares"
         )
     return Frame(bgr=bgr, format=fmt)
-
-
-def decode_timed(data: bytes, *, max_pixels: int) -> tuple[Frame, float]:
-    """`decode_image` and how long it took, in milliseconds."""
-    start = time.perf_counter()
-    frame = decode_image(data, max_pixels=max_pixels)
-    return frame, (time.perf_counter() - start) * 1000.0

@@ -10,7 +10,6 @@ from geometry_synthetic import project
 from app.geometry.camera import apply_homography
 from app.geometry.fitting import (
     check_marker_layout,
-    fit_homography_dlt,
     fit_homography_ransac,
     fit_markers,
     hartley_normalisation,
@@ -40,14 +39,13 @@ def test_hartley_normalisation_centres_and_scales() -> None:
     np.testing.assert_allclose(np.column_stack([pts, np.ones(50)]) @ T.T[:, :2], n, atol=1e-12)
 
 
-def test_dlt_is_exact_without_noise_and_agrees_with_opencv() -> None:
+def test_fit_is_exact_without_noise() -> None:
     pose = GroundPose.from_mount(2.0, 12.0, 3.0)
     ground = grid((-3, 3), (4, 15), 5)
     pixels = ground_to_pixels(pose, ground)
-    H = fit_homography_dlt(pixels, ground)
-    assert homography_transfer_error(H, pixels, ground).max() < 1e-9
-    H_cv, _ = cv2.findHomography(pixels, ground, 0)
-    np.testing.assert_allclose(H / H[2, 2], H_cv / H_cv[2, 2], rtol=1e-4)
+    H = fit_homography_ransac(pixels, ground)
+    assert H is not None
+    assert homography_transfer_error(H, pixels, ground).max() < 1e-6  # a micrometre
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -59,17 +57,17 @@ def test_ransac_recovers_h_from_noisy_markers_with_outliers(seed: int) -> None:
     pixels = ground_to_pixels(pose, ground) + rng.normal(0, 2.0, (36, 2))
     outliers = rng.choice(36, 7, replace=False)  # 20 %
     pixels[outliers] += rng.uniform(40, 120, (7, 2)) * rng.choice([-1, 1], (7, 2))
-    H = fit_homography_ransac(pixels, ground, threshold_m=0.05, seed=seed)
+    H = fit_homography_ransac(pixels, ground, threshold_m=0.05)
     assert H is not None
     inside = grid((-2, 2), (3, 7), 25)
     err = homography_transfer_error(H, ground_to_pixels(pose, inside), inside)
     assert np.sqrt(np.mean(err**2)) < 0.01  # RMS over the marker area
     assert err.max() < 0.025
-    # About as good as cv2's own RANSAC on the same data (its threshold also in metres).
+    # The normalisation matters: OpenCV on raw pixels and metres does no better.
     H_cv, _ = cv2.findHomography(pixels, ground, cv2.RANSAC, 0.05)
     inside_px = ground_to_pixels(pose, inside)
     err_cv = homography_transfer_error(np.asarray(H_cv, float), inside_px, inside)
-    assert np.sqrt(np.mean(err**2)) <= 1.5 * np.sqrt(np.mean(err_cv**2))
+    assert np.sqrt(np.mean(err**2)) <= 1.05 * np.sqrt(np.mean(err_cv**2))
 
 
 @pytest.mark.parametrize(

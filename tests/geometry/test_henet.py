@@ -17,7 +17,6 @@ from app.geometry.henet import (
     REASONS,
     estimate_heights,
     estimate_heights_from_points,
-    foot_head_from_boxes,
 )
 from app.geometry.pose import GroundPose
 
@@ -229,7 +228,7 @@ def test_empty_input_gives_empty_arrays(name: str, method: str) -> None:
 
 def test_box_shape_is_checked() -> None:
     with pytest.raises(ValueError, match=r"\(N, 4\)"):
-        foot_head_from_boxes(np.zeros((3, 3)))
+        estimate_heights(np.zeros((3, 3)), load_profile(CALIBRATIONS / "kitti.json").geometry())
 
 
 coordinate = st.floats(min_value=-2000, max_value=4000, allow_nan=False)

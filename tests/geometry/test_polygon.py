@@ -6,7 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
-from app.geometry.polygon import points_in_polygon, polygon_self_intersects
+from app.geometry.polygon import PolygonEdges, polygon_self_intersects
+
+
+def points_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    return PolygonEdges.from_vertices(polygon).contains(points.reshape(-1, 2))
 
 PAPER_ROI = np.array([(0, 720), (0, 421), (82, 402), (329, 358), (428, 340), (480, 332),
                       (559, 332), (819, 336), (869, 347), (964, 366), (1197, 414), (1280, 433),

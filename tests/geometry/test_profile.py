@@ -193,6 +193,12 @@ def test_markers_profile_fits_both_ways_and_defaults_to_vertical() -> None:
     assert vertical.height_m[0] == pytest.approx(1.8, rel=2e-3)
     assert mohe.height_m[0] == pytest.approx(1.8, rel=0.02)
     assert mohe.distance_m[0] == pytest.approx(10.0, rel=1e-6)
+    # Positions come back in the markers' own frame, as surveyed (z offset by 3 m there),
+    # whichever method measured the height, and at any frame size.
+    for est in (vertical, mohe):
+        np.testing.assert_allclose(est.ground_xz_m[0], [0.5, 13.0], atol=1e-6)
+    half = estimate_heights(box / 2 - 0.25, g.scaled_to(640, 360), sigma_px=0)
+    np.testing.assert_allclose(half.ground_xz_m[0], [0.5, 13.0], atol=1e-6)
 
 
 def test_markers_are_fitted_once_per_load(monkeypatch: pytest.MonkeyPatch) -> None:
