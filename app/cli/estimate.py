@@ -99,7 +99,7 @@ def _local(args: argparse.Namespace) -> int:
         options = EstimateOptions.parse(_options(args))
         service.load()
         entry = service.resolve(args.camera)
-        service.detector_for(entry)
+        service.check(entry, options)  # an option this camera cannot serve: one line, exit 2
     except (MoheError, FileNotFoundError, ValueError) as exc:
         print(f"mohe: {getattr(exc, 'detail', exc)}", file=sys.stderr)
         return 2

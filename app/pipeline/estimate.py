@@ -79,9 +79,8 @@ def check_options(
     """
     if options.method == "vertical" and profile.geometry().pose is None:
         raise InvalidOption(
-            f"method 'vertical' needs a rigid ground pose, and camera {profile.id!r} has a "
-            f"{profile.ground.kind} ground (a free homography, no pose); allowed methods for "
-            "this camera: auto, mohe"
+            f"method 'vertical': allowed auto, mohe; camera {profile.id!r} has a "
+            f"{profile.ground.kind} ground (no rigid pose, which vertical needs)"
         )
     wanted = options.classes if options.classes is not None else profile.classes
     return resolve_classes(wanted, class_names)

@@ -305,7 +305,7 @@ class MeasureService:
         known = ", ".join(sorted(self.cameras)) or "(none loaded)"
         if wanted is None:
             raise UnknownCamera(
-                f"no camera given and no default camera; pass ?camera= one of {known}"
+                f"no camera given and no default camera (MOHE_DEFAULT_CAMERA); name one of {known}"
             )
         entry = self.cameras.get(wanted)
         if entry is None:

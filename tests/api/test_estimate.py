@@ -168,3 +168,20 @@ def test_decoded_frames_in_memory_are_bounded(
             statuses = list(pool.map(post, range(8)))
     assert statuses == [200] * 8
     assert peak == 2
+
+
+def test_vertical_on_a_homography_camera_is_422_naming_the_ground(
+    client: TestClient, person_jpeg: bytes
+) -> None:
+    r = client.post("/estimate?camera=mohe-paper-00&method=vertical", content=person_jpeg,
+                    headers={"Content-Type": "image/jpeg"})
+    assert r.status_code == 422 and r.json()["error"] == "invalid_option"
+    assert "homography" in r.json()["detail"] and "auto, mohe" in r.json()["detail"]
+    # The server keeps serving the same camera with a method it allows.
+    assert client.post("/estimate?camera=mohe-paper-00&method=mohe", content=person_jpeg,
+                       headers={"Content-Type": "image/jpeg"}).status_code == 200
+
+
+def test_unknown_query_parameters_are_refused(client: TestClient, person_jpeg: bytes) -> None:
+    r = client.post("/estimate?zoom=2", content=person_jpeg)
+    assert r.status_code == 422 and r.json()["detail"].startswith("zoom: unknown key")

@@ -188,3 +188,26 @@ def test_wait_for_ack_keeps_a_slow_readers_results_fresh(
     # sent; with acks each result read is one of the newest frames.
     assert lag_queued > 20
     assert lag_acked <= 10
+
+
+def test_vertical_on_a_homography_camera_closes_1007_naming_the_ground(url: str) -> None:
+    with _ws(url, "camera=mohe-paper-00") as ws:
+        ws.send(json.dumps({"method": "vertical"}))
+        with pytest.raises(ConnectionClosed) as info:
+            ws.recv(timeout=10)
+    assert info.value.rcvd is not None and info.value.rcvd.code == 1007
+    assert "homography" in info.value.rcvd.reason and "auto, mohe" in info.value.rcvd.reason
+
+
+@pytest.mark.parametrize(
+    ("message", "field"),
+    [({"conf": "0.5"}, "conf"), ({"conf": True}, "conf"), ({"seq": 1.5}, "seq"),
+     ({"classes": 3}, "classes"), ({"wait_for_ack": "yes"}, "wait_for_ack")],
+)
+def test_option_types_are_strict(url: str, message: dict[str, Any], field: str) -> None:
+    with _ws(url) as ws:
+        ws.send(json.dumps(message))
+        with pytest.raises(ConnectionClosed) as info:
+            ws.recv(timeout=10)
+    assert info.value.rcvd is not None and info.value.rcvd.code == 1007
+    assert info.value.rcvd.reason.startswith(f"{field}:")

@@ -72,3 +72,36 @@ def test_human_table_and_errors(images: list[Path], calibrations: Path, tmp_path
     assert run.returncode == 1
     assert "person" in run.stdout and " m" in run.stdout
     assert "bad.jpg" in run.stderr and "not a JPEG" in run.stderr
+
+
+def test_works_from_any_directory_with_the_shipped_camera(images: list[Path],
+                                                         tmp_path: Path) -> None:
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    run = subprocess.run(
+        [sys.executable, "-m", "app", "estimate", str(images[0]), "--camera", "mohe-paper-00",
+         "--json"],
+        capture_output=True, text=True, cwd=elsewhere, timeout=120,
+    )
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout)["camera"] == "mohe-paper-00"
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [(["--camera", "mohe-paper-00", "--method", "vertical"], ["homography", "auto, mohe"]),
+     (["--camera", "scene", "--conf", "2"], ["conf", "less than or equal to 1"]),
+     (["--camera", "scene", "--classes", "unicorn"], ["unicorn"])],
+    ids=["vertical-on-homography", "conf-out-of-range", "unknown-class"],
+)
+def test_bad_options_are_one_line_errors(images: list[Path], calibrations: Path,
+                                         args: list[str], words: list[str]) -> None:
+    run = subprocess.run(
+        [sys.executable, "-m", "app", "estimate", str(images[0]), "--calibrations",
+         str(calibrations), *args],
+        capture_output=True, text=True, cwd=REPO, timeout=120,
+    )
+    assert run.returncode == 2
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mohe: "), run.stderr
+    assert all(w in lines[0] for w in words) and "errors.pydantic.dev" not in lines[0]

@@ -16,7 +16,32 @@ def test_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
     s = Settings()
     assert (s.host, s.port, s.api_key, s.cors_origins) == ("127.0.0.1", 8000, None, [])
     assert s.max_upload_bytes == 20 * 1024 * 1024 and s.max_pixels == 50_000_000
-    assert s.calibrations == Path("calibrations")
+    # The shipped folders are found from the checkout, whatever the working directory.
+    repo = Path(__file__).resolve().parents[2]
+    assert s.home == repo
+    assert s.calibrations == repo / "calibrations"
+    assert s.model == repo / "models" / "nanodet-m" / "nanodet-m.onnx"
+
+
+def test_home_moves_the_defaults_but_not_explicit_paths(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setenv("MOHE_HOME", str(tmp_path))
+    s = Settings()
+    assert s.calibrations == tmp_path / "calibrations"
+    assert s.model == tmp_path / "models" / "nanodet-m" / "nanodet-m.onnx"
+    monkeypatch.setenv("MOHE_CALIBRATIONS", "elsewhere")
+    assert Settings().calibrations == Path("elsewhere")
+
+
+def test_a_short_key_is_refused_without_printing_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.core.errors import validation_detail
+
+    monkeypatch.setenv("MOHE_API_KEY", "hunter2")
+    with pytest.raises(ValidationError) as caught:
+        Settings()
+    message = validation_detail(caught.value)
+    assert "api_key" in message and "hunter2" not in message
 
 
 def test_environment_is_read(monkeypatch: pytest.MonkeyPatch) -> None:
