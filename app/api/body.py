@@ -12,7 +12,9 @@ from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import ClientDisconnect, Request
 
 from app.core.errors import ImageError, MoheError, PayloadTooLarge, UnsupportedMediaType
-from app.pipeline.decode import check_media_type
+from app.pipeline.decode import check_media_type, sniff_format
+
+_CURL_DEFAULT = "application/x-www-form-urlencoded"
 
 
 class ClientGone(MoheError):
@@ -101,6 +103,16 @@ async def image_bytes(request: Request, limit_bytes: int) -> bytes:
         return data
     if main_type == "application/json":
         return _from_json(await read_limited(request, limit_bytes))
+    if main_type == _CURL_DEFAULT:
+        # `curl --data-binary @frame.jpg` labels the file form-encoded unless told otherwise:
+        # an image body under that label is taken, anything else is refused by name.
+        body = await read_limited(request, limit_bytes)
+        if sniff_format(body) is None:
+            raise UnsupportedMediaType(
+                f"content type {_CURL_DEFAULT!r} is not an image (curl --data-binary sends it "
+                "by default): send the image with -H 'Content-Type: image/jpeg' (or its type)"
+            )
+        return body
     try:
         check_media_type(main_type)
     except UnsupportedMediaType as exc:

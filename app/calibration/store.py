@@ -50,8 +50,12 @@ def save_profile(profile: CameraProfile, path: str | Path, *, backup: bool = Fal
     if backup and p.exists():
         kept = p.with_name(p.name + ".bak")
         shutil.copy2(p, kept)
+    # mkstemp makes the file private (0600); a profile keeps the mode it had, else 0644,
+    # so a service running as another user can still read it.
+    mode = p.stat().st_mode & 0o777 if p.exists() else 0o644
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
     try:
+        os.fchmod(fd, mode)
         with os.fdopen(fd, "w", encoding="utf-8") as out:
             out.write(text)
             out.flush()

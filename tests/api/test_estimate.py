@@ -185,3 +185,14 @@ def test_vertical_on_a_homography_camera_is_422_naming_the_ground(
 def test_unknown_query_parameters_are_refused(client: TestClient, person_jpeg: bytes) -> None:
     r = client.post("/estimate?zoom=2", content=person_jpeg)
     assert r.status_code == 422 and r.json()["detail"].startswith("zoom: unknown key")
+
+
+def test_curls_default_content_type_is_taken_for_an_image_body(
+    client: TestClient, person_jpeg: bytes
+) -> None:
+    # `curl --data-binary @frame.jpg URL` without -H labels the body form-encoded.
+    form = {"Content-Type": "application/x-www-form-urlencoded"}
+    r = client.post("/estimate", content=person_jpeg, headers=form)
+    assert r.status_code == 200 and r.json()["objects"]
+    refused = client.post("/estimate", content=b"a=1&b=2", headers=form)
+    assert refused.status_code == 415 and "Content-Type: image/jpeg" in refused.json()["detail"]

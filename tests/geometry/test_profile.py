@@ -234,3 +234,4 @@ def test_save_is_atomic_and_keeps_a_backup(tmp_path: Path) -> None:
     assert load_profile(kept).confidence == 0.25
     assert load_profile(path).confidence == 0.5
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cam.json", "cam.json.bak"]
+    assert path.stat().st_mode & 0o777 == 0o644  # readable by a service of another user
