@@ -51,4 +51,4 @@ class Metrics:
             "mohe_camera_up", "1 when the camera's profile loaded, 0 when it is in error",
             ["camera"], registry=r,
         )
-        self.model_info = Info("mohe_model", "Detector models loaded", ["path"], registry=r)
+        self.model_info = Info("mohe_model", "Detector models loaded", ["model"], registry=r)
