@@ -7,7 +7,9 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import cv2
 import httpx
+import numpy as np
 import pytest
 from fastapi import FastAPI
 from scenes import encode, render_person, scene_profile
@@ -153,7 +155,7 @@ def test_active_streams_gauge(url: str, frame_jpeg: bytes) -> None:
 
 
 def _fresh_results(base: str, frame_jpeg: bytes, *, ack: bool) -> list[tuple[int, int]]:
-    """A producer at ~25 fps whose reader takes one result every 0.3 s for 3 s: the pairs
+    """A producer at ~25 fps whose reader takes one result every 0.5 s for 4 s: the pairs
     (seq of the result, newest seq sent when it was read)."""
     seen: list[tuple[int, int]] = []
     with _ws(base) as ws:
@@ -161,12 +163,12 @@ def _fresh_results(base: str, frame_jpeg: bytes, *, ack: bool) -> list[tuple[int
         ws.send(json.dumps({"input_mode": "fixed", "wait_for_ack": ack}))
         sent = 0
         last_read = time.monotonic()
-        deadline = last_read + 3.0
+        deadline = last_read + 4.0
         while time.monotonic() < deadline:
             sent += 1
             ws.send(frame_jpeg)
             time.sleep(0.04)
-            if time.monotonic() - last_read >= 0.3:
+            if time.monotonic() - last_read >= 0.5:
                 result = _recv(ws)
                 seen.append((result["seq"], sent))
                 if ack:
@@ -179,9 +181,12 @@ def test_wait_for_ack_keeps_a_slow_readers_results_fresh(
     app_for: Callable[..., FastAPI], detector: Detector, frame_jpeg: bytes
 ) -> None:
     fast = StandInDetector(detector)
+    # A small frame of the camera (same aspect): the server outpaces the 2 reads a second
+    # even on a loaded machine, so without acks its results pile up in the socket.
+    small = encode(cv2.resize(cv2.imdecode(np.frombuffer(frame_jpeg, np.uint8), 1), (320, 180)))
     with live_server(app_for(loader=lambda path, settings: fast)) as base:
-        queued = _fresh_results(base, frame_jpeg, ack=False)
-        acked = _fresh_results(base, frame_jpeg, ack=True)
+        queued = _fresh_results(base, small, ack=False)
+        acked = _fresh_results(base, small, ack=True)
     lag_queued = queued[-1][1] - queued[-1][0]
     lag_acked = acked[-1][1] - acked[-1][0]
     # Without acks results wait in socket buffers and fall ever further behind the frames
