@@ -24,8 +24,14 @@ class MeasuredObject(BaseModel):
     distance_m: float | None = Field(description="depth of the foot along the optical axis, m")
     ground_xz_m: list[float] | None = Field(description="foot on the ground [x right, z fwd], m")
     height_m: float | None = Field(description="object height, m; null when not measurable")
+    height_raw_m: float | None = Field(
+        None, description="the geometry's height before the plausibility check, m (kept for "
+        "objects with reason implausible_height or box_too_small)"
+    )
     height_sigma_m: float | None = Field(description="1-σ height uncertainty from pixel noise, m")
-    reason: str | None = Field(description="why height_m is null (outside_roi, …)")
+    reason: str | None = Field(
+        description="why height_m is null (outside_roi, implausible_height, box_too_small, …)"
+    )
     track_id: int | None = Field(None, description="stable track id (streams only)")
     track_height_m: float | None = Field(None, description="robust height over the track, m")
 
@@ -43,6 +49,11 @@ class EstimateResponse(BaseModel):
     camera: str
     frame: FrameSize
     objects: list[MeasuredObject]
+    counts: dict[str, int] = Field(
+        default_factory=dict,
+        description="objects with a (plausible) height by class name; implausible ones and "
+        "ones without a height are not counted",
+    )
     timings_ms: Timings
     model: str
     method: Literal["mohe", "vertical"]

@@ -36,6 +36,14 @@ def render_person(
     """A frame of ``profile``'s camera (rigid ground, no distortion) with the astronaut
     cut-out standing on the ground ``distance_m`` ahead and ``lateral_m`` right, ``height_m``
     tall. Returns BGR (H, W, 3) uint8."""
+    return render_people(profile, [(distance_m, height_m, lateral_m)])
+
+
+def render_people(
+    profile: CameraProfile, people: list[tuple[float, float, float]]
+) -> npt.NDArray[np.uint8]:
+    """As `render_person` with several cut-outs, each (distance_m, height_m, lateral_m),
+    drawn far to near so nearer ones cover farther ones."""
     geo = profile.geometry()
     assert geo.pose is not None and geo.distortion_model == "none"
     width, height = geo.image_size
@@ -55,26 +63,29 @@ def render_person(
         np.full((n, n), 255, np.uint8), ground_to_image @ tex_to_ground, (width, height)
     )
     frame[mask > 0] = ground[mask > 0]
-    # The billboard: a vertical plane facing the camera, spanning the cut-out's aspect.
+    # Each billboard: a vertical plane facing the camera, spanning the cut-out's aspect.
     x1, y1, x2, y2 = ASTRONAUT_BOX
     cut = astronaut_bgr()[y1:y2, x1:x2]
-    half_w = 0.5 * height_m * cut.shape[1] / cut.shape[0]
-    foot = geo.pose.ground_to_camera(np.array([[lateral_m, distance_m]]))[0]
-    right, up = geo.pose.right, geo.pose.up
-    corners_3d = np.array([
-        foot - half_w * right + height_m * up,  # top-left
-        foot + half_w * right + height_m * up,  # top-right
-        foot + half_w * right,                  # bottom-right
-        foot - half_w * right,                  # bottom-left
-    ])
-    proj = corners_3d @ K.T
-    corners_px = (proj[:, :2] / proj[:, 2:]).astype(np.float32)
-    src = np.array([[0, 0], [cut.shape[1], 0], [cut.shape[1], cut.shape[0]], [0, cut.shape[0]]],
-                   np.float32)
-    warp = cv2.getPerspectiveTransform(src, corners_px)
-    person = cv2.warpPerspective(cut, warp, (width, height), flags=cv2.INTER_AREA)
-    pmask = cv2.warpPerspective(np.full(cut.shape[:2], 255, np.uint8), warp, (width, height))
-    frame[pmask > 127] = person[pmask > 127]
+    for distance_m, height_m, lateral_m in sorted(people, key=lambda p: -p[0]):
+        half_w = 0.5 * height_m * cut.shape[1] / cut.shape[0]
+        foot = geo.pose.ground_to_camera(np.array([[lateral_m, distance_m]]))[0]
+        right, up = geo.pose.right, geo.pose.up
+        corners_3d = np.array([
+            foot - half_w * right + height_m * up,  # top-left
+            foot + half_w * right + height_m * up,  # top-right
+            foot + half_w * right,                  # bottom-right
+            foot - half_w * right,                  # bottom-left
+        ])
+        proj = corners_3d @ K.T
+        corners_px = (proj[:, :2] / proj[:, 2:]).astype(np.float32)
+        src = np.array(
+            [[0, 0], [cut.shape[1], 0], [cut.shape[1], cut.shape[0]], [0, cut.shape[0]]],
+            np.float32,
+        )
+        warp = cv2.getPerspectiveTransform(src, corners_px)
+        person = cv2.warpPerspective(cut, warp, (width, height), flags=cv2.INTER_AREA)
+        pmask = cv2.warpPerspective(np.full(cut.shape[:2], 255, np.uint8), warp, (width, height))
+        frame[pmask > 127] = person[pmask > 127]
     return frame
 
 

@@ -17,7 +17,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--camera", help="camera id (profile file stem) or a profile file path; "
                    "default: the only camera or MOHE_DEFAULT_CAMERA")
     p.add_argument("--calibrations", type=Path, help="profiles folder (MOHE_CALIBRATIONS)")
-    p.add_argument("--model", type=Path, help="ONNX model (MOHE_MODEL)")
+    p.add_argument("--model", help="ONNX model path or provisioned name, e.g. centernet "
+                   "(MOHE_MODEL)")
     p.add_argument("--conf", type=float, help="confidence threshold c0")
     p.add_argument("--classes", help="comma-separated COCO class names")
     p.add_argument("--method", choices=METHODS, help="height method (default auto)")
@@ -88,11 +89,14 @@ def _remote(args: argparse.Namespace) -> int:
 def _local(args: argparse.Namespace) -> int:
     from app.core.config import Settings
     from app.core.errors import MoheError
+    from app.detection.package_models import resolve_model
     from app.pipeline.options import EstimateOptions
     from app.pipeline.service import MeasureService
 
-    overrides = {k: v for k, v in (("calibrations", args.calibrations), ("model", args.model))
-                 if v is not None}
+    model = None if args.model is None else resolve_model(args.model, Settings().home / "models")
+    overrides: dict[str, Any] = {
+        k: v for k, v in (("calibrations", args.calibrations), ("model", model)) if v is not None
+    }
     settings = Settings(**overrides)
     service = MeasureService(settings)
     try:

@@ -81,8 +81,12 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="detector input mode (default tiles)")
     p.add_argument("--method", choices=("mohe", "vertical", "auto"), default=DEFAULT_METHOD,
                    help="height method (default mohe, the paper's formula)")
-    p.add_argument("--model", type=Path, default=None,
-                   help="ONNX model (default: the embedded NanoDet-m)")
+    p.add_argument("--model", default=None,
+                   help="ONNX model path or provisioned name, e.g. centernet (default: the "
+                        "embedded NanoDet-m)")
+    p.add_argument("--people", choices=("box", "keypoints"), default="box",
+                   help="people's foot and head from their box (default) or from MoveNet "
+                        "keypoints (models/movenet-lightning)")
     p.add_argument("--conf", type=float, default=None, help="detector confidence c0 (0.25)")
     p.add_argument("--frames", type=int, default=None, metavar="N",
                    help="only the first N frames")
@@ -158,11 +162,13 @@ def _evaluate(
     from app.evaluation.report import (
         ObjectScores,
         class_statistics,
+        false_measured_summary,
         format_table,
+        id_switches,
         whole_track_heights,
         write_csv,
     )
-    from app.evaluation.runner import detector_options, score_frames
+    from app.evaluation.runner import every_class_options, score_frames
     from app.pipeline.options import EstimateOptions
     from app.tracking.tracker import HeightTracker
 
@@ -175,7 +181,7 @@ def _evaluate(
     options = EstimateOptions(method=args.method, conf=args.conf, input_mode=args.mode)
     service = _service(args.model) if args.boxes == "detector" else _service(None)
     if args.boxes == "detector":
-        options = detector_options(options)
+        options = every_class_options(options)
     tracker = None
     if tracking:
         # The camera's height above the (single) plane used for every frame of the sequence.
@@ -184,9 +190,17 @@ def _evaluate(
             history=args.history, estimator=args.track_height,
             pitch_sigma_deg=args.pitch_sigma, camera_height_m=abs(d) / np.hypot(np.hypot(a, b), c),
         )
+    pose = None
+    if args.people == "keypoints" and args.boxes == "detector":
+        from app.detection.package_models import package_model_path
+        from app.detection.pose import PoseEstimator
+
+        pose = PoseEstimator.from_path(
+            package_model_path("movenet-lightning", service.settings.model.parent.parent)
+        )
     results = list(score_frames(frames, planes, options, service=service,
                                 use_detector=args.boxes == "detector", tracker=tracker,
-                                input_mode=args.mode))
+                                input_mode=args.mode, pose=pose))
     scores = ObjectScores.concat([r.scores for r in results])
     ms = np.array([r.pipeline_ms for r in results])
     print(title)
@@ -199,6 +213,11 @@ def _evaluate(
                                             types=args.classes),
                            title="per track, whole track (the track's height at its last "
                                  "frame)"))
+        print(f"identity switches: {id_switches(scores)} over all labelled boxes, "
+              f"{id_switches(scores, clean_only=True)} over clean ones (a labelled track's "
+              "matched tracker id changes)")
+    if args.boxes == "detector":
+        print(false_measured_summary([r.false_labels for r in results]))
     if ms.size:
         print(f"pipeline time per frame: mean {ms.mean():.1f} ms, median {np.median(ms):.1f} ms")
     if args.out is not None:
@@ -219,14 +238,18 @@ def _estimator_words(args: argparse.Namespace) -> str:
             f"σθ {args.pitch_sigma}°")
 
 
-def _service(model: Path | None) -> MeasureService:
-    """The measuring service on the given model, or on the embedded one (provisioned here
-    when missing), with MOHE_PROVIDERS / MOHE_THREADS as the server would use them."""
+def _service(model: str | None) -> MeasureService:
+    """The measuring service on the given model (a path or a provisioned name such as
+    ``centernet``), or on the embedded one (provisioned here when missing), with
+    MOHE_PROVIDERS / MOHE_THREADS as the server would use them."""
     from app.core.config import Settings
+    from app.detection.package_models import resolve_model
     from app.detection.provision import ensure_default_model
     from app.pipeline.service import MeasureService
 
-    settings = Settings() if model is None else Settings(model=model)
-    if model is None:
+    settings = Settings()
+    if model is not None:
+        settings = Settings(model=resolve_model(model, settings.home / "models"))
+    else:
         ensure_default_model(settings.model)
     return MeasureService(settings)

@@ -37,6 +37,10 @@ DETECTOR_CLASSES: tuple[str, ...] = ("car", "truck", "bus", "person", "bicycle")
 CYCLIST_LABEL = "person+bicycle"
 MATCH_IOU = 0.5
 RIDER_MIN_OVERLAP = 0.3
+# A measured box overlapping no labelled box (any type, DontCare included) at least this
+# much is a false measured object: looser than MATCH_IOU, so a box that is merely loose
+# around a labelled object is not counted as junk.
+FALSE_MEASURED_IOU = 0.3
 
 
 def rider_pairs(person_xyxy: npt.ArrayLike, bicycle_xyxy: npt.ArrayLike) -> tuple[I64, I64]:
@@ -92,3 +96,17 @@ def match_by_family(
     index[rows] = cols
     best[rows] = iou[rows, cols]
     return index, best
+
+
+def false_measured(
+    measured_xyxy: npt.ArrayLike,
+    labelled_xyxy: npt.ArrayLike,
+    iou_threshold: float = FALSE_MEASURED_IOU,
+) -> npt.NDArray[np.bool_]:
+    """(M,) True for each measured box (M, 4) whose IoU with every labelled box (L, 4),
+    of any type including DontCare regions, stays below ``iou_threshold``."""
+    measured = np.asarray(measured_xyxy, dtype=np.float64).reshape(-1, 4)
+    labelled = np.asarray(labelled_xyxy, dtype=np.float64).reshape(-1, 4)
+    if labelled.shape[0] == 0:
+        return np.ones(measured.shape[0], np.bool_)
+    return np.asarray(box_iou(measured, labelled).max(axis=1) < iou_threshold, np.bool_)

@@ -160,6 +160,36 @@ def whole_track_heights(scores: ObjectScores) -> ObjectScores:
     return replace(scores, track_height_m=out)
 
 
+def id_switches(scores: ObjectScores, *, clean_only: bool = False) -> int:
+    """Identity switches (CLEAR MOT): times a labelled track's matched tracker id differs
+    from the id it was last matched to, over its frames in order (unmatched frames skipped).
+    ``clean_only`` counts over the clean boxes alone (a track's other frames skipped).
+    """
+    has = (scores.gt_track_id >= 0) & scores.matched & (scores.track_id >= 0)
+    if clean_only:
+        has &= scores.clean
+    index = np.flatnonzero(has)
+    order = index[np.lexsort((scores.frame[index], scores.gt_track_id[index]))]
+    gt, ids = scores.gt_track_id[order], scores.track_id[order]
+    same_track = gt[1:] == gt[:-1]
+    return int(np.count_nonzero(same_track & (ids[1:] != ids[:-1])))
+
+
+def false_measured_summary(false_labels: Sequence[tuple[str, ...]]) -> str:
+    """One line: false measured objects per frame over the frames' class names, by class."""
+    frames = len(false_labels)
+    names = [name for labels in false_labels for name in labels]
+    if frames == 0:
+        return "false measured objects per frame: - (no frames)"
+    counts: dict[str, int] = {}
+    for name in names:
+        counts[name] = counts.get(name, 0) + 1
+    by_class = ", ".join(f"{n} {c}" for n, c in sorted(counts.items(), key=lambda x: -x[1]))
+    return (f"false measured objects per frame: {len(names) / frames:.2f} ({len(names)} in "
+            f"{frames} frames{': ' + by_class if by_class else ''}; measured boxes overlapping "
+            "no labelled box of any type, DontCare included, at IoU >= 0.3)")
+
+
 def class_statistics(
     scores: ObjectScores, *, track: bool = False, types: Sequence[str] | None = None
 ) -> list[ClassStats]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -33,6 +33,7 @@ from app.evaluation.matching import (
     DETECTOR_CLASSES,
     DETECTOR_FAMILY,
     KITTI_FAMILY,
+    false_measured,
     match_by_family,
     rider_pairs,
     union_boxes,
@@ -42,6 +43,7 @@ from app.evaluation.report import ObjectScores
 if TYPE_CHECKING:
     from app.geometry.profile import CameraProfile
     from app.pipeline.estimate import FrameResult
+    from app.pipeline.keypoints import PoseLike
     from app.pipeline.options import EstimateOptions
     from app.pipeline.service import MeasureService
     from app.tracking.tracker import HeightTracker
@@ -52,13 +54,18 @@ I64 = npt.NDArray[np.int64]
 
 @dataclass(frozen=True)
 class KittiFrame:
-    """One frame to evaluate: its image, calibration, road plane (camera 0) and labels."""
+    """One frame to evaluate: its image, calibration, road plane (camera 0) and labels.
+
+    labels are the objects (no DontCare); labelled_xyxy (L, 4) px is every labelled box of
+    the frame, DontCare regions included, for counting false measured objects.
+    """
 
     index: int
     image_path: Path
     calib: KittiCalib
     plane_cam0: F64 | None
     labels: KittiLabels
+    labelled_xyxy: F64 = field(default_factory=lambda: np.zeros((0, 4)))
 
 
 def object_frames(root: str | Path) -> list[KittiFrame]:
@@ -71,13 +78,15 @@ def object_frames(root: str | Path) -> list[KittiFrame]:
     for label_path in sorted(label_dir.glob("*.txt")):
         stem = label_path.stem
         plane_path = root / "planes" / f"{stem}.txt"
+        labels = read_object_labels(label_path)
         frames.append(
             KittiFrame(
                 index=int(stem),
                 image_path=root / "image_2" / f"{stem}.png",
                 calib=read_calib(root / "calib" / f"{stem}.txt"),
                 plane_cam0=read_plane(plane_path) if plane_path.is_file() else None,
-                labels=read_object_labels(label_path).objects(),
+                labels=labels.objects(),
+                labelled_xyxy=labels.box_xyxy.astype(np.float64),
             )
         )
     return frames
@@ -90,9 +99,11 @@ def tracking_frames(root: str | Path, sequence: str) -> list[KittiFrame]:
     if not image_dir.is_dir():
         raise FileNotFoundError(f"{root}: no image_02/{sequence}/ folder")
     calib = read_calib(root / "calib" / f"{sequence}.txt")
-    labels = read_tracking_labels(root / "label_02" / f"{sequence}.txt").objects()
+    labels = read_tracking_labels(root / "label_02" / f"{sequence}.txt")
+    objects = labels.objects()
     return [
-        KittiFrame(int(p.stem), p, calib, None, labels.in_frame(int(p.stem)))
+        KittiFrame(int(p.stem), p, calib, None, objects.in_frame(int(p.stem)),
+                   labels.in_frame(int(p.stem)).box_xyxy.astype(np.float64))
         for p in sorted(image_dir.glob("*.png"))
     ]
 
@@ -116,10 +127,16 @@ def frame_profile(
 
 @dataclass(frozen=True)
 class FrameScore:
-    """The scores of one frame's labels and the pipeline's time for it (ms, wall clock)."""
+    """The scores of one frame's labels and the pipeline's time for it (ms, wall clock).
+
+    false_labels: the class name of each false measured object of the frame (a measured
+    box overlapping no labelled box, see ``matching.false_measured``); empty for labelled
+    boxes.
+    """
 
     scores: ObjectScores
     pipeline_ms: float
+    false_labels: tuple[str, ...] = ()
 
 
 def score_frames(
@@ -131,14 +148,18 @@ def score_frames(
     use_detector: bool = True,
     tracker: HeightTracker | None = None,
     input_mode: str | None = None,
+    pose: PoseLike | None = None,
 ) -> Iterator[FrameScore]:
     """Measure and score each frame in order through ``service`` (the code /estimate runs):
     the detector's boxes, or with ``use_detector`` False the labelled boxes.
 
     planes_cam0: one (4,) road plane per frame in camera-0 coordinates. ``tracker``, when
-    given, sees every frame's result (feed one sequence to one tracker).
+    given, sees every frame's result (feed one sequence to one tracker); ``pose``, when
+    given, re-measures the detected people from their keypoints.
     """
     import cv2
+
+    from app.pipeline.keypoints import measure_people_by_keypoints
 
     for frame, plane in zip(frames, planes_cam0, strict=True):
         profile = frame_profile(frame, plane, input_mode=input_mode)
@@ -155,21 +176,45 @@ def score_frames(
             names = tuple(t.lower() for t in result.detections.labels)
             cand = _Candidates.of(result, tuple(KITTI_FAMILY.get(t) for t in frame.labels.type),
                                   names)
+            false_labels: tuple[str, ...] = ()
         else:
             image = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
             if image is None:
                 raise FileNotFoundError(f"{frame.image_path}: cannot read the image")
             bgr: npt.NDArray[np.uint8] = np.asarray(image, dtype=np.uint8)
             start = time.perf_counter()
-            result = service.run(bgr, profile, options, tracker=tracker).result
+            if pose is None:
+                result = service.run(bgr, profile, options, tracker=tracker).result
+            else:
+                # Keypoints re-measure people before the tracker sees their heights.
+                result = service.run(bgr, profile, options).result
+                result = measure_people_by_keypoints(bgr, result, profile, pose, options)
+                if tracker is not None:
+                    result = tracker.update(result)
             elapsed_ms = (time.perf_counter() - start) * 1000.0
             cand = _detector_candidates(result, profile, options, service)
-        yield FrameScore(_score(frame, cand, gt_boxes=not use_detector), elapsed_ms)
+            false_labels = _false_labels(result, frame.labelled_xyxy)
+        yield FrameScore(_score(frame, cand, gt_boxes=not use_detector), elapsed_ms,
+                         false_labels)
+
+
+def _false_labels(result: FrameResult, labelled_xyxy: F64) -> tuple[str, ...]:
+    """Class names of the measured objects (finite height) that overlap no labelled box."""
+    measured = np.flatnonzero(np.isfinite(result.heights.height_m))
+    false = false_measured(result.detections.xyxy[measured], labelled_xyxy)
+    labels = result.detections.labels
+    return tuple(labels[i] for i in measured[false].tolist())
 
 
 def detector_options(options: EstimateOptions) -> EstimateOptions:
     """The options with the classes the families need (vehicles, people and bicycles)."""
     return options.model_copy(update={"classes": DETECTOR_CLASSES})
+
+
+def every_class_options(options: EstimateOptions) -> EstimateOptions:
+    """The options measuring every class the model knows, as a profile without ``classes``
+    does; labels match only the families, every other measured box can be a false one."""
+    return options.model_copy(update={"classes": None})
 
 
 def _label_detections(labels: KittiLabels) -> Detections:
@@ -251,8 +296,11 @@ def _detector_candidates(
         width=result.width, height=result.height,
     )
     riding = set(person[p_idx].tolist())
+    # Objects the plausibility check flagged are no measurement a label could match.
+    plausible = result.plausible.tolist()
     family = tuple(
-        None if i in riding else DETECTOR_FAMILY.get(name) for i, name in enumerate(names)
+        None if i in riding or not plausible[i] else DETECTOR_FAMILY.get(name)
+        for i, name in enumerate(names)
     )
     k = len(measured.detections)
     return _Candidates.of(result, family, tuple(names.tolist())) + _Candidates.of(

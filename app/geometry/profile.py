@@ -225,12 +225,37 @@ class DetectorOptions(BaseModel):
     input_size: Annotated[int, Field(gt=0)] | None = None
 
 
+class Plausibility(BaseModel):
+    """Per-camera plausibility (app.pipeline.plausibility): height ranges in metres by class
+    name over the defaults (null: never plausible), and the least box height in pixels
+    (None: the default)."""
+
+    model_config = _STRICT
+
+    heights_m: dict[str, tuple[Finite, Finite] | None] = Field(default_factory=dict)
+    min_box_height_px: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+
+    @field_validator("heights_m")
+    @classmethod
+    def _check_ranges(
+        cls, value: dict[str, tuple[float, float] | None]
+    ) -> dict[str, tuple[float, float] | None]:
+        for name, bounds in value.items():
+            if bounds is not None and not 0.0 <= bounds[0] < bounds[1]:
+                raise ValueError(
+                    f"heights_m[{name!r}] must be [low, high] metres with 0 <= low < high, "
+                    f"got {list(bounds)}"
+                )
+        return value
+
+
 class CameraProfile(BaseModel):
     """One camera: see the module docstring for the file form and Ground for the ground.
 
     image_size: [width, height] px. roi: polygon in undistorted pixels (≥ 3 vertices, not
     self-intersecting), None = the whole frame. classes: COCO names to measure, None = all.
     confidence: the detector threshold c0. sigma_px: image noise for height_sigma_m.
+    plausibility: per-class height ranges and the least box height, over the defaults.
     """
 
     model_config = _STRICT
@@ -245,6 +270,7 @@ class CameraProfile(BaseModel):
     classes: list[str] | None = None
     confidence: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.25
     detector: DetectorOptions | None = None
+    plausibility: Plausibility | None = None
     sigma_px: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 1.0
 
     _geometry: CameraGeometry | None = PrivateAttr(default=None)

@@ -1,4 +1,13 @@
-"""Draw a FrameResult on its frame, as the paper's figures do: box, foot–head line, height."""
+"""Draw a FrameResult on its frame, as the paper's figures do: box, foot–head line, height.
+
+Readable with dozens of objects: labels never overlap each other. Each object's label
+tries a few places around its box (above, inside the top, below, then the same at the
+right edge); objects are placed most confident first, measured before unmeasured, and a
+label with no free place is left out (its box is still drawn). Objects the plausibility
+check flagged are drawn faint and unlabelled: visible as detections, not read as heights.
+Objects without a height for a geometric reason (outside the ROI, …) get a grey box and
+their class name alone; the reason is in the JSON.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +19,55 @@ from app.pipeline.estimate import FrameResult
 
 _MEASURED = (60, 200, 60)
 _UNMEASURED = (160, 160, 160)
+_IMPLAUSIBLE = (200, 200, 200)
 _LINE = (0, 200, 255)
+# Weight of the faint overlay for implausible objects (0 invisible, 1 as solid as the rest).
+_FAINT_ALPHA = 0.35
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+
+def label_slots(
+    box_xyxy: npt.NDArray[np.float64], label_wh: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    """Candidate label rectangles for N boxes: (N, S, 4) x1 y1 x2 y2 px, in order of
+    preference. box_xyxy: (N, 4) px; label_wh: (N, 2) label width and height px."""
+    x1, y1, x2, y2 = (box_xyxy[:, i : i + 1] for i in range(4))
+    w, h = label_wh[:, :1], label_wh[:, 1:]
+    lefts = np.concatenate([x1, x1, x1, x2 - w, x2 - w, x2 - w], axis=1)
+    tops = np.concatenate([y1 - h, y1, y2, y1 - h, y1, y2], axis=1)
+    return np.stack([lefts, tops, lefts + w, tops + h], axis=2)
+
+
+def place_labels(
+    slots_xyxy: npt.NDArray[np.float64], order: npt.NDArray[np.int64], frame_wh: tuple[int, int]
+) -> npt.NDArray[np.int64]:
+    """Pick one slot per object so that no two chosen labels overlap.
+
+    slots_xyxy: (N, S, 4) candidate rectangles px (see :func:`label_slots`); order: (N,)
+    object indices, the first placed first; frame_wh: the frame's width and height, which
+    a label must lie inside. Returns (N,) the chosen slot per object, -1 where none fits.
+    """
+    n = slots_xyxy.shape[0]
+    width, height = frame_wh
+    inside = (
+        (slots_xyxy[..., 0] >= 0) & (slots_xyxy[..., 1] >= 0)
+        & (slots_xyxy[..., 2] <= width) & (slots_xyxy[..., 3] <= height)
+    )
+    chosen = np.full(n, -1, np.int64)
+    placed = np.zeros((0, 4))
+    for i in order.tolist():
+        cand = slots_xyxy[i]
+        free = inside[i].copy()
+        if placed.shape[0]:
+            overlap = (
+                (cand[:, None, 0] < placed[None, :, 2]) & (placed[None, :, 0] < cand[:, None, 2])
+                & (cand[:, None, 1] < placed[None, :, 3]) & (placed[None, :, 1] < cand[:, None, 3])
+            )
+            free &= ~overlap.any(axis=1)
+        if free.any():
+            chosen[i] = int(np.argmax(free))
+            placed = np.concatenate([placed, cand[chosen[i]][None]])
+    return chosen
 
 
 def draw_result(
@@ -23,33 +80,60 @@ def draw_result(
         raise ValueError("draw_result needs the frame: this result carries none")
     canvas = frame.copy()
     roi = result.geometry.roi
-    scale = max(canvas.shape[0], canvas.shape[1]) / 1280.0
+    height_px, width_px = canvas.shape[:2]
+    scale = max(height_px, width_px) / 1280.0
     thick = max(1, round(2 * scale))
     font = max(0.4, 0.6 * scale)
     if roi is not None and len(roi) >= 3:
         cv2.polylines(canvas, [np.round(roi).astype(np.int32)], True, (255, 160, 0), thick)
     det, h = result.detections, result.heights
+    n = len(det)
+    if n == 0:
+        return canvas
     labels = det.labels
     boxes = np.round(det.xyxy).astype(np.int32)
-    feet = np.round(h.foot_px).astype(np.int32)
-    heads = np.round(h.head_px).astype(np.int32)
-    for i in range(len(det)):
-        measured = bool(np.isfinite(h.height_m[i]))
-        colour = _MEASURED if measured else _UNMEASURED
+    feet = np.round(np.nan_to_num(h.foot_px)).astype(np.int32)
+    heads = np.round(np.nan_to_num(h.head_px)).astype(np.int32)
+    plausible = result.plausible
+    measured = np.isfinite(h.height_m)
+
+    faint = np.flatnonzero(~plausible)
+    if faint.size:
+        overlay = canvas.copy()
+        for i in faint.tolist():
+            x1, y1, x2, y2 = boxes[i].tolist()
+            cv2.rectangle(overlay, (x1, y1), (x2, y2), _IMPLAUSIBLE, 1)
+        canvas = np.asarray(
+            cv2.addWeighted(overlay, _FAINT_ALPHA, canvas, 1.0 - _FAINT_ALPHA, 0.0), np.uint8
+        )
+
+    shown = np.flatnonzero(plausible)
+    texts = [
+        f"{labels[i]} {h.height_m[i]:.2f} m" if measured[i] else labels[i]
+        for i in shown.tolist()
+    ]
+    sizes = [cv2.getTextSize(t, _FONT, font, 1) for t in texts]
+    label_wh = np.array([[tw + 4, th + base + 2] for (tw, th), base in sizes], np.float64)
+    slots = label_slots(det.xyxy[shown].astype(np.float64), label_wh.reshape(-1, 2))
+    # Measured objects first, each group most confident first.
+    order = np.lexsort((-det.confidence[shown], ~measured[shown]))
+    chosen = place_labels(slots, order.astype(np.int64), (width_px, height_px))
+
+    for i in shown.tolist():
+        colour = _MEASURED if measured[i] else _UNMEASURED
         x1, y1, x2, y2 = boxes[i].tolist()
         cv2.rectangle(canvas, (x1, y1), (x2, y2), colour, thick)
-        if measured:
+        if measured[i]:
             cv2.line(canvas, tuple(feet[i].tolist()), tuple(heads[i].tolist()), _LINE, thick)
-            text = f"{labels[i]} {h.height_m[i]:.2f} m"
-        else:
-            text = f"{labels[i]} ({h.reason[i] or 'n/a'})"
-        (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, font, 1)
-        top = max(y1 - th - base - 2, 0)
-        cv2.rectangle(canvas, (x1, top), (x1 + tw + 4, top + th + base + 2), colour, -1)
-        cv2.putText(
-            canvas, text, (x1 + 2, top + th + 1), cv2.FONT_HERSHEY_SIMPLEX, font, (0, 0, 0), 1,
-            cv2.LINE_AA,
-        )
+    for k, i in enumerate(shown.tolist()):
+        if chosen[k] < 0:
+            continue
+        colour = _MEASURED if measured[i] else _UNMEASURED
+        lx1, ly1, lx2, ly2 = np.round(slots[k, chosen[k]]).astype(int).tolist()
+        cv2.rectangle(canvas, (lx1, ly1), (lx2, ly2), colour, -1)
+        base = sizes[k][1]
+        cv2.putText(canvas, texts[k], (lx1 + 2, ly2 - base - 1), _FONT, font, (0, 0, 0), 1,
+                    cv2.LINE_AA)
     return canvas
 
 

@@ -39,6 +39,8 @@ class FrameResult:
     geometry: the camera geometry the heights were measured with, scaled to this frame's
     ``width`` × ``height`` (so its ROI is the one ``heights.in_roi`` was decided with).
     image_bgr: the decoded frame (H, W, 3) uint8 when the pipeline decoded it, for drawing.
+    height_raw_m: (N,) the geometry's heights before the plausibility check (the value an
+    ``implausible_height`` object would have had); None where nothing was checked.
     """
 
     camera: str
@@ -52,6 +54,26 @@ class FrameResult:
     track_id: npt.NDArray[np.int64] | None = None
     track_height_m: npt.NDArray[np.float64] | None = None
     image_bgr: npt.NDArray[np.uint8] | None = field(default=None, repr=False)
+    height_raw_m: npt.NDArray[np.float64] | None = None
+
+    @property
+    def plausible(self) -> npt.NDArray[np.bool_]:
+        """(N,) False for the objects the plausibility check flagged (implausible height,
+        box too small, duplicate): they stay in the result but enter no track, metric or
+        count."""
+        from app.pipeline.plausibility import REASONS
+
+        return np.array([r not in REASONS for r in self.heights.reason], dtype=np.bool_)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Measured objects (a finite, plausible height) by class name."""
+        measured = np.flatnonzero(np.isfinite(self.heights.height_m))
+        labels = self.detections.labels
+        out: dict[str, int] = {}
+        for i in measured.tolist():
+            out[labels[i]] = out.get(labels[i], 0) + 1
+        return out
 
 
 def resolve_classes(
@@ -86,6 +108,18 @@ def check_options(
     return resolve_classes(wanted, class_names)
 
 
+def frame_geometry(profile: CameraProfile, width: int, height: int) -> CameraGeometry:
+    """The camera's geometry for a ``width`` × ``height`` frame (scaled from the profile's
+    image size); InvalidOption when the aspect ratio differs."""
+    geometry = profile.geometry()
+    if (width, height) != tuple(profile.image_size):
+        try:
+            geometry = geometry.scaled_to(width, height)
+        except ValueError as exc:
+            raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
+    return geometry
+
+
 def measure(
     detections: Detections,
     profile: CameraProfile,
@@ -99,8 +133,11 @@ def measure(
 
     detections: boxes in pixels of a ``width`` × ``height`` frame of this camera; a frame
     of another size with the profile's aspect ratio uses the camera's scaled geometry.
+    Heights outside their class's plausible range come back NaN with their reason
+    (:mod:`app.pipeline.plausibility`) unless ``options.include_implausible``.
     """
     from app.geometry.henet import estimate_heights
+    from app.pipeline.plausibility import rules_for, screen
 
     timings = dict(timings_ms or {})
     start = time.perf_counter()
@@ -110,14 +147,13 @@ def measure(
     if class_ids is not None:
         keep &= np.isin(detections.class_id, class_ids)
     kept = detections[keep]
-    geometry = profile.geometry()
-    if (width, height) != tuple(profile.image_size):
-        try:
-            geometry = geometry.scaled_to(width, height)
-        except ValueError as exc:
-            raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
+    geometry = frame_geometry(profile, width, height)
     sigma = options.sigma_px if options.sigma_px is not None else profile.sigma_px
     heights = estimate_heights(kept.xyxy, geometry, method=options.method, sigma_px=sigma)
+    raw = None
+    if not options.include_implausible:
+        raw = heights.height_m
+        heights = screen(kept, heights, rules_for(profile))
     timings["geometry"] = (time.perf_counter() - start) * 1000.0
     return FrameResult(
         camera=profile.id,
@@ -128,6 +164,7 @@ def measure(
         method=heights.method,
         geometry=geometry,
         timings_ms=timings,
+        height_raw_m=raw,
     )
 
 

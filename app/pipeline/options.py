@@ -33,6 +33,10 @@ class EstimateOptions(BaseModel):
     sigma_px: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = Field(
         None, description="image noise behind height_sigma_m, px; default the camera's"
     )
+    include_implausible: bool = Field(
+        False, description="measure objects whose height is outside their class's plausible "
+        "range (or whose box is too small or a duplicate) as if there were no check"
+    )
 
     @field_validator("classes", mode="before")
     @classmethod

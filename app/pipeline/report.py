@@ -17,10 +17,12 @@ def _finite_or_none(values: np.ndarray, digits: int) -> list[float | None]:
 
 
 def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
-    """The response body: camera, frame, objects[], timings_ms, model, method.
+    """The response body: camera, frame, objects[], counts, timings_ms, model, method.
 
-    Heights are null where not measurable (outside the ROI, foot above the horizon, …),
-    with ``reason`` saying why; every number is in metres or pixels as its name says.
+    Heights are null where not measurable (outside the ROI, foot above the horizon, …) or
+    implausible, with ``reason`` saying why; ``height_raw_m`` is the geometry's value before
+    the plausibility check (equal to ``height_m`` for a plausible object); every number is
+    in metres or pixels as its name says. ``counts`` is the measured objects by class.
     """
     det, h = result.detections, result.heights
     n = len(det)
@@ -31,13 +33,18 @@ def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
     ground_ok: npt.NDArray[np.bool_] = np.all(np.isfinite(ground), axis=1)
     ground_list = ground.tolist()
     heights = _finite_or_none(h.height_m, 4)
+    raw = _finite_or_none(h.height_m if result.height_raw_m is None else result.height_raw_m, 4)
     sigmas = _finite_or_none(np.where(np.isfinite(h.height_m), h.height_sigma_m, np.nan), 4)
     distances = _finite_or_none(h.distance_m, 4)
     confidence = np.round(det.confidence.astype(np.float64), 4).tolist()
     labels = det.labels
     class_ids = det.class_id.tolist()
     in_roi = h.in_roi.tolist()
-    tracks = result.track_id.tolist() if result.track_id is not None else [None] * n
+    tracks = (
+        [t if t >= 0 else None for t in result.track_id.tolist()]
+        if result.track_id is not None
+        else [None] * n
+    )
     track_heights = (
         _finite_or_none(result.track_height_m, 4)
         if result.track_height_m is not None
@@ -55,6 +62,7 @@ def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
             "distance_m": distances[i],
             "ground_xz_m": ground_list[i] if bool(ground_ok[i]) else None,
             "height_m": heights[i],
+            "height_raw_m": raw[i],
             "height_sigma_m": sigmas[i],
             "reason": h.reason[i],
             "track_id": tracks[i],
@@ -66,6 +74,7 @@ def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
         "camera": result.camera,
         "frame": {"width": result.width, "height": result.height},
         "objects": objects,
+        "counts": result.counts,
         "timings_ms": {k: round(v, 3) for k, v in result.timings_ms.items()},
         "model": model,
         "method": result.method,

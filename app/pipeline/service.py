@@ -65,9 +65,17 @@ class DetectorSpec(NamedTuple):
 
 
 def detector_spec(profile: CameraProfile, default_model: Path) -> DetectorSpec:
-    """The session a camera uses: its profile's model (or the default) and input size."""
+    """The session a camera uses: its profile's model (or the default) and input size.
+
+    A model given by name (``centernet``) is the provisioned one beside the default model.
+    """
+    from app.detection.package_models import resolve_model
+
     options = profile.detector
-    model = Path(options.model) if options is not None and options.model else default_model
+    model = (
+        resolve_model(options.model, default_model.parent.parent)
+        if options is not None and options.model else default_model
+    )
     return DetectorSpec(model, options.input_size if options is not None else None)
 
 

@@ -31,9 +31,17 @@ Association, per frame (all steps vectorised over tracks × boxes):
 2. pair predicted boxes with detections of the same class group by IoU ≥ ``iou_threshold``,
    best first;
 3. pair what is left by centroid distance, at most ``centroid_gate`` times the predicted
-   box's diagonal (small, fast objects whose boxes no longer overlap);
+   box's diagonal (small, fast objects whose boxes no longer overlap, and tracks that
+   coasted through missed frames);
 4. start a track for every unpaired detection; forget a track missed ``max_missed``
-   frames in a row.
+   frames in a row (1 s at 10 Hz).
+
+The gate and the buffer were set on KITTI tracking 0001 (detector boxes, tiles, with the
+plausibility check; ``mohe eval kitti-tracking``): gate 0.5 diagonals and 5 frames gave 7
+identity switches over all labelled boxes (1 over clean ones), gate 1.0 gave 2 (0) and a
+whole-track car error of 0.136 m instead of 0.150 m; 5, 10 or 30 frames of buffer made no
+difference there (its gaps are at most 4 frames), 10 is the longer buffer for streams with
+longer occlusions.
 """
 
 from __future__ import annotations
@@ -83,8 +91,8 @@ class HeightTracker:
         self,
         *,
         iou_threshold: float = 0.3,
-        centroid_gate: float = 0.5,
-        max_missed: int = 5,
+        centroid_gate: float = 1.0,
+        max_missed: int = 10,
         history: int = DEFAULT_HISTORY,
         estimator: str = "weighted",
         pitch_sigma_deg: float = DEFAULT_PITCH_SIGMA_DEG,
@@ -133,13 +141,19 @@ class HeightTracker:
         """The next frame of this stream -> a copy with ``track_id`` and ``track_height_m``.
 
         Only heights of boxes whose foot lies in the ROI and that are finite enter a track;
-        each is weighted by its ``height_sigma_m`` and ``distance_m``.
+        each is weighted by its ``height_sigma_m`` and ``distance_m``. Objects the
+        plausibility check flagged take no part at all (track id -1, no track height).
         """
         h = result.heights
         valid = h.in_roi & np.isfinite(h.height_m)
-        track_id, track_height = self.step(
-            result.detections.xyxy, result.detections.labels, h.height_m, valid,
-            height_sigma_m=h.height_sigma_m, distance_m=h.distance_m,
+        plausible = np.flatnonzero(result.plausible)
+        labels = result.detections.labels
+        track_id = np.full(len(valid), -1, np.int64)
+        track_height = np.full(len(valid), np.nan)
+        track_id[plausible], track_height[plausible] = self.step(
+            result.detections.xyxy[plausible], [labels[i] for i in plausible.tolist()],
+            h.height_m[plausible], valid[plausible],
+            height_sigma_m=h.height_sigma_m[plausible], distance_m=h.distance_m[plausible],
         )
         return dataclasses.replace(result, track_id=track_id, track_height_m=track_height)
 

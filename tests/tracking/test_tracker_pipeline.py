@@ -69,8 +69,9 @@ def test_update_weights_each_frame_by_its_distance() -> None:
     far = far.model_copy(update={"ground": Ground(mount=Mount(height_m=3.0))})
     tracker = HeightTracker()
     for profile in (near, far):
-        result = measure(_frame(profile, 300.0), profile, EstimateOptions(),
-                         width=640, height=480)
+        # A 3 m "car" is implausible; the weighting is what this test is about.
+        result = measure(_frame(profile, 300.0), profile,
+                         EstimateOptions(include_implausible=True), width=640, height=480)
         tracked = tracker.update(result)
     assert result.heights.height_m[0] == pytest.approx(3.0, rel=1e-3)
     assert tracked.track_height_m is not None

@@ -1,0 +1,78 @@
+"""MoveNet SinglePose on person boxes: 17 COCO keypoints per box, in frame pixels.
+
+The provisioned ``movenet-lightning`` (:mod:`app.detection.package_models`) takes one
+(1, 192, 192, 3) int32 RGB crop and returns (1, 1, 17, 3): y, x in 0..1 of the crop and a
+score, keypoints in COCO order (nose, eyes, ears, shoulders, elbows, wrists, hips, knees,
+ankles; left before right). Each box is cropped as a square around its centre, ``CROP_SCALE``
+times its longer side (MoveNet sees whole people with some margin), padded with black where
+it leaves the frame. The session has a batch of one: one run per box, so the cost is
+bounded by running it only on the boxes that need it (plausible people).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+F64 = npt.NDArray[np.float64]
+CROP_SCALE = 1.25
+NUM_KEYPOINTS = 17
+
+
+class PoseEstimator:
+    """A loaded MoveNet SinglePose model; thread-safe like the ONNX Runtime session."""
+
+    def __init__(self, session: Any, size_px: int) -> None:
+        self._session = session
+        self._input = session.get_inputs()[0].name
+        self.size_px = size_px
+
+    @classmethod
+    def from_path(
+        cls, path: str | Path, *, providers: Sequence[str] | None = None,
+        intra_op_threads: int | None = None,
+    ) -> PoseEstimator:
+        """Load the model; raises FileNotFoundError (with how to provision) or ValueError."""
+        import onnxruntime as ort
+
+        model_path = Path(path)
+        if not model_path.is_file():
+            raise FileNotFoundError(
+                f"no pose model at {model_path} (provisioned by `mohe models fetch`)"
+            )
+        options = ort.SessionOptions()
+        if intra_op_threads is not None:
+            options.intra_op_num_threads = intra_op_threads
+        session = ort.InferenceSession(str(model_path), options,
+                                       providers=list(providers or ["CPUExecutionProvider"]))
+        shape = session.get_inputs()[0].shape
+        if len(shape) != 4 or shape[1] != shape[2] or not isinstance(shape[1], int):
+            raise ValueError(f"{model_path}: expected a (1, S, S, 3) input, got {shape}")
+        return cls(session, int(shape[1]))
+
+    def keypoints(self, image_bgr: npt.NDArray[np.uint8], boxes_xyxy: npt.ArrayLike) -> F64:
+        """(N, 17, 3) x px, y px, score for N boxes (N, 4) px of a BGR (H, W, 3) frame."""
+        boxes = np.asarray(boxes_xyxy, dtype=np.float64).reshape(-1, 4)
+        out = np.zeros((boxes.shape[0], NUM_KEYPOINTS, 3))
+        centre = 0.5 * (boxes[:, :2] + boxes[:, 2:])
+        side = CROP_SCALE * np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+        origin = centre - 0.5 * side[:, None]
+        s = self.size_px
+        rgb = image_bgr[:, :, ::-1]
+        for i in range(boxes.shape[0]):
+            scale = s / max(side[i], 1.0)
+            warp = np.array([[scale, 0.0, -origin[i, 0] * scale],
+                             [0.0, scale, -origin[i, 1] * scale]])
+            crop = cv2.warpAffine(rgb, warp, (s, s), flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_CONSTANT)
+            (pred,) = self._session.run(None, {self._input: crop[None].astype(np.int32)})
+            yx_score = pred[0, 0]
+            out[i, :, 0] = origin[i, 0] + yx_score[:, 1] * side[i]
+            out[i, :, 1] = origin[i, 1] + yx_score[:, 0] * side[i]
+            out[i, :, 2] = yx_score[:, 2]
+        return out

@@ -1,0 +1,144 @@
+"""People measured from their keypoints instead of their box edges.
+
+A box's top is the highest thing the detector saw — a raised hand, an umbrella — and its
+bottom the lowest foot. From MoveNet's keypoints (:mod:`app.detection.pose`):
+
+* **foot**: the lowest confident ankle, lowered by the ankle-to-sole offset. Ankle height
+  is 0.039 of stature (Drillis & Contini 1966), so the sole lies ``ANKLE_TO_SOLE`` = 0.039 /
+  (0.936 − 0.039) of the ankle-to-eye span below the ankle;
+* **head top**: the eyes and ears sit at 0.936 of stature, 0.064 below the vertex, so the
+  top lies ``EYE_TO_VERTEX`` = 0.064 / (0.936 − 0.039) of the ankle-to-eye span above them
+  (the nose, 0.03 lower, when no eye or ear is confident). The box top is kept when it lies
+  within ``BOX_TOP_TOLERANCE`` of that span above the estimate — it is then the head's own
+  edge, measured directly — and replaced by the estimate when it lies higher (arms, hats).
+
+Boxes without a confident ankle and face keep their box foot and head. All of it is one
+numpy expression over the N boxes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+if TYPE_CHECKING:
+    from app.geometry.profile import CameraProfile
+    from app.pipeline.estimate import FrameResult
+    from app.pipeline.options import EstimateOptions
+
+F64 = npt.NDArray[np.float64]
+Mask = npt.NDArray[np.bool_]
+
+NOSE, EYES, EARS, ANKLES = 0, (1, 2), (3, 4), (15, 16)
+MIN_KEYPOINT_SCORE = 0.3
+ANKLE_TO_SOLE = 0.039 / (0.936 - 0.039)
+EYE_TO_VERTEX = 0.064 / (0.936 - 0.039)
+NOSE_TO_VERTEX = 0.094 / (0.906 - 0.039)
+BOX_TOP_TOLERANCE = 0.04
+
+
+def foot_head_from_keypoints(
+    box_xyxy: npt.ArrayLike, keypoints: npt.ArrayLike, min_score: float = MIN_KEYPOINT_SCORE
+) -> tuple[F64, F64, Mask]:
+    """Foot and head points of N people from their boxes (N, 4) px and keypoints
+    (N, 17, 3) x px, y px, score. Returns foot_px (N, 2), head_px (N, 2) and (N,) bool,
+    True where the keypoints were used (False: the box's bottom and top middle)."""
+    boxes = np.asarray(box_xyxy, dtype=np.float64).reshape(-1, 4)
+    kp = np.asarray(keypoints, dtype=np.float64).reshape(-1, 17, 3)
+    x, y, ok = kp[..., 0], kp[..., 1], kp[..., 2] >= min_score
+    # Lowest confident ankle (largest y).
+    ankle_y = np.where(ok[:, ANKLES], y[:, ANKLES], -np.inf)
+    lowest = np.argmax(ankle_y, axis=1)
+    has_ankle = np.isfinite(ankle_y.max(axis=1))
+    foot_ankle_y = np.take_along_axis(y[:, ANKLES], lowest[:, None], axis=1)[:, 0]
+    foot_x = np.take_along_axis(x[:, ANKLES], lowest[:, None], axis=1)[:, 0]
+    # Eyes and ears, else the nose.
+    face = EYES + EARS
+    face_ok = ok[:, face]
+    n_face = face_ok.sum(axis=1)
+    face_y = np.where(n_face > 0, (y[:, face] * face_ok).sum(axis=1) / np.maximum(n_face, 1),
+                      y[:, NOSE])
+    face_x = np.where(n_face > 0, (x[:, face] * face_ok).sum(axis=1) / np.maximum(n_face, 1),
+                      x[:, NOSE])
+    has_face = (n_face > 0) | ok[:, NOSE]
+    ratio = np.where(n_face > 0, EYE_TO_VERTEX, NOSE_TO_VERTEX)
+    span = foot_ankle_y - face_y
+    used = has_ankle & has_face & (span > 0)
+    top_estimate = face_y - ratio * span
+    box_top = boxes[:, 1]
+    head_y = np.where(box_top >= top_estimate - BOX_TOP_TOLERANCE * span, box_top, top_estimate)
+    foot_y = foot_ankle_y + ANKLE_TO_SOLE * span
+
+    box_x = 0.5 * (boxes[:, 0] + boxes[:, 2])
+    foot = np.stack([np.where(used, foot_x, box_x), np.where(used, foot_y, boxes[:, 3])], axis=1)
+    head = np.stack([np.where(used, face_x, box_x), np.where(used, head_y, box_top)], axis=1)
+    return foot, head, np.asarray(used, np.bool_)
+
+
+class PoseLike(Protocol):
+    """What people-by-keypoints needs of a pose model (app.detection.pose.PoseEstimator)."""
+
+    def keypoints(self, image_bgr: npt.NDArray[np.uint8], boxes_xyxy: npt.ArrayLike) -> F64: ...
+
+
+def measure_people_by_keypoints(
+    image_bgr: npt.NDArray[np.uint8],
+    result: FrameResult,
+    profile: CameraProfile,
+    pose: PoseLike,
+    options: EstimateOptions,
+) -> FrameResult:
+    """Re-measure the plausible, measured people of ``result`` from their keypoints.
+
+    Pose runs only on those boxes (the cost stays bounded by the people in view); the new
+    heights go through the plausibility check again. ``timings_ms["pose"]`` is its time.
+    """
+    from app.geometry.henet import estimate_heights_from_points
+    from app.pipeline.estimate import frame_geometry
+    from app.pipeline.plausibility import rules_for, screen
+
+    start = time.perf_counter()
+    det, h = result.detections, result.heights
+    labels = np.array(det.labels, dtype=object)
+    people = np.flatnonzero(
+        (labels == "person") & result.plausible & np.isfinite(h.height_m)
+    ) if len(det) else np.zeros(0, np.int64)
+    if people.size == 0:
+        return result
+    kp = pose.keypoints(image_bgr, det.xyxy[people])
+    foot, head, used = foot_head_from_keypoints(det.xyxy[people], kp)
+    rows = people[used]
+    timings = dict(result.timings_ms)
+    if rows.size:
+        geometry = frame_geometry(profile, result.width, result.height)
+        sigma = options.sigma_px if options.sigma_px is not None else profile.sigma_px
+        new = estimate_heights_from_points(foot[used], head[used], geometry,
+                                           method=options.method, sigma_px=sigma)
+        reason = np.array(h.reason, dtype=object)
+        reason[rows] = np.array(new.reason, dtype=object)
+
+        def splice(old: npt.NDArray[np.generic], values: npt.NDArray[np.generic]) -> F64:
+            out = np.array(old, copy=True)
+            out[rows] = values
+            return out
+
+        merged = dataclasses.replace(
+            h,
+            foot_px=splice(h.foot_px, new.foot_px), head_px=splice(h.head_px, new.head_px),
+            in_roi=splice(h.in_roi, new.in_roi).astype(np.bool_),
+            distance_m=splice(h.distance_m, new.distance_m),
+            ground_xz_m=splice(h.ground_xz_m, new.ground_xz_m),
+            height_m=splice(h.height_m, new.height_m),
+            height_sigma_m=splice(h.height_sigma_m, new.height_sigma_m),
+            reason=tuple(reason.tolist()),
+        )
+        raw = merged.height_m
+        result = dataclasses.replace(result, heights=screen(det, merged, rules_for(profile)),
+                                     height_raw_m=raw)
+    timings["pose"] = (time.perf_counter() - start) * 1000.0
+    timings["total"] = timings.get("total", 0.0) + timings["pose"]
+    return dataclasses.replace(result, timings_ms=timings)

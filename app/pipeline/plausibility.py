@@ -1,0 +1,248 @@
+"""Plausible heights: a measured height outside its class's range is junk, not a measurement.
+
+A COCO detector at c0 = 0.25 calls a traffic cone a "person" and a shop front a "train";
+the geometry then measures them exactly, as a 0.2 m person or a 2.9 m train. Such objects
+are still reported (with ``reason: "implausible_height"`` and their raw value) but they
+carry no height, so tracks, metrics and counts never see them.
+
+Three checks, vectorised over the N boxes of a frame:
+
+* **size** — a box shorter than ``min_box_height_px`` (the profile's) is ``box_too_small``:
+  at 10 px one pixel of box jitter is already 10 % of the height;
+* **range** — a finite height more than ``RANGE_SIGMAS`` of its own ``height_sigma_m``
+  (pixel noise) outside its class's ``[low, high]`` metres is ``implausible_height``. The
+  ground model's error is deliberately not in that slack: it grows with distance (h·z·δθ/H,
+  see :mod:`app.tracking.tracker`) and would let every far box through (measured: on the
+  KITTI object split it raised false measured objects from 3.2 to 3.9 per frame). On a
+  camera whose ground is off, true objects then read implausible: the range exposes the
+  calibration instead of hiding it (KITTI tracking 0001 with the mean plane: cars 30 %
+  short on the left, see the README). A class whose range is None never stands on the
+  ground with the
+  bottom of its box (a traffic light, a kite, a cup on a table): the foot point is not a
+  ground contact, so no height from it is plausible. A class absent from the table (a
+  custom model's own class) is not checked;
+* **duplicates** — a box lying at least ``PART_OVERLAP`` inside, or overlapping at IoU
+  ``DUPLICATE_IOU`` or more, a more confident box of the same class group (``CLASS_GROUPS``)
+  that passed the first two checks is ``duplicate``: a detector run on tiles or at low c0
+  also finds a walker's torso or a car's rear as objects of their own, and calls one van
+  both "car" and "truck" (its NMS is per class).
+
+Default ranges are typical real-world heights as the box shows them for an object standing
+on the ground, wide enough for the spread of the class: adult stature (NCD-RisC 2016) and
+children from about 3 years for people; passenger cars (EU M1, 1.2–2.0 m) plus SUVs; COCO's
+"truck" includes pickups and vans (1.6 m) up to the EU 4 m limit plus loads; buses up to
+double-deckers (4.4 m); bicycles with saddle and bars 0.7–1.5 m (the issue's figures).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+import numpy.typing as npt
+
+if TYPE_CHECKING:
+    from app.detection.types import Detections
+    from app.geometry.henet import HeightEstimates
+    from app.geometry.profile import CameraProfile
+
+F64 = npt.NDArray[np.float64]
+Mask = npt.NDArray[np.bool_]
+
+IMPLAUSIBLE_HEIGHT = "implausible_height"
+BOX_TOO_SMALL = "box_too_small"
+DUPLICATE = "duplicate"
+REASONS: tuple[str, ...] = (BOX_TOO_SMALL, IMPLAUSIBLE_HEIGHT, DUPLICATE)
+DEFAULT_MIN_BOX_HEIGHT_PX = 10.0
+RANGE_SIGMAS = 2.0
+# Share of a box's area inside a more confident box of its class that makes it a part of
+# that object. A person behind another is rarely covered this much and still detected.
+PART_OVERLAP = 0.9
+DUPLICATE_IOU = 0.7
+#: Classes one object is called interchangeably; a class absent here is its own group.
+CLASS_GROUPS: Mapping[str, str] = {
+    "truck": "car", "bus": "car", "motorcycle": "bicycle", "couch": "chair", "bench": "chair",
+}
+
+Range = tuple[float, float] | None
+
+#: Plausible heights in metres of every COCO-80 class (None: never measurable from its box).
+DEFAULT_HEIGHT_RANGES_M: Mapping[str, Range] = {
+    "person": (0.9, 2.3), "bicycle": (0.7, 1.5), "car": (1.2, 2.2), "motorcycle": (0.8, 1.6),
+    "airplane": (2.0, 25.0), "bus": (2.5, 4.5), "train": (3.0, 5.0), "truck": (1.6, 4.5),
+    "boat": (0.3, 15.0), "traffic light": None, "fire hydrant": (0.4, 1.1),
+    "stop sign": None, "parking meter": None, "bench": (0.4, 1.2), "bird": None,
+    "cat": (0.15, 0.5), "dog": (0.2, 1.1), "horse": (1.0, 2.5), "sheep": (0.5, 1.3),
+    "cow": (1.0, 2.0), "elephant": (1.8, 4.0), "bear": (0.6, 3.0), "zebra": (1.0, 1.8),
+    "giraffe": (2.5, 6.0), "backpack": None, "umbrella": None, "handbag": None, "tie": None,
+    "suitcase": (0.3, 1.0), "frisbee": None, "skis": None, "snowboard": None,
+    "sports ball": None, "kite": None, "baseball bat": None, "baseball glove": None,
+    "skateboard": None, "surfboard": None, "tennis racket": None, "bottle": None,
+    "wine glass": None, "cup": None, "fork": None, "knife": None, "spoon": None, "bowl": None,
+    "banana": None, "apple": None, "sandwich": None, "orange": None, "broccoli": None,
+    "carrot": None, "hot dog": None, "pizza": None, "donut": None, "cake": None,
+    "chair": (0.6, 1.3), "couch": (0.6, 1.2), "potted plant": (0.2, 2.5), "bed": (0.3, 1.4),
+    "dining table": (0.6, 1.2), "toilet": (0.6, 1.0), "tv": None, "laptop": None,
+    "mouse": None, "remote": None, "keyboard": None, "cell phone": None, "microwave": None,
+    "oven": None, "toaster": None, "sink": None, "refrigerator": (1.4, 2.1), "book": None,
+    "clock": None, "vase": None, "scissors": None, "teddy bear": None, "hair drier": None,
+    "toothbrush": None,
+}
+
+
+@dataclass(frozen=True)
+class PlausibilityRules:
+    """Height ranges by class name (metres) and the least box height in pixels.
+
+    ranges_m: class name -> (low, high) metres, or None for "never plausible"; names absent
+        are not checked. min_box_height_px: boxes shorter than this are too small to measure.
+    """
+
+    ranges_m: Mapping[str, Range] = field(default_factory=lambda: dict(DEFAULT_HEIGHT_RANGES_M))
+    min_box_height_px: float = DEFAULT_MIN_BOX_HEIGHT_PX
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.min_box_height_px) and self.min_box_height_px >= 0.0):
+            raise ValueError(
+                f"min_box_height_px must be a finite number >= 0, got {self.min_box_height_px}"
+            )
+        for name, bounds in self.ranges_m.items():
+            if bounds is not None and not (0.0 <= bounds[0] < bounds[1] < np.inf):
+                raise ValueError(
+                    f"height range of {name!r} must be [low, high] metres with "
+                    f"0 <= low < high, got {list(bounds)}"
+                )
+
+    def with_overrides(
+        self, ranges_m: Mapping[str, Range] | None = None, min_box_height_px: float | None = None
+    ) -> PlausibilityRules:
+        """These rules with some classes' ranges (or the box size) replaced."""
+        return PlausibilityRules(
+            ranges_m={**self.ranges_m, **(ranges_m or {})},
+            min_box_height_px=(
+                self.min_box_height_px if min_box_height_px is None else min_box_height_px
+            ),
+        )
+
+    def bounds_for(self, class_names: Sequence[str]) -> tuple[F64, F64]:
+        """(C,) low and (C,) high metres for a model's C class names: unchecked classes get
+        [0, inf], never-plausible ones [inf, -inf] (nothing lies inside)."""
+        low = np.zeros(len(class_names))
+        high = np.full(len(class_names), np.inf)
+        for i, name in enumerate(class_names):
+            if name not in self.ranges_m:
+                continue
+            bounds = self.ranges_m[name]
+            low[i], high[i] = (np.inf, -np.inf) if bounds is None else bounds
+        return low, high
+
+
+DEFAULT_RULES = PlausibilityRules()
+
+
+def rules_for(profile: CameraProfile) -> PlausibilityRules:
+    """The camera's rules: the defaults with the profile's overrides."""
+    options = profile.plausibility
+    if options is None:
+        return DEFAULT_RULES
+    return DEFAULT_RULES.with_overrides(options.heights_m, options.min_box_height_px)
+
+
+def implausible_reasons(
+    box_xyxy: npt.ArrayLike,
+    class_id: npt.ArrayLike,
+    class_names: Sequence[str],
+    height_m: npt.ArrayLike,
+    rules: PlausibilityRules = DEFAULT_RULES,
+    confidence: npt.ArrayLike | None = None,
+    height_sigma_m: npt.ArrayLike | None = None,
+) -> npt.NDArray[np.object_]:
+    """(N,) object array: ``box_too_small``, ``implausible_height``, ``duplicate`` or None
+    per box.
+
+    box_xyxy: (N, 4) px; class_id: (N,) indices into ``class_names``; height_m: (N,) metres,
+    NaN where the geometry could not measure (None here: their geometric reason stands,
+    except for a class that is never plausible); confidence: (N,) scores for the duplicates
+    check (None: no duplicates check); height_sigma_m: (N,) standard deviations in metres
+    that widen each range by RANGE_SIGMAS of them (None: 0). The size check comes first,
+    duplicates last.
+    """
+    boxes = np.asarray(box_xyxy, dtype=np.float64).reshape(-1, 4)
+    ids = np.asarray(class_id, dtype=np.int64).reshape(-1)
+    heights = np.asarray(height_m, dtype=np.float64).reshape(-1)
+    if not (ids.shape[0] == heights.shape[0] == boxes.shape[0]):
+        raise ValueError(
+            f"need one class id and height per box: {boxes.shape[0]} boxes, "
+            f"{ids.shape[0]} class ids, {heights.shape[0]} heights"
+        )
+    low, high = rules.bounds_for(class_names)
+    finite = np.isfinite(heights)
+    small = finite & ((boxes[:, 3] - boxes[:, 1]) < rules.min_box_height_px)
+    never = low[ids] > high[ids]
+    slack = RANGE_SIGMAS * (
+        np.zeros_like(heights) if height_sigma_m is None
+        else np.nan_to_num(np.asarray(height_sigma_m, np.float64).reshape(-1))
+    )
+    inside = (heights + slack >= low[ids]) & (heights - slack <= high[ids])
+    outside = (finite & ~inside) | never
+    reasons = np.full(boxes.shape[0], None, dtype=object)
+    reasons[outside] = IMPLAUSIBLE_HEIGHT
+    reasons[small & ~never] = BOX_TOO_SMALL
+    if confidence is not None:
+        group_of = {name: i for i, name in enumerate(dict.fromkeys(
+            CLASS_GROUPS.get(c, c) for c in class_names))}
+        groups = np.array([group_of[CLASS_GROUPS.get(c, c)] for c in class_names], np.int64)
+        ok = finite & ~outside & ~small
+        dup = duplicates(boxes, groups[ids] if ids.size else ids,
+                         np.asarray(confidence, np.float64).reshape(-1), ok)
+        reasons[dup] = DUPLICATE
+    return reasons
+
+
+def duplicates(
+    box_xyxy: F64, group: npt.NDArray[np.int64], confidence: F64, candidate: Mask
+) -> Mask:
+    """(N,) True where a ``candidate`` box lies at least PART_OVERLAP inside, or overlaps at
+    IoU >= DUPLICATE_IOU, a more confident candidate box of the same group.
+
+    box_xyxy (N, 4) px; group, confidence, candidate (N,).
+    """
+    from app.detection.boxes import box_area, box_intersection
+
+    inter = box_intersection(box_xyxy, box_xyxy)
+    area = box_area(box_xyxy)
+    inside = inter / np.maximum(area, 1e-9)[:, None]
+    iou = inter / np.maximum(area[:, None] + area[None, :] - inter, 1e-9)
+    covers = (
+        ((inside >= PART_OVERLAP) | (iou >= DUPLICATE_IOU))
+        & (group[:, None] == group[None, :])
+        & (confidence[None, :] > confidence[:, None])
+        & candidate[None, :]
+    )
+    return np.asarray(candidate & covers.any(axis=1), np.bool_)
+
+
+def screen(
+    detections: Detections,
+    heights: HeightEstimates,
+    rules: PlausibilityRules = DEFAULT_RULES,
+) -> HeightEstimates:
+    """The heights with implausible ones (see :func:`implausible_reasons`) set to NaN and
+    their reason recorded; everything else, foot and head included, is unchanged."""
+    reasons = implausible_reasons(
+        detections.xyxy, detections.class_id, detections.class_names, heights.height_m, rules,
+        confidence=detections.confidence,
+        height_sigma_m=heights.height_sigma_m,
+    )
+    flagged = reasons != None  # noqa: E711 (element-wise on an object array)
+    if not flagged.any():
+        return heights
+    merged = np.where(flagged, reasons, np.array(heights.reason, dtype=object))
+    return replace(
+        heights,
+        height_m=np.where(flagged, np.nan, heights.height_m),
+        height_sigma_m=np.where(flagged, np.nan, heights.height_sigma_m),
+        reason=tuple(merged.tolist()),
+    )

@@ -1,0 +1,136 @@
+"""Plausible heights: junk objects keep their raw height but lose their height, track and count."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scenes import render_people, scene_profile
+
+from app.detection.detector import Detector
+from app.detection.types import Detections
+from app.pipeline.estimate import estimate_frame, measure
+from app.pipeline.options import EstimateOptions
+from app.pipeline.plausibility import (
+    BOX_TOO_SMALL,
+    DUPLICATE,
+    IMPLAUSIBLE_HEIGHT,
+    PlausibilityRules,
+    implausible_reasons,
+)
+from app.pipeline.report import result_to_dict
+from app.tracking.tracker import HeightTracker
+
+NAMES = ("person", "car", "truck", "traffic light", "forklift")
+
+
+def _reasons(boxes: list[list[float]], ids: list[int], heights: list[float],
+             confidence: list[float] | None = None,
+             rules: PlausibilityRules | None = None) -> list[str | None]:
+    out = implausible_reasons(np.array(boxes, float).reshape(-1, 4), np.array(ids, int), NAMES,
+                              np.array(heights, float), rules or PlausibilityRules(),
+                              confidence=None if confidence is None else np.array(confidence))
+    return list(out)
+
+
+def test_out_of_range_heights_are_flagged_per_class() -> None:
+    box = [0.0, 0.0, 50.0, 100.0]
+    reasons = _reasons([box] * 6, [0, 0, 1, 1, 4, 0], [0.25, 1.75, 0.9, 1.5, 9.0, float("nan")])
+    # A 0.25 m "person" (a cone), a 0.9 m "car"; a custom class is never checked; a height
+    # the geometry could not measure keeps its own reason (None here).
+    assert reasons == [IMPLAUSIBLE_HEIGHT, None, IMPLAUSIBLE_HEIGHT, None, None, None]
+
+
+def test_classes_that_never_stand_on_their_box_are_never_plausible() -> None:
+    reasons = _reasons([[0, 0, 20, 40]] * 2, [3, 3], [1.0, float("nan")])
+    assert reasons == [IMPLAUSIBLE_HEIGHT, IMPLAUSIBLE_HEIGHT]
+
+
+def test_small_boxes_and_profile_overrides() -> None:
+    rules = PlausibilityRules().with_overrides({"person": (0.2, 0.5)}, min_box_height_px=30)
+    reasons = _reasons([[0, 0, 10, 20], [0, 0, 10, 40], [0, 0, 10, 40]], [0, 0, 0],
+                       [0.3, 0.3, 1.75], rules=rules)
+    assert reasons == [BOX_TOO_SMALL, None, IMPLAUSIBLE_HEIGHT]
+
+
+def test_duplicates_within_a_class_group_lose_to_the_more_confident() -> None:
+    walker, torso, other = [100, 100, 200, 400], [110, 150, 190, 300], [300, 100, 400, 400]
+    van = [500, 100, 700, 250]
+    reasons = _reasons([walker, torso, other, van, van], [0, 0, 0, 1, 2],
+                       [1.75, 1.0, 1.7, 1.9, 1.9], confidence=[0.6, 0.4, 0.3, 0.5, 0.45])
+    assert reasons == [None, DUPLICATE, None, None, DUPLICATE]
+
+
+@pytest.mark.parametrize("n", [0, 3])
+def test_shapes_are_checked_and_empty_frames_pass(n: int) -> None:
+    assert _reasons([[0, 0, 10, 40]] * n, [0] * n, [1.7] * n) == [None] * n
+    with pytest.raises(ValueError, match="one class id and height per box: 2 boxes"):
+        implausible_reasons(np.zeros((2, 4)), np.zeros(1, int), NAMES, np.zeros(2))
+
+
+def test_bad_ranges_name_the_class() -> None:
+    with pytest.raises(ValueError, match=r"'person'.*low < high"):
+        PlausibilityRules(ranges_m={"person": (2.0, 1.0)})
+    with pytest.raises(ValueError, match="min_box_height_px"):
+        PlausibilityRules(min_box_height_px=float("nan"))
+
+
+def _labelled(boxes: list[list[float]], names: list[str], conf: list[float]) -> Detections:
+    return Detections(np.array(boxes, np.float32), np.array(conf, np.float32),
+                      np.array([NAMES.index(n) for n in names], np.int64), NAMES)
+
+
+def test_report_tracks_and_counts_leave_implausible_objects_out() -> None:
+    profile = scene_profile(0.0)
+    geo = profile.geometry()
+    # Boxes of a 1.75 m person and a 0.3 m one 8 m ahead on the scene camera (level, 1.5 m up).
+    f, cy, z = geo.K[1, 1], geo.K[1, 2], 8.0
+    foot = cy + f * 1.5 / z
+    boxes = [[600, foot - f * 1.75 / z, 660, foot], [800, foot - f * 0.3 / z, 820, foot]]
+    det = _labelled(boxes, ["person", "person"], [0.5, 0.3])
+    result = measure(det, profile, EstimateOptions(), width=1280, height=720)
+    body = result_to_dict(HeightTracker().update(result), model="m")
+    walker, cone = body["objects"]
+    assert walker["height_m"] == pytest.approx(1.75, abs=0.01) and walker["track_id"] == 1
+    assert cone["height_m"] is None and cone["reason"] == IMPLAUSIBLE_HEIGHT
+    assert cone["height_raw_m"] == pytest.approx(0.3, abs=0.01)
+    assert cone["track_id"] is None and cone["track_height_m"] is None
+    assert body["counts"] == {"person": 1}
+
+    everything = measure(det, profile, EstimateOptions(include_implausible=True),
+                         width=1280, height=720)
+    assert result_to_dict(everything, model="m")["counts"] == {"person": 2}
+    assert everything.heights.reason == (None, None)
+
+
+def test_a_profile_overrides_ranges_and_refuses_bad_ones() -> None:
+    from pydantic import ValidationError
+
+    from app.geometry.profile import CameraProfile
+
+    base = scene_profile(0.0).model_dump()
+    toys = CameraProfile.model_validate(
+        {**base, "plausibility": {"heights_m": {"person": [0.2, 0.5]}, "min_box_height_px": 5}}
+    )
+    f, cy, z = 1000.0, 360.0, 8.0
+    foot = cy + f * 1.5 / z
+    det = _labelled([[600, foot - f * 1.75 / z, 660, foot], [800, foot - f * 0.3 / z, 820, foot]],
+                    ["person", "person"], [0.5, 0.3])
+    result = measure(det, toys, EstimateOptions(), width=1280, height=720)
+    assert result.heights.reason == (IMPLAUSIBLE_HEIGHT, None)
+    with pytest.raises(ValidationError, match=r"heights_m\['car'\]"):
+        CameraProfile.model_validate({**base, "plausibility": {"heights_m": {"car": [3, 1]}}})
+
+
+def test_paper_like_scene_measures_only_the_walker(detector: Detector) -> None:
+    """A walker crossing a ground with a dozen knee-high person-like figures (the cones the
+    detector calls "person"): the walker in every frame, nothing else as a plausible person."""
+    profile = scene_profile(4.0)
+    cones = [(d, 0.3, x) for d in (5.0, 7.0, 9.0) for x in (-3.0, -1.5, 1.5, 3.0)]
+    for lateral_m in (-2.0, 0.0, 2.0):
+        frame = render_people(profile, [(8.0, 1.75, lateral_m), *cones])
+        result = estimate_frame(frame, profile, detector, EstimateOptions())
+        people = np.flatnonzero(np.isfinite(result.heights.height_m))
+        assert len(people) == 1
+        assert result.heights.height_m[people[0]] == pytest.approx(1.75, rel=0.05)
+        raw = estimate_frame(frame, profile, detector, EstimateOptions(include_implausible=True))
+        assert np.isfinite(raw.heights.height_m).sum() > 6  # what today's users saw
