@@ -10,7 +10,8 @@ slows each of them alike. Variants:
 - ``nanodet-m tiles + keypoints`` — MoveNet Lightning on each plausible person;
 - ``nanodet-m fixed``, ``centernet fixed`` and ``centernet tiles``.
 
-Prints median and p90 ms of ``timings_ms.total`` and writes bench/results/eyes.json.
+Prints median and p90 ms of ``timings_ms.total``, the median of its ``geometry`` stage (HE-Net
+and the plausibility check) and of ``pose`` (MoveNet), and writes bench/results/eyes.json.
 
     python -m bench.bench_eyes [--quick]
 """
@@ -69,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
         "centernet tiles": run(centernet, input_mode="tiles"),
     }
     times: dict[str, list[float]] = {name: [] for name in variants}
+    stages: dict[str, dict[str, list[float]]] = {
+        name: {"geometry": [], "pose": []} for name in variants
+    }
     people: dict[str, int] = {}
     for fn in variants.values():  # warm-up
         fn()
@@ -76,16 +80,22 @@ def main(argv: list[str] | None = None) -> int:
         for name, fn in variants.items():
             result = fn()
             times[name].append(result.timings_ms["total"])
+            for stage, values in stages[name].items():
+                values.append(result.timings_ms.get(stage, 0.0))
             people[name] = int(np.isfinite(result.heights.height_m).sum())
     base = statistics.median(times["nanodet-m tiles, no check"])
     rows = [
         (name, f"{statistics.median(t):.1f}", f"{np.percentile(t, 90):.1f}",
-         f"{(statistics.median(t) / base - 1) * 100:+.0f} %", people[name])
+         f"{(statistics.median(t) / base - 1) * 100:+.0f} %",
+         f"{statistics.median(stages[name]['geometry']):.2f}",
+         f"{statistics.median(stages[name]['pose']):.1f}", people[name])
         for name, t in times.items()
     ]
     print_table(f"1280x720 frame, {rounds} rounds, ms per frame (timings_ms.total)",
-                ("variant", "median", "p90", "vs no check", "measured"), rows)
-    write_json("eyes", {"rounds": rounds, "ms": times, "measured": people})
+                ("variant", "median", "p90", "vs no check", "geometry", "pose", "measured"),
+                rows)
+    write_json("eyes", {"rounds": rounds, "ms": times, "stages_ms": stages,
+                        "measured": people})
     return 0
 
 
