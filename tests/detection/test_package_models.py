@@ -67,3 +67,14 @@ def test_converted_centernet_finds_the_astronaut(astronaut: np.ndarray) -> None:
     assert x1 < 40 and y1 < 40 and 330 < x2 < 400 and y2 > 480  # the suit, head to crop edge
     with pytest.raises(ValueError, match=r"native.*fixed 512"):
         detector.detect(astronaut, input_mode="native")
+
+
+def test_a_profile_names_its_model(tmp_path: Path) -> None:
+    from app.geometry.profile import CameraProfile
+    from app.pipeline.service import detector_spec
+
+    profile = json.loads((REPO / "calibrations" / "kitti.json").read_text())
+    named = CameraProfile.model_validate({**profile, "detector": {"model": "centernet"}})
+    default = tmp_path / "models" / "nanodet-m" / "nanodet-m.onnx"
+    expected = tmp_path / "models" / "centernet" / "centernet.onnx"
+    assert detector_spec(named, default).model == expected
