@@ -25,7 +25,7 @@ Three checks, vectorised over the N boxes of a frame:
   ``DUPLICATE_IOU`` or more, a more confident box of the same class group (``CLASS_GROUPS``)
   that passed the first two checks is ``duplicate``: a detector run on tiles or at low c0
   also finds a walker's torso or a car's rear as objects of their own, and calls one van
-  both "car" and "truck" (its NMS is per class).
+  both "car" and "truck", or a far truck both "bus" and "train" (its NMS is per class).
 
 Default ranges are typical real-world heights as the box shows them for an object standing
 on the ground, wide enough for the spread of the class: adult stature (NCD-RisC 2016) and
@@ -63,7 +63,8 @@ PART_OVERLAP = 0.9
 DUPLICATE_IOU = 0.7
 #: Classes one object is called interchangeably; a class absent here is its own group.
 CLASS_GROUPS: Mapping[str, str] = {
-    "truck": "car", "bus": "car", "motorcycle": "bicycle", "couch": "chair", "bench": "chair",
+    "truck": "car", "bus": "car", "train": "car", "motorcycle": "bicycle", "couch": "chair",
+    "bench": "chair",
 }
 
 Range = tuple[float, float] | None
