@@ -1,7 +1,7 @@
 """Match detector boxes to KITTI labels by class family and IoU.
 
 Families (KITTI type ↔ COCO detector class):
-- ``car``: Car, Van, Truck ↔ car, truck, bus (COCO splits vehicles differently from KITTI,
+- ``car``: Car, Van, Truck ↔ car, truck, bus, train (COCO splits vehicles differently from KITTI,
   and a van is a "car" or a "truck" to a COCO model depending on its shape);
 - ``person``: Pedestrian, Person_sitting ↔ person that is not riding a bicycle;
 - ``cyclist``: Cyclist ↔ a person riding a bicycle, scored as the union of both boxes,
@@ -31,9 +31,13 @@ KITTI_FAMILY: dict[str, str] = {
     "Person_sitting": "person",
     "Cyclist": "cyclist",
 }
-DETECTOR_FAMILY: dict[str, str] = {"car": "car", "truck": "car", "bus": "car", "person": "person"}
+# "train" too: a COCO model calls a far truck "bus" or "train", and the plausibility check
+# keeps the more confident of the two boxes (app.pipeline.plausibility.CLASS_GROUPS).
+DETECTOR_FAMILY: dict[str, str] = {
+    "car": "car", "truck": "car", "bus": "car", "train": "car", "person": "person",
+}
 # The COCO classes an evaluation asks the detector for: the families plus bicycles for riders.
-DETECTOR_CLASSES: tuple[str, ...] = ("car", "truck", "bus", "person", "bicycle")
+DETECTOR_CLASSES: tuple[str, ...] = ("car", "truck", "bus", "train", "person", "bicycle")
 CYCLIST_LABEL = "person+bicycle"
 MATCH_IOU = 0.5
 RIDER_MIN_OVERLAP = 0.3
