@@ -19,10 +19,10 @@ from app.pipeline.estimate import FrameResult
 
 _MEASURED = (60, 200, 60)
 _UNMEASURED = (160, 160, 160)
-_IMPLAUSIBLE = (200, 200, 200)
+_IMPLAUSIBLE = (128, 128, 128)  # mid grey: visible on sky and on asphalt
 _LINE = (0, 200, 255)
 # Weight of the faint overlay for implausible objects (0 invisible, 1 as solid as the rest).
-_FAINT_ALPHA = 0.35
+_FAINT_ALPHA = 0.5
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
