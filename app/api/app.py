@@ -17,8 +17,10 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import __version__
+from app.api.latest_frames import LatestFrames
 from app.api.observe import ObserveMiddleware
-from app.api.routes import cameras, estimate, health, stream
+from app.api.routes import cameras, estimate, geometry, health, stream, web
+from app.api.tickets import TicketBook
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError, error_body, validation_detail
 from app.core.metrics import Metrics
@@ -91,6 +93,7 @@ def create_app(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         service = prepared or build_service(settings, loader or load_detector)
         app.state.mohe = service
+        service.add_listener(app.state.frames)
         holder["service"] = service
         # /healthz answers at once; /readyz says 503 until every session has run once.
         warming = asyncio.get_running_loop().run_in_executor(service.executor, service.warm_up)
@@ -147,4 +150,10 @@ def create_app(
     app.include_router(stream.router)
     app.include_router(cameras.router)
     app.include_router(health.router)
+    app.include_router(geometry.router)
+    app.include_router(web.router)
+    app.include_router(web.pages)
+    app.mount("/ui", web.UiFiles(directory=web.STATIC), name="ui")
+    app.state.tickets = TicketBook()
+    app.state.frames = LatestFrames()
     return app

@@ -5,6 +5,10 @@ from __future__ import annotations
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
 
 _LATENCY_BUCKETS_S = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0)
+#: Fine around people (1.5-2 m), coarse for cars, vans and trucks.
+_HEIGHT_BUCKETS_M = (
+    0.25, 0.5, 0.75, 1.0, 1.2, 1.4, 1.5, 1.6, 1.7, 1.8, 1.9, 2.0, 2.25, 2.5, 3.0, 3.5, 4.0, 5.0,
+)
 
 
 class Metrics:
@@ -40,6 +44,14 @@ class Metrics:
         self.objects = Counter(
             "mohe_objects_measured", "Objects with a height, per camera and class",
             ["camera", "label"], registry=r,
+        )
+        self.frame_seconds = Histogram(
+            "mohe_frame_duration_seconds", "Pipeline time per measured frame (decode to geometry)",
+            ["camera"], buckets=_LATENCY_BUCKETS_S, registry=r,
+        )
+        self.object_height = Histogram(
+            "mohe_object_height_meters", "Measured object heights per camera and class",
+            ["camera", "label"], buckets=_HEIGHT_BUCKETS_M, registry=r,
         )
         self.failures = Counter(
             "mohe_inference_failures", "Frames whose detector run failed", ["camera"], registry=r,

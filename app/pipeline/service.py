@@ -499,6 +499,7 @@ class MeasureService:
         entry.record(measured.body)
         m = self.metrics
         m.frames.labels(entry.id).inc()
+        m.frame_seconds.labels(entry.id).observe(result.timings_ms.get("total", 0.0) / 1000.0)
         for stage, ms in result.timings_ms.items():
             m.stage_seconds.labels(stage).observe(ms / 1000.0)
         m.inference_seconds.labels(entry.model_name or "").observe(
@@ -510,6 +511,9 @@ class MeasureService:
             names, counts = np.unique(labels.astype(str), return_counts=True)
             for name, count in zip(names.tolist(), counts.tolist(), strict=True):
                 m.objects.labels(entry.id, name).inc(count)
+            heights = result.heights.height_m[measured_mask].tolist()
+            for name, height in zip(labels.tolist(), heights, strict=True):
+                m.object_height.labels(entry.id, str(name)).observe(height)
         for listener in self._listeners:
             try:
                 listener(entry, measured)

@@ -12,7 +12,8 @@ from fastapi import APIRouter, WebSocket
 from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from app.api.deps import check_api_key, service_of
+from app.api.deps import service_of
+from app.api.tickets import accepted_subprotocol, check_websocket_auth, tickets_of
 from app.core.errors import MoheError, validation_detail
 from app.pipeline.options import EstimateOptions, StreamMessage
 from app.pipeline.service import CameraEntry, MeasureService
@@ -183,9 +184,9 @@ async def _process_or_close(
 async def stream(websocket: WebSocket, camera: str | None = None) -> None:
     """Stream frames (binary messages); an optional first text message carries JSON options."""
     service = service_of(websocket)
-    await websocket.accept()
+    await websocket.accept(subprotocol=accepted_subprotocol(websocket))
     try:
-        check_api_key(websocket, service.settings.api_key)
+        check_websocket_auth(websocket, service.settings.api_key, tickets_of(websocket))
         entry = service.camera(camera)
     except MoheError as exc:
         await websocket.close(code=4000 + exc.status, reason=exc.detail[:120])

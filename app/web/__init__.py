@@ -1,0 +1,1 @@
+"""The browser UI's static assets (static/): fleet, camera and calibration pages."""

@@ -1,0 +1,185 @@
+// Camera page: live annotated view, current objects, per-class height histograms, settled
+// track heights over time, and measuring a dropped image or video over /stream.
+"use strict";
+
+const cameraId = Mohe.queryParam("id") || "";
+const enc = encodeURIComponent(cameraId);
+const POLL_MS = 700;
+const SPAN_S = 120;
+const MAX_TRACKS = 8;
+const heightsByClass = new Map(); // label -> [height m]
+const trackSeries = new Map(); // "label #id" -> [[t s, height m]]
+let lastFrames = -1;
+let measuringFile = false;
+
+function showTable(objects) {
+  const rows = objects.map((o) => Mohe.el("tr", {},
+    Mohe.el("td", { text: o.label }),
+    Mohe.el("td", { class: "num", text: Mohe.heightText(o) }),
+    Mohe.el("td", { class: "num", text: o.distance_m === null ? "–" : `${Mohe.fmt(o.distance_m, 1)} m` }),
+    Mohe.el("td", { class: "num", text: o.track_id === null || o.track_id === undefined ? "–" : `#${o.track_id}` }),
+    Mohe.el("td", { class: "num", text: o.track_height_m ? `${Mohe.fmt(o.track_height_m)} m` : "–" })));
+  if (!rows.length) rows.push(Mohe.el("tr", {}, Mohe.el("td", { colspan: "5", class: "muted", text: "no objects" })));
+  document.querySelector("#objects tbody").replaceChildren(...rows);
+}
+
+function histogramFor(label) {
+  let canvas = document.querySelector(`canvas[data-class="${CSS.escape(label)}"]`);
+  if (!canvas) {
+    const box = document.getElementById("histograms");
+    const k = box.children.length;
+    const title = Mohe.el("div", { class: "muted" });
+    canvas = Mohe.el("canvas", { class: "chart", "data-class": label });
+    canvas.dataset.colour = Charts.PALETTE[k % Charts.PALETTE.length];
+    box.append(Mohe.el("figure", { style: "margin:0 0 .6rem" }, title, canvas));
+  }
+  return canvas;
+}
+
+/** Fold one result into the table, the histograms and the track series. */
+function take(result) {
+  showTable(result.objects);
+  const now = performance.now() / 1000;
+  for (const o of result.objects) {
+    if (o.height_m === null || o.height_m === undefined) continue;
+    if (!heightsByClass.has(o.label)) heightsByClass.set(o.label, []);
+    heightsByClass.get(o.label).push(o.height_m);
+    if (o.track_id !== null && o.track_id !== undefined && o.track_height_m) {
+      const name = `${o.label} #${o.track_id}`;
+      if (!trackSeries.has(name)) trackSeries.set(name, []);
+      trackSeries.get(name).push([now, o.track_height_m]);
+    }
+  }
+  for (const [name, points] of trackSeries) {
+    while (points.length && now - points[0][0] > SPAN_S) points.shift();
+    if (!points.length) trackSeries.delete(name);
+  }
+  while (trackSeries.size > MAX_TRACKS) trackSeries.delete(trackSeries.keys().next().value);
+  drawCharts();
+}
+
+function drawCharts() {
+  for (const [label, values] of heightsByClass) {
+    const canvas = histogramFor(label);
+    const hi = Math.max(2.5, Math.ceil(Math.max(...values) * 2) / 2);
+    canvas.previousSibling.textContent = `${label}: ${values.length} measured, median ${
+      Mohe.fmt([...values].sort((a, b) => a - b)[Math.floor(values.length / 2)])} m`;
+    Charts.drawHistogram(canvas, values, { hi, colour: canvas.dataset.colour });
+  }
+  Charts.drawSeries(document.getElementById("tracks"), trackSeries, { spanS: SPAN_S });
+  const legend = [...trackSeries.keys()].map((name, k) => Mohe.el("span", {},
+    Mohe.el("i", { style: `background:${Charts.PALETTE[k % Charts.PALETTE.length]}` }), name));
+  document.getElementById("tracks-legend").replaceChildren(...legend);
+}
+
+async function poll() {
+  const message = document.getElementById("message");
+  try {
+    const camera = await Mohe.apiJson(`/cameras/${enc}`);
+    document.getElementById("status").textContent =
+      `${camera.status} · ${Mohe.fmt(camera.fps_recent, 1)} fps · ${camera.frames_dropped} dropped`;
+    if (camera.status === "error") message.textContent = camera.error;
+    if (camera.status === "ready" && camera.frames_processed && camera.frames_processed !== lastFrames) {
+      lastFrames = camera.frames_processed;
+      const img = document.getElementById("live");
+      await Mohe.showJpeg(img, `/cameras/${enc}/frame.jpg?annotated=true&width=1280`);
+      img.dataset.frames = String(lastFrames);
+      document.getElementById("live-info").textContent = `frame ${lastFrames}`;
+      if (!measuringFile) take(await Mohe.apiJson(`/cameras/${enc}/latest`));
+    }
+  } catch (error) {
+    message.textContent = error.message;
+  }
+  setTimeout(poll, POLL_MS);
+}
+
+/** Send one encoded frame over the socket and wait for its result. */
+function measure(socket, bytes) {
+  return new Promise((resolve, reject) => {
+    socket.addEventListener("message", (e) => resolve(JSON.parse(e.data)), { once: true });
+    socket.addEventListener("close", (e) => reject(new Error(e.reason || "stream closed")), { once: true });
+    socket.send(bytes);
+  });
+}
+
+function showMeasured(source, width, height, result) {
+  const canvas = document.getElementById("dropped-view");
+  canvas.hidden = false;
+  canvas.width = width;
+  canvas.height = height;
+  const ctx = canvas.getContext("2d");
+  ctx.drawImage(source, 0, 0, width, height);
+  if (result.error) {
+    document.getElementById("message").textContent = `${result.error.error}: ${result.error.detail}`;
+    return;
+  }
+  Mohe.drawObjects(ctx, result.objects, 1);
+  take(result);
+}
+
+async function measureFile(file) {
+  const message = document.getElementById("message");
+  message.textContent = "";
+  measuringFile = true;
+  let socket = null;
+  try {
+    socket = await Mohe.openSocket(`/stream?camera=${enc}`);
+    if (file.type.startsWith("video/")) {
+      await measureVideo(socket, file);
+    } else {
+      const bitmap = await createImageBitmap(file);
+      const result = await measure(socket, await file.arrayBuffer());
+      showMeasured(bitmap, bitmap.width, bitmap.height, result);
+      document.getElementById("live-info").textContent = `${file.name}`;
+    }
+  } catch (error) {
+    message.textContent = `Could not measure ${file.name}: ${error.message}`;
+  } finally {
+    if (socket) socket.close();
+    measuringFile = false;
+  }
+}
+
+async function measureVideo(socket, file) {
+  const video = document.getElementById("video");
+  const url = URL.createObjectURL(file);
+  video.src = url;
+  await video.play();
+  video.pause();
+  const grab = document.createElement("canvas");
+  grab.width = video.videoWidth;
+  grab.height = video.videoHeight;
+  const step = 0.2; // seconds of video between measured frames
+  let n = 0;
+  for (let t = 0; t < video.duration; t += step) {
+    video.currentTime = t;
+    await new Promise((resolve) => video.addEventListener("seeked", resolve, { once: true }));
+    grab.getContext("2d").drawImage(video, 0, 0);
+    const blob = await new Promise((resolve) => grab.toBlob(resolve, "image/jpeg", 0.9));
+    const result = await measure(socket, await blob.arrayBuffer());
+    showMeasured(grab, grab.width, grab.height, result);
+    n += 1;
+    document.getElementById("live-info").textContent = `${file.name}: frame ${n} at ${t.toFixed(1)} s`;
+  }
+  URL.revokeObjectURL(url);
+}
+
+function setUpDrop() {
+  const zone = document.getElementById("drop");
+  zone.addEventListener("dragover", (e) => { e.preventDefault(); zone.classList.add("over"); });
+  zone.addEventListener("dragleave", () => zone.classList.remove("over"));
+  zone.addEventListener("drop", (e) => {
+    e.preventDefault();
+    zone.classList.remove("over");
+    if (e.dataTransfer.files.length) measureFile(e.dataTransfer.files[0]);
+  });
+  document.getElementById("file").addEventListener("change", (e) => {
+    if (e.target.files.length) measureFile(e.target.files[0]);
+  });
+}
+
+document.getElementById("title").textContent = `Camera ${cameraId}`;
+document.getElementById("calibrate-link").href = `/ui/calibrate.html?id=${enc}`;
+setUpDrop();
+drawCharts();
+Mohe.ready().then(poll);
