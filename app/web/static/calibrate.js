@@ -40,10 +40,12 @@ function draw() {
   for (const line of geometry.grid) for (const seg of line.segments) polyline(ctx, seg);
   ctx.fillStyle = "rgba(79,209,197,.95)";
   ctx.font = `${Math.round(12 * px)}px system-ui, sans-serif`;
+  // Distance labels every 5 grid steps, where each z line is nearest the frame's centre.
   for (const line of geometry.grid) {
-    if (line.axis !== "z" || !line.segments.length) continue;
-    const seg = line.segments[0];
-    ctx.fillText(`${line.value_m} m`, seg[0][0] + 4 * px, seg[0][1] - 3 * px);
+    if (line.axis !== "z" || line.value_m % (5 * geometry.grid_step_m) !== 0) continue;
+    const points = line.segments.flat();
+    const [u, v] = points.reduce((a, b) => (Math.abs(b[0] - w / 2) < Math.abs(a[0] - w / 2) ? b : a));
+    ctx.fillText(`z ${line.value_m} m`, u + 4 * px, v - 3 * px);
   }
   ctx.strokeStyle = "#f56565";
   ctx.lineWidth = 2 * px;

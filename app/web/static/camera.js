@@ -31,7 +31,7 @@ function histogramFor(label) {
     const title = Mohe.el("div", { class: "muted" });
     canvas = Mohe.el("canvas", { class: "chart", "data-class": label });
     canvas.dataset.colour = Charts.PALETTE[k % Charts.PALETTE.length];
-    box.append(Mohe.el("figure", { style: "margin:0 0 .6rem" }, title, canvas));
+    box.append(Mohe.el("figure", { class: "histogram" }, title, canvas));
   }
   return canvas;
 }
@@ -67,8 +67,11 @@ function drawCharts() {
     Charts.drawHistogram(canvas, values, { hi, colour: canvas.dataset.colour });
   }
   Charts.drawSeries(document.getElementById("tracks"), trackSeries, { spanS: SPAN_S });
-  const legend = [...trackSeries.keys()].map((name, k) => Mohe.el("span", {},
-    Mohe.el("i", { style: `background:${Charts.PALETTE[k % Charts.PALETTE.length]}` }), name));
+  const legend = [...trackSeries.keys()].map((name, k) => {
+    const swatch = Mohe.el("i");
+    swatch.style.background = Charts.PALETTE[k % Charts.PALETTE.length]; // CSSOM: allowed by the CSP
+    return Mohe.el("span", {}, swatch, name);
+  });
   document.getElementById("tracks-legend").replaceChildren(...legend);
 }
 
