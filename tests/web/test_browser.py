@@ -233,7 +233,7 @@ def test_markers_are_fitted_and_a_poor_set_refused(keyed: Watched, server: str) 
     add(len(ground))
     page.locator("#markers-fit").click()
     report = page.locator("#fit-report")
-    page.wait_for_function("() => document.querySelector('#fit-report').innerText.includes('above')")
+    page.get_by_text(re.compile("m above the ground")).wait_for()
     fitted = float(re.search(r"Camera (\d+\.\d+) m", report.inner_text()).group(1))  # type: ignore[union-attr]
     # The page reports the fit of the pixels it was clicked at (whole CSS pixels, so not
     # exactly the true ones): the same fit here, and near the true 1.5 m camera height.
