@@ -58,9 +58,10 @@ def client_with_traffic(
     from support import make_settings, serving
 
     from app.api.app import create_app
+    from app.calibration.store import save_profile
 
     folder = tmp_path_factory.mktemp("calibrations")
-    scene_profile().save(folder / "scene.json")
+    save_profile(scene_profile(), folder / "scene.json")
     app = create_app(make_settings(folder), loader=lambda spec, settings: detector)
     with serving(app) as client:
         frame = encode(render_person(scene_profile(), distance_m=7.0, height_m=1.75))

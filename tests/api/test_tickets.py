@@ -16,6 +16,7 @@ from websockets.sync.client import connect
 
 from app.api.app import create_app
 from app.api.tickets import MAX_OUTSTANDING, TicketBook
+from app.calibration.store import save_profile
 from app.detection.detector import Detector
 
 KEY = "ticket-test-key-0123456789"
@@ -63,7 +64,7 @@ def test_outstanding_tickets_are_bounded() -> None:
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory, detector: Detector) -> Iterator[str]:
     folder: Path = tmp_path_factory.mktemp("calibrations")
-    scene_profile().save(folder / "scene.json")
+    save_profile(scene_profile(), folder / "scene.json")
     app = create_app(make_settings(folder, api_key=KEY), loader=lambda spec, settings: detector)
     with live_server(app) as url:
         yield url

@@ -23,6 +23,7 @@ from scenes import scene_profile
 from support import REPO, live_server, make_settings
 
 from app.api.app import create_app
+from app.calibration.store import save_profile
 from app.detection.detector import Detector
 
 VIEWPORT = {"width": 1360, "height": 860}
@@ -75,7 +76,7 @@ def calibrations(tmp_path_factory: pytest.TempPathFactory) -> Path:
     folder = tmp_path_factory.mktemp("calibrations")
     for path in sorted((REPO / "calibrations").glob("*.json")):
         shutil.copy(path, folder / path.name)
-    scene_profile().save(folder / "scene.json")
+    save_profile(scene_profile(), folder / "scene.json")
     return folder
 
 

@@ -22,9 +22,9 @@ from scenes import encode, render_person, scene_profile
 from support import KITTI
 
 from app.calibration.ground_grid import ground_to_image
+from app.calibration.store import load_profile
 from app.client import MoheClient
 from app.geometry.fitting import fit_markers
-from app.geometry.profile import CameraProfile
 
 SHIPPED = ("kitti", "mohe-paper-00", "mohe-paper-01")
 
@@ -138,7 +138,7 @@ def test_an_roi_clicked_on_the_calibration_page_is_saved_in_the_profile(
     page.locator("#roi-save").click()
     page.get_by_text("ROI saved (4 corners)").wait_for()
 
-    saved = CameraProfile.load(calibrations / f"{camera}.json")
+    saved = load_profile(calibrations / f"{camera}.json")
     assert saved.roi is not None and len(saved.roi) == 4
     expected = saved.geometry().undistort(np.array(clicked))
     # Mouse events land on whole CSS pixels, about 1.5 image pixels here.
@@ -193,6 +193,7 @@ def test_a_dropped_image_is_measured_over_the_stream(
     with page.expect_websocket() as opened:
         page.locator("#file").set_input_files(str(path))
     page.locator("#dropped-view").wait_for(state="visible")
+    assert page.locator("#message").inner_text() == ""
     page.get_by_text("person.jpg", exact=True).wait_for()
     assert opened.value.url.split("?")[0].endswith("/stream")
     shown = page.locator("#objects tbody tr").first.inner_text()

@@ -10,7 +10,7 @@ const MAX_TRACKS = 8;
 const heightsByClass = new Map(); // label -> [height m]
 const trackSeries = new Map(); // "label #id" -> [[t s, height m]]
 let lastFrames = -1;
-let measuringFile = false;
+let showingFile = null; // the name of the dropped file on view, null for the live view
 
 function showTable(objects) {
   const rows = objects.map((o) => Mohe.el("tr", {},
@@ -87,8 +87,10 @@ async function poll() {
       const img = document.getElementById("live");
       await Mohe.showJpeg(img, `/cameras/${enc}/frame.jpg?annotated=true&width=1280`);
       img.dataset.frames = String(lastFrames);
-      document.getElementById("live-info").textContent = `frame ${lastFrames}`;
-      if (!measuringFile) take(await Mohe.apiJson(`/cameras/${enc}/latest`));
+      if (!showingFile) {
+        document.getElementById("live-info").textContent = `frame ${lastFrames}`;
+        take(await Mohe.apiJson(`/cameras/${enc}/latest`));
+      }
     }
   } catch (error) {
     message.textContent = error.message;
@@ -108,6 +110,8 @@ function measure(socket, bytes) {
 function showMeasured(source, width, height, result) {
   const canvas = document.getElementById("dropped-view");
   canvas.hidden = false;
+  document.getElementById("live").hidden = true;
+  document.getElementById("back-to-live").hidden = false;
   canvas.width = width;
   canvas.height = height;
   const ctx = canvas.getContext("2d");
@@ -123,7 +127,8 @@ function showMeasured(source, width, height, result) {
 async function measureFile(file) {
   const message = document.getElementById("message");
   message.textContent = "";
-  measuringFile = true;
+  showingFile = file.name;
+  document.getElementById("live-info").textContent = `${file.name}: measuring…`;
   let socket = null;
   try {
     socket = await Mohe.openSocket(`/stream?camera=${enc}`);
@@ -133,13 +138,12 @@ async function measureFile(file) {
       const bitmap = await createImageBitmap(file);
       const result = await measure(socket, await file.arrayBuffer());
       showMeasured(bitmap, bitmap.width, bitmap.height, result);
-      document.getElementById("live-info").textContent = `${file.name}`;
+      document.getElementById("live-info").textContent = file.name;
     }
   } catch (error) {
     message.textContent = `Could not measure ${file.name}: ${error.message}`;
   } finally {
     if (socket) socket.close();
-    measuringFile = false;
   }
 }
 
@@ -167,7 +171,16 @@ async function measureVideo(socket, file) {
   URL.revokeObjectURL(url);
 }
 
+function backToLive() {
+  showingFile = null;
+  lastFrames = -1; // redraw the newest frame at the next poll
+  document.getElementById("dropped-view").hidden = true;
+  document.getElementById("live").hidden = false;
+  document.getElementById("back-to-live").hidden = true;
+}
+
 function setUpDrop() {
+  document.getElementById("back-to-live").addEventListener("click", backToLive);
   const zone = document.getElementById("drop");
   zone.addEventListener("dragover", (e) => { e.preventDefault(); zone.classList.add("over"); });
   zone.addEventListener("dragleave", () => zone.classList.remove("over"));
