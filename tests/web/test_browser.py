@@ -165,8 +165,9 @@ def test_camera_page_live_view_follows_a_stream_client(
             frame = render_person(profile, distance_m=9.0 - 0.25 * i, height_m=1.75,
                                   lateral_m=0.5)
             stream.send(encode(frame))
-            last = stream.recv(timeout=60)
-            assert "error" not in last
+            got = stream.recv(timeout=60)
+            assert got.error is None and got.frame is not None
+            last = got.frame.model_dump()
             time.sleep(0.15)
     page.wait_for_function(
         "n => Number(document.querySelector('#live').dataset.frames) >= n", arg=before + 12,
