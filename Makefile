@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 MODEL  ?= models/nanodet-m/nanodet-m.onnx
 
-.PHONY: venv model run test bench lint clean
+.PHONY: venv model run test bench lint clean screenshots
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,6 +27,10 @@ run: $(STAMP) $(MODEL)
 
 test: $(STAMP) $(MODEL)
 	$(BIN)/python -m pytest -q
+
+# The README's pictures of the web UI, taken by the browser tests (headless Chromium).
+screenshots: $(STAMP) $(MODEL)
+	MOHE_DOCS_SCREENSHOTS=1 $(BIN)/python -m pytest -q tests/web
 
 bench: $(STAMP) $(MODEL)
 	$(BIN)/python -m bench

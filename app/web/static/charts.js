@@ -25,7 +25,9 @@ function drawHistogram(canvas, values, { lo = 0, hi = 2.5, binM = 0.05, colour =
   ctx.font = "11px system-ui, sans-serif";
   for (let m = Math.ceil(lo * 2) / 2; m <= hi + 1e-9; m += 0.5) {
     const x = pad.l + ((m - lo) / binM) * w;
-    ctx.fillText(`${m.toFixed(1)}`, x - 8, height - 4);
+    const text = `${m.toFixed(1)}`;
+    const tw = ctx.measureText(text).width;
+    ctx.fillText(text, Math.min(x - tw / 2, width - tw), height - 4);
     ctx.fillRect(x, height - pad.b, 1, 3);
   }
   ctx.fillText(String(top), 2, pad.t + 9);
@@ -37,7 +39,7 @@ function drawSeries(canvas, series, { spanS = 120 } = {}) {
   ctx.clearRect(0, 0, width, height);
   const now = performance.now() / 1000;
   const all = [...series.values()].flat();
-  const pad = { l: 34, r: 6, t: 8, b: 18 };
+  const pad = { l: 46, r: 8, t: 10, b: 24 };
   ctx.fillStyle = "#8b9bab";
   ctx.font = "11px system-ui, sans-serif";
   if (!all.length) {
@@ -49,9 +51,9 @@ function drawSeries(canvas, series, { spanS = 120 } = {}) {
   if (hi - lo < 0.2) { lo -= 0.1; hi += 0.1; }
   const x = (t) => pad.l + (1 - (now - t) / spanS) * (width - pad.l - pad.r);
   const y = (h) => height - pad.b - ((h - lo) / (hi - lo)) * (height - pad.t - pad.b);
-  for (const h of [lo, (lo + hi) / 2, hi]) ctx.fillText(`${h.toFixed(2)}`, 2, y(h) + 4);
-  ctx.fillText(`-${spanS} s`, pad.l, height - 4);
-  ctx.fillText("now", width - 28, height - 4);
+  for (const h of [lo, (lo + hi) / 2, hi]) ctx.fillText(`${h.toFixed(2)} m`, 0, y(h) + 4);
+  ctx.fillText(`−${spanS} s`, pad.l, height - 4);
+  ctx.fillText("now", width - ctx.measureText("now").width - 2, height - 4);
   let k = 0;
   for (const points of series.values()) {
     ctx.strokeStyle = PALETTE[k % PALETTE.length];
@@ -59,6 +61,11 @@ function drawSeries(canvas, series, { spanS = 120 } = {}) {
     ctx.beginPath();
     points.forEach(([t, h], i) => (i ? ctx.lineTo(x(t), y(h)) : ctx.moveTo(x(t), y(h))));
     ctx.stroke();
+    ctx.fillStyle = ctx.strokeStyle; // a dot on the newest value: a one-frame track shows too
+    const [t, h] = points[points.length - 1];
+    ctx.beginPath();
+    ctx.arc(x(t), y(h), 3, 0, 2 * Math.PI);
+    ctx.fill();
     k += 1;
   }
 }
