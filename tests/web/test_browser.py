@@ -251,3 +251,29 @@ def test_markers_are_fitted_and_a_poor_set_refused(keyed: Watched, server: str) 
     keyed.screenshot("calibration")
     # The one error logged is the browser noting the refused fit's 422.
     assert len(keyed.errors) == 1 and "422" in keyed.errors[0], keyed.errors
+
+
+def test_a_dropped_video_is_measured_frame_by_frame(
+    keyed: Watched, server: str, tmp_path: Path
+) -> None:
+    import cv2
+
+    path = tmp_path / "walk.webm"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"VP80"), 10, (1280, 720))
+    if not writer.isOpened():
+        pytest.skip("this OpenCV build cannot write VP8 WebM")
+    for i in range(15):  # 1.5 s of a 1.75 m person walking towards the camera
+        writer.write(render_person(scene_profile(), distance_m=9.0 - 0.2 * i, height_m=1.75))
+    writer.release()
+    before = httpx.get(f"{server}/cameras/scene", headers={"X-API-Key": KEY}).json()
+    page = keyed.page
+    page.goto("/ui/camera.html?id=scene")
+    page.locator("#status").wait_for()
+    page.locator("#file").set_input_files(str(path))
+    page.get_by_text(re.compile(r"walk\.webm: frame 8 at 1\.4 s")).wait_for(timeout=60_000)
+    after = httpx.get(f"{server}/cameras/scene", headers={"X-API-Key": KEY}).json()
+    assert after["frames_processed"] - before["frames_processed"] == 8  # 0, 0.2 … 1.4 s
+    shown = page.locator("#objects tbody tr").first.inner_text()
+    height = float(re.search(r"(\d+\.\d+) ±", shown).group(1))  # type: ignore[union-attr]
+    assert abs(height - 1.75) < 0.1
+    assert keyed.errors == []

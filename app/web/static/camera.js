@@ -158,7 +158,8 @@ async function measureVideo(socket, file) {
   grab.height = video.videoHeight;
   const step = 0.2; // seconds of video between measured frames
   let n = 0;
-  for (let t = 0; t < video.duration; t += step) {
+  for (let k = 0; k * step < video.duration; k += 1) {
+    const t = k * step;
     video.currentTime = t;
     await new Promise((resolve) => video.addEventListener("seeked", resolve, { once: true }));
     grab.getContext("2d").drawImage(video, 0, 0);
