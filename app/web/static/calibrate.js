@@ -225,29 +225,74 @@ async function fitMarkers(save) {
   if (lastFit.saved) await loadGeometry();
 }
 
+let selfcalTimer = null;
+
+function showProgress(status) {
+  const rows = Object.entries(status).filter(([, v]) => v === null || typeof v !== "object")
+    .map(([k, v]) => Mohe.el("tr", {}, Mohe.el("th", { text: k }), Mohe.el("td", { text: String(v) })));
+  const fit = status.fit || status.current_fit;
+  if (fit && typeof fit === "object") {
+    for (const [k, v] of Object.entries(fit)) {
+      if (typeof v !== "object") rows.push(Mohe.el("tr", {}, Mohe.el("th", { text: `fit ${k}` }), Mohe.el("td", { text: String(v) })));
+    }
+  }
+  document.querySelector("#selfcal-progress tbody").replaceChildren(...rows);
+}
+
+async function pollSelfCalibration() {
+  try {
+    showProgress(await Mohe.apiJson(`/cameras/${enc}/calibration`));
+    selfcalTimer = setTimeout(pollSelfCalibration, 2000);
+  } catch (error) {
+    document.getElementById("selfcal").textContent = `Stopped: ${error.message}`;
+    selfcalTimer = null;
+  }
+}
+
+function selfcalRunning(running) {
+  document.getElementById("selfcal-start").hidden = running;
+  document.getElementById("selfcal-commit").hidden = !running;
+  document.getElementById("selfcal-cancel").hidden = !running;
+  if (!running && selfcalTimer) { clearTimeout(selfcalTimer); selfcalTimer = null; }
+}
+
 async function probeSelfCalibration() {
+  // The API is optional: look for it in the OpenAPI document (public) rather than asking
+  // for a session that may not exist.
   const text = document.getElementById("selfcal");
   const doc = await (await fetch("/openapi.json")).json();
   if (!doc.paths["/cameras/{camera_id}/calibration"]) {
     text.textContent = "This server has no self-calibration API yet (POST /cameras/{id}/calibration).";
     return;
   }
-  const status = await Mohe.apiJson(`/cameras/${enc}/calibration`).catch(() => null);
-  if (!status) {
-    text.textContent = "No self-calibration running on this camera.";
-    return;
-  }
-  text.textContent = JSON.stringify(status);
-  const commit = document.getElementById("selfcal-commit");
-  commit.hidden = false;
-  commit.onclick = async () => {
+  text.textContent = "Collect people walking through the scene from the frames this camera " +
+    "measures, then commit the fitted mount. Height of a reference walker (optional):";
+  document.getElementById("selfcal-controls").hidden = false;
+  document.getElementById("selfcal-start").onclick = async () => {
+    const height = document.getElementById("selfcal-height").value;
     try {
-      await Mohe.sendJson("POST", `/cameras/${enc}/calibration/commit`, {});
+      showProgress(await Mohe.sendJson("POST", `/cameras/${enc}/calibration`,
+        height ? { height_m: Number(height) } : {}));
+      selfcalRunning(true);
+      selfcalTimer = setTimeout(pollSelfCalibration, 2000);
+    } catch (error) {
+      message(`Self-calibration refused: ${error.message}`, true);
+    }
+  };
+  document.getElementById("selfcal-commit").onclick = async () => {
+    try {
+      const done = await Mohe.sendJson("POST", `/cameras/${enc}/calibration/commit`, {});
+      showProgress(done);
+      selfcalRunning(false);
       message("Self-calibration committed into the profile.");
       await loadGeometry();
     } catch (error) {
       message(`Commit refused: ${error.message}`, true);
     }
+  };
+  document.getElementById("selfcal-cancel").onclick = async () => {
+    await Mohe.api(`/cameras/${enc}/calibration`, { method: "DELETE" }).catch(() => null);
+    selfcalRunning(false);
   };
 }
 
