@@ -19,14 +19,14 @@ import numpy as np
 import pytest
 from browsing import KEY, Watched
 from scenes import encode, render_person, scene_profile
-from support import KITTI
+from support import KITTI, REPO
 
 from app.calibration.ground_grid import ground_to_image
 from app.calibration.store import load_profile
 from app.client import MoheClient
 from app.geometry.fitting import fit_markers
 
-SHIPPED = ("kitti", "mohe-paper-00", "mohe-paper-01")
+SHIPPED = tuple(sorted(p.stem for p in (REPO / "calibrations").glob("*.json")))
 
 
 def _post(server: str, camera: str, frame: bytes) -> dict[str, Any]:
@@ -87,6 +87,7 @@ def test_heights_posted_to_estimate_appear_on_the_fleet_page(
     page.goto("/")
     card = page.locator('.card[data-camera="scene"]')
     card.wait_for()
+    _post(server, "demo", (REPO / "examples" / "frame.jpg").read_bytes())
     if KITTI.is_dir() and (KITTI / "object" / "image_2" / "000001.png").is_file():
         _post(server, "kitti", (KITTI / "object" / "image_2" / "000001.png").read_bytes())
     body = _post(server, "scene", person_frame)
