@@ -54,6 +54,8 @@ def test_document_lists_every_http_route(app: FastAPI) -> None:
     assert labels == {
         "POST /estimate", "GET /cameras", "GET /cameras/{camera_id}",
         "GET /cameras/{camera_id}/latest", "GET /healthz", "GET /readyz", "GET /metrics",
+        "GET /cameras/{camera_id}/frame.jpg", "GET /cameras/{camera_id}/geometry",
+        "PUT /cameras/{camera_id}/roi", "POST /cameras/{camera_id}/markers", "POST /ws-ticket",
     }
 
 

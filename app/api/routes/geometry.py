@@ -76,10 +76,9 @@ def _polyline(points: np.ndarray) -> list[list[float]]:
 
 
 def _entry(service: MeasureService, camera_id: str) -> tuple[CameraEntry, CameraProfile]:
-    entry = service.lookup(camera_id)
-    if entry.profile is None:
-        raise InvalidProfileChange(f"camera {camera_id!r} failed to load: {entry.error}",
-                                   status=503, code="camera_unavailable")
+    """The camera and its profile: 404 unknown, 503 in error or not ready yet."""
+    entry = service.camera(camera_id)
+    assert entry.profile is not None  # service.camera refuses cameras in error
     return entry, entry.profile
 
 

@@ -227,13 +227,16 @@ async function fitMarkers(save) {
 
 let selfcalTimer = null;
 
+/** A progress or commit answer as rows: scalars, and one level into objects (fit, …). */
 function showProgress(status) {
-  const rows = Object.entries(status).filter(([, v]) => v === null || typeof v !== "object")
-    .map(([k, v]) => Mohe.el("tr", {}, Mohe.el("th", { text: k }), Mohe.el("td", { text: String(v) })));
-  const fit = status.fit || status.current_fit;
-  if (fit && typeof fit === "object") {
-    for (const [k, v] of Object.entries(fit)) {
-      if (typeof v !== "object") rows.push(Mohe.el("tr", {}, Mohe.el("th", { text: `fit ${k}` }), Mohe.el("td", { text: String(v) })));
+  const rows = [];
+  const row = (k, v) => rows.push(Mohe.el("tr", {}, Mohe.el("th", { text: k }),
+    Mohe.el("td", { text: v === null ? "–" : String(v) })));
+  for (const [key, value] of Object.entries(status)) {
+    if (value !== null && typeof value === "object" && !Array.isArray(value)) {
+      for (const [sub, v] of Object.entries(value)) if (typeof v !== "object") row(`${key} ${sub}`, v);
+    } else if (!Array.isArray(value)) {
+      row(key, value);
     }
   }
   document.querySelector("#selfcal-progress tbody").replaceChildren(...rows);
