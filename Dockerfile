@@ -9,7 +9,7 @@ WORKDIR /src
 ENV MOHE_HOME=/src
 COPY pyproject.toml README.md ./
 COPY app ./app
-RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir .
+RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir . onnx
 RUN /opt/venv/bin/mohe models fetch
 
 # Stage 2: the slim runtime, no npm, no TensorFlow, running as a non-root user.

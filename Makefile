@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
-MODEL  ?= models/nanodet-m/nanodet-m.onnx
+MODEL  ?= models/nanodet-m/nanodet-m-int8.onnx
 
 .PHONY: venv model run test bench lint clean screenshots
 

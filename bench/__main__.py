@@ -5,10 +5,11 @@
     python -m bench --quick    # every script's --quick, about 1.5 min
     python -m bench --only bench_service bench_stream
 
-Order: bench_henet, bench_detector, bench_service, bench_stream, bench_eval_modes, load,
-soak_streams; a script not present is skipped with a note, one that fails is reported and
-the rest still run (exit status 1 if any failed). Each prints its own tables and writes
-bench/results/<name>.json. Scripts run one at a time so they never compete for the cores.
+Order: bench_henet, bench_detector, bench_service, bench_stream, bench_eval_modes,
+bench_realtime (which reads bench_eval_modes' recall and MAE), load, soak_streams; a script
+not present is skipped with a note, one that fails is reported and the rest still run (exit
+status 1 if any failed). Each prints its own tables and writes bench/results/<name>.json.
+Scripts run one at a time so they never compete for the cores.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import time
 import traceback
 
 SCRIPTS = ("bench_henet", "bench_detector", "bench_service", "bench_stream",
-           "bench_eval_modes", "load", "soak_streams")
+           "bench_eval_modes", "bench_realtime", "load", "soak_streams")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -130,6 +130,7 @@ def serve(
     workers: int,
     input_mode: str | None = None,
     ready_timeout_s: float = 120.0,
+    model: Path = MODEL,
 ) -> Iterator[Server]:
     """Start the service on a free port with one camera (``profile``), wait until /readyz
     says 200, yield it, then stop it (SIGTERM, then SIGKILL after 10 s)."""
@@ -143,7 +144,7 @@ def serve(
             "MOHE_HOST": "127.0.0.1",
             "MOHE_PORT": str(port),
             "MOHE_CALIBRATIONS": tmp,
-            "MOHE_MODEL": str(MODEL),
+            "MOHE_MODEL": str(model),
             "MOHE_DEFAULT_CAMERA": profile.id,
             "MOHE_INFERENCE_WORKERS": str(workers),
             "MOHE_LOG_LEVEL": "warning",

@@ -1,6 +1,7 @@
 """The paper's Table 3 for our detector input modes: height error and time per frame.
 
-For each input mode (fixed 416, native, tiles) the embedded NanoDet-m runs over the KITTI
+For each input mode (fixed 416, native, tiles, guided) and model (the embedded NanoDet-m
+in fp32, and its INT8 copy when ``mohe models fetch`` has made it) the detector runs over the KITTI
 development split (object/, per-frame road plane, the paper's formula) through the same
 pipeline as ``/estimate``; prints mean |height error| over clean matched cars and
 pedestrians, recall, and the pipeline's ms per frame (detector + HE-Net, image decoding
@@ -12,6 +13,7 @@ excluded), then writes ``bench/results/eval_modes.json`` and ``eval_modes.png``.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -38,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from app.core.config import Settings
-    from app.detection.provision import ensure_default_model
+    from app.detection.provision import DEFAULT_MODEL_PATH, ensure_default_model
+    from app.detection.quantize import int8_path
     from app.evaluation.report import ObjectScores, class_statistics
     from app.evaluation.runner import (
         detector_options,
@@ -58,14 +61,22 @@ def main(argv: list[str] | None = None) -> int:
     if len(planes) != len(frames):
         print(f"{root}: every frame needs a planes/ file for this benchmark")
         return 2
-    settings = Settings(threads=args.threads)
-    ensure_default_model(settings.model)
-    service = MeasureService(settings)
-    detector = service.detector_for(service.resolve(frame_profile(frames[0], planes[0])))
+    home = Settings().home
+    fp32 = ensure_default_model(home / DEFAULT_MODEL_PATH)
+    models = {"fp32": fp32}
+    if int8_path(fp32).is_file():
+        models["int8"] = int8_path(fp32)
+    else:
+        print(f"no {int8_path(fp32)} (mohe models fetch makes it): fp32 rows only")
+    services = {k: MeasureService(Settings(threads=args.threads, model=path))
+                for k, path in models.items()}
+    detectors = {k: svc.detector_for(svc.resolve(frame_profile(frames[0], planes[0])))
+                 for k, svc in services.items()}
     repeat = 1 if args.quick else max(1, args.repeat)
     rows: list[dict[str, float | str | int]] = []
-    for mode in MODES:
+    for (precision, detector), mode in itertools.product(detectors.items(), MODES):
         options = detector_options(EstimateOptions(method=args.method, input_mode=mode))
+        service = services[precision]
         passes = [list(score_frames(frames, planes, options, service=service, input_mode=mode))
                   for _ in range(repeat + (0 if args.quick else 1))]
         timed = passes if args.quick else passes[1:]  # the first pass warms ONNX Runtime up
@@ -75,8 +86,9 @@ def main(argv: list[str] | None = None) -> int:
         car, ped, both = stats.get("Car"), stats.get("Pedestrian"), stats["all"]
         rows.append({
             "mode": mode,
+            "model": precision,
             "input": f"{detector.info.input_size}x{detector.info.input_size}" if mode == "fixed"
-            else ("frame" if mode == "native" else "tiles"),
+            else {"native": "frame", "tiles": "tiles", "guided": "band"}[mode],
             "mean_abs_error_cm": both.mae_m * 100,
             "mae_pct": both.mae_pct,
             "car_mae_cm": car.mae_m * 100 if car else float("nan"),
@@ -89,8 +101,9 @@ def main(argv: list[str] | None = None) -> int:
         })
     _print(rows, len(frames), args.method)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    meta = {"frames": len(frames), "method": args.method, "model": detector.info.name,
-            "providers": list(detector.info.providers), "threads": args.threads,
+    meta = {"frames": len(frames), "method": args.method,
+            "models": {k: d.info.name for k, d in detectors.items()},
+            "providers": list(detectors["fp32"].info.providers), "threads": args.threads,
             "quick": args.quick, "scored": "clean Car + Pedestrian, per-frame plane"}
     (RESULTS / "eval_modes.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     _plot(rows, RESULTS / "eval_modes.png")
@@ -100,10 +113,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def _print(rows: list[dict[str, float | str | int]], frames: int, method: str) -> None:
     print(f"KITTI object, {frames} frames, method {method}, clean cars + pedestrians")
-    print(f"{'mode':<7} {'input':>8} {'mean err cm':>11} {'MAE %':>6} {'car cm':>7} "
+    print(f"{'mode':<7} {'model':<5} {'input':>8} {'mean err cm':>11} {'MAE %':>6} {'car cm':>7} "
           f"{'ped cm':>7} {'recall':>7} {'ms':>8} {'fps':>6}")
     for r in rows:
-        print(f"{r['mode']:<7} {r['input']:>8} {r['mean_abs_error_cm']:>11.2f} "
+        print(f"{r['mode']:<7} {r['model']:<5} {r['input']:>8} {r['mean_abs_error_cm']:>11.2f} "
               f"{r['mae_pct']:>6.1f} {r['car_mae_cm']:>7.2f} {r['pedestrian_mae_cm']:>7.2f} "
               f"{float(r['recall']) * 100:>6.0f}% {r['ms_per_frame']:>8.1f} {r['fps']:>6.2f}")
 
@@ -117,7 +130,7 @@ def _plot(rows: list[dict[str, float | str | int]], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for r in rows:
         ax.scatter(float(r["ms_per_frame"]), float(r["mean_abs_error_cm"]), s=40)
-        ax.annotate(f"{r['mode']} (recall {float(r['recall']) * 100:.0f}%)",
+        ax.annotate(f"{r['mode']} {r['model']} (recall {float(r['recall']) * 100:.0f}%)",
                     (float(r["ms_per_frame"]), float(r["mean_abs_error_cm"])),
                     textcoords="offset points", xytext=(6, 4), fontsize=8)
     ax.set_xlabel("pipeline ms per frame (CPU)")

@@ -18,7 +18,13 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from app.core.config import Settings
-from app.detection.detector import Detector, DetectorOutput
+from app.detection.detector import (
+    Detector,
+    DetectorOutput,
+    InferenceOutputs,
+    ModelInfo,
+    PreparedFrame,
+)
 from app.detection.provision import DEFAULT_MODEL_PATH
 
 REPO = Path(__file__).resolve().parents[1]
@@ -100,8 +106,21 @@ class StandInDetector:
     def class_names(self) -> tuple[str, ...]:
         return self.inner.class_names
 
+    @property
+    def info(self) -> ModelInfo:
+        return self.inner.info
+
     def detect(self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
-               conf: float | None = None) -> DetectorOutput:
+               conf: float | None = None, regions: npt.ArrayLike | None = None) -> DetectorOutput:
+        job = self.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions)
+        return self.finish(job, self.infer(job))
+
+    def prepare(self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
+                conf: float | None = None, regions: npt.ArrayLike | None = None) -> PreparedFrame:
+        return self.inner.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions)
+
+    def infer(self, job: PreparedFrame) -> InferenceOutputs:
+        """The session run, where the knobs act (as a slow or failing session would)."""
         self.runs += 1
         self.gate.wait(timeout=30)
         if self.delay_s:
@@ -109,4 +128,7 @@ class StandInDetector:
         if self.fail_next:
             self.fail_next = False
             raise RuntimeError("[ONNXRuntimeError] : 6 : RUNTIME_EXCEPTION : simulated")
-        return self.inner.detect(image_bgr, input_mode=input_mode, conf=conf)
+        return self.inner.infer(job)
+
+    def finish(self, job: PreparedFrame, outputs: InferenceOutputs) -> DetectorOutput:
+        return self.inner.finish(job, outputs)

@@ -14,6 +14,7 @@ Both run the pipeline ``/estimate`` runs and print the per-class table over clea
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -77,8 +78,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--classes", nargs="+", default=None, metavar="TYPE",
                    help="KITTI types to score (default: Car Van Truck Pedestrian "
                         "Person_sitting Cyclist)")
-    p.add_argument("--mode", choices=INPUT_MODES, default="tiles",
-                   help="detector input mode (default tiles)")
+    p.add_argument("--mode", choices=INPUT_MODES, default="guided",
+                   help="detector input mode (default guided, as the service)")
     p.add_argument("--method", choices=("mohe", "vertical", "auto"), default=DEFAULT_METHOD,
                    help="height method (default mohe, the paper's formula)")
     p.add_argument("--model", default=None,
@@ -238,18 +239,20 @@ def _estimator_words(args: argparse.Namespace) -> str:
             f"σθ {args.pitch_sigma}°")
 
 
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
 def _service(model: str | None) -> MeasureService:
     """The measuring service on the given model (a path or a provisioned name such as
-    ``centernet``), or on the embedded one (provisioned here when missing), with
-    MOHE_PROVIDERS / MOHE_THREADS as the server would use them."""
+    ``centernet``), or on the model the service serves by default (provisioned here when
+    missing), with MOHE_PROVIDERS / MOHE_THREADS as the server would use them."""
     from app.core.config import Settings
     from app.detection.package_models import resolve_model
-    from app.detection.provision import ensure_default_model
+    from app.detection.quantize import ensure_served_model
     from app.pipeline.service import MeasureService
 
     settings = Settings()
     if model is not None:
-        settings = Settings(model=resolve_model(model, settings.home / "models"))
-    else:
-        ensure_default_model(settings.model)
-    return MeasureService(settings)
+        return MeasureService(Settings(model=resolve_model(model, settings.home / "models")))
+    return MeasureService(Settings(model=ensure_served_model(settings.home, log=_stderr)))

@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from app.detection.provision import DEFAULT_MODEL_PATH
+from app.detection.quantize import INT8_MODEL_PATH
 
 #: The folder the package was installed from: a source checkout (or the Docker image's
 #: /app) holds models/ and calibrations/ beside app/.
@@ -43,8 +43,9 @@ class Settings(BaseSettings):
     )
     default_camera: str | None = None
     model: Path = Field(
-        default_factory=lambda data: data["home"] / DEFAULT_MODEL_PATH,
-        description="ONNX model (default HOME/models/nanodet-m/nanodet-m.onnx)",
+        default_factory=lambda data: data["home"] / INT8_MODEL_PATH,
+        description="ONNX model (default HOME/models/nanodet-m/nanodet-m-int8.onnx, the INT8 "
+        "copy of the embedded NanoDet-m that `mohe models fetch` makes)",
     )
     api_key: str | None = None
     max_upload_mb: float = Field(20.0, gt=0)

@@ -9,5 +9,5 @@ MethodChoice = Literal["auto", "mohe", "vertical"]
 METHODS: tuple[MethodChoice, ...] = get_args(MethodChoice)
 
 #: How a frame is fed to the detector (see app.detection.detector).
-InputMode = Literal["fixed", "native", "tiles"]
+InputMode = Literal["fixed", "native", "tiles", "guided"]
 INPUT_MODES: tuple[InputMode, ...] = get_args(InputMode)

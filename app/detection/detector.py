@@ -17,8 +17,17 @@ Input modes (``input_mode``):
   2x2 tiles) came out as person 0.25 at IoU 0.70, with it 0.73 at IoU 0.99; on the KITTI
   frames (one row of tiles) it found nothing more and added 11 unmatched boxes, so a
   one-row grid skips it.
+- ``guided``: one whole-frame pass at the model size plus model-size tiles at native
+  resolution over the caller's ``regions`` (frame rectangles). The caller decides where small
+  objects can be (``app.pipeline.guided`` from the camera); the detector only runs
+  rectangles. Region edges inside the frame count as tile edges for the merge, a
+  whole-frame box a tile held in view is dropped, and where both see an object whole the
+  tile's (native-resolution) box wins.
 
-Thread-safe: the ONNX Runtime session is, and input buffers are per thread.
+``detect`` = ``prepare`` (resize, pad, normalise) + ``infer`` (the session runs alone) +
+``finish`` (decode, un-map, merge); the service runs the three on different threads.
+Thread-safe: the ONNX Runtime session is, and each prepared frame holds its own buffers
+(taken from a pool, given back after its runs).
 """
 
 from __future__ import annotations
@@ -28,7 +37,7 @@ import math
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +52,7 @@ from app.detection.nms import nms
 from app.detection.provision import sha256_file
 from app.detection.tiling import (
     TileGrid,
+    inside_any_tile,
     merge_tile_boxes,
     tile_grid,
     tile_side_px,
@@ -51,11 +61,16 @@ from app.detection.tiling import (
 from app.detection.types import NANODET_MEAN_BGR, NANODET_STD_BGR, Detections
 
 FloatArray = npt.NDArray[np.float32]
+IndexArray = npt.NDArray[np.int64]
 UInt8Image = npt.NDArray[np.uint8]
 
 _DEFAULT_DYNAMIC_SIZE_PX = 640
 _EDGE_MARGIN_PX = 8.0  # model-input px: a box this close to an interior tile edge is cut
-_BUFFERS_PER_THREAD = 4
+_BUFFER_SHAPES = 8  # input shapes kept in the pool (native mode sees ever new frame sizes)
+#: Smallest object height (model-input px) the whole-frame pass finds reliably. Measured on
+#: the bench scene (bench._frames, a person ahead of a 1280x720 camera, fixed mode): found
+#: at 47, 41, 36, 32 and 28 px (confidence 0.36 at 28), missed at 24 and 20 px.
+RELIABLE_HEIGHT_PX = 32
 
 
 @dataclass(frozen=True)
@@ -83,6 +98,9 @@ class DetectorOutput:
 
     detections: Detections
     timings_ms: dict[str, float] = field(default_factory=dict)
+    #: (T, 4) int64 frame px of the high-resolution inputs that ran (tiles, guided regions);
+    #: None for a single whole-frame input (fixed, native).
+    tiles_px: IndexArray | None = None
 
 
 @dataclass(frozen=True)
@@ -146,7 +164,7 @@ class Detector:
         self.max_det = max_det
         self._fixed_hw = fixed_hw
         self._norm = _NANODET_NORM if info.layout == "nanodet" else _YOLO_NORM
-        self._local = threading.local()
+        self._pool = BufferPool()
 
     @classmethod
     def from_path(
@@ -260,11 +278,31 @@ class Detector:
         *,
         input_mode: str | None = None,
         conf: float | None = None,
+        regions: npt.ArrayLike | None = None,
     ) -> DetectorOutput:
-        """Detect objects in one frame.
+        """Detect objects in one frame: ``prepare``, ``infer`` and ``finish`` in a row.
 
         image_bgr: (H, W, 3) uint8 BGR, as ``cv2.imdecode`` gives.
-        Returns Detections in frame px and timings_ms (preprocess, inference, postprocess).
+        regions: (R, 4) x0 y0 x1 y1 frame px run at native resolution in ``guided`` mode
+            (None or empty: the whole-frame pass alone); ignored by the other modes.
+        Returns Detections in frame px, timings_ms (preprocess, inference, postprocess) and
+        the frame rectangles of the high-resolution inputs.
+        """
+        job = self.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions)
+        return self.finish(job, self.infer(job))
+
+    def prepare(
+        self,
+        image_bgr: UInt8Image,
+        *,
+        input_mode: str | None = None,
+        conf: float | None = None,
+        regions: npt.ArrayLike | None = None,
+    ) -> PreparedFrame:
+        """Resize, pad and normalise the frame into the model inputs of its mode.
+
+        The inputs live in buffers taken from the detector's pool; ``infer`` gives them back,
+        so the next frame of the same shapes reuses them instead of allocating.
         """
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise ValueError(
@@ -275,28 +313,104 @@ class Detector:
         t0 = time.perf_counter()
         height, width = image_bgr.shape[:2]
         grid: TileGrid | None = None
+        job = PreparedFrame(mode, width, height, threshold)
         if mode == "fixed":
-            canvas, tensor = self._buffers(1, *self._fixed_hw)
-            placements = [place(image_bgr, canvas[0])]
+            canvas, tensor = job.take(self._pool, 1, *self._fixed_hw)
+            job.inputs.append(_Input(tensor, [place(image_bgr, canvas[0])]))
+            self._normalise(canvas, tensor)
         elif mode == "native":
             s = self.info.stride
-            canvas, tensor = self._buffers(1, math.ceil(height / s) * s, math.ceil(width / s) * s)
-            placements = [place(image_bgr, canvas[0], center=False, max_scale=1.0)]
+            canvas, tensor = job.take(
+                self._pool, 1, math.ceil(height / s) * s, math.ceil(width / s) * s
+            )
+            placement = place(image_bgr, canvas[0], center=False, max_scale=1.0)
+            job.inputs.append(_Input(tensor, [placement]))
+            self._normalise(canvas, tensor)
+        elif mode == "tiles":
+            grid = self._tile_inputs(image_bgr, job)
         else:
-            grid, placements, canvas, tensor = self._tile_inputs(image_bgr)
-        self._normalise(canvas, tensor)
-        t1 = time.perf_counter()
-        outs = self._run(tensor)
-        t2 = time.perf_counter()
-        cand = decode(self.info.layout, outs, tensor.shape[2:], threshold, len(self.class_names))
-        detections = self._postprocess(cand, placements, grid, width, height)
-        t3 = time.perf_counter()
+            grid = self._guided_inputs(image_bgr, _regions_array(regions, width, height), job)
+        job.grid = grid
+        job.preprocess_ms = (time.perf_counter() - t0) * 1e3
+        return job
+
+    def infer(self, job: PreparedFrame) -> InferenceOutputs:
+        """The session runs of a prepared frame, and nothing else; gives its buffers back."""
+        t0 = time.perf_counter()
+        try:
+            outs = [self._run(item.tensor) for item in job.inputs]
+        finally:
+            job.release(self._pool)
+        return InferenceOutputs(outs, (time.perf_counter() - t0) * 1e3)
+
+    def finish(self, job: PreparedFrame, outputs: InferenceOutputs) -> DetectorOutput:
+        """Decode, un-map to frame px, suppress and merge: the frame's Detections."""
+        t0 = time.perf_counter()
+        parts, placements, offset = [], [], 0
+        for item, out in zip(job.inputs, outputs.outs, strict=True):
+            part = decode(self.info.layout, out, item.hw, job.threshold, len(self.class_names))
+            parts.append(replace(part, batch=part.batch + offset))
+            placements.extend(item.placements)
+            offset += len(item.placements)
+        cand = parts[0] if len(parts) == 1 else _concat(parts)
+        detections = self._postprocess(cand, placements, job.grid, job.width, job.height,
+                                       guided=job.mode == "guided")
         timings = {
-            "preprocess": (t1 - t0) * 1e3,
-            "inference": (t2 - t1) * 1e3,
-            "postprocess": (t3 - t2) * 1e3,
+            "preprocess": job.preprocess_ms,
+            "inference": outputs.inference_ms,
+            "postprocess": (time.perf_counter() - t0) * 1e3,
         }
-        return DetectorOutput(detections, timings)
+        return DetectorOutput(detections, timings, None if job.grid is None else job.grid.xyxy_px)
+
+    def _guided_inputs(
+        self, image: UInt8Image, regions: IndexArray, job: PreparedFrame
+    ) -> TileGrid | None:
+        """Model-size tiles over the regions at native resolution (first, for the merge), in
+        one batch, and the whole frame shrunk to the model size.
+
+        With dynamic height/width the tiles' inputs are only as large as the tiles (a band
+        288 px high runs 416 x 288 tiles) and the whole frame is its own input, the model
+        size on its long side padded only to the stride (416 x 256 for 16:9, not a
+        letterboxed 416 x 416); a fixed-size model runs everything at its size, one batch.
+        """
+        height, width = image.shape[:2]
+        model_px, s = min(self._fixed_hw), self.info.stride
+        rects = np.concatenate(
+            [np.zeros((0, 4), np.int64)]
+            + [tile_grid(x1 - x0, y1 - y0, model_px).xyxy_px + np.array([x0, y0, x0, y0])
+               for x0, y0, x1, y1 in regions.tolist()]
+        )
+        dynamic = self.info.dynamic_hw
+        if dynamic and len(rects):
+            sizes = rects[:, 2:] - rects[:, :2]
+            hw = (math.ceil(sizes[:, 1].max() / s) * s, math.ceil(sizes[:, 0].max() / s) * s)
+        else:
+            hw = self._fixed_hw
+        canvas, tensor = job.take(self._pool, len(rects) + (not dynamic), *hw)
+        placements = [
+            place(image[y0:y1, x0:x1], canvas[k], center=False, max_scale=1.0,
+                  origin_px=(float(x0), float(y0)))
+            for k, (x0, y0, x1, y1) in enumerate(rects.tolist())
+        ]
+        if not dynamic:
+            placements.append(place(image, canvas[len(rects)]))
+        if len(placements):
+            self._normalise(canvas, tensor)
+            job.inputs.append(_Input(tensor, placements))
+        if dynamic:
+            # The long side at the model size; the short side padded only to the stride.
+            r = model_px / max(width, height)
+            whole_hw = (math.ceil(round(height * r) / s) * s, math.ceil(round(width * r) / s) * s)
+            canvas, tensor = job.take(self._pool, 1, *whole_hw)
+            whole = place(image, canvas[0], center=False, max_scale=r)
+            self._normalise(canvas, tensor)
+            job.inputs.append(_Input(tensor, [whole]))
+        if not len(rects):
+            return None
+        interior = np.stack(
+            [rects[:, 0] > 0, rects[:, 1] > 0, rects[:, 2] < width, rects[:, 3] < height], axis=1
+        )
+        return TileGrid(rects.astype(np.int64), interior, model_px)
 
     def tile_batch(self, width: int, height: int) -> int:
         """How many model inputs ``tiles`` mode runs for a width x height frame."""
@@ -308,14 +422,12 @@ class Detector:
         grid = tile_grid(width, height, tile_side_px(width, height, min(self._fixed_hw)))
         return grid, bool(grid.interior[:, 1].any())
 
-    def _tile_inputs(
-        self, image: UInt8Image
-    ) -> tuple[TileGrid, list[Placement], UInt8Image, FloatArray]:
+    def _tile_inputs(self, image: UInt8Image, job: PreparedFrame) -> TileGrid:
         """Tiles (plus the whole-frame pass when there is more than one row) into one batch."""
         height, width = image.shape[:2]
         model_px = min(self._fixed_hw)
         grid, whole_pass = self._tile_plan(width, height)
-        canvas, tensor = self._buffers(len(grid) + whole_pass, *self._fixed_hw)
+        canvas, tensor = job.take(self._pool, len(grid) + whole_pass, *self._fixed_hw)
         placements = []
         for k, (x0, y0, x1, y1) in enumerate(grid.xyxy_px.tolist()):
             placements.append(
@@ -324,24 +436,9 @@ class Detector:
             )
         if whole_pass:
             placements.append(place(image, canvas[len(grid)]))
-        return grid, placements, canvas, tensor
-
-    def _buffers(self, batch: int, height: int, width: int) -> tuple[UInt8Image, FloatArray]:
-        """This thread's preallocated (B, H, W, 3) uint8 canvas and (B, 3, H, W) tensor."""
-        cache: dict[tuple[int, int, int], tuple[UInt8Image, FloatArray]] | None = getattr(
-            self._local, "buffers", None
-        )
-        if cache is None:
-            cache = self._local.buffers = {}
-        key = (batch, height, width)
-        if key not in cache:
-            if len(cache) >= _BUFFERS_PER_THREAD:  # native mode on ever new frame sizes
-                cache.pop(next(iter(cache)))
-            cache[key] = (
-                np.empty((batch, height, width, 3), np.uint8),
-                np.empty((batch, 3, height, width), np.float32),
-            )
-        return cache[key]
+        self._normalise(canvas, tensor)
+        job.inputs.append(_Input(tensor, placements))
+        return grid
 
     def _normalise(self, canvas: UInt8Image, tensor: FloatArray) -> None:
         """canvas (B, H, W, 3) uint8 -> tensor (B, 3, H, W) float32, in place."""
@@ -367,6 +464,8 @@ class Detector:
         grid: TileGrid | None,
         width: int,
         height: int,
+        *,
+        guided: bool = False,
     ) -> Detections:
         """Candidates (input px, per batch item) -> merged Detections in frame px."""
         b = cand.batch
@@ -377,11 +476,140 @@ class Detector:
             return Detections(xyxy[keep], cand.score[keep], cand.class_id[keep], self.class_names)
         tile_index = np.where(b < len(grid), b, -1)
         margin_px = _EDGE_MARGIN_PX * grid.side_px / min(self._fixed_hw)
+        score, class_id = cand.score, cand.class_id
+        prefer: npt.NDArray[np.bool_] | None = None
+        if guided:
+            # The whole-frame pass is there for what the tiles cannot hold. A box of it lying
+            # inside a tile was in view of that tile at native resolution, so it is a
+            # second, coarser look: on the scene camera at 640x360 it added a 0.29 "person"
+            # on the upper half of the person the tile found whole (0.80).
+            needed = (tile_index >= 0) | ~inside_any_tile(xyxy, grid, margin_px)
+            xyxy, score, class_id, tile_index = (
+                xyxy[needed], score[needed], class_id[needed], tile_index[needed])
+            # Where both see an object whole, the native-resolution box is the more precise.
+            prefer = tile_index >= 0
         cut = touches_interior_edge(xyxy, tile_index, grid, margin_px)
         boxes, score, cls = merge_tile_boxes(
-            xyxy, cand.score, cand.class_id, cut, iou=self.iou, max_det=self.max_det
+            xyxy, score, class_id, cut, iou=self.iou, max_det=self.max_det, prefer=prefer
         )
         return Detections(boxes, score, cls, self.class_names)
+
+
+@dataclass(frozen=True)
+class _Input:
+    """One session.run's input: the (B, 3, H, W) tensor and where each item came from."""
+
+    tensor: FloatArray
+    placements: list[Placement]
+
+    @property
+    def hw(self) -> tuple[int, int]:
+        return int(self.tensor.shape[2]), int(self.tensor.shape[3])
+
+
+_Pair = tuple[UInt8Image, FloatArray]
+
+
+class BufferPool:
+    """Preallocated (B, H, W, 3) uint8 canvases and (B, 3, H, W) float32 tensors by shape.
+
+    A frame takes what it needs in ``prepare`` and gives it back after its session runs, so
+    frames prepared on one thread and run on another never share a buffer, and a steady
+    stream of one frame size allocates nothing after its first frames.
+    """
+
+    def __init__(self, *, shapes: int = _BUFFER_SHAPES, per_shape: int = 4) -> None:
+        self._free: dict[tuple[int, int, int], list[_Pair]] = {}
+        self._lock = threading.Lock()
+        self._shapes = shapes
+        self._per_shape = per_shape
+
+    def take(self, batch: int, height: int, width: int) -> _Pair:
+        """A free pair of this shape, or a new one."""
+        with self._lock:
+            free = self._free.get((batch, height, width))
+            if free:
+                return free.pop()
+        return (np.empty((batch, height, width, 3), np.uint8),
+                np.empty((batch, 3, height, width), np.float32))
+
+    def give(self, pairs: Sequence[_Pair]) -> None:
+        """Return pairs for reuse; beyond the bounds they are left to the collector."""
+        with self._lock:
+            for canvas, tensor in pairs:
+                key = (canvas.shape[0], canvas.shape[1], canvas.shape[2])
+                if key not in self._free and len(self._free) >= self._shapes:
+                    self._free.pop(next(iter(self._free)))  # native mode on ever new sizes
+                free = self._free.setdefault(key, [])
+                if len(free) < self._per_shape:
+                    free.append((canvas, tensor))
+
+
+@dataclass
+class PreparedFrame:
+    """A frame turned into model inputs, between ``prepare`` and ``finish``.
+
+    width, height: the frame's px; threshold: the confidence c0; inputs: one entry per
+    session.run; grid: the tiles (tiles and guided modes), None for one whole-frame input.
+    """
+
+    mode: str
+    width: int
+    height: int
+    threshold: float
+    inputs: list[_Input] = field(default_factory=list)
+    grid: TileGrid | None = None
+    preprocess_ms: float = 0.0
+    _held: list[_Pair] = field(default_factory=list, repr=False)
+
+    def take(self, pool: BufferPool, batch: int, height: int, width: int) -> _Pair:
+        """Buffers for one input, held until ``release``."""
+        pair = pool.take(batch, height, width)
+        self._held.append(pair)
+        return pair
+
+    def release(self, pool: BufferPool) -> None:
+        """Give the buffers back (after the session runs: the outputs are fresh arrays)."""
+        pool.give(self._held)
+        self._held = []
+
+
+@dataclass(frozen=True)
+class InferenceOutputs:
+    """The raw outputs of each session.run of a prepared frame, and their time in ms."""
+
+    outs: list[list[FloatArray]]
+    inference_ms: float
+
+
+def _concat(parts: Sequence[Candidates]) -> Candidates:
+    """Candidates of several session runs as one (batch indices already made distinct)."""
+    return Candidates(
+        np.concatenate([p.batch for p in parts]),
+        np.concatenate([p.xyxy for p in parts]),
+        np.concatenate([p.score for p in parts]),
+        np.concatenate([p.class_id for p in parts]),
+    )
+
+
+def _regions_array(regions: npt.ArrayLike | None, width: int, height: int) -> IndexArray:
+    """(R, 4) int64 regions, each checked to be a non-empty rectangle inside the frame."""
+    if regions is None:
+        return np.zeros((0, 4), np.int64)
+    rects = np.asarray(regions)
+    if rects.size == 0:
+        return np.zeros((0, 4), np.int64)
+    if rects.ndim != 2 or rects.shape[1] != 4:
+        raise ValueError(f"regions must have shape (R, 4), got {rects.shape}")
+    rects = np.round(rects).astype(np.int64)
+    bad = ((rects[:, :2] < 0).any(axis=1) | (rects[:, 2] > width) | (rects[:, 3] > height)
+           | (rects[:, 2] <= rects[:, 0]) | (rects[:, 3] <= rects[:, 1]))
+    if bad.any():
+        raise ValueError(
+            f"regions must be non-empty x0 y0 x1 y1 rectangles inside the {width}x{height} "
+            f"frame, got {rects[bad][0].tolist()}"
+        )
+    return rects
 
 
 def _check_mode(mode: str, info: ModelInfo) -> str:

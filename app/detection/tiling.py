@@ -99,6 +99,20 @@ def touches_interior_edge(
     return from_tile & (near & grid.interior[t]).any(axis=1)
 
 
+def inside_any_tile(xyxy: FloatArray, grid: TileGrid, margin_px: float) -> BoolArray:
+    """(N,) whether each box (frame px) lies inside some tile, at least ``margin_px`` from
+    that tile's interior edges (a frame edge needs no margin: nothing lies beyond it)."""
+    if len(grid) == 0 or len(xyxy) == 0:
+        return np.zeros(len(xyxy), bool)
+    edges = grid.xyxy_px.astype(np.float32)
+    inset = np.where(grid.interior, margin_px, 0.0).astype(np.float32)
+    lo, hi = edges[:, :2] + inset[:, :2], edges[:, 2:] - inset[:, 2:]
+    above_lo = np.all(xyxy[:, None, :2] >= lo[None], axis=2)
+    below_hi = np.all(xyxy[:, None, 2:] <= hi[None], axis=2)
+    result: BoolArray = np.any(above_lo & below_hi, axis=1)
+    return result
+
+
 def _extent_iou(a: FloatArray, b: FloatArray, axis: int) -> FloatArray:
     """(N, M) IoU of the boxes' 1-D extents along x (axis 0) or y (axis 1)."""
     lo_a, hi_a = a[:, None, axis], a[:, None, axis + 2]
@@ -132,14 +146,19 @@ def merge_tile_boxes(
     iou: float = 0.45,
     contain: float = 0.5,
     max_det: int = 300,
+    prefer: BoolArray | None = None,
 ) -> tuple[FloatArray, FloatArray, IndexArray]:
     """Merge boxes from all tiles (frame px, (N, 4)); ``cut`` (N,) marks fragments.
 
+    prefer: (N,) boxes that outrank the others of their kind (whole or fragment) whatever
+    the scores: those found at native resolution, whose edges are the more precise.
     Returns xyxy (K, 4), score (K,), class_id (K,), best score first, K ≤ max_det.
     """
     # Whole boxes outrank fragments whatever their scores (scores are ≤ 1).
-    keep = nms(xyxy, score + (~cut).astype(np.float32) * 2.0, class_id, iou=iou,
-               max_det=len(score))
+    rank = score + (~cut).astype(np.float32) * 4.0
+    if prefer is not None:
+        rank = rank + prefer.astype(np.float32) * 2.0
+    keep = nms(xyxy, rank, class_id, iou=iou, max_det=len(score))
     xyxy, score, class_id, cut = xyxy[keep], score[keep], class_id[keep], cut[keep]
     n = len(score)
     if n == 0 or not cut.any():

@@ -223,6 +223,8 @@ class DetectorOptions(BaseModel):
     model: str | None = None
     input_mode: InputMode | None = None
     input_size: Annotated[int, Field(gt=0)] | None = None
+    #: ``guided`` mode: the smallest object of interest, metres (default 1.0).
+    min_object_height_m: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
 
 
 class Plausibility(BaseModel):

@@ -68,13 +68,16 @@ def place_labels(
             chosen[i] = int(np.argmax(free))
             placed = np.concatenate([placed, cand[chosen[i]][None]])
     return chosen
+_TILE = (255, 0, 255)
 
 
 def draw_result(
-    result: FrameResult, bgr: npt.NDArray[np.uint8] | None = None
+    result: FrameResult, bgr: npt.NDArray[np.uint8] | None = None, *, tiles: bool = False
 ) -> npt.NDArray[np.uint8]:
     """A copy of the frame (H, W, 3) with every object drawn and the camera's ROI outlined,
-    both at this frame's scale. ``bgr`` defaults to the frame the result was measured on."""
+    both at this frame's scale. ``bgr`` defaults to the frame the result was measured on.
+    ``tiles``: also the detector's high-resolution inputs (``result.tiles_px``), dashed, with
+    a caption saying what ran."""
     frame = result.image_bgr if bgr is None else bgr
     if frame is None:
         raise ValueError("draw_result needs the frame: this result carries none")
@@ -84,6 +87,8 @@ def draw_result(
     scale = max(height_px, width_px) / 1280.0
     thick = max(1, round(2 * scale))
     font = max(0.4, 0.6 * scale)
+    if tiles and result.tiles_px is not None:
+        _draw_tiles(canvas, result.tiles_px, thick, font)
     if roi is not None and len(roi) >= 3:
         cv2.polylines(canvas, [np.round(roi).astype(np.int32)], True, (255, 160, 0), thick)
     det, h = result.detections, result.heights
@@ -135,6 +140,28 @@ def draw_result(
         cv2.putText(canvas, texts[k], (lx1 + 2, ly2 - base - 1), _FONT, font, (0, 0, 0), 1,
                     cv2.LINE_AA)
     return canvas
+
+
+def _draw_tiles(
+    canvas: npt.NDArray[np.uint8], tiles_px: npt.NDArray[np.int64], thick: int, font: float
+) -> None:
+    """Dashed rectangles of the high-resolution inputs, and one caption in the top left."""
+    dash = 12 * thick
+    for x0, y0, x1, y1 in np.asarray(tiles_px, np.int64).reshape(-1, 4).tolist():
+        x1, y1 = x1 - 1, y1 - 1  # edge coordinates -> the last pixel inside
+        for a, b in (((x0, y0), (x1, y0)), ((x1, y0), (x1, y1)), ((x1, y1), (x0, y1)),
+                     ((x0, y1), (x0, y0))):
+            length = max(abs(b[0] - a[0]), abs(b[1] - a[1]))
+            for start in range(0, length, 2 * dash):
+                t0, t1 = start / max(length, 1), min(start + dash, length) / max(length, 1)
+                p0 = (round(a[0] + (b[0] - a[0]) * t0), round(a[1] + (b[1] - a[1]) * t0))
+                p1 = (round(a[0] + (b[0] - a[0]) * t1), round(a[1] + (b[1] - a[1]) * t1))
+                cv2.line(canvas, p0, p1, _TILE, thick)
+    text = f"whole frame + {len(tiles_px)} high-resolution input(s)"
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, font, 1)
+    cv2.rectangle(canvas, (0, 0), (tw + 8, th + base + 8), _TILE, -1)
+    cv2.putText(canvas, text, (4, th + 4), cv2.FONT_HERSHEY_SIMPLEX, font, (0, 0, 0), 1,
+                cv2.LINE_AA)
 
 
 def encode_jpeg(bgr: npt.NDArray[np.uint8], quality: int = 90) -> bytes:

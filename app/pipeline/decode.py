@@ -170,8 +170,7 @@ def decode_image(data: bytes, *, max_pixels: int) -> Frame:
             f"image is {width}×{height} = {width * height} pixels; the limit is {max_pixels}",
             code="too_many_pixels",
         )
-    buf = np.frombuffer(data, dtype=np.uint8)
-    bgr: npt.NDArray[np.uint8] | None = cv2.imdecode(buf, cv2.IMREAD_COLOR)  # type: ignore[assignment]
+    bgr = _decode_jpeg(data) if fmt == "jpeg" else _decode_other(data)
     if bgr is None or bgr.size == 0:
         raise ImageError(f"the {fmt} image is corrupt or truncated and could not be decoded")
     if bgr.shape[1] != width or bgr.shape[0] != height:
@@ -180,3 +179,25 @@ def decode_image(data: bytes, *, max_pixels: int) -> Frame:
             "its header declares"
         )
     return Frame(bgr=bgr, format=fmt)
+
+
+def _decode_jpeg(data: bytes) -> npt.NDArray[np.uint8]:
+    """JPEG -> BGR with libjpeg-turbo through simplejpeg: measured 5.7 against 10.8 ms for
+    1920x1080 with cv2.imdecode, the same pixels; ``strict`` refuses what libjpeg only
+    warns about (a corrupt scan that OpenCV grey-fills and returns)."""
+    import simplejpeg
+
+    try:
+        bgr: npt.NDArray[np.uint8] = simplejpeg.decode_jpeg(data, colorspace="BGR", strict=True)
+    except ValueError as exc:
+        raise ImageError(f"the jpeg image is corrupt or truncated and could not be decoded: "
+                         f"{exc}") from exc
+    return bgr
+
+
+def _decode_other(data: bytes) -> npt.NDArray[np.uint8] | None:
+    """PNG, WebP, BMP -> BGR with OpenCV; None when it cannot decode them."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    bgr: npt.NDArray[np.uint8] | None = cv2.imdecode(buf, cv2.IMREAD_COLOR)  # type: ignore[assignment]
+    return bgr
+

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Protocol
 
@@ -14,11 +15,14 @@ from app.core.errors import InferenceFailed, InvalidOption, MoheError
 from app.detection.types import Detections
 
 if TYPE_CHECKING:
-    from app.detection.detector import DetectorOutput
+    from app.detection.detector import DetectorOutput, InferenceOutputs, ModelInfo, PreparedFrame
     from app.geometry.camera import CameraGeometry
     from app.geometry.henet import HeightEstimates
     from app.geometry.profile import CameraProfile
     from app.pipeline.options import EstimateOptions
+
+#: The input mode when neither the request nor the camera's profile names one.
+DEFAULT_INPUT_MODE = "guided"
 
 class DetectorLike(Protocol):
     """What the pipeline needs of a detector (app.detection.detector.Detector is one)."""
@@ -26,10 +30,22 @@ class DetectorLike(Protocol):
     @property
     def class_names(self) -> tuple[str, ...]: ...
 
+    @property
+    def info(self) -> ModelInfo: ...
+
     def detect(
         self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
-        conf: float | None = None,
+        conf: float | None = None, regions: npt.ArrayLike | None = None,
     ) -> DetectorOutput: ...
+
+    def prepare(
+        self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
+        conf: float | None = None, regions: npt.ArrayLike | None = None,
+    ) -> PreparedFrame: ...
+
+    def infer(self, job: PreparedFrame) -> InferenceOutputs: ...
+
+    def finish(self, job: PreparedFrame, outputs: InferenceOutputs) -> DetectorOutput: ...
 
 
 @dataclass(frozen=True)
@@ -55,6 +71,9 @@ class FrameResult:
     track_height_m: npt.NDArray[np.float64] | None = None
     image_bgr: npt.NDArray[np.uint8] | None = field(default=None, repr=False)
     height_raw_m: npt.NDArray[np.float64] | None = None
+    #: (T, 4) int64 frame px of the high-resolution inputs the detector ran (tiles, guided
+    #: regions), None for one whole-frame input; drawn by ``annotate=tiles``.
+    tiles_px: npt.NDArray[np.int64] | None = None
 
     @property
     def plausible(self) -> npt.NDArray[np.bool_]:
@@ -168,6 +187,52 @@ def measure(
     )
 
 
+@dataclass(frozen=True)
+class FrameJob:
+    """A frame between the stages of ``estimate_frame``: prepared for the detector, not yet
+    run. The stages can run on different threads: the inference executor then does nothing
+    but session runs, back to back, while other frames are prepared and finished."""
+
+    image_bgr: npt.NDArray[np.uint8]
+    prepared: PreparedFrame
+    profile: CameraProfile
+    options: EstimateOptions
+    decode_ms: float = 0.0
+
+
+def prepare_frame(
+    image_bgr: npt.NDArray[np.uint8],
+    profile: CameraProfile,
+    detector: DetectorLike,
+    options: EstimateOptions,
+    *,
+    decode_ms: float = 0.0,
+) -> FrameJob:
+    """Stage 1: the frame (H, W, 3) uint8 BGR as model inputs for its input mode."""
+    conf = profile.confidence if options.conf is None else options.conf
+    input_mode, regions = _input_plan(image_bgr, profile, detector, options)
+    with _detector_errors():
+        prepared = detector.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions)
+    return FrameJob(image_bgr, prepared, profile, options, decode_ms)
+
+
+def infer_frame(job: FrameJob, detector: DetectorLike) -> InferenceOutputs:
+    """Stage 2: the session runs alone (what the inference executor runs)."""
+    with _detector_errors():
+        return detector.infer(job.prepared)
+
+
+def finish_frame(job: FrameJob, detector: DetectorLike, outputs: InferenceOutputs) -> FrameResult:
+    """Stage 3: the detections, filtered and measured."""
+    with _detector_errors():
+        output = detector.finish(job.prepared, outputs)
+    result = measure(
+        output.detections, job.profile, job.options, width=job.prepared.width,
+        height=job.prepared.height, timings_ms={"decode": job.decode_ms, **output.timings_ms},
+    )
+    return replace(result, image_bgr=job.image_bgr, tiles_px=output.tiles_px)
+
+
 def estimate_frame(
     image_bgr: npt.NDArray[np.uint8],
     profile: CameraProfile,
@@ -176,23 +241,47 @@ def estimate_frame(
     *,
     decode_ms: float = 0.0,
 ) -> FrameResult:
-    """Detect objects in a BGR frame (H, W, 3) uint8 and measure their heights."""
-    conf = profile.confidence if options.conf is None else options.conf
-    input_mode = options.input_mode
-    if input_mode is None and profile.detector is not None:
-        input_mode = profile.detector.input_mode
+    """Detect objects in a BGR frame (H, W, 3) uint8 and measure their heights: the three
+    stages in a row on this thread."""
+    job = prepare_frame(image_bgr, profile, detector, options, decode_ms=decode_ms)
+    return finish_frame(job, detector, infer_frame(job, detector))
+
+
+@contextmanager
+def _detector_errors() -> Iterator[None]:
+    """Detector failures as the service's errors: a refused option (e.g. native on a
+    fixed-size model) is InvalidOption; anything else (an ONNX Runtime failure) is
+    InferenceFailed, which must not take the service down."""
     try:
-        output = detector.detect(image_bgr, input_mode=input_mode, conf=conf)
+        yield
     except MoheError:
         raise
-    except ValueError as exc:  # the detector refuses an option (e.g. native on a fixed-size model)
+    except ValueError as exc:
         raise InvalidOption(str(exc)) from exc
-    except Exception as exc:  # an ONNX Runtime failure must not take the service down
+    except Exception as exc:
         detail = f"detector failed on this frame: {type(exc).__name__}: {exc}"
         raise InferenceFailed(detail) from exc
-    timings = {"decode": decode_ms, **output.timings_ms}
-    result = measure(
-        output.detections, profile, options,
-        width=int(image_bgr.shape[1]), height=int(image_bgr.shape[0]), timings_ms=timings,
-    )
-    return replace(result, image_bgr=image_bgr)
+
+
+def _input_plan(
+    image_bgr: npt.NDArray[np.uint8],
+    profile: CameraProfile,
+    detector: DetectorLike,
+    options: EstimateOptions,
+) -> tuple[str, npt.NDArray[np.int64] | None]:
+    """The input mode of this frame (request, else profile, else the default) and, for
+    ``guided``, the regions the camera's geometry calls for."""
+    from app.pipeline.guided import MIN_OBJECT_HEIGHT_M, guided_regions
+
+    settings = profile.detector
+    mode = options.input_mode or (settings.input_mode if settings else None) or DEFAULT_INPUT_MODE
+    if mode != "guided":
+        return mode, None
+    min_height = (settings.min_object_height_m if settings else None) or MIN_OBJECT_HEIGHT_M
+    height, width = image_bgr.shape[:2]
+    try:
+        regions = guided_regions(profile.geometry(), width, height,
+                                 detector.info.input_size, min_height)
+    except ValueError as exc:  # a frame whose aspect ratio is not the camera's
+        raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
+    return mode, regions

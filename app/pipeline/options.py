@@ -4,7 +4,7 @@ and the CLI, so a value is checked once, by one rule, with one error message."""
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
@@ -28,7 +28,8 @@ class EstimateOptions(BaseModel):
         "auto", description="height method: auto (the camera's default), mohe or vertical"
     )
     input_mode: InputMode | None = Field(
-        None, description="detector input mode: fixed, native or tiles; default the camera's"
+        None, description="detector input mode: fixed, native, tiles or guided; default the "
+        "camera's, else guided"
     )
     sigma_px: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = Field(
         None, description="image noise behind height_sigma_m, px; default the camera's"
@@ -65,7 +66,10 @@ class EstimateQuery(EstimateOptions):
     camera: Annotated[str, Field(max_length=128)] | None = Field(
         None, description="camera id; default MOHE_DEFAULT_CAMERA"
     )
-    annotate: bool = Field(False, description="return the annotated JPEG")
+    annotate: bool | Literal["tiles"] = Field(
+        False, description="return the annotated JPEG; 'tiles' also draws the detector's "
+        "high-resolution inputs"
+    )
 
     def options(self) -> EstimateOptions:
         """The frame options alone."""

@@ -24,7 +24,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple, Protocol
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -42,9 +42,22 @@ from app.core.metrics import Metrics
 from app.detection.types import Detections
 from app.geometry.profile import CameraProfile
 from app.pipeline.decode import decode_image
-from app.pipeline.estimate import DetectorLike, FrameResult, check_options, estimate_frame, measure
+from app.pipeline.estimate import (
+    DetectorLike,
+    FrameJob,
+    FrameResult,
+    check_options,
+    estimate_frame,
+    finish_frame,
+    infer_frame,
+    measure,
+    prepare_frame,
+)
 from app.pipeline.options import EstimateOptions
 from app.pipeline.report import result_to_dict
+
+if TYPE_CHECKING:
+    from app.detection.detector import InferenceOutputs
 
 log = logging.getLogger("mohe")
 
@@ -380,14 +393,14 @@ class MeasureService:
         return self.tracker_factory(entry.profile)
 
     def warm_up(self) -> None:
-        """One detector run per camera at its own frame size and input mode; then ready."""
+        """One frame per camera at its own frame size and input mode (the guided band is
+        computed here, once per camera); then ready."""
         for entry in list(self.cameras.values()):
             if entry.profile is None:
                 continue
             width, height = entry.profile.image_size
-            mode = entry.profile.detector.input_mode if entry.profile.detector else None
             blank = np.zeros((height, width, 3), np.uint8)
-            self.detector_for(entry).detect(blank, input_mode=mode)
+            self._detect(blank, entry, EstimateOptions(), 0.0)
         self.ready = True
 
     # -- frames ---------------------------------------------------------------------------
@@ -448,20 +461,38 @@ class MeasureService:
         *,
         tracker: TrackerLike | None = None,
         annotate: bool = False,
+        tiles: bool = False,
     ) -> Measured:
-        """The service's path for encoded bytes: decode on a worker thread, detect on the
-        inference executor, so one frame's decode overlaps another's session run."""
+        """The service's path for encoded bytes, in three hops: decoding and the detector's
+        pre-processing on a worker thread, the session runs alone on the inference executor,
+        post-processing, HE-Net and drawing on a worker thread again. Under load the
+        executor so runs sessions back to back while other frames are prepared and
+        finished. ``tiles`` draws the detector's high-resolution inputs when annotating."""
         self.check(entry, options)
+        assert entry.profile is not None
+        profile, detector = entry.profile, self.detector_for(entry)
+
+        def prepare() -> FrameJob:
+            bgr, decode_ms = self._decode(data)
+            return prepare_frame(bgr, profile, detector, options, decode_ms=decode_ms)
+
+        def finish(outputs: InferenceOutputs) -> Measured:
+            result = finish_frame(job, detector, outputs)
+            return self._finish(entry, result, start, tracker=tracker, annotate=annotate,
+                                tiles=tiles)
+
         async with self.admission:
             start = time.perf_counter()
-            bgr, decode_ms = await asyncio.to_thread(self._decode, data)
+            job = await asyncio.to_thread(prepare)
             loop = asyncio.get_running_loop()
-            result = await loop.run_in_executor(
-                self.executor, functools.partial(self._detect, bgr, entry, options, decode_ms)
-            )
-            return await asyncio.to_thread(
-                self._finish, entry, result, start, tracker=tracker, annotate=annotate
-            )
+            try:
+                outputs = await loop.run_in_executor(
+                    self.executor, functools.partial(infer_frame, job, detector)
+                )
+            except InferenceFailed:
+                self.metrics.failures.labels(entry.id).inc()
+                raise
+            return await asyncio.to_thread(finish, outputs)
 
     def _decode(self, image: bytes | npt.NDArray[np.uint8]) -> tuple[npt.NDArray[np.uint8], float]:
         if isinstance(image, np.ndarray):
@@ -485,7 +516,7 @@ class MeasureService:
 
     def _finish(
         self, entry: CameraEntry, result: FrameResult, start: float, *,
-        tracker: TrackerLike | None, annotate: bool,
+        tracker: TrackerLike | None, annotate: bool, tiles: bool = False,
     ) -> Measured:
         if tracker is not None:
             result = tracker.update(result)
@@ -493,7 +524,7 @@ class MeasureService:
         if annotate:
             from app.pipeline.annotate import draw_result, encode_jpeg
 
-            jpeg = encode_jpeg(draw_result(result))
+            jpeg = encode_jpeg(draw_result(result, tiles=tiles))
         result.timings_ms["total"] = (time.perf_counter() - start) * 1000.0
         body = result_to_dict(result, model=entry.model_name or "")
         measured = Measured(result, body, jpeg)

@@ -78,8 +78,10 @@ async def estimate(
     # Options this camera cannot serve are refused before the body is read.
     service.check(entry, options)
     data = await image_bytes(request, service.settings.max_upload_bytes)
-    wants_jpeg = query.annotate or "image/jpeg" in request.headers.get("accept", "")
-    measured = await service.run_async(data, entry, options, annotate=wants_jpeg)
+    wants_jpeg = bool(query.annotate) or "image/jpeg" in request.headers.get("accept", "")
+    measured = await service.run_async(
+        data, entry, options, annotate=wants_jpeg, tiles=query.annotate == "tiles"
+    )
     if measured.jpeg is not None:
         return Response(
             measured.jpeg, media_type="image/jpeg",

@@ -1,0 +1,100 @@
+"""Where on the image an object of the smallest class of interest is too small to detect.
+
+A calibrated camera knows how far away each ground pixel is, so it knows how tall an object
+standing there appears. The detector's whole-frame pass sees the frame shrunk to its input
+size, where objects under some ``reliable_px`` frame pixels are missed; only they need
+high-resolution tiles. This module finds the foot positions where an object of
+``min_height_m`` would be under ``reliable_px`` tall and returns the rectangle that holds
+such objects whole:
+
+    for a foot (u, v) on the ground ahead and inside the ROI:
+        H_T(u, v) = HE-Net height of a box T = reliable_px tall standing at (u, v)
+        small(u, v) = H_T(u, v) > min_height_m          (the object is under T px there)
+    band = bounding box of [u - w_T, u + w_T] x [v - T, v] over the small feet
+
+with w_T = ``width_ratio`` · T / 2 the half-width of an object as wide as ``width_ratio``
+times its height. Feet above the horizon, behind the camera or outside the ROI are never
+small: nothing of the sky or outside the ROI is tiled (an object whose foot is inside the
+ROI still keeps its upper part, which may reach above the horizon by less than T).
+
+Pure geometry: numpy in, numpy out; the detector that runs the band knows nothing of it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+
+from app.geometry.camera import CameraGeometry
+from app.geometry.henet import estimate_heights_from_points
+
+F64 = npt.NDArray[np.float64]
+IndexArray = npt.NDArray[np.int64]
+
+#: Foot positions are sampled on a grid this many frame px apart (rows and columns).
+SAMPLE_STEP_PX = 8
+#: Objects up to this many times as wide as tall fit the band sideways: a car side-on.
+WIDTH_RATIO = 3.0
+
+
+def small_object_band(
+    geometry: CameraGeometry,
+    *,
+    min_height_m: float,
+    reliable_px: float,
+    step_px: int = SAMPLE_STEP_PX,
+    width_ratio: float = WIDTH_RATIO,
+) -> IndexArray:
+    """The rectangle of the frame where objects of ``min_height_m`` are under ``reliable_px``.
+
+    geometry: the camera at the frame's resolution (``image_size`` = the frame's size).
+    min_height_m: height of the smallest object of interest, metres (> 0).
+    reliable_px: the smallest object height the detector's whole-frame pass finds reliably,
+        in frame px (> 0).
+    Returns (K, 4) int64 x0 y0 x1 y1 frame px, clipped to the frame, K = 0 (no small objects
+    anywhere: every one is large enough for the whole-frame pass) or 1.
+    """
+    if not (math.isfinite(min_height_m) and min_height_m > 0):
+        raise ValueError(f"min_height_m must be a positive number of metres, got {min_height_m}")
+    if not (math.isfinite(reliable_px) and reliable_px > 0):
+        raise ValueError(f"reliable_px must be a positive number of pixels, got {reliable_px}")
+    feet = _foot_grid(geometry.image_size, step_px)
+    small = feet[small_feet(geometry, feet, min_height_m=min_height_m, reliable_px=reliable_px)]
+    if len(small) == 0:
+        return np.zeros((0, 4), np.int64)
+    width, height = geometry.image_size
+    half_w = 0.5 * width_ratio * reliable_px
+    # A sample stands for the step x step cell around it: widen by one step each way.
+    x0 = small[:, 0].min() - half_w - step_px
+    x1 = small[:, 0].max() + half_w + step_px
+    y0 = small[:, 1].min() - reliable_px - step_px
+    y1 = small[:, 1].max() + step_px
+    box = np.array(
+        [[max(0.0, math.floor(x0)), max(0.0, math.floor(y0)),
+          min(float(width), math.ceil(x1)), min(float(height), math.ceil(y1))]]
+    )
+    return box.astype(np.int64)
+
+
+def small_feet(
+    geometry: CameraGeometry, feet_px: F64, *, min_height_m: float, reliable_px: float
+) -> npt.NDArray[np.bool_]:
+    """(N,) whether an object ``min_height_m`` tall standing at each foot (N, 2) original px
+    is shorter than ``reliable_px`` in the image (False where no height is measurable there:
+    above the horizon, behind the camera, outside the ROI)."""
+    heads = feet_px - np.array([0.0, reliable_px])
+    tall_at_t = estimate_heights_from_points(feet_px, heads, geometry, sigma_px=0.0).height_m
+    # NaN (not measurable) compares False, as it should.
+    result: npt.NDArray[np.bool_] = tall_at_t > min_height_m
+    return result
+
+
+def _foot_grid(image_size: tuple[int, int], step_px: int) -> F64:
+    """(N, 2) pixel centres every ``step_px`` over the frame, the last row and column included."""
+    width, height = image_size
+    us = np.unique(np.append(np.arange(0, width, step_px), width - 1)).astype(np.float64)
+    vs = np.unique(np.append(np.arange(0, height, step_px), height - 1)).astype(np.float64)
+    u, v = np.meshgrid(us, vs)
+    return np.column_stack([u.ravel(), v.ravel()])

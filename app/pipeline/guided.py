@@ -1,0 +1,72 @@
+"""Geometry-guided tiles: the camera says where small objects can be, the detector runs there.
+
+``guided`` input mode = one downscaled whole-frame pass + native-resolution regions over
+the band of the frame where an object of the smallest class of interest would be under
+the detector's reliable size at the whole-frame pass's scale (``app.geometry.band``).
+This module only joins the two: the detector's model size and reliable size on one side,
+the camera geometry and the profile's minimum object height on the other.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import numpy.typing as npt
+
+from app.detection.detector import RELIABLE_HEIGHT_PX
+from app.geometry.band import small_object_band
+from app.geometry.camera import CameraGeometry
+
+#: The smallest object of interest by default, metres: a child, a crouching adult, a low
+#: car (1.4 m) all stand taller; a profile sets its own (detector.min_object_height_m).
+MIN_OBJECT_HEIGHT_M = 1.0
+
+
+def reliable_frame_px(width: int, height: int, model_px: int) -> float:
+    """The detector's reliable object height in frame px when the whole frame is shrunk to
+    ``model_px`` on its long side (the whole-frame pass)."""
+    return RELIABLE_HEIGHT_PX * max(width, height) / model_px
+
+
+@lru_cache(maxsize=64)
+def guided_regions(
+    geometry: CameraGeometry, width: int, height: int, model_px: int, min_height_m: float
+) -> npt.NDArray[np.int64]:
+    """(K, 4) int64 frame px rectangles to run at native resolution for a width x height
+    frame of this camera (``geometry`` at the profile's size; K = 0 or 1).
+
+    Cached: ``geometry`` is the profile's compiled geometry, the same object for every frame
+    of a camera, so the band is computed once per camera, frame size and model.
+    """
+    scaled = geometry if (width, height) == geometry.image_size else geometry.scaled_to(
+        width, height)
+    band = small_object_band(
+        scaled, min_height_m=min_height_m,
+        reliable_px=reliable_frame_px(width, height, model_px),
+    )
+    regions = fill_tile_rows(band, height, model_px)
+    regions.setflags(write=False)  # shared by every frame of the camera
+    return regions
+
+
+def fill_tile_rows(
+    regions: npt.NDArray[np.int64], height: int, model_px: int, *, overlap: float = 0.25
+) -> npt.NDArray[np.int64]:
+    """Regions (K, 4) grown downwards to the height of the tile rows they need anyway: n
+    rows of ``model_px`` tiles overlapping by ``overlap``; up only where the frame ends.
+
+    Why: an object larger than the reliable size whose foot lies just below the band is cut
+    by the band's edge and then measured on the whole-frame pass's box, which is shrunk
+    about 3x. Measured on the KITTI dev split (clean cars and pedestrians, MAE of the
+    height): the bare band 5.5 %, the band grown to full tile rows 5.0 %, as tiles. Down,
+    not up: the near ground is below the band, the sky above it.
+    """
+    out = regions.copy()
+    span = out[:, 3] - out[:, 1]
+    step = model_px - round(model_px * overlap)
+    rows = np.maximum(1, np.ceil((span - model_px) / step).astype(np.int64) + 1)
+    want = np.maximum(np.minimum(height, model_px + (rows - 1) * step), span)
+    top = np.minimum(out[:, 1], height - want)
+    out[:, 1], out[:, 3] = top, top + want
+    return out

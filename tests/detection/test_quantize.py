@@ -1,0 +1,86 @@
+"""INT8 NanoDet-m: made from the fp32 model on rendered frames, finds what fp32 finds."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scenes import render_person, scene_profile
+
+from app.detection.detector import Detector
+from app.detection.nms import pairwise_iou
+from app.detection.provision import sidecar_path
+from app.detection.quantize import ensure_int8_model, int8_path, is_current
+from app.pipeline.estimate import estimate_frame
+from app.pipeline.options import EstimateOptions
+
+pytest.importorskip("onnx")
+
+
+@pytest.fixture(scope="module")
+def made(nanodet_path: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(fp32, int8): a copy of the embedded model and the INT8 model made from it."""
+    folder = tmp_path_factory.mktemp("models")
+    fp32 = folder / nanodet_path.name
+    shutil.copyfile(nanodet_path, fp32)
+    shutil.copyfile(sidecar_path(nanodet_path), sidecar_path(fp32))
+    lines: list[str] = []
+    out = ensure_int8_model(fp32, lines.append)
+    assert out == int8_path(fp32) and out.is_file()
+    assert lines[-1].startswith("wrote ")
+    return fp32, out
+
+
+def _best_person(detector: Detector, frame: np.ndarray) -> tuple[np.ndarray, float]:
+    """The most confident person the default pipeline (guided tiles) finds."""
+    det = estimate_frame(frame, scene_profile(), detector, EstimateOptions()).detections
+    assert len(det), "no person found"
+    best = int(np.argmax(det.confidence))
+    return det.xyxy[best], float(det.confidence[best])
+
+
+@pytest.mark.parametrize("distance_m", [6.0, 25.0])
+def test_int8_finds_the_person_fp32_finds(
+    made: tuple[Path, Path], detector: Detector, distance_m: float
+) -> None:
+    int8 = Detector.from_path(made[1])
+    assert int8.class_names == detector.class_names
+    frame = render_person(scene_profile(), distance_m=distance_m, height_m=1.75)
+    box32, conf32 = _best_person(detector, frame)
+    box8, conf8 = _best_person(int8, frame)
+    assert pairwise_iou(box32[None], box8[None])[0, 0] > 0.85
+    assert abs(conf8 - conf32) < 0.2
+
+
+def test_int8_is_smaller_and_says_what_it_came_from(made: tuple[Path, Path]) -> None:
+    fp32, int8 = made
+    assert int8.stat().st_size < fp32.stat().st_size / 3  # 8-bit weights
+    meta = json.loads(sidecar_path(int8).read_text())
+    assert meta["source"]["file"] == fp32.name
+    assert "QDQ" in meta["model"]["quantization"] and meta["calibration"]["tensors"] > 0
+
+
+def test_a_changed_fp32_model_makes_the_int8_one_stale(
+    made: tuple[Path, Path], tmp_path: Path
+) -> None:
+    fp32, int8 = made
+    assert is_current(fp32, int8)
+    lines: list[str] = []
+    assert ensure_int8_model(fp32, lines.append) == int8
+    assert lines == [f"model {int8} is up to date (made from {fp32.name})"]
+    other = tmp_path / fp32.name
+    other.write_bytes(fp32.read_bytes() + b"\0")
+    assert not is_current(other, int8)
+
+
+def test_without_onnx_the_int8_model_is_skipped_with_a_reason(
+    tmp_path: Path, nanodet_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx raises ImportError
+    lines: list[str] = []
+    assert ensure_int8_model(tmp_path / nanodet_path.name, lines.append) is None
+    assert "needs the onnx package" in lines[0]

@@ -1,0 +1,102 @@
+"""Geometry-guided tiles with the real detector on rendered scenes of known height."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scenes import render_person, scene_profile
+
+from app.detection.detector import Detector
+from app.geometry.profile import CameraProfile
+from app.pipeline.estimate import (
+    estimate_frame,
+    finish_frame,
+    infer_frame,
+    prepare_frame,
+)
+from app.pipeline.guided import guided_regions
+from app.pipeline.options import EstimateOptions
+
+
+def _input_px(detector: Detector, frame: np.ndarray, profile: CameraProfile, mode: str) -> int:
+    """Model-input pixels one frame costs in ``mode`` (the session time scales with them)."""
+    job = prepare_frame(frame, profile, detector, EstimateOptions(input_mode=mode))
+    return sum(int(np.prod(i.tensor.shape)) // 3 for i in job.prepared.inputs)
+
+
+def _person(result_labels: tuple[str, ...], confidence: np.ndarray) -> int:
+    people = [i for i, label in enumerate(result_labels) if label == "person"]
+    assert people, "no person found"
+    return max(people, key=lambda i: float(confidence[i]))
+
+
+def test_far_person_is_found_by_the_band_tiles_at_less_cost_than_tiles(
+    detector: Detector,
+) -> None:
+    # 30 m ahead a 1.75 m person is about 58 px of the 1280 px frame, 19 px at the
+    # whole-frame pass's scale: fixed mode misses it, the band's native tiles see it.
+    profile = scene_profile()
+    frame = render_person(profile, distance_m=30.0, height_m=1.75)
+    fixed = estimate_frame(frame, profile, detector, EstimateOptions(input_mode="fixed"))
+    assert "person" not in fixed.detections.labels
+    guided = estimate_frame(frame, profile, detector, EstimateOptions(input_mode="guided"))
+    best = _person(guided.detections.labels, guided.detections.confidence)
+    assert guided.heights.height_m[best] == pytest.approx(1.75, rel=0.1)
+    assert guided.heights.distance_m[best] == pytest.approx(30.0, rel=0.1)
+    # What ran: tiles inside the band only, fewer input pixels than the 3x3 tiles mode.
+    ((_, by0, _, by1),) = guided_regions(profile.geometry(), 1280, 720, 416, 1.0).tolist()
+    assert guided.tiles_px is not None and len(guided.tiles_px) >= 1
+    assert (guided.tiles_px[:, 1] >= by0).all() and (guided.tiles_px[:, 3] <= by1).all()
+    assert by1 - by0 < 720
+    ratio = _input_px(detector, frame, profile, "guided") / _input_px(
+        detector, frame, profile, "tiles")
+    assert ratio < 0.6
+
+
+def test_near_person_below_the_band_is_measured_from_the_whole_frame_pass(
+    detector: Detector,
+) -> None:
+    profile = scene_profile()
+    frame = render_person(profile, distance_m=4.0, height_m=1.75)
+    result = estimate_frame(frame, profile, detector, EstimateOptions())
+    best = _person(result.detections.labels, result.detections.confidence)
+    ((_, _, _, band_bottom),) = guided_regions(profile.geometry(), 1280, 720, 416, 1.0).tolist()
+    assert result.heights.foot_px[best, 1] > band_bottom  # the foot is below every tile
+    assert result.heights.height_m[best] == pytest.approx(1.75, rel=0.06)
+
+
+def test_guided_is_the_default_mode(detector: Detector) -> None:
+    profile = scene_profile()
+    frame = render_person(profile, distance_m=10.0, height_m=1.75)
+    default = estimate_frame(frame, profile, detector, EstimateOptions())
+    guided = estimate_frame(frame, profile, detector, EstimateOptions(input_mode="guided"))
+    tiles = estimate_frame(frame, profile, detector, EstimateOptions(input_mode="tiles"))
+    assert default.tiles_px is not None and guided.tiles_px is not None
+    assert np.array_equal(default.tiles_px, guided.tiles_px)
+    assert tiles.tiles_px is not None and len(default.tiles_px) < len(tiles.tiles_px)
+
+
+def test_a_shorter_smallest_object_needs_more_tiles() -> None:
+    # A 0.3 m object is under the reliable size down to the bottom of the frame: two rows
+    # of tiles; a 3 m one only near the horizon: one row.
+    geometry = scene_profile().geometry()
+    short = guided_regions(geometry, 1280, 720, 416, 0.3)[0]
+    tall = guided_regions(geometry, 1280, 720, 416, 3.0)[0]
+    assert short[3] - short[1] > 416 >= tall[3] - tall[1]
+    assert short[3] == 720
+
+
+def test_frames_prepared_before_either_runs_keep_their_own_inputs(detector: Detector) -> None:
+    # The service prepares the next frame while the session runs the previous one: the two
+    # must not share input buffers.
+    profile = scene_profile()
+    near = render_person(profile, distance_m=5.0, height_m=1.75, lateral_m=-1.5)
+    far = render_person(profile, distance_m=12.0, height_m=1.75, lateral_m=2.0)
+    options = EstimateOptions()
+    job_near = prepare_frame(near, profile, detector, options)
+    job_far = prepare_frame(far, profile, detector, options)
+    got_far = finish_frame(job_far, detector, infer_frame(job_far, detector))
+    got_near = finish_frame(job_near, detector, infer_frame(job_near, detector))
+    for got, frame in ((got_near, near), (got_far, far)):
+        alone = estimate_frame(frame, profile, detector, options)
+        assert np.allclose(got.detections.xyxy, alone.detections.xyxy, atol=1e-3)
