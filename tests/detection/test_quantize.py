@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from scenes import render_person, scene_profile
 
+from app.detection.boxes import box_iou
 from app.detection.detector import Detector
-from app.detection.nms import pairwise_iou
 from app.detection.provision import sidecar_path
 from app.detection.quantize import ensure_int8_model, int8_path, is_current
 from app.pipeline.estimate import estimate_frame
@@ -52,7 +52,7 @@ def test_int8_finds_the_person_fp32_finds(
     frame = render_person(scene_profile(), distance_m=distance_m, height_m=1.75)
     box32, conf32 = _best_person(detector, frame)
     box8, conf8 = _best_person(int8, frame)
-    assert pairwise_iou(box32[None], box8[None])[0, 0] > 0.85
+    assert box_iou(box32[None], box8[None])[0, 0] > 0.85
     assert abs(conf8 - conf32) < 0.2
 
 
