@@ -51,8 +51,9 @@ def test_in_process_json_lines(images: list[Path], calibrations: Path, tmp_path:
 def test_url_mode_matches_in_process(images: list[Path], calibrations: Path,
                                      app_for: Callable[..., FastAPI],
                                      capsys: pytest.CaptureFixture[str]) -> None:
+    # The test server runs the fp32 model (tests/support.make_settings): so does this side.
     main(["estimate", str(images[0]), "--camera", "scene", "--calibrations", str(calibrations),
-          "--json"])
+          "--model", str(REPO / "models/nanodet-m/nanodet-m.onnx"), "--json"])
     local = capsys.readouterr().out.strip()
     with live_server(app_for()) as url:
         assert main(["estimate", str(images[0]), "--camera", "scene", "--url", url,

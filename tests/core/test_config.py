@@ -20,7 +20,8 @@ def test_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
     repo = Path(__file__).resolve().parents[2]
     assert s.home == repo
     assert s.calibrations == repo / "calibrations"
-    assert s.model == repo / "models" / "nanodet-m" / "nanodet-m.onnx"
+    # The INT8 copy `mohe models fetch` makes beside the fp32 model is what is served.
+    assert s.model == repo / "models" / "nanodet-m" / "nanodet-m-int8.onnx"
 
 
 def test_home_moves_the_defaults_but_not_explicit_paths(
@@ -29,7 +30,7 @@ def test_home_moves_the_defaults_but_not_explicit_paths(
     monkeypatch.setenv("MOHE_HOME", str(tmp_path))
     s = Settings()
     assert s.calibrations == tmp_path / "calibrations"
-    assert s.model == tmp_path / "models" / "nanodet-m" / "nanodet-m.onnx"
+    assert s.model == tmp_path / "models" / "nanodet-m" / "nanodet-m-int8.onnx"
     monkeypatch.setenv("MOHE_CALIBRATIONS", "elsewhere")
     assert Settings().calibrations == Path("elsewhere")
 
