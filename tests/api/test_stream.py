@@ -189,10 +189,12 @@ def test_wait_for_ack_keeps_a_slow_readers_results_fresh(
         acked = _fresh_results(base, small, ack=True)
     lag_queued = queued[-1][1] - queued[-1][0]
     lag_acked = acked[-1][1] - acked[-1][0]
-    # Without acks results wait in socket buffers and fall ever further behind the frames
-    # sent; with acks each result read is one of the newest frames.
-    assert lag_queued > 20
-    assert lag_acked <= 10
+    # With acks each result read is of the newest frame at the previous read: about one
+    # read interval behind (0.5 s at 25 fps = 12.5 frames), plus one frame's processing.
+    # Without acks results wait in socket buffers and fall ever further behind.
+    per_read = 0.5 / 0.04
+    assert lag_acked <= per_read + 4
+    assert lag_queued > 2.5 * per_read
 
 
 def test_vertical_on_a_homography_camera_closes_1007_naming_the_ground(url: str) -> None:
