@@ -1,0 +1,118 @@
+"""Synthetic walks for the walk calibration: random cameras and people seen by them.
+
+Used by ``bench.bench_walk`` and the tests of ``app.calibration.walk``. A camera is a mount
+(height, pitch, roll) and a focal length over flat ground, no distortion; a person is a
+vertical segment from a ground point to ``height_m`` above it, projected exactly; noise
+is Gaussian on every head and foot coordinate; outliers are pairs a detector gets wrong.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from app.calibration.lens import centred_k
+from app.calibration.walk import predict_head_px
+from app.geometry.pose import GroundPose
+
+F64 = npt.NDArray[np.float64]
+IMAGE_SIZE = (1920, 1080)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """image_size (w, h) px; K (3, 3); pose; the mount's numbers for the tables."""
+
+    image_size: tuple[int, int]
+    K: F64
+    pose: GroundPose
+    height_m: float
+    pitch_deg: float
+    roll_deg: float
+
+    @property
+    def focal_px(self) -> float:
+        return float(self.K[0, 0])
+
+
+@dataclass(frozen=True)
+class Walk:
+    """head_px, foot_px (N, 2) observed pixels; height_m (N,) true heights; outlier (N,)."""
+
+    head_px: F64
+    foot_px: F64
+    height_m: F64
+    outlier: npt.NDArray[np.bool_]
+
+
+def random_camera(rng: np.random.Generator, image_size: tuple[int, int] = IMAGE_SIZE) -> Camera:
+    """Height 2–10 m, pitch 5–40° down, roll ±5°, focal 600–2500 px (the issue's ranges)."""
+    h, pitch, roll = rng.uniform(2, 10), rng.uniform(5, 40), rng.uniform(-5, 5)
+    K = centred_k(float(rng.uniform(600, 2500)), image_size)
+    return Camera(image_size, K, GroundPose.from_mount(h, pitch, roll), h, pitch, roll)
+
+
+def visible_walk(
+    rng: np.random.Generator,
+    camera: Camera,
+    n: int,
+    height_m: float | F64,
+    *,
+    noise_px: float = 1.5,
+    outlier_share: float = 0.0,
+    max_distance_m: float = 60.0,
+    min_height_px: float = 25.0,
+) -> Walk:
+    """``n`` observations of people standing where the camera sees them whole.
+
+    Feet are drawn over the image's lower two thirds and kept when on the ground ahead
+    (closer than ``max_distance_m``), the head is inside the frame and the person at least
+    ``min_height_px`` tall. A share ``outlier_share`` of the rows is replaced by a detector's
+    mistakes: a head 15–80 px off, a box cut to 55–85 % of the person, or a random pair.
+    """
+    w, h = camera.image_size
+    heights = np.broadcast_to(np.asarray(height_m, dtype=np.float64), (n,)).copy()
+    head = np.zeros((0, 2))
+    foot = np.zeros((0, 2))
+    kept_heights = np.zeros(0)
+    K_inv = np.linalg.inv(camera.K)
+    for _ in range(200):
+        if len(foot) >= n:
+            break
+        m = 4 * n
+        px = np.column_stack([rng.uniform(0, w - 1, m), rng.uniform(h / 3, h - 1, m)])
+        rays = px @ K_inv[:, :2].T + K_inv[:, 2]
+        down = rays @ camera.pose.up
+        ahead = down < 0
+        depth = np.where(ahead, camera.pose.height_m / np.where(ahead, -down, 1.0), np.inf)
+        ok = ahead & (depth * np.linalg.norm(rays, axis=1) < max_distance_m)
+        want = heights[len(foot):len(foot) + m]
+        want = np.resize(want, m) if want.size else np.resize(heights, m)
+        top = predict_head_px(px, want, camera.K, camera.pose)
+        ok &= (top[:, 0] >= 0) & (top[:, 0] <= w - 1) & (top[:, 1] >= 0)
+        ok &= (px[:, 1] - top[:, 1]) >= min_height_px
+        take = np.flatnonzero(ok)[: n - len(foot)]
+        foot = np.concatenate([foot, px[take]])
+        head = np.concatenate([head, top[take]])
+        kept_heights = np.concatenate([kept_heights, want[take]])
+    if len(foot) < n:
+        raise RuntimeError("camera sees too little ground for the walk")
+    head = head + rng.normal(0, noise_px, head.shape)
+    foot = foot + rng.normal(0, noise_px, foot.shape)
+    outlier = np.zeros(n, dtype=bool)
+    bad = rng.choice(n, size=round(outlier_share * n), replace=False)
+    outlier[bad] = True
+    for i in bad.tolist():
+        kind = rng.integers(3)
+        if kind == 0:
+            angle = rng.uniform(0, 2 * math.pi)
+            head[i] += rng.uniform(15, 80) * np.array([math.cos(angle), math.sin(angle)])
+        elif kind == 1:
+            head[i] = foot[i] + rng.uniform(0.55, 0.85) * (head[i] - foot[i])
+        else:
+            foot[i] = [rng.uniform(0, w - 1), rng.uniform(h / 2, h - 1)]
+            head[i] = foot[i] - [rng.uniform(-20, 20), rng.uniform(30, 300)]
+    return Walk(head, foot, kept_heights, outlier)
