@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 
 from app.calibration.chessboard import CalibrationError
-from app.calibration.walk import WalkFit, fit_walk, mount_geometry
+from app.calibration.walk import WalkFit, fit_walk
 from app.geometry.henet import estimate_heights_from_points
+from app.geometry.uncertainty import mount_geometry
 from app.tracking.robust import huber_location
 from bench._common import print_table, write_json
 from bench.walk_scenes import Camera, random_camera, visible_walk

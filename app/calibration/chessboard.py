@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from app.calibration.progress import ProgressBar
+from app.calibration.progress import progress_bar
 
 F64 = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
@@ -149,7 +149,7 @@ def calibrate_chessboard(
     found: list[npt.NDArray[np.float32]] = []
     size: tuple[int, int] | None = None
     seen = 0
-    with ProgressBar(count_frames(sources, every), "frames", enabled=progress) as bar:
+    with progress_bar(count_frames(sources, every), "frames", enabled=progress) as bar:
         for name, image in iter_frames(sources, every):
             h, w = image.shape[:2]
             if size is None:

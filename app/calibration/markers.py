@@ -9,7 +9,8 @@ import numpy as np
 import numpy.typing as npt
 
 from app.calibration.chessboard import CalibrationError
-from app.geometry.fitting import MarkerFit
+from app.geometry.camera import DistortionModel, apply_homography, undistort_points
+from app.geometry.fitting import MarkerFit, ground_to_world_homography
 
 F64 = npt.NDArray[np.float64]
 COLUMNS = ("u", "v", "x", "z")
@@ -65,3 +66,47 @@ def format_marker_report(fit: MarkerFit, pixels_px: F64, ground_xz_m: F64) -> st
             rms_px = np.sqrt(np.mean(part.image_residual_px[inl] ** 2))
             lines.append(f"{name} RMS over inliers: {rms_m:.3f} m, {rms_px:.2f} px")
     return "\n".join(lines)
+
+
+# A markers fit is poor below this share of inliers, in either of its two fits.
+MIN_INLIER_SHARE = 0.6
+
+
+def marker_fit_problems(
+    fit: MarkerFit,
+    pixels_px: F64,
+    K: F64,
+    distortion_model: DistortionModel,
+    distortion: F64,
+    *,
+    threshold_m: float,
+) -> list[str]:
+    """Why a markers fit should not be trusted (empty when it looks sound).
+
+    Poor: fewer than 60 % of the markers inliers of the homography or of the pose; or the
+    two fits placing a marker's pixel on the ground more than ``threshold_m`` apart (a
+    free homography that no rigid camera over flat ground can produce: a slope, a bad
+    marker that RANSAC kept, or distortion the intrinsics do not describe).
+    """
+    problems = []
+    n = len(pixels_px)
+    for name, inliers in (("homography", fit.homography.inliers), ("pose (PnP)", fit.pose.inliers)):
+        share = float(inliers.mean()) if n else 0.0
+        if share < MIN_INLIER_SHARE:
+            problems.append(
+                f"only {int(inliers.sum())} of {n} markers ({100 * share:.0f} %) are inliers "
+                f"of the {name}; at least {100 * MIN_INLIER_SHARE:.0f} % should be"
+            )
+    undistorted = undistort_points(np.asarray(pixels_px, dtype=np.float64), K,
+                                   distortion_model, distortion)
+    by_h = apply_homography(fit.homography.homography, undistorted)
+    by_pose = apply_homography(
+        ground_to_world_homography(fit.pose.rotation, fit.pose.translation, K), undistorted)
+    gap = np.linalg.norm(by_h[:, :2] / by_h[:, 2:] - by_pose[:, :2] / by_pose[:, 2:], axis=1)
+    worst = int(np.argmax(gap)) if n else 0
+    if n and gap[worst] > threshold_m:
+        problems.append(
+            f"the homography and the PnP pose disagree by up to {gap[worst]:.3f} m on the "
+            f"ground (marker #{worst}), over the {threshold_m} m threshold"
+        )
+    return problems

@@ -32,6 +32,7 @@ fit that ends on its bounds.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,8 +41,8 @@ from scipy.optimize import OptimizeResult, least_squares
 from scipy.sparse import lil_matrix
 
 from app.calibration.chessboard import CalibrationError
-from app.geometry.camera import CameraGeometry
 from app.geometry.pose import GroundPose
+from app.geometry.uncertainty import calibration_height_sigma, mount_geometry
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -156,14 +157,6 @@ def predict_head_px(foot_px: F64, object_height_m: F64, K: F64, pose: GroundPose
     return np.asarray(projected[:, :2] / z[:, None], dtype=np.float64)
 
 
-def mount_geometry(
-    image_size: tuple[int, int], K: F64, pose: GroundPose
-) -> CameraGeometry:
-    """A distortion-free rigid-ground geometry for undistorted pixels (A0 = 0)."""
-    return CameraGeometry(image_size, K, "none", np.zeros(0), pose.image_to_ground(K),
-                          np.zeros(2), pose, sigma_px=0.0)
-
-
 def vertical_vanishing_point(head_px: F64, foot_px: F64, scale_px: float) -> F64 | None:
     """(3,) homogeneous point where most head–foot lines meet (RANSAC over pairs), in pixels,
     or None when no pair agrees. Lines are conditioned by ``scale_px`` (the image width)."""
@@ -226,7 +219,8 @@ class _Problem:
     known_height: F64 | None
     track_index: I64
     n_tracks: int
-    prior: HeightPrior
+    prior_mean_m: F64
+    prior_sigma_m: F64
     cx: float
     cy: float
     focal_px: float | None
@@ -255,7 +249,7 @@ class _Problem:
         predicted = predict_head_px(self.foot, heights, self.K(f), pose)
         r = ((predicted - self.head) / self.sigma_obs * self.weight[:, None]).ravel()
         if self.known_height is None:
-            prior = (x[self.n_camera:] - self.prior.mean_m) / self.prior.sigma_m
+            prior = (x[self.n_camera:] - self.prior_mean_m) / self.prior_sigma_m
             r = np.concatenate([r, prior])
         return np.asarray(r, dtype=np.float64)
 
@@ -282,7 +276,7 @@ def fit_walk(
     *,
     height_m: npt.ArrayLike | float | None = None,
     track: npt.ArrayLike | None = None,
-    prior: HeightPrior = PRIORS["person"],
+    prior: HeightPrior | Sequence[HeightPrior] = PRIORS["person"],
     focal_px: float | None = None,
     principal_px: tuple[float, float] | None = None,
     sigma_px: float = 1.0,
@@ -291,8 +285,9 @@ def fit_walk(
     """Fit a camera mount (and focal length) to N head/foot pixel pairs.
 
     head_px, foot_px: (N, 2) undistorted pixels. image_size: (w, h) px.
-    height_m: one height for every row or (N,) per row, metres; None: ``prior`` with one
-        unknown height per ``track`` (N,) label (every row its own when None).
+    height_m: one height for every row or (N,) per row, metres; None: ``prior`` (one, or
+        one per row) with one unknown height per ``track`` (N,) label (every row its own
+        when None); a track takes the prior of its first row.
     focal_px: known focal length (None: fitted); principal_px: (cx, cy), default the centre.
     sigma_px: the expected noise of one head or foot coordinate; weight: (N,) ≥ 0 per row.
     Raises CalibrationError with what to do when the data cannot determine the camera.
@@ -321,12 +316,18 @@ def fit_walk(
     labels = (np.arange(n_all) if track is None else np.asarray(track).reshape(-1))
     if labels.shape != (n_all,):
         raise ValueError(f"track must have one label per row ({n_all}), got {labels.shape}")
-    _, track_index = np.unique(labels[usable], return_inverse=True)
+    _, first, track_index = np.unique(labels[usable], return_index=True, return_inverse=True)
+    priors = [prior] * n_all if isinstance(prior, HeightPrior) else list(prior)
+    if len(priors) != n_all:
+        raise ValueError(f"prior must be one HeightPrior or one per row ({n_all})")
+    track_priors = [priors[i] for i in np.flatnonzero(usable)[first]]
     problem = _Problem(
         head=head[usable], foot=foot[usable],
         known_height=None if known is None else known[usable],
-        track_index=track_index.astype(np.int64), n_tracks=int(track_index.max()) + 1,
-        prior=prior, cx=cx, cy=cy, focal_px=focal_px, sigma_obs=math.sqrt(2.0) * sigma_px,
+        track_index=track_index.astype(np.int64), n_tracks=len(first),
+        prior_mean_m=np.array([p.mean_m for p in track_priors]),
+        prior_sigma_m=np.array([p.sigma_m for p in track_priors]), cx=cx, cy=cy,
+        focal_px=focal_px, sigma_obs=math.sqrt(2.0) * sigma_px,
         weight=weights[usable],
     )
     lower, upper = _bounds(problem, w)
@@ -441,8 +442,8 @@ def _bounds(problem: _Problem, width: int) -> tuple[F64, F64]:
         lo.append(FOCAL_BOUNDS_WIDTHS[0] * width)
         hi.append(FOCAL_BOUNDS_WIDTHS[1] * width)
     if problem.known_height is None:
-        lo += [0.2 * problem.prior.mean_m] * problem.n_tracks
-        hi += [5.0 * problem.prior.mean_m] * problem.n_tracks
+        lo += (0.2 * problem.prior_mean_m).tolist()
+        hi += (5.0 * problem.prior_mean_m).tolist()
     return np.array(lo), np.array(hi)
 
 
@@ -454,7 +455,7 @@ def _starts(problem: _Problem, image_size: tuple[int, int]) -> list[F64]:
               [0.5 * w / math.tan(math.radians(a) / 2) for a in _START_HFOV_DEG])
     v = vertical_vanishing_point(problem.head, problem.foot, float(w))
     heights = (problem.known_height if problem.known_height is not None
-               else np.full(len(problem.head), problem.prior.mean_m))
+               else problem.prior_mean_m[problem.track_index])
     from app.geometry.henet import estimate_heights_from_points
 
     starts: list[F64] = []
@@ -480,7 +481,7 @@ def _starts(problem: _Problem, image_size: tuple[int, int]) -> list[F64]:
             if problem.focal_px is None:
                 x.append(f)
             if problem.known_height is None:
-                x += [problem.prior.mean_m] * problem.n_tracks
+                x += problem.prior_mean_m.tolist()
             starts.append(np.array(x))
     if not starts:
         raise CalibrationError(
@@ -555,7 +556,8 @@ def _subset(problem: _Problem, rows: Mask) -> _Problem:
     return _Problem(
         head=problem.head[rows], foot=problem.foot[rows],
         known_height=None if problem.known_height is None else problem.known_height[rows],
-        track_index=index.astype(np.int64), n_tracks=len(tracks), prior=problem.prior,
+        track_index=index.astype(np.int64), n_tracks=len(tracks),
+        prior_mean_m=problem.prior_mean_m[tracks], prior_sigma_m=problem.prior_sigma_m[tracks],
         cx=problem.cx, cy=problem.cy, focal_px=problem.focal_px, sigma_obs=problem.sigma_obs,
         weight=problem.weight[rows],
     )
@@ -572,3 +574,49 @@ def _check_bounds(x: F64, lower: F64, upper: F64, problem: _Problem) -> None:
             "describe an upright person on flat ground seen by this camera. Check the "
             "columns (head above foot), the image size and --height-m"
         )
+
+
+def reference_sigma_m(fit: WalkFit, image_size: tuple[int, int], foot_px: F64,
+                      height_m: float = 1.70) -> tuple[float, float]:
+    """(distance m, calibration σ m) of a ``height_m`` person standing on ``foot_px`` (2,)."""
+    foot = np.asarray(foot_px, dtype=np.float64).reshape(1, 2)
+    head = predict_head_px(foot, np.array([height_m]), fit.K, fit.pose)
+    sigma = calibration_height_sigma(foot, head, image_size, fit.K,
+                                     (fit.height_m, fit.pitch_deg, fit.roll_deg), fit.covariance)
+    from app.geometry.henet import estimate_heights_from_points
+
+    distance = estimate_heights_from_points(
+        foot, head, mount_geometry(image_size, fit.K, fit.pose), method="vertical",
+        sigma_px=0.0).distance_m
+    return float(distance[0]), float(sigma[0])
+
+
+def format_walk_report(fit: WalkFit, image_size: tuple[int, int], foot_px: F64) -> str:
+    """Parameters ± 1σ, RMS residual, inliers and a one-line verdict, for the CLI.
+
+    foot_px: (N, 2) the undistorted feet given to the fit (for the verdict's distances).
+    """
+    s = fit.sigma
+    lines = [
+        f"camera height {fit.height_m:.3f} ± {s['height_m']:.3f} m",
+        f"pitch         {fit.pitch_deg:.2f} ± {s['pitch_deg']:.2f}° (down)",
+        f"roll          {fit.roll_deg:.2f} ± {s['roll_deg']:.2f}°",
+        (f"focal length  {fit.focal_px:.1f} ± {s['focal_px']:.1f} px (fitted)" if fit.focal_fitted
+         else f"focal length  {fit.focal_px:.1f} px (given)"),
+        f"RMS residual  {fit.rms_px:.2f} px on the head over inliers "
+        f"(noise ≈ {fit.sigma_px:.2f} px per coordinate)",
+        f"inliers       {int(fit.inlier.sum())}/{len(fit.inlier)}",
+    ]
+    inl = fit.inlier & np.isfinite(fit.distance_m)
+    order = np.argsort(fit.distance_m[inl])
+    feet = foot_px[inl][order]
+    near, sig_near = reference_sigma_m(fit, image_size, feet[len(feet) // 2])
+    far, sig_far = reference_sigma_m(fit, image_size, feet[int(0.9 * (len(feet) - 1))])
+    rel = sig_far / 1.70
+    word = ("well determined" if rel <= 0.01 else "usable" if rel <= 0.03 else
+            "weakly determined: walk more of the scene, near and far, before trusting it")
+    lines.append(
+        f"verdict       {word}: a 1.70 m person reads ± {100 * sig_near:.1f} cm from the "
+        f"calibration at {near:.1f} m and ± {100 * sig_far:.1f} cm at {far:.1f} m"
+    )
+    return "\n".join(lines)

@@ -15,7 +15,7 @@ from app.calibration.chessboard import (
     count_frames,
     iter_frames,
 )
-from app.calibration.progress import ProgressBar
+from app.calibration.progress import progress_bar
 
 SIZE = (800, 600)
 K_TRUE = np.array([[700.0, 0, 405.0], [0, 702.0, 296.0], [0, 0, 1]])
@@ -85,7 +85,7 @@ def test_calibration_recovers_focal_length_within_one_percent(
     assert result.K[0, 2] == pytest.approx(405.0, abs=5)
     assert result.coefficients[0] == pytest.approx(-0.12, abs=0.03)
     assert result.rms_px < 0.5
-    assert "13/13 frames" in capsys.readouterr().err  # the progress bar
+    assert "\r" not in capsys.readouterr().err  # no bar: stderr is not a terminal here
 
 
 def test_too_few_views_are_refused(board_views: list[np.ndarray], tmp_path: Path) -> None:
@@ -120,13 +120,23 @@ def test_unreadable_image_is_reported(tmp_path: Path) -> None:
         list(iter_frames([bad]))
 
 
-def test_progress_bar_counts_and_ends_the_line() -> None:
-    out = io.StringIO()
-    with ProgressBar(4, "frames", stream=out) as bar:
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_bar_draws_on_a_terminal_only() -> None:
+    tty = _Terminal()
+    with progress_bar(4, "frames", stream=tty) as bar:
         for _ in range(4):
             bar.update()
-    assert out.getvalue().endswith("[" + "#" * 30 + "] 4/4 frames\n")
-    quiet = io.StringIO()
-    with ProgressBar(None, "frames", stream=quiet, enabled=False) as bar:
+    assert "4/4" in tty.getvalue() and "frames" in tty.getvalue()
+    log = io.StringIO()  # a redirected stderr: no carriage-return redraws at all
+    with progress_bar(4, "frames", stream=log) as bar:
+        for _ in range(4):
+            bar.update()
+    assert log.getvalue() == ""
+    quiet = _Terminal()
+    with progress_bar(None, "frames", stream=quiet, enabled=False) as bar:
         bar.update()
     assert quiet.getvalue() == ""

@@ -1,0 +1,332 @@
+"""``mohe calibrate walk|auto|check``: a camera from people walking through the scene.
+
+    mohe calibrate walk  cam.json walk.csv --height-m 1.78 --image-size 1920x1080
+    mohe calibrate auto  cam.json walk.mp4 --height-m 1.78 --overlay check.png
+    mohe calibrate check cam.json frame.png --overlay check.png
+
+``walk`` fits the camera's height, pitch and roll (and its focal length when no intrinsics
+are known) to head/foot pixel pairs; ``auto`` finds the pairs itself with the detector and
+tracker in a video or frames; ``check`` draws a profile on a frame. The intrinsics come
+from ``--intrinsics``, ``--hfov-deg``, ``--focal-mm`` with ``--sensor-width-mm`` or
+``--focal-px``, else from the existing profile, else the focal length is fitted
+(``--fit-focal`` fits it even when the profile has one).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+if TYPE_CHECKING:
+    from app.calibration.overlay import Observations
+    from app.calibration.walk import HeightPrior
+    from app.geometry.profile import CameraProfile
+
+F64 = npt.NDArray[np.float64]
+U8 = npt.NDArray[np.uint8]
+_IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff"})
+
+
+def register_walk(
+    sub: argparse._SubParsersAction[argparse.ArgumentParser], common: argparse.ArgumentParser
+) -> None:
+    """Add ``walk``, ``auto`` and ``check`` to ``mohe calibrate``."""
+    from app.cli.calibrate import _guard
+
+    fit_options = argparse.ArgumentParser(add_help=False)
+    fit_options.add_argument("--height-m", type=float, metavar="H",
+                             help="the reference walker's height, metres (every observation)")
+    fit_options.add_argument("--prior", metavar="MEAN,SIGMA",
+                             help="height prior in metres when no height is known "
+                             "(default: person 1.70,0.07; car 1.50,0.10)")
+    fit_options.add_argument("--fit-focal", action="store_true",
+                             help="fit the focal length even when the profile has one")
+    fit_options.add_argument("--sigma-px", type=float, default=1.5,
+                             help="expected noise of a head or foot pixel (1.5)")
+
+    p = sub.add_parser("walk", parents=[common, fit_options],
+                       help="camera from head/foot pixel pairs (CSV)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("points", type=Path,
+                   help="CSV with head_u,head_v,foot_u,foot_v[,height_m][,track], raw pixels")
+    p.set_defaults(func=_guard(_walk))
+
+    p = sub.add_parser("auto", parents=[common, fit_options],
+                       help="camera from people (or cars) the detector finds in a video",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("sources", type=Path, nargs="+",
+                   help="video files, image files or folders of frames")
+    p.add_argument("--classes", default="person",
+                   help="COCO classes to use, comma-separated, each with its prior (person)")
+    p.add_argument("--min-confidence", type=float, default=0.5)
+    p.add_argument("--every", type=int, default=1, help="use every n-th video frame")
+    p.add_argument("--input-mode", choices=("fixed", "native", "tiles"),
+                   help="detector input (default: the profile's, else tiles)")
+    p.add_argument("--model", type=Path, help="ONNX detector (MOHE_MODEL)")
+    p.add_argument("--save-points", type=Path, metavar="CSV",
+                   help="write the observations used, for `calibrate walk`")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_guard(_auto))
+
+    p = sub.add_parser("check", help="draw a profile on a frame to check it",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("profile", type=Path, help="profile JSON")
+    p.add_argument("image", type=Path, help="a frame of this camera")
+    p.add_argument("--overlay", type=Path, required=True, metavar="OUT.png")
+    p.add_argument("--points", type=Path, metavar="CSV",
+                   help="head/foot pairs to measure and draw (head_u,head_v,foot_u,foot_v)")
+    p.set_defaults(func=_guard(_check))
+
+
+def _usage(message: str) -> Exception:
+    from app.cli.calibrate import _UsageError
+
+    return _UsageError(message)
+
+
+def _read_image(path: Path) -> U8:
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise _usage(f"{path}: not an image OpenCV can read")
+    return np.asarray(image, dtype=np.uint8)
+
+
+def write_overlay(
+    args: argparse.Namespace,
+    profile: CameraProfile,
+    observations: Observations | None = None,
+    frame: U8 | None = None,
+) -> None:
+    """Draw ``profile`` on --frame (else ``frame``, else a grey canvas) to --overlay."""
+    import cv2
+
+    from app.calibration.overlay import draw_calibration_overlay
+
+    geometry = profile.geometry()
+    if getattr(args, "frame", None) is not None:
+        frame = _read_image(args.frame)
+    if frame is None:
+        w, h = profile.image_size
+        frame = np.full((h, w, 3), 96, np.uint8)
+    g = profile.ground
+    markers = None
+    if g.markers is not None:
+        markers = (np.array([[m.u, m.v] for m in g.markers]),
+                   np.array([[m.x, m.z] for m in g.markers]))
+    title = profile.id or args.profile.stem
+    if geometry.pose is not None:
+        title += (f": {geometry.pose.height_m:.2f} m up, pitch {geometry.pose.pitch_deg:.1f}°, "
+                  f"roll {geometry.pose.roll_deg:.1f}°, f {geometry.K[0, 0]:.0f} px")
+    image = draw_calibration_overlay(frame, geometry, markers=markers,
+                                     observations=observations, title=title)
+    args.overlay.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(args.overlay), image):
+        raise _usage(f"--overlay: cannot write {args.overlay}")
+    print(f"wrote {args.overlay}")
+
+
+def _parse_prior(text: str | None, default: HeightPrior) -> HeightPrior:
+    from app.calibration.walk import HeightPrior
+
+    if text is None:
+        return default
+    try:
+        mean, sigma = (float(v) for v in text.split(","))
+        return HeightPrior(mean, sigma)
+    except ValueError as exc:
+        raise _usage(f"--prior: expected MEAN,SIGMA in metres (e.g. 1.70,0.07), got {text!r}; "
+                     f"{exc}") from exc
+
+
+def _camera_inputs(
+    args: argparse.Namespace, frame_size: tuple[int, int] | None
+) -> tuple[dict[str, Any], tuple[int, int], dict[str, Any] | None]:
+    """(profile data so far, image size, known intrinsics section or None = fit f)."""
+    from app.calibration.lens import parse_image_size
+    from app.cli.calibrate import _existing_or_new, _intrinsics_from_file, _intrinsics_from_lens
+
+    data = _existing_or_new(args)
+    section: dict[str, Any] | None = None
+    if args.intrinsics is not None:
+        section = _intrinsics_from_file(args.intrinsics)
+    size_hint = data.get("image_size") or (list(frame_size) if frame_size else None)
+    if section is None:
+        section = _intrinsics_from_lens(args, size_hint)
+    if section is None and "intrinsics" in data and not args.fit_focal:
+        section = {k: data[k] for k in ("image_size", "intrinsics", "distortion") if k in data}
+    if section is not None:
+        size = (int(section["image_size"][0]), int(section["image_size"][1]))
+    elif args.image_size is not None:
+        size = parse_image_size(args.image_size)
+    elif size_hint is not None:
+        size = (int(size_hint[0]), int(size_hint[1]))
+    else:
+        raise _usage("the image size is not known: give --image-size WxH (or --frame)")
+    if frame_size is not None and frame_size != size:
+        raise _usage(f"the frames are {frame_size[0]}x{frame_size[1]} but the camera's image "
+                     f"is {size[0]}x{size[1]}")
+    return data, size, section
+
+
+def _fit_and_write(
+    args: argparse.Namespace,
+    head_px: F64,
+    foot_px: F64,
+    *,
+    frame_size: tuple[int, int] | None,
+    heights: F64 | None,
+    track: Sequence[str] | None,
+    priors: Sequence[HeightPrior] | HeightPrior,
+    weight: F64 | None = None,
+    frame: U8 | None = None,
+) -> int:
+    """Fit, print the report, write the profile and the overlay."""
+    from app.calibration.overlay import Observations
+    from app.calibration.walk import fit_walk, format_walk_report
+    from app.cli.calibrate import _intrinsics_section, _run
+    from app.geometry.camera import undistort_points
+    from app.geometry.profile import Distortion, Intrinsics
+
+    _, size, section = _camera_inputs(args, frame_size)
+    focal: float | None = None
+    principal: tuple[float, float] | None = None
+    head_u, foot_u = head_px, foot_px
+    if section is not None:
+        K = Intrinsics.model_validate(section["intrinsics"]).matrix()
+        lens = Distortion.model_validate(section.get("distortion", {}))
+        if abs(K[0, 0] - K[1, 1]) > 1e-6 * K[0, 0] or K[0, 1] != 0:
+            raise _usage("the walk fit takes square pixels without skew (fx = fy)")
+        focal, principal = float(K[0, 0]), (float(K[0, 2]), float(K[1, 2]))
+        coefficients = np.array(lens.coefficients, dtype=np.float64)
+        head_u = undistort_points(head_px, K, lens.model, coefficients)
+        foot_u = undistort_points(foot_px, K, lens.model, coefficients)
+    fit = fit_walk(head_u, foot_u, size, height_m=heights, track=track, prior=priors,
+                   focal_px=focal, principal_px=principal, sigma_px=args.sigma_px, weight=weight)
+    print(format_walk_report(fit, size, foot_u))
+    change: dict[str, Any] = {"ground": {"mount": {
+        "height_m": round(fit.height_m, 6), "pitch_deg": round(fit.pitch_deg, 6),
+        "roll_deg": round(fit.roll_deg, 6)}}}
+    if fit.focal_fitted:
+        change.update(_intrinsics_section(fit.K, "none", []))
+        change["image_size"] = list(size)
+    elif section is not None:
+        change.update(section)
+    observations = Observations(head_px, foot_px, fit.measured_height_m, fit.inlier)
+    return _run(args, change, observations=observations, frame=frame)
+
+
+def _walk(args: argparse.Namespace) -> int:
+    from app.calibration.observations import read_points_csv
+    from app.calibration.walk import PRIORS
+
+    table = read_points_csv(args.points)
+    heights = (np.full(len(table), args.height_m) if args.height_m is not None
+               else table.height_m)
+    frame = _read_image(args.frame) if args.frame is not None else None
+    frame_size = (frame.shape[1], frame.shape[0]) if frame is not None else None
+    track = None if table.track is None else [str(t) for t in table.track]
+    return _fit_and_write(args, table.head_px, table.foot_px, frame_size=frame_size,
+                          heights=heights, track=track,
+                          priors=_parse_prior(args.prior, PRIORS["person"]), frame=frame)
+
+
+def _expand_sources(sources: Sequence[Path]) -> list[Path]:
+    out: list[Path] = []
+    for src in sources:
+        if src.is_dir():
+            frames = sorted(p for p in src.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
+            if not frames:
+                raise _usage(f"{src}: a folder without image files")
+            out.extend(frames)
+        elif not src.exists():
+            raise _usage(f"{src}: no such file")
+        else:
+            out.append(src)
+    return out
+
+
+def _auto(args: argparse.Namespace) -> int:
+    from app.calibration.auto import AutoOptions, collect_observations
+    from app.calibration.chessboard import count_frames, iter_frames
+    from app.calibration.observations import PointTable, write_points_csv
+    from app.calibration.progress import progress_bar
+    from app.calibration.walk import PRIORS
+    from app.core.config import Settings
+    from app.calibration.store import load_profile
+    from app.detection.detector import Detector
+
+    classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
+    unknown = [c for c in classes if c not in PRIORS]
+    if not classes or unknown:
+        raise _usage(f"--classes: a height prior is known for {', '.join(PRIORS)}; got "
+                     f"{args.classes!r}")
+    if args.every < 1:
+        raise _usage(f"--every must be >= 1, got {args.every}")
+    sources = _expand_sources(args.sources)
+    settings = Settings()
+    model = args.model or settings.model
+    if not Path(model).is_file():
+        raise _usage(f"detector model {str(model)!r} not found; run `mohe models fetch`")
+    input_mode = args.input_mode
+    if input_mode is None and args.profile.exists():
+        detector_options = load_profile(args.profile).detector
+        input_mode = detector_options.input_mode if detector_options else None
+    detector = Detector.from_path(model, intra_op_threads=settings.threads,
+                                  providers=settings.providers or None)
+    options = AutoOptions(classes=classes, min_confidence=args.min_confidence)
+    with progress_bar(count_frames(sources, args.every), "frames",
+                      enabled=not args.quiet) as bar:
+        found = collect_observations(iter_frames(sources, args.every), detector, options,
+                                     input_mode=input_mode or "tiles", on_frame=bar.update)
+    n_tracks = len(set(found.track))
+    print(f"{found.frames} frames, {found.boxes} {'/'.join(classes)} boxes, "
+          f"{len(found.track)} observations kept from {n_tracks} tracks "
+          "(confident, whole, upright, moving)")
+    if args.save_points is not None:
+        write_points_csv(args.save_points, PointTable(
+            found.head_px, found.foot_px, None, np.array(found.track)))
+        print(f"wrote {args.save_points}")
+    heights = None if args.height_m is None else np.full(len(found.track), args.height_m)
+    default = PRIORS[classes[0]] if len(classes) == 1 else None
+    if args.prior is not None:
+        priors: Sequence[HeightPrior] | HeightPrior = _parse_prior(args.prior, PRIORS["person"])
+    elif default is not None:
+        priors = default
+    else:
+        priors = [PRIORS[label] for label in found.label]
+    return _fit_and_write(args, found.head_px, found.foot_px, frame_size=found.image_size,
+                          heights=heights, track=found.track, priors=priors,
+                          weight=found.weight, frame=found.example)
+
+
+def _check(args: argparse.Namespace) -> int:
+    from app.calibration.observations import read_points_csv
+    from app.calibration.overlay import Observations
+    from app.calibration.store import load_profile
+    from app.geometry.henet import estimate_heights_from_points
+
+    profile = load_profile(args.profile)
+    frame = _read_image(args.image)
+    observations = None
+    if args.points is not None:
+        table = read_points_csv(args.points)
+        geometry = profile.geometry()
+        h, w = frame.shape[:2]
+        if (w, h) != tuple(profile.image_size):
+            geometry = geometry.scaled_to(w, h)
+        est = estimate_heights_from_points(table.foot_px, table.head_px, geometry)
+        observations = Observations(table.head_px, table.foot_px, est.height_m,
+                                    np.isfinite(est.height_m))
+        for i, (height, reason) in enumerate(zip(est.height_m, est.reason, strict=True)):
+            print(f"row {i + 2}: " + (f"{height:.3f} m" if reason is None else reason))
+    args.frame = None
+    write_overlay(args, profile, observations, frame)
+    return 0
+
