@@ -162,7 +162,7 @@ def draw_calibration_overlay(
     if (w, h) != tuple(geometry.image_size):
         geometry = geometry.scaled_to(w, h)
     out = image_bgr.copy()
-    scale = max(0.4, min(w, h) / 900.0)
+    scale = max(0.8, min(w, h) / 700.0)
     grid_layer = out.copy()
     near, far, half = grid_extent_m(geometry)
     z_lines = np.arange(math.ceil(near), math.floor(far) + 1)

@@ -63,7 +63,11 @@ def register_walk(
                    help="video files, image files or folders of frames")
     p.add_argument("--classes", default="person",
                    help="COCO classes to use, comma-separated, each with its prior (person)")
-    p.add_argument("--min-confidence", type=float, default=0.5)
+    p.add_argument("--min-confidence", type=float, default=0.5,
+                   help="least detector confidence of a box used (0.5)")
+    p.add_argument("--min-aspect", type=float, default=1.8,
+                   help="least height/width of a person box, to keep upright people only "
+                   "(1.8; lower it for a camera looking steeply down)")
     p.add_argument("--every", type=int, default=1, help="use every n-th video frame")
     p.add_argument("--input-mode", choices=("fixed", "native", "tiles"),
                    help="detector input (default: the profile's, else tiles)")
@@ -257,9 +261,9 @@ def _auto(args: argparse.Namespace) -> int:
     from app.calibration.chessboard import count_frames, iter_frames
     from app.calibration.observations import PointTable, write_points_csv
     from app.calibration.progress import progress_bar
+    from app.calibration.store import load_profile
     from app.calibration.walk import PRIORS
     from app.core.config import Settings
-    from app.calibration.store import load_profile
     from app.detection.detector import Detector
 
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
@@ -280,7 +284,8 @@ def _auto(args: argparse.Namespace) -> int:
         input_mode = detector_options.input_mode if detector_options else None
     detector = Detector.from_path(model, intra_op_threads=settings.threads,
                                   providers=settings.providers or None)
-    options = AutoOptions(classes=classes, min_confidence=args.min_confidence)
+    options = AutoOptions(classes=classes, min_confidence=args.min_confidence,
+                          min_person_aspect=args.min_aspect)
     with progress_bar(count_frames(sources, args.every), "frames",
                       enabled=not args.quiet) as bar:
         found = collect_observations(iter_frames(sources, args.every), detector, options,
