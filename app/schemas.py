@@ -28,7 +28,13 @@ class MeasuredObject(BaseModel):
         None, description="the geometry's height before the plausibility check, m (kept for "
         "objects with reason implausible_height or box_too_small)"
     )
-    height_sigma_m: float | None = Field(description="1-σ height uncertainty from pixel noise, m")
+    height_sigma_m: float | None = Field(
+        description="1-σ height uncertainty, m: pixel noise and calibration added in squares")
+    height_sigma_pixel_m: float | None = Field(
+        None, description="the part of height_sigma_m from sigma_px of image noise, m")
+    height_sigma_calibration_m: float | None = Field(
+        None, description="the part from the camera's fitted calibration covariance, m "
+        "(0 for a profile without one)")
     reason: str | None = Field(
         description="why height_m is null (outside_roi, implausible_height, box_too_small, …)"
     )

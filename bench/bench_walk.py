@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from app.calibration.chessboard import CalibrationError
-from app.calibration.walk import WalkFit, fit_walk
+from app.calibration.walk import WalkFit, fit_walk, verdict
 from app.geometry.henet import estimate_heights_from_points
 from app.geometry.uncertainty import mount_geometry
 from app.tracking.robust import huber_location
@@ -79,6 +79,7 @@ def _trial(rng: np.random.Generator, mode: str) -> dict[str, Any]:
     found = ~fit.inlier
     return {
         "refused": None, "ms": ms, "n": n,
+        "verdict": verdict(fit, camera.image_size, walk.foot_px)[0],
         "height_err": fit.height_m / camera.height_m - 1.0,
         "pitch_err": fit.pitch_deg - camera.pitch_deg,
         "roll_err": fit.roll_deg - camera.roll_deg,
@@ -100,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     trials = 20 if args.quick else args.trials
     rows = []
+    verdict_rows = []
     payload: dict[str, Any] = {"trials": trials, "seed": args.seed, "modes": {}}
     for mode in ("known focal", "fitted focal", "prior"):
         rng = np.random.default_rng(args.seed)
@@ -108,6 +110,14 @@ def main(argv: list[str] | None = None) -> int:
         h = np.abs([r["height_err"] for r in ok]) * 100
         p = np.abs([r["pitch_err"] for r in ok])
         others = np.abs([e for r in ok for e in r["others"]]) * 100
+        sure = [r for r in ok if r["verdict"] == "well determined"]
+        hs = np.abs([r["height_err"] for r in sure]) * 100
+        ps = np.abs([r["pitch_err"] for r in sure])
+        verdict_rows.append([
+            mode, f"{len(sure)}/{len(ok)}",
+            f"{100 * np.mean((hs <= 2) & (ps <= 0.5)):.0f} %" if sure else "-",
+            f"{100 * np.mean((h <= 2) & (p <= 0.5)):.0f} %",
+        ])
         rows.append([
             mode, f"{len(ok)}/{trials}",
             f"{np.median(h):.2f} / {np.percentile(h, 90):.2f}", f"{100 * np.mean(h <= 2):.0f} %",
@@ -129,6 +139,11 @@ def main(argv: list[str] | None = None) -> int:
         ["heights", "fitted", "|Δh| %", "≤ 2 %", "|Δpitch| °", "≤ 0.5°", "others |e| %",
          "≤ 1 %", "outliers found", "good dropped", "ms"],
         rows,
+    )
+    print_table(
+        "the verdict: fits it calls 'well determined' (1.70 m person ±1 % at the far "
+        "distance) and their share within both targets",
+        ["heights", "well determined", "within 2 % and 0.5°", "all fits within"], verdict_rows,
     )
     for mode, data in payload["modes"].items():
         for reason, count in data["refusals"].items():

@@ -110,3 +110,53 @@ def marker_fit_problems(
             f"ground (marker #{worst}), over the {threshold_m} m threshold"
         )
     return problems
+
+
+def marker_pose_covariance(
+    fit: MarkerFit,
+    pixels_px: F64,
+    ground_xz_m: F64,
+    K: F64,
+    distortion_model: DistortionModel,
+    distortion: F64,
+) -> F64:
+    """(3, 3) covariance of the PnP pose's (height m, pitch °, roll °) over the ground.
+
+    From the Jacobian of the inlier markers' reprojection (undistorted px) in the pose's
+    six parameters (Rodrigues vector, translation), scaled by the residuals' variance, then
+    carried to the mount's three by central differences.
+    """
+    import cv2
+
+    from app.geometry.pose import GroundPose
+
+    inl = fit.pose.inliers
+    if int(inl.sum()) < 4:
+        raise CalibrationError("markers: fewer than 4 pose inliers, no covariance")
+    undistorted = undistort_points(np.asarray(pixels_px, dtype=np.float64)[inl], K,
+                                   distortion_model, distortion)
+    xz = np.asarray(ground_xz_m, dtype=np.float64)[inl]
+    world = np.column_stack([xz[:, 0], np.zeros(len(xz)), xz[:, 1]])
+    rvec = cv2.Rodrigues(fit.pose.rotation)[0].reshape(3)
+    tvec = fit.pose.translation.reshape(3)
+    projected, jac = cv2.projectPoints(world, rvec, tvec, K, None)
+    residual = projected.reshape(-1, 2) - undistorted
+    J = np.asarray(jac, dtype=np.float64)[:, :6]
+    dof = max(2 * len(xz) - 6, 1)
+    # A noise floor of 0.5 px: exact synthetic markers must not claim a perfect camera.
+    variance = max(float((residual**2).sum()) / dof, 0.25)
+    cov6 = np.linalg.pinv(J.T @ J) * variance
+
+    def mount(x: F64) -> F64:
+        R = np.asarray(cv2.Rodrigues(x[:3])[0], dtype=np.float64)
+        pose = GroundPose.from_rotation_translation(R, x[3:])
+        return np.array([pose.height_m, pose.pitch_deg, pose.roll_deg])
+
+    x0 = np.concatenate([rvec, tvec])
+    G = np.empty((3, 6))
+    for i in range(6):
+        step = np.zeros(6)
+        step[i] = 1e-6
+        G[:, i] = (mount(x0 + step) - mount(x0 - step)) / 2e-6
+    cov: F64 = G @ cov6 @ G.T
+    return 0.5 * (cov + cov.T)

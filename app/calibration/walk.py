@@ -356,6 +356,7 @@ def fit_walk(
     n_cam = problem.n_camera
     to_units = np.array([1.0, math.degrees(1.0), math.degrees(1.0), 1.0][:n_cam])
     cov = cov_full[:n_cam, :n_cam] * np.outer(to_units, to_units)
+    cov = 0.5 * (cov + cov.T)
     names = ("height_m", "pitch_deg", "roll_deg", "focal_px")[:n_cam]
 
     from app.geometry.henet import estimate_heights_from_points
@@ -591,6 +592,24 @@ def reference_sigma_m(fit: WalkFit, image_size: tuple[int, int], foot_px: F64,
     return float(distance[0]), float(sigma[0])
 
 
+def verdict(fit: WalkFit, image_size: tuple[int, int], foot_px: F64) -> tuple[str, str]:
+    """(word, sentence): how well the fit is determined, from the calibration σ of a 1.70 m
+    person at the median and the 90th-percentile distance of the inlier feet (N, 2):
+    ``well determined`` (≤ 1 % far away), ``usable`` (≤ 3 %) or ``weak``."""
+    inl = fit.inlier & np.isfinite(fit.distance_m)
+    order = np.argsort(fit.distance_m[inl])
+    feet = foot_px[inl][order]
+    near, sig_near = reference_sigma_m(fit, image_size, feet[len(feet) // 2])
+    far, sig_far = reference_sigma_m(fit, image_size, feet[int(0.9 * (len(feet) - 1))])
+    rel = sig_far / 1.70
+    word = "well determined" if rel <= 0.01 else "usable" if rel <= 0.03 else "weak"
+    advice = ("" if word == "well determined" else
+              "; walk more of the scene, near and far and across, for a better one")
+    return word, (f"{word}: a 1.70 m person reads ± {100 * sig_near:.1f} cm from the "
+                  f"calibration at {near:.1f} m and ± {100 * sig_far:.1f} cm at {far:.1f} m"
+                  f"{advice}")
+
+
 def format_walk_report(fit: WalkFit, image_size: tuple[int, int], foot_px: F64) -> str:
     """Parameters ± 1σ, RMS residual, inliers and a one-line verdict, for the CLI.
 
@@ -607,16 +626,5 @@ def format_walk_report(fit: WalkFit, image_size: tuple[int, int], foot_px: F64) 
         f"(noise ≈ {fit.sigma_px:.2f} px per coordinate)",
         f"inliers       {int(fit.inlier.sum())}/{len(fit.inlier)}",
     ]
-    inl = fit.inlier & np.isfinite(fit.distance_m)
-    order = np.argsort(fit.distance_m[inl])
-    feet = foot_px[inl][order]
-    near, sig_near = reference_sigma_m(fit, image_size, feet[len(feet) // 2])
-    far, sig_far = reference_sigma_m(fit, image_size, feet[int(0.9 * (len(feet) - 1))])
-    rel = sig_far / 1.70
-    word = ("well determined" if rel <= 0.01 else "usable" if rel <= 0.03 else
-            "weakly determined: walk more of the scene, near and far, before trusting it")
-    lines.append(
-        f"verdict       {word}: a 1.70 m person reads ± {100 * sig_near:.1f} cm from the "
-        f"calibration at {near:.1f} m and ± {100 * sig_far:.1f} cm at {far:.1f} m"
-    )
+    lines.append(f"verdict       {verdict(fit, image_size, foot_px)[1]}")
     return "\n".join(lines)

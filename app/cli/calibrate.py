@@ -136,6 +136,8 @@ def _run(
 
     path: Path = args.profile
     data = _existing_or_new(args)
+    if ("ground" in change or "intrinsics" in change) and "calibration" not in change:
+        data.pop("calibration", None)  # a fitted covariance no longer describes the camera
     data.update(change)
     missing = [k for k in ("image_size", "intrinsics", "ground") if k not in data]
     if missing:
@@ -337,7 +339,12 @@ def _import(args: argparse.Namespace) -> int:
 def _markers(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from app.calibration.markers import format_marker_report, marker_fit_problems, read_marker_csv
+    from app.calibration.markers import (
+        format_marker_report,
+        marker_fit_problems,
+        marker_pose_covariance,
+        read_marker_csv,
+    )
     from app.geometry.fitting import fit_markers
     from app.geometry.profile import Distortion, Intrinsics
 
@@ -363,11 +370,25 @@ def _markers(args: argparse.Namespace) -> int:
               "--threshold-m / --threshold-px if the tape measures are that rough; or add "
               "--force to write it anyway", file=sys.stderr)
         return 3
-    change = {"ground": {
-        "markers": [{"u": u, "v": v, "x": x, "z": z}
-                    for (u, v), (x, z) in zip(pixels.tolist(), ground.tolist(), strict=True)],
-        "ransac_threshold_m": args.threshold_m, "pnp_threshold_px": args.threshold_px,
-    }}
+    cov = marker_pose_covariance(fit, pixels, ground, K, lens.model, coefficients)
+    sigma = np.sqrt(np.diag(cov))
+    print(f"pose ± 1σ: height ± {sigma[0]:.3f} m, pitch ± {sigma[1]:.2f}°, "
+          f"roll ± {sigma[2]:.2f}° (stored with the profile for height_sigma_m)")
+    inl = fit.pose.inliers
+    change = {
+        "ground": {
+            "markers": [{"u": u, "v": v, "x": x, "z": z}
+                        for (u, v), (x, z) in zip(pixels.tolist(), ground.tolist(),
+                                                  strict=True)],
+            "ransac_threshold_m": args.threshold_m, "pnp_threshold_px": args.threshold_px,
+        },
+        "calibration": {
+            "method": "markers", "parameters": ["height_m", "pitch_deg", "roll_deg"],
+            "covariance": cov.tolist(),
+            "rms_px": float(np.sqrt(np.mean(fit.pose.image_residual_px[inl] ** 2))),
+            "observations": len(inl), "inliers": int(inl.sum()),
+        },
+    }
     return _run(args, change)
 
 

@@ -190,8 +190,10 @@ def _fit_and_write(
     priors: Sequence[HeightPrior] | HeightPrior,
     weight: F64 | None = None,
     frame: U8 | None = None,
+    method: str = "walk",
 ) -> int:
-    """Fit, print the report, write the profile and the overlay."""
+    """Fit, print the report, write the profile (mount, covariance and intrinsics when
+    fitted) and the overlay."""
     from app.calibration.overlay import Observations
     from app.calibration.walk import fit_walk, format_walk_report
     from app.cli.calibrate import _intrinsics_section, _run
@@ -217,6 +219,11 @@ def _fit_and_write(
     change: dict[str, Any] = {"ground": {"mount": {
         "height_m": round(fit.height_m, 6), "pitch_deg": round(fit.pitch_deg, 6),
         "roll_deg": round(fit.roll_deg, 6)}}}
+    change["calibration"] = {
+        "method": method, "parameters": list(fit.parameters),
+        "covariance": fit.covariance.tolist(), "rms_px": round(fit.rms_px, 4),
+        "observations": len(fit.inlier), "inliers": int(fit.inlier.sum()),
+    }
     if fit.focal_fitted:
         change.update(_intrinsics_section(fit.K, "none", []))
         change["image_size"] = list(size)
@@ -308,7 +315,7 @@ def _auto(args: argparse.Namespace) -> int:
         priors = [PRIORS[label] for label in found.label]
     return _fit_and_write(args, found.head_px, found.foot_px, frame_size=found.image_size,
                           heights=heights, track=found.track, priors=priors,
-                          weight=found.weight, frame=found.example)
+                          weight=found.weight, frame=found.example, method="auto")
 
 
 def _check(args: argparse.Namespace) -> int:

@@ -65,4 +65,6 @@ def compile_profile(profile: CameraProfile) -> CameraGeometry:
         roi=None if profile.roi is None else np.array(profile.roi, dtype=np.float64),
         sigma_px=profile.sigma_px,
         survey_homography=survey,
+        calibration_covariance=(None if profile.calibration is None
+                                else profile.calibration.matrix()),
     )

@@ -67,9 +67,13 @@ class HeightEstimates:
         the ground ahead).
     ground_xz_m: (N, 2) the foot on the ground, x right and z forward, metres.
     height_m: (N,) float64, NaN where not measurable; never negative or infinite.
-    height_sigma_m: (N,) standard deviation of height_m from sigma_px on foot and head.
+    height_sigma_m: (N,) standard deviation of height_m: the pixel and calibration parts
+        added in squares.
     reason: why height_m is NaN (one of REASONS), None where it is valid.
     method: "mohe" or "vertical", the method actually used.
+    height_sigma_pixel_m: (N,) the part from sigma_px of image noise on foot and head.
+    height_sigma_calibration_m: (N,) the part from the camera's fitted covariance
+        (`CameraGeometry.calibration_covariance`); 0 for a camera without one.
     """
 
     foot_px: F64
@@ -81,6 +85,8 @@ class HeightEstimates:
     height_sigma_m: F64
     reason: tuple[str | None, ...]
     method: Method
+    height_sigma_pixel_m: F64
+    height_sigma_calibration_m: F64
 
     def __len__(self) -> int:
         return int(self.height_m.shape[0])
@@ -182,6 +188,9 @@ def _estimate(
         mapped = apply_homography(geometry.survey_homography, foot_u)
         with np.errstate(divide="ignore", invalid="ignore"):
             ground = mapped[:, :2] / mapped[:, 2:]
+    sigma_calibration = _calibration_sigma(foot_u, head_u, geometry, height)
+    pixel_sigma = height_sigma
+    height_sigma = np.hypot(pixel_sigma, sigma_calibration)
     roi = geometry.roi_edges
     in_roi = np.ones(n, dtype=bool) if roi is None else roi.contains(foot_u)
     fine = height >= 0.0  # False for negative and NaN heights
@@ -207,6 +216,8 @@ def _estimate(
         off_ground = (code > 0) & (code <= _CODE["behind_camera"])
         height = np.where(valid, height, np.nan)
         height_sigma = np.where(valid, height_sigma, np.nan)
+        pixel_sigma = np.where(valid, pixel_sigma, np.nan)
+        sigma_calibration = np.where(valid, sigma_calibration, np.nan)
         distance = np.where(off_ground, np.nan, distance)
         ground = np.where(off_ground[:, None], np.nan, ground)
         reason = tuple(_REASON_TABLE[code].tolist())
@@ -220,7 +231,27 @@ def _estimate(
         height_sigma_m=height_sigma,
         reason=reason,
         method=used,
+        height_sigma_pixel_m=pixel_sigma,
+        height_sigma_calibration_m=sigma_calibration,
     )
+
+
+def _calibration_sigma(foot_u: F64, head_u: F64, geometry: CameraGeometry, height: F64) -> F64:
+    """(N,) the height σ from the camera's fitted covariance (zeros without one)."""
+    cov = geometry.calibration_covariance
+    pose = geometry.pose
+    if cov is None or pose is None or len(foot_u) == 0:
+        return np.zeros(len(foot_u))
+    from app.geometry.uncertainty import calibration_height_sigma
+
+    ok = np.isfinite(height) & np.isfinite(foot_u).all(axis=1) & np.isfinite(head_u).all(axis=1)
+    out = np.zeros(len(foot_u))
+    if ok.any():
+        out[ok] = calibration_height_sigma(
+            foot_u[ok], head_u[ok], geometry.image_size, geometry.K,
+            (pose.height_m, pose.pitch_deg, pose.roll_deg), cov,
+        )
+    return out
 
 
 def _resolve_method(geometry: CameraGeometry, method: MethodChoice) -> Method:

@@ -249,6 +249,48 @@ class Plausibility(BaseModel):
         return value
 
 
+class Calibration(BaseModel):
+    """How a fitted ground (and focal length) was obtained and how well it is known.
+
+    method: ``walk`` / ``auto`` (people walking) or ``markers``. parameters: the fitted
+    mount parameters in the order of ``covariance``: height_m, pitch_deg, roll_deg and,
+    when the focal length was fitted too, focal_px. covariance: (P, P) in m, degrees and px.
+    rms_px: RMS residual of the fit; observations / inliers: rows given and kept.
+    HE-Net adds the height uncertainty this covariance implies to ``height_sigma_m``.
+    """
+
+    model_config = _STRICT
+
+    method: Literal["walk", "auto", "markers"]
+    parameters: list[str]
+    covariance: list[list[Finite]]
+    rms_px: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    observations: Annotated[int, Field(ge=0)] | None = None
+    inliers: Annotated[int, Field(ge=0)] | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> Self:
+        allowed = (["height_m", "pitch_deg", "roll_deg"],
+                   ["height_m", "pitch_deg", "roll_deg", "focal_px"])
+        if self.parameters not in allowed:
+            raise ValueError(
+                f"parameters must be {allowed[0]} or {allowed[1]}, got {self.parameters}")
+        p = len(self.parameters)
+        C = np.array(self.covariance, dtype=np.float64)
+        if C.shape != (p, p):
+            raise ValueError(f"covariance must be {p}x{p} for {p} parameters, got "
+                             f"{[len(r) for r in self.covariance]}")
+        if not np.allclose(C, C.T, rtol=1e-6, atol=1e-12):
+            raise ValueError(f"covariance must be symmetric, got {self.covariance}")
+        if np.linalg.eigvalsh(C).min() < -1e-9 * max(float(np.abs(C).max()), 1e-300):
+            raise ValueError(f"covariance must be positive semi-definite, got {self.covariance}")
+        return self
+
+    def matrix(self) -> F64:
+        """(P, P) covariance."""
+        return np.array(self.covariance, dtype=np.float64)
+
+
 class CameraProfile(BaseModel):
     """One camera: see the module docstring for the file form and Ground for the ground.
 
@@ -272,6 +314,7 @@ class CameraProfile(BaseModel):
     detector: DetectorOptions | None = None
     plausibility: Plausibility | None = None
     sigma_px: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 1.0
+    calibration: Calibration | None = None
 
     _geometry: CameraGeometry | None = PrivateAttr(default=None)
 
@@ -292,6 +335,21 @@ class CameraProfile(BaseModel):
         if value is not None and (not value or any(not c.strip() for c in value)):
             raise ValueError(f"classes must be non-empty names (or null for all), got {value}")
         return value
+
+    @model_validator(mode="after")
+    def _calibration_applies(self) -> Self:
+        c = self.calibration
+        if c is None:
+            return self
+        if self.ground.kind not in ("mount", "markers"):
+            raise ValueError(
+                f"calibration: a fitted covariance applies to a mount or markers ground, "
+                f"not {self.ground.kind}")
+        K = self.intrinsics.matrix()
+        if "focal_px" in c.parameters and (K[0, 1] != 0 or K[0, 0] != K[1, 1]):
+            raise ValueError("calibration: focal_px is fitted for square pixels (fx = fy, "
+                             f"no skew), got K {K.tolist()}")
+        return self
 
     def _camera_summary(self) -> str:
         """The other fields a ground check depends on, for its error message."""

@@ -34,7 +34,11 @@ def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
     ground_list = ground.tolist()
     heights = _finite_or_none(h.height_m, 4)
     raw = _finite_or_none(h.height_m if result.height_raw_m is None else result.height_raw_m, 4)
-    sigmas = _finite_or_none(np.where(np.isfinite(h.height_m), h.height_sigma_m, np.nan), 4)
+    measured = np.isfinite(h.height_m)
+    sigmas = _finite_or_none(np.where(measured, h.height_sigma_m, np.nan), 4)
+    sigmas_pixel = _finite_or_none(np.where(measured, h.height_sigma_pixel_m, np.nan), 4)
+    sigmas_calibration = _finite_or_none(
+        np.where(measured, h.height_sigma_calibration_m, np.nan), 4)
     distances = _finite_or_none(h.distance_m, 4)
     confidence = np.round(det.confidence.astype(np.float64), 4).tolist()
     labels = det.labels
@@ -64,6 +68,8 @@ def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
             "height_m": heights[i],
             "height_raw_m": raw[i],
             "height_sigma_m": sigmas[i],
+            "height_sigma_pixel_m": sigmas_pixel[i],
+            "height_sigma_calibration_m": sigmas_calibration[i],
             "reason": h.reason[i],
             "track_id": tracks[i],
             "track_height_m": track_heights[i],

@@ -141,8 +141,10 @@ class HeightTracker:
         """The next frame of this stream -> a copy with ``track_id`` and ``track_height_m``.
 
         Only heights of boxes whose foot lies in the ROI and that are finite enter a track;
-        each is weighted by its ``height_sigma_m`` and ``distance_m``. Objects the
-        plausibility check flagged take no part at all (track id -1, no track height).
+        each is weighted by its pixel-noise σ (``height_sigma_pixel_m``: a calibration
+        error is the same in every frame, no weighting removes it) and ``distance_m``.
+        Objects the plausibility check flagged take no part at all (track id -1, no track
+        height).
         """
         h = result.heights
         valid = h.in_roi & np.isfinite(h.height_m)
@@ -153,7 +155,8 @@ class HeightTracker:
         track_id[plausible], track_height[plausible] = self.step(
             result.detections.xyxy[plausible], [labels[i] for i in plausible.tolist()],
             h.height_m[plausible], valid[plausible],
-            height_sigma_m=h.height_sigma_m[plausible], distance_m=h.distance_m[plausible],
+            height_sigma_m=h.height_sigma_pixel_m[plausible],
+            distance_m=h.distance_m[plausible],
         )
         return dataclasses.replace(result, track_id=track_id, track_height_m=track_height)
 

@@ -117,6 +117,10 @@ def test_markers_writes_a_sound_fit_without_a_warning(
     assert main(["calibrate", "markers", str(cam), str(csv), "--intrinsics",
                  str(intrinsics_json)]) == 0
     assert "WARNING" not in capsys.readouterr().err
+    calibration = load_profile(cam).calibration
+    assert calibration is not None and calibration.method == "markers"
+    sigma = np.sqrt(np.diag(calibration.matrix()))
+    assert 0 < sigma[0] < 0.05 and 0 < sigma[1] < 0.5  # 23 markers, exact pixels: tight
 
 
 def test_markers_with_wrong_intrinsics_disagree_and_are_refused(
