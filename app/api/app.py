@@ -18,7 +18,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import __version__
 from app.api.observe import ObserveMiddleware
-from app.api.routes import cameras, estimate, health, stream
+from app.api.routes import cameras, estimate, health, measure, stream
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError, error_body, validation_detail
 from app.core.metrics import Metrics
@@ -144,6 +144,7 @@ def create_app(
         return _error(500, "internal_error", f"{type(exc).__name__} (see the server log)")
 
     app.include_router(estimate.router)
+    app.include_router(measure.router)
     app.include_router(stream.router)
     app.include_router(cameras.router)
     app.include_router(health.router)

@@ -13,7 +13,9 @@ from app.core.names import INPUT_MODES, METHODS
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("estimate", help="measure the objects in images (no server needed)")
-    p.add_argument("images", nargs="+", type=Path, help="JPEG/PNG/WebP/BMP files")
+    p.add_argument("images", nargs="*", type=Path, help="JPEG/PNG/WebP/BMP files")
+    p.add_argument("--points", type=Path, metavar="CSV",
+                   help="measure clicked head_u,head_v,foot_u,foot_v rows instead (no detector)")
     p.add_argument("--camera", help="camera id (profile file stem) or a profile file path; "
                    "default: the only camera or MOHE_DEFAULT_CAMERA")
     p.add_argument("--calibrations", type=Path, help="profiles folder (MOHE_CALIBRATIONS)")
@@ -125,4 +127,11 @@ def _local(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.points is not None:
+        from app.cli.estimate_points import run_points
+
+        return run_points(args)
+    if not args.images:
+        print("mohe: give one or more images (or --points CSV)", file=sys.stderr)
+        return 2
     return _remote(args) if args.url else _local(args)
