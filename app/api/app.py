@@ -18,7 +18,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import __version__
 from app.api.observe import ObserveMiddleware
-from app.api.routes import cameras, estimate, health, measure, stream
+from app.api.routes import calibration, cameras, estimate, health, measure, stream
+from app.calibration.session import CalibrationSessions
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError, error_body, validation_detail
 from app.core.metrics import Metrics
@@ -91,6 +92,9 @@ def create_app(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         service = prepared or build_service(settings, loader or load_detector)
         app.state.mohe = service
+        # Calibrations in progress collect from every frame their camera measures.
+        app.state.calibrations = CalibrationSessions()
+        service.add_listener(app.state.calibrations.on_result)
         holder["service"] = service
         # /healthz answers at once; /readyz says 503 until every session has run once.
         warming = asyncio.get_running_loop().run_in_executor(service.executor, service.warm_up)
@@ -147,5 +151,6 @@ def create_app(
     app.include_router(measure.router)
     app.include_router(stream.router)
     app.include_router(cameras.router)
+    app.include_router(calibration.router)
     app.include_router(health.router)
     return app

@@ -1,0 +1,110 @@
+"""/cameras/{id}/calibration: calibrate a running camera from the frames sent to it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from scenes import encode, render_person, scene_profile
+from support import make_settings, serving
+
+from app.api.app import create_app
+from app.calibration.store import load_profile, save_profile
+from app.detection.detector import Detector
+
+# The astronaut cut-out is a half-length portrait, wider than a standing person.
+START = {"height_m": 1.75, "min_aspect": 1.0}
+SPOTS = [(d, x) for d in (4.0, 6.0, 9.0, 13.0) for x in (-1.5, 0.5, 2.0)]
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[bytes]:
+    """The astronaut (1.75 m) at 12 places, seen by the true camera: 1.5 m up, pitch 8°."""
+    truth = scene_profile(pitch_deg=8.0)
+    return [encode(render_person(truth, distance_m=d, height_m=1.75, lateral_m=x))
+            for d, x in SPOTS]
+
+
+@pytest.fixture
+def folder(tmp_path: Path) -> Path:
+    """A calibrations folder whose scene camera has the right K but a guessed mount."""
+    wrong = scene_profile().model_copy(
+        update={"ground": {"mount": {"height_m": 2.5, "pitch_deg": 0.0, "roll_deg": 0.0}}})
+    save_profile(wrong, tmp_path / "scene.json")
+    return tmp_path
+
+
+def test_collect_check_and_commit_a_calibration(
+    folder: Path, detector: Detector, frames: list[bytes]
+) -> None:
+    app = create_app(make_settings(folder), loader=lambda spec, settings: detector)
+    with serving(app) as client:
+        url = "/cameras/scene/calibration"
+        started = client.post(url, json=START)
+        assert started.status_code == 201, started.text
+        assert started.json()["observations"] == 0 and started.json()["fit"] is None
+        assert "no observations yet" in started.json()["fit_error"]
+        again = client.post(url, json=START)
+        assert again.status_code == 409 and again.json()["error"] == "calibration_conflict"
+        early = client.post(url + "/commit")
+        assert early.status_code == 409 and "no calibration can be fitted yet" in (
+            early.json()["detail"])
+
+        for jpeg in frames:
+            assert client.post("/estimate?camera=scene", content=jpeg,
+                               headers={"Content-Type": "image/jpeg"}).status_code == 200
+        progress = client.get(url).json()
+        assert progress["frames"] == 12 and progress["observations"] >= 10
+        assert progress["coverage"]["rows"] > 0.1
+        fit = progress["fit"]
+        assert fit is not None, progress["fit_error"]
+        assert fit["height_m"] == pytest.approx(1.5, rel=0.05)
+        assert fit["pitch_deg"] == pytest.approx(8.0, abs=1.0)
+        assert fit["sigma"]["height_m"] > 0
+
+        done = client.post(url + "/commit")
+        assert done.status_code == 200, done.text
+        body = done.json()
+        assert body["backup"] == str(folder / "scene.json.bak")
+        old = json.loads((folder / "scene.json.bak").read_text())
+        assert old["ground"]["mount"]["height_m"] == 2.5
+        written = load_profile(folder / "scene.json")
+        assert written.ground.mount is not None
+        assert written.ground.mount.height_m == pytest.approx(1.5, rel=0.05)
+        assert written.calibration is not None and written.calibration.method == "auto"
+        # The service measures with the new calibration at once, with its σ.
+        obj = client.post("/estimate?camera=scene", content=frames[4],
+                          headers={"Content-Type": "image/jpeg"}).json()["objects"][0]
+        assert obj["height_m"] == pytest.approx(1.75, rel=0.06)
+        assert obj["height_sigma_calibration_m"] > 0
+        assert client.get(url).status_code == 404  # the session ended with the commit
+
+
+def test_cancel_unknown_and_bad_requests(folder: Path, detector: Detector) -> None:
+    app = create_app(make_settings(folder), loader=lambda spec, settings: detector)
+    with serving(app) as client:
+        url = "/cameras/scene/calibration"
+        assert client.delete(url).status_code == 404
+        assert client.post(url).status_code == 201  # no body: the person prior
+        cancelled = client.delete(url)
+        assert cancelled.status_code == 200 and cancelled.json()["cancelled"] is True
+        assert client.get(url).status_code == 404
+        assert client.post("/cameras/nope/calibration").status_code == 404
+        bad = client.post(url, json={"height_m": 12})
+        assert bad.status_code == 422 and "height_m" in bad.json()["detail"]
+        bad = client.post(url, json={"classes": ["giraffe"]})
+        assert bad.status_code == 422 and "giraffe" in bad.json()["detail"]
+        assert (folder / "scene.json.bak").exists() is False
+
+
+def test_calibration_needs_the_api_key(folder: Path, detector: Detector) -> None:
+    app = create_app(make_settings(folder, api_key="calibration-key-1"),
+                     loader=lambda spec, settings: detector)
+    with serving(app) as client:
+        url = "/cameras/scene/calibration"
+        assert client.post(url).status_code == 401
+        assert client.get(url).status_code == 401
+        assert client.post(url + "/commit").status_code == 401
+        assert client.delete(url).status_code == 401
+        assert client.post(url, headers={"X-API-Key": "calibration-key-1"}).status_code == 201
