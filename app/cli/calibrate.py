@@ -131,7 +131,7 @@ def _run(
     given and no --frame is)."""
     from pydantic import ValidationError
 
-    from app.cli._errors import format_validation_error
+    from app.core.errors import validation_detail
     from app.geometry.profile import CameraProfile
 
     path: Path = args.profile
@@ -147,7 +147,7 @@ def _run(
     try:
         profile = CameraProfile.model_validate(data)
     except ValidationError as exc:
-        raise _UsageError(format_validation_error(exc)) from exc
+        raise _UsageError(validation_detail(exc)) from exc
     save_profile(profile, path)
     if note:
         print(note)
@@ -218,13 +218,13 @@ def _guard(func: Handler) -> Handler:
     """Turn user errors (bad input, failed fits) into a message and exit code 2."""
     from pydantic import ValidationError
 
-    from app.cli._errors import format_validation_error
+    from app.core.errors import validation_detail
 
     def handler(args: argparse.Namespace) -> int:
         try:
             code = func(args)
         except ValidationError as exc:  # a ValueError too, but its text ends in a URL
-            print(f"mohe calibrate {args.part}: {format_validation_error(exc)}", file=sys.stderr)
+            print(f"mohe calibrate {args.part}: {validation_detail(exc)}", file=sys.stderr)
             return 2
         except (_UsageError, ValueError, OSError) as exc:
             print(f"mohe calibrate {args.part}: {exc}", file=sys.stderr)
@@ -277,7 +277,7 @@ def _intrinsics_from_json(path: Path) -> dict[str, Any]:
     (a ground or anything else in it is neither needed nor checked)."""
     from pydantic import ValidationError
 
-    from app.cli._errors import format_validation_error
+    from app.core.errors import validation_detail
     from app.geometry.profile import Distortion, Intrinsics
 
     data = json.loads(path.read_text(encoding="utf-8"))
@@ -294,7 +294,7 @@ def _intrinsics_from_json(path: Path) -> dict[str, Any]:
         intrinsics = Intrinsics.model_validate(data["intrinsics"])
         distortion = Distortion.model_validate(data.get("distortion", {}))
     except ValidationError as exc:
-        raise _UsageError(f"{path}: {format_validation_error(exc)}") from exc
+        raise _UsageError(f"{path}: {validation_detail(exc)}") from exc
     return {"image_size": size,
             "intrinsics": intrinsics.model_dump(mode="json", exclude_none=True),
             "distortion": distortion.model_dump(mode="json")}

@@ -45,9 +45,8 @@ def run_points(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from app.calibration.observations import read_points_csv
-    from app.cli._errors import format_validation_error
     from app.core.config import Settings
-    from app.core.errors import MoheError
+    from app.core.errors import MoheError, validation_detail
     from app.pipeline.points import measure_points
 
     if args.images:
@@ -63,9 +62,9 @@ def run_points(args: argparse.Namespace) -> int:
                                  settings.default_camera)
         table = read_points_csv(args.points)
         method, objects = measure_points(profile, table.head_px, table.foot_px,
-                                         method=args.method)
+                                         method=args.method or "auto")
     except ValidationError as exc:
-        print(f"mohe: {format_validation_error(exc)}", file=sys.stderr)
+        print(f"mohe: {validation_detail(exc)}", file=sys.stderr)
         return 2
     except MoheError as exc:
         print(f"mohe: {exc.detail}", file=sys.stderr)
