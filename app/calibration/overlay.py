@@ -137,10 +137,11 @@ def _draw_run(image: U8, run: list[F64], color: tuple[int, int, int], thickness:
 
 def _label(image: U8, text: str, at: tuple[float, float], color: tuple[int, int, int],
            scale: float) -> None:
+    """Text on a dark box (a thicker outline would not line up: Hershey glyphs widen)."""
     x, y = round(at[0]), round(at[1])
     thickness = max(1, round(scale * 2))
-    cv2.putText(image, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0),
-                thickness + 2, cv2.LINE_AA)
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)
+    cv2.rectangle(image, (x - 2, y - th - 3), (x + tw + 2, y + base), (0, 0, 0), -1)
     cv2.putText(image, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, color, thickness,
                 cv2.LINE_AA)
 

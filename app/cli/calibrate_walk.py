@@ -126,8 +126,9 @@ def write_overlay(
                    np.array([[m.x, m.z] for m in g.markers]))
     title = profile.id or args.profile.stem
     if geometry.pose is not None:
-        title += (f": {geometry.pose.height_m:.2f} m up, pitch {geometry.pose.pitch_deg:.1f}°, "
-                  f"roll {geometry.pose.roll_deg:.1f}°, f {geometry.K[0, 0]:.0f} px")
+        # OpenCV's Hershey fonts have no degree sign.
+        title += (f": {geometry.pose.height_m:.2f} m up, pitch {geometry.pose.pitch_deg:.1f} deg, "
+                  f"roll {geometry.pose.roll_deg:.1f} deg, f {geometry.K[0, 0]:.0f} px")
     image = draw_calibration_overlay(frame, geometry, markers=markers,
                                      observations=observations, title=title)
     args.overlay.parent.mkdir(parents=True, exist_ok=True)
@@ -271,7 +272,7 @@ def _auto(args: argparse.Namespace) -> int:
     from app.calibration.store import load_profile
     from app.calibration.walk import PRIORS
     from app.core.config import Settings
-    from app.detection.detector import Detector
+    from app.pipeline.service import DetectorSpec, load_detector
 
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
     unknown = [c for c in classes if c not in PRIORS]
@@ -282,15 +283,16 @@ def _auto(args: argparse.Namespace) -> int:
         raise _usage(f"--every must be >= 1, got {args.every}")
     sources = _expand_sources(args.sources)
     settings = Settings()
-    model = args.model or settings.model
-    if not Path(model).is_file():
-        raise _usage(f"detector model {str(model)!r} not found; run `mohe models fetch`")
-    input_mode = args.input_mode
-    if input_mode is None and args.profile.exists():
+    input_mode, input_size = args.input_mode, None
+    if args.profile.exists():
         detector_options = load_profile(args.profile).detector
-        input_mode = detector_options.input_mode if detector_options else None
-    detector = Detector.from_path(model, intra_op_threads=settings.threads,
-                                  providers=settings.providers or None)
+        if detector_options is not None:
+            input_mode = input_mode or detector_options.input_mode
+            input_size = detector_options.input_size
+    try:
+        detector = load_detector(DetectorSpec(args.model or settings.model, input_size), settings)
+    except FileNotFoundError as exc:
+        raise _usage(str(exc)) from exc
     options = AutoOptions(classes=classes, min_confidence=args.min_confidence,
                           min_person_aspect=args.min_aspect)
     with progress_bar(count_frames(sources, args.every), "frames",
