@@ -3,9 +3,11 @@ the server and app.client."""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
+
+from app.core.names import MethodChoice
 
 
 class FrameSize(BaseModel):
@@ -111,3 +113,60 @@ class StreamResult(BaseModel):
     dropped: int = Field(description="frames replaced by newer ones so far (latest frame wins)")
     frame: EstimateResponse | None = None
     error: ErrorResponse | None = None
+
+
+# POST /measure: heights of given head/foot point pairs (no image).
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+MAX_POINTS = 10_000
+
+
+class PointPair(BaseModel):
+    """One object: its head (top middle) and foot (bottom middle), raw pixels (u, v)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    head_px: tuple[Finite, Finite]
+    foot_px: tuple[Finite, Finite]
+
+
+class PointsFrame(BaseModel):
+    """The size of the frame the points were clicked on, if not the profile's."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    width: Annotated[int, Field(gt=0)]
+    height: Annotated[int, Field(gt=0)]
+
+
+class MeasureRequest(BaseModel):
+    """Point pairs to measure with a camera's profile."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    points: Annotated[list[PointPair], Field(min_length=1, max_length=MAX_POINTS)]
+    method: MethodChoice = "auto"
+    sigma_px: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    frame: PointsFrame | None = None
+
+
+class MeasuredPoint(BaseModel):
+    """One pair measured: as an /estimate object's measurement fields."""
+
+    foot_px: list[float | None]
+    head_px: list[float | None]
+    in_roi: bool
+    distance_m: float | None
+    ground_xz_m: list[float] | None
+    height_m: float | None
+    height_sigma_m: float | None
+    height_sigma_pixel_m: float | None
+    height_sigma_calibration_m: float | None
+    reason: str | None
+
+
+class MeasureResponse(BaseModel):
+    """POST /measure: the camera, the method used and one result per pair, in order."""
+
+    camera: str
+    method: str
+    objects: list[MeasuredPoint]

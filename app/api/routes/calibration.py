@@ -15,11 +15,11 @@ from fastapi import APIRouter, Body, Depends, Path, Request
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.api.deps import Authorized, Service
-from app.api.schemas import ErrorResponse
 from app.calibration.auto import AutoOptions
 from app.calibration.session import CalibrationSession, CalibrationSessions
 from app.calibration.walk import PRIORS
 from app.core.errors import InvalidOption
+from app.schemas import ErrorResponse
 
 router = APIRouter(dependencies=[Authorized])
 
