@@ -116,7 +116,8 @@ class StreamResult(BaseModel):
 
 
 # POST /measure: heights of given head/foot point pairs (no image).
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+# Pixels far outside any frame are typing errors (and overflow the maths): refused.
+Pixel = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
 MAX_POINTS = 10_000
 
 
@@ -125,8 +126,8 @@ class PointPair(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    head_px: tuple[Finite, Finite]
-    foot_px: tuple[Finite, Finite]
+    head_px: tuple[Pixel, Pixel]
+    foot_px: tuple[Pixel, Pixel]
 
 
 class PointsFrame(BaseModel):

@@ -54,6 +54,9 @@ def test_document_lists_every_http_route(app: FastAPI) -> None:
     assert labels == {
         "POST /estimate", "GET /cameras", "GET /cameras/{camera_id}",
         "GET /cameras/{camera_id}/latest", "GET /healthz", "GET /readyz", "GET /metrics",
+        "POST /measure", "POST /cameras/{camera_id}/calibration",
+        "GET /cameras/{camera_id}/calibration", "DELETE /cameras/{camera_id}/calibration",
+        "POST /cameras/{camera_id}/calibration/commit",
     }
 
 
@@ -81,10 +84,12 @@ def _fuzz(operation: Operation, mode: GenerationMode) -> set[int]:
 def test_no_server_errors(app: FastAPI, mode: GenerationMode) -> None:
     operations = _operations(app)
     if mode is GenerationMode.NEGATIVE:
-        # Only /estimate has inputs a schema can call invalid (a camera id is any string).
-        operations = [op for op in operations if op.label == "POST /estimate"]
+        # Only these have inputs a schema can call invalid (a camera id is any string).
+        bodies = {"POST /estimate", "POST /measure", "POST /cameras/{camera_id}/calibration"}
+        operations = [op for op in operations if op.label in bodies]
     statuses = {op.label: _fuzz(op, mode) for op in operations}
     # The fuzzer reached the refusals, not only the happy paths.
     assert statuses["POST /estimate"] & {400, 415, 422}
     if mode is GenerationMode.NEGATIVE:
         assert 422 in statuses["POST /estimate"]
+        assert 422 in statuses["POST /measure"]
