@@ -301,7 +301,8 @@ def _auto(args: argparse.Namespace) -> int:
                                      input_mode=input_mode or "tiles", on_frame=bar.update)
     n_tracks = len(set(found.track))
     print(f"{found.frames} frames, {found.boxes} {'/'.join(classes)} boxes, "
-          f"{len(found.track)} observations kept from {n_tracks} tracks "
+          f"{len(found.track)} observations kept from {n_tracks} track"
+          f"{'s' if n_tracks != 1 else ''} "
           "(confident, whole, upright, moving)")
     if args.save_points is not None:
         write_points_csv(args.save_points, PointTable(
