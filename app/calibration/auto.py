@@ -68,8 +68,9 @@ class Collected:
     example: U8 | None = field(default=None, repr=False)
 
 
-def select_boxes(det: Detections, size: tuple[int, int], options: AutoOptions) -> npt.NDArray[
-        np.bool_]:
+def select_boxes(
+    det: Detections, size: tuple[int, int], options: AutoOptions
+) -> npt.NDArray[np.bool_]:
     """(N,) which boxes qualify as observations (confident, whole, upright, big enough)."""
     w, h = size
     x1, y1, x2, y2 = (det.xyxy[:, i].astype(np.float64) for i in range(4))

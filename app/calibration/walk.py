@@ -49,8 +49,9 @@ I64 = npt.NDArray[np.int64]
 Mask = npt.NDArray[np.bool_]
 
 MIN_OBSERVATIONS = 5
-# A robust residual beyond this many standard deviations marks an outlier (√χ²₂ at 99.8 %).
-OUTLIER_SIGMAS = 3.5
+# A 2-D head residual longer than this many robust standard deviations of one coordinate
+# marks an outlier (a χ²₂ tail of 4e-6 for Gaussian noise: detector noise is heavier-tailed).
+OUTLIER_SIGMAS = 5.0
 # Cauchy loss scale in standard deviations: residuals well beyond it barely pull.
 LOSS_SCALE = 2.0
 # Refusals: feet must span this share of the image rows, distances this ratio (p90 / p10),
@@ -337,7 +338,7 @@ def fit_walk(
     raw = raw * problem.sigma_obs / np.maximum(problem.weight, 1e-12)[:, None]
     norm_px = np.linalg.norm(raw, axis=1)
     robust_sigma = max(1.4826 * float(np.median(np.abs(raw))), 0.5 * sigma_px)
-    inlier = norm_px <= OUTLIER_SIGMAS * math.sqrt(2.0) * robust_sigma
+    inlier = norm_px <= OUTLIER_SIGMAS * robust_sigma
     if int(inlier.sum()) < MIN_OBSERVATIONS:
         raise CalibrationError(
             f"only {int(inlier.sum())} of {len(inlier)} observations agree with one camera "
