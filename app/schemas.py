@@ -3,9 +3,11 @@ the server and app.client."""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
+
+from app.core.names import MethodChoice
 
 
 class FrameSize(BaseModel):
@@ -28,7 +30,13 @@ class MeasuredObject(BaseModel):
         None, description="the geometry's height before the plausibility check, m (kept for "
         "objects with reason implausible_height or box_too_small)"
     )
-    height_sigma_m: float | None = Field(description="1-σ height uncertainty from pixel noise, m")
+    height_sigma_m: float | None = Field(
+        description="1-σ height uncertainty, m: pixel noise and calibration added in squares")
+    height_sigma_pixel_m: float | None = Field(
+        None, description="the part of height_sigma_m from sigma_px of image noise, m")
+    height_sigma_calibration_m: float | None = Field(
+        None, description="the part from the camera's fitted calibration covariance, m "
+        "(0 for a profile without one)")
     reason: str | None = Field(
         description="why height_m is null (outside_roi, implausible_height, box_too_small, …)"
     )
@@ -105,3 +113,61 @@ class StreamResult(BaseModel):
     dropped: int = Field(description="frames replaced by newer ones so far (latest frame wins)")
     frame: EstimateResponse | None = None
     error: ErrorResponse | None = None
+
+
+# POST /measure: heights of given head/foot point pairs (no image).
+# Pixels far outside any frame are typing errors (and overflow the maths): refused.
+Pixel = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
+MAX_POINTS = 10_000
+
+
+class PointPair(BaseModel):
+    """One object: its head (top middle) and foot (bottom middle), raw pixels (u, v)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    head_px: tuple[Pixel, Pixel]
+    foot_px: tuple[Pixel, Pixel]
+
+
+class PointsFrame(BaseModel):
+    """The size of the frame the points were clicked on, if not the profile's."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    width: Annotated[int, Field(gt=0)]
+    height: Annotated[int, Field(gt=0)]
+
+
+class MeasureRequest(BaseModel):
+    """Point pairs to measure with a camera's profile."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    points: Annotated[list[PointPair], Field(min_length=1, max_length=MAX_POINTS)]
+    method: MethodChoice = "auto"
+    sigma_px: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    frame: PointsFrame | None = None
+
+
+class MeasuredPoint(BaseModel):
+    """One pair measured: as an /estimate object's measurement fields."""
+
+    foot_px: list[float | None]
+    head_px: list[float | None]
+    in_roi: bool
+    distance_m: float | None
+    ground_xz_m: list[float] | None
+    height_m: float | None
+    height_sigma_m: float | None
+    height_sigma_pixel_m: float | None
+    height_sigma_calibration_m: float | None
+    reason: str | None
+
+
+class MeasureResponse(BaseModel):
+    """POST /measure: the camera, the method used and one result per pair, in order."""
+
+    camera: str
+    method: str
+    objects: list[MeasuredPoint]

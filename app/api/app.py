@@ -19,8 +19,18 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from app import __version__
 from app.api.latest_frames import LatestFrames
 from app.api.observe import ObserveMiddleware
-from app.api.routes import cameras, estimate, geometry, health, stream, web
+from app.api.routes import (
+    calibration,
+    cameras,
+    estimate,
+    geometry,
+    health,
+    measure,
+    stream,
+    web,
+)
 from app.api.tickets import TicketBook
+from app.calibration.session import CalibrationSessions
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError, error_body, validation_detail
 from app.core.metrics import Metrics
@@ -94,6 +104,9 @@ def create_app(
         service = prepared or build_service(settings, loader or load_detector)
         app.state.mohe = service
         service.add_listener(app.state.frames)
+        # Calibrations in progress collect from every frame their camera measures.
+        app.state.calibrations = CalibrationSessions()
+        service.add_listener(app.state.calibrations.on_result)
         holder["service"] = service
         # /healthz answers at once; /readyz says 503 until every session has run once.
         warming = asyncio.get_running_loop().run_in_executor(service.executor, service.warm_up)
@@ -147,8 +160,10 @@ def create_app(
         return _error(500, "internal_error", f"{type(exc).__name__} (see the server log)")
 
     app.include_router(estimate.router)
+    app.include_router(measure.router)
     app.include_router(stream.router)
     app.include_router(cameras.router)
+    app.include_router(calibration.router)
     app.include_router(health.router)
     app.include_router(geometry.router)
     app.include_router(web.router)

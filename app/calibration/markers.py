@@ -9,7 +9,8 @@ import numpy as np
 import numpy.typing as npt
 
 from app.calibration.chessboard import CalibrationError
-from app.geometry.fitting import MarkerFit
+from app.geometry.camera import DistortionModel, apply_homography, undistort_points
+from app.geometry.fitting import MarkerFit, ground_to_world_homography
 
 F64 = npt.NDArray[np.float64]
 COLUMNS = ("u", "v", "x", "z")
@@ -65,3 +66,97 @@ def format_marker_report(fit: MarkerFit, pixels_px: F64, ground_xz_m: F64) -> st
             rms_px = np.sqrt(np.mean(part.image_residual_px[inl] ** 2))
             lines.append(f"{name} RMS over inliers: {rms_m:.3f} m, {rms_px:.2f} px")
     return "\n".join(lines)
+
+
+# A markers fit is poor below this share of inliers, in either of its two fits.
+MIN_INLIER_SHARE = 0.6
+
+
+def marker_fit_problems(
+    fit: MarkerFit,
+    pixels_px: F64,
+    K: F64,
+    distortion_model: DistortionModel,
+    distortion: F64,
+    *,
+    threshold_m: float,
+) -> list[str]:
+    """Why a markers fit should not be trusted (empty when it looks sound).
+
+    Poor: fewer than 60 % of the markers inliers of the homography or of the pose; or the
+    two fits placing a marker's pixel on the ground more than ``threshold_m`` apart (a
+    free homography that no rigid camera over flat ground can produce: a slope, a bad
+    marker that RANSAC kept, or distortion the intrinsics do not describe).
+    """
+    problems = []
+    n = len(pixels_px)
+    for name, inliers in (("homography", fit.homography.inliers), ("pose (PnP)", fit.pose.inliers)):
+        share = float(inliers.mean()) if n else 0.0
+        if share < MIN_INLIER_SHARE:
+            problems.append(
+                f"only {int(inliers.sum())} of {n} markers ({100 * share:.0f} %) are inliers "
+                f"of the {name}; at least {100 * MIN_INLIER_SHARE:.0f} % should be"
+            )
+    undistorted = undistort_points(np.asarray(pixels_px, dtype=np.float64), K,
+                                   distortion_model, distortion)
+    by_h = apply_homography(fit.homography.homography, undistorted)
+    by_pose = apply_homography(
+        ground_to_world_homography(fit.pose.rotation, fit.pose.translation, K), undistorted)
+    gap = np.linalg.norm(by_h[:, :2] / by_h[:, 2:] - by_pose[:, :2] / by_pose[:, 2:], axis=1)
+    worst = int(np.argmax(gap)) if n else 0
+    if n and gap[worst] > threshold_m:
+        problems.append(
+            f"the homography and the PnP pose disagree by up to {gap[worst]:.3f} m on the "
+            f"ground (marker #{worst}), over the {threshold_m} m threshold"
+        )
+    return problems
+
+
+def marker_pose_covariance(
+    fit: MarkerFit,
+    pixels_px: F64,
+    ground_xz_m: F64,
+    K: F64,
+    distortion_model: DistortionModel,
+    distortion: F64,
+) -> F64:
+    """(3, 3) covariance of the PnP pose's (height m, pitch °, roll °) over the ground.
+
+    From the Jacobian of the inlier markers' reprojection (undistorted px) in the pose's
+    six parameters (Rodrigues vector, translation), scaled by the residuals' variance, then
+    carried to the mount's three by central differences.
+    """
+    import cv2
+
+    from app.geometry.pose import GroundPose
+
+    inl = fit.pose.inliers
+    if int(inl.sum()) < 4:
+        raise CalibrationError("markers: fewer than 4 pose inliers, no covariance")
+    undistorted = undistort_points(np.asarray(pixels_px, dtype=np.float64)[inl], K,
+                                   distortion_model, distortion)
+    xz = np.asarray(ground_xz_m, dtype=np.float64)[inl]
+    world = np.column_stack([xz[:, 0], np.zeros(len(xz)), xz[:, 1]])
+    rvec = cv2.Rodrigues(fit.pose.rotation)[0].reshape(3)
+    tvec = fit.pose.translation.reshape(3)
+    projected, jac = cv2.projectPoints(world, rvec, tvec, K, None)
+    residual = projected.reshape(-1, 2) - undistorted
+    J = np.asarray(jac, dtype=np.float64)[:, :6]
+    dof = max(2 * len(xz) - 6, 1)
+    # A noise floor of 0.5 px: exact synthetic markers must not claim a perfect camera.
+    variance = max(float((residual**2).sum()) / dof, 0.25)
+    cov6 = np.linalg.pinv(J.T @ J) * variance
+
+    def mount(x: F64) -> F64:
+        R = np.asarray(cv2.Rodrigues(x[:3])[0], dtype=np.float64)
+        pose = GroundPose.from_rotation_translation(R, x[3:])
+        return np.array([pose.height_m, pose.pitch_deg, pose.roll_deg])
+
+    x0 = np.concatenate([rvec, tvec])
+    G = np.empty((3, 6))
+    for i in range(6):
+        step = np.zeros(6)
+        step[i] = 1e-6
+        G[:, i] = (mount(x0 + step) - mount(x0 - step)) / 2e-6
+    cov: F64 = G @ cov6 @ G.T
+    return 0.5 * (cov + cov.T)
