@@ -6,7 +6,7 @@
     python -m bench --only bench_service bench_stream
 
 Order: bench_henet, bench_detector, bench_service, bench_stream, bench_eval_modes, load,
-soak_streams; a script not present is skipped with a note, one that fails is reported and
+soak_streams, abuse; a script not present is skipped with a note, one that fails is reported and
 the rest still run (exit status 1 if any failed). Each prints its own tables and writes
 bench/results/<name>.json. Scripts run one at a time so they never compete for the cores.
 """
@@ -21,7 +21,7 @@ import time
 import traceback
 
 SCRIPTS = ("bench_henet", "bench_detector", "bench_service", "bench_stream",
-           "bench_eval_modes", "load", "soak_streams")
+           "bench_eval_modes", "load", "soak_streams", "abuse")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -130,9 +130,11 @@ def serve(
     workers: int,
     input_mode: str | None = None,
     ready_timeout_s: float = 120.0,
+    extra_env: dict[str, str] | None = None,
 ) -> Iterator[Server]:
     """Start the service on a free port with one camera (``profile``), wait until /readyz
-    says 200, yield it, then stop it (SIGTERM, then SIGKILL after 10 s)."""
+    says 200, yield it, then stop it (SIGTERM, then SIGKILL after 10 s). ``extra_env``:
+    more MOHE_* settings."""
     with tempfile.TemporaryDirectory(prefix="mohe-bench-") as tmp:
         data = profile.model_dump(mode="json", exclude_none=True)
         if input_mode is not None:
@@ -150,6 +152,7 @@ def serve(
         }
         if threads is not None:
             settings["MOHE_THREADS"] = str(threads)
+        settings.update(extra_env or {})
         env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")} | settings
         proc = subprocess.Popen([sys.executable, "-m", "app", "serve"], cwd=REPO, env=env)
         url = f"http://127.0.0.1:{port}"

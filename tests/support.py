@@ -17,8 +17,9 @@ import uvicorn
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
+from app.api.server import uvicorn_config
 from app.core.config import Settings
-from app.detection.detector import Detector, DetectorOutput
+from app.detection.detector import Detector, DetectorOutput, InputPlan
 from app.detection.provision import DEFAULT_MODEL_PATH
 
 REPO = Path(__file__).resolve().parents[1]
@@ -59,12 +60,13 @@ def free_port() -> int:
 
 
 @contextmanager
-def live_server(app: FastAPI, **config: Any) -> Iterator[str]:
-    """Run ``app`` under a real uvicorn on a free loopback port; yields the base URL."""
+def live_server(app: FastAPI, settings: Settings | None = None, **config: Any) -> Iterator[str]:
+    """Run ``app`` under a real uvicorn on a free loopback port, configured as `mohe serve`
+    configures it (its protocol limits from ``settings``, default ones if None); yields the
+    base URL."""
     port = free_port()
-    server = uvicorn.Server(uvicorn.Config(
-        app, host="127.0.0.1", port=port, log_level="warning", lifespan="on", **config
-    ))
+    options = {"host": "127.0.0.1", "port": port, "log_level": "warning", **config}
+    server = uvicorn.Server(uvicorn_config(app, settings or Settings(_env_file=None), **options))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     url = f"http://127.0.0.1:{port}"
@@ -110,3 +112,6 @@ class StandInDetector:
             self.fail_next = False
             raise RuntimeError("[ONNXRuntimeError] : 6 : RUNTIME_EXCEPTION : simulated")
         return self.inner.detect(image_bgr, input_mode=input_mode, conf=conf)
+
+    def plan(self, width: int, height: int, input_mode: str | None = None) -> InputPlan:
+        return self.inner.plan(width, height, input_mode)

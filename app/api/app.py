@@ -17,10 +17,12 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import __version__
+from app.api.guard import GuardMiddleware
 from app.api.observe import ObserveMiddleware
 from app.api.routes import cameras, estimate, health, stream
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError, error_body, validation_detail
+from app.core.memory import Trimmer
 from app.core.metrics import Metrics
 from app.pipeline.service import DetectorLoader, MeasureService, load_detector
 
@@ -86,6 +88,7 @@ def create_app(
     settings = settings or get_settings()
     holder: dict[str, MeasureService] = {}
     prepared = service
+    trimmer = Trimmer(enabled=settings.malloc_trim)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -96,9 +99,11 @@ def create_app(
         warming = asyncio.get_running_loop().run_in_executor(service.executor, service.warm_up)
         url = f"http://{settings.host}:{settings.port}"
         warming.add_done_callback(functools.partial(_report_warm_up, url))
+        trimming = asyncio.create_task(trimmer.run())  # RSS back to the OS after peaks
         try:
             yield
         finally:
+            trimming.cancel()
             service.close()
 
     app = FastAPI(
@@ -120,6 +125,10 @@ def create_app(
         return service.metrics if service is not None else None
 
     app.add_middleware(ObserveMiddleware, metrics=current_metrics)
+    # Outermost: HEAD as GET, WebSocket admission and limits before anything else runs.
+    app.add_middleware(
+        GuardMiddleware, settings=settings, metrics=current_metrics, trimmer=trimmer
+    )
 
     @app.exception_handler(MoheError)
     async def mohe_error(request: Request, exc: MoheError) -> JSONResponse:
@@ -136,7 +145,9 @@ def create_app(
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        return _error(exc.status_code, code, str(exc.detail))
+        response = _error(exc.status_code, code, str(exc.detail))
+        response.headers.update(exc.headers or {})  # Allow on a 405 (RFC 9110 §15.5.6)
+        return response
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, exc: Exception) -> JSONResponse:

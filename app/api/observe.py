@@ -19,6 +19,13 @@ from app.core.metrics import Metrics
 log = logging.getLogger("mohe")
 
 
+def printable(text: str) -> str:
+    """``text`` with control characters (CR, LF, NUL, …) and non-ASCII escaped: log-safe."""
+    if text.isascii() and text.isprintable():
+        return text
+    return text.encode("unicode_escape").decode("ascii")
+
+
 def _request_id(scope: Scope) -> str:
     """The client's X-Request-ID when it is short printable ASCII, else a fresh one."""
     for name, value in scope.get("headers", ()):
@@ -74,8 +81,9 @@ class ObserveMiddleware:
             if metrics is not None:
                 metrics.requests.labels(template, scope["method"], str(status)).inc()
                 metrics.request_seconds.labels(template).observe(elapsed)
-            # The path only: no query string, no headers, so no key can reach the log.
+            # The path only: no query string, no headers, so no key can reach the log; control
+            # characters escaped (a %0A in the path must not forge a second log line).
             log.info(
                 "request_id=%s %s %s %d %.1fms",
-                request_id, scope["method"], scope["path"], status, elapsed * 1000,
+                request_id, scope["method"], printable(scope["path"]), status, elapsed * 1000,
             )

@@ -22,8 +22,10 @@ def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from app.api.app import build_service, create_app
+    from app.api.server import raise_file_limit, uvicorn_config
     from app.core.config import Settings
     from app.core.errors import validation_detail
+    from app.core.memory import limit_arenas
 
     flags: dict[str, Any] = {
         name: value for name in ("host", "port", "calibrations", "model")
@@ -46,12 +48,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         app = create_app(settings, service=service)
-        config = uvicorn.Config(
-            app, host=settings.host, port=settings.port, log_level=settings.log_level,
-            access_log=False, ws_max_size=int(settings.stream_max_message_mb * 1024 * 1024),
-            lifespan="on",
-        )
-        server = uvicorn.Server(config)
+        raise_file_limit()  # every connection is a file: the soft limit is often 1024
+        if settings.malloc_trim:
+            limit_arenas(2)  # fewer glibc arenas keep less freed memory per decode thread
+        server = uvicorn.Server(uvicorn_config(app, settings))
         server.run()
     except KeyboardInterrupt:
         return 0

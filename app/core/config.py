@@ -27,7 +27,8 @@ def default_home() -> Path:
 class Settings(BaseSettings):
     """Service settings; every field maps to ``MOHE_<NAME>`` (e.g. ``MOHE_PORT``)."""
 
-    model_config = SettingsConfigDict(env_prefix="MOHE_", extra="ignore")
+    # hide_input_in_errors: a refused MOHE_API_KEY must not be echoed to logs or the terminal.
+    model_config = SettingsConfigDict(env_prefix="MOHE_", extra="ignore", hide_input_in_errors=True)
 
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
@@ -60,6 +61,25 @@ class Settings(BaseSettings):
     environment: Literal["development", "production"] = "development"
     sigma_px: float = Field(1.0, gt=0)
     stream_max_message_mb: float = Field(20.0, gt=0)
+    # Issue 16 limits: what one client may cost (README "Limits and security").
+    max_streams: int = Field(16, ge=1, description="open /stream connections, all clients")
+    max_streams_per_client: int = Field(4, ge=1, description="open /stream per client address")
+    stream_idle_timeout_s: float = Field(60.0, gt=0, description="close a silent stream")
+    stream_max_text_kb: float = Field(16.0, gt=0, description="largest /stream text message")
+    max_connections: int = Field(512, ge=1, description="open TCP connections")
+    max_connections_per_client: int = Field(
+        64, ge=1, description="open TCP connections per client address"
+    )
+    header_timeout_s: float = Field(10.0, gt=0, description="time to send request headers")
+    body_timeout_s: float = Field(60.0, gt=0, description="time to send a request body")
+    max_header_kb: int = Field(16, ge=1, le=1024, description="request line + headers")
+    max_work_mpx: float = Field(
+        4.0, gt=0, description="detector input megapixels per frame (tiles × tile pixels)"
+    )
+    max_objects: int = Field(100, ge=1, description="objects returned per frame")
+    max_result_header_kb: float = Field(8.0, gt=0, description="largest X-Mohe-Result header")
+    exif_orientation: Literal["refuse", "sensor"] = "refuse"
+    malloc_trim: bool = True
 
     @field_validator("cors_origins", "providers", mode="before")
     @classmethod
@@ -88,6 +108,11 @@ class Settings(BaseSettings):
             if "*" in self.cors_origins:
                 raise ValueError("MOHE_CORS_ORIGINS='*' is refused in production")
         return self
+
+    @property
+    def max_work_px(self) -> int:
+        """The per-frame detector work budget in model-input pixels."""
+        return int(self.max_work_mpx * 1_000_000)
 
     @property
     def max_upload_bytes(self) -> int:

@@ -51,4 +51,9 @@ class Metrics:
             "mohe_camera_up", "1 when the camera's profile loaded, 0 when it is in error",
             ["camera"], registry=r,
         )
+        self.limit_refusals = Counter(
+            "mohe_limit_refusals",
+            "Connections, requests, messages or frames refused or closed by a limit (issue 16)",
+            ["limit"], registry=r,
+        )
         self.model_info = Info("mohe_model", "Detector models loaded", ["model"], registry=r)

@@ -56,6 +56,12 @@ UInt8Image = npt.NDArray[np.uint8]
 _DEFAULT_DYNAMIC_SIZE_PX = 640
 _EDGE_MARGIN_PX = 8.0  # model-input px: a box this close to an interior tile edge is cut
 _BUFFERS_PER_THREAD = 4
+_MAX_CACHED_BUFFER_BYTES = 64 << 20  # canvas (3 B/px) + tensor (12 B/px) kept per thread
+#: Candidates kept for NMS and tile merging, best scores first (NanoDet's own nms_pre is
+#: 1000 per image). Without it conf=0 sent every anchor of every tile into the merge: on
+#: one 1280x720 noise frame (9 tiles) 1.6 s of postprocess, with it 45 ms (timings_ms of
+#: Detector.detect, 2 shared cores).
+MAX_CANDIDATES = 2000
 
 
 @dataclass(frozen=True)
@@ -71,6 +77,21 @@ class ModelInfo:
     dynamic_hw: bool = False
     dynamic_batch: bool = False
     stride: int = 32
+
+
+@dataclass(frozen=True)
+class InputPlan:
+    """What one ``detect`` call feeds the session: ``batch`` inputs of height × width px."""
+
+    mode: str
+    batch: int
+    height_px: int
+    width_px: int
+
+    @property
+    def pixels(self) -> int:
+        """Model-input pixels of the whole batch: the work the session does, roughly."""
+        return self.batch * self.height_px * self.width_px
 
 
 @dataclass(frozen=True)
@@ -298,6 +319,18 @@ class Detector:
         }
         return DetectorOutput(detections, timings)
 
+    def plan(self, width: int, height: int, input_mode: str | None = None) -> InputPlan:
+        """The session input a width × height frame would get, computed from the size alone
+        (no pixel touched), so a frame can be refused before it is decoded. Raises
+        ValueError for a mode this model cannot run."""
+        mode = _check_mode(input_mode or self.input_mode, self.info)
+        if mode == "fixed":
+            return InputPlan(mode, 1, *self._fixed_hw)
+        if mode == "native":
+            s = self.info.stride
+            return InputPlan(mode, 1, math.ceil(height / s) * s, math.ceil(width / s) * s)
+        return InputPlan(mode, self.tile_batch(width, height), *self._fixed_hw)
+
     def tile_batch(self, width: int, height: int) -> int:
         """How many model inputs ``tiles`` mode runs for a width x height frame."""
         grid, whole_pass = self._tile_plan(width, height)
@@ -334,6 +367,11 @@ class Detector:
         if cache is None:
             cache = self._local.buffers = {}
         key = (batch, height, width)
+        if batch * height * width * 15 > _MAX_CACHED_BUFFER_BYTES:
+            # A large native frame: fresh buffers, freed (and trimmed) after this frame
+            # rather than kept per thread for ever.
+            return (np.empty((batch, height, width, 3), np.uint8),
+                    np.empty((batch, 3, height, width), np.float32))
         if key not in cache:
             if len(cache) >= _BUFFERS_PER_THREAD:  # native mode on ever new frame sizes
                 cache.pop(next(iter(cache)))
@@ -369,6 +407,9 @@ class Detector:
         height: int,
     ) -> Detections:
         """Candidates (input px, per batch item) -> merged Detections in frame px."""
+        if len(cand) > MAX_CANDIDATES:
+            top = np.argpartition(-cand.score, MAX_CANDIDATES - 1)[:MAX_CANDIDATES]
+            cand = Candidates(cand.batch[top], cand.xyxy[top], cand.score[top], cand.class_id[top])
         b = cand.batch
         xyxy = boxes_to_frame(cand.xyxy, placements, b)
         xyxy = np.clip(xyxy, 0, np.array([width, height, width, height], np.float32))

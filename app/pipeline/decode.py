@@ -56,18 +56,83 @@ def sniff_format(data: bytes) -> str | None:
     return None
 
 
-def _png_size(data: bytes) -> tuple[int, int]:
+#: Marker segments (JPEG) or chunks (PNG, WebP) read before the image data: real files have
+#: a dozen; a file built of thousands of empty ones must not keep a thread walking them.
+MAX_HEADER_SEGMENTS = 256
+#: EXIF orientation values (TIFF tag 0x0112) and what each asks a viewer to do.
+ORIENTATIONS = {
+    1: "as stored", 2: "mirrored", 3: "rotated 180°", 4: "flipped vertically",
+    5: "mirrored and rotated 90° counter-clockwise", 6: "rotated 90° clockwise",
+    7: "mirrored and rotated 90° clockwise", 8: "rotated 90° counter-clockwise",
+}
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """What an encoded image says about itself before any pixel is decoded.
+
+    width, height: the stored pixel grid (px); orientation: its EXIF orientation tag
+    (1..8), None when the file carries none.
+    """
+
+    format: str
+    width: int
+    height: int
+    orientation: int | None = None
+
+
+def tiff_orientation(tiff: bytes) -> int | None:
+    """The orientation tag (0x0112) of IFD0 of a TIFF/EXIF block, None if absent or unreadable."""
+    if len(tiff) < 8 or tiff[:2] not in (b"II", b"MM"):
+        return None
+    order = "<" if tiff[:2] == b"II" else ">"
+    (ifd,) = struct.unpack(order + "I", tiff[4:8])
+    if ifd + 2 > len(tiff):
+        return None
+    (count,) = struct.unpack(order + "H", tiff[ifd : ifd + 2])
+    for k in range(min(count, MAX_HEADER_SEGMENTS)):
+        at = ifd + 2 + 12 * k
+        if at + 12 > len(tiff):
+            return None
+        tag, kind = struct.unpack(order + "HH", tiff[at : at + 4])
+        if tag == 0x0112 and kind == 3:  # SHORT
+            (value,) = struct.unpack(order + "H", tiff[at + 8 : at + 10])
+            return int(value)
+    return None
+
+
+def _png_header(data: bytes) -> ImageHeader:
     if len(data) < 24 or data[12:16] != b"IHDR":
         raise ImageError("PNG header is truncated or has no IHDR chunk")
     width, height = struct.unpack(">II", data[16:24])
-    return int(width), int(height)
+    orientation = None
+    at = 8
+    for _ in range(MAX_HEADER_SEGMENTS):  # chunks up to the first IDAT: eXIf comes before
+        if at + 8 > len(data):
+            break
+        (length,) = struct.unpack(">I", data[at : at + 4])
+        kind = data[at + 4 : at + 8]
+        if kind == b"eXIf":
+            orientation = tiff_orientation(data[at + 8 : at + 8 + length])
+        if kind in (b"IDAT", b"IEND"):
+            break
+        at += 12 + length
+    return ImageHeader("png", int(width), int(height), orientation)
 
 
-def _jpeg_segments(data: bytes) -> tuple[tuple[int, int], int]:
-    """((width, height), offset of the first start-of-scan) by walking the marker segments."""
+def _jpeg_segments(data: bytes) -> tuple[tuple[int, int], int, int | None]:
+    """((width, height), offset of the first start-of-scan, EXIF orientation) by walking the
+    marker segments; at most MAX_HEADER_SEGMENTS of them."""
     i, n = 2, len(data)
     size: tuple[int, int] | None = None
+    orientation: int | None = None
+    segments = 0
     while i + 4 <= n:
+        segments += 1
+        if segments > MAX_HEADER_SEGMENTS:
+            raise ImageError(
+                f"JPEG has more than {MAX_HEADER_SEGMENTS} marker segments before its first scan"
+            )
         if data[i] != 0xFF:
             raise ImageError(f"JPEG marker expected at byte {i}")
         marker = data[i + 1]
@@ -84,51 +149,105 @@ def _jpeg_segments(data: bytes) -> tuple[tuple[int, int], int]:
         if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and i + 9 <= n:
             height, width = struct.unpack(">HH", data[i + 5 : i + 9])
             size = (int(width), int(height))
+        if marker == 0xE1 and data[i + 4 : i + 10] == b"Exif\x00\x00":
+            orientation = tiff_orientation(data[i + 10 : i + 2 + length])
         if marker == 0xDA:
             if size is None:
                 break
-            return size, i
+            return size, i, orientation
         i += 2 + length
     raise ImageError("JPEG is truncated before its frame header or first scan")
 
 
-def _jpeg_size(data: bytes) -> tuple[int, int]:
-    size, scan = _jpeg_segments(data)
+def _jpeg_header(data: bytes) -> ImageHeader:
+    (width, height), _, orientation = _jpeg_segments(data)
+    return ImageHeader("jpeg", width, height, orientation)
+
+
+def _check_jpeg_complete(data: bytes) -> None:
+    _, scan, _ = _jpeg_segments(data)
     # Entropy-coded data never holds FF D9, so an end-of-image marker after the first scan
     # tells a complete file from a truncated one (which libjpeg would silently grey-fill).
     if data.find(b"\xff\xd9", scan) == -1:
         raise ImageError("JPEG is truncated: no end-of-image marker after its scan data")
-    return size
 
 
-def _webp_size(data: bytes) -> tuple[int, int]:
+def _webp_orientation(data: bytes) -> int | None:
+    """The orientation in a WebP's EXIF chunk (RIFF chunks walked, at most a few hundred)."""
+    at = 12
+    for _ in range(MAX_HEADER_SEGMENTS):
+        if at + 8 > len(data):
+            return None
+        kind = data[at : at + 4]
+        (length,) = struct.unpack("<I", data[at + 4 : at + 8])
+        if kind == b"EXIF":
+            payload = data[at + 8 : at + 8 + length]
+            return tiff_orientation(payload.removeprefix(b"Exif\x00\x00"))
+        at += 8 + length + (length & 1)
+    return None
+
+
+def _webp_header(data: bytes) -> ImageHeader:
     chunk = data[12:16]
     if chunk == b"VP8X" and len(data) >= 30:
         width = 1 + int.from_bytes(data[24:27], "little")
         height = 1 + int.from_bytes(data[27:30], "little")
-        return width, height
+        has_exif = bool(data[20] & 0x08)
+        return ImageHeader(
+            "webp", width, height, _webp_orientation(data) if has_exif else None
+        )
     if chunk == b"VP8L" and len(data) >= 25:
         bits = int.from_bytes(data[21:25], "little")
-        return 1 + (bits & 0x3FFF), 1 + ((bits >> 14) & 0x3FFF)
+        return ImageHeader("webp", 1 + (bits & 0x3FFF), 1 + ((bits >> 14) & 0x3FFF))
     if chunk == b"VP8 " and len(data) >= 30:
         width, height = struct.unpack("<HH", data[26:30])
-        return int(width & 0x3FFF), int(height & 0x3FFF)
+        return ImageHeader("webp", int(width & 0x3FFF), int(height & 0x3FFF))
     raise ImageError("WebP header is truncated or of an unknown kind")
 
 
-def _bmp_size(data: bytes) -> tuple[int, int]:
-    if len(data) < 26:
+#: BMP info header sizes: OS/2 1.x core (12, 16-bit sizes), OS/2 2.x (16, 64), Windows
+#: BITMAPINFOHEADER and its V2..V5 extensions (40, 52, 56, 108, 124; 32-bit sizes).
+_BMP_CORE_HEADER = 12
+_BMP_INFO_HEADERS = frozenset({16, 40, 52, 56, 64, 108, 124})
+
+
+def _bmp_header(data: bytes) -> ImageHeader:
+    if len(data) < 18:
         raise ImageError("BMP header is truncated")
-    width, height = struct.unpack("<ii", data[18:26])
-    return abs(int(width)), abs(int(height))
+    (info_size,) = struct.unpack("<I", data[14:18])
+    if info_size == _BMP_CORE_HEADER and len(data) >= 22:
+        width, height = struct.unpack("<HH", data[18:22])
+    elif info_size in _BMP_INFO_HEADERS and len(data) >= 26:
+        width, height = struct.unpack("<ii", data[18:26])
+    else:
+        known = ", ".join(map(str, sorted(_BMP_INFO_HEADERS | {_BMP_CORE_HEADER})))
+        raise ImageError(
+            f"BMP info header of {info_size} bytes is truncated or unknown (known: {known})"
+        )
+    return ImageHeader("bmp", abs(int(width)), abs(int(height)))
 
 
-_SIZE_READERS = {"png": _png_size, "jpeg": _jpeg_size, "webp": _webp_size, "bmp": _bmp_size}
+_HEADER_READERS = {"png": _png_header, "jpeg": _jpeg_header, "webp": _webp_header,
+                   "bmp": _bmp_header}
+
+
+def read_header(data: bytes) -> ImageHeader:
+    """Format, stored size and EXIF orientation from the first bytes, without decoding.
+
+    Raises ImageError (400) for empty data, an unknown format or an unreadable header.
+    """
+    if not data:
+        raise ImageError("empty body: send the image bytes", code="empty_body")
+    fmt = sniff_format(data)
+    if fmt is None:
+        raise ImageError("the bytes are not a JPEG, PNG, WebP or BMP image", code="not_an_image")
+    return _HEADER_READERS[fmt](data)
 
 
 def header_size(data: bytes, fmt: str) -> tuple[int, int]:
     """(width, height) in pixels as the header claims, without decoding."""
-    return _SIZE_READERS[fmt](data)
+    header = _HEADER_READERS[fmt](data)
+    return header.width, header.height
 
 
 def check_media_type(content_type: str | None) -> str | None:
@@ -152,12 +271,8 @@ def decode_image(data: bytes, *, max_pixels: int) -> Frame:
     decompression bomb never allocates its pixels. Raises ImageError (400) for empty,
     unknown, corrupt or truncated data and PayloadTooLarge (413) over the pixel limit.
     """
-    if not data:
-        raise ImageError("empty body: send the image bytes", code="empty_body")
-    fmt = sniff_format(data)
-    if fmt is None:
-        raise ImageError("the bytes are not a JPEG, PNG, WebP or BMP image", code="not_an_image")
-    width, height = header_size(data, fmt)
+    header = read_header(data)
+    fmt, width, height = header.format, header.width, header.height
     if width <= 0 or height <= 0:
         raise ImageError(f"{fmt} header declares a zero-sized image ({width}×{height})")
     if width < MIN_SIDE_PX or height < MIN_SIDE_PX:
@@ -170,8 +285,13 @@ def decode_image(data: bytes, *, max_pixels: int) -> Frame:
             f"image is {width}×{height} = {width * height} pixels; the limit is {max_pixels}",
             code="too_many_pixels",
         )
+    if fmt == "jpeg":
+        _check_jpeg_complete(data)
     buf = np.frombuffer(data, dtype=np.uint8)
-    bgr: npt.NDArray[np.uint8] | None = cv2.imdecode(buf, cv2.IMREAD_COLOR)  # type: ignore[assignment]
+    # Pixels as stored, never turned by EXIF orientation: profiles describe the sensor's grid
+    # (frames with an orientation tag are refused or measured as stored, see app.pipeline.admit).
+    flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    bgr: npt.NDArray[np.uint8] | None = cv2.imdecode(buf, flags)  # type: ignore[assignment]
     if bgr is None or bgr.size == 0:
         raise ImageError(f"the {fmt} image is corrupt or truncated and could not be decoded")
     if bgr.shape[1] != width or bgr.shape[0] != height:

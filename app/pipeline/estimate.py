@@ -14,7 +14,7 @@ from app.core.errors import InferenceFailed, InvalidOption, MoheError
 from app.detection.types import Detections
 
 if TYPE_CHECKING:
-    from app.detection.detector import DetectorOutput
+    from app.detection.detector import DetectorOutput, InputPlan
     from app.geometry.camera import CameraGeometry
     from app.geometry.henet import HeightEstimates
     from app.geometry.profile import CameraProfile
@@ -30,6 +30,8 @@ class DetectorLike(Protocol):
         self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
         conf: float | None = None,
     ) -> DetectorOutput: ...
+
+    def plan(self, width: int, height: int, input_mode: str | None = None) -> InputPlan: ...
 
 
 @dataclass(frozen=True)

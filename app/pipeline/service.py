@@ -8,8 +8,9 @@ Everything that measures goes through `MeasureService`: the HTTP routes, ``/stre
 * the detector sessions: one per distinct (model, input size), shared by the cameras;
 * the frame path: bytes or a BGR array → decode → detect → measure → FrameResult, with
   ``run`` (synchronous, for the CLI and eval) and ``run_async`` (the service's path: frames
-  admitted up to ``inference_workers + 1`` at once, decoding on a worker thread, the
-  detector on the inference executor);
+  refused from their header when they would cost too much, then admitted up to
+  ``inference_workers + 1`` at once and MOHE_MAX_PIXELS decoded pixels, decoding on a
+  worker thread, the detector on the inference executor);
 * listeners: callables told of every measured frame of a registered camera.
 """
 
@@ -35,13 +36,16 @@ from app.core.errors import (
     CameraUnavailable,
     InferenceFailed,
     NotReady,
+    PayloadTooLarge,
     UnknownCamera,
     validation_detail,
 )
+from app.core.inflight import PixelBudget, run_to_completion
 from app.core.metrics import Metrics
 from app.detection.types import Detections
 from app.geometry.profile import CameraProfile
-from app.pipeline.decode import decode_image
+from app.pipeline.admit import FrameLimits, admit, cap_objects
+from app.pipeline.decode import ImageHeader, decode_image, read_header
 from app.pipeline.estimate import DetectorLike, FrameResult, check_options, estimate_frame, measure
 from app.pipeline.options import EstimateOptions
 from app.pipeline.report import result_to_dict
@@ -228,6 +232,11 @@ class MeasureService:
         #: Frames decoded or in the detector at once (inference workers + 1): bounds the
         #: decoded pixels held in memory whatever the number of requests and streams.
         self.admission = asyncio.Semaphore(settings.inference_workers + 1)
+        #: Decoded pixels in flight, at most MOHE_MAX_PIXELS: one 50 MP frame at a time.
+        self.pixels = PixelBudget(settings.max_pixels)
+        self.limits = FrameLimits(
+            settings.max_pixels, settings.max_work_px, settings.exif_orientation
+        )
         self._listeners: list[ResultListener] = []
 
     # -- cameras --------------------------------------------------------------------------
@@ -407,6 +416,8 @@ class MeasureService:
         entry = self.resolve(camera)
         options = options or EstimateOptions()
         self.check(entry, options)
+        if not isinstance(image, np.ndarray):
+            self.admit(read_header(image), entry, options)
         start = time.perf_counter()
         bgr, decode_ms = self._decode(image)
         result = self._detect(bgr, entry, options, decode_ms)
@@ -441,19 +452,36 @@ class MeasureService:
         tracker: TrackerLike | None = None,
         annotate: bool = False,
     ) -> Measured:
-        """The service's path for encoded bytes: decode on a worker thread, detect on the
-        inference executor, so one frame's decode overlaps another's session run."""
+        """The service's path for encoded bytes: admitted from the header (`admit`), then
+        decode on a worker thread and detect on the inference executor, so one frame's
+        decode overlaps another's session run. Each step runs to completion even when the
+        caller is cancelled (a client gone), so the slot and the pixel budget are held as
+        long as the frame's pixels exist."""
         self.check(entry, options)
-        async with self.admission:
+        header = read_header(data)
+        self.admit(header, entry, options)
+        async with self.pixels.hold(header.width * header.height), self.admission:
             start = time.perf_counter()
-            bgr, decode_ms = await asyncio.to_thread(self._decode, data)
-            loop = asyncio.get_running_loop()
-            result = await loop.run_in_executor(
+            bgr, decode_ms = await run_to_completion(
+                None, functools.partial(self._decode, data)
+            )
+            result = await run_to_completion(
                 self.executor, functools.partial(self._detect, bgr, entry, options, decode_ms)
             )
-            return await asyncio.to_thread(
+            return await run_to_completion(None, functools.partial(
                 self._finish, entry, result, start, tracker=tracker, annotate=annotate
-            )
+            ))
+
+    def admit(self, header: ImageHeader, entry: CameraEntry, options: EstimateOptions) -> None:
+        """Refuse a frame from its header alone (`app.pipeline.admit`): too small, too many
+        pixels, an EXIF rotation, another aspect ratio, more detector work than
+        MOHE_MAX_WORK_MPX. Budget refusals count in mohe_limit_refusals_total."""
+        assert entry.profile is not None
+        try:
+            admit(header, entry.profile, self.detector_for(entry), options, self.limits)
+        except PayloadTooLarge as exc:
+            self.metrics.limit_refusals.labels(exc.code).inc()
+            raise
 
     def _decode(self, image: bytes | npt.NDArray[np.uint8]) -> tuple[npt.NDArray[np.uint8], float]:
         if isinstance(image, np.ndarray):
@@ -488,6 +516,8 @@ class MeasureService:
             jpeg = encode_jpeg(draw_result(result))
         result.timings_ms["total"] = (time.perf_counter() - start) * 1000.0
         body = result_to_dict(result, model=entry.model_name or "")
+        if cap_objects(body, self.settings.max_objects):
+            self.metrics.limit_refusals.labels("objects").inc()
         measured = Measured(result, body, jpeg)
         if self.cameras.get(entry.id) is entry:
             self._count(entry, measured)

@@ -1,9 +1,11 @@
 """API-key mode (MOHE_API_KEY): 401 without or with a wrong key, health exempt, WebSocket
-refused with 4401, the comparison in constant time, and the key never written to a log."""
+refused with a JSON 401 at the handshake (before it is accepted, so no frame is ever read),
+the comparison in constant time, and the key never written to a log."""
 
 from __future__ import annotations
 
 import hmac
+import json
 import logging
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -12,9 +14,9 @@ import httpx
 import pytest
 from fastapi import FastAPI
 from scenes import encode, render_person, scene_profile
-from starlette.websockets import WebSocketDisconnect
+from starlette.testclient import WebSocketDenialResponse
 from support import live_server, make_settings, serving
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from app.api.app import create_app
@@ -129,16 +131,18 @@ def _ws_url(server: str) -> str:
     "headers", [{}, {"X-API-Key": WRONG}, {"Authorization": f"Bearer {WRONG}"}],
     ids=["no key", "wrong key", "wrong bearer"],
 )
-def test_stream_refused_with_4401(server: str, headers: dict[str, str]) -> None:
-    with (
-        connect(_ws_url(server), additional_headers=headers, open_timeout=10) as ws,
-        pytest.raises(ConnectionClosed) as info,
-    ):
-        ws.recv(timeout=10)
-    assert info.value.rcvd is not None
-    assert info.value.rcvd.code == 4401
-    assert "API key" in info.value.rcvd.reason
-    assert WRONG not in info.value.rcvd.reason
+def test_stream_refused_at_the_handshake_with_a_json_401(
+    server: str, headers: dict[str, str]
+) -> None:
+    with pytest.raises(InvalidStatus) as info:
+        connect(_ws_url(server), additional_headers=headers, open_timeout=10)
+    response = info.value.response
+    assert response.status_code == 401
+    assert response.headers["Content-Type"] == "application/json"
+    assert response.headers["WWW-Authenticate"].startswith("Bearer")
+    body = json.loads(response.body)
+    assert body["error"] == "unauthorized" and "API key" in body["detail"]
+    assert WRONG not in body["detail"]
 
 
 @pytest.mark.parametrize("headers", [{"X-API-Key": KEY}, {"Authorization": f"Bearer {KEY}"}],
@@ -164,10 +168,10 @@ def test_the_key_never_reaches_the_logs(
         # A client that puts the key where it does not belong: the query string.
         client.get(f"/cameras?api_key={KEY}")
         with (
-            client.websocket_connect("/stream", headers={"X-API-Key": WRONG}) as ws,
-            pytest.raises(WebSocketDisconnect),
+            pytest.raises(WebSocketDenialResponse),
+            client.websocket_connect("/stream", headers={"X-API-Key": WRONG}),
         ):
-            ws.receive_text()
+            pass
     # The server's records only: the test's own HTTP client logs the URLs it sends.
     text = "\n".join(
         r.getMessage() for r in caplog.records if not r.name.startswith(("httpx", "httpcore"))

@@ -193,3 +193,10 @@ def test_settings_errors_name_the_variable(monkeypatch: pytest.MonkeyPatch) -> N
         Settings(_env_file=None)
     done = _serve({"MOHE_PORT": "99999"}, timeout_s=30)
     assert done.returncode == 2 and "invalid settings" in done.stderr and "port" in done.stderr
+
+
+def test_a_refused_api_key_is_never_printed() -> None:
+    # A key too short to accept is still someone's secret: name the variable, not the value.
+    done = _serve({"MOHE_API_KEY": "s3cr3t"}, timeout_s=30)
+    assert done.returncode == 2 and "MOHE_API_KEY" in done.stderr
+    assert "s3cr3t" not in done.stderr + done.stdout

@@ -10,9 +10,7 @@ import base64
 import json
 import re
 import socket
-import struct
 import time
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +20,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from hostile import bmp_claiming, jpeg_claiming, png_claiming, webp_claiming
 from scenes import encode, render_person, scene_profile
 from support import live_server, make_settings
 from websockets.exceptions import ConnectionClosed
@@ -35,45 +34,6 @@ from app.detection.detector import Detector
 UPLOAD_MB = 0.25
 UPLOAD_LIMIT = int(UPLOAD_MB * 1024 * 1024)
 WS_MB = 0.25
-
-
-# --- hostile payload builders ----------------------------------------------------------------
-
-def _png_chunk(kind: bytes, payload: bytes) -> bytes:
-    crc = zlib.crc32(kind + payload) & 0xFFFFFFFF
-    return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", crc)
-
-
-def png_claiming(width: int, height: int) -> bytes:
-    """A PNG whose IHDR claims ``width`` × ``height`` with one tiny IDAT: a decompression bomb
-    as far as the header goes."""
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return (
-        b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr)
-        + _png_chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + _png_chunk(b"IEND", b"")
-    )
-
-
-def jpeg_claiming(width: int, height: int) -> bytes:
-    """SOI, an SOF0 frame header claiming ``width`` × ``height``, one scan, EOI."""
-    sof = b"\xff\xc0" + struct.pack(">HBHHB", 11, 8, height, width, 1) + b"\x01\x11\x00"
-    sos = b"\xff\xda" + struct.pack(">HB", 8, 1) + b"\x01\x00\x00\x3f\x00"
-    return b"\xff\xd8" + sof + sos + b"\x00" * 32 + b"\xff\xd9"
-
-
-def bmp_claiming(width: int, height: int) -> bytes:
-    """A BMP file header + BITMAPINFOHEADER claiming ``width`` × ``height``, no pixels."""
-    info = struct.pack("<IiiHHIIiiII", 40, width, height, 1, 24, 0, 0, 2835, 2835, 0, 0)
-    return b"BM" + struct.pack("<IHHI", 54 + 16, 0, 0, 54) + info + b"\x00" * 16
-
-
-def webp_claiming(width: int, height: int) -> bytes:
-    """A RIFF/WEBP VP8X header claiming ``width`` × ``height`` (24-bit minus-one fields)."""
-    vp8x = b"\x00\x00\x00\x00" + (width - 1).to_bytes(3, "little") + (height - 1).to_bytes(
-        3, "little"
-    )
-    body = b"WEBP" + b"VP8X" + struct.pack("<I", len(vp8x)) + vp8x
-    return b"RIFF" + struct.pack("<I", len(body)) + body
 
 
 def _noise(width: int, height: int) -> np.ndarray:
@@ -361,6 +321,12 @@ WS_CLOSES: dict[str, tuple[list[str | bytes], int, str]] = {
     "classes not strings": (['{"classes": [1, 2]}'], 1007, "classes"),
     "classes a number": (['{"classes": 5}'], 1007, "classes"),
     "sigma_px a string": (['{"sigma_px": "wide"}'], 1007, ""),
+    # Strict types: a number is a JSON number, not a string or a boolean (issue 16).
+    "conf a numeric string": (['{"conf": "0.5"}'], 1007, "conf"),
+    "conf a boolean": (['{"conf": true}'], 1007, "conf"),
+    "sigma_px a boolean": (['{"sigma_px": true}'], 1007, "sigma_px"),
+    "seq a boolean": (['{"seq": true}'], 1007, "seq"),
+    "wait_for_ack a string": (['{"wait_for_ack": "yes"}'], 1007, "wait_for_ack"),
     "oversized binary message": ([b"\xff\xd8\xff" + b"\0" * int(WS_MB * 1024 * 1024)], 1009,
                                  "limit"),
 }
@@ -377,6 +343,7 @@ def test_stream_protocol_violation_closes_with_code(
         got_code, got_reason = _closed_with(ws)
     assert got_code == code
     assert reason in got_reason
+    assert "not supported between" not in got_reason  # a reason for the client, not Python's
     assert_still_serving(http, valid_jpeg)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import orjson
@@ -22,13 +23,24 @@ class NoResultYet(MoheError):
     code = "no_result_yet"
 
 
+def redact_paths(text: str | None, path: Path | None) -> str | None:
+    """``text`` with the profile's path shown as its file name: clients learn why a profile
+    failed, not where the host keeps its files."""
+    if text is None or path is None:
+        return text
+    for where in (str(path.resolve()), str(path), str(path.resolve().parent), str(path.parent)):
+        if where not in (".", ""):
+            text = text.replace(where, path.name if where.endswith(path.name) else "…")
+    return text
+
+
 def summarise(entry: CameraEntry) -> CameraSummary:
     """A camera's profile summary, status and counters."""
     profile = entry.profile
     base: dict[str, Any] = {
         "id": entry.id,
         "status": entry.status,
-        "error": entry.error,
+        "error": redact_paths(entry.error, entry.path),
         "frames_processed": entry.frames_processed,
         "frames_dropped": entry.frames_dropped,
         "fps_recent": entry.fps_recent(),

@@ -10,6 +10,7 @@ from fastapi.responses import Response
 
 from app.api.body import image_bytes
 from app.api.deps import Authorized, Service
+from app.pipeline.admit import result_header
 from app.pipeline.options import EstimateQuery
 from app.schemas import ErrorResponse, EstimateResponse
 
@@ -81,8 +82,9 @@ async def estimate(
     wants_jpeg = query.annotate or "image/jpeg" in request.headers.get("accept", "")
     measured = await service.run_async(data, entry, options, annotate=wants_jpeg)
     if measured.jpeg is not None:
-        return Response(
-            measured.jpeg, media_type="image/jpeg",
-            headers={"X-Mohe-Result": orjson.dumps(measured.body).decode()},
-        )
+        limit = int(service.settings.max_result_header_kb * 1024)
+        header, omitted = result_header(measured.body, limit)
+        if omitted:
+            service.metrics.limit_refusals.labels("result_header").inc()
+        return Response(measured.jpeg, media_type="image/jpeg", headers={"X-Mohe-Result": header})
     return Response(orjson.dumps(measured.body), media_type="application/json")

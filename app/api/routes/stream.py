@@ -12,7 +12,7 @@ from fastapi import APIRouter, WebSocket
 from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from app.api.deps import check_api_key, service_of
+from app.api.deps import service_of
 from app.core.errors import MoheError, validation_detail
 from app.pipeline.options import EstimateOptions, StreamMessage
 from app.pipeline.service import CameraEntry, MeasureService
@@ -183,9 +183,9 @@ async def _process_or_close(
 async def stream(websocket: WebSocket, camera: str | None = None) -> None:
     """Stream frames (binary messages); an optional first text message carries JSON options."""
     service = service_of(websocket)
+    # The API key and the stream limits were checked at the handshake (app.api.guard).
     await websocket.accept()
     try:
-        check_api_key(websocket, service.settings.api_key)
         entry = service.camera(camera)
     except MoheError as exc:
         await websocket.close(code=4000 + exc.status, reason=exc.detail[:120])

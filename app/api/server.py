@@ -1,0 +1,340 @@
+"""The uvicorn server mohe runs under: its limits, and JSON for every error it answers itself.
+
+uvicorn answers some requests before the app sees them: malformed HTTP, an over-long URL or
+header block, a bad WebSocket handshake, an app that crashed before answering. Out of the
+box those are text/plain and some limits do not exist. Two thin protocol subclasses fix that:
+
+``GuardedH11Protocol`` (h11, not httptools: h11 bounds the header block while it buffers it)
+
+- refuses a connection over ``MOHE_MAX_CONNECTIONS`` (503) or over
+  ``MOHE_MAX_CONNECTIONS_PER_CLIENT`` from one address (429) at once;
+- gives the request line and headers ``MOHE_HEADER_TIMEOUT_S`` to arrive (408), and a body
+  ``MOHE_BODY_TIMEOUT_S`` from the end of its headers (408, or a close once answered);
+- refuses a request line over ``MOHE_MAX_HEADER_KB`` with 414, a header block with 431;
+- answers every malformed request with a JSON 400.
+
+``JsonWebSocketProtocol`` turns every non-101 handshake answer (websockets' own 400/414/431,
+uvicorn's 403 and 500) into the JSON error body, and leaves the app's JSON denials alone.
+
+``QuerylessLog`` strips the query string (and escapes control characters) from uvicorn's
+"WebSocket /path" log lines, so nothing a client puts in the URL reaches the log verbatim.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import resource
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from http import HTTPStatus
+from typing import Any, ClassVar
+
+import h11
+import uvicorn
+from fastapi import FastAPI
+from uvicorn.protocols.http.h11_impl import H11Protocol
+from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+from websockets.datastructures import Headers
+from websockets.http11 import Response
+
+from app.api.guard import error_json
+from app.api.observe import printable
+from app.core.config import Settings
+
+_CODES = {
+    400: "bad_request", 403: "forbidden", 404: "not_found", 408: "request_timeout",
+    414: "uri_too_long", 426: "upgrade_required", 429: "too_many_requests",
+    431: "header_too_large", 500: "internal_error", 503: "service_unavailable",
+}
+
+
+def error_code(status: int) -> str:
+    """The stable error code for an HTTP status the server itself answers."""
+    return _CODES.get(status, "http_error")
+
+
+def raw_response(status: int, code: str, detail: str, extra: bytes = b"") -> bytes:
+    """A complete HTTP/1.1 response with the JSON error body, closing the connection."""
+    body = error_json(code, detail)
+    phrase = HTTPStatus(status).phrase
+    return (
+        f"HTTP/1.1 {status} {phrase}\r\ncontent-type: application/json\r\n"
+        f"content-length: {len(body)}\r\nconnection: close\r\n"
+    ).encode("ascii") + extra + b"\r\n" + body
+
+
+@dataclass(frozen=True)
+class ServerLimits:
+    """The connection-level limits; ``refused(limit)`` counts each refusal (a metric)."""
+
+    max_connections: int
+    max_connections_per_client: int
+    header_timeout_s: float
+    body_timeout_s: float
+    max_header_bytes: int
+    refused: Callable[[str], None]
+    #: Open HTTP connections by client address (WebSockets are counted as streams instead).
+    open_by_client: Counter[str] = field(default_factory=Counter)
+
+    @classmethod
+    def from_settings(cls, settings: Settings, refused: Callable[[str], None]) -> ServerLimits:
+        return cls(
+            max_connections=settings.max_connections,
+            max_connections_per_client=settings.max_connections_per_client,
+            header_timeout_s=settings.header_timeout_s,
+            body_timeout_s=settings.body_timeout_s,
+            max_header_bytes=settings.max_header_kb * 1024,
+            refused=refused,
+        )
+
+
+class GuardedH11Protocol(H11Protocol):
+    """uvicorn's h11 protocol with connection, time and size limits and JSON errors."""
+
+    limits: ClassVar[ServerLimits]
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._header_timer: asyncio.TimerHandle | None = None
+        self._body_timer: asyncio.TimerHandle | None = None
+        self._upgraded = False
+        self._address: str | None = None
+        self._head_bytes = 0  # bytes of the current request's head seen so far
+        self._tail = b""  # its last 3 bytes: a CRLFCRLF may straddle two reads
+        self._line_end = -1  # where its request line ends, once seen
+
+    def _refuse(self, status: int, limit: str, detail: str) -> None:
+        self.limits.refused(limit)
+        self._cancel_timers()
+        if not self.transport.is_closing():
+            self.transport.write(raw_response(status, error_code(status), detail))
+            self.transport.close()
+
+    def _cancel_timers(self) -> None:
+        for timer in (self._header_timer, self._body_timer):
+            if timer is not None:
+                timer.cancel()
+        self._header_timer = self._body_timer = None
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        address = self.client[0] if self.client else "unknown"
+        self._address = address
+        self.limits.open_by_client[address] += 1
+        if len(self.connections) > self.limits.max_connections:
+            self._refuse(503, "connections", f"{self.limits.max_connections} connections are "
+                         "open, the most this server takes (MOHE_MAX_CONNECTIONS); retry later")
+            return
+        if self.limits.open_by_client[address] > self.limits.max_connections_per_client:
+            self._refuse(429, "connections_per_client", f"{address} holds "
+                         f"{self.limits.max_connections_per_client} connections, the most one "
+                         "address may (MOHE_MAX_CONNECTIONS_PER_CLIENT)")
+            return
+        self._arm_header_timer()
+
+    def _forget_address(self) -> None:
+        if self._address is not None:
+            open_ = self.limits.open_by_client
+            open_[self._address] -= 1
+            if open_[self._address] <= 0:
+                del open_[self._address]
+            self._address = None
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._cancel_timers()
+        self._forget_address()
+        super().connection_lost(exc)
+
+    def _arm_header_timer(self) -> None:
+        if self._header_timer is None:
+            self._header_timer = self.loop.call_later(
+                self.limits.header_timeout_s, self._headers_too_slow
+            )
+
+    def _headers_too_slow(self) -> None:
+        self._header_timer = None
+        if self.conn.their_state is h11.IDLE:
+            self._refuse(408, "header_timeout", "the request line and headers did not arrive "
+                         f"within {self.limits.header_timeout_s:g} s (MOHE_HEADER_TIMEOUT_S)")
+
+    def _body_too_slow(self) -> None:
+        self._body_timer = None
+        if self.conn.their_state is not h11.SEND_BODY:
+            return
+        cycle = self.cycle
+        if cycle is not None and cycle.response_started:
+            self.limits.refused("body_timeout")
+            self.transport.close()  # answered already: stop reading a body nobody needs
+            return
+        if cycle is not None:
+            cycle.disconnected = True  # the app's receive() now says http.disconnect
+            cycle.message_event.set()
+        self._refuse(408, "body_timeout", "the request body did not arrive within "
+                     f"{self.limits.body_timeout_s:g} s of its headers (MOHE_BODY_TIMEOUT_S)")
+
+    def data_received(self, data: bytes) -> None:
+        if self.conn.their_state is h11.IDLE:
+            self._arm_header_timer()
+            if self._head_too_large(data):
+                return
+        super().data_received(data)
+        self._track_state()
+
+    def _head_too_large(self, data: bytes) -> bool:
+        """Count the request line and headers as they arrive (h11 bounds only a block it
+        has not yet parsed, so a whole oversized request in one read would pass); refuse
+        with 414 or 431 past MOHE_MAX_HEADER_KB. True when refused."""
+        limit = self.limits.max_header_bytes
+        seen = self._tail + data
+        end = seen.find(b"\r\n\r\n")
+        head = self._head_bytes - len(self._tail) + (end + 4 if end >= 0 else len(seen))
+        if self._line_end < 0 and (newline := seen.find(b"\n")) >= 0:
+            self._line_end = self._head_bytes - len(self._tail) + newline
+        if end >= 0:
+            self._head_bytes, self._tail = 0, b""  # this request's head is complete
+        else:
+            self._head_bytes += len(data)
+            self._tail = seen[-3:]
+        if head <= limit:
+            if end >= 0:
+                self._line_end = -1
+            return False
+        kb = limit // 1024
+        if self._line_end < 0 or self._line_end > limit:
+            self._refuse(414, "header_size", f"the request line is over {kb} KB "
+                         "(MOHE_MAX_HEADER_KB)")
+        else:
+            self._refuse(431, "header_size", f"the request headers are over {kb} KB "
+                         "(MOHE_MAX_HEADER_KB)")
+        return True
+
+    def _track_state(self) -> None:
+        """Disarm the header timer once headers are in; time the body until it is."""
+        state = self.conn.their_state
+        if self._upgraded or state is h11.IDLE or self.transport.is_closing():
+            return
+        if self._header_timer is not None:
+            self._header_timer.cancel()
+            self._header_timer = None
+        if state is h11.SEND_BODY and self._body_timer is None:
+            self._body_timer = self.loop.call_later(
+                self.limits.body_timeout_s, self._body_too_slow
+            )
+        elif state is not h11.SEND_BODY and self._body_timer is not None:
+            self._body_timer.cancel()
+            self._body_timer = None
+
+    def handle_websocket_upgrade(self, event: h11.Request) -> None:
+        self._upgraded = True  # the WebSocket protocol owns the connection from here
+        self._cancel_timers()
+        self._forget_address()  # from here it counts as a stream (MOHE_MAX_STREAMS_*)
+        super().handle_websocket_upgrade(event)
+
+    def send_400_response(self, msg: str) -> None:
+        self._refuse(400, "malformed_request", "malformed HTTP request (bad request line, "
+                     "header or bytes in the path)")
+
+
+def _json_handshake_response(response: Response) -> Response:
+    """``response`` with the JSON error body unless it is a 101 or already JSON."""
+    headers = response.headers
+    if response.status_code < 400 or "json" in headers.get("Content-Type", ""):
+        return response
+    text = bytes(response.body).decode("utf-8", "replace").strip() or (
+        "the WebSocket handshake was refused"
+    )
+    body = error_json(error_code(response.status_code), text)
+    fresh = Headers([(k, v) for k, v in headers.raw_items()
+                     if k.lower() not in ("content-type", "content-length")])
+    fresh["Content-Type"] = "application/json"
+    fresh["Content-Length"] = str(len(body))
+    return Response(response.status_code, response.reason_phrase, fresh, body)
+
+
+class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
+    """uvicorn's websockets protocol whose own handshake errors are JSON."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        plain_send = self.conn.send_response
+
+        def send_json(response: Response) -> None:
+            plain_send(_json_handshake_response(response))
+
+        self.conn.send_response = send_json  # type: ignore[method-assign]
+
+    def handle_handshake_exception(self) -> None:
+        output = b"".join(self.conn.data_to_send())
+        status = 400
+        if output.startswith(b"HTTP/1.1 "):
+            status = int(output[9:12])
+        detail = {414: "the request line is too long", 431: "the request headers are too large"}
+        response = raw_response(
+            status, error_code(status), "failed to open a WebSocket connection: "
+            + detail.get(status, "invalid handshake request"),
+        )
+        self.handshake_complete = True
+        self.close_sent = True
+        self.transport.write(response)
+        self.transport.close()
+
+
+class QuerylessLog(logging.Filter):
+    """Drops the query string from uvicorn's ``"WebSocket <path>"`` lines and escapes them."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.msg, str) and '"WebSocket %s"' in record.msg:
+            args = record.args
+            if isinstance(args, tuple) and len(args) >= 2 and isinstance(args[1], str):
+                path = printable(args[1].split("?", 1)[0])
+                record.args = (args[0], path, *args[2:])
+        return True
+
+
+def install_log_filter() -> None:
+    """Attach `QuerylessLog` to uvicorn's error logger, once."""
+    logger = logging.getLogger("uvicorn.error")
+    if not any(isinstance(f, QuerylessLog) for f in logger.filters):
+        logger.addFilter(QuerylessLog())
+
+
+def raise_file_limit() -> int:
+    """Raise the soft open-files limit to the hard one (connections are files); the new soft
+    limit, or the old one where it cannot be raised."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard != resource.RLIM_INFINITY and soft < hard:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+            return hard
+        except (ValueError, OSError):
+            return soft
+    return soft
+
+
+def refusal_counter(app: FastAPI) -> Callable[[str], None]:
+    """Counts a server-level refusal in the app's mohe_limit_refusals_total (once started)."""
+
+    def refused(limit: str) -> None:
+        state = getattr(app.state, "mohe", None)
+        if state is not None:
+            state.metrics.limit_refusals.labels(limit).inc()
+
+    return refused
+
+
+def uvicorn_config(app: FastAPI, settings: Settings, **overrides: Any) -> uvicorn.Config:
+    """The uvicorn Config `mohe serve` (and the live-server tests) run the app under."""
+    limits = ServerLimits.from_settings(settings, refusal_counter(app))
+    http = type("MoheH11Protocol", (GuardedH11Protocol,), {"limits": limits})
+    install_log_filter()
+    options: dict[str, Any] = {
+        "host": settings.host, "port": settings.port, "log_level": settings.log_level,
+        "access_log": False, "lifespan": "on",
+        "ws_max_size": int(settings.stream_max_message_mb * 1024 * 1024),
+        "http": http, "ws": JsonWebSocketProtocol,
+        "h11_max_incomplete_event_size": limits.max_header_bytes,
+        **overrides,
+    }
+    return uvicorn.Config(app, **options)

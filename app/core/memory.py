@@ -1,0 +1,96 @@
+"""Giving memory back to the OS after peaks (glibc), and reading the process's RSS.
+
+A 50 MP decode or a large stream message leaves freed chunks inside glibc's heaps and
+per-thread arenas, and often buffers held only by reference cycles (exception tracebacks);
+without a collection and ``malloc_trim`` the RSS stays at the peak. ``trim_after`` trims
+at most once per ``min_interval_s`` so a busy server does not trim after every frame.
+Outside glibc (musl, macOS) every function here is a no-op.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+
+#: mallopt parameter numbers from glibc's malloc.h.
+_M_ARENA_MAX = -8
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return None
+    try:
+        lib = ctypes.CDLL(name)
+        lib.malloc_trim  # noqa: B018 - glibc only: probe the symbol
+        lib.mallopt  # noqa: B018
+    except (OSError, AttributeError):
+        return None
+    return lib
+
+
+_LIBC = _libc()
+
+
+def malloc_trim() -> bool:
+    """Return free heap pages of every arena to the OS; True when glibc released any."""
+    if _LIBC is None:
+        return False
+    return bool(_LIBC.malloc_trim(0))
+
+
+def limit_arenas(count: int) -> bool:
+    """Cap glibc's malloc arenas (like MALLOC_ARENA_MAX): fewer arenas, less memory kept
+    per decode thread. Returns False where unsupported."""
+    if _LIBC is None:
+        return False
+    return bool(_LIBC.mallopt(_M_ARENA_MAX, int(count)))
+
+
+def rss_bytes(pid: int | None = None) -> int:
+    """Resident set size of a process (default: this one) in bytes, from /proc; 0 elsewhere."""
+    try:
+        with open(f"/proc/{pid or os.getpid()}/statm", encoding="ascii") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+class Trimmer:
+    """Trims after peaks, off the hot path: requests call ``note_peak`` after a large frame
+    or message; ``run`` (a background task) trims once per ``interval_s`` when one was noted.
+    """
+
+    def __init__(self, *, enabled: bool = True, interval_s: float = 2.0) -> None:
+        self.enabled = enabled and _LIBC is not None
+        self.interval_s = interval_s
+        self.trims = 0
+        self._dirty = False
+
+    def note_peak(self) -> None:
+        """Something large was freed (or is about to be): trim at the next tick."""
+        self._dirty = True
+
+    def trim_if_noted(self) -> bool:
+        """Trim now if a peak was noted since the last trim; True when it trimmed."""
+        if not (self.enabled and self._dirty):
+            return False
+        self._dirty = False
+        self.trims += 1
+        # Buffers of a closed connection or a failed frame often sit in reference cycles
+        # (an exception's traceback and its frames): measured, a 19 MB message flood kept
+        # +170 MB through malloc_trim alone and went back below its start after a collection.
+        gc.collect()
+        malloc_trim()
+        return True
+
+    async def run(self) -> None:
+        """Forever: every ``interval_s``, trim in a worker thread if a peak was noted."""
+        import asyncio
+
+        while self.enabled:
+            await asyncio.sleep(self.interval_s)
+            if self._dirty:
+                await asyncio.to_thread(self.trim_if_noted)

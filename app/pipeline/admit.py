@@ -1,0 +1,154 @@
+"""Admission: what a frame will cost, refused from its header before any pixel is decoded.
+
+Every check here reads only the encoded header (format, stored size, EXIF orientation) and
+the camera's profile and detector plan, so it costs microseconds whatever the frame claims.
+Order: smallest side, decoded pixels, orientation, aspect ratio, detector work.
+
+Orientation: a camera profile describes the sensor's pixel grid (K, distortion, ground and
+ROI are in stored pixels). A frame whose EXIF tag asks a viewer to turn it is refused (422
+``exif_orientation``) by default, or, with ``MOHE_EXIF_ORIENTATION=sensor``, measured as
+stored. It is never turned: turning the pixels without turning the profile is what made the
+paper's walker 1.37 m instead of 1.84 m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
+
+import orjson
+
+from app.core.errors import ImageError, InvalidOption, PayloadTooLarge
+from app.pipeline.decode import MIN_SIDE_PX, ORIENTATIONS, ImageHeader, read_header
+
+if TYPE_CHECKING:
+    from app.detection.detector import InputPlan
+    from app.geometry.profile import CameraProfile
+    from app.pipeline.estimate import DetectorLike
+    from app.pipeline.options import EstimateOptions
+
+
+@dataclass(frozen=True)
+class FrameLimits:
+    """What one frame may cost: decoded pixels, detector input pixels, the EXIF policy."""
+
+    max_pixels: int
+    max_work_px: int
+    exif_orientation: Literal["refuse", "sensor"] = "refuse"
+
+
+def _input_mode(profile: CameraProfile, options: EstimateOptions) -> str | None:
+    if options.input_mode is not None:
+        return options.input_mode
+    return profile.detector.input_mode if profile.detector is not None else None
+
+
+def admit(
+    header: ImageHeader,
+    profile: CameraProfile,
+    detector: DetectorLike,
+    options: EstimateOptions,
+    limits: FrameLimits,
+) -> InputPlan:
+    """The detector input this frame will get, or the error that refuses it.
+
+    Raises ImageError 400 (zero size), 422 (image_too_small, exif_orientation),
+    PayloadTooLarge 413 (too_many_pixels, over_work_budget), InvalidOption 422 (aspect
+    ratio not the camera's, an input mode this model cannot run).
+    """
+    fmt, width, height = header.format, header.width, header.height
+    if width <= 0 or height <= 0:
+        raise ImageError(f"{fmt} header declares a zero-sized image ({width}×{height})")
+    if width < MIN_SIDE_PX or height < MIN_SIDE_PX:
+        raise ImageError(
+            f"image is {width}×{height} px; frames must be at least {MIN_SIDE_PX} px on each side",
+            code="image_too_small", status=422,
+        )
+    if width * height > limits.max_pixels:
+        raise PayloadTooLarge(
+            f"image is {width}×{height} = {width * height} pixels; the limit is "
+            f"{limits.max_pixels} (MOHE_MAX_PIXELS)",
+            code="too_many_pixels",
+        )
+    if header.orientation not in (None, 1) and limits.exif_orientation == "refuse":
+        turn = ORIENTATIONS.get(header.orientation, "unknown")
+        raise ImageError(
+            f"the {fmt} carries EXIF orientation {header.orientation} ({turn}); camera "
+            f"profiles describe the sensor's pixel grid, so frames are measured as stored and "
+            "never turned: send the stored pixels without the tag (or with orientation 1), or "
+            "run the service with MOHE_EXIF_ORIENTATION=sensor to measure them as stored",
+            code="exif_orientation", status=422,
+        )
+    if (width, height) != tuple(profile.image_size):
+        try:
+            profile.geometry().scaled_to(width, height)
+        except ValueError as exc:
+            raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
+    try:
+        plan = detector.plan(width, height, _input_mode(profile, options))
+    except ValueError as exc:
+        raise InvalidOption(str(exc)) from exc
+    if plan.pixels > limits.max_work_px:
+        shape = f"{plan.batch} input(s) of {plan.width_px}×{plan.height_px}"
+        raise PayloadTooLarge(
+            f"a {width}×{height} frame in {plan.mode} mode is {shape} = "
+            f"{plan.pixels / 1e6:.1f} M detector input pixels; the limit is "
+            f"{limits.max_work_px / 1e6:.1f} M (MOHE_MAX_WORK_MPX): send a smaller frame or "
+            "use input_mode=tiles or fixed",
+            code="over_work_budget",
+        )
+    return plan
+
+
+def admit_bytes(
+    data: bytes,
+    profile: CameraProfile,
+    detector: DetectorLike,
+    options: EstimateOptions,
+    limits: FrameLimits,
+) -> InputPlan:
+    """`admit` on the header of encoded bytes (400 when they are not an image)."""
+    return admit(read_header(data), profile, detector, options, limits)
+
+
+def cap_objects(body: dict[str, Any], max_objects: int) -> int:
+    """Keep the ``max_objects`` most confident objects of a result body, in their order.
+
+    Returns how many were left out (also written to ``body["objects_omitted"]`` when > 0).
+    """
+    objects: list[dict[str, Any]] = body.get("objects", [])
+    omitted = len(objects) - max_objects
+    if omitted <= 0:
+        return 0
+    ranked = sorted(range(len(objects)), key=lambda i: -float(objects[i].get("confidence", 0)))
+    keep = sorted(ranked[:max_objects])
+    body["objects"] = [objects[i] for i in keep]
+    body["objects_omitted"] = body.get("objects_omitted", 0) + omitted
+    return omitted
+
+
+def result_header(body: dict[str, Any], max_bytes: int) -> tuple[str, int]:
+    """The X-Mohe-Result header value, at most ``max_bytes``: the least confident objects
+    are left out (and counted in ``objects_omitted``) until it fits.
+
+    Returns (header value, objects left out to make it fit).
+    """
+    text = orjson.dumps(body).decode()
+    if len(text) <= max_bytes:
+        return text, 0
+    objects = body.get("objects", [])
+    lo, hi = 0, len(objects)  # largest kept count that fits, by bisection
+    fitted = dict(body, objects=[])
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        trial = dict(body)
+        cap_objects(trial, mid)
+        if len(orjson.dumps(trial)) <= max_bytes:
+            lo, fitted = mid, trial
+        else:
+            hi = mid - 1
+    if lo == 0:
+        fitted = dict(body, objects=[])
+        fitted["objects_omitted"] = body.get("objects_omitted", 0) + len(objects)
+    text = orjson.dumps(fitted).decode()
+    return text, len(objects) - lo
