@@ -16,6 +16,7 @@ from support import make_settings, serving
 
 from app.api.app import create_app
 from app.api.guard import StreamSlots, TooManyStreams
+from app.calibration.store import save_profile
 from app.core.inflight import PixelBudget, run_to_completion
 from app.detection.detector import Detector
 
@@ -102,7 +103,7 @@ def test_stream_slots_per_address_then_overall() -> None:
 def broken_folder(tmp_path: Path) -> Path:
     folder = tmp_path / "profiles"
     folder.mkdir()
-    scene_profile().save(folder / "scene.json")
+    save_profile(scene_profile(), folder / "scene.json")
     (folder / "broken.json").write_text("[1, 2]")  # valid JSON, not a profile object
     return folder
 

@@ -37,6 +37,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from app.api.app import create_app
+from app.calibration.store import save_profile
 from app.core.config import Settings
 from app.detection.detector import Detector
 from app.geometry.profile import CameraProfile
@@ -87,8 +88,8 @@ def counted_detector(nanodet_path: Path) -> tuple[Detector, WorkLog]:
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path: Path = tmp_path_factory.mktemp("calibrations")
-    scene_profile().save(path / "scene.json")
-    panorama_profile().save(path / "pano.json")
+    save_profile(scene_profile(), path / "scene.json")
+    save_profile(panorama_profile(), path / "pano.json")
     return path
 
 

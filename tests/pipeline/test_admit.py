@@ -16,7 +16,7 @@ from app.core.errors import ImageError, InvalidOption, PayloadTooLarge
 from app.detection.detector import Detector
 from app.pipeline.admit import FrameLimits, admit, cap_objects, result_header
 from app.pipeline.decode import ImageHeader, decode_image, read_header
-from app.pipeline.estimate import EstimateOptions
+from app.pipeline.options import EstimateOptions
 
 FRAME = cv2.GaussianBlur(
     np.random.default_rng(5).integers(0, 255, (90, 160, 3), dtype=np.uint8), (5, 5), 0
