@@ -8,6 +8,7 @@ each, the server must still answer /healthz and measure a valid frame.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import socket
@@ -414,21 +415,19 @@ def test_streams_per_client_and_overall_are_limited_at_the_handshake(
     server: str, http: httpx.Client, valid_jpeg: bytes
 ) -> None:
     per_client = LIMITS["max_streams_per_client"]
-    held = [_ws(server) for _ in range(per_client)]
-    try:
+    with contextlib.ExitStack() as held:
+        for _ in range(per_client):
+            held.enter_context(_ws(server))
         with pytest.raises(InvalidStatus) as info:
-            _ws(server)
+            held.enter_context(_ws(server))
         assert info.value.response.status_code == 429
         assert json.loads(info.value.response.body)["error"] == "too_many_streams_per_client"
         # Another address may still open one, until the overall limit.
-        held.append(_ws(server, "127.0.0.2"))
+        held.enter_context(_ws(server, "127.0.0.2"))
         with pytest.raises(InvalidStatus) as info:
-            _ws(server, "127.0.0.3")
+            held.enter_context(_ws(server, "127.0.0.3"))
         assert info.value.response.status_code == 503
         assert "MOHE_MAX_STREAMS" in json.loads(info.value.response.body)["detail"]
-    finally:
-        for ws in held:
-            ws.close()
     time.sleep(0.3)
     with _ws(server) as ws:  # slots are given back on close
         ws.send(valid_jpeg)
