@@ -25,6 +25,7 @@ from urllib.parse import quote, urlencode
 import httpx
 from websockets.asyncio.client import ClientConnection as AsyncConnection
 from websockets.asyncio.client import connect as async_connect
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from app.schemas import CameraList, CameraSummary, EstimateResponse, StreamResult
@@ -75,6 +76,22 @@ def _check(response: httpx.Response) -> httpx.Response:
     except (ValueError, AttributeError):
         code, detail = "http_error", response.text[:200]
     raise MoheAPIError(response.status_code, code, detail)
+
+
+@contextmanager
+def _handshake_errors() -> Iterator[None]:
+    """A WebSocket refused at its handshake (API key, stream limits) as a MoheAPIError with
+    the server's JSON error body."""
+    try:
+        yield
+    except InvalidStatus as exc:
+        response = exc.response
+        try:
+            body = json.loads(bytes(response.body))
+            code, detail = str(body.get("error")), str(body.get("detail"))
+        except (ValueError, AttributeError):
+            code, detail = "http_error", bytes(response.body)[:200].decode("latin-1")
+        raise MoheAPIError(response.status_code, code, detail) from exc
 
 
 def _headers(api_key: str | None) -> dict[str, str]:
@@ -300,8 +317,11 @@ class MoheClient(_API):
     def stream(self, *, camera: str | None = None, **options: Any) -> Iterator[StreamSession]:
         """A /stream session; options (conf, classes, method, input_mode, sigma_px,
         wait_for_ack) go first, as JSON."""
-        with connect(_ws_url(self.base_url, camera), additional_headers=_headers(self.api_key),
-                     max_size=None) as ws:
+        with (
+            _handshake_errors(),
+            connect(_ws_url(self.base_url, camera), additional_headers=_headers(self.api_key),
+                    max_size=None) as ws,
+        ):
             if (first := _stream_options(options)) is not None:
                 ws.send(first)
             yield StreamSession(ws)
@@ -348,8 +368,10 @@ class AsyncMoheClient(_API):
     async def stream(self, *, camera: str | None = None,
                      **options: Any) -> AsyncIterator[AsyncStreamSession]:
         """A /stream session; options go first, as JSON (see MoheClient.stream)."""
-        async with async_connect(_ws_url(self.base_url, camera),
-                                 additional_headers=_headers(self.api_key), max_size=None) as ws:
-            if (first := _stream_options(options)) is not None:
-                await ws.send(first)
-            yield AsyncStreamSession(ws)
+        with _handshake_errors():
+            async with async_connect(_ws_url(self.base_url, camera),
+                                     additional_headers=_headers(self.api_key),
+                                     max_size=None) as ws:
+                if (first := _stream_options(options)) is not None:
+                    await ws.send(first)
+                yield AsyncStreamSession(ws)

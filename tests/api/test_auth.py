@@ -21,6 +21,7 @@ from websockets.sync.client import connect
 
 from app.api.app import create_app
 from app.calibration.store import save_profile
+from app.client import MoheAPIError, MoheClient
 from app.detection.detector import Detector
 
 KEY = "k3y-for-the-tests-0123456789"
@@ -178,3 +179,13 @@ def test_the_key_never_reaches_the_logs(
     )
     assert "request_id=" in text  # the request log was captured, so its absence means something
     assert KEY not in text and WRONG not in text
+
+
+def test_the_client_reports_a_refused_stream_as_an_api_error(server: str) -> None:
+    with (
+        pytest.raises(MoheAPIError) as info,
+        MoheClient(server, api_key=WRONG) as client,
+        client.stream(camera="scene"),
+    ):
+        pass
+    assert info.value.status == 401 and info.value.code == "unauthorized"
