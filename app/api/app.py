@@ -22,7 +22,7 @@ from app.api.observe import ObserveMiddleware
 from app.api.routes import cameras, estimate, health, stream
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError, error_body, validation_detail
-from app.core.memory import Trimmer
+from app.core.memory import TRIMMER
 from app.core.metrics import Metrics
 from app.pipeline.service import DetectorLoader, MeasureService, load_detector
 
@@ -88,7 +88,6 @@ def create_app(
     settings = settings or get_settings()
     holder: dict[str, MeasureService] = {}
     prepared = service
-    trimmer = Trimmer(enabled=settings.malloc_trim)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -99,7 +98,8 @@ def create_app(
         warming = asyncio.get_running_loop().run_in_executor(service.executor, service.warm_up)
         url = f"http://{settings.host}:{settings.port}"
         warming.add_done_callback(functools.partial(_report_warm_up, url))
-        trimming = asyncio.create_task(trimmer.run())  # RSS back to the OS after peaks
+        TRIMMER.enabled = settings.malloc_trim and TRIMMER.supported
+        trimming = asyncio.create_task(TRIMMER.run())  # RSS back to the OS after peaks
         try:
             yield
         finally:
@@ -126,9 +126,7 @@ def create_app(
 
     app.add_middleware(ObserveMiddleware, metrics=current_metrics)
     # Outermost: HEAD as GET, WebSocket admission and limits before anything else runs.
-    app.add_middleware(
-        GuardMiddleware, settings=settings, metrics=current_metrics, trimmer=trimmer
-    )
+    app.add_middleware(GuardMiddleware, settings=settings, metrics=current_metrics)
 
     @app.exception_handler(MoheError)
     async def mohe_error(request: Request, exc: MoheError) -> JSONResponse:

@@ -28,7 +28,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app.api.deps import check_api_key
 from app.core.config import Settings
 from app.core.errors import MoheError, error_body
-from app.core.memory import Trimmer
+from app.core.memory import note_peak
 from app.core.metrics import Metrics
 
 #: Close code for a stream that sent nothing for too long: 4000 + 408 Request Timeout.
@@ -86,12 +86,10 @@ class GuardMiddleware:
         *,
         settings: Settings,
         metrics: Callable[[], Metrics | None],
-        trimmer: Trimmer,
     ) -> None:
         self.app = app
         self.settings = settings
         self.metrics = metrics
-        self.trimmer = trimmer
         self.slots = StreamSlots(settings.max_streams, settings.max_streams_per_client)
 
     def refused(self, limit: str) -> None:
@@ -105,11 +103,6 @@ class GuardMiddleware:
             await self._head(scope, receive, send)
         elif scope["type"] == "websocket":
             await self._websocket(scope, receive, send)
-        elif scope["type"] == "http" and scope["method"] == "POST":
-            try:
-                await self.app(scope, receive, send)
-            finally:
-                self.trimmer.note_peak()  # an upload and its decoded frame were just freed
         else:
             await self.app(scope, receive, send)
 
@@ -179,7 +172,7 @@ class GuardMiddleware:
                     "stream_text_size",
                 )
             if message.get("bytes") is not None and len(message["bytes"]) > 1 << 20:
-                self.trimmer.note_peak()
+                note_peak()
             return message
 
         async def guarded_send(message: Message) -> None:
@@ -190,4 +183,4 @@ class GuardMiddleware:
             await self.app(scope, guarded_receive, guarded_send)
         finally:
             self.slots.give_back(client)
-            self.trimmer.note_peak()
+            note_peak()  # its buffers (up to MOHE_STREAM_MAX_MESSAGE_MB each) are freed now

@@ -37,21 +37,24 @@ async def run_to_completion(executor: Executor | None, fn: Callable[[], T]) -> T
 class PixelBudget:
     """Decoded pixels in flight, at most ``capacity``: with MOHE_MAX_PIXELS as capacity a
     50 MP frame is decoded alone, while ordinary frames are limited by the frame count only.
-    A frame's pixels count from before its decode until its result is built."""
+    A frame's pixels count from before its decode until its result is built. Waiters are
+    served in arrival order, so a stream of small frames cannot starve a large one."""
 
     def __init__(self, capacity: int) -> None:
         self.capacity = capacity
         self.used = 0
         self._changed = asyncio.Event()
+        self._turn = asyncio.Lock()
 
     @contextlib.asynccontextmanager
     async def hold(self, pixels: int) -> AsyncIterator[None]:
         """Wait until ``pixels`` fit (a frame over the capacity waits for an empty budget)."""
         pixels = min(pixels, self.capacity)
-        while self.used + pixels > self.capacity:
-            self._changed.clear()
-            await self._changed.wait()
-        self.used += pixels
+        async with self._turn:  # first come, first served: small frames never overtake
+            while self.used + pixels > self.capacity:
+                self._changed.clear()
+                await self._changed.wait()
+            self.used += pixels
         try:
             yield
         finally:

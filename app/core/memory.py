@@ -1,18 +1,19 @@
-"""Giving memory back to the OS after peaks (glibc), and reading the process's RSS.
+"""Giving memory back to the OS after peaks (glibc).
 
 A 50 MP decode or a large stream message leaves freed chunks inside glibc's heaps and
 per-thread arenas, and often buffers held only by reference cycles (exception tracebacks);
-without a collection and ``malloc_trim`` the RSS stays at the peak. ``trim_after`` trims
-at most once per ``min_interval_s`` so a busy server does not trim after every frame.
+without a collection and ``malloc_trim`` the RSS stays at the peak. Code that did large work
+calls `note_peak`; the process's `TRIMMER` (run by the app's lifespan) collects and trims at
+most once per tick, only after such a note, so ordinary traffic never pays for a collection.
 Outside glibc (musl, macOS) every function here is a no-op.
 """
 
 from __future__ import annotations
 
+import asyncio
 import ctypes
 import ctypes.util
 import gc
-import os
 
 #: mallopt parameter numbers from glibc's malloc.h.
 _M_ARENA_MAX = -8
@@ -49,22 +50,14 @@ def limit_arenas(count: int) -> bool:
     return bool(_LIBC.mallopt(_M_ARENA_MAX, int(count)))
 
 
-def rss_bytes(pid: int | None = None) -> int:
-    """Resident set size of a process (default: this one) in bytes, from /proc; 0 elsewhere."""
-    try:
-        with open(f"/proc/{pid or os.getpid()}/statm", encoding="ascii") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError, IndexError):
-        return 0
-
-
 class Trimmer:
     """Trims after peaks, off the hot path: requests call ``note_peak`` after a large frame
     or message; ``run`` (a background task) trims once per ``interval_s`` when one was noted.
     """
 
     def __init__(self, *, enabled: bool = True, interval_s: float = 2.0) -> None:
-        self.enabled = enabled and _LIBC is not None
+        self.supported = _LIBC is not None
+        self.enabled = enabled and self.supported
         self.interval_s = interval_s
         self.trims = 0
         self._dirty = False
@@ -88,9 +81,18 @@ class Trimmer:
 
     async def run(self) -> None:
         """Forever: every ``interval_s``, trim in a worker thread if a peak was noted."""
-        import asyncio
-
         while self.enabled:
             await asyncio.sleep(self.interval_s)
             if self._dirty:
                 await asyncio.to_thread(self.trim_if_noted)
+
+
+#: One per process: what it trims (the C heap) is the process's.
+TRIMMER = Trimmer()
+#: Frames at least this large (decoded pixels) note a peak: 4 MP is 12 MB of BGR.
+PEAK_FRAME_PX = 4_000_000
+
+
+def note_peak() -> None:
+    """Ask the process's trimmer to trim at its next tick (cheap; call after large work)."""
+    TRIMMER.note_peak()

@@ -41,6 +41,7 @@ from app.core.errors import (
     validation_detail,
 )
 from app.core.inflight import PixelBudget, run_to_completion
+from app.core.memory import PEAK_FRAME_PX, note_peak
 from app.core.metrics import Metrics
 from app.detection.types import Detections
 from app.geometry.profile import CameraProfile
@@ -460,7 +461,10 @@ class MeasureService:
         self.check(entry, options)
         header = read_header(data)
         self.admit(header, entry, options)
-        async with self.pixels.hold(header.width * header.height), self.admission:
+        pixels = header.width * header.height
+        if pixels >= PEAK_FRAME_PX or len(data) >= 1 << 20:
+            note_peak()  # trimmed (at the next tick) once this frame is freed
+        async with self.pixels.hold(pixels), self.admission:
             start = time.perf_counter()
             bgr, decode_ms = await run_to_completion(
                 None, functools.partial(self._decode, data)

@@ -78,9 +78,10 @@ def test_pixel_budget_lets_one_huge_frame_in_at_a_time() -> None:
         return order
 
     order = asyncio.run(scenario())
-    # The small one fits beside the first huge frame; the second huge one waits for it.
+    # The second huge frame waits for the first; the small one, though it would fit, waits
+    # its turn behind it (first come, first served: no starving the large one).
     assert order.index("b in") > order.index("a out")
-    assert order.index("small in") < order.index("a out")
+    assert order.index("small in") > order.index("b in")
 
 
 def test_stream_slots_per_address_then_overall() -> None:
