@@ -17,6 +17,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import __version__
+from app.api.guard import GuardMiddleware
 from app.api.latest_frames import LatestFrames
 from app.api.observe import ObserveMiddleware
 from app.api.routes import (
@@ -33,6 +34,7 @@ from app.api.tickets import TicketBook
 from app.calibration.session import CalibrationSessions
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError, error_body, validation_detail
+from app.core.memory import TRIMMER
 from app.core.metrics import Metrics
 from app.pipeline.service import DetectorLoader, MeasureService, load_detector
 
@@ -112,9 +114,12 @@ def create_app(
         warming = asyncio.get_running_loop().run_in_executor(service.executor, service.warm_up)
         url = f"http://{settings.host}:{settings.port}"
         warming.add_done_callback(functools.partial(_report_warm_up, url))
+        TRIMMER.enabled = settings.malloc_trim and TRIMMER.supported
+        trimming = asyncio.create_task(TRIMMER.run())  # RSS back to the OS after peaks
         try:
             yield
         finally:
+            trimming.cancel()
             service.close()
 
     app = FastAPI(
@@ -136,6 +141,11 @@ def create_app(
         return service.metrics if service is not None else None
 
     app.add_middleware(ObserveMiddleware, metrics=current_metrics)
+    # Outermost: HEAD as GET, WebSocket admission and limits before anything else runs.
+    tickets = TicketBook()  # the guard redeems browser sockets' single-use tickets
+    app.add_middleware(
+        GuardMiddleware, settings=settings, metrics=current_metrics, tickets=tickets
+    )
 
     @app.exception_handler(MoheError)
     async def mohe_error(request: Request, exc: MoheError) -> JSONResponse:
@@ -152,7 +162,9 @@ def create_app(
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        return _error(exc.status_code, code, str(exc.detail))
+        response = _error(exc.status_code, code, str(exc.detail))
+        response.headers.update(exc.headers or {})  # Allow on a 405 (RFC 9110 §15.5.6)
+        return response
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, exc: Exception) -> JSONResponse:
@@ -169,6 +181,6 @@ def create_app(
     app.include_router(web.router)
     app.include_router(web.pages)
     app.mount("/ui", web.UiFiles(directory=web.STATIC), name="ui")
-    app.state.tickets = TicketBook()
+    app.state.tickets = tickets
     app.state.frames = LatestFrames()
     return app

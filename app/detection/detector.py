@@ -67,10 +67,16 @@ UInt8Image = npt.NDArray[np.uint8]
 _DEFAULT_DYNAMIC_SIZE_PX = 640
 _EDGE_MARGIN_PX = 8.0  # model-input px: a box this close to an interior tile edge is cut
 _BUFFER_SHAPES = 8  # input shapes kept in the pool (native mode sees ever new frame sizes)
+_MAX_POOLED_BYTES = 64 << 20  # canvas (3 B/px) + tensor (12 B/px) of one pooled pair
 #: Smallest object height (model-input px) the whole-frame pass finds reliably. Measured on
 #: the bench scene (bench._frames, a person ahead of a 1280x720 camera, fixed mode): found
 #: at 47, 41, 36, 32 and 28 px (confidence 0.36 at 28), missed at 24 and 20 px.
 RELIABLE_HEIGHT_PX = 32
+#: Candidates kept for NMS and tile merging, best scores first (NanoDet's own nms_pre is
+#: 1000 per image). Without it conf=0 sent every anchor of every tile into the merge: on
+#: one 1280x720 noise frame (9 tiles) 1.6 s of postprocess, with it 45 ms (timings_ms of
+#: Detector.detect, 2 shared cores).
+MAX_CANDIDATES = 2000
 
 
 @dataclass(frozen=True)
@@ -86,6 +92,21 @@ class ModelInfo:
     dynamic_hw: bool = False
     dynamic_batch: bool = False
     stride: int = 32
+
+
+@dataclass(frozen=True)
+class InputPlan:
+    """What one ``detect`` call feeds the session: ``batch`` inputs of height × width px."""
+
+    mode: str
+    batch: int
+    height_px: int
+    width_px: int
+
+    @property
+    def pixels(self) -> int:
+        """Model-input pixels of the whole batch: the work the session does, roughly."""
+        return self.batch * self.height_px * self.width_px
 
 
 @dataclass(frozen=True)
@@ -412,6 +433,24 @@ class Detector:
         )
         return TileGrid(rects.astype(np.int64), interior, model_px)
 
+    def plan(self, width: int, height: int, input_mode: str | None = None) -> InputPlan:
+        """The session input a width × height frame would get, computed from the size alone
+        (no pixel touched), so a frame can be refused before it is decoded. Raises
+        ValueError for a mode this model cannot run."""
+        mode = _check_mode(input_mode or self.input_mode, self.info)
+        if mode == "fixed":
+            return InputPlan(mode, 1, *self._fixed_hw)
+        if mode == "native":
+            s = self.info.stride
+            return InputPlan(mode, 1, math.ceil(height / s) * s, math.ceil(width / s) * s)
+        if mode == "guided":
+            # At most native-resolution tiles over the whole frame plus the whole-frame pass;
+            # the camera's band (app.pipeline.guided) only ever runs fewer.
+            side = min(self._fixed_hw)
+            tiles = math.ceil(width / side) * math.ceil(height / side)
+            return InputPlan(mode, tiles + 1, *self._fixed_hw)
+        return InputPlan(mode, self.tile_batch(width, height), *self._fixed_hw)
+
     def tile_batch(self, width: int, height: int) -> int:
         """How many model inputs ``tiles`` mode runs for a width x height frame."""
         grid, whole_pass = self._tile_plan(width, height)
@@ -468,6 +507,9 @@ class Detector:
         guided: bool = False,
     ) -> Detections:
         """Candidates (input px, per batch item) -> merged Detections in frame px."""
+        if len(cand) > MAX_CANDIDATES:
+            top = np.argpartition(-cand.score, MAX_CANDIDATES - 1)[:MAX_CANDIDATES]
+            cand = Candidates(cand.batch[top], cand.xyxy[top], cand.score[top], cand.class_id[top])
         b = cand.batch
         xyxy = boxes_to_frame(cand.xyxy, placements, b)
         xyxy = np.clip(xyxy, 0, np.array([width, height, width, height], np.float32))
@@ -537,6 +579,8 @@ class BufferPool:
         """Return pairs for reuse; beyond the bounds they are left to the collector."""
         with self._lock:
             for canvas, tensor in pairs:
+                if canvas.nbytes + tensor.nbytes > _MAX_POOLED_BYTES:
+                    continue  # a large native frame: freed (and trimmed) now, not kept for ever
                 key = (canvas.shape[0], canvas.shape[1], canvas.shape[2])
                 if key not in self._free and len(self._free) >= self._shapes:
                     self._free.pop(next(iter(self._free)))  # native mode on ever new sizes
