@@ -1,0 +1,297 @@
+"""One pulled source: a reader thread that keeps a source open, and hands the newest frame
+to the one consumer that asks for it.
+
+States (`SourceStatus.state`):
+
+* ``connecting`` — opening the source for the first time;
+* ``live`` — frames are arriving;
+* ``reconnecting`` — the source was live and was lost; the next attempt comes after a
+  capped exponential backoff (``reason`` says what failed, ``retry_in_s`` when);
+* ``error`` — the source could not be opened (``reason`` says why); retried with the same
+  backoff, except for a URL that can never work (an unsupported scheme, ``retry_in_s`` null);
+* ``stopped`` — the worker was stopped (camera removed, service shutting down), or a file
+  without ``loop`` reached its end.
+
+Latest frame wins: the reader decodes (`Capture.grab`) every frame so that a live stream
+never lags in its buffers, and converts (`Capture.retrieve`) only a frame the consumer is
+waiting for; every other frame read is counted as skipped. A file is played at its own
+frame rate, as a camera would deliver it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from app.sources.capture import Backend, Capture, SourceUnavailable, open_capture
+from app.sources.url import mask_url, source_kind
+
+log = logging.getLogger("mohe.sources")
+
+SourceState = Literal["connecting", "live", "reconnecting", "stopped", "error"]
+#: Played when a file does not say its frame rate.
+_FALLBACK_FILE_FPS = 25.0
+
+
+@dataclass(frozen=True)
+class SourceFrame:
+    """One decoded frame: BGR (H, W, 3) uint8, wall-clock ``time_s`` (epoch seconds) when it
+    was read, ``media_time_s`` its time in the source, ``index`` its number among frames read."""
+
+    bgr: npt.NDArray[np.uint8]
+    time_s: float
+    media_time_s: float
+    index: int
+
+
+@dataclass(frozen=True)
+class Backoff:
+    """Reconnect delays: ``initial_s``, doubled after each failure, at most ``max_s``."""
+
+    initial_s: float = 0.5
+    max_s: float = 30.0
+
+    def delay(self, failures: int) -> float:
+        """Seconds to wait after ``failures`` failures in a row (≥ 1)."""
+        return float(min(self.max_s, self.initial_s * 2.0 ** max(failures - 1, 0)))
+
+
+@dataclass
+class SourceStatus:
+    """What `/cameras/{id}` shows of a source; the URL is masked."""
+
+    url: str
+    state: SourceState = "connecting"
+    reason: str | None = None
+    fps_target: float | None = None
+    frames_read: int = 0
+    frames_measured: int = 0
+    frames_skipped: int = 0
+    last_frame_time: float | None = None
+    reconnects: int = 0
+    retry_in_s: float | None = None
+
+    def as_dict(self) -> dict[str, object]:
+        return dict(vars(self))
+
+
+class FrameSlot:
+    """A one-frame handoff from the reader thread to one asyncio consumer."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._waiter: tuple[asyncio.AbstractEventLoop, asyncio.Future[SourceFrame | None]] | None
+        self._waiter = None
+        self._closed = False
+
+    def wanted(self) -> bool:
+        """Is a consumer waiting for a frame?"""
+        return self._waiter is not None
+
+    def deliver(self, frame: SourceFrame | None) -> bool:
+        """Hand ``frame`` (None: the source stopped) to the waiting consumer, if any."""
+        with self._lock:
+            waiter, self._waiter = self._waiter, None
+            if frame is None:
+                self._closed = True
+        if waiter is None:
+            return False
+        loop, future = waiter
+        try:
+            loop.call_soon_threadsafe(_resolve, future, frame)
+        except RuntimeError:  # the loop is closed: nobody is waiting any more
+            return False
+        return True
+
+    async def next(self) -> SourceFrame | None:
+        """The next frame the reader converts; None once the source has stopped."""
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[SourceFrame | None] = loop.create_future()
+        with self._lock:
+            if self._closed:
+                return None
+            self._waiter = (loop, future)
+        try:
+            return await future
+        finally:
+            with self._lock:
+                if self._waiter is not None and self._waiter[1] is future:
+                    self._waiter = None
+
+
+def _resolve(future: asyncio.Future[SourceFrame | None], frame: SourceFrame | None) -> None:
+    if not future.done():
+        future.set_result(frame)
+
+
+Opener = Callable[[str], Capture]
+
+
+class SourceWorker:
+    """Reads one source in its own thread; `slot.next()` gives the newest frame.
+
+    url: rtsp://, http(s):// or a file path; loop: replay a file from the start at its end;
+    fps: the most frames per second the consumer will ask for (for the status only, the
+    consumer paces itself); timeout_s: open and read timeout; backoff: reconnect delays.
+    """
+
+    def __init__(
+        self,
+        camera_id: str,
+        url: str,
+        *,
+        loop: bool = False,
+        fps: float | None = None,
+        backend: Backend = "opencv",
+        timeout_s: float = 5.0,
+        backoff: Backoff = Backoff(),
+        opener: Opener | None = None,
+    ) -> None:
+        self.camera_id = camera_id
+        self._url = url
+        self.loop = loop
+        self.status = SourceStatus(url=mask_url(url), fps_target=fps)
+        self.slot = FrameSlot()
+        self._backoff = backoff
+        self._opener = opener or (
+            lambda u: open_capture(u, backend=backend, timeout_s=timeout_s)
+        )
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run, name=f"mohe-source-{camera_id}", daemon=True
+        )
+        self._is_file = False
+
+    def start(self) -> SourceWorker:
+        """Start the reader thread (once)."""
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 10.0) -> bool:
+        """Ask the reader to stop and wait for it; True when its thread has ended.
+
+        A read blocked on a silent network source ends within the read timeout.
+        """
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+        self.slot.deliver(None)
+        return not self._thread.is_alive()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def count_measured(self) -> None:
+        """The consumer measured a frame it took."""
+        self.status.frames_measured += 1
+
+    def _set(self, state: SourceState, reason: str | None = None) -> None:
+        if state != self.status.state:
+            log.info("camera %s source %s: %s%s", self.camera_id, self.status.url, state,
+                     f" ({reason})" if reason else "")
+        self.status.state = state
+        self.status.reason = reason
+
+    def _run(self) -> None:
+        try:
+            self._is_file = source_kind(self._url) == "file"
+        except ValueError as exc:
+            self._set("error", str(exc))
+            self.slot.deliver(None)
+            return
+        failures = 0
+        ever_live = False
+        try:
+            while not self._stop.is_set():
+                read_any, reason = self._session()
+                if self._stop.is_set():
+                    break
+                if read_any:
+                    ever_live, failures = True, 0
+                    if self._is_file and reason is None:
+                        if not self.loop:
+                            self._set("stopped", "end of file")
+                            return
+                        continue  # loop: reopen at once
+                failures += 1
+                delay = self._backoff.delay(failures)
+                self.status.retry_in_s = round(delay, 3)
+                self._set("reconnecting" if ever_live else "error",
+                          reason or "the stream ended or the connection was lost")
+                self.status.reconnects += 1
+                if self._stop.wait(delay):
+                    break
+                self.status.retry_in_s = None
+        finally:
+            if self.status.state != "stopped":
+                self._set("stopped")
+            self.slot.deliver(None)
+
+    def _session(self) -> tuple[bool, str | None]:
+        """Open the source and read it until it ends, fails or the worker stops.
+
+        Returns (read any frame, why it failed: None for a plain end of stream).
+        """
+        try:
+            capture = self._opener(self._url)
+        except SourceUnavailable as exc:
+            return False, str(exc)
+        except Exception as exc:  # a decoder library error must not end the worker
+            return False, f"cannot open {self.status.url}: {type(exc).__name__}"
+        try:
+            read_any = self._read(capture)
+        except Exception as exc:
+            log.warning("camera %s source %s failed while reading", self.camera_id,
+                        self.status.url, exc_info=True)
+            return True, f"read failed: {type(exc).__name__}"
+        finally:
+            capture.release()
+        return read_any, None if read_any else "the source delivered no frame"
+
+    def _read(self, capture: Capture) -> bool:
+        """Read until stopped or the source ends; True when any frame was read."""
+        period = 0.0
+        if self._is_file:
+            period = 1.0 / (capture.native_fps or _FALLBACK_FILE_FPS)
+        read_any = False
+        next_due = time.monotonic()
+        while not self._stop.is_set():
+            media_time = capture.grab()
+            if media_time is None:
+                return read_any
+            now = time.time()
+            status = self.status
+            status.frames_read += 1
+            status.last_frame_time = now
+            if not read_any:
+                read_any = True
+                self._set("live")
+            if self.slot.wanted():
+                try:
+                    bgr = capture.retrieve()
+                except SourceUnavailable:
+                    status.frames_skipped += 1
+                else:
+                    frame = SourceFrame(bgr, now, media_time, status.frames_read)
+                    if not self.slot.deliver(frame):
+                        status.frames_skipped += 1
+            else:
+                status.frames_skipped += 1
+            if period:
+                # Play a file in real time, as a camera would deliver it.
+                next_due += period
+                wait = next_due - time.monotonic()
+                if wait > 0:
+                    self._stop.wait(wait)
+                else:
+                    next_due = time.monotonic()
+        return read_any
