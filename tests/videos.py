@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 import numpy.typing as npt
@@ -13,14 +14,19 @@ from scenes import render_person, scene_profile
 from support import KITTI
 
 
-def write_video(path: Path, frames: Sequence[npt.NDArray[np.uint8]], fps: float) -> Path:
-    """Write BGR frames (H, W, 3) as an MPEG-4 Part 2 file (OpenCV's bundled FFmpeg)."""
+def write_video(path: Path, frames: Sequence[npt.NDArray[np.uint8]], fps: int) -> Path:
+    """Write BGR frames (H, W, 3) as H.264 with PyAV's bundled FFmpeg; 4:4:4 chroma, so that
+    odd sizes (KITTI's 1242×375) keep every row."""
     height, width = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), fps, (width, height))
-    assert writer.isOpened(), f"cannot write {path}"
-    for frame in frames:
-        writer.write(frame)
-    writer.release()
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = width, height, "yuv444p"
+        stream.options = {"crf": "18", "preset": "veryfast"}
+        for frame in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="bgr24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
     return path
 
 

@@ -12,8 +12,10 @@ from app.core.names import INPUT_MODES, METHODS
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("estimate", help="measure the objects in images (no server needed)")
-    p.add_argument("images", nargs="+", type=Path, help="JPEG/PNG/WebP/BMP files")
+    p = sub.add_parser("estimate", help="measure the objects in images or videos (no server "
+                       "needed)")
+    p.add_argument("images", nargs="+", help="JPEG/PNG/WebP/BMP files, video files, or "
+                   "rtsp:// / http(s):// stream URLs (measured with track ids)")
     p.add_argument("--camera", help="camera id (profile file stem) or a profile file path; "
                    "default: the only camera or MOHE_DEFAULT_CAMERA")
     p.add_argument("--calibrations", type=Path, help="profiles folder (MOHE_CALIBRATIONS)")
@@ -27,6 +29,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="write the annotated JPEG (a folder when several images are given)")
     p.add_argument("--json", action="store_true",
                    help="one /estimate response object per image, one per line")
+    p.add_argument("--fps", type=float, help="video: most frames measured per second")
+    p.add_argument("--max-frames", type=int, help="video: stop after this many measured frames")
+    p.add_argument("--tracks-csv", type=Path, metavar="OUT.csv",
+                   help="video: one row per track (id, label, frames, first/last time, "
+                   "settled height and its σ)")
     p.add_argument("--url", help="use a running server instead, e.g. http://127.0.0.1:8000")
     p.add_argument("--api-key", help="API key for --url (or MOHE_API_KEY)")
     p.set_defaults(func=run)
@@ -69,7 +76,7 @@ def _remote(args: argparse.Namespace) -> int:
     many = len(args.images) > 1
     code = 0
     with MoheClient(args.url, api_key=key) as client:
-        for image in args.images:
+        for image in map(Path, args.images):
             try:
                 if args.annotate is not None:
                     jpeg, result = client.estimate_annotated(image, camera=args.camera,
@@ -87,6 +94,7 @@ def _remote(args: argparse.Namespace) -> int:
 
 
 def _local(args: argparse.Namespace) -> int:
+    from app.cli.video import VideoJob, is_video, measure_video
     from app.core.config import Settings
     from app.core.errors import MoheError
     from app.detection.package_models import resolve_model
@@ -109,7 +117,14 @@ def _local(args: argparse.Namespace) -> int:
         return 2
     many = len(args.images) > 1
     code = 0
-    for image in args.images:
+    for target in args.images:
+        if is_video(target):
+            job = VideoJob(service=service, entry=entry, options=options, fps=args.fps,
+                           max_frames=args.max_frames, as_json=args.json,
+                           tracks_csv=args.tracks_csv)
+            code = max(code, measure_video(target, job))
+            continue
+        image = Path(target)
         try:
             measured = service.run(image.read_bytes(), entry, options, annotate=args.annotate
                                    is not None)
@@ -125,4 +140,13 @@ def _local(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    return _remote(args) if args.url else _local(args)
+    if args.url:
+        from app.cli.video import is_video
+
+        videos = [t for t in args.images if is_video(t)]
+        if videos:
+            print(f"mohe: {videos[0]}: videos and streams are measured in process; "
+                  "drop --url", file=sys.stderr)
+            return 2
+        return _remote(args)
+    return _local(args)

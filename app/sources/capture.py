@@ -30,6 +30,8 @@ class Capture(Protocol):
 
     #: The source's own frame rate (frames per second), None when it does not say.
     native_fps: float | None
+    #: Frames in a file, None for a live source or when the container does not say.
+    frame_count: int | None
 
     def grab(self) -> float | None:
         """Decode the next frame; its media time in seconds, None at the end or on a loss."""
@@ -66,7 +68,8 @@ class OpenCVCapture:
             raise SourceUnavailable(f"cannot open {mask_url(url)} (OpenCV FFmpeg backend)")
         fps = float(self._cap.get(cv2.CAP_PROP_FPS))
         self.native_fps = fps if np.isfinite(fps) and 0.5 < fps < 1000 else None
-        self._frame: npt.NDArray[np.uint8] | None = None
+        count = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        self.frame_count = count if count > 0 else None
 
     def grab(self) -> float | None:
         if not self._cap.grab():
@@ -105,6 +108,7 @@ class PyAVCapture:
         stream.thread_type = "AUTO"
         rate = stream.average_rate
         self.native_fps = float(rate) if rate else None
+        self.frame_count = int(stream.frames) or None
         self._frames: Iterator[Any] = self._container.decode(stream)
         self._frame: Any = None
 

@@ -140,7 +140,9 @@ class SourceWorker:
 
     url: rtsp://, http(s):// or a file path; loop: replay a file from the start at its end;
     fps: the most frames per second the consumer will ask for (for the status only, the
-    consumer paces itself); timeout_s: open and read timeout; backoff: reconnect delays.
+    consumer paces itself); timeout_s: open and read timeout; backoff: reconnect delays;
+    max_failures: give up (state ``error``) after this many failed attempts in a row
+    (None: never, as the service does).
     """
 
     def __init__(
@@ -153,6 +155,7 @@ class SourceWorker:
         backend: Backend = "opencv",
         timeout_s: float = 5.0,
         backoff: Backoff = Backoff(),
+        max_failures: int | None = None,
         opener: Opener | None = None,
     ) -> None:
         self.camera_id = camera_id
@@ -164,6 +167,7 @@ class SourceWorker:
         self._opener = opener or (
             lambda u: open_capture(u, backend=backend, timeout_s=timeout_s)
         )
+        self._max_failures = max_failures
         self._stop = threading.Event()
         self._thread = threading.Thread(
             target=self._run, name=f"mohe-source-{camera_id}", daemon=True
@@ -223,16 +227,22 @@ class SourceWorker:
                             return
                         continue  # loop: reopen at once
                 failures += 1
+                reason = reason or "the stream ended or the connection was lost"
+                if self._max_failures is not None and failures >= self._max_failures:
+                    self._set("error", reason)
+                    self.status.retry_in_s = None
+                    return
                 delay = self._backoff.delay(failures)
                 self.status.retry_in_s = round(delay, 3)
-                self._set("reconnecting" if ever_live else "error",
-                          reason or "the stream ended or the connection was lost")
+                self._set("reconnecting" if ever_live else "error", reason)
                 self.status.reconnects += 1
                 if self._stop.wait(delay):
                     break
                 self.status.retry_in_s = None
         finally:
-            if self.status.state != "stopped":
+            if self.status.state != "stopped" and not (
+                self.status.state == "error" and self.status.retry_in_s is None
+            ):
                 self._set("stopped")
             self.slot.deliver(None)
 

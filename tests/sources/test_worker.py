@@ -4,6 +4,7 @@ killed and restarted, and sources that cannot work."""
 from __future__ import annotations
 
 import asyncio
+import itertools
 import threading
 import time
 from collections.abc import Callable
@@ -71,7 +72,7 @@ def test_looping_file_replays_past_its_end(clip: Path) -> None:
     assert worker.status.frames_read >= 20 > 12
     # media time goes back to the start when the file loops
     media = [f.media_time_s for f in frames]
-    assert any(b < a for a, b in zip(media, media[1:], strict=False))
+    assert any(b < a for a, b in itertools.pairwise(media))
     assert worker.status.state == "stopped"
     assert not worker.alive
 
@@ -164,7 +165,8 @@ def test_mjpeg_camera_killed_and_restarted_comes_back_live_without_leaks() -> No
             assert worker.status.reason is not None
             read = worker.status.frames_read
             server.start()
-            _wait_for(lambda: worker.status.state == "live" and worker.status.frames_read > read)
+            _wait_for(lambda r=read: worker.status.state == "live"
+                      and worker.status.frames_read > r)
         assert worker.status.reconnects >= 3
         assert _own_threads() == threads_before + 1  # the reader alone
         native_live = process.num_threads()
