@@ -64,6 +64,21 @@ class ErrorResponse(BaseModel):
     detail: str = Field(description="what was wrong and what is allowed")
 
 
+class SourceStatus(BaseModel):
+    """A pulled source's state (app.sources.worker); the URL's password is masked."""
+
+    url: str
+    state: Literal["connecting", "live", "reconnecting", "stopped", "error"]
+    reason: str | None = None
+    fps_target: float | None = None
+    frames_read: int = 0
+    frames_measured: int = 0
+    frames_skipped: int = 0
+    last_frame_time: float | None = Field(None, description="epoch seconds")
+    reconnects: int = 0
+    retry_in_s: float | None = None
+
+
 class CameraSummary(BaseModel):
     id: str
     status: Literal["ready", "error"]
@@ -78,6 +93,7 @@ class CameraSummary(BaseModel):
     frames_processed: int = 0
     frames_dropped: int = 0
     fps_recent: float = Field(0.0, description="frames per second over the last 10 s")
+    source: SourceStatus | None = Field(None, description="the pulled source, if any")
 
 
 class CameraList(BaseModel):

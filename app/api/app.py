@@ -18,8 +18,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import __version__
 from app.api.latest_frames import LatestFrames
+from app.api.live import Live, build_live, watch_sighup
+from app.api.live import close as close_live
 from app.api.observe import ObserveMiddleware
-from app.api.routes import cameras, estimate, geometry, health, stream, web
+from app.api.routes import cameras, estimate, events, geometry, health, manage, stream, web
 from app.api.tickets import TicketBook
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError, error_body, validation_detail
@@ -52,6 +54,18 @@ def _report_warm_up(url: str, future: asyncio.Future[None]) -> None:
         log.error("warm-up failed, the service stays not ready: %s", exc)
     else:
         log.info("mohe ready at %s (API docs at %s/docs)", url, url)
+
+
+async def _start_sources(warming: asyncio.Future[None], live: Live) -> None:
+    """Pulled sources start once the detectors are warm (a failed warm-up starts none)."""
+    try:
+        await warming
+    except Exception:
+        return  # _report_warm_up has said why
+    try:
+        await live.supervisor.sync()
+    except Exception:
+        log.exception("starting the pulled sources failed")
 
 
 def _error(status: int, code: str, detail: str) -> JSONResponse:
@@ -95,13 +109,19 @@ def create_app(
         app.state.mohe = service
         service.add_listener(app.state.frames)
         holder["service"] = service
+        app.state.live = live = build_live(service, settings)
+        live.hub.bind(asyncio.get_running_loop())
         # /healthz answers at once; /readyz says 503 until every session has run once.
         warming = asyncio.get_running_loop().run_in_executor(service.executor, service.warm_up)
         url = f"http://{settings.host}:{settings.port}"
         warming.add_done_callback(functools.partial(_report_warm_up, url))
+        sources = asyncio.create_task(_start_sources(warming, live))
+        watch_sighup(live, service)
         try:
             yield
         finally:
+            sources.cancel()
+            await close_live(live)
             service.close()
 
     app = FastAPI(
@@ -114,8 +134,9 @@ def create_app(
     _offline_docs(app)
     if settings.cors_origins:
         app.add_middleware(
-            CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
-            allow_headers=["*"], expose_headers=["X-Mohe-Result", "X-Request-ID"],
+            CORSMiddleware, allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "PUT", "DELETE"], allow_headers=["*"],
+            expose_headers=["X-Mohe-Result", "X-Request-ID"],
         )
 
     def current_metrics() -> Metrics | None:
@@ -148,7 +169,9 @@ def create_app(
 
     app.include_router(estimate.router)
     app.include_router(stream.router)
+    app.include_router(manage.router)
     app.include_router(cameras.router)
+    app.include_router(events.router)
     app.include_router(health.router)
     app.include_router(geometry.router)
     app.include_router(web.router)

@@ -9,7 +9,6 @@ wins, at most ``--fps`` frames a second, until ``--max-frames`` or Ctrl-C.
 from __future__ import annotations
 
 import asyncio
-import csv
 import json
 import sys
 from collections.abc import Iterator
@@ -21,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.core.errors import MoheError
-from app.events.tracks import TrackLog, TrackRecord
+from app.events.tracks import TrackLog, TrackRecord, tracks_csv
 from app.pipeline.options import EstimateOptions
 from app.pipeline.service import CameraEntry, MeasureService, TrackerLike
 from app.sources.capture import SourceUnavailable, open_capture
@@ -30,8 +29,6 @@ from app.sources.url import mask_url, source_kind
 from app.sources.worker import SourceFrame, SourceWorker
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".webp", ".bmp"})
-TRACK_COLUMNS = ("track_id", "label", "frames", "measured_frames", "first_time_s",
-                 "last_time_s", "height_m", "height_sigma_m", "settled")
 
 def is_video(target: str) -> bool:
     """A URL, or a file whose name is not an image's."""
@@ -130,20 +127,10 @@ class _Run:
 
 
 def write_tracks_csv(path: Path, records: list[TrackRecord]) -> None:
-    """One row per track (TRACK_COLUMNS), in the order the tracks ended."""
+    """One row per track (`TRACK_COLUMNS`), by track id."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="", encoding="utf-8") as f:
-        writer = csv.writer(f)
-        writer.writerow(TRACK_COLUMNS)
-        for record in sorted(records, key=lambda r: r.track_id):
-            d = record.as_dict()
-            writer.writerow([d["track_id"], d["label"], d["frames"], d["measured_frames"],
-                             d["first_time"], d["last_time"], _cell(d["height_m"]),
-                             _cell(d["height_sigma_m"]), str(d["settled"]).lower()])
-
-
-def _cell(value: float | None) -> str:
-    return "" if value is None else f"{value:.4f}"
+    rows = [r.as_dict() for r in sorted(records, key=lambda r: r.track_id)]
+    path.write_text(tracks_csv(rows), encoding="utf-8")
 
 
 def measure_video(target: str, job: VideoJob, out: IO[str] | None = None) -> int:

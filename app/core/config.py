@@ -60,6 +60,13 @@ class Settings(BaseSettings):
     environment: Literal["development", "production"] = "development"
     sigma_px: float = Field(1.0, gt=0)
     stream_max_message_mb: float = Field(20.0, gt=0)
+    source_backend: Literal["opencv", "pyav"] = "opencv"
+    source_timeout_s: float = Field(5.0, gt=0, le=120, description="source open/read timeout")
+    source_retry_max_s: float = Field(30.0, gt=0, description="longest reconnect backoff")
+    events_queue: int = Field(256, ge=1, description="events a consumer may fall behind by")
+    track_history: int = Field(200, ge=1, description="ended tracks kept per camera")
+    mqtt_url: str | None = Field(None, description="mqtt://[user:password@]host[:port]")
+    mqtt_topic_prefix: str = Field("mohe", min_length=1)
 
     @field_validator("cors_origins", "providers", mode="before")
     @classmethod

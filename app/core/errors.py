@@ -7,6 +7,8 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from app.sources.url import mask_text
+
 #: Where FastAPI says a value came from: not part of the field's name for the user.
 _SOURCES = frozenset({"query", "path", "body", "header"})
 _SECRET_WORDS = ("key", "password", "secret", "token")
@@ -108,7 +110,7 @@ def validation_detail(
         message = str(err.get("msg", "invalid")).removeprefix("Value error, ")
         if err.get("type") == "extra_forbidden":
             message = "unknown key" + (f"; allowed: {known}" if known else "")
-        got = repr(err.get("input"))
+        got = mask_text(repr(err.get("input")))
         got = got if len(got) <= 60 else got[:57] + "..."
         if any(word in where.lower() for word in _SECRET_WORDS):
             got = "a hidden value"  # a key or password never reaches a log or a terminal

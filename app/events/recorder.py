@@ -1,37 +1,70 @@
 """From measured frames to events and history: one `EventRecorder` per service.
 
-For every measured frame of every camera (pulled sources, /stream, /estimate) it publishes a
-``frame`` summary, and, for tracked streams, the ``track`` events of its `TrackLog`; it keeps
-the last ``history`` ended tracks of each camera and the latest frame with its result (for
-``latest.jpg``, drawn only when asked). Memory per camera is bounded: ``history`` track
-records, the open tracks of its live streams, and one decoded frame.
+* Every measured frame of a registered camera (pulled sources, /stream, /estimate) reaches
+  `EventRecorder.listener` (a `MeasureService` listener): it publishes a ``frame`` summary
+  and keeps the frame with its result for ``latest.jpg`` (drawn only when asked).
+* Every tracked stream's tracker is wrapped by `EventRecorder.tracking`: each update feeds
+  that stream's `TrackLog`, which publishes the ``track`` events; when the stream ends (its
+  tracker is released) its open tracks end.
+* The last ``history`` ended tracks of each camera are kept for ``/cameras/{id}/tracks``.
+
+Memory per camera is bounded: ``history`` track records, the open tracks of its live
+streams, and one decoded frame.
 """
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
+import weakref
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import numpy.typing as npt
 
 from app.events.hub import EventHub
 from app.events.tracks import SettleRule, TrackLog, TrackRecord
 from app.pipeline.estimate import FrameResult
 
+if TYPE_CHECKING:
+    from app.geometry.profile import CameraProfile
+    from app.pipeline.service import CameraEntry, Measured, TrackerLike
+
+#: The stream whose frame this thread is finishing: the service updates a stream's tracker
+#: and then tells its listeners, on one thread, so the listener can name the stream.
+_current = threading.local()
+
 
 @dataclass
 class CameraHistory:
-    """One camera's recent tracks, open track logs and latest frame."""
+    """One camera's recent tracks, open track logs and latest measured frame."""
 
     ended: deque[TrackRecord]
     logs: dict[str, TrackLog] = field(default_factory=dict)
     seq: int = 0
-    latest_bgr: npt.NDArray[np.uint8] | None = None
-    latest_result: FrameResult | None = None
+    latest: FrameResult | None = None
+
+
+class RecordedTracker:
+    """A stream's tracker whose every update also feeds the recorder (same interface)."""
+
+    def __init__(self, inner: TrackerLike, recorder: EventRecorder, camera: str,
+                 stream: str) -> None:
+        self.inner = inner
+        self.camera = camera
+        self.stream = stream
+        self._recorder = recorder
+        self._max_missed = int(getattr(inner, "max_missed", 5))
+        weakref.finalize(self, recorder.end_stream, camera, stream)
+
+    def update(self, result: FrameResult) -> FrameResult:
+        tracked = self.inner.update(result)
+        self._recorder.track(self.camera, self.stream, tracked, max_missed=self._max_missed)
+        _current.tagged = (id(tracked), self.stream)
+        return tracked
 
 
 class EventRecorder:
@@ -50,6 +83,7 @@ class EventRecorder:
         self.rule = rule or SettleRule()
         self._cameras: dict[str, CameraHistory] = {}
         self._lock = threading.Lock()
+        self._streams = itertools.count(1)
 
     def _camera(self, camera: str) -> CameraHistory:
         entry = self._cameras.get(camera)
@@ -58,35 +92,49 @@ class EventRecorder:
             self._cameras[camera] = entry
         return entry
 
-    def observe(
-        self,
-        camera: str,
-        result: FrameResult,
-        *,
-        stream: str,
-        bgr: npt.NDArray[np.uint8] | None = None,
-        fps: float | None = None,
-        max_missed: int = 5,
-        time_s: float | None = None,
-    ) -> None:
-        """One measured frame of ``camera`` from ``stream`` (``source``, ``stream-N``,
-        ``estimate``); ``bgr`` the frame (H, W, 3) it was measured on, for latest.jpg."""
+    # -- feeding --------------------------------------------------------------------------
+
+    def tracking(
+        self, factory: Callable[[CameraProfile], TrackerLike]
+    ) -> Callable[[CameraProfile], TrackerLike]:
+        """A tracker factory whose trackers report to this recorder, as ``stream-N``."""
+
+        def make(profile: CameraProfile) -> TrackerLike:
+            return self.wrap(factory(profile), profile.id, f"stream-{next(self._streams)}")
+
+        return make
+
+    def wrap(self, tracker: TrackerLike, camera: str, stream: str) -> RecordedTracker:
+        """``tracker`` reporting its tracks as ``stream`` of ``camera``."""
+        return RecordedTracker(tracker, self, camera, stream)
+
+    def listener(self, entry: CameraEntry, measured: Measured) -> None:
+        """The `MeasureService` listener: a frame summary, and the frame for latest.jpg."""
+        result = measured.result
+        tagged = getattr(_current, "tagged", None)
+        stream = tagged[1] if tagged is not None and tagged[0] == id(result) else "estimate"
+        _current.tagged = None
+        now = time.time()
+        with self._lock:
+            history = self._camera(entry.id)
+            history.seq += 1
+            seq = history.seq
+            if result.image_bgr is not None:
+                history.latest = result
+        self.hub.publish(_frame_summary(entry.id, stream, seq, now, result, entry.fps_recent()))
+
+    def track(self, camera: str, stream: str, result: FrameResult, *, max_missed: int = 5,
+              time_s: float | None = None) -> None:
+        """One tracked frame of ``stream``: its track events, ended tracks into history."""
         now = time.time() if time_s is None else time_s
         with self._lock:
             history = self._camera(camera)
-            history.seq += 1
-            seq = history.seq
-            if bgr is not None:
-                history.latest_bgr, history.latest_result = bgr, result
-            events: list[dict[str, Any]] = []
-            if result.track_id is not None:
-                log = history.logs.get(stream)
-                if log is None:
-                    log = TrackLog(camera, stream, max_missed=max_missed, rule=self.rule)
-                    history.logs[stream] = log
-                events, ended = log.update(result, now)
-                history.ended.extend(ended)
-        self.hub.publish(_frame_summary(camera, stream, seq, now, result, fps))
+            log = history.logs.get(stream)
+            if log is None:
+                log = TrackLog(camera, stream, max_missed=max_missed, rule=self.rule)
+                history.logs[stream] = log
+            events, ended = log.update(result, now)
+            history.ended.extend(ended)
         for event in events:
             self.hub.publish(event)
 
@@ -104,33 +152,36 @@ class EventRecorder:
 
     def forget(self, camera: str) -> None:
         """The camera was removed: end its streams and drop its history."""
-        for stream in list(self._cameras.get(camera, CameraHistory(deque())).logs):
+        with self._lock:
+            streams = list(self._cameras[camera].logs) if camera in self._cameras else []
+        for stream in streams:
             self.end_stream(camera, stream)
         with self._lock:
             self._cameras.pop(camera, None)
 
+    # -- reading --------------------------------------------------------------------------
+
     def tracks(self, camera: str) -> list[dict[str, Any]]:
-        """The camera's open tracks then its recent ended ones, newest first, as JSON."""
+        """The camera's open tracks (latest seen first), then its ended ones (latest ended
+        first), as JSON."""
         with self._lock:
             history = self._cameras.get(camera)
             if history is None:
                 return []
             live = [r for log in history.logs.values() for r in log.open.values()]
             records = sorted(live, key=lambda r: r.last_time_s, reverse=True)
-            records += sorted(history.ended, key=lambda r: r.last_time_s, reverse=True)
+            records += reversed(history.ended)  # the last to end first
             return [r.as_dict() for r in records]
 
-    def latest_frame(self, camera: str) -> tuple[npt.NDArray[np.uint8], FrameResult] | None:
-        """The last frame measured for ``camera`` and its result, if any."""
+    def latest(self, camera: str) -> FrameResult | None:
+        """The last frame measured for ``camera`` (with its image), if any."""
         with self._lock:
             history = self._cameras.get(camera)
-            if history is None or history.latest_bgr is None or history.latest_result is None:
-                return None
-            return history.latest_bgr, history.latest_result
+            return history.latest if history is not None else None
 
 
 def _frame_summary(
-    camera: str, stream: str, seq: int, time_s: float, result: FrameResult, fps: float | None
+    camera: str, stream: str, seq: int, time_s: float, result: FrameResult, fps: float
 ) -> dict[str, Any]:
     labels = result.detections.labels
     measured = result.heights.in_roi & np.isfinite(result.heights.height_m)
@@ -140,6 +191,8 @@ def _frame_summary(
         "stream": stream,
         "seq": seq,
         "time": round(time_s, 3),
+        "width": result.width,
+        "height": result.height,
         "objects": len(labels),
         "measured": int(np.count_nonzero(measured)),
         "counts": dict(Counter(labels)),

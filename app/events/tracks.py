@@ -17,8 +17,11 @@ A track *ends* once it has been missing for more frames than the tracker keeps i
 
 from __future__ import annotations
 
+import csv
+import io
 import math
 from collections import Counter, deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -87,6 +90,30 @@ class TrackRecord:
             "settled": self.settled,
             "ended": self.ended,
         }
+
+
+#: The columns of a track table (CSV), the keys of `TrackRecord.as_dict` in order.
+TRACK_COLUMNS = ("camera", "stream", "track_id", "label", "frames", "measured_frames",
+                 "first_time", "last_time", "height_m", "height_sigma_m", "settled", "ended")
+
+
+def tracks_csv(tracks: Iterable[dict[str, Any]]) -> str:
+    """Track dicts (`TrackRecord.as_dict`) as CSV text with a header; empty cells for
+    unknown heights, ``true``/``false`` for flags."""
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(TRACK_COLUMNS)
+    for track in tracks:
+        writer.writerow([_csv_cell(track[c]) for c in TRACK_COLUMNS])
+    return out.getvalue()
+
+
+def _csv_cell(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return str(value)
 
 
 def _rounded(value: float | None) -> float | None:

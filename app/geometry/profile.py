@@ -249,6 +249,28 @@ class Plausibility(BaseModel):
         return value
 
 
+class SourceOptions(BaseModel):
+    """A camera the service pulls frames from (see app.sources).
+
+    url: rtsp://, http(s):// (MJPEG or a video) or a video file path; fps: the most frames
+    per second measured (None: as fast as the pipeline measures); loop: replay a file.
+    """
+
+    model_config = _STRICT
+
+    url: Annotated[str, Field(min_length=1, max_length=2048)]
+    fps: Annotated[float, Field(gt=0, le=120, allow_inf_nan=False)] | None = None
+    loop: bool = False
+
+    @field_validator("url")
+    @classmethod
+    def _check_url(cls, value: str) -> str:
+        from app.sources.url import source_kind
+
+        source_kind(value)  # names an unsupported scheme
+        return value
+
+
 class CameraProfile(BaseModel):
     """One camera: see the module docstring for the file form and Ground for the ground.
 
@@ -256,6 +278,7 @@ class CameraProfile(BaseModel):
     self-intersecting), None = the whole frame. classes: COCO names to measure, None = all.
     confidence: the detector threshold c0. sigma_px: image noise for height_sigma_m.
     plausibility: per-class height ranges and the least box height, over the defaults.
+    source: a camera the service pulls frames from, None for push-only cameras.
     """
 
     model_config = _STRICT
@@ -272,6 +295,7 @@ class CameraProfile(BaseModel):
     detector: DetectorOptions | None = None
     plausibility: Plausibility | None = None
     sigma_px: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 1.0
+    source: SourceOptions | None = None
 
     _geometry: CameraGeometry | None = PrivateAttr(default=None)
 

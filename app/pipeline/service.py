@@ -442,15 +442,16 @@ class MeasureService:
 
     async def run_async(
         self,
-        data: bytes,
+        data: bytes | npt.NDArray[np.uint8],
         entry: CameraEntry,
         options: EstimateOptions,
         *,
         tracker: TrackerLike | None = None,
         annotate: bool = False,
     ) -> Measured:
-        """The service's path for encoded bytes: decode on a worker thread, detect on the
-        inference executor, so one frame's decode overlaps another's session run."""
+        """The service's path for encoded bytes (or a decoded BGR frame, from a pulled
+        source): decode on a worker thread, detect on the inference executor, so one frame's
+        decode overlaps another's session run."""
         self.check(entry, options)
         async with self.admission:
             start = time.perf_counter()

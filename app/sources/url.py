@@ -7,6 +7,7 @@ that leaves this package.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Literal
 from urllib.parse import urlsplit, urlunsplit
@@ -67,3 +68,12 @@ def _mask_parameter(pair: str) -> str:
     if sep and value and name.lower() in _SECRET_PARAMETERS:
         return f"{name}=***"
     return pair
+
+
+_CREDENTIALS_IN_TEXT = re.compile(r"(\b[a-zA-Z][a-zA-Z0-9+.-]*://[^\s:/@'\"]*):[^\s@'\"]*@")
+
+
+def mask_text(text: str) -> str:
+    """``text`` with the password of every ``scheme://user:password@`` in it masked (for
+    messages that quote a whole value, such as a validation error's input)."""
+    return _CREDENTIALS_IN_TEXT.sub(r"\1:***@", text)

@@ -67,7 +67,8 @@ def test_tracks_csv_has_the_settled_height(walk: Path, calibrations: Path, tmp_p
     person = max(rows, key=lambda r: int(r["frames"]))
     assert person["label"] == "person"
     assert int(person["frames"]) == 12
-    assert (float(person["first_time_s"]), float(person["last_time_s"])) == (0.0, 0.44)
+    assert (float(person["first_time"]), float(person["last_time"])) == (0.0, 0.44)
+    assert person["ended"] == "true"
     assert person["settled"] == "true"
     assert float(person["height_m"]) == pytest.approx(1.75, rel=0.05)
     assert 0 < float(person["height_sigma_m"]) < 0.1

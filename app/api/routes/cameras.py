@@ -5,10 +5,11 @@ from __future__ import annotations
 from typing import Any
 
 import orjson
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
 from app.api.deps import Authorized, Service
+from app.api.live import live_of
 from app.api.routes.estimate import ERRORS
 from app.core.errors import MoheError
 from app.pipeline.service import CameraEntry
@@ -22,8 +23,9 @@ class NoResultYet(MoheError):
     code = "no_result_yet"
 
 
-def summarise(entry: CameraEntry) -> CameraSummary:
-    """A camera's profile summary, status and counters."""
+def summarise(entry: CameraEntry, source: dict[str, Any] | None = None) -> CameraSummary:
+    """A camera's profile summary, status and counters; ``source`` its pulled source's
+    status (URL masked), when it has one."""
     profile = entry.profile
     base: dict[str, Any] = {
         "id": entry.id,
@@ -33,6 +35,7 @@ def summarise(entry: CameraEntry) -> CameraSummary:
         "frames_dropped": entry.frames_dropped,
         "fps_recent": entry.fps_recent(),
         "model": entry.model_name,
+        "source": source,
     }
     if profile is not None:
         base.update(
@@ -47,19 +50,20 @@ def summarise(entry: CameraEntry) -> CameraSummary:
 
 
 @router.get("", response_model=CameraList, summary="Every camera with its status")
-async def list_cameras(service: Service) -> CameraList:
+async def list_cameras(request: Request, service: Service) -> CameraList:
+    sources = live_of(request).supervisor
     return CameraList(
         default_camera=service.default_camera,
-        cameras=[summarise(e) for e in service.cameras.values()],
+        cameras=[summarise(e, sources.status(e.id)) for e in service.cameras.values()],
     )
 
 
 @router.get(
     "/{camera_id}", response_model=CameraSummary, responses={404: ERRORS[404]},
-    summary="One camera's profile summary, status, frames processed and recent fps",
+    summary="One camera's profile summary, status, frames processed, recent fps, source",
 )
-async def get_camera(camera_id: str, service: Service) -> CameraSummary:
-    return summarise(service.lookup(camera_id))
+async def get_camera(camera_id: str, request: Request, service: Service) -> CameraSummary:
+    return summarise(service.lookup(camera_id), live_of(request).supervisor.status(camera_id))
 
 
 @router.get(

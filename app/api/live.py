@@ -1,0 +1,104 @@
+"""What runs beside the request path: events, history, pulled sources and MQTT.
+
+`build_live` joins them to a `MeasureService`: the recorder listens to every measured frame
+and wraps every stream's tracker; the supervisor starts each camera's source; the MQTT
+bridge, when ``MOHE_MQTT_URL`` is set, is one more consumer of the events. `reload` is the
+one way cameras change at run time (``POST /cameras/reload``, ``PUT``/``DELETE``, SIGHUP).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+from dataclasses import dataclass, field
+
+from starlette.requests import HTTPConnection
+
+from app.core.config import Settings
+from app.events.hub import EventHub
+from app.events.mqtt import MqttBridge
+from app.events.recorder import EventRecorder
+from app.pipeline.service import LoadReport, MeasureService
+from app.sources.manager import SourceManager
+from app.sources.supervisor import SourceSupervisor
+from app.sources.worker import Backoff
+
+log = logging.getLogger("mohe")
+
+
+@dataclass
+class Live:
+    """The service's event hub, history recorder, source supervisor and MQTT bridge."""
+
+    hub: EventHub
+    recorder: EventRecorder
+    supervisor: SourceSupervisor
+    mqtt: MqttBridge | None = None
+    reloading: asyncio.Lock = field(default_factory=asyncio.Lock)
+
+
+def build_live(service: MeasureService, settings: Settings) -> Live:
+    """Attach events, history and sources to ``service`` (sources start with `start`)."""
+    hub = EventHub(settings.events_queue)
+    recorder = EventRecorder(hub, history=settings.track_history)
+    service.add_listener(recorder.listener)
+    service.tracker_factory = recorder.tracking(service.tracker_factory)
+    manager = SourceManager(
+        backend=settings.source_backend, timeout_s=settings.source_timeout_s,
+        backoff=Backoff(max_s=settings.source_retry_max_s),
+    )
+    mqtt = None
+    if settings.mqtt_url:
+        mqtt = MqttBridge(settings.mqtt_url, prefix=settings.mqtt_topic_prefix)
+        hub.add_sink(mqtt)
+    return Live(hub, recorder, SourceSupervisor(service, manager, recorder), mqtt)
+
+
+async def reload(live: Live, service: MeasureService) -> LoadReport:
+    """Read the calibrations folder again and start/stop sources to match (one at a time)."""
+    async with live.reloading:
+        report = service.reload()
+        await live.supervisor.sync()
+    for camera_id in report.removed:
+        live.recorder.forget(camera_id)
+    log.info("cameras reloaded: %s (added %s, changed %s, removed %s)", report.summary(),
+             list(report.added), list(report.changed), list(report.removed))
+    return report
+
+
+def watch_sighup(live: Live, service: MeasureService) -> bool:
+    """Reload on SIGHUP; False where signals cannot be handled (not the main thread)."""
+    loop = asyncio.get_running_loop()
+
+    def on_hup() -> None:
+        task = loop.create_task(reload(live, service))
+        task.add_done_callback(_log_reload_failure)
+
+    try:
+        loop.add_signal_handler(signal.SIGHUP, on_hup)
+    except (NotImplementedError, RuntimeError, ValueError):
+        return False
+    return True
+
+
+def _log_reload_failure(task: asyncio.Task[LoadReport]) -> None:
+    if not task.cancelled() and task.exception() is not None:
+        log.error("reload on SIGHUP failed: %s", task.exception())
+
+
+async def close(live: Live) -> None:
+    """Stop every source, end the event consumers, say offline on MQTT."""
+    with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+        asyncio.get_running_loop().remove_signal_handler(signal.SIGHUP)
+    await live.supervisor.stop_all()
+    live.hub.close()
+    if live.mqtt is not None:
+        await asyncio.to_thread(live.mqtt.close)
+
+
+def live_of(conn: HTTPConnection) -> Live:
+    """The app's Live (set by the lifespan)."""
+    live: Live = conn.app.state.live
+    return live

@@ -1,0 +1,90 @@
+"""Pulled sources start and stop with their cameras, and measure through the service.
+
+`SourceSupervisor.sync` compares the service's cameras with the sources running: a camera
+whose profile names a ``source`` gets one (restarted when the source changes), a camera
+removed or without a source has its source stopped. Each source frame goes through
+`MeasureService.run_async` with the camera's current entry (so a reloaded profile applies
+at the next frame) and one tracker per source, exactly as a ``/stream`` frame does.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+
+from app.events.recorder import EventRecorder
+from app.pipeline.options import EstimateOptions
+from app.pipeline.service import MeasureService
+from app.sources.manager import Measure, SourceConfig, SourceManager
+from app.sources.url import mask_url
+from app.sources.worker import SourceFrame
+
+log = logging.getLogger("mohe.sources")
+
+#: The stream name of a camera's pulled source in events and track history.
+SOURCE_STREAM = "source"
+
+
+class SourceSupervisor:
+    """The sources of ``service``'s cameras, run by ``manager``, reporting to ``recorder``."""
+
+    def __init__(
+        self, service: MeasureService, manager: SourceManager, recorder: EventRecorder
+    ) -> None:
+        self.service = service
+        self.manager = manager
+        self.recorder = recorder
+
+    def wanted(self) -> dict[str, SourceConfig]:
+        """The source each loaded camera's profile names."""
+        out = {}
+        for camera_id, entry in self.service.cameras.items():
+            source = entry.profile.source if entry.profile is not None else None
+            if source is not None:
+                out[camera_id] = SourceConfig(source.url, source.fps, source.loop)
+        return out
+
+    async def sync(self) -> None:
+        """Start, restart and stop sources to match the cameras (on the event loop)."""
+        wanted = self.wanted()
+        for camera_id in [c for c in list(self.service.cameras) if c not in wanted]:
+            if camera_id in self.manager:
+                await self.manager.stop(camera_id)
+        for camera_id in self.running():
+            if camera_id not in self.service.cameras:
+                await self.manager.stop(camera_id)
+                self.recorder.forget(camera_id)
+        for camera_id, config in wanted.items():
+            current = self.manager.config(camera_id)
+            if current == config:
+                continue
+            if current is not None:
+                await self.manager.stop(camera_id)
+            log.info("camera %s: pulling %s%s", camera_id, mask_url(config.url),
+                     f" at up to {config.fps:g} fps" if config.fps else "")
+            on_stop = functools.partial(self.recorder.end_stream, camera_id, SOURCE_STREAM)
+            self.manager.start(camera_id, config, self._measure(camera_id), on_stop=on_stop)
+
+    def running(self) -> list[str]:
+        return [w.camera_id for w in self.manager.workers()]
+
+    def _measure(self, camera_id: str) -> Measure:
+        service = self.service
+        entry = service.cameras[camera_id]
+        tracker = self.recorder.wrap(service.new_tracker(entry), camera_id, SOURCE_STREAM)
+        options = EstimateOptions()
+
+        async def measure(frame: SourceFrame) -> None:
+            current = service.cameras.get(camera_id)
+            if current is None or current.profile is None:
+                return
+            await service.run_async(frame.bgr, current, options, tracker=tracker)
+
+        return measure
+
+    def status(self, camera_id: str) -> dict[str, object] | None:
+        """The camera's source status (URL masked), None when it has no source."""
+        return self.manager.status(camera_id)
+
+    async def stop_all(self) -> None:
+        await self.manager.stop_all()
