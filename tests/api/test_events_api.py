@@ -1,0 +1,124 @@
+"""WS /events on a real uvicorn: frame summaries for /estimate and /stream, track events
+(started, settled with height and σ, ended), camera filter, refusals."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import httpx
+import pytest
+from fastapi import FastAPI
+from scenes import encode, render_person, scene_profile
+from support import live_server
+from videos import walking_person_frames
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import ClientConnection, connect
+
+
+@pytest.fixture
+def url(app_for: Callable[..., FastAPI]) -> Iterator[str]:
+    with live_server(app_for()) as base:
+        yield base
+
+
+def _events(base: str, query: str = "", **headers: str) -> ClientConnection:
+    ws = connect(base.replace("http://", "ws://") + f"/events{query}", open_timeout=10,
+                 additional_headers=headers or None)
+    return ws
+
+
+def _next(ws: ClientConnection, kind: str, timeout_s: float = 30.0) -> dict[str, Any]:
+    """The next message of type ``kind`` (others skipped)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        message: dict[str, Any] = json.loads(ws.recv(timeout=deadline - time.monotonic()))
+        if message["type"] == kind:
+            return message
+
+
+def test_estimate_frames_are_summarised(url: str) -> None:
+    frame = encode(render_person(scene_profile(), distance_m=8.0, height_m=1.7))
+    with _events(url) as ws:
+        hello = json.loads(ws.recv(timeout=10))
+        assert hello == {"type": "subscribed", "camera": None, "queue_size": 256}
+        body = httpx.post(f"{url}/estimate?camera=scene", content=frame, timeout=60).json()
+        event = _next(ws, "frame")
+    assert event["camera"] == "scene" and event["stream"] == "estimate"
+    assert event["seq"] == 1
+    labels = [o["label"] for o in body["objects"]]
+    assert event["counts"] == {"person": len(labels)} and len(labels) >= 1
+    assert event["objects"] == len(labels)
+    assert event["measured"] == sum(o["height_m"] is not None for o in body["objects"])
+    assert abs(event["time"] - time.time()) < 60
+    assert (event["width"], event["height"]) == (1280, 720)
+
+
+def test_stream_tracks_start_settle_and_end(url: str) -> None:
+    frames = [encode(f) for f in walking_person_frames(8)]
+    track_events: list[dict[str, Any]] = []
+    with _events(url, "?camera=scene") as events:
+        json.loads(events.recv(timeout=10))
+        ws_url = url.replace("http://", "ws://") + "/stream?camera=scene"
+        with connect(ws_url, max_size=None, open_timeout=10) as stream:
+            for jpeg in frames:
+                stream.send(jpeg)
+                json.loads(stream.recv(timeout=60))
+        # the stream has closed: every track it started ends
+        while not track_events or any(
+            not any(e["event"] == "ended" and e["track_id"] == s["track_id"]
+                    for e in track_events)
+            for s in track_events if s["event"] == "started"
+        ):
+            track_events.append(_next(events, "track"))
+    ended = max((e for e in track_events if e["event"] == "ended"), key=lambda e: e["frames"])
+    mine = [e for e in track_events if e["track_id"] == ended["track_id"]]
+    assert [e["event"] for e in mine] == ["started", "settled", "ended"]
+    started, settled, _ = mine
+    assert started["stream"].startswith("stream-") and started["label"] == "person"
+    assert settled["height_m"] == pytest.approx(1.75, rel=0.05)
+    assert 0 < settled["height_sigma_m"] <= 0.06
+    assert ended["frames"] == 8 and ended["settled"] is True
+    assert ended["stream"] == started["stream"]
+    history = httpx.get(f"{url}/cameras/scene/tracks").json()["tracks"]
+    assert {t["track_id"] for t in history if t["ended"]} >= {ended["track_id"]}
+    csv_text = httpx.get(f"{url}/cameras/scene/tracks?format=csv").text
+    header, *rows = csv_text.splitlines()
+    assert header.split(",")[:4] == ["camera", "stream", "track_id", "label"]
+    assert f"scene,{ended['stream']},{ended['track_id']},person,8," in "\n".join(rows)
+
+
+def test_camera_filter(url: str) -> None:
+    frame = encode(render_person(scene_profile(), distance_m=8.0, height_m=1.7))
+    with _events(url, "?camera=mohe-paper-00") as paper, _events(url) as every:
+        json.loads(paper.recv(timeout=10))
+        json.loads(every.recv(timeout=10))
+        httpx.post(f"{url}/estimate?camera=scene", content=frame, timeout=60)
+        assert _next(every, "frame")["camera"] == "scene"
+        with pytest.raises(TimeoutError):
+            paper.recv(timeout=1.0)
+
+
+def test_unknown_camera_and_missing_key_are_refused(
+    app_for: Callable[..., FastAPI]
+) -> None:
+    with live_server(app_for(api_key="k" * 16)) as base:
+        with _events(base, "?camera=scene") as ws, pytest.raises(ConnectionClosed) as info:
+            ws.recv(timeout=10)
+        assert info.value.rcvd is not None and info.value.rcvd.code == 4401
+        with _events(base, "?camera=nope", **{"X-API-Key": "k" * 16}) as ws, \
+                pytest.raises(ConnectionClosed) as info:
+            ws.recv(timeout=10)
+        assert info.value.rcvd is not None and info.value.rcvd.code == 4404
+        with _events(base, "?camera=scene", **{"X-API-Key": "k" * 16}) as ws:
+            assert json.loads(ws.recv(timeout=10))["type"] == "subscribed"
+        assert httpx.get(f"{base}/cameras/scene/tracks").status_code == 401
+        assert httpx.get(f"{base}/cameras/scene/latest.jpg").status_code == 401
+
+
+def test_latest_jpeg_needs_a_frame(url: str) -> None:
+    r = httpx.get(f"{url}/cameras/scene/latest.jpg")
+    assert r.status_code == 404 and r.json()["error"] == "no_result_yet"
+    assert httpx.get(f"{url}/cameras/nope/tracks").status_code == 404

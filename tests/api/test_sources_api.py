@@ -1,0 +1,149 @@
+"""Cameras the service pulls from, on a real uvicorn: a looping video file measured within
+seconds, an MJPEG camera killed and restarted, masked credentials, clean shutdown."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import httpx
+import numpy as np
+import psutil
+import pytest
+from fastapi import FastAPI
+from mjpeg import MjpegServer
+from scenes import encode, scene_profile
+from support import live_server
+from videos import walking_person_frames, write_video
+
+from app.calibration.store import save_profile
+from app.geometry.profile import SourceOptions
+
+
+@pytest.fixture(scope="module")
+def walk(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """12 frames at 25 fps of a 1.75 m person walking from 10 m to 7 m."""
+    return write_video(tmp_path_factory.mktemp("video") / "walk.mp4", walking_person_frames(), 25)
+
+
+def _with_source(calibrations: Path, camera: str, url: str, **options: Any) -> None:
+    profile = scene_profile().model_copy(
+        update={"id": camera, "source": SourceOptions(url=url, **options).model_dump()}
+    )
+    save_profile(profile, calibrations / f"{camera}.json")
+
+
+def _until(http: httpx.Client, camera: str, test: Callable[[dict[str, Any]], bool],
+           timeout_s: float = 60.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        body: dict[str, Any] = http.get(f"/cameras/{camera}").json()
+        if body.get("source") and test(body["source"]):
+            return body
+        assert time.monotonic() < deadline, f"source never got there: {body.get('source')}"
+        time.sleep(0.1)
+
+
+def _source_threads() -> int:
+    return sum(t.name.startswith("mohe-source") for t in threading.enumerate())
+
+
+def test_looping_video_file_is_measured_within_seconds(
+    calibrations: Path, app_for: Callable[..., FastAPI], walk: Path
+) -> None:
+    _with_source(calibrations, "lobby", str(walk), loop=True, fps=5)
+    with live_server(app_for()) as url, httpx.Client(base_url=url, timeout=30) as http:
+        started = time.monotonic()
+        body = _until(http, "lobby", lambda s: s["frames_measured"] >= 6)
+        assert time.monotonic() - started < 30
+        source = body["source"]
+        assert source["state"] == "live" and source["url"] == str(walk)
+        assert source["fps_target"] == 5
+        assert source["frames_read"] > 12  # looped past the file's end
+        assert source["frames_skipped"] >= source["frames_read"] - source["frames_measured"] - 1
+        assert body["frames_processed"] >= source["frames_measured"]
+        latest = http.get("/cameras/lobby/latest").json()
+        person = max(latest["objects"], key=lambda o: o["confidence"])
+        assert person["track_id"] is not None
+        assert person["height_m"] == pytest.approx(1.75, rel=0.06)
+        jpeg = http.get("/cameras/lobby/latest.jpg")
+        assert jpeg.headers["content-type"] == "image/jpeg"
+        image = cv2.imdecode(np.frombuffer(jpeg.content, np.uint8), cv2.IMREAD_COLOR)
+        assert image.shape == (720, 1280, 3)
+        tracks = http.get("/cameras/lobby/tracks").json()["tracks"]
+        assert any(t["label"] == "person" and t["stream"] == "source" for t in tracks)
+        # a push-only camera has no source block
+        assert http.get("/cameras/scene").json()["source"] is None
+    assert _source_threads() == 0
+
+
+def test_mjpeg_camera_killed_and_restarted_comes_back_without_leaks(
+    calibrations: Path, app_for: Callable[..., FastAPI]
+) -> None:
+    process = psutil.Process()
+    camera = MjpegServer([encode(f) for f in walking_person_frames(4)], fps=15).start()
+    _with_source(calibrations, "gate", camera.url, fps=4)
+    try:
+        with live_server(app_for(source_retry_max_s=0.5, source_timeout_s=2)) as url, \
+                httpx.Client(base_url=url, timeout=30) as http:
+            _until(http, "gate", lambda s: s["state"] == "live" and s["frames_measured"] > 2)
+            threads, rss = process.num_threads(), process.memory_info().rss
+            for _ in range(3):
+                camera.kill()
+                body = _until(http, "gate", lambda s: s["state"] == "reconnecting")
+                assert body["source"]["reason"]
+                camera.start()
+                measured = body["source"]["frames_measured"]
+                _until(http, "gate", lambda s, m=measured: s["state"] == "live"
+                       and s["frames_measured"] > m)
+            assert _until(http, "gate", lambda s: True)["source"]["reconnects"] >= 3
+            assert _source_threads() == 1
+            # the same threads as before the cycles (give or take the test camera's own)
+            assert process.num_threads() <= threads + 2
+            assert process.memory_info().rss - rss < 64 * 1024 * 1024
+    finally:
+        camera.kill()
+    assert _source_threads() == 0
+    assert process.children(recursive=True) == []
+
+
+def test_source_password_is_never_shown_or_logged(
+    calibrations: Path, app_for: Callable[..., FastAPI], caplog: pytest.LogCaptureFixture
+) -> None:
+    with MjpegServer([b"x"]) as camera:
+        port = camera.port  # closed again: the source stays unreachable
+    secret_url = f"http://admin:hunter2@127.0.0.1:{port}/stream.mjpg"
+    _with_source(calibrations, "yard", secret_url)
+    caplog.set_level(logging.INFO)
+    with live_server(app_for(source_retry_max_s=0.2)) as url, \
+            httpx.Client(base_url=url, timeout=30) as http:
+        body = _until(http, "yard", lambda s: s["state"] == "error" and s["reconnects"] >= 2)
+        assert body["source"]["url"] == f"http://admin:***@127.0.0.1:{port}/stream.mjpg"
+        assert "admin:***@" in body["source"]["reason"]
+        shown = [http.get("/cameras").text, http.get("/cameras/yard").text]
+        bad = json.loads((calibrations / "yard.json").read_text())
+        bad["source"]["fps"] = -1
+        refused = http.put("/cameras/yard", json=bad)
+        assert refused.status_code == 422
+        shown.append(refused.text)
+    assert all("hunter2" not in text for text in shown)
+    assert "hunter2" not in caplog.text
+    assert "admin:***@" in caplog.text
+
+
+def test_bad_source_scheme_is_refused_naming_the_field(
+    calibrations: Path, app_for: Callable[..., FastAPI]
+) -> None:
+    with live_server(app_for()) as url, httpx.Client(base_url=url, timeout=30) as http:
+        profile = json.loads((calibrations / "scene.json").read_text())
+        profile["source"] = {"url": "ftp://cam/clip.mp4"}
+        r = http.put("/cameras/scene", json=profile)
+    assert r.status_code == 422
+    assert r.json()["error"] == "invalid_profile"
+    assert r.json()["detail"].startswith("source.url: unsupported source scheme 'ftp'")
