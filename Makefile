@@ -4,6 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 MODEL  ?= models/nanodet-m/nanodet-m.onnx
+DEMO   := var/demo-walk.mp4
 
 .PHONY: venv model run test bench lint clean screenshots
 
@@ -21,8 +22,12 @@ $(MODEL): | $(STAMP)
 model: $(STAMP)
 	$(BIN)/mohe models fetch
 
+# The looping clip the shipped demo-walk camera pulls (rendered, never committed).
+$(DEMO): | $(STAMP)
+	$(BIN)/python -m bench.demo_video $@
+
 # The embedded default: the shipped profiles, the paper's scene-00 camera when none is named.
-run: $(STAMP) $(MODEL)
+run: $(STAMP) $(MODEL) $(DEMO)
 	MOHE_DEFAULT_CAMERA=$${MOHE_DEFAULT_CAMERA:-mohe-paper-00} $(BIN)/mohe serve
 
 test: $(STAMP) $(MODEL)
@@ -40,4 +45,4 @@ lint: $(STAMP)
 	$(BIN)/mypy app
 
 clean:
-	rm -rf $(VENV) .build-venv models
+	rm -rf $(VENV) .build-venv models var

@@ -44,7 +44,8 @@ def build_live(service: MeasureService, settings: Settings) -> Live:
     hub = EventHub(settings.events_queue)
     recorder = EventRecorder(hub, history=settings.track_history)
     service.add_listener(recorder.listener)
-    service.tracker_factory = recorder.tracking(service.tracker_factory)
+    plain_trackers = service.tracker_factory
+    service.tracker_factory = recorder.tracking(plain_trackers)
     manager = SourceManager(
         backend=settings.source_backend, timeout_s=settings.source_timeout_s,
         backoff=Backoff(max_s=settings.source_retry_max_s),
@@ -53,7 +54,8 @@ def build_live(service: MeasureService, settings: Settings) -> Live:
     if settings.mqtt_url:
         mqtt = MqttBridge(settings.mqtt_url, prefix=settings.mqtt_topic_prefix)
         hub.add_sink(mqtt)
-    return Live(hub, recorder, SourceSupervisor(service, manager, recorder), mqtt)
+    supervisor = SourceSupervisor(service, manager, recorder, plain_trackers)
+    return Live(hub, recorder, supervisor, mqtt)
 
 
 async def reload(live: Live, service: MeasureService) -> LoadReport:

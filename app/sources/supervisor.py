@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import functools
 import logging
+from collections.abc import Callable
 
 from app.events.recorder import EventRecorder
+from app.geometry.profile import CameraProfile
 from app.pipeline.options import EstimateOptions
-from app.pipeline.service import MeasureService
+from app.pipeline.service import MeasureService, TrackerLike
 from app.sources.manager import Measure, SourceConfig, SourceManager
-from app.sources.url import mask_url
+from app.sources.url import file_path, mask_url, source_kind
 from app.sources.worker import SourceFrame
 
 log = logging.getLogger("mohe.sources")
@@ -29,19 +31,26 @@ class SourceSupervisor:
     """The sources of ``service``'s cameras, run by ``manager``, reporting to ``recorder``."""
 
     def __init__(
-        self, service: MeasureService, manager: SourceManager, recorder: EventRecorder
+        self, service: MeasureService, manager: SourceManager, recorder: EventRecorder,
+        tracker_factory: Callable[[CameraProfile], TrackerLike],
     ) -> None:
         self.service = service
         self.manager = manager
         self.recorder = recorder
+        #: Plain trackers: the recorder wraps each as the camera's ``source`` stream.
+        self.tracker_factory = tracker_factory
 
     def wanted(self) -> dict[str, SourceConfig]:
-        """The source each loaded camera's profile names."""
+        """The source each loaded camera's profile names; a relative file path is taken
+        from MOHE_HOME (the checkout by default), as the calibrations and models are."""
         out = {}
         for camera_id, entry in self.service.cameras.items():
             source = entry.profile.source if entry.profile is not None else None
             if source is not None:
-                out[camera_id] = SourceConfig(source.url, source.fps, source.loop)
+                url = source.url
+                if source_kind(url) == "file" and not file_path(url).is_absolute():
+                    url = str(self.service.settings.home / file_path(url))
+                out[camera_id] = SourceConfig(url, source.fps, source.loop)
         return out
 
     async def sync(self) -> None:
@@ -71,7 +80,9 @@ class SourceSupervisor:
     def _measure(self, camera_id: str) -> Measure:
         service = self.service
         entry = service.cameras[camera_id]
-        tracker = self.recorder.wrap(service.new_tracker(entry), camera_id, SOURCE_STREAM)
+        assert entry.profile is not None
+        tracker = self.recorder.wrap(self.tracker_factory(entry.profile), camera_id,
+                                     SOURCE_STREAM)
         options = EstimateOptions()
 
         async def measure(frame: SourceFrame) -> None:

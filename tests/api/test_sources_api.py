@@ -77,7 +77,8 @@ def test_looping_video_file_is_measured_within_seconds(
         image = cv2.imdecode(np.frombuffer(jpeg.content, np.uint8), cv2.IMREAD_COLOR)
         assert image.shape == (720, 1280, 3)
         tracks = http.get("/cameras/lobby/tracks").json()["tracks"]
-        assert any(t["label"] == "person" and t["stream"] == "source" for t in tracks)
+        assert any(t["label"] == "person" for t in tracks)
+        assert {t["stream"] for t in tracks} == {"source"}  # one tracker, the source's
         # a push-only camera has no source block
         assert http.get("/cameras/scene").json()["source"] is None
     assert _source_threads() == 0
