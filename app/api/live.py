@@ -12,8 +12,10 @@ import asyncio
 import contextlib
 import logging
 import signal
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from starlette.requests import HTTPConnection
 
 from app.core.config import Settings
@@ -39,6 +41,42 @@ class Live:
     reloading: asyncio.Lock = field(default_factory=asyncio.Lock)
 
 
+_STATES = ("connecting", "live", "reconnecting", "stopped", "error")
+
+
+class LiveCollector:
+    """Prometheus series read from the live state at each scrape: per source its state and
+    frame counters, and the events dropped for slow consumers."""
+
+    def __init__(self, live: Live) -> None:
+        self.live = live
+
+    def collect(self) -> Iterator[Metric]:
+        state = GaugeMetricFamily("mohe_source_state", "1 for the state a camera's pulled "
+                                  "source is in", labels=["camera", "state"])
+        frames = CounterMetricFamily("mohe_source_frames", "Frames of a pulled source by "
+                                     "what became of them", labels=["camera", "outcome"])
+        reconnects = CounterMetricFamily("mohe_source_reconnects", "Reconnect attempts of a "
+                                         "pulled source", labels=["camera"])
+        for worker in self.live.supervisor.manager.workers():
+            status = worker.status
+            for name in _STATES:
+                state.add_metric([worker.camera_id, name], float(status.state == name))
+            for outcome, count in (("read", status.frames_read),
+                                   ("measured", status.frames_measured),
+                                   ("skipped", status.frames_skipped)):
+                frames.add_metric([worker.camera_id, outcome], count)
+            reconnects.add_metric([worker.camera_id], status.reconnects)
+        dropped = CounterMetricFamily("mohe_events_dropped", "Events dropped for consumers "
+                                      "that fell behind", labels=["consumer"])
+        dropped.add_metric(["websocket"], self.live.hub.dropped_total)
+        if self.live.mqtt is not None:
+            dropped.add_metric(["mqtt"], self.live.mqtt.dropped)
+        consumers = GaugeMetricFamily("mohe_event_consumers", "Open WS /events connections",
+                                      value=self.live.hub.consumers)
+        yield from (state, frames, reconnects, dropped, consumers)
+
+
 def build_live(service: MeasureService, settings: Settings) -> Live:
     """Attach events, history and sources to ``service`` (sources start with `start`)."""
     hub = EventHub(settings.events_queue)
@@ -55,7 +93,9 @@ def build_live(service: MeasureService, settings: Settings) -> Live:
         mqtt = MqttBridge(settings.mqtt_url, prefix=settings.mqtt_topic_prefix)
         hub.add_sink(mqtt)
     supervisor = SourceSupervisor(service, manager, recorder, plain_trackers)
-    return Live(hub, recorder, supervisor, mqtt)
+    live = Live(hub, recorder, supervisor, mqtt)
+    service.metrics.registry.register(LiveCollector(live))
+    return live
 
 
 async def reload(live: Live, service: MeasureService) -> LoadReport:

@@ -79,6 +79,9 @@ def test_looping_video_file_is_measured_within_seconds(
         tracks = http.get("/cameras/lobby/tracks").json()["tracks"]
         assert any(t["label"] == "person" for t in tracks)
         assert {t["stream"] for t in tracks} == {"source"}  # one tracker, the source's
+        metrics = http.get("/metrics").text
+        assert 'mohe_source_state{camera="lobby",state="live"} 1.0' in metrics
+        assert 'mohe_source_frames_total{camera="lobby",outcome="measured"}' in metrics
         # a push-only camera has no source block
         assert http.get("/cameras/scene").json()["source"] is None
     assert _source_threads() == 0
