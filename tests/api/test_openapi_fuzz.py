@@ -56,6 +56,8 @@ def test_document_lists_every_http_route(app: FastAPI) -> None:
         "GET /cameras/{camera_id}/latest", "GET /healthz", "GET /readyz", "GET /metrics",
         "GET /cameras/{camera_id}/frame.jpg", "GET /cameras/{camera_id}/geometry",
         "PUT /cameras/{camera_id}/roi", "POST /cameras/{camera_id}/markers", "POST /ws-ticket",
+        "GET /cameras/{camera_id}/latest.jpg", "GET /cameras/{camera_id}/tracks",
+        "PUT /cameras/{camera_id}", "DELETE /cameras/{camera_id}", "POST /cameras/reload",
     }
 
 
