@@ -24,7 +24,6 @@ import asyncio
 import logging
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -132,9 +131,6 @@ def _resolve(future: asyncio.Future[SourceFrame | None], frame: SourceFrame | No
         future.set_result(frame)
 
 
-Opener = Callable[[str], Capture]
-
-
 class SourceWorker:
     """Reads one source in its own thread; `slot.next()` gives the newest frame.
 
@@ -156,7 +152,6 @@ class SourceWorker:
         timeout_s: float = 5.0,
         backoff: Backoff = Backoff(),
         max_failures: int | None = None,
-        opener: Opener | None = None,
     ) -> None:
         self.camera_id = camera_id
         self._url = url
@@ -164,9 +159,8 @@ class SourceWorker:
         self.status = SourceStatus(url=mask_url(url), fps_target=fps)
         self.slot = FrameSlot()
         self._backoff = backoff
-        self._opener = opener or (
-            lambda u: open_capture(u, backend=backend, timeout_s=timeout_s)
-        )
+        self._backend = backend
+        self._timeout_s = timeout_s
         self._max_failures = max_failures
         self._stop = threading.Event()
         self._thread = threading.Thread(
@@ -252,7 +246,7 @@ class SourceWorker:
         Returns (read any frame, why it failed: None for a plain end of stream).
         """
         try:
-            capture = self._opener(self._url)
+            capture = open_capture(self._url, backend=self._backend, timeout_s=self._timeout_s)
         except SourceUnavailable as exc:
             return False, str(exc)
         except Exception as exc:  # a decoder library error must not end the worker
