@@ -2,14 +2,14 @@
 
 * Every measured frame of a registered camera (pulled sources, /stream, /estimate) reaches
   `EventRecorder.listener` (a `MeasureService` listener): it publishes a ``frame`` summary
-  and keeps the frame with its result for ``latest.jpg`` (drawn only when asked).
+  (``latest.jpg`` is drawn from the web UI's `LatestFrames`, another listener).
 * Every tracked stream's tracker is wrapped by `EventRecorder.tracking`: each update feeds
   that stream's `TrackLog`, which publishes the ``track`` events; when the stream ends (its
   tracker is released) its open tracks end.
 * The last ``history`` ended tracks of each camera are kept for ``/cameras/{id}/tracks``.
 
-Memory per camera is bounded: ``history`` track records, the open tracks of its live
-streams, and one decoded frame.
+Memory per camera is bounded: ``history`` track records and the open tracks of its live
+streams.
 """
 
 from __future__ import annotations
@@ -40,12 +40,11 @@ _current = threading.local()
 
 @dataclass
 class CameraHistory:
-    """One camera's recent tracks, open track logs and latest measured frame."""
+    """One camera's recent tracks, open track logs and measured-frame count."""
 
     ended: deque[TrackRecord]
     logs: dict[str, TrackLog] = field(default_factory=dict)
     seq: int = 0
-    latest: FrameResult | None = None
 
 
 class RecordedTracker:
@@ -109,7 +108,7 @@ class EventRecorder:
         return RecordedTracker(tracker, self, camera, stream)
 
     def listener(self, entry: CameraEntry, measured: Measured) -> None:
-        """The `MeasureService` listener: a frame summary, and the frame for latest.jpg."""
+        """The `MeasureService` listener: a frame summary per measured frame."""
         result = measured.result
         tagged = getattr(_current, "tagged", None)
         stream = tagged[1] if tagged is not None and tagged[0] == id(result) else "estimate"
@@ -119,8 +118,6 @@ class EventRecorder:
             history = self._camera(entry.id)
             history.seq += 1
             seq = history.seq
-            if result.image_bgr is not None:
-                history.latest = result
         self.hub.publish(_frame_summary(entry.id, stream, seq, now, result, entry.fps_recent()))
 
     def track(self, camera: str, stream: str, result: FrameResult, *, max_missed: int = 5,
@@ -172,12 +169,6 @@ class EventRecorder:
             records = sorted(live, key=lambda r: r.last_time_s, reverse=True)
             records += reversed(history.ended)  # the last to end first
             return [r.as_dict() for r in records]
-
-    def latest(self, camera: str) -> FrameResult | None:
-        """The last frame measured for ``camera`` (with its image), if any."""
-        with self._lock:
-            history = self._cameras.get(camera)
-            return history.latest if history is not None else None
 
 
 def _frame_summary(

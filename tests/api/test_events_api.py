@@ -114,6 +114,11 @@ def test_unknown_camera_and_missing_key_are_refused(
         assert info.value.rcvd is not None and info.value.rcvd.code == 4404
         with _events(base, "?camera=scene", **{"X-API-Key": "k" * 16}) as ws:
             assert json.loads(ws.recv(timeout=10))["type"] == "subscribed"
+        # a browser, which cannot set headers, brings a single-use ticket as a subprotocol
+        ticket = httpx.post(f"{base}/ws-ticket", headers={"X-API-Key": "k" * 16}).json()
+        with connect(base.replace("http://", "ws://") + "/events", open_timeout=10,
+                     subprotocols=ticket["protocols"]) as ws:
+            assert json.loads(ws.recv(timeout=10))["type"] == "subscribed"
         assert httpx.get(f"{base}/cameras/scene/tracks").status_code == 401
         assert httpx.get(f"{base}/cameras/scene/latest.jpg").status_code == 401
 

@@ -12,14 +12,15 @@ from fastapi import APIRouter, Query, Request, WebSocket
 from fastapi.responses import Response
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from app.api.deps import Authorized, Service, check_api_key, service_of
+from app.api.deps import Authorized, Service, service_of
+from app.api.latest_frames import LatestFrames
 from app.api.live import live_of
 from app.api.routes.cameras import NoResultYet
 from app.api.routes.estimate import ERRORS
+from app.api.tickets import accepted_subprotocol, check_websocket_auth, tickets_of
 from app.core.errors import MoheError
 from app.events.hub import Subscription
 from app.events.tracks import tracks_csv
-from app.pipeline.annotate import draw_result, encode_jpeg
 
 router = APIRouter()
 log = logging.getLogger("mohe")
@@ -56,11 +57,11 @@ async def tracks(
 )
 async def latest_jpeg(camera_id: str, request: Request, service: Service) -> Response:
     entry = service.lookup(camera_id)
-    result = live_of(request).recorder.latest(entry.id)
-    if result is None:
+    frames: LatestFrames = request.app.state.frames
+    got = await asyncio.to_thread(frames.jpeg, entry.id, annotated=True, width=0)
+    if got is None:
         raise NoResultYet(f"camera {entry.id!r} has measured no frame yet")
-    jpeg = await asyncio.to_thread(lambda: encode_jpeg(draw_result(result)))
-    return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+    return Response(got[0], media_type="image/jpeg", headers={"Cache-Control": "no-store"})
 
 
 async def _send_events(websocket: WebSocket, sub: Subscription) -> None:
@@ -78,9 +79,9 @@ async def _send_events(websocket: WebSocket, sub: Subscription) -> None:
 async def events(websocket: WebSocket, camera: str | None = None) -> None:
     """Live events: ``frame`` summaries and ``track`` events (README, "Events")."""
     service = service_of(websocket)
-    await websocket.accept()
+    await websocket.accept(subprotocol=accepted_subprotocol(websocket))
     try:
-        check_api_key(websocket, service.settings.api_key)
+        check_websocket_auth(websocket, service.settings.api_key, tickets_of(websocket))
         if camera is not None:
             service.lookup(camera)
     except MoheError as exc:
