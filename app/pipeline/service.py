@@ -467,7 +467,7 @@ class MeasureService:
 
     async def run_async(
         self,
-        data: bytes,
+        data: bytes | npt.NDArray[np.uint8],
         entry: CameraEntry,
         options: EstimateOptions,
         *,
@@ -475,22 +475,26 @@ class MeasureService:
         annotate: bool = False,
         tiles: bool = False,
     ) -> Measured:
-        """The service's path for encoded bytes: admitted from the header (`admit`), then in
-        three hops: decoding and the detector's pre-processing on a worker thread, the
-        session runs alone on the inference executor, post-processing, HE-Net and drawing
-        on a worker thread again. Under load the executor so runs sessions back to back
-        while other frames are prepared and finished. Each hop runs to completion even when
-        the caller is cancelled (a client gone), so the slot and the pixel budget are held
-        as long as the frame's pixels exist. ``tiles`` draws the detector's high-resolution
-        inputs when annotating."""
+        """The service's path for encoded bytes (or a decoded BGR frame, from a pulled
+        source): admitted from the header (`admit`), then in three hops: decoding and the
+        detector's pre-processing on a worker thread, the session runs alone on the
+        inference executor, post-processing, HE-Net and drawing on a worker thread again.
+        Under load the executor so runs sessions back to back while other frames are
+        prepared and finished. Each hop runs to completion even when the caller is
+        cancelled (a client gone), so the slot and the pixel budget are held as long as the
+        frame's pixels exist. ``tiles`` draws the detector's high-resolution inputs when
+        annotating."""
         self.check(entry, options)
-        header = read_header(data)
-        self.admit(header, entry, options)
+        if isinstance(data, np.ndarray):
+            pixels = int(data.shape[0] * data.shape[1])  # a pulled source's decoded frame
+        else:
+            header = read_header(data)
+            self.admit(header, entry, options)
+            pixels = header.width * header.height
+            if pixels >= PEAK_FRAME_PX or len(data) >= 1 << 20:
+                note_peak()  # trimmed (at the next tick) once this frame is freed
         assert entry.profile is not None
         profile, detector = entry.profile, self.detector_for(entry)
-        pixels = header.width * header.height
-        if pixels >= PEAK_FRAME_PX or len(data) >= 1 << 20:
-            note_peak()  # trimmed (at the next tick) once this frame is freed
 
         def prepare() -> FrameJob:
             bgr, decode_ms = self._decode(data)

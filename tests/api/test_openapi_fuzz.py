@@ -59,6 +59,8 @@ def test_document_lists_every_http_route(app: FastAPI) -> None:
         "POST /measure", "POST /cameras/{camera_id}/calibration",
         "GET /cameras/{camera_id}/calibration", "DELETE /cameras/{camera_id}/calibration",
         "POST /cameras/{camera_id}/calibration/commit",
+        "GET /cameras/{camera_id}/latest.jpg", "GET /cameras/{camera_id}/tracks",
+        "PUT /cameras/{camera_id}", "DELETE /cameras/{camera_id}", "POST /cameras/reload",
     }
 
 

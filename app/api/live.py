@@ -1,0 +1,146 @@
+"""What runs beside the request path: events, history, pulled sources and MQTT.
+
+`build_live` joins them to a `MeasureService`: the recorder listens to every measured frame
+and wraps every stream's tracker; the supervisor starts each camera's source; the MQTT
+bridge, when ``MOHE_MQTT_URL`` is set, is one more consumer of the events. `reload` is the
+one way cameras change at run time (``POST /cameras/reload``, ``PUT``/``DELETE``, SIGHUP).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from starlette.requests import HTTPConnection
+
+from app.core.config import Settings
+from app.events.hub import EventHub
+from app.events.mqtt import MqttBridge
+from app.events.recorder import EventRecorder
+from app.pipeline.service import LoadReport, MeasureService
+from app.sources.manager import SourceManager
+from app.sources.supervisor import SourceSupervisor
+from app.sources.worker import Backoff
+
+log = logging.getLogger("mohe")
+
+
+@dataclass
+class Live:
+    """The service's event hub, history recorder, source supervisor and MQTT bridge."""
+
+    hub: EventHub
+    recorder: EventRecorder
+    supervisor: SourceSupervisor
+    mqtt: MqttBridge | None = None
+    reloading: asyncio.Lock = field(default_factory=asyncio.Lock)
+
+
+_STATES = ("connecting", "live", "reconnecting", "stopped", "error")
+
+
+class LiveCollector:
+    """Prometheus series read from the live state at each scrape: per source its state and
+    frame counters, and the events dropped for slow consumers."""
+
+    def __init__(self, live: Live) -> None:
+        self.live = live
+
+    def collect(self) -> Iterator[Metric]:
+        state = GaugeMetricFamily("mohe_source_state", "1 for the state a camera's pulled "
+                                  "source is in", labels=["camera", "state"])
+        frames = CounterMetricFamily("mohe_source_frames", "Frames of a pulled source by "
+                                     "what became of them", labels=["camera", "outcome"])
+        reconnects = CounterMetricFamily("mohe_source_reconnects", "Reconnect attempts of a "
+                                         "pulled source", labels=["camera"])
+        for worker in self.live.supervisor.manager.workers():
+            status = worker.status
+            for name in _STATES:
+                state.add_metric([worker.camera_id, name], float(status.state == name))
+            for outcome, count in (("read", status.frames_read),
+                                   ("measured", status.frames_measured),
+                                   ("skipped", status.frames_skipped)):
+                frames.add_metric([worker.camera_id, outcome], count)
+            reconnects.add_metric([worker.camera_id], status.reconnects)
+        dropped = CounterMetricFamily("mohe_events_dropped", "Events dropped for consumers "
+                                      "that fell behind", labels=["consumer"])
+        dropped.add_metric(["websocket"], self.live.hub.dropped_total)
+        if self.live.mqtt is not None:
+            dropped.add_metric(["mqtt"], self.live.mqtt.dropped)
+        consumers = GaugeMetricFamily("mohe_event_consumers", "Open WS /events connections",
+                                      value=self.live.hub.consumers)
+        yield from (state, frames, reconnects, dropped, consumers)
+
+
+def build_live(service: MeasureService, settings: Settings) -> Live:
+    """Attach events, history and sources to ``service`` (sources start with `start`)."""
+    hub = EventHub(settings.events_queue)
+    recorder = EventRecorder(hub, history=settings.track_history)
+    service.add_listener(recorder.listener)
+    plain_trackers = service.tracker_factory
+    service.tracker_factory = recorder.tracking(plain_trackers)
+    manager = SourceManager(
+        backend=settings.source_backend, timeout_s=settings.source_timeout_s,
+        backoff=Backoff(max_s=settings.source_retry_max_s),
+    )
+    mqtt = None
+    if settings.mqtt_url:
+        mqtt = MqttBridge(settings.mqtt_url, prefix=settings.mqtt_topic_prefix)
+        hub.add_sink(mqtt)
+    supervisor = SourceSupervisor(service, manager, recorder, plain_trackers)
+    live = Live(hub, recorder, supervisor, mqtt)
+    service.metrics.registry.register(LiveCollector(live))
+    return live
+
+
+async def reload(live: Live, service: MeasureService) -> LoadReport:
+    """Read the calibrations folder again and start/stop sources to match (one at a time)."""
+    async with live.reloading:
+        report = service.reload()
+        await live.supervisor.sync()
+    for camera_id in report.removed:
+        live.recorder.forget(camera_id)
+    log.info("cameras reloaded: %s (added %s, changed %s, removed %s)", report.summary(),
+             list(report.added), list(report.changed), list(report.removed))
+    return report
+
+
+def watch_sighup(live: Live, service: MeasureService) -> bool:
+    """Reload on SIGHUP; False where signals cannot be handled (not the main thread)."""
+    loop = asyncio.get_running_loop()
+
+    def on_hup() -> None:
+        task = loop.create_task(reload(live, service))
+        task.add_done_callback(_log_reload_failure)
+
+    try:
+        loop.add_signal_handler(signal.SIGHUP, on_hup)
+    except (NotImplementedError, RuntimeError, ValueError):
+        return False
+    return True
+
+
+def _log_reload_failure(task: asyncio.Task[LoadReport]) -> None:
+    if not task.cancelled() and task.exception() is not None:
+        log.error("reload on SIGHUP failed: %s", task.exception())
+
+
+async def close(live: Live) -> None:
+    """Stop every source, end the event consumers, say offline on MQTT."""
+    with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+        asyncio.get_running_loop().remove_signal_handler(signal.SIGHUP)
+    await live.supervisor.stop_all()
+    live.hub.close()
+    if live.mqtt is not None:
+        await asyncio.to_thread(live.mqtt.close)
+
+
+def live_of(conn: HTTPConnection) -> Live:
+    """The app's Live (set by the lifespan)."""
+    live: Live = conn.app.state.live
+    return live
