@@ -29,8 +29,12 @@ def frames() -> list[bytes]:
 @pytest.fixture
 def folder(tmp_path: Path) -> Path:
     """A calibrations folder whose scene camera has the right K but a guessed mount."""
+    # Tiles mode: the default guided mode's whole-frame pass finds the nearest (4 m) walker
+    # at confidence 0.27-0.39 against 0.76-0.79 in tiles, under the session's 0.5 (a
+    # known gap of issue 13's guided mode, noted there).
     wrong = scene_profile().model_copy(
-        update={"ground": {"mount": {"height_m": 2.5, "pitch_deg": 0.0, "roll_deg": 0.0}}})
+        update={"ground": {"mount": {"height_m": 2.5, "pitch_deg": 0.0, "roll_deg": 0.0}},
+                "detector": {"input_mode": "tiles"}})
     save_profile(wrong, tmp_path / "scene.json")
     return tmp_path
 

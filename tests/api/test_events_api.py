@@ -14,7 +14,7 @@ from fastapi import FastAPI
 from scenes import encode, render_person, scene_profile
 from support import live_server
 from videos import walking_person_frames
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 
@@ -105,9 +105,10 @@ def test_unknown_camera_and_missing_key_are_refused(
     app_for: Callable[..., FastAPI]
 ) -> None:
     with live_server(app_for(api_key="k" * 16)) as base:
-        with _events(base, "?camera=scene") as ws, pytest.raises(ConnectionClosed) as info:
-            ws.recv(timeout=10)
-        assert info.value.rcvd is not None and info.value.rcvd.code == 4401
+        # No key: refused at the handshake (app.api.guard), a JSON 401.
+        with pytest.raises(InvalidStatus) as refused:
+            _events(base, "?camera=scene")
+        assert refused.value.response.status_code == 401
         with _events(base, "?camera=nope", **{"X-API-Key": "k" * 16}) as ws, \
                 pytest.raises(ConnectionClosed) as info:
             ws.recv(timeout=10)

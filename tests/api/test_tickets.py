@@ -11,7 +11,7 @@ import orjson
 import pytest
 from scenes import encode, render_person, scene_profile
 from support import live_server, make_settings
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from app.api.app import create_app
@@ -110,14 +110,14 @@ def test_stream_refuses_a_used_forged_or_missing_ticket(server: str, case: str) 
         protocols = ["mohe", "mohe.ticket.made-up-by-the-client"]
     else:
         protocols = ["mohe"]
-    with (
-        connect(_ws(server), subprotocols=protocols) as ws,  # type: ignore[arg-type]
-        pytest.raises(ConnectionClosed) as closed,
-    ):
-        ws.recv(timeout=10)
-    assert closed.value.rcvd is not None and closed.value.rcvd.code == 4401
+    # Refused at the handshake (app.api.guard), before the socket is accepted.
+    with pytest.raises(InvalidStatus) as refused:
+        connect(_ws(server), subprotocols=protocols)  # type: ignore[arg-type]
+    assert refused.value.response.status_code == 401
+    body = orjson.loads(refused.value.response.body)
+    assert body["error"] == "unauthorized"
     if case != "none":
-        assert "ticket" in closed.value.rcvd.reason
+        assert "ticket" in body["detail"]
 
 
 def test_key_header_still_works_for_programs(server: str) -> None:
@@ -129,6 +129,6 @@ def test_key_header_still_works_for_programs(server: str) -> None:
 
 
 def test_a_key_in_the_url_is_not_accepted(server: str) -> None:
-    with connect(_ws(server) + f"&api_key={KEY}") as ws, pytest.raises(ConnectionClosed) as closed:
-        ws.recv(timeout=10)
-    assert closed.value.rcvd is not None and closed.value.rcvd.code == 4401
+    with pytest.raises(InvalidStatus) as refused:
+        connect(_ws(server) + f"&api_key={KEY}")
+    assert refused.value.response.status_code == 401

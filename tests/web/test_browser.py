@@ -198,9 +198,12 @@ def test_a_dropped_image_is_measured_over_the_stream(
     assert page.locator("#message").inner_text() == ""
     page.get_by_text("person.jpg", exact=True).wait_for()
     assert opened.value.url.split("?")[0].endswith("/stream")
-    shown = page.locator("#objects tbody tr").first.inner_text()
-    height = float(re.search(r"(\d+\.\d+) ±", shown).group(1))  # type: ignore[union-attr]
-    assert abs(height - 1.75) < 0.1
+    # The table lists every object, unmeasured ones with their reason: the walker's row is
+    # the one with a height.
+    rows = page.locator("#objects tbody tr").all_inner_texts()
+    heights = [float(m.group(1)) for r in rows if (m := re.search(r"(\d+\.\d+) ±", r))]
+    assert heights, rows
+    assert abs(heights[0] - 1.75) < 0.1
     # It went over /stream with a ticket: the key is in no URL.
     assert not any(KEY in u for u in keyed.requests + keyed.sockets)
     assert keyed.errors == []
@@ -274,7 +277,10 @@ def test_a_dropped_video_is_measured_frame_by_frame(
     page.get_by_text(re.compile(r"walk\.webm: frame 8 at 1\.4 s")).wait_for(timeout=60_000)
     after = httpx.get(f"{server}/cameras/scene", headers={"X-API-Key": KEY}).json()
     assert after["frames_processed"] - before["frames_processed"] == 8  # 0, 0.2 … 1.4 s
-    shown = page.locator("#objects tbody tr").first.inner_text()
-    height = float(re.search(r"(\d+\.\d+) ±", shown).group(1))  # type: ignore[union-attr]
-    assert abs(height - 1.75) < 0.1
+    # The table lists every object, unmeasured ones with their reason: the walker's row is
+    # the one with a height.
+    rows = page.locator("#objects tbody tr").all_inner_texts()
+    heights = [float(m.group(1)) for r in rows if (m := re.search(r"(\d+\.\d+) ±", r))]
+    assert heights, rows
+    assert abs(heights[0] - 1.75) < 0.1
     assert keyed.errors == []

@@ -17,7 +17,7 @@ from app.api.latest_frames import LatestFrames
 from app.api.live import live_of
 from app.api.routes.cameras import NoResultYet
 from app.api.routes.estimate import ERRORS
-from app.api.tickets import accepted_subprotocol, check_websocket_auth, tickets_of
+from app.api.tickets import accepted_subprotocol
 from app.core.errors import MoheError
 from app.events.hub import Subscription
 from app.events.tracks import tracks_csv
@@ -79,9 +79,9 @@ async def _send_events(websocket: WebSocket, sub: Subscription) -> None:
 async def events(websocket: WebSocket, camera: str | None = None) -> None:
     """Live events: ``frame`` summaries and ``track`` events (README, "Events")."""
     service = service_of(websocket)
+    # The API key (or a single-use ticket) was checked at the handshake (app.api.guard).
     await websocket.accept(subprotocol=accepted_subprotocol(websocket))
     try:
-        check_websocket_auth(websocket, service.settings.api_key, tickets_of(websocket))
         if camera is not None:
             service.lookup(camera)
     except MoheError as exc:
