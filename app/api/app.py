@@ -17,14 +17,19 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import __version__
+from app.api.guard import GuardMiddleware
 from app.api.latest_frames import LatestFrames
+from app.api.live import Live, build_live, watch_sighup
+from app.api.live import close as close_live
 from app.api.observe import ObserveMiddleware
 from app.api.routes import (
     calibration,
     cameras,
     estimate,
+    events,
     geometry,
     health,
+    manage,
     measure,
     stream,
     web,
@@ -33,6 +38,7 @@ from app.api.tickets import TicketBook
 from app.calibration.session import CalibrationSessions
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError, error_body, validation_detail
+from app.core.memory import TRIMMER
 from app.core.metrics import Metrics
 from app.pipeline.service import DetectorLoader, MeasureService, load_detector
 
@@ -62,6 +68,18 @@ def _report_warm_up(url: str, future: asyncio.Future[None]) -> None:
         log.error("warm-up failed, the service stays not ready: %s", exc)
     else:
         log.info("mohe ready at %s (API docs at %s/docs)", url, url)
+
+
+async def _start_sources(warming: asyncio.Future[None], live: Live) -> None:
+    """Pulled sources start once the detectors are warm (a failed warm-up starts none)."""
+    try:
+        await warming
+    except Exception:
+        return  # _report_warm_up has said why
+    try:
+        await live.supervisor.sync()
+    except Exception:
+        log.exception("starting the pulled sources failed")
 
 
 def _error(status: int, code: str, detail: str) -> JSONResponse:
@@ -108,13 +126,22 @@ def create_app(
         app.state.calibrations = CalibrationSessions()
         service.add_listener(app.state.calibrations.on_result)
         holder["service"] = service
+        app.state.live = live = build_live(service, settings)
+        live.hub.bind(asyncio.get_running_loop())
         # /healthz answers at once; /readyz says 503 until every session has run once.
         warming = asyncio.get_running_loop().run_in_executor(service.executor, service.warm_up)
         url = f"http://{settings.host}:{settings.port}"
         warming.add_done_callback(functools.partial(_report_warm_up, url))
+        TRIMMER.enabled = settings.malloc_trim and TRIMMER.supported
+        trimming = asyncio.create_task(TRIMMER.run())  # RSS back to the OS after peaks
+        sources = asyncio.create_task(_start_sources(warming, live))
+        watch_sighup(live, service)
         try:
             yield
         finally:
+            trimming.cancel()
+            sources.cancel()
+            await close_live(live)
             service.close()
 
     app = FastAPI(
@@ -127,8 +154,9 @@ def create_app(
     _offline_docs(app)
     if settings.cors_origins:
         app.add_middleware(
-            CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
-            allow_headers=["*"], expose_headers=["X-Mohe-Result", "X-Request-ID"],
+            CORSMiddleware, allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "PUT", "DELETE"], allow_headers=["*"],
+            expose_headers=["X-Mohe-Result", "X-Request-ID"],
         )
 
     def current_metrics() -> Metrics | None:
@@ -136,6 +164,11 @@ def create_app(
         return service.metrics if service is not None else None
 
     app.add_middleware(ObserveMiddleware, metrics=current_metrics)
+    # Outermost: HEAD as GET, WebSocket admission and limits before anything else runs.
+    tickets = TicketBook()  # the guard redeems browser sockets' single-use tickets
+    app.add_middleware(
+        GuardMiddleware, settings=settings, metrics=current_metrics, tickets=tickets
+    )
 
     @app.exception_handler(MoheError)
     async def mohe_error(request: Request, exc: MoheError) -> JSONResponse:
@@ -152,7 +185,9 @@ def create_app(
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        return _error(exc.status_code, code, str(exc.detail))
+        response = _error(exc.status_code, code, str(exc.detail))
+        response.headers.update(exc.headers or {})  # Allow on a 405 (RFC 9110 §15.5.6)
+        return response
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, exc: Exception) -> JSONResponse:
@@ -162,13 +197,15 @@ def create_app(
     app.include_router(estimate.router)
     app.include_router(measure.router)
     app.include_router(stream.router)
+    app.include_router(manage.router)
     app.include_router(cameras.router)
     app.include_router(calibration.router)
+    app.include_router(events.router)
     app.include_router(health.router)
     app.include_router(geometry.router)
     app.include_router(web.router)
     app.include_router(web.pages)
     app.mount("/ui", web.UiFiles(directory=web.STATIC), name="ui")
-    app.state.tickets = TicketBook()
+    app.state.tickets = tickets
     app.state.frames = LatestFrames()
     return app

@@ -15,7 +15,13 @@ from app.core.errors import InferenceFailed, InvalidOption, MoheError
 from app.detection.types import Detections
 
 if TYPE_CHECKING:
-    from app.detection.detector import DetectorOutput, InferenceOutputs, ModelInfo, PreparedFrame
+    from app.detection.detector import (
+        DetectorOutput,
+        InferenceOutputs,
+        InputPlan,
+        ModelInfo,
+        PreparedFrame,
+    )
     from app.geometry.camera import CameraGeometry
     from app.geometry.henet import HeightEstimates
     from app.geometry.profile import CameraProfile
@@ -46,6 +52,8 @@ class DetectorLike(Protocol):
     def infer(self, job: PreparedFrame) -> InferenceOutputs: ...
 
     def finish(self, job: PreparedFrame, outputs: InferenceOutputs) -> DetectorOutput: ...
+
+    def plan(self, width: int, height: int, input_mode: str | None = None) -> InputPlan: ...
 
 
 @dataclass(frozen=True)
