@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import orjson
 
 from app.core.errors import ImageError, InvalidOption, PayloadTooLarge
-from app.pipeline.decode import MIN_SIDE_PX, ORIENTATIONS, ImageHeader, read_header
+from app.pipeline.decode import ORIENTATIONS, ImageHeader, check_frame_size, read_header
 
 if TYPE_CHECKING:
     from app.detection.detector import InputPlan
@@ -56,20 +56,8 @@ def admit(
     PayloadTooLarge 413 (too_many_pixels, over_work_budget), InvalidOption 422 (aspect
     ratio not the camera's, an input mode this model cannot run).
     """
+    check_frame_size(header, limits.max_pixels)
     fmt, width, height = header.format, header.width, header.height
-    if width <= 0 or height <= 0:
-        raise ImageError(f"{fmt} header declares a zero-sized image ({width}×{height})")
-    if width < MIN_SIDE_PX or height < MIN_SIDE_PX:
-        raise ImageError(
-            f"image is {width}×{height} px; frames must be at least {MIN_SIDE_PX} px on each side",
-            code="image_too_small", status=422,
-        )
-    if width * height > limits.max_pixels:
-        raise PayloadTooLarge(
-            f"image is {width}×{height} = {width * height} pixels; the limit is "
-            f"{limits.max_pixels} (MOHE_MAX_PIXELS)",
-            code="too_many_pixels",
-        )
     if header.orientation not in (None, 1) and limits.exif_orientation == "refuse":
         turn = ORIENTATIONS.get(header.orientation, "unknown")
         raise ImageError(

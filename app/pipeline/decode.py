@@ -264,14 +264,9 @@ def check_media_type(content_type: str | None) -> str | None:
     raise UnsupportedMediaType(f"content type {declared!r} is not supported; send one of {allowed}")
 
 
-def decode_image(data: bytes, *, max_pixels: int) -> Frame:
-    """Decode JPEG/PNG/WebP/BMP bytes to a BGR frame.
-
-    The header's width × height is checked against ``max_pixels`` before decoding, so a
-    decompression bomb never allocates its pixels. Raises ImageError (400) for empty,
-    unknown, corrupt or truncated data and PayloadTooLarge (413) over the pixel limit.
-    """
-    header = read_header(data)
+def check_frame_size(header: ImageHeader, max_pixels: int) -> None:
+    """Refuse a frame by the size its header declares: zero (400), under MIN_SIDE_PX a side
+    (422 image_too_small), over ``max_pixels`` (413 too_many_pixels)."""
     fmt, width, height = header.format, header.width, header.height
     if width <= 0 or height <= 0:
         raise ImageError(f"{fmt} header declares a zero-sized image ({width}×{height})")
@@ -282,9 +277,22 @@ def decode_image(data: bytes, *, max_pixels: int) -> Frame:
         )
     if width * height > max_pixels:
         raise PayloadTooLarge(
-            f"image is {width}×{height} = {width * height} pixels; the limit is {max_pixels}",
+            f"image is {width}×{height} = {width * height} pixels; the limit is "
+            f"{max_pixels} (MOHE_MAX_PIXELS)",
             code="too_many_pixels",
         )
+
+
+def decode_image(data: bytes, *, max_pixels: int) -> Frame:
+    """Decode JPEG/PNG/WebP/BMP bytes to a BGR frame.
+
+    The header's width × height is checked against ``max_pixels`` before decoding, so a
+    decompression bomb never allocates its pixels. Raises ImageError (400) for empty,
+    unknown, corrupt or truncated data and PayloadTooLarge (413) over the pixel limit.
+    """
+    header = read_header(data)
+    check_frame_size(header, max_pixels)
+    fmt, width, height = header.format, header.width, header.height
     if fmt == "jpeg":
         _check_jpeg_complete(data)
     # Pixels as stored, never turned by EXIF orientation: profiles describe the sensor's grid
