@@ -288,6 +288,24 @@ def check_model(path: Path) -> dict[str, Any]:
     }
 
 
+def install_model(
+    onnx_path: Path, model_path: Path, sidecar: dict[str, Any], licence: Path
+) -> None:
+    """Put a converted model, its sidecar JSON and the package's licence in place.
+
+    Model and licence first, sidecar last, each through a rename: a crash in between leaves
+    no valid sidecar, so the next run provisions again instead of trusting a half-written
+    model.
+    """
+    shutil.copyfile(licence, model_path.parent / "LICENSE.human-models")
+    part = model_path.with_suffix(".onnx.part")
+    shutil.copyfile(onnx_path, part)
+    os.replace(part, model_path)
+    side = sidecar_path(model_path)
+    side.with_suffix(".json.part").write_text(json.dumps(sidecar, indent=2), encoding="utf-8")
+    os.replace(side.with_suffix(".json.part"), side)
+
+
 def ensure_default_model(
     path: Path,
     *,
@@ -347,14 +365,6 @@ def ensure_default_model(
             "strides_px": list(_STRIDES_PX),
             "class_names": list(COCO80),
         }
-        # Model and licence first, sidecar last: a crash in between leaves no valid sidecar,
-        # so the next run provisions again instead of trusting a half-written model.
-        shutil.copyfile(files["LICENSE"], model_path.parent / "LICENSE.human-models")
-        tmp_model = model_path.with_suffix(".onnx.part")
-        shutil.copyfile(onnx_path, tmp_model)
-        os.replace(tmp_model, model_path)
-        side = sidecar_path(model_path)
-        side.with_suffix(".json.part").write_text(json.dumps(sidecar, indent=2), encoding="utf-8")
-        os.replace(side.with_suffix(".json.part"), side)
+        install_model(onnx_path, model_path, sidecar, files["LICENSE"])
     log(f"wrote {model_path} and {sidecar_path(model_path).name}")
     return model_path
