@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import hmac
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Request
 from starlette.requests import HTTPConnection
@@ -60,3 +60,10 @@ async def require_api_key(request: Request) -> None:
 
 Service = Annotated[MeasureService, Depends(get_service)]
 Authorized = Depends(require_api_key)
+
+
+def error_docs(texts: dict[int, str]) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` for error statuses: each the JSON error body, described."""
+    from app.schemas import ErrorResponse
+
+    return {code: {"model": ErrorResponse, "description": text} for code, text in texts.items()}

@@ -14,12 +14,11 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Depends, Path, Request
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.api.deps import Authorized, Service
+from app.api.deps import Authorized, Service, error_docs
 from app.calibration.auto import AutoOptions
 from app.calibration.session import CalibrationSession, CalibrationSessions
 from app.calibration.walk import PRIORS
 from app.core.errors import InvalidOption
-from app.schemas import ErrorResponse
 
 router = APIRouter(dependencies=[Authorized])
 
@@ -32,16 +31,13 @@ async def get_sessions(request: Request) -> CalibrationSessions:
 
 Sessions = Annotated[CalibrationSessions, Depends(get_sessions)]
 CameraId = Annotated[str, Path(max_length=128, description="camera id")]
-_ERRORS: dict[int | str, dict[str, Any]] = {
-    code: {"model": ErrorResponse, "description": text}
-    for code, text in {
-        401: "missing or wrong API key (only when MOHE_API_KEY is set)",
-        404: "unknown camera, or no calibration running for it",
-        409: "a calibration is already running (POST), or no fit can be made yet (commit)",
-        422: "bad option",
-        503: "not ready or camera in error",
-    }.items()
-}
+_ERRORS = error_docs({
+    401: "missing or wrong API key (only when MOHE_API_KEY is set)",
+    404: "unknown camera, or no calibration running for it",
+    409: "a calibration is already running (POST), or no fit can be made yet (commit)",
+    422: "bad option",
+    503: "not ready or camera in error",
+})
 
 
 class StartCalibration(BaseModel):

@@ -9,25 +9,22 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 
 from app.api.body import image_bytes
-from app.api.deps import Authorized, Service
+from app.api.deps import Authorized, Service, error_docs
 from app.pipeline.admit import result_header
 from app.pipeline.options import EstimateQuery
-from app.schemas import ErrorResponse, EstimateResponse
+from app.schemas import EstimateResponse
 
 router = APIRouter(dependencies=[Authorized])
 
-ERRORS: dict[int | str, dict[str, Any]] = {
-    code: {"model": ErrorResponse, "description": text}
-    for code, text in {
-        400: "not an image, corrupt, truncated, bad multipart/JSON/base64",
-        401: "missing or wrong API key (only when MOHE_API_KEY is set)",
-        404: "unknown camera",
-        413: "upload over MOHE_MAX_UPLOAD_MB, or image over MOHE_MAX_PIXELS",
-        415: "unsupported content type",
-        422: "bad option, or an option this camera cannot serve",
-        503: "not ready, camera in error, or the detector failed on this frame",
-    }.items()
-}
+ERRORS = error_docs({
+    400: "not an image, corrupt, truncated, bad multipart/JSON/base64",
+    401: "missing or wrong API key (only when MOHE_API_KEY is set)",
+    404: "unknown camera",
+    413: "upload over MOHE_MAX_UPLOAD_MB, or image over MOHE_MAX_PIXELS",
+    415: "unsupported content type",
+    422: "bad option, or an option this camera cannot serve",
+    503: "not ready, camera in error, or the detector failed on this frame",
+})
 
 _BODY_DOC: dict[str, Any] = {
     "requestBody": {

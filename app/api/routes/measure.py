@@ -6,9 +6,9 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
 
-from app.api.deps import Authorized, Service
+from app.api.deps import Authorized, Service, error_docs
 from app.pipeline.points import measure_points
-from app.schemas import ErrorResponse, MeasureRequest, MeasureResponse
+from app.schemas import MeasureRequest, MeasureResponse
 
 router = APIRouter(dependencies=[Authorized])
 
@@ -16,15 +16,12 @@ router = APIRouter(dependencies=[Authorized])
 @router.post(
     "/measure",
     response_model=MeasureResponse,
-    responses={
-        code: {"model": ErrorResponse, "description": text}
-        for code, text in {
-            401: "missing or wrong API key (only when MOHE_API_KEY is set)",
-            404: "unknown camera",
-            422: "bad points or option, or a method the camera's ground does not allow",
-            503: "not ready or camera in error",
-        }.items()
-    },
+    responses=error_docs({
+        401: "missing or wrong API key (only when MOHE_API_KEY is set)",
+        404: "unknown camera",
+        422: "bad points or option, or a method the camera's ground does not allow",
+        503: "not ready or camera in error",
+    }),
     summary="Measure the heights of given head/foot pixel pairs (no image)",
 )
 async def measure(
