@@ -52,6 +52,7 @@ from app.detection.nms import nms
 from app.detection.provision import sha256_file
 from app.detection.tiling import (
     TileGrid,
+    held_by_a_crossing_box,
     inside_any_tile,
     merge_tile_boxes,
     tile_grid,
@@ -386,39 +387,27 @@ class Detector:
     def _guided_inputs(
         self, image: UInt8Image, regions: IndexArray, job: PreparedFrame
     ) -> TileGrid | None:
-        """Model-size tiles over the regions at native resolution (first, for the merge), in
-        one batch, and the whole frame shrunk to the model size.
+        """The regions at native resolution (first, for the merge) and the whole frame shrunk
+        to the model size.
 
-        With dynamic height/width the tiles' inputs are only as large as the tiles (a band
-        288 px high runs 416 x 288 tiles) and the whole frame is its own input, the model
-        size on its long side padded only to the stride (416 x 256 for 16:9, not a
-        letterboxed 416 x 416); a fixed-size model runs everything at its size, one batch.
+        With dynamic height/width each region is one input of its own size, padded only to
+        the stride (a 1280 x 251 band runs as 1280 x 256: no tile overlap and no cut inside
+        the band), and the whole frame is its own input, the model size on its long side
+        (416 x 256 for 16:9, not a letterboxed 416 x 416). A fixed-size model runs
+        model-size tiles over the regions and the whole frame, one batch.
         """
         height, width = image.shape[:2]
         model_px, s = min(self._fixed_hw), self.info.stride
-        rects = np.concatenate(
-            [np.zeros((0, 4), np.int64)]
-            + [tile_grid(x1 - x0, y1 - y0, model_px).xyxy_px + np.array([x0, y0, x0, y0])
-               for x0, y0, x1, y1 in regions.tolist()]
-        )
         dynamic = self.info.dynamic_hw
-        if dynamic and len(rects):
-            sizes = rects[:, 2:] - rects[:, :2]
-            hw = (math.ceil(sizes[:, 1].max() / s) * s, math.ceil(sizes[:, 0].max() / s) * s)
-        else:
-            hw = self._fixed_hw
-        canvas, tensor = job.take(self._pool, len(rects) + (not dynamic), *hw)
-        placements = [
-            place(image[y0:y1, x0:x1], canvas[k], center=False, max_scale=1.0,
-                  origin_px=(float(x0), float(y0)))
-            for k, (x0, y0, x1, y1) in enumerate(rects.tolist())
-        ]
-        if not dynamic:
-            placements.append(place(image, canvas[len(rects)]))
-        if len(placements):
-            self._normalise(canvas, tensor)
-            job.inputs.append(_Input(tensor, placements))
         if dynamic:
+            rects = regions.astype(np.int64)
+            for x0, y0, x1, y1 in rects.tolist():
+                hw = (math.ceil((y1 - y0) / s) * s, math.ceil((x1 - x0) / s) * s)
+                canvas, tensor = job.take(self._pool, 1, *hw)
+                placement = place(image[y0:y1, x0:x1], canvas[0], center=False, max_scale=1.0,
+                                  origin_px=(float(x0), float(y0)))
+                self._normalise(canvas, tensor)
+                job.inputs.append(_Input(tensor, [placement]))
             # The long side at the model size; the short side padded only to the stride.
             r = model_px / max(width, height)
             whole_hw = (math.ceil(round(height * r) / s) * s, math.ceil(round(width * r) / s) * s)
@@ -426,6 +415,21 @@ class Detector:
             whole = place(image, canvas[0], center=False, max_scale=r)
             self._normalise(canvas, tensor)
             job.inputs.append(_Input(tensor, [whole]))
+        else:
+            rects = np.concatenate(
+                [np.zeros((0, 4), np.int64)]
+                + [tile_grid(x1 - x0, y1 - y0, model_px).xyxy_px + np.array([x0, y0, x0, y0])
+                   for x0, y0, x1, y1 in regions.tolist()]
+            )
+            canvas, tensor = job.take(self._pool, len(rects) + 1, *self._fixed_hw)
+            placements = [
+                place(image[y0:y1, x0:x1], canvas[k], center=False, max_scale=1.0,
+                      origin_px=(float(x0), float(y0)))
+                for k, (x0, y0, x1, y1) in enumerate(rects.tolist())
+            ]
+            placements.append(place(image, canvas[len(rects)]))
+            self._normalise(canvas, tensor)
+            job.inputs.append(_Input(tensor, placements))
         if not len(rects):
             return None
         interior = np.stack(
@@ -531,6 +535,8 @@ class Detector:
             # Where both see an object whole, the native-resolution box is the more precise.
             prefer = tile_index >= 0
         cut = touches_interior_edge(xyxy, tile_index, grid, margin_px)
+        if guided:
+            cut |= held_by_a_crossing_box(xyxy, class_id, tile_index, grid, margin_px)
         boxes, score, cls = merge_tile_boxes(
             xyxy, score, class_id, cut, iou=self.iou, max_det=self.max_det, prefer=prefer
         )

@@ -113,6 +113,46 @@ def inside_any_tile(xyxy: FloatArray, grid: TileGrid, margin_px: float) -> BoolA
     return result
 
 
+def held_by_a_crossing_box(
+    xyxy: FloatArray,
+    class_id: IndexArray,
+    tile_index: IndexArray,
+    grid: TileGrid,
+    margin_px: float,
+    *,
+    contain: float = 0.8,
+) -> BoolArray:
+    """(N,) whether each tile box is a fragment by another look: a box of the same class
+    from outside the tiles (``tile_index`` -1, the whole-frame pass) holds at least
+    ``contain`` of its area and reaches across an interior edge of its tile.
+
+    Why: a detector often ends a cut object's box short of the tile edge (on the pitched
+    scene camera, a person 4 m away cut by the band's bottom edge came out 10 px above it,
+    beyond the edge margin); the whole-frame pass, which sees the object go on past the
+    edge, tells that it is a fragment.
+    """
+    from_tile = np.flatnonzero(tile_index >= 0)
+    other = np.flatnonzero(tile_index < 0)
+    result = np.zeros(len(xyxy), bool)
+    if len(from_tile) == 0 or len(other) == 0:
+        return result
+    tiles = grid.xyxy_px[tile_index[from_tile]].astype(np.float32)  # (F, 4)
+    inset = np.where(grid.interior[tile_index[from_tile]], margin_px, np.inf).astype(np.float32)
+    big = xyxy[other]
+    # (F, O): the other box passes an interior edge of the fragment's tile by the margin.
+    crosses = (
+        (big[None, :, 0] < tiles[:, None, 0] - inset[:, None, 0])
+        | (big[None, :, 1] < tiles[:, None, 1] - inset[:, None, 1])
+        | (big[None, :, 2] > tiles[:, None, 2] + inset[:, None, 2])
+        | (big[None, :, 3] > tiles[:, None, 3] + inset[:, None, 3])
+    )
+    share = box_intersection(xyxy[from_tile], big) / np.maximum(
+        box_area(xyxy[from_tile]), 1e-9)[:, None]
+    same = class_id[from_tile][:, None] == class_id[other][None, :]
+    result[from_tile] = (crosses & same & (share >= contain)).any(axis=1)
+    return result
+
+
 def _extent_iou(a: FloatArray, b: FloatArray, axis: int) -> FloatArray:
     """(N, M) IoU of the boxes' 1-D extents along x (axis 0) or y (axis 1)."""
     lo_a, hi_a = a[:, None, axis], a[:, None, axis + 2]

@@ -288,8 +288,8 @@ def _input_plan(
     min_height = (settings.min_object_height_m if settings else None) or MIN_OBJECT_HEIGHT_M
     height, width = image_bgr.shape[:2]
     try:
-        regions = guided_regions(profile.geometry(), width, height,
-                                 detector.info.input_size, min_height)
+        regions = guided_regions(profile.geometry(), width, height, detector.info.input_size,
+                                 min_height, dynamic=detector.info.dynamic_hw)
     except ValueError as exc:  # a frame whose aspect ratio is not the camera's
         raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
     return mode, regions

@@ -9,6 +9,7 @@ the camera geometry and the profile's minimum object height on the other.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -31,23 +32,51 @@ def reliable_frame_px(width: int, height: int, model_px: int) -> float:
 
 @lru_cache(maxsize=64)
 def guided_regions(
-    geometry: CameraGeometry, width: int, height: int, model_px: int, min_height_m: float
+    geometry: CameraGeometry,
+    width: int,
+    height: int,
+    model_px: int,
+    min_height_m: float,
+    *,
+    dynamic: bool = True,
 ) -> npt.NDArray[np.int64]:
     """(K, 4) int64 frame px rectangles to run at native resolution for a width x height
     frame of this camera (``geometry`` at the profile's size; K = 0 or 1).
 
+    dynamic: the model takes any input size, so the band runs as one input of its own size
+    and is grown down by the reliable size (``grow_below``); a fixed-size model runs
+    model-size tiles, and the band is grown to the full tile rows it pays for anyway
+    (``fill_tile_rows``).
     Cached: ``geometry`` is the profile's compiled geometry, the same object for every frame
     of a camera, so the band is computed once per camera, frame size and model.
     """
     scaled = geometry if (width, height) == geometry.image_size else geometry.scaled_to(
         width, height)
-    band = small_object_band(
-        scaled, min_height_m=min_height_m,
-        reliable_px=reliable_frame_px(width, height, model_px),
-    )
-    regions = fill_tile_rows(band, height, model_px)
+    reliable_px = reliable_frame_px(width, height, model_px)
+    band = small_object_band(scaled, min_height_m=min_height_m, reliable_px=reliable_px)
+    if dynamic:
+        regions = grow_below(band, height, reliable_px)
+    else:
+        regions = fill_tile_rows(band, height, model_px)
     regions.setflags(write=False)  # shared by every frame of the camera
     return regions
+
+
+def grow_below(
+    regions: npt.NDArray[np.int64], height: int, reliable_px: float
+) -> npt.NDArray[np.int64]:
+    """Regions (K, 4) grown down by ``reliable_px``, clipped to the frame.
+
+    Why: an object under the reliable size that reaches into the band from below has its
+    foot at most ``reliable_px`` under the band's bottom edge; grown by that much, the band
+    holds it whole at native resolution instead of cutting it and leaving it to the
+    whole-frame pass, which cannot see it reliably. Larger objects below are the whole-frame
+    pass's (measured in ``fill_tile_rows``'s note: near cars then lose up to 0.5 points of
+    height MAE on KITTI).
+    """
+    out = regions.copy()
+    out[:, 3] = np.minimum(height, out[:, 3] + math.ceil(reliable_px))
+    return out
 
 
 def fill_tile_rows(

@@ -31,13 +31,14 @@ def test_tiles_are_drawn_only_when_asked(client: TestClient) -> None:
     assert body["objects"] == tiled_body["objects"]
     assert _magenta(plain).sum() < 50
     mask = _magenta(tiled)
-    # The band of the scene camera (horizon at row 290): one row of tiles from about 100 px
-    # above the horizon (the tops of far objects) down towards the near ground.
+    # The band of the scene camera (horizon at row 290): one input from about 100 px above
+    # the horizon (the tops of far objects) down to 440 px, where a 1 m object reaches the
+    # reliable size, grown by that size (98 px) for objects reaching into it from below.
     assert mask.sum() > 2000
     ys = np.flatnonzero(mask.any(axis=1))
     assert ys.min() < 40  # the caption in the top-left corner
     band = ys[ys > 40]
-    assert 150 < band.min() < 250 and 550 < band.max() < 650
+    assert 150 < band.min() < 250 and 500 < band.max() < 580
 
 
 def test_annotate_rejects_other_words(client: TestClient) -> None:

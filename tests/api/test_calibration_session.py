@@ -29,9 +29,10 @@ def frames() -> list[bytes]:
 @pytest.fixture
 def folder(tmp_path: Path) -> Path:
     """A calibrations folder whose scene camera has the right K but a guessed mount."""
-    # Tiles mode: the default guided mode's whole-frame pass finds the nearest (4 m) walker
-    # at confidence 0.27-0.39 against 0.76-0.79 in tiles, under the session's 0.5 (a
-    # known gap of issue 13's guided mode, noted there).
+    # Tiles mode, as the README says to calibrate: the guided band is computed from the
+    # mount being fitted, here a wrong guess, so it misses the heads of the far walkers
+    # (13 m: confidence 0.46-0.52 from the whole-frame pass against 0.75-0.81 in tiles,
+    # under the session's 0.5).
     wrong = scene_profile().model_copy(
         update={"ground": {"mount": {"height_m": 2.5, "pitch_deg": 0.0, "roll_deg": 0.0}},
                 "detector": {"input_mode": "tiles"}})

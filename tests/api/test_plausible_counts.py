@@ -23,7 +23,9 @@ def test_only_the_walker_is_counted(client: TestClient) -> None:
                        headers={"Content-Type": "image/jpeg"}).json()
     flagged = [o for o in body["objects"] if o["reason"] == "implausible_height"]
     assert len(flagged) >= 6
-    assert all(o["height_m"] is None and 0.1 < o["height_raw_m"] < 0.5 for o in flagged)
+    # The 0.3 m cones (and, in guided mode, a cone's top found alone by the whole-frame
+    # pass just below the band: 0.07 m) are all far under the person range.
+    assert all(o["height_m"] is None and 0.0 < o["height_raw_m"] < 0.5 for o in flagged)
     assert body["counts"] == {"person": 1}
     assert client.get("/cameras/scene/latest").json()["counts"] == {"person": 1}
     assert _people_measured(client.get("/metrics").text) - before == 1.0

@@ -18,9 +18,10 @@ def street() -> np.ndarray:
 def test_inputs_are_only_as_large_as_the_band(detector: Detector, street: np.ndarray) -> None:
     job = detector.prepare(street, input_mode="guided", regions=[[0, 189, 1280, 440]])
     shapes = [tuple(i.tensor.shape) for i in job.inputs]
-    # 251 band rows padded to the stride 32 -> 256; four 416-wide tiles across 1280 px;
-    # the whole frame 416 x 234 padded to 416 x 256 (not a 416 x 416 letterbox).
-    assert shapes == [(4, 3, 256, 416), (1, 3, 256, 416)]
+    # The band is one input: 251 rows padded to the stride 32 -> 256, the full 1280 px
+    # across (no overlapping 416 tiles); the whole frame 416 x 234 padded to 416 x 256 (not
+    # a 416 x 416 letterbox).
+    assert shapes == [(1, 3, 256, 1280), (1, 3, 256, 416)]
     detector.infer(job)
 
 

@@ -7,7 +7,14 @@ import itertools
 import numpy as np
 import pytest
 
-from app.detection.tiling import merge_tile_boxes, tile_grid, tile_side_px, touches_interior_edge
+from app.detection.tiling import (
+    TileGrid,
+    held_by_a_crossing_box,
+    merge_tile_boxes,
+    tile_grid,
+    tile_side_px,
+    touches_interior_edge,
+)
 
 
 @pytest.mark.parametrize(
@@ -79,3 +86,18 @@ def test_neighbours_and_other_classes_stay_apart() -> None:
 def test_merge_of_nothing() -> None:
     xyxy, cls = _merge([], [], [])
     assert xyxy.shape == (0, 4) and cls.shape == (0,)
+
+
+def test_a_tile_box_held_by_a_box_crossing_its_tile_edge_is_a_fragment() -> None:
+    grid = TileGrid(np.array([[0, 100, 1280, 450]]), np.array([[False, True, False, True]]), 416)
+    boxes = np.array([
+        [600, 150, 900, 440],  # band box, 10 px above the bottom edge
+        [598, 148, 905, 590],  # whole-frame box of the same object, past the edge
+        [100, 200, 160, 300],  # band box with no crossing partner
+        [95, 195, 165, 305],   # whole-frame box around it, inside the band
+        [600, 150, 900, 440],  # band box of another class under the crossing box
+    ], np.float32)
+    tile_index = np.array([0, -1, 0, -1, 0])
+    class_id = np.array([0, 0, 0, 0, 2])
+    got = held_by_a_crossing_box(boxes, class_id, tile_index, grid, 8.0)
+    assert got.tolist() == [True, False, False, False, False]

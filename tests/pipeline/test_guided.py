@@ -100,3 +100,18 @@ def test_frames_prepared_before_either_runs_keep_their_own_inputs(detector: Dete
     for got, frame in ((got_near, near), (got_far, far)):
         alone = estimate_frame(frame, profile, detector, options)
         assert np.allclose(got.detections.xyxy, alone.detections.xyxy, atol=1e-3)
+
+
+def test_near_person_reaching_out_of_the_band_is_measured_whole(detector: Detector) -> None:
+    # Pitched 8 degrees down, a person 4 m away runs from inside the band to below it. The
+    # band's own box of them stops 10 px short of its bottom edge (so the edge margin does
+    # not call it cut); the whole-frame box, reaching past the edge, must win: before, the
+    # fragment was reported, 1.87 m tall.
+    profile = scene_profile(pitch_deg=8.0)
+    frame = render_person(profile, distance_m=4.0, height_m=1.75, lateral_m=0.5)
+    result = estimate_frame(frame, profile, detector, EstimateOptions(input_mode="guided"))
+    people = [i for i, label in enumerate(result.detections.labels) if label == "person"]
+    assert len(people) == 1
+    ((_, _, _, band_bottom),) = guided_regions(profile.geometry(), 1280, 720, 416, 1.0).tolist()
+    assert result.heights.foot_px[people[0], 1] > band_bottom
+    assert result.heights.height_m[people[0]] == pytest.approx(1.75, rel=0.03)
