@@ -12,6 +12,7 @@ bounded by running it only on the boxes that need it (plausible people).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -55,24 +56,50 @@ class PoseEstimator:
             raise ValueError(f"{model_path}: expected a (1, S, S, 3) input, got {shape}")
         return cls(session, int(shape[1]))
 
-    def keypoints(self, image_bgr: npt.NDArray[np.uint8], boxes_xyxy: npt.ArrayLike) -> F64:
-        """(N, 17, 3) x px, y px, score for N boxes (N, 4) px of a BGR (H, W, 3) frame."""
+    def crop(self, image_bgr: npt.NDArray[np.uint8], boxes_xyxy: npt.ArrayLike) -> PoseCrops:
+        """Stage 1: N boxes (N, 4) px of a BGR (H, W, 3) frame as MoveNet's inputs."""
         boxes = np.asarray(boxes_xyxy, dtype=np.float64).reshape(-1, 4)
-        out = np.zeros((boxes.shape[0], NUM_KEYPOINTS, 3))
         centre = 0.5 * (boxes[:, :2] + boxes[:, 2:])
         side = CROP_SCALE * np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+        side = np.maximum(side, 1.0)
         origin = centre - 0.5 * side[:, None]
         s = self.size_px
         rgb = image_bgr[:, :, ::-1]
-        for i in range(boxes.shape[0]):
-            scale = s / max(side[i], 1.0)
+        crops = np.zeros((boxes.shape[0], s, s, 3), np.int32)
+        for i in range(boxes.shape[0]):  # one warp per box: the session takes one at a time
+            scale = s / side[i]
             warp = np.array([[scale, 0.0, -origin[i, 0] * scale],
                              [0.0, scale, -origin[i, 1] * scale]])
-            crop = cv2.warpAffine(rgb, warp, (s, s), flags=cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_CONSTANT)
-            (pred,) = self._session.run(None, {self._input: crop[None].astype(np.int32)})
-            yx_score = pred[0, 0]
-            out[i, :, 0] = origin[i, 0] + yx_score[:, 1] * side[i]
-            out[i, :, 1] = origin[i, 1] + yx_score[:, 0] * side[i]
-            out[i, :, 2] = yx_score[:, 2]
+            crops[i] = cv2.warpAffine(rgb, warp, (s, s), flags=cv2.INTER_LINEAR,
+                                      borderMode=cv2.BORDER_CONSTANT)
+        return PoseCrops(crops, origin, side)
+
+    def infer(self, crops: PoseCrops) -> F64:
+        """Stage 2, the session runs alone: (N, 17, 3) y, x in 0..1 of each crop, score."""
+        out = np.zeros((crops.crops.shape[0], NUM_KEYPOINTS, 3))
+        for i in range(crops.crops.shape[0]):
+            (pred,) = self._session.run(None, {self._input: crops.crops[i : i + 1]})
+            out[i] = pred[0, 0]
         return out
+
+    def keypoints(self, image_bgr: npt.NDArray[np.uint8], boxes_xyxy: npt.ArrayLike) -> F64:
+        """(N, 17, 3) x px, y px, score for N boxes (N, 4) px of a BGR (H, W, 3) frame."""
+        crops = self.crop(image_bgr, boxes_xyxy)
+        return crops.to_frame(self.infer(crops))
+
+
+@dataclass(frozen=True)
+class PoseCrops:
+    """N person boxes cut out for MoveNet: ``crops`` (N, S, S, 3) int32 RGB, each the square
+    of side ``side_px`` (N,) px whose top-left corner is ``origin_px`` (N, 2) px."""
+
+    crops: npt.NDArray[np.int32]
+    origin_px: F64
+    side_px: F64
+
+    def to_frame(self, yx_score: F64) -> F64:
+        """MoveNet's (N, 17, 3) y, x in 0..1 of each crop, score -> x px, y px, score."""
+        side = self.side_px[:, None]
+        x = self.origin_px[:, None, 0] + yx_score[..., 1] * side
+        y = self.origin_px[:, None, 1] + yx_score[..., 0] * side
+        return np.stack([x, y, yx_score[..., 2]], axis=-1)

@@ -82,6 +82,9 @@ class FrameResult:
     #: (T, 4) int64 frame px of the high-resolution inputs the detector ran (tiles, guided
     #: regions), None for one whole-frame input; drawn by ``annotate=tiles``.
     tiles_px: npt.NDArray[np.int64] | None = None
+    #: (N,) True where the foot and head came from the person's keypoints
+    #: (:mod:`app.pipeline.keypoints`); None when no pose was asked for (people=box).
+    keypoints_used: npt.NDArray[np.bool_] | None = None
 
     @property
     def plausible(self) -> npt.NDArray[np.bool_]:

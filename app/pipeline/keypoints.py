@@ -85,45 +85,51 @@ class PoseLike(Protocol):
     def keypoints(self, image_bgr: npt.NDArray[np.uint8], boxes_xyxy: npt.ArrayLike) -> F64: ...
 
 
-def measure_people_by_keypoints(
-    image_bgr: npt.NDArray[np.uint8],
+def people_to_pose(result: FrameResult) -> npt.NDArray[np.int64]:
+    """(P,) rows of ``result`` that pose runs on: the plausible, measured people (so its
+    cost stays bounded by the people in view, not by the boxes)."""
+    if not len(result.detections):
+        return np.zeros(0, np.int64)
+    labels = np.array(result.detections.labels, dtype=object)
+    return np.flatnonzero(
+        (labels == "person") & result.plausible & np.isfinite(result.heights.height_m)
+    )
+
+
+def apply_keypoints(
     result: FrameResult,
     profile: CameraProfile,
-    pose: PoseLike,
     options: EstimateOptions,
+    rows: npt.NDArray[np.int64],
+    keypoints: npt.ArrayLike,
+    *,
+    pose_ms: float = 0.0,
 ) -> FrameResult:
-    """Re-measure the plausible, measured people of ``result`` from their keypoints.
-
-    Pose runs only on those boxes (the cost stays bounded by the people in view); the new
-    heights go through the plausibility check again. ``timings_ms["pose"]`` is its time.
-    """
+    """Re-measure the people at ``rows`` (P,) of ``result`` from their keypoints (P, 17, 3)
+    x px, y px, score; the new heights go through the plausibility check again (unless
+    ``options.include_implausible``). Sets ``keypoints_used`` (N,) and ``timings_ms["pose"]``:
+    ``pose_ms`` (the crops and session runs) plus this step, ms."""
     from app.geometry.henet import estimate_heights_from_points
     from app.pipeline.estimate import frame_geometry
     from app.pipeline.plausibility import rules_for, screen
 
     start = time.perf_counter()
     det, h = result.detections, result.heights
-    labels = np.array(det.labels, dtype=object)
-    people = np.flatnonzero(
-        (labels == "person") & result.plausible & np.isfinite(h.height_m)
-    ) if len(det) else np.zeros(0, np.int64)
-    if people.size == 0:
-        return result
-    kp = pose.keypoints(image_bgr, det.xyxy[people])
-    foot, head, used = foot_head_from_keypoints(det.xyxy[people], kp)
-    rows = people[used]
-    timings = dict(result.timings_ms)
-    if rows.size:
+    foot, head, ok = foot_head_from_keypoints(det.xyxy[rows], keypoints)
+    used_rows = rows[ok]
+    keypoints_used = np.zeros(len(det), np.bool_)
+    keypoints_used[used_rows] = True
+    if used_rows.size:
         geometry = frame_geometry(profile, result.width, result.height)
         sigma = options.sigma_px if options.sigma_px is not None else profile.sigma_px
-        new = estimate_heights_from_points(foot[used], head[used], geometry,
+        new = estimate_heights_from_points(foot[ok], head[ok], geometry,
                                            method=options.method, sigma_px=sigma)
         reason = np.array(h.reason, dtype=object)
-        reason[rows] = np.array(new.reason, dtype=object)
+        reason[used_rows] = np.array(new.reason, dtype=object)
 
         def splice(old: npt.NDArray[np.generic], values: npt.NDArray[np.generic]) -> F64:
             out = np.array(old, copy=True)
-            out[rows] = values
+            out[used_rows] = values
             return out
 
         merged = dataclasses.replace(
@@ -134,11 +140,34 @@ def measure_people_by_keypoints(
             ground_xz_m=splice(h.ground_xz_m, new.ground_xz_m),
             height_m=splice(h.height_m, new.height_m),
             height_sigma_m=splice(h.height_sigma_m, new.height_sigma_m),
+            height_sigma_pixel_m=splice(h.height_sigma_pixel_m, new.height_sigma_pixel_m),
+            height_sigma_calibration_m=splice(h.height_sigma_calibration_m,
+                                              new.height_sigma_calibration_m),
             reason=tuple(reason.tolist()),
         )
-        raw = merged.height_m
-        result = dataclasses.replace(result, heights=screen(det, merged, rules_for(profile)),
-                                     height_raw_m=raw)
-    timings["pose"] = (time.perf_counter() - start) * 1000.0
+        if options.include_implausible:
+            result = dataclasses.replace(result, heights=merged)
+        else:
+            result = dataclasses.replace(result, heights=screen(det, merged, rules_for(profile)),
+                                         height_raw_m=merged.height_m)
+    timings = dict(result.timings_ms)
+    timings["pose"] = pose_ms + (time.perf_counter() - start) * 1000.0
     timings["total"] = timings.get("total", 0.0) + timings["pose"]
-    return dataclasses.replace(result, timings_ms=timings)
+    return dataclasses.replace(result, timings_ms=timings, keypoints_used=keypoints_used)
+
+
+def measure_people_by_keypoints(
+    image_bgr: npt.NDArray[np.uint8],
+    result: FrameResult,
+    profile: CameraProfile,
+    pose: PoseLike,
+    options: EstimateOptions,
+) -> FrameResult:
+    """Re-measure the plausible, measured people of ``result`` (`people_to_pose`) from their
+    keypoints, on this thread; see `apply_keypoints`."""
+    start = time.perf_counter()
+    rows = people_to_pose(result)
+    keypoints = (pose.keypoints(image_bgr, result.detections.xyxy[rows]) if rows.size
+                 else np.zeros((0, 17, 3)))
+    return apply_keypoints(result, profile, options, rows, keypoints,
+                           pose_ms=(time.perf_counter() - start) * 1000.0)
