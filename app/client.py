@@ -161,7 +161,7 @@ def _model(model: type[T]) -> Callable[[httpx.Response], T]:
 def _estimate(image: ImageInput, *, camera: str | None = None, **options: Any) -> Call[
     EstimateResponse
 ]:
-    """POST /estimate; options: conf, classes, method, input_mode, sigma_px."""
+    """POST /estimate; options: conf, classes, method, input_mode, sigma_px, people."""
     data, content_type = _image(image)
     return Call("POST", "/estimate", _model(EstimateResponse), _params(camera, options), data,
                 {"Content-Type": content_type})
@@ -315,7 +315,7 @@ class MoheClient(_API):
 
     @contextmanager
     def stream(self, *, camera: str | None = None, **options: Any) -> Iterator[StreamSession]:
-        """A /stream session; options (conf, classes, method, input_mode, sigma_px,
+        """A /stream session; options (conf, classes, method, input_mode, sigma_px, people,
         wait_for_ack) go first, as JSON."""
         with (
             _handshake_errors(),

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.core.names import MethodChoice
+from app.core.names import MeasuredFrom, MethodChoice
 
 
 class FrameSize(BaseModel):
@@ -42,6 +42,11 @@ class MeasuredObject(BaseModel):
     )
     track_id: int | None = Field(None, description="stable track id (streams only)")
     track_height_m: float | None = Field(None, description="robust height over the track, m")
+    measured_from: MeasuredFrom = Field(
+        "box", description="where foot_px and head_px come from: the box edges, or MoveNet's "
+        "ankles and face (people=keypoints, for people whose ankle and face were confident); "
+        "sent only with people=keypoints (absent: box)"
+    )
 
 
 class Timings(BaseModel):
@@ -50,6 +55,8 @@ class Timings(BaseModel):
     inference: float = Field(0.0, description="ONNX session run alone, ms")
     postprocess: float = 0.0
     geometry: float = 0.0
+    pose: float = Field(0.0, description="MoveNet on the plausible person boxes, ms; sent only "
+                        "with people=keypoints")
     total: float = 0.0
 
 

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.core.names import INPUT_MODES, METHODS
+from app.core.names import INPUT_MODES, METHODS, PEOPLE
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--classes", help="comma-separated COCO class names")
     p.add_argument("--method", choices=METHODS, help="height method (default auto)")
     p.add_argument("--input-mode", choices=INPUT_MODES, help="detector input mode")
+    p.add_argument("--people", choices=PEOPLE, help="people's foot and head from their box "
+                   "(default) or from MoveNet's ankles and face (keypoints; needs `mohe models "
+                   "fetch`)")
     p.add_argument("--annotate", type=Path, metavar="OUT",
                    help="write the annotated JPEG (a folder when several images are given)")
     p.add_argument("--json", action="store_true",
@@ -59,14 +62,15 @@ def _print_table(image: Path, body: dict[str, Any]) -> None:
         sigma = "" if obj["height_sigma_m"] is None else f" ± {obj['height_sigma_m']:.3f}"
         dist = "-" if obj["distance_m"] is None else f"{obj['distance_m']:.2f} m"
         why = f"  ({obj['reason']})" if obj["reason"] else ""
+        source = f"  from {obj['measured_from']}" if "measured_from" in obj else ""
         print(f"  {obj['label']:<14} conf {obj['confidence']:.2f}  height {height}{sigma}  "
-              f"distance {dist}{why}")
+              f"distance {dist}{why}{source}")
 
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
     """The per-frame options given on the command line (absent ones left out)."""
     given = {"conf": args.conf, "classes": args.classes, "method": args.method,
-             "input_mode": args.input_mode}
+             "input_mode": args.input_mode, "people": args.people}
     return {k: v for k, v in given.items() if v is not None}
 
 
@@ -86,7 +90,7 @@ def _remote(args: argparse.Namespace) -> int:
                     _annotate_path(args.annotate, image, many).write_bytes(jpeg)
                 else:
                     result = client.estimate(image, camera=args.camera, **_options(args))
-                body = result.model_dump(mode="json")
+                body = result.model_dump(mode="json", exclude_unset=True)  # as sent
             except (MoheAPIError, OSError) as exc:
                 print(f"mohe: {image}: {exc}", file=sys.stderr)
                 code = 1

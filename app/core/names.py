@@ -11,3 +11,10 @@ METHODS: tuple[MethodChoice, ...] = get_args(MethodChoice)
 #: How a frame is fed to the detector (see app.detection.detector).
 InputMode = Literal["fixed", "native", "tiles", "guided"]
 INPUT_MODES: tuple[InputMode, ...] = get_args(InputMode)
+
+#: How a person's foot and head are found: their box's edges, or MoveNet's ankles and face.
+PeopleChoice = Literal["box", "keypoints"]
+PEOPLE: tuple[PeopleChoice, ...] = get_args(PeopleChoice)
+
+#: What an object's foot and head points were taken from (its box, or its keypoints).
+MeasuredFrom = Literal["box", "keypoints"]

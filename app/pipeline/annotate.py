@@ -6,7 +6,8 @@ right edge); objects are placed most confident first, measured before unmeasured
 label with no free place is left out (its box is still drawn). Objects the plausibility
 check flagged are drawn faint and unlabelled: visible as detections, not read as heights.
 Objects without a height for a geometric reason (outside the ROI, …) get a grey box and
-their class name alone; the reason is in the JSON.
+their class name alone; the reason is in the JSON. People measured from their keypoints
+(people=keypoints) get a small red dot on the foot and on the head point used.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ _MEASURED = (60, 200, 60)
 _UNMEASURED = (160, 160, 160)
 _IMPLAUSIBLE = (128, 128, 128)  # mid grey: visible on sky and on asphalt
 _LINE = (0, 200, 255)
+_KEYPOINT = (0, 0, 255)  # red dots: the foot and head taken from a person's keypoints
 # Weight of the faint overlay for implausible objects (0 invisible, 1 as solid as the rest).
 _FAINT_ALPHA = 0.5
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -139,6 +141,11 @@ def draw_result(
         base = sizes[k][1]
         cv2.putText(canvas, texts[k], (lx1 + 2, ly2 - base - 1), _FONT, font, (0, 0, 0), 1,
                     cv2.LINE_AA)
+    if result.keypoints_used is not None:  # last: a label above the box must not hide them
+        radius = max(2, round(3 * scale))
+        for i in np.flatnonzero(result.keypoints_used & plausible).tolist():
+            for point in (feet[i], heads[i]):
+                cv2.circle(canvas, tuple(point.tolist()), radius, _KEYPOINT, -1, cv2.LINE_AA)
     return canvas
 
 

@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from app.core.errors import InvalidOption, validation_detail
-from app.core.names import InputMode, MethodChoice
+from app.core.names import InputMode, MethodChoice, PeopleChoice
 
 
 class EstimateOptions(BaseModel):
@@ -33,6 +33,11 @@ class EstimateOptions(BaseModel):
     )
     sigma_px: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = Field(
         None, description="image noise behind height_sigma_m, px; default the camera's"
+    )
+    people: PeopleChoice = Field(
+        "box", description="people's foot and head from their box edges (box) or from "
+        "MoveNet's ankles and face (keypoints: raised arms and hats do not count; needs the "
+        "movenet-lightning model)"
     )
     include_implausible: bool = Field(
         False, description="measure objects whose height is outside their class's plausible "

@@ -22,7 +22,8 @@ def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
     Heights are null where not measurable (outside the ROI, foot above the horizon, …) or
     implausible, with ``reason`` saying why; ``height_raw_m`` is the geometry's value before
     the plausibility check (equal to ``height_m`` for a plausible object); every number is
-    in metres or pixels as its name says. ``counts`` is the measured objects by class.
+    in metres or pixels as its name says. ``counts`` is the measured objects by class. With
+    people=keypoints each object also says what it was ``measured_from`` (box or keypoints).
     """
     det, h = result.detections, result.heights
     n = len(det)
@@ -76,6 +77,9 @@ def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
         }
         for i in range(n)
     ]
+    if result.keypoints_used is not None:  # people=keypoints; a box response stays as it was
+        for obj, used in zip(objects, result.keypoints_used.tolist(), strict=True):
+            obj["measured_from"] = "keypoints" if used else "box"
     return {
         "camera": result.camera,
         "frame": {"width": result.width, "height": result.height},

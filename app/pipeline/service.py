@@ -11,6 +11,8 @@ Everything that measures goes through `MeasureService`: the HTTP routes, ``/stre
   refused from their header when they would cost too much, then admitted up to
   ``inference_workers + 1`` at once and MOHE_MAX_PIXELS decoded pixels, decoding on a
   worker thread, the detector on the inference executor);
+* the pose session (people=keypoints): MoveNet, loaded once on first use and shared, run
+  on the plausible person boxes only, its session runs on the inference executor too;
 * listeners: callables told of every measured frame of a registered camera.
 """
 
@@ -19,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -35,6 +38,7 @@ from app.core.config import Settings
 from app.core.errors import (
     CameraUnavailable,
     InferenceFailed,
+    InvalidOption,
     NotReady,
     PayloadTooLarge,
     UnknownCamera,
@@ -58,13 +62,17 @@ from app.pipeline.estimate import (
     measure,
     prepare_frame,
 )
+from app.pipeline.keypoints import apply_keypoints, people_to_pose
 from app.pipeline.options import EstimateOptions
 from app.pipeline.report import result_to_dict
 
 if TYPE_CHECKING:
     from app.detection.detector import InferenceOutputs
+    from app.detection.pose import PoseCrops, PoseEstimator
 
 log = logging.getLogger("mohe")
+
+F64 = npt.NDArray[np.float64]
 
 _FPS_WINDOW_S = 10.0
 
@@ -114,6 +122,17 @@ def load_detector(spec: DetectorSpec, settings: Settings) -> DetectorLike:
         spec.model, input_size=spec.input_size, intra_op_threads=settings.threads,
         providers=settings.providers or None,
     )
+
+
+#: The provisioned pose model people=keypoints runs (``HOME/models/NAME/NAME.onnx``).
+POSE_MODEL = "movenet-lightning"
+
+
+def pose_model_path(settings: Settings) -> Path:
+    """Where `mohe models fetch` puts the pose model under MOHE_HOME."""
+    from app.detection.package_models import package_model_path
+
+    return package_model_path(POSE_MODEL, settings.home / "models")
 
 
 def default_tracker(profile: CameraProfile) -> TrackerLike:
@@ -218,6 +237,17 @@ class Measured:
     jpeg: bytes | None = None
 
 
+@dataclass(frozen=True, eq=False)
+class PoseJob:
+    """A frame between the pose stages: its result so far, the rows (P,) pose runs on and
+    their crops, and the time the crops took, ms."""
+
+    result: FrameResult
+    rows: npt.NDArray[np.int64]
+    crops: PoseCrops
+    prepare_ms: float
+
+
 #: Told of every measured frame of a registered camera, on the thread that measured it:
 #: keep it quick and thread-safe (hand work to your own queue or loop).
 ResultListener = Callable[[CameraEntry, Measured], None]
@@ -260,6 +290,8 @@ class MeasureService:
             settings.max_pixels, settings.max_work_px, settings.exif_orientation
         )
         self._listeners: list[ResultListener] = []
+        self._pose: PoseEstimator | None = None
+        self._pose_lock = threading.Lock()
 
     # -- cameras --------------------------------------------------------------------------
 
@@ -397,6 +429,18 @@ class MeasureService:
         assert entry.detector is not None, f"camera {entry.id!r} has no profile"
         return self._session(entry.detector)
 
+    def pose(self) -> PoseEstimator:
+        """The shared MoveNet session (loaded on first use, once whatever the threads)."""
+        with self._pose_lock:
+            if self._pose is None:
+                from app.detection.pose import PoseEstimator
+
+                self._pose = PoseEstimator.from_path(
+                    pose_model_path(self.settings), intra_op_threads=self.settings.threads,
+                    providers=self.settings.providers or None,
+                )
+            return self._pose
+
     def new_tracker(self, entry: CameraEntry) -> TrackerLike:
         """A fresh tracker for one stream of this camera."""
         assert entry.profile is not None
@@ -423,6 +467,14 @@ class MeasureService:
         """Refuse options this camera cannot serve (422) before the body is read."""
         assert entry.profile is not None
         check_options(options, entry.profile, self.detector_for(entry).class_names)
+        if options.people == "keypoints" and self._pose is None:
+            model = pose_model_path(self.settings)
+            if not model.is_file():
+                raise InvalidOption(  # the fix first: a /stream close keeps 120 characters
+                    f"people 'keypoints' needs the pose model {POSE_MODEL}, which is missing: "
+                    f"run `mohe models fetch` (or `make model`); allowed now: box (looked for "
+                    f"{model})"
+                )
 
     def run(
         self,
@@ -443,6 +495,11 @@ class MeasureService:
         start = time.perf_counter()
         bgr, decode_ms = self._decode(image)
         result = self._detect(bgr, entry, options, decode_ms)
+        if options.people == "keypoints":
+            pose_job = self._pose_prepare(result)
+            keypoints, infer_ms = self._pose_infer(pose_job, entry)
+            result = self._pose_finish(pose_job, keypoints, entry, options,
+                                       pose_job.prepare_ms + infer_ms)
         return self._finish(entry, result, start, tracker=tracker, annotate=annotate)
 
     def measure_boxes(
@@ -480,7 +537,9 @@ class MeasureService:
         detector's pre-processing on a worker thread, the session runs alone on the
         inference executor, post-processing, HE-Net and drawing on a worker thread again.
         Under load the executor so runs sessions back to back while other frames are
-        prepared and finished. Each hop runs to completion even when the caller is
+        prepared and finished. With people=keypoints, MoveNet follows in the same three
+        hops (crops on a worker thread, its session runs on the inference executor, the
+        people re-measured on a worker thread). Each hop runs to completion even when the caller is
         cancelled (a client gone), so the slot and the pixel budget are held as long as the
         frame's pixels exist. ``tiles`` draws the detector's high-resolution inputs when
         annotating."""
@@ -500,8 +559,11 @@ class MeasureService:
             bgr, decode_ms = self._decode(data)
             return prepare_frame(bgr, profile, detector, options, decode_ms=decode_ms)
 
-        def finish(outputs: InferenceOutputs) -> Measured:
+        def detected(outputs: InferenceOutputs) -> tuple[FrameResult, PoseJob | None]:
             result = finish_frame(job, detector, outputs)
+            return result, self._pose_prepare(result) if options.people == "keypoints" else None
+
+        def finish(result: FrameResult) -> Measured:
             return self._finish(entry, result, start, tracker=tracker, annotate=annotate,
                                 tiles=tiles)
 
@@ -515,7 +577,17 @@ class MeasureService:
             except InferenceFailed:
                 self.metrics.failures.labels(entry.id).inc()
                 raise
-            return await run_to_completion(None, functools.partial(finish, outputs))
+            result, pose_job = await run_to_completion(None, functools.partial(detected, outputs))
+            if pose_job is not None:
+                # No people, no session run: the executor is not queued for nothing.
+                keypoints, infer_ms = (await run_to_completion(
+                    self.executor, functools.partial(self._pose_infer, pose_job, entry)
+                ) if pose_job.rows.size else (np.zeros((0, 17, 3)), 0.0))
+                result = await run_to_completion(None, functools.partial(
+                    self._pose_finish, pose_job, keypoints, entry, options,
+                    pose_job.prepare_ms + infer_ms,
+                ))
+            return await run_to_completion(None, functools.partial(finish, result))
 
     def admit(self, header: ImageHeader, entry: CameraEntry, options: EstimateOptions) -> None:
         """Refuse a frame from its header alone (`app.pipeline.admit`): too small, too many
@@ -547,6 +619,37 @@ class MeasureService:
         except InferenceFailed:
             self.metrics.failures.labels(entry.id).inc()
             raise
+
+    def _pose_prepare(self, result: FrameResult) -> PoseJob:
+        """Pose stage 1 (a worker thread): the plausible people's boxes cut out for MoveNet."""
+        start = time.perf_counter()
+        rows = people_to_pose(result)
+        pose = self.pose()
+        assert result.image_bgr is not None, "the pipeline keeps the frame it decoded"
+        crops = pose.crop(result.image_bgr, result.detections.xyxy[rows])
+        return PoseJob(result, rows, crops, (time.perf_counter() - start) * 1000.0)
+
+    def _pose_infer(self, job: PoseJob, entry: CameraEntry) -> tuple[F64, float]:
+        """Pose stage 2 (the inference executor): MoveNet's session runs alone. Returns the
+        keypoints (P, 17, 3) x px, y px, score and the time, ms."""
+        start = time.perf_counter()
+        try:
+            keypoints = job.crops.to_frame(self.pose().infer(job.crops))
+        except Exception as exc:
+            self.metrics.failures.labels(entry.id).inc()
+            raise InferenceFailed(
+                f"pose model failed on this frame: {type(exc).__name__}: {exc}"
+            ) from exc
+        return keypoints, (time.perf_counter() - start) * 1000.0
+
+    def _pose_finish(
+        self, job: PoseJob, keypoints: F64, entry: CameraEntry, options: EstimateOptions,
+        pose_ms: float,
+    ) -> FrameResult:
+        """Pose stage 3 (a worker thread): the people re-measured from their keypoints."""
+        assert entry.profile is not None
+        return apply_keypoints(job.result, entry.profile, options, job.rows, keypoints,
+                               pose_ms=pose_ms)
 
     def _finish(
         self, entry: CameraEntry, result: FrameResult, start: float, *,

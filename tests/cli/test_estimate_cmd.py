@@ -106,3 +106,39 @@ def test_bad_options_are_one_line_errors(images: list[Path], calibrations: Path,
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("mohe: "), run.stderr
     assert all(w in lines[0] for w in words) and "errors.pydantic.dev" not in lines[0]
+
+
+@pytest.mark.skipif(not (REPO / "models/movenet-lightning/movenet-lightning.onnx").is_file(),
+                    reason="no MoveNet model (mohe models fetch)")
+def test_people_keypoints_flag(images: list[Path], calibrations: Path,
+                               capsys: pytest.CaptureFixture[str]) -> None:
+    common = ["estimate", str(images[0]), "--camera", "scene", "--calibrations",
+              str(calibrations), "--people", "keypoints"]
+    assert main([*common, "--json"]) == 0
+    body = json.loads(capsys.readouterr().out)
+    assert body["objects"] and {o["measured_from"] for o in body["objects"]} == {"box"}
+    assert body["timings_ms"]["pose"] > 0
+    assert main(common) == 0
+    assert "from box" in capsys.readouterr().out
+
+
+def test_people_keypoints_without_the_model_says_how_to_fetch_it(
+    images: list[Path], calibrations: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    monkeypatch.setenv("MOHE_HOME", str(tmp_path / "empty-home"))
+    code = main(["estimate", str(images[0]), "--camera", "scene", "--calibrations",
+                 str(calibrations), "--model", str(REPO / "models/nanodet-m/nanodet-m.onnx"),
+                 "--people", "keypoints"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "people 'keypoints' needs the pose model" in err and "mohe models fetch" in err
+
+
+def test_an_unknown_people_value_lists_the_choices(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["estimate", "x.jpg", "--people", "skeleton"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err  # the choices' quoting differs between Python versions
+    assert "--people: invalid choice: 'skeleton' (choose from" in err
+    assert "box" in err.rsplit("choose from", 1)[1] and "keypoints" in err
