@@ -7,7 +7,8 @@ slows each of them alike. Variants:
 - ``nanodet-m tiles, no check`` — ``include_implausible=true``, the path as it was before
   the plausibility check;
 - ``nanodet-m tiles`` — the default path;
-- ``nanodet-m tiles + keypoints`` — MoveNet Lightning on each plausible person;
+- ``nanodet-m tiles + keypoints`` — ``people=keypoints``: MoveNet Lightning on each
+  plausible person, as the service runs it;
 - ``nanodet-m fixed``, ``centernet fixed`` and ``centernet tiles``.
 
 Prints median and p90 ms of ``timings_ms.total``, the median of its ``geometry`` stage (HE-Net
@@ -28,9 +29,7 @@ import numpy as np
 
 from app.core.config import Settings
 from app.detection.package_models import package_model_path
-from app.detection.pose import PoseEstimator
 from app.pipeline.estimate import FrameResult
-from app.pipeline.keypoints import measure_people_by_keypoints
 from app.pipeline.options import EstimateOptions
 from app.pipeline.service import MeasureService
 from bench._common import print_table, write_json
@@ -50,21 +49,15 @@ def main(argv: list[str] | None = None) -> int:
     nanodet = MeasureService(Settings(calibrations=Path(tempfile.mkdtemp())))
     centernet = MeasureService(Settings(calibrations=Path(tempfile.mkdtemp()),
                                         model=package_model_path("centernet", models)))
-    pose = PoseEstimator.from_path(package_model_path("movenet-lightning", models))
 
     def run(service: MeasureService, **options: object) -> Callable[[], FrameResult]:
         opts = EstimateOptions.model_validate(options)
         return lambda: service.run(frame, profile, opts).result
 
-    def with_keypoints() -> FrameResult:
-        opts = EstimateOptions(input_mode="tiles")
-        result = nanodet.run(frame, profile, opts).result
-        return measure_people_by_keypoints(frame, result, profile, pose, opts)
-
     variants: dict[str, Callable[[], FrameResult]] = {
         "nanodet-m tiles, no check": run(nanodet, input_mode="tiles", include_implausible=True),
         "nanodet-m tiles (default)": run(nanodet, input_mode="tiles"),
-        "nanodet-m tiles + keypoints": with_keypoints,
+        "nanodet-m tiles + keypoints": run(nanodet, input_mode="tiles", people="keypoints"),
         "nanodet-m fixed": run(nanodet, input_mode="fixed"),
         "centernet fixed": run(centernet, input_mode="fixed"),
         "centernet tiles": run(centernet, input_mode="tiles"),

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from app.core.names import INPUT_MODES
+from app.core.names import INPUT_MODES, PEOPLE
 from app.tracking.defaults import DEFAULT_HISTORY, DEFAULT_PITCH_SIGMA_DEG, TRACK_ESTIMATORS
 
 if TYPE_CHECKING:
@@ -85,7 +85,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default=None,
                    help="ONNX model path or provisioned name, e.g. centernet (default: the "
                         "embedded NanoDet-m)")
-    p.add_argument("--people", choices=("box", "keypoints"), default="box",
+    p.add_argument("--people", choices=PEOPLE, default="box",
                    help="people's foot and head from their box (default) or from MoveNet "
                         "keypoints (models/movenet-lightning)")
     p.add_argument("--conf", type=float, default=None, help="detector confidence c0 (0.25)")
@@ -182,7 +182,8 @@ def _evaluate(
     options = EstimateOptions(method=args.method, conf=args.conf, input_mode=args.mode)
     service = _service(args.model) if args.boxes == "detector" else _service(None)
     if args.boxes == "detector":
-        options = every_class_options(options)
+        # Keypoints re-measure detected people only: labelled boxes are the box's own edges.
+        options = every_class_options(options).model_copy(update={"people": args.people})
     tracker = None
     if tracking:
         # The camera's height above the (single) plane used for every frame of the sequence.
@@ -191,17 +192,9 @@ def _evaluate(
             history=args.history, estimator=args.track_height,
             pitch_sigma_deg=args.pitch_sigma, camera_height_m=abs(d) / np.hypot(np.hypot(a, b), c),
         )
-    pose = None
-    if args.people == "keypoints" and args.boxes == "detector":
-        from app.detection.package_models import package_model_path
-        from app.detection.pose import PoseEstimator
-
-        pose = PoseEstimator.from_path(
-            package_model_path("movenet-lightning", service.settings.model.parent.parent)
-        )
     results = list(score_frames(frames, planes, options, service=service,
                                 use_detector=args.boxes == "detector", tracker=tracker,
-                                input_mode=args.mode, pose=pose))
+                                input_mode=args.mode))
     scores = ObjectScores.concat([r.scores for r in results])
     ms = np.array([r.pipeline_ms for r in results])
     print(title)

@@ -43,7 +43,6 @@ from app.evaluation.report import ObjectScores
 if TYPE_CHECKING:
     from app.geometry.profile import CameraProfile
     from app.pipeline.estimate import FrameResult
-    from app.pipeline.keypoints import PoseLike
     from app.pipeline.options import EstimateOptions
     from app.pipeline.service import MeasureService
     from app.tracking.tracker import HeightTracker
@@ -148,18 +147,15 @@ def score_frames(
     use_detector: bool = True,
     tracker: HeightTracker | None = None,
     input_mode: str | None = None,
-    pose: PoseLike | None = None,
 ) -> Iterator[FrameScore]:
     """Measure and score each frame in order through ``service`` (the code /estimate runs):
     the detector's boxes, or with ``use_detector`` False the labelled boxes.
 
     planes_cam0: one (4,) road plane per frame in camera-0 coordinates. ``tracker``, when
-    given, sees every frame's result (feed one sequence to one tracker); ``pose``, when
-    given, re-measures the detected people from their keypoints.
+    given, sees every frame's result (feed one sequence to one tracker), after
+    ``options.people`` = keypoints re-measured the detected people, as in the service.
     """
     import cv2
-
-    from app.pipeline.keypoints import measure_people_by_keypoints
 
     for frame, plane in zip(frames, planes_cam0, strict=True):
         profile = frame_profile(frame, plane, input_mode=input_mode)
@@ -183,14 +179,7 @@ def score_frames(
                 raise FileNotFoundError(f"{frame.image_path}: cannot read the image")
             bgr: npt.NDArray[np.uint8] = np.asarray(image, dtype=np.uint8)
             start = time.perf_counter()
-            if pose is None:
-                result = service.run(bgr, profile, options, tracker=tracker).result
-            else:
-                # Keypoints re-measure people before the tracker sees their heights.
-                result = service.run(bgr, profile, options).result
-                result = measure_people_by_keypoints(bgr, result, profile, pose, options)
-                if tracker is not None:
-                    result = tracker.update(result)
+            result = service.run(bgr, profile, options, tracker=tracker).result
             elapsed_ms = (time.perf_counter() - start) * 1000.0
             cand = _detector_candidates(result, profile, options, service)
             false_labels = _false_labels(result, frame.labelled_xyxy)

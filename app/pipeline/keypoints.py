@@ -13,14 +13,16 @@ bottom the lowest foot. From MoveNet's keypoints (:mod:`app.detection.pose`):
   edge, measured directly — and replaced by the estimate when it lies higher (arms, hats).
 
 Boxes without a confident ankle and face keep their box foot and head. All of it is one
-numpy expression over the N boxes.
+numpy expression over the N boxes. `MeasureService` runs it for the option people=keypoints
+(/estimate, /stream, ``mohe estimate``, ``mohe eval``): `people_to_pose`, MoveNet on those
+boxes, then `apply_keypoints`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -77,12 +79,6 @@ def foot_head_from_keypoints(
     foot = np.stack([np.where(used, foot_x, box_x), np.where(used, foot_y, boxes[:, 3])], axis=1)
     head = np.stack([np.where(used, face_x, box_x), np.where(used, head_y, box_top)], axis=1)
     return foot, head, np.asarray(used, np.bool_)
-
-
-class PoseLike(Protocol):
-    """What people-by-keypoints needs of a pose model (app.detection.pose.PoseEstimator)."""
-
-    def keypoints(self, image_bgr: npt.NDArray[np.uint8], boxes_xyxy: npt.ArrayLike) -> F64: ...
 
 
 def people_to_pose(result: FrameResult) -> npt.NDArray[np.int64]:
@@ -154,20 +150,3 @@ def apply_keypoints(
     timings["pose"] = pose_ms + (time.perf_counter() - start) * 1000.0
     timings["total"] = timings.get("total", 0.0) + timings["pose"]
     return dataclasses.replace(result, timings_ms=timings, keypoints_used=keypoints_used)
-
-
-def measure_people_by_keypoints(
-    image_bgr: npt.NDArray[np.uint8],
-    result: FrameResult,
-    profile: CameraProfile,
-    pose: PoseLike,
-    options: EstimateOptions,
-) -> FrameResult:
-    """Re-measure the plausible, measured people of ``result`` (`people_to_pose`) from their
-    keypoints, on this thread; see `apply_keypoints`."""
-    start = time.perf_counter()
-    rows = people_to_pose(result)
-    keypoints = (pose.keypoints(image_bgr, result.detections.xyxy[rows]) if rows.size
-                 else np.zeros((0, 17, 3)))
-    return apply_keypoints(result, profile, options, rows, keypoints,
-                           pose_ms=(time.perf_counter() - start) * 1000.0)
