@@ -3,6 +3,7 @@ camera loading and reloading, ad-hoc profiles, listeners, and the defects it fix
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 from pathlib import Path
@@ -11,11 +12,12 @@ import cv2
 import numpy as np
 import pytest
 from scenes import render_person, scene_profile
-from support import REPO, make_settings
+from support import KITTI, REPO, make_settings
 
 from app.calibration.store import save_profile
 from app.core.errors import InvalidOption
 from app.detection.detector import Detector
+from app.evaluation.runner import frame_profile, object_frames
 from app.pipeline.annotate import draw_result
 from app.pipeline.options import EstimateOptions
 from app.pipeline.service import MeasureService
@@ -142,3 +144,23 @@ def test_load_summary_counts_every_file_and_names_the_broken_one(
     summary = svc.load().summary()
     assert summary.startswith("3 cameras, 1 in error: broken: ground.mount.height_m")
     assert "errors.pydantic.dev" not in summary
+
+
+@pytest.mark.kitti
+@pytest.mark.skipif(not (REPO / "models/movenet-lightning/movenet-lightning.onnx").is_file(),
+                    reason="no MoveNet model (mohe models fetch)")
+def test_keypoints_are_the_same_in_run_and_run_async(service: MeasureService) -> None:
+    if not (KITTI / "object" / "image_2").is_dir():
+        pytest.skip(f"no KITTI object data at {KITTI}")
+    frame = object_frames(KITTI / "object")[0]
+    entry = service.resolve(frame_profile(frame, frame.plane_cam0))
+    data = frame.image_path.read_bytes()
+    options = EstimateOptions(people="keypoints", classes=("person",))
+    sync = service.run(data, entry, options).body
+    async_ = asyncio.run(service.run_async(data, entry, options)).body
+    assert [o["measured_from"] for o in sync["objects"]] == \
+        [o["measured_from"] for o in async_["objects"]]
+    assert "keypoints" in [o["measured_from"] for o in sync["objects"]]
+    assert [o["height_m"] for o in sync["objects"]] == [o["height_m"] for o in async_["objects"]]
+    assert sync["timings_ms"]["pose"] > 0 and async_["timings_ms"]["pose"] > 0
+    service.close()
