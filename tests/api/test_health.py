@@ -68,7 +68,7 @@ def test_openapi_document(client: TestClient) -> None:
     }
     params = {p["name"] for p in estimate["parameters"]}
     assert params == {"camera", "conf", "classes", "method", "input_mode", "sigma_px",
-                      "include_implausible", "annotate"}
+                      "include_implausible", "people", "annotate"}
     assert {"400", "404", "413", "415", "422", "503"} <= set(estimate["responses"])
     schema = doc["components"]["schemas"]["MeasuredObject"]["properties"]
     assert {"height_m", "height_sigma_m", "distance_m", "in_roi", "foot_px"} <= set(schema)
