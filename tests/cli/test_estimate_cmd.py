@@ -111,15 +111,24 @@ def test_bad_options_are_one_line_errors(images: list[Path], calibrations: Path,
 @pytest.mark.skipif(not (REPO / "models/movenet-lightning/movenet-lightning.onnx").is_file(),
                     reason="no MoveNet model (mohe models fetch)")
 def test_people_keypoints_flag(images: list[Path], calibrations: Path,
+                               app_for: Callable[..., FastAPI],
                                capsys: pytest.CaptureFixture[str]) -> None:
-    common = ["estimate", str(images[0]), "--camera", "scene", "--calibrations",
-              str(calibrations), "--people", "keypoints"]
-    assert main([*common, "--json"]) == 0
+    common = ["estimate", str(images[0]), "--camera", "scene", "--people", "keypoints"]
+    # The test server runs the fp32 model (tests/support.make_settings): so does this side.
+    local = [*common, "--calibrations", str(calibrations), "--model",
+             str(REPO / "models/nanodet-m/nanodet-m.onnx")]
+    assert main([*local, "--json"]) == 0
     body = json.loads(capsys.readouterr().out)
     assert body["objects"] and {o["measured_from"] for o in body["objects"]} == {"box"}
     assert body["timings_ms"]["pose"] > 0
-    assert main(common) == 0
+    assert main(local) == 0
     assert "from box" in capsys.readouterr().out
+    with live_server(app_for()) as url:  # the flag travels to a server as people=keypoints
+        assert main([*common, "--url", url, "--json"]) == 0
+    remote = json.loads(capsys.readouterr().out)
+    assert [o["measured_from"] for o in remote["objects"]] == \
+        [o["measured_from"] for o in body["objects"]]
+    assert remote["timings_ms"]["pose"] > 0
 
 
 def test_people_keypoints_without_the_model_says_how_to_fetch_it(
