@@ -67,12 +67,13 @@ def grow_below(
 ) -> npt.NDArray[np.int64]:
     """Regions (K, 4) grown down by ``reliable_px``, clipped to the frame.
 
-    Why: an object under the reliable size that reaches into the band from below has its
-    foot at most ``reliable_px`` under the band's bottom edge; grown by that much, the band
-    holds it whole at native resolution instead of cutting it and leaving it to the
-    whole-frame pass, which cannot see it reliably. Larger objects below are the whole-frame
-    pass's (measured in ``fill_tile_rows``'s note: near cars then lose up to 0.5 points of
-    height MAE on KITTI).
+    Why: below the band every object of interest is at least ``reliable_px`` tall, so the
+    whole-frame pass finds it, but just below the band only at one to two times the
+    detector's reliable size, 32-64 model px, with coarse edges that cost height accuracy.
+    Grown by ``reliable_px``, objects whose foot lies up to that far below the band are
+    measured on native-resolution boxes. Measured on the KITTI dev split (default INT8
+    model, clean cars): not grown 5.5 % MAE, grown by 39 px or more (to the frame's
+    bottom there) 5.1 %; on the 1280x720 bench camera the growth costs 1280 x 96 input px.
     """
     out = regions.copy()
     out[:, 3] = np.minimum(height, out[:, 3] + math.ceil(reliable_px))
