@@ -6,9 +6,9 @@
     python -m bench --only bench_service bench_stream
 
 Order: bench_henet, bench_detector, bench_service, bench_stream, bench_eval_modes,
-bench_realtime (which reads bench_eval_modes' recall and MAE), load, soak_streams, abuse; a
-script not present is skipped with a note, one that fails is reported and the rest still run
-(exit status 1 if any failed). Each prints its own tables and writes
+bench_realtime (which reads bench_eval_modes' recall and MAE), bench_stages, load,
+soak_streams, abuse; a script not present is skipped with a note, one that fails is
+reported and the rest still run (exit status 1 if any failed). Each prints its own tables and writes
 bench/results/<name>.json. Scripts run one at a time so they never compete for the cores.
 """
 
@@ -22,7 +22,7 @@ import time
 import traceback
 
 SCRIPTS = ("bench_henet", "bench_detector", "bench_service", "bench_stream",
-           "bench_eval_modes", "bench_realtime", "load", "soak_streams", "abuse")
+           "bench_eval_modes", "bench_realtime", "bench_stages", "load", "soak_streams", "abuse")
 
 
 def main(argv: list[str] | None = None) -> int:

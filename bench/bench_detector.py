@@ -27,6 +27,9 @@ from app.core.names import INPUT_MODES
 from app.detection.detector import Detector
 
 REPO = Path(__file__).resolve().parents[1]
+#: ``guided`` needs a camera's band (without one it runs the whole-frame pass alone):
+#: bench_realtime measures it with the bench camera, through the service.
+CAMERA_FREE_MODES = tuple(m for m in INPUT_MODES if m != "guided")
 KITTI_FRAME = REPO.parent / "shared" / "data" / "kitti" / "object" / "image_2" / "000000.png"
 RESULTS = REPO / "bench" / "results" / "detector.json"
 STAGES = ("preprocess", "inference", "postprocess")
@@ -99,9 +102,10 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"ms per frame; {os.cpu_count()} CPUs, onnxruntime {ort.__version__}")
     print(header)
     print("-" * len(header))
+    print("(guided needs a camera: see bench_realtime)")
     for name, (image, source) in frames().items():
         modes: dict[str, dict[str, dict[str, float]]] = {}
-        for mode in INPUT_MODES:
+        for mode in CAMERA_FREE_MODES:
             r = measure(detector, image, mode, iterations)
             modes[mode] = r
             cells = " | ".join(

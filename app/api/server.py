@@ -14,7 +14,9 @@ box those are text/plain and some limits do not exist. Two thin protocol subclas
 - answers every malformed request with a JSON 400.
 
 ``JsonWebSocketProtocol`` turns every non-101 handshake answer (websockets' own 400/414/431,
-uvicorn's 403 and 500) into the JSON error body, and leaves the app's JSON denials alone.
+uvicorn's 403 and 500) into the JSON error body, and leaves the app's JSON denials alone;
+its ``TextMessageGate`` closes a stream (1009) at the frame header of a text message over
+``MOHE_STREAM_MAX_TEXT_KB``, before the parser buffers its payload.
 
 ``QuerylessLog`` strips the query string (and escapes control characters) from uvicorn's
 "WebSocket /path" log lines, so nothing a client puts in the URL reaches the log verbatim.
@@ -38,6 +40,7 @@ from uvicorn.protocols.http.h11_impl import H11Protocol
 from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 from websockets.datastructures import Headers
 from websockets.http11 import Response
+from websockets.protocol import State
 
 from app.api.guard import error_json
 from app.api.observe import printable
@@ -253,8 +256,82 @@ def _json_handshake_response(response: Response) -> Response:
     return Response(response.status_code, response.reason_phrase, fresh, body)
 
 
+class TextMessageGate:
+    """Follows a client's WebSocket frames header by header in the raw bytes, so that a text
+    message announced longer than ``limit_bytes`` is refused from its frame header, before
+    its payload is buffered.
+
+    Why: the websockets parser buffers a whole frame (up to ``ws_max_size``, sized for
+    image frames) before the app sees it; two clients sending 19 MB text messages in a
+    loop held 500 MiB that way (``python -m bench.abuse``, ws_text_flood). Fragmented text
+    messages count their frames together; binary and control frames pass unlimited here.
+    Feed it the bytes that follow the handshake request, in order.
+    """
+
+    def __init__(self, limit_bytes: int) -> None:
+        self.limit_bytes = limit_bytes
+        self._head = bytearray()  # the frame header read so far
+        self._skip = 0  # payload bytes of the current frame still to pass
+        self._text: int | None = None  # bytes so far of an unfinished text message
+
+    def over_limit(self, data: bytes) -> int | None:
+        """Feed the next bytes; the announced size of a text message over the limit, or
+        None while every text message stays within it."""
+        i, n = 0, len(data)
+        while i < n:
+            if self._skip:
+                step = min(self._skip, n - i)
+                self._skip -= step
+                i += step
+                continue
+            self._head.append(data[i])
+            i += 1
+            size = _frame_header_size(self._head)
+            if size is None or len(self._head) < size:
+                continue
+            opcode, fin, length = _parse_frame_header(self._head)
+            self._head.clear()
+            self._skip = length
+            total = 0
+            if opcode == 0x1:  # a text message starts
+                total = length
+                self._text = None if fin else length
+            elif opcode == 0x0 and self._text is not None:  # it goes on
+                total = self._text + length
+                self._text = None if fin else total
+            elif opcode == 0x2:
+                self._text = None
+            if total > self.limit_bytes:
+                return total
+        return None
+
+
+def _frame_header_size(head: bytearray) -> int | None:
+    """Bytes of a WebSocket frame header (RFC 6455 5.2) from its first two, else None."""
+    if len(head) < 2:
+        return None
+    length = head[1] & 0x7F
+    extended = 2 if length == 126 else 8 if length == 127 else 0
+    return 2 + extended + (4 if head[1] & 0x80 else 0)
+
+
+def _parse_frame_header(head: bytearray) -> tuple[int, bool, int]:
+    """(opcode, FIN, payload length) of a complete frame header."""
+    length = head[1] & 0x7F
+    if length == 126:
+        length = int.from_bytes(head[2:4], "big")
+    elif length == 127:
+        length = int.from_bytes(head[2:10], "big")
+    return head[0] & 0x0F, bool(head[0] & 0x80), length
+
+
 class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
-    """uvicorn's websockets protocol whose own handshake errors are JSON."""
+    """uvicorn's websockets protocol whose own handshake errors are JSON, and which closes a
+    stream (1009) at the header of a text message over ``text_limit_bytes``."""
+
+    #: Set by ``uvicorn_config``: the largest text message, and the refusal counter.
+    text_limit_bytes: ClassVar[int | None] = None
+    refusal_counters: ClassVar[tuple[Callable[[str], None], ...]] = ()
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -264,6 +341,34 @@ class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
             plain_send(_json_handshake_response(response))
 
         self.conn.send_response = send_json  # type: ignore[method-assign]
+        limit = self.text_limit_bytes
+        self._gate = TextMessageGate(limit) if limit else None
+        self._request_seen = False
+
+    def data_received(self, data: bytes) -> None:
+        # The first call carries the handshake request (uvicorn hands it over at the
+        # upgrade); frames start with the next one.
+        if self._gate is not None and self._request_seen:
+            size = self._gate.over_limit(data)
+            if size is not None:
+                self._refuse_text(size)
+                return
+        self._request_seen = True
+        super().data_received(data)
+
+    def _refuse_text(self, size: int) -> None:
+        limit = self.text_limit_bytes
+        for count in self.refusal_counters:
+            count("stream_text_size")
+        if self.conn.state is State.OPEN and not self.close_sent:
+            reason = (f"text message of {size} bytes is over the {limit}-byte limit "
+                      "(MOHE_STREAM_MAX_TEXT_KB)")
+            self.conn.fail(1009, reason)
+            self.transport.write(b"".join(self.conn.data_to_send()))
+            self.queue.put_nowait({"type": "websocket.disconnect", "code": 1009,
+                                   "reason": reason})
+        self.close_sent = True
+        self.transport.close()
 
     def handle_handshake_exception(self) -> None:
         output = b"".join(self.conn.data_to_send())
@@ -328,12 +433,16 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: Any) -> uvicor
     """The uvicorn Config `mohe serve` (and the live-server tests) run the app under."""
     limits = ServerLimits.from_settings(settings, refusal_counter(app))
     http = type("MoheH11Protocol", (GuardedH11Protocol,), {"limits": limits})
+    ws = type("MoheWebSocketProtocol", (JsonWebSocketProtocol,), {
+        "text_limit_bytes": int(settings.stream_max_text_kb * 1024),
+        "refusal_counters": (refusal_counter(app),),
+    })
     install_log_filter()
     options: dict[str, Any] = {
         "host": settings.host, "port": settings.port, "log_level": settings.log_level,
         "access_log": False, "lifespan": "on",
         "ws_max_size": int(settings.stream_max_message_mb * 1024 * 1024),
-        "http": http, "ws": JsonWebSocketProtocol,
+        "http": http, "ws": ws,
         "h11_max_incomplete_event_size": limits.max_header_bytes,
         **overrides,
     }

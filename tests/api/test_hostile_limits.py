@@ -455,6 +455,36 @@ def test_oversized_text_message_closes_before_it_is_parsed(
     still_serving(http, valid_jpeg)
 
 
+def test_a_huge_text_frame_is_closed_at_its_header(
+    server: str, http: httpx.Client, valid_jpeg: bytes
+) -> None:
+    # A 1 MB text frame announced (under the server's largest message, so the websockets
+    # parser would buffer it whole first: two clients sending 19 MB ones to the default
+    # server held 500 MiB), 64 KB of it sent: the close comes before the rest.
+    before = refusals(http, "stream_text_size")
+    parsed = httpx.URL(server)
+    with socket.create_connection((parsed.host, parsed.port), timeout=10) as sock:
+        sock.sendall(b"GET /stream?camera=scene HTTP/1.1\r\nHost: mohe\r\n"
+                     b"Upgrade: websocket\r\nConnection: Upgrade\r\n"
+                     b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                     b"Sec-WebSocket-Version: 13\r\n\r\n")
+        answer = b""
+        while b"\r\n\r\n" not in answer:
+            answer += sock.recv(4096)
+        assert answer.startswith(b"HTTP/1.1 101"), answer
+        header = bytes([0x81, 0x80 | 127]) + (1 << 20).to_bytes(8, "big") + b"\x00" * 4
+        sock.sendall(header + b" " * (64 << 10))
+        start = time.perf_counter()
+        sock.settimeout(5)
+        close = sock.recv(256)
+    assert close[0] == 0x88, close  # a close frame, not more waiting for the payload
+    assert int.from_bytes(close[2:4], "big") == 1009
+    assert b"MOHE_STREAM_MAX_TEXT_KB" in close
+    assert time.perf_counter() - start < 5
+    assert refusals(http, "stream_text_size") == before + 1
+    still_serving(http, valid_jpeg)
+
+
 def test_a_silent_stream_is_closed_after_the_idle_timeout(
     server: str, http: httpx.Client, valid_jpeg: bytes
 ) -> None:

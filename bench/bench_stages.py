@@ -1,0 +1,83 @@
+"""Where one /estimate request's time goes: each ``timings_ms`` stage at 1 client.
+
+    python -m bench.bench_stages             # 70 requests per model (the first 10 dropped)
+    python -m bench.bench_stages --quick     # 25 requests, the default model only
+
+The 1280x720 benchmark JPEG goes to a ``mohe serve`` subprocess (default input mode, one
+request at a time); printed per model: the client's p50 latency, the server's own
+``timings_ms.total`` and each stage's median (decode, preprocess, inference, postprocess,
+geometry), what is left of the total after the stages (the hops between threads), what is
+left of the client's latency after the total (HTTP both ways, JSON), and the share of the
+client's latency that is not ``inference``: the overhead issue 13 asks to keep at 10 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import httpx
+
+from app.detection.quantize import int8_path
+from bench._common import MODEL, print_table, serve, write_json
+from bench._frames import bench_profile, encode_jpeg, render_frame
+
+STAGES = ("decode", "preprocess", "inference", "postprocess", "geometry")
+
+
+def stage_medians(url: str, jpeg: bytes, requests: int, warm: int) -> dict[str, float]:
+    """Client p50 and the median of every ``timings_ms`` entry over ``requests`` requests
+    (after ``warm`` unmeasured ones), ms."""
+    latency: list[float] = []
+    stages: dict[str, list[float]] = {}
+    with httpx.Client(base_url=url, timeout=60.0) as client:
+        for k in range(warm + requests):
+            t0 = time.perf_counter()
+            r = client.post("/estimate?camera=bench", content=jpeg,
+                            headers={"Content-Type": "image/jpeg"})
+            elapsed = (time.perf_counter() - t0) * 1e3
+            r.raise_for_status()
+            if k < warm:
+                continue
+            latency.append(elapsed)
+            for name, value in r.json()["timings_ms"].items():
+                stages.setdefault(name, []).append(float(value))
+    out = {name: statistics.median(values) for name, values in stages.items()}
+    out["client_p50"] = statistics.median(latency)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.bench_stages", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="25 requests, default model only")
+    args = parser.parse_args(argv)
+    requests, warm = (25, 5) if args.quick else (70, 10)
+    models = {"int8": int8_path(MODEL)} if args.quick else {
+        "int8": int8_path(MODEL), "fp32": MODEL}
+    profile = bench_profile()
+    jpeg = encode_jpeg(render_frame(profile))
+    rows, results = [], {}
+    for name, model in models.items():
+        with serve(profile, threads=None, workers=1, model=model) as server:
+            got = stage_medians(server.url, jpeg, requests, warm)
+        results[name] = got
+        hops = got["total"] - sum(got.get(s, 0.0) for s in STAGES)
+        http = got["client_p50"] - got["total"]
+        overhead = (got["client_p50"] - got["inference"]) / got["inference"] * 100.0
+        rows.append([name, got["client_p50"], got["total"], *(got.get(s, 0.0) for s in STAGES),
+                     hops, http, overhead])
+    print_table(
+        f"/estimate stages at 1 client, 1280x720 JPEG ({len(jpeg)} bytes), default input mode, "
+        f"medians of {requests} requests, ms",
+        ["model", "client p50", "total", *STAGES, "hops", "http", "ovh %"], rows,
+    )
+    print("  ovh % = (client p50 - inference) / inference; issue 13's target is <= 10 %")
+    path = write_json("bench_stages", {"requests": requests, "results": results})
+    print(f"\nwrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

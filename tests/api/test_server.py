@@ -1,0 +1,51 @@
+"""The WebSocket text-message gate of the uvicorn protocol (app.api.server.TextMessageGate)."""
+
+from __future__ import annotations
+
+import pytest
+
+from app.api.server import TextMessageGate
+
+
+def frame(payload_len: int, opcode: int = 0x1, *, fin: bool = True, masked: bool = True) -> bytes:
+    """A client frame: header (7-, 16- or 64-bit length) and a payload of spaces."""
+    first = (0x80 if fin else 0) | opcode
+    mask_bit = 0x80 if masked else 0
+    if payload_len < 126:
+        head = bytes([first, mask_bit | payload_len])
+    elif payload_len < 1 << 16:
+        head = bytes([first, mask_bit | 126]) + payload_len.to_bytes(2, "big")
+    else:
+        head = bytes([first, mask_bit | 127]) + payload_len.to_bytes(8, "big")
+    return head + (b"\x00" * 4 if masked else b"") + b" " * payload_len
+
+
+def feed(gate: TextMessageGate, data: bytes, chunk: int) -> int | None:
+    """Feed ``data`` in ``chunk``-byte pieces; the first over-limit size reported."""
+    for k in range(0, len(data), chunk):
+        size = gate.over_limit(data[k : k + chunk])
+        if size is not None:
+            return size
+    return None
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 7, 1000, 1 << 20])
+def test_small_messages_pass_and_a_large_text_is_caught_at_its_header(chunk: int) -> None:
+    stream = (frame(100) + frame(4096) + frame(70_000, 0x2) + frame(0, 0x9)
+              + frame(300, 0x1, masked=False))
+    gate = TextMessageGate(4096)
+    assert feed(gate, stream, chunk) is None
+    # Only the 14-byte header of a 19 MB text frame: enough to refuse it.
+    assert feed(gate, frame(19 << 20)[:14], chunk) == 19 << 20
+
+
+def test_a_fragmented_text_message_counts_its_frames_together() -> None:
+    gate = TextMessageGate(4096)
+    stream = frame(3000, 0x1, fin=False) + frame(0, 0xA) + frame(3000, 0x0, fin=False)
+    assert gate.over_limit(stream) == 6000
+
+
+def test_binary_fragments_are_not_text() -> None:
+    gate = TextMessageGate(4096)
+    stream = frame(3000, 0x2, fin=False) + frame(70_000, 0x0) + frame(10)
+    assert gate.over_limit(stream) is None
