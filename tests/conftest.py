@@ -11,8 +11,8 @@ import numpy.typing as npt
 import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
-from scenes import astronaut_bgr, scene_profile
-from support import REPO, make_settings, serving
+from scenes import astronaut_bgr, encode, render_person, scene_profile
+from support import REPO, live_server, make_settings, serving
 
 from app.api.app import create_app
 from app.calibration.store import save_profile
@@ -72,3 +72,17 @@ def app_for(calibrations: Path, detector: Detector) -> Callable[..., FastAPI]:
 def client(app_for: Callable[..., FastAPI]) -> Iterator[TestClient]:
     with serving(app_for()) as c:
         yield c
+
+
+@pytest.fixture
+def url(app_for: Callable[..., FastAPI]) -> Iterator[str]:
+    """The base URL of a real uvicorn server on loopback running the default test app."""
+    with live_server(app_for()) as base:
+        yield base
+
+
+@pytest.fixture(scope="session")
+def frame_jpeg() -> bytes:
+    """A JPEG of the scene camera with a 1.75 m person 7 m ahead."""
+    data: bytes = encode(render_person(scene_profile(), distance_m=7.0, height_m=1.75))
+    return data

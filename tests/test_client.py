@@ -3,29 +3,14 @@
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import pytest
-from fastapi import FastAPI
-from scenes import encode, render_person, scene_profile
-from support import live_server
 
 from app.client import AsyncMoheClient, MoheAPIError, MoheClient
-
-
-@pytest.fixture(scope="module")
-def frame_jpeg() -> bytes:
-    return encode(render_person(scene_profile(), distance_m=7.0, height_m=1.75))
-
-
-@pytest.fixture
-def url(app_for: Callable[..., FastAPI]) -> Iterator[str]:
-    with live_server(app_for()) as base:
-        yield base
 
 
 def test_sync_client(url: str, frame_jpeg: bytes, tmp_path: Path) -> None:

@@ -13,7 +13,7 @@ from pathlib import Path
 import httpx
 import pytest
 from fastapi import FastAPI
-from scenes import encode, render_person, scene_profile
+from scenes import scene_profile
 from starlette.testclient import WebSocketDenialResponse
 from support import live_server, make_settings, serving
 from websockets.exceptions import InvalidStatus
@@ -27,11 +27,6 @@ from app.detection.detector import Detector
 KEY = "k3y-for-the-tests-0123456789"
 WRONG = "not-the-key-9876543210"
 
-
-@pytest.fixture(scope="module")
-def frame_jpeg() -> bytes:
-    data: bytes = encode(render_person(scene_profile(), distance_m=7.0, height_m=1.75))
-    return data
 
 
 @pytest.fixture(scope="module")

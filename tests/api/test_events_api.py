@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import httpx
@@ -16,12 +16,6 @@ from support import live_server
 from videos import walking_person_frames
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
-
-
-@pytest.fixture
-def url(app_for: Callable[..., FastAPI]) -> Iterator[str]:
-    with live_server(app_for()) as base:
-        yield base
 
 
 def _events(base: str, query: str = "", **headers: str) -> ClientConnection:

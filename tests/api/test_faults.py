@@ -17,7 +17,7 @@ from pathlib import Path
 import httpx
 import pytest
 from fastapi.testclient import TestClient
-from scenes import encode, render_person, scene_profile
+from scenes import scene_profile
 from support import REPO, StandInDetector, free_port, live_server, make_settings, serving
 from websockets.sync.client import connect
 
@@ -32,11 +32,6 @@ BROKEN_PROFILES = {
     "empty": "",
 }
 
-
-@pytest.fixture(scope="module")
-def frame_jpeg() -> bytes:
-    data: bytes = encode(render_person(scene_profile(), distance_m=7.0, height_m=1.75))
-    return data
 
 
 @pytest.fixture

@@ -12,7 +12,7 @@ import httpx
 import numpy as np
 import pytest
 from fastapi import FastAPI
-from scenes import encode, render_person, scene_profile
+from scenes import encode
 from support import StandInDetector, live_server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
@@ -20,11 +20,6 @@ from websockets.sync.client import ClientConnection, connect
 from app.core.config import Settings
 from app.detection.detector import Detector
 from app.pipeline.service import DetectorSpec
-
-
-@pytest.fixture(scope="module")
-def frame_jpeg() -> bytes:
-    return encode(render_person(scene_profile(), distance_m=7.0, height_m=1.75))
 
 
 @pytest.fixture

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 from fastapi import FastAPI
-from scenes import encode, render_person, scene_profile
 from support import REPO, live_server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
@@ -17,15 +16,6 @@ from websockets.sync.client import ClientConnection, connect
 POSE_MODEL = REPO / "models" / "movenet-lightning" / "movenet-lightning.onnx"
 
 
-@pytest.fixture(scope="module")
-def frame_jpeg() -> bytes:
-    return encode(render_person(scene_profile(), distance_m=7.0, height_m=1.75))
-
-
-@pytest.fixture
-def url(app_for: Callable[..., FastAPI]) -> Iterator[str]:
-    with live_server(app_for()) as base:
-        yield base
 
 
 def _ws(base: str) -> ClientConnection:
