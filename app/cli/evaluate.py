@@ -22,10 +22,12 @@ from app.core.names import INPUT_MODES, PEOPLE
 from app.tracking.defaults import DEFAULT_HISTORY, DEFAULT_PITCH_SIGMA_DEG, TRACK_ESTIMATORS
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     import numpy as np
     import numpy.typing as npt
 
-    from app.evaluation.runner import KittiFrame
+    from app.evaluation.runner import FrameScore, KittiFrame
     from app.pipeline.service import MeasureService
 
 # The paper's formula is the default, as the issue's targets are stated for it.
@@ -92,6 +94,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=None, metavar="N",
                    help="only the first N frames")
     p.add_argument("--out", type=Path, default=None, help="CSV, one row per labelled object")
+    p.add_argument("--false-objects", type=Path, default=None, metavar="DIR",
+                   help="write each frame with its false measured objects drawn (red) over "
+                        "the labelled boxes (green) to DIR/<frame>.jpg (--boxes detector)")
     p.add_argument("--plot", type=Path, default=None,
                    help="PNG: estimated vs true height, error vs distance")
 
@@ -212,6 +217,8 @@ def _evaluate(
               "matched tracker id changes)")
     if args.boxes == "detector":
         print(false_measured_summary([r.false_labels for r in results]))
+        if args.false_objects is not None:
+            _write_false_objects(args.false_objects, frames, results)
     if ms.size:
         print(f"pipeline time per frame: mean {ms.mean():.1f} ms, median {np.median(ms):.1f} ms")
     if args.out is not None:
@@ -223,6 +230,26 @@ def _evaluate(
         save_report_plot(scores, args.plot, title=title.split(" · ", 1)[-1])
         print(f"wrote {args.plot}")
     return 0
+
+
+def _write_false_objects(folder: Path, frames: Sequence[KittiFrame],
+                         results: Sequence[FrameScore]) -> None:
+    """DIR/<frame index>.jpg per frame: its false measured objects over the labelled boxes."""
+    import cv2
+    import numpy as np
+
+    from app.evaluation.report import draw_false_objects
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for frame, result in zip(frames, results, strict=True):
+        image = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
+        if image is None:
+            continue
+        drawn = draw_false_objects(np.asarray(image, np.uint8), frame.labelled_xyxy,
+                                   result.false_xyxy,
+                                   result.false_labels, result.false_height_m)
+        cv2.imwrite(str(folder / f"{frame.index:06d}.jpg"), drawn)
+    print(f"wrote {len(results)} frames with their false measured objects to {folder}")
 
 
 def _estimator_words(args: argparse.Namespace) -> str:

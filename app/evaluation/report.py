@@ -273,3 +273,29 @@ def _cell(scores: ObjectScores, name: str, i: int) -> str:
     if not np.isfinite(number):
         return ""
     return f"{number:.4f}" if name != "truncated" else f"{number:g}"
+
+
+def draw_false_objects(
+    image_bgr: npt.NDArray[np.uint8],
+    labelled_xyxy: F64,
+    false_xyxy: F64,
+    false_labels: Sequence[str],
+    false_height_m: F64,
+) -> npt.NDArray[np.uint8]:
+    """A copy of the frame (H, W, 3) with every labelled box (L, 4) px thin green
+    (DontCare included) and every false measured object (F, 4) px red, captioned with its
+    class, height (m) and box height (px): what a false-object count is made of."""
+    import cv2
+
+    out = image_bgr.copy()
+    for x0, y0, x1, y1 in np.round(labelled_xyxy).astype(int).tolist():
+        cv2.rectangle(out, (x0, y0), (x1, y1), (0, 200, 0), 1)
+    for (x0, y0, x1, y1), label, height in zip(
+        np.round(false_xyxy).astype(int).tolist(), false_labels, false_height_m.tolist(),
+        strict=True,
+    ):
+        cv2.rectangle(out, (x0, y0), (x1, y1), (0, 0, 255), 2)
+        caption = f"{label} {height:.2f} m {y1 - y0}px"
+        cv2.putText(out, caption, (x0, max(12, y0 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (0, 0, 255), 1, cv2.LINE_AA)
+    return out

@@ -130,12 +130,14 @@ class FrameScore:
 
     false_labels: the class name of each false measured object of the frame (a measured
     box overlapping no labelled box, see ``matching.false_measured``); empty for labelled
-    boxes.
+    boxes. false_xyxy (F, 4) px and false_height_m (F,) m: their boxes and heights.
     """
 
     scores: ObjectScores
     pipeline_ms: float
     false_labels: tuple[str, ...] = ()
+    false_xyxy: F64 = field(default_factory=lambda: np.zeros((0, 4)))
+    false_height_m: F64 = field(default_factory=lambda: np.zeros(0))
 
 
 def score_frames(
@@ -172,7 +174,7 @@ def score_frames(
             names = tuple(t.lower() for t in result.detections.labels)
             cand = _Candidates.of(result, tuple(KITTI_FAMILY.get(t) for t in frame.labels.type),
                                   names)
-            false_labels: tuple[str, ...] = ()
+            false_rows = np.zeros(0, np.int64)
         else:
             image = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
             if image is None:
@@ -182,17 +184,21 @@ def score_frames(
             result = service.run(bgr, profile, options, tracker=tracker).result
             elapsed_ms = (time.perf_counter() - start) * 1000.0
             cand = _detector_candidates(result, profile, options, service)
-            false_labels = _false_labels(result, frame.labelled_xyxy)
-        yield FrameScore(_score(frame, cand, gt_boxes=not use_detector), elapsed_ms,
-                         false_labels)
+            false_rows = _false_rows(result, frame.labelled_xyxy)
+        labels = result.detections.labels
+        yield FrameScore(
+            _score(frame, cand, gt_boxes=not use_detector), elapsed_ms,
+            tuple(labels[i] for i in false_rows.tolist()),
+            result.detections.xyxy[false_rows].astype(np.float64),
+            result.heights.height_m[false_rows].astype(np.float64),
+        )
 
 
-def _false_labels(result: FrameResult, labelled_xyxy: F64) -> tuple[str, ...]:
-    """Class names of the measured objects (finite height) that overlap no labelled box."""
+def _false_rows(result: FrameResult, labelled_xyxy: F64) -> npt.NDArray[np.int64]:
+    """Rows of the measured objects (finite height) that overlap no labelled box."""
     measured = np.flatnonzero(np.isfinite(result.heights.height_m))
     false = false_measured(result.detections.xyxy[measured], labelled_xyxy)
-    labels = result.detections.labels
-    return tuple(labels[i] for i in measured[false].tolist())
+    return measured[false].astype(np.int64)
 
 
 def detector_options(options: EstimateOptions) -> EstimateOptions:

@@ -13,6 +13,7 @@ from app.evaluation.report import (
     CSV_COLUMNS,
     ObjectScores,
     class_statistics,
+    draw_false_objects,
     format_table,
     whole_track_heights,
     write_csv,
@@ -143,3 +144,14 @@ def test_plot_writes_png(tmp_path: Path) -> None:
     path = tmp_path / "report.png"
     save_report_plot(_scores(), path, title="test")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_false_objects_are_drawn_red_over_green_labelled_boxes() -> None:
+    image = np.zeros((120, 200, 3), np.uint8)
+    drawn = draw_false_objects(image, np.array([[10.0, 10, 60, 100]]),
+                               np.array([[120.0, 30, 180, 110]]), ["car"], np.array([1.52]))
+    assert image.sum() == 0  # the frame itself is left alone
+    red = (drawn[..., 2] > 200) & (drawn[..., 1] < 60)
+    green = (drawn[..., 1] > 150) & (drawn[..., 2] < 60)
+    assert red[30:111, 118:183].sum() > 200 and not red[:, :100].any()
+    assert green[9:102, 9:62].sum() > 100 and not green[:, 100:].any()

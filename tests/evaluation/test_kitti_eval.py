@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from support import REPO, make_settings
@@ -109,3 +110,22 @@ def test_labels_ground_is_refused_on_the_detector_path(capsys: pytest.CaptureFix
                  "--ground", "labels"])
     assert code == 2
     assert "a user does not have" in capsys.readouterr().out
+
+
+@pytest.mark.model
+def test_cli_draws_each_frames_false_objects(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Frame 0: a row of parked bicycles KITTI does not label, measured and counted as false.
+    out = tmp_path / "false"
+    code = main(["eval", "kitti", str(KITTI / "object"), "--boxes", "detector", "--frames", "1",
+                 "--false-objects", str(out)])
+    assert code == 0
+    text = capsys.readouterr().out
+    count = int(text.split("false measured objects per frame: ")[1].split("(")[1].split()[0])
+    assert count > 0
+    drawn = cv2.imread(str(out / "000000.jpg"))
+    frame = cv2.imread(str(KITTI / "object" / "image_2" / "000000.png"))
+    assert drawn is not None and drawn.shape == frame.shape
+    b, g, r = (drawn[..., k].astype(int) for k in range(3))
+    assert ((r > 200) & (g < 60) & (b < 60)).sum() > 100 * count  # the red boxes are there
