@@ -429,6 +429,14 @@ class MeasureService:
         assert entry.detector is not None, f"camera {entry.id!r} has no profile"
         return self._session(entry.detector)
 
+    def model_names(self) -> list[str]:
+        """The loaded models by file stem: the detector sessions, and the pose model once a
+        people=keypoints request has loaded it."""
+        names = {spec.model.stem for spec in self.detectors}
+        if self._pose is not None:
+            names.add(POSE_MODEL)
+        return sorted(names)
+
     def pose(self) -> PoseEstimator:
         """The shared MoveNet session (loaded on first use, once whatever the threads)."""
         with self._pose_lock:

@@ -47,6 +47,7 @@ def test_without_ankles_people_keep_their_box(client: TestClient, person_jpeg: b
         box["objects"]
     assert keypoints["timings_ms"]["pose"] > 0  # MoveNet ran on the person, found no ankle
     assert "pose" not in box["timings_ms"]
+    assert client.get("/readyz").json()["models"] == ["movenet-lightning", "nanodet-m"]
 
 
 def test_box_answers_are_as_before(client: TestClient, person_jpeg: bytes) -> None:

@@ -27,7 +27,7 @@ async def readyz(service: Service) -> JSONResponse:
         ready=service.ready,
         cameras_ready=ready_count,
         cameras_error=len(service.cameras) - ready_count,
-        models=sorted({spec.model.stem for spec in service.detectors}),
+        models=service.model_names(),
         detail=None if service.ready else "loading profiles and warming detector sessions",
     )
     return JSONResponse(body.model_dump(), status_code=200 if service.ready else 503)
