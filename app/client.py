@@ -15,7 +15,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator, Sequence
 from contextlib import asynccontextmanager, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +28,14 @@ from websockets.asyncio.client import connect as async_connect
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
-from app.schemas import CameraList, CameraSummary, EstimateResponse, StreamResult
+from app.schemas import (
+    CameraList,
+    CameraSummary,
+    EstimateResponse,
+    MeasureRequest,
+    MeasureResponse,
+    StreamResult,
+)
 
 ImageInput = bytes | str | Path
 P = ParamSpec("P")
@@ -182,6 +189,27 @@ def _estimate_annotated(
     return Call("POST", "/estimate", _annotated, params, data, {"Content-Type": content_type})
 
 
+def _measure(
+    points: Sequence[tuple[Sequence[float], Sequence[float]]],
+    *,
+    camera: str | None = None,
+    method: str = "auto",
+    sigma_px: float | None = None,
+    frame_size: tuple[int, int] | None = None,
+) -> Call[MeasureResponse]:
+    """POST /measure: heights of (head_px, foot_px) pixel pairs, (u, v) each, no image;
+    ``frame_size`` (width, height) when the pixels are of a resized frame."""
+    body = MeasureRequest.model_validate({
+        "points": [{"head_px": head, "foot_px": foot} for head, foot in points],
+        "method": method, "sigma_px": sigma_px,
+        "frame": None if frame_size is None else {"width": frame_size[0],
+                                                  "height": frame_size[1]},
+    })
+    return Call("POST", "/measure", _model(MeasureResponse), _params(camera, {}),
+                body.model_dump_json(exclude_none=True).encode(),
+                {"Content-Type": "application/json"})
+
+
 def _cameras() -> Call[CameraList]:
     """GET /cameras: every camera with its status."""
     return Call("GET", "/cameras", _model(CameraList))
@@ -223,6 +251,7 @@ class _API:
 
     estimate = endpoint(_estimate)
     estimate_annotated = endpoint(_estimate_annotated)
+    measure = endpoint(_measure)
     cameras = endpoint(_cameras)
     camera = endpoint(_camera)
     latest = endpoint(_latest)

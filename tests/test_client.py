@@ -76,3 +76,26 @@ def test_stream_errors_come_back_as_error_results(url: str) -> None:
         result = session.recv(timeout=30)
     assert result.seq == 7 and result.frame is None
     assert result.error is not None and result.error.error == "not_an_image"
+
+
+def test_measure_gives_the_height_of_an_estimates_own_points(url: str, frame_jpeg: bytes) -> None:
+    with MoheClient(url) as client:
+        client.wait_ready()
+        result = client.estimate(frame_jpeg, camera="scene")
+        person = max(result.objects, key=lambda o: o.confidence)
+        pair = (person.head_px, person.foot_px)
+        measured = client.measure([pair], camera="scene", method=result.method)
+        with pytest.raises(MoheAPIError) as info:
+            client.measure([pair], camera="nope")
+
+    async def go() -> Any:
+        async with AsyncMoheClient(url) as client:
+            return await client.measure([pair, pair], camera="scene", frame_size=(640, 360))
+
+    halved = asyncio.run(go())
+    assert measured.camera == "scene" and len(measured.objects) == 1
+    assert measured.objects[0].height_m == pytest.approx(person.height_m, abs=1e-6)
+    assert info.value.status == 404
+    # The same pixels read as pixels of a half-size frame: a different, finite height.
+    assert len(halved.objects) == 2 and halved.objects[0].height_m is not None
+    assert halved.objects[0].height_m != pytest.approx(person.height_m, abs=1e-3)
