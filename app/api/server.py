@@ -302,8 +302,15 @@ class TextMessageGate:
             elif opcode == 0x2:
                 self._text = None
             if total > self.limit_bytes:
+                self._skip -= min(self._skip, n - i)  # the rest of this chunk is its payload
                 return total
         return None
+
+    def drain(self, data: bytes) -> bool:
+        """After a refusal: let ``data`` pass unread towards the refused frame's end; True
+        once all of its payload has arrived (closing the socket then sends no reset)."""
+        self._skip -= min(self._skip, len(data))
+        return self._skip == 0
 
 
 def _frame_header_size(head: bytearray) -> int | None:
@@ -325,6 +332,10 @@ def _parse_frame_header(head: bytearray) -> tuple[int, bool, int]:
     return head[0] & 0x0F, bool(head[0] & 0x80), length
 
 
+#: How long a stream refused for an oversized text message may go on sending it, s.
+REFUSED_DRAIN_S = 5.0
+
+
 class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
     """uvicorn's websockets protocol whose own handshake errors are JSON, and which closes a
     stream (1009) at the header of a text message over ``text_limit_bytes``."""
@@ -344,8 +355,14 @@ class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
         limit = self.text_limit_bytes
         self._gate = TextMessageGate(limit) if limit else None
         self._request_seen = False
+        self._refused = False
 
     def data_received(self, data: bytes) -> None:
+        if self._refused:
+            assert self._gate is not None
+            if self._gate.drain(data):
+                self.transport.close()
+            return
         # The first call carries the handshake request (uvicorn hands it over at the
         # upgrade); frames start with the next one.
         if self._gate is not None and self._request_seen:
@@ -357,6 +374,12 @@ class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
         super().data_received(data)
 
     def _refuse_text(self, size: int) -> None:
+        """Close (1009) at once, then read the rest of the refused frame without keeping it:
+        closing a socket with unread bytes would reset the connection and lose the close
+        frame on its way to the client. A client still sending after REFUSED_DRAIN_S is cut
+        off anyway."""
+        assert self._gate is not None
+        self._refused = True
         limit = self.text_limit_bytes
         for count in self.refusal_counters:
             count("stream_text_size")
@@ -368,7 +391,10 @@ class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
             self.queue.put_nowait({"type": "websocket.disconnect", "code": 1009,
                                    "reason": reason})
         self.close_sent = True
-        self.transport.close()
+        if self._gate.drain(b""):
+            self.transport.close()
+        else:
+            asyncio.get_running_loop().call_later(REFUSED_DRAIN_S, self.transport.close)
 
     def handle_handshake_exception(self) -> None:
         output = b"".join(self.conn.data_to_send())
@@ -442,6 +468,9 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: Any) -> uvicor
         "host": settings.host, "port": settings.port, "log_level": settings.log_level,
         "access_log": False, "lifespan": "on",
         "ws_max_size": int(settings.stream_max_message_mb * 1024 * 1024),
+        # No permessage-deflate: JPEG frames do not compress, and a deflated text message
+        # would announce its compressed size, slipping a 4 KB bomb past TextMessageGate.
+        "ws_per_message_deflate": False,
         "http": http, "ws": ws,
         "h11_max_incomplete_event_size": limits.max_header_bytes,
         **overrides,

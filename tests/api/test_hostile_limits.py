@@ -485,6 +485,15 @@ def test_a_huge_text_frame_is_closed_at_its_header(
     still_serving(http, valid_jpeg)
 
 
+def test_streams_refuse_compression(server: str) -> None:
+    # A deflated text message would announce its compressed size at the frame header.
+    with _ws(server) as ws:
+        assert ws.response is not None
+        assert "Sec-WebSocket-Extensions" not in ws.response.headers
+        assert ws.request is not None
+        assert "permessage-deflate" in ws.request.headers["Sec-WebSocket-Extensions"]
+
+
 def test_a_silent_stream_is_closed_after_the_idle_timeout(
     server: str, http: httpx.Client, valid_jpeg: bytes
 ) -> None:

@@ -49,3 +49,11 @@ def test_binary_fragments_are_not_text() -> None:
     gate = TextMessageGate(4096)
     stream = frame(3000, 0x2, fin=False) + frame(70_000, 0x0) + frame(10)
     assert gate.over_limit(stream) is None
+
+
+def test_after_a_refusal_the_rest_of_the_frame_is_drained_unkept() -> None:
+    gate = TextMessageGate(4096)
+    data = frame(10_000)
+    assert gate.over_limit(data[:1000]) == 10_000  # header + 986 payload bytes
+    assert not gate.drain(data[1000:5000])
+    assert gate.drain(data[5000:])  # every payload byte has arrived: safe to close now

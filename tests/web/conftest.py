@@ -56,8 +56,11 @@ def chromium_path() -> str:
     return path
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser(chromium_path: str) -> Iterator[Any]:
+    """Chromium under Playwright's sync API, for one test module: the API runs an event
+    loop on this thread while it is open, so it must be closed before other tests call
+    ``asyncio.run``."""
     sync_api = pytest.importorskip(
         "playwright.sync_api", reason="Playwright for Python is missing: pip install -e '.[dev]'"
     )
