@@ -341,13 +341,7 @@ class Detector:
             job.inputs.append(_Input(tensor, [place(image_bgr, canvas[0])]))
             self._normalise(canvas, tensor)
         elif mode == "native":
-            s = self.info.stride
-            canvas, tensor = job.take(
-                self._pool, 1, math.ceil(height / s) * s, math.ceil(width / s) * s
-            )
-            placement = place(image_bgr, canvas[0], center=False, max_scale=1.0)
-            job.inputs.append(_Input(tensor, [placement]))
-            self._normalise(canvas, tensor)
+            self._own_size_input(image_bgr, job)
         elif mode == "tiles":
             grid = self._tile_inputs(image_bgr, job)
         else:
@@ -397,24 +391,13 @@ class Detector:
         model-size tiles over the regions and the whole frame, one batch.
         """
         height, width = image.shape[:2]
-        model_px, s = min(self._fixed_hw), self.info.stride
-        dynamic = self.info.dynamic_hw
-        if dynamic:
+        model_px = min(self._fixed_hw)
+        if self.info.dynamic_hw:
             rects = regions.astype(np.int64)
             for x0, y0, x1, y1 in rects.tolist():
-                hw = (math.ceil((y1 - y0) / s) * s, math.ceil((x1 - x0) / s) * s)
-                canvas, tensor = job.take(self._pool, 1, *hw)
-                placement = place(image[y0:y1, x0:x1], canvas[0], center=False, max_scale=1.0,
-                                  origin_px=(float(x0), float(y0)))
-                self._normalise(canvas, tensor)
-                job.inputs.append(_Input(tensor, [placement]))
+                self._own_size_input(image[y0:y1, x0:x1], job, origin_px=(x0, y0))
             # The long side at the model size; the short side padded only to the stride.
-            r = model_px / max(width, height)
-            whole_hw = (math.ceil(round(height * r) / s) * s, math.ceil(round(width * r) / s) * s)
-            canvas, tensor = job.take(self._pool, 1, *whole_hw)
-            whole = place(image, canvas[0], center=False, max_scale=r)
-            self._normalise(canvas, tensor)
-            job.inputs.append(_Input(tensor, [whole]))
+            self._own_size_input(image, job, scale=model_px / max(width, height))
         else:
             rects = np.concatenate(
                 [np.zeros((0, 4), np.int64)]
@@ -436,6 +419,26 @@ class Detector:
             [rects[:, 0] > 0, rects[:, 1] > 0, rects[:, 2] < width, rects[:, 3] < height], axis=1
         )
         return TileGrid(rects.astype(np.int64), interior, model_px)
+
+    def _own_size_input(
+        self,
+        region: UInt8Image,
+        job: PreparedFrame,
+        *,
+        scale: float = 1.0,
+        origin_px: tuple[float, float] = (0.0, 0.0),
+    ) -> None:
+        """``region`` (h, w, 3) at ``scale`` as one input of its own size, padded only to
+        the stride (dynamic-size models): native mode, each guided region, the guided
+        whole-frame pass. ``origin_px``: the region's top-left in the frame."""
+        s = self.info.stride
+        h, w = region.shape[:2]
+        hw = (math.ceil(round(h * scale) / s) * s, math.ceil(round(w * scale) / s) * s)
+        canvas, tensor = job.take(self._pool, 1, *hw)
+        placement = place(region, canvas[0], center=False, max_scale=scale,
+                          origin_px=(float(origin_px[0]), float(origin_px[1])))
+        self._normalise(canvas, tensor)
+        job.inputs.append(_Input(tensor, [placement]))
 
     def plan(self, width: int, height: int, input_mode: str | None = None) -> InputPlan:
         """The session input a width × height frame would get, computed from the size alone
