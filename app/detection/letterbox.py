@@ -80,22 +80,5 @@ def place(
     else:
         # INTER_AREA when shrinking avoids aliasing small objects away; LINEAR when enlarging.
         interp = cv2.INTER_AREA if new_w < w else cv2.INTER_LINEAR
-        cv2.resize(_halve_for(region, new_w, new_h), (new_w, new_h), dst=target,
-                   interpolation=interp)
+        cv2.resize(region, (new_w, new_h), dst=target, interpolation=interp)
     return Placement(origin_px, (new_w / w, new_h / h), (float(pad_x), float(pad_y)))
-
-
-def _halve_for(region: UInt8Image, new_w: int, new_h: int) -> UInt8Image:
-    """``region`` averaged over 2 x 2 pixels while it stays at least twice the target size.
-
-    Why: OpenCV's INTER_AREA at a non-integer ratio costs 5.1 ms for 1280x720 -> 416x234;
-    an exact halving first (OpenCV's integer fast path) then the remaining ratio costs
-    2.4 ms (two cores). Both steps are box filters and pure scales in edge coordinates, so
-    the Placement of the whole resize stays new/old size per axis.
-    """
-    h, w = region.shape[:2]
-    while w % 2 == 0 and h % 2 == 0 and w >= 2 * new_w and h >= 2 * new_h:
-        region = np.asarray(
-            cv2.resize(region, (w // 2, h // 2), interpolation=cv2.INTER_AREA), np.uint8)
-        h, w = region.shape[:2]
-    return region
