@@ -27,6 +27,14 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
+try:
+    from app.detection.nanodet_export import drop_unused, write_metadata
+except ImportError:  # run by path in the build venv, where the sibling script is importable
+    from nanodet_export import (  # type: ignore[no-redef]
+        drop_unused,
+        write_metadata,
+    )
+
 INPUT_SIZE_PX = 512
 STRIDE_PX = 4
 DETECTIONS = "tower_0/detections"
@@ -49,35 +57,7 @@ def wrap_nchw(model: onnx.ModelProto) -> None:
         raise ValueError(f"no {DETECTIONS} output in the converted graph")
     del graph.output[:]
     graph.output.extend(keep)
-    _drop_unused(graph)
-
-
-def _drop_unused(graph: onnx.GraphProto) -> None:
-    """Remove nodes and initializers nothing reads any more (the dropped heads' tails)."""
-    while True:
-        used = {name for node in graph.node for name in node.input} | {o.name for o in graph.output}
-        dead = [node for node in graph.node if not any(out in used for out in node.output)]
-        if not dead:
-            break
-        for node in dead:
-            graph.node.remove(node)
-    used = {name for node in graph.node for name in node.input}
-    for init in [i for i in graph.initializer if i.name not in used]:
-        graph.initializer.remove(init)
-
-
-def write_metadata(model: onnx.ModelProto, names: Sequence[str]) -> None:
-    """Store class names, model size and stride the way Ultralytics exports do."""
-    values = {
-        "names": repr(dict(enumerate(names))),
-        "imgsz": repr([INPUT_SIZE_PX, INPUT_SIZE_PX]),
-        "stride": str(STRIDE_PX),
-        "layout": "nms",
-    }
-    del model.metadata_props[:]
-    for key, value in values.items():
-        entry = model.metadata_props.add()
-        entry.key, entry.value = key, value
+    drop_unused(graph)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -89,7 +69,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     model = onnx.load(args[0])
     wrap_nchw(model)
     with open(args[2], encoding="utf-8") as fh:
-        write_metadata(model, json.load(fh))
+        write_metadata(model, json.load(fh), size_px=INPUT_SIZE_PX, stride_px=STRIDE_PX,
+                       layout="nms")
     model.producer_name = f"{model.producer_name} + mohe centernet_export"
     onnx.checker.check_model(model)
     onnx.save(model, args[1])

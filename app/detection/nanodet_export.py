@@ -56,12 +56,13 @@ def make_dynamic(model: onnx.ModelProto) -> int:
         reshape.input[1] = keep_shape.name
         rewritten += 1
     graph.initializer.append(keep_shape)
-    _drop_unused(graph)
+    drop_unused(graph)
     return rewritten
 
 
-def _drop_unused(graph: onnx.GraphProto) -> None:
-    """Remove nodes and initializers nothing reads any more (the old reshape-shape chains)."""
+def drop_unused(graph: onnx.GraphProto) -> None:
+    """Remove nodes and initializers nothing reads any more (here the old reshape-shape
+    chains; in ``centernet_export`` the dropped heads' tails)."""
     while True:
         used = {name for node in graph.node for name in node.input} | {o.name for o in graph.output}
         dead = [node for node in graph.node if not any(out in used for out in node.output)]
@@ -74,13 +75,21 @@ def _drop_unused(graph: onnx.GraphProto) -> None:
         graph.initializer.remove(init)
 
 
-def write_metadata(model: onnx.ModelProto, names: Sequence[str]) -> None:
-    """Store class names, native size and stride the way Ultralytics exports do."""
+def write_metadata(
+    model: onnx.ModelProto,
+    names: Sequence[str],
+    *,
+    size_px: int = NATIVE_SIZE_PX,
+    stride_px: int = STRIDE_PX,
+    layout: str = "nanodet",
+) -> None:
+    """Store class names, model size and stride the way Ultralytics exports do, and the
+    output layout mohe decodes (``nanodet``; ``nms`` for CenterNet)."""
     values = {
         "names": repr(dict(enumerate(names))),
-        "imgsz": repr([NATIVE_SIZE_PX, NATIVE_SIZE_PX]),
-        "stride": str(STRIDE_PX),
-        "layout": "nanodet",
+        "imgsz": repr([size_px, size_px]),
+        "stride": str(stride_px),
+        "layout": layout,
     }
     del model.metadata_props[:]
     for key, value in values.items():
