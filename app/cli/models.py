@@ -73,7 +73,8 @@ def _fetch(args: argparse.Namespace) -> int:
         print(f"mohe models fetch: {exc}", file=sys.stderr)
         return 1
     if args.only in (None, "nanodet-m"):
-        quantize.ensure_int8_model(path, lambda line: print(line, file=sys.stderr, flush=True))
+        quantize.ensure_int8_model(path, lambda line: print(line, file=sys.stderr, flush=True),
+                                   verify_inputs=True)
     return 0
 
 

@@ -47,7 +47,7 @@ import numpy.typing as npt
 from app.core.names import INPUT_MODES
 from app.detection.coco import COCO80
 from app.detection.decoders import LAYOUTS, Candidates, decode, detect_layout
-from app.detection.letterbox import Placement, boxes_to_frame, place
+from app.detection.letterbox import SHRINKS, Placement, boxes_to_frame, place
 from app.detection.nms import nms
 from app.detection.provision import sha256_file
 from app.detection.tiling import (
@@ -175,7 +175,10 @@ class Detector:
         iou: float,
         max_det: int,
         fixed_hw: tuple[int, int],
+        shrink: str = "fast",
     ) -> None:
+        if shrink not in SHRINKS:
+            raise ValueError(f"shrink must be one of {SHRINKS}, got {shrink!r}")
         self._session = session
         self._input_name: str = session.get_inputs()[0].name
         self.info = info
@@ -185,6 +188,7 @@ class Detector:
         self.iou = iou
         self.max_det = max_det
         self._fixed_hw = fixed_hw
+        self.shrink = shrink
         self._norm = _NANODET_NORM if info.layout == "nanodet" else _YOLO_NORM
         self._pool = BufferPool()
 
@@ -202,6 +206,7 @@ class Detector:
         providers: Sequence[str] | None = None,
         intra_op_threads: int | None = None,
         labels: Sequence[str] | None = None,
+        shrink: str = "fast",
     ) -> Detector:
         """Load an ONNX model and work out its layout, size and class names.
 
@@ -210,6 +215,7 @@ class Detector:
         height/width (default: metadata ``imgsz``, else the model's fixed size, else 640).
         labels: class names; default: metadata ``names``, else ``<model>.names`` or
         ``<model>.txt`` beside the model, else COCO-80 for 80 classes, else "0", "1", ...
+        shrink: how regions are shrunk into model inputs (``letterbox.SHRINKS``).
         Raises FileNotFoundError or ValueError naming the bad argument and what is allowed.
         """
         import onnxruntime as ort
@@ -275,7 +281,7 @@ class Detector:
             stride=stride,
         )
         return cls(session, info=info, class_names=names, input_mode=input_mode, conf=conf,
-                   iou=iou, max_det=max_det, fixed_hw=fixed_hw)
+                   iou=iou, max_det=max_det, fixed_hw=fixed_hw, shrink=shrink)
 
     @property
     def input_description(self) -> str:
@@ -338,7 +344,7 @@ class Detector:
         job = PreparedFrame(mode, width, height, threshold)
         if mode == "fixed":
             canvas, tensor = job.take(self._pool, 1, *self._fixed_hw)
-            job.inputs.append(_Input(tensor, [place(image_bgr, canvas[0])]))
+            job.inputs.append(_Input(tensor, [place(image_bgr, canvas[0], shrink=self.shrink)]))
             self._normalise(canvas, tensor)
         elif mode == "native":
             self._own_size_input(image_bgr, job)
@@ -407,10 +413,10 @@ class Detector:
             canvas, tensor = job.take(self._pool, len(rects) + 1, *self._fixed_hw)
             placements = [
                 place(image[y0:y1, x0:x1], canvas[k], center=False, max_scale=1.0,
-                      origin_px=(float(x0), float(y0)))
+                      origin_px=(float(x0), float(y0)), shrink=self.shrink)
                 for k, (x0, y0, x1, y1) in enumerate(rects.tolist())
             ]
-            placements.append(place(image, canvas[len(rects)]))
+            placements.append(place(image, canvas[len(rects)], shrink=self.shrink))
             self._normalise(canvas, tensor)
             job.inputs.append(_Input(tensor, placements))
         if not len(rects):
@@ -436,7 +442,8 @@ class Detector:
         hw = (math.ceil(round(h * scale) / s) * s, math.ceil(round(w * scale) / s) * s)
         canvas, tensor = job.take(self._pool, 1, *hw)
         placement = place(region, canvas[0], center=False, max_scale=scale,
-                          origin_px=(float(origin_px[0]), float(origin_px[1])))
+                          origin_px=(float(origin_px[0]), float(origin_px[1])),
+                          shrink=self.shrink)
         self._normalise(canvas, tensor)
         job.inputs.append(_Input(tensor, [placement]))
 
@@ -478,10 +485,11 @@ class Detector:
         for k, (x0, y0, x1, y1) in enumerate(grid.xyxy_px.tolist()):
             placements.append(
                 place(image[y0:y1, x0:x1], canvas[k], center=False,
-                      max_scale=model_px / grid.side_px, origin_px=(float(x0), float(y0)))
+                      max_scale=model_px / grid.side_px, origin_px=(float(x0), float(y0)),
+                      shrink=self.shrink)
             )
         if whole_pass:
-            placements.append(place(image, canvas[len(grid)]))
+            placements.append(place(image, canvas[len(grid)], shrink=self.shrink))
         self._normalise(canvas, tensor)
         job.inputs.append(_Input(tensor, placements))
         return grid

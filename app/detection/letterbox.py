@@ -18,6 +18,11 @@ FloatArray = npt.NDArray[np.float32]
 UInt8Image = npt.NDArray[np.uint8]
 
 PAD_VALUE = 114  # Ultralytics' letterbox grey; also a neutral value after NanoDet's mean/std
+#: How a region is shrunk: "fast" averages exact 2 x 2 halvings first (OpenCV's integer fast
+#: path) and resamples the rest with INTER_AREA; "area" is one INTER_AREA resize. Both are box
+#: filters and pure scales in edge coordinates. The service uses "fast"; the INT8 calibration
+#: recipe is pinned to "area" (app.detection.quantize).
+SHRINKS = ("fast", "area")
 
 
 @dataclass(frozen=True)
@@ -54,12 +59,14 @@ def place(
     center: bool = True,
     max_scale: float | None = None,
     origin_px: tuple[float, float] = (0.0, 0.0),
+    shrink: str = "fast",
 ) -> Placement:
     """Resize ``region`` (h, w, 3) into ``canvas`` (H, W, 3) in place; returns its Placement.
 
     keep_ratio: letterbox (one scale, padding) instead of stretching to the canvas.
     center: pad equally on both sides (Ultralytics) instead of right/bottom only.
     max_scale: never enlarge beyond this (1.0 keeps native pixels for tiles and native mode).
+    shrink: one of SHRINKS, how a region larger than its target is resampled.
     The canvas outside the placed region is filled with PAD_VALUE.
     """
     h, w = region.shape[:2]
@@ -80,5 +87,22 @@ def place(
     else:
         # INTER_AREA when shrinking avoids aliasing small objects away; LINEAR when enlarging.
         interp = cv2.INTER_AREA if new_w < w else cv2.INTER_LINEAR
-        cv2.resize(region, (new_w, new_h), dst=target, interpolation=interp)
+        source = _halve_for(region, new_w, new_h) if shrink == "fast" else region
+        cv2.resize(source, (new_w, new_h), dst=target, interpolation=interp)
     return Placement(origin_px, (new_w / w, new_h / h), (float(pad_x), float(pad_y)))
+
+
+def _halve_for(region: UInt8Image, new_w: int, new_h: int) -> UInt8Image:
+    """``region`` averaged over 2 x 2 pixels while it stays at least twice the target size.
+
+    Why: OpenCV's INTER_AREA at a non-integer ratio costs about 5 ms for 1280x720 -> 416x234
+    on two cores; one exact halving first (its integer fast path), then the remaining ratio,
+    about 2.5 ms. Both steps are box filters and pure scales in edge coordinates, so the
+    Placement of the whole resize stays new/old size per axis.
+    """
+    h, w = region.shape[:2]
+    while w % 2 == 0 and h % 2 == 0 and w >= 2 * new_w and h >= 2 * new_h:
+        region = np.asarray(
+            cv2.resize(region, (w // 2, h // 2), interpolation=cv2.INTER_AREA), np.uint8)
+        h, w = region.shape[:2]
+    return region

@@ -8,13 +8,23 @@ How it is made:
 
 1. calibration frames the project renders itself (``app.evaluation.scene``: a 1280x720
    camera over textured ground, a person at 5 to 30 m, two mounts), fed through the
-   detector's own pre-processing in ``tiles`` and ``fixed`` modes, so the calibration sees
-   exactly the tensors the service runs (native-resolution tiles and the whole frame shrunk);
+   detector's own pre-processing in ``tiles`` and ``fixed`` modes (native-resolution tiles
+   and the whole frame shrunk), with the shrink pinned to one INTER_AREA resize (the service
+   shrinks by exact halvings first; the two differ by a grey level or so per pixel);
 2. ``quant_pre_process`` (ONNX shape inference and graph clean-up), then ``quantize_static``:
    QDQ format, per-channel int8 weights, uint8 activations, min-max ranges, **Conv nodes
    only**. Measured on the KITTI dev split: quantising every op kind (Pad, LeakyRelu,
    Resize, Concat, Sigmoid as well) found nothing at all (scores flattened to "banana");
    Conv-only kept recall and the height error (see README, "INT8").
+
+What decides the model is written down: ``CALIBRATION_RECIPE`` (frames, modes, shrink,
+quantisation options) and the SHA-256 of the calibration tensors go into the sidecar. An
+INT8 model whose recipe differs from the code's is stale and is made again by
+``mohe models fetch``, which also renders the calibration tensors anew and compares their
+digest, so a change anywhere upstream (the renderer, the pre-processing, OpenCV) that moves
+one calibration value is caught too. Why so strict: MinMax ranges follow the extreme
+values, and a recalibration on inputs one grey level apart measured KITTI cars at 5.7 %
+instead of 5.1 %.
 
 Needs the ``onnx`` package (a dev dependency) at provisioning time only; serving needs
 ONNX Runtime alone.
@@ -22,6 +32,7 @@ ONNX Runtime alone.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -43,6 +54,22 @@ INT8_MODEL_PATH = Path("models/nanodet-m/nanodet-m-int8.onnx")
 #: Person distances (m) and camera mounts (height m, pitch deg) of the calibration frames.
 CALIBRATION_DISTANCES_M = (5.0, 8.0, 12.0, 20.0, 30.0)
 CALIBRATION_MOUNTS = ((1.5, 4.0), (1.65, 0.0))
+#: Detector input modes whose inputs calibrate, and the shrink they are made with.
+CALIBRATION_MODES = ("tiles", "fixed")
+CALIBRATION_SHRINK = "area"
+QUANTIZATION = ("onnxruntime quantize_static: QDQ, per-channel QInt8 weights, QUInt8 "
+                "activations, MinMax calibration, Conv nodes only")
+#: Everything that decides the INT8 model besides the fp32 file; kept in the sidecar (JSON
+#: types, so a stored copy compares equal). Change it and existing INT8 models are stale.
+CALIBRATION_RECIPE: dict[str, Any] = {
+    "frames": "app.evaluation.scene.render_frame, 1280x720, fx = fy = 1000 px, "
+    "one person per frame",
+    "distances_m": list(CALIBRATION_DISTANCES_M),
+    "mounts_height_m_pitch_deg": [list(m) for m in CALIBRATION_MOUNTS],
+    "modes": list(CALIBRATION_MODES),
+    "shrink": CALIBRATION_SHRINK,
+    "quantization": QUANTIZATION,
+}
 
 
 def int8_path(fp32_path: Path) -> Path:
@@ -68,18 +95,28 @@ def calibration_frames() -> list[UInt8Image]:
 
 
 def calibration_tensors(fp32_path: Path, frames: Sequence[UInt8Image]) -> list[FloatArray]:
-    """The (1, 3, H, W) float32 inputs the detector builds for each frame in ``tiles`` and
-    ``fixed`` modes (its own resize, padding and normalisation), one tensor per image."""
+    """The (1, 3, H, W) float32 inputs the detector builds for each frame in
+    ``CALIBRATION_MODES`` (its own resize, padding and normalisation, the shrink pinned to
+    ``CALIBRATION_SHRINK``), one tensor per image."""
     from app.detection.detector import Detector
 
-    detector = Detector.from_path(fp32_path)
+    detector = Detector.from_path(fp32_path, shrink=CALIBRATION_SHRINK)
     tensors: list[FloatArray] = []
     for frame in frames:
-        for mode in ("tiles", "fixed"):
+        for mode in CALIBRATION_MODES:
             job = detector.prepare(frame, input_mode=mode)
             tensors += [t[k : k + 1].copy() for t in (i.tensor for i in job.inputs)
                         for k in range(t.shape[0])]
     return tensors
+
+
+def tensors_sha256(tensors: Sequence[FloatArray]) -> str:
+    """SHA-256 over the calibration tensors in order: each one's shape, then its bytes."""
+    digest = hashlib.sha256()
+    for tensor in tensors:
+        digest.update(repr(tuple(tensor.shape)).encode("ascii"))
+        digest.update(np.ascontiguousarray(tensor, np.float32).tobytes())
+    return digest.hexdigest()
 
 
 class _Reader:
@@ -131,24 +168,51 @@ def quantize_int8(fp32_path: Path, out_path: Path, tensors: Sequence[FloatArray]
         os.replace(staged, out_path)
 
 
-def is_current(fp32_path: Path, out_path: Path) -> bool:
-    """The INT8 model exists, matches its sidecar and was made from this very fp32 file."""
+def stale_reason(fp32_path: Path, out_path: Path, digest: str | None = None) -> str | None:
+    """Why ``out_path`` is not the INT8 model of ``fp32_path`` under today's recipe, or None
+    when it is: the file or its sidecar missing or unreadable, a model that does not match
+    its sidecar, another fp32 source, another ``CALIBRATION_RECIPE``, or (when ``digest`` is
+    given) calibration tensors other than those of ``digest``."""
     side = sidecar_path(out_path)
     if not (out_path.is_file() and side.is_file()):
-        return False
+        return "not made yet"
     try:
         meta: dict[str, Any] = json.loads(side.read_text(encoding="utf-8"))
-        return bool(meta["model"]["sha256"] == sha256_file(out_path)
-                    and meta["source"]["sha256"] == sha256_file(fp32_path))
-    except (OSError, ValueError, KeyError, TypeError):
-        return False
+        if meta["model"]["sha256"] != sha256_file(out_path):
+            return "the model does not match its sidecar"
+        if meta["source"]["sha256"] != sha256_file(fp32_path):
+            return f"made from another {fp32_path.name}"
+        calibration = meta["calibration"]
+        if calibration.get("recipe") != CALIBRATION_RECIPE:
+            return "made under another calibration recipe"
+        if digest is not None and calibration.get("tensors_sha256") != digest:
+            return "its calibration tensors differ from the ones rendered now"
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return "its sidecar is unreadable"
+    return None
 
 
-def ensure_int8_model(fp32_path: Path, log: Log) -> Path | None:
+def is_current(fp32_path: Path, out_path: Path) -> bool:
+    """The INT8 model exists, matches its sidecar and was made from this very fp32 file under
+    today's calibration recipe (the cheap check: no calibration frame is rendered)."""
+    return stale_reason(fp32_path, out_path) is None
+
+
+def ensure_int8_model(fp32_path: Path, log: Log, *, verify_inputs: bool = False) -> Path | None:
     """Make sure ``int8_path(fp32_path)`` is the INT8 model of ``fp32_path``; returns it, or
-    None (with a line saying why) when the ``onnx`` package needed to make it is missing."""
+    None (with a line saying why) when the ``onnx`` package needed to make it is missing.
+
+    verify_inputs: also render the calibration tensors (about 2.5 s) and compare their
+    digest with the sidecar's (``mohe models fetch`` does; serving and ``mohe eval`` take
+    the cheap check)."""
     out_path = int8_path(fp32_path)
-    if is_current(fp32_path, out_path):
+    tensors: list[FloatArray] | None = None
+    digest = None
+    if verify_inputs and out_path.is_file():
+        tensors = calibration_tensors(fp32_path, calibration_frames())
+        digest = tensors_sha256(tensors)
+    reason = stale_reason(fp32_path, out_path, digest)
+    if reason is None:
         log(f"model {out_path} is up to date (made from {fp32_path.name})")
         return out_path
     try:
@@ -157,9 +221,10 @@ def ensure_int8_model(fp32_path: Path, log: Log) -> Path | None:
         log(f"skipped {out_path.name}: INT8 quantisation needs the onnx package "
             "(pip install onnx, or install mohe with its dev extras)")
         return None
-    log(f"[int8] rendering calibration frames and quantising {fp32_path.name}")
-    frames = calibration_frames()
-    tensors = calibration_tensors(fp32_path, frames)
+    log(f"[int8] {out_path.name}: {reason}; rendering calibration frames and quantising "
+        f"{fp32_path.name}")
+    if tensors is None:
+        tensors = calibration_tensors(fp32_path, calibration_frames())
     quantize_int8(fp32_path, out_path, tensors)
     side = sidecar_path(out_path)
     fp32_meta: dict[str, Any] = json.loads(sidecar_path(fp32_path).read_text(encoding="utf-8")) \
@@ -170,8 +235,7 @@ def ensure_int8_model(fp32_path: Path, log: Log) -> Path | None:
             "file": out_path.name,
             "sha256": sha256_file(out_path),
             "layout": "nanodet",
-            "quantization": "onnxruntime quantize_static: QDQ, per-channel QInt8 weights, "
-            "QUInt8 activations, MinMax calibration, Conv nodes only",
+            "quantization": QUANTIZATION,
         },
         "source": {
             **{k: v for k, v in fp32_meta.get("source", {}).items()
@@ -181,12 +245,10 @@ def ensure_int8_model(fp32_path: Path, log: Log) -> Path | None:
         },
         "licences": fp32_meta.get("licences"),
         "calibration": {
-            "frames": len(frames),
+            "frames": len(CALIBRATION_DISTANCES_M) * len(CALIBRATION_MOUNTS),
             "tensors": len(tensors),
-            "what": "app.evaluation.scene renders, 1280x720: a person at "
-            f"{', '.join(f'{d:g}' for d in CALIBRATION_DISTANCES_M)} m for camera mounts "
-            f"(height m, pitch deg) {list(CALIBRATION_MOUNTS)}; the detector's tiles and "
-            "fixed-mode inputs",
+            "tensors_sha256": tensors_sha256(tensors),
+            "recipe": CALIBRATION_RECIPE,
         },
         "class_names": fp32_meta.get("class_names"),
     }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -51,3 +52,23 @@ def test_stretch_and_no_enlarging() -> None:
     assert small.scale == (1.0, 1.0) and small.pad_px == (0.0, 0.0)
     np.testing.assert_allclose(to_frame(small, np.array([[0, 0, 10, 10]], np.float32)),
                                [[50, 60, 60, 70]])
+
+
+def test_the_fast_shrink_matches_one_area_resize() -> None:
+    # The service shrinks 1280x720 to 416x234 by an exact halving first: the same Placement
+    # as one INTER_AREA resize, and pixels within a few grey levels of it on a textured frame.
+    rng = np.random.default_rng(7)
+    frame = cv2.GaussianBlur(rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8), (0, 0), 2.0)
+    frame[300:500, 600:640] = 255  # a hard-edged bright object
+    fast, area = np.empty((256, 416, 3), np.uint8), np.empty((256, 416, 3), np.uint8)
+    p_fast = place(frame, fast, center=False)
+    p_area = place(frame, area, center=False, shrink="area")
+    assert p_fast == p_area and p_fast.scale == (416 / 1280, 234 / 720)
+    diff = np.abs(fast.astype(np.int16) - area.astype(np.int16))
+    assert diff.mean() < 1.0 and diff.max() <= 8
+    assert not np.array_equal(fast, area)  # two resamplers, not one under two names
+    # The object's extent is the same in both.
+    for canvas in (fast, area):
+        ys, xs = np.nonzero(canvas[..., 0] > 200)
+        assert abs(xs.min() - 600 * 416 / 1280) <= 1 and abs(xs.max() + 1 - 640 * 416 / 1280) <= 1
+        assert abs(ys.min() - 300 * 234 / 720) <= 1 and abs(ys.max() + 1 - 500 * 234 / 720) <= 1

@@ -14,7 +14,16 @@ from scenes import render_person, scene_profile
 from app.detection.boxes import box_iou
 from app.detection.detector import Detector
 from app.detection.provision import sidecar_path
-from app.detection.quantize import ensure_int8_model, int8_path, is_current
+from app.detection.quantize import (
+    CALIBRATION_RECIPE,
+    calibration_frames,
+    calibration_tensors,
+    ensure_int8_model,
+    int8_path,
+    is_current,
+    stale_reason,
+    tensors_sha256,
+)
 from app.pipeline.estimate import estimate_frame
 from app.pipeline.options import EstimateOptions
 
@@ -84,3 +93,38 @@ def test_without_onnx_the_int8_model_is_skipped_with_a_reason(
     lines: list[str] = []
     assert ensure_int8_model(tmp_path / nanodet_path.name, lines.append) is None
     assert "needs the onnx package" in lines[0]
+
+
+def test_the_sidecar_pins_the_calibration_and_a_changed_one_is_stale(
+    made: tuple[Path, Path], tmp_path: Path
+) -> None:
+    fp32, int8 = made
+    calibration = json.loads(sidecar_path(int8).read_text())["calibration"]
+    assert calibration["recipe"] == CALIBRATION_RECIPE and calibration["recipe"]["shrink"] == "area"
+    rendered = tensors_sha256(calibration_tensors(fp32, calibration_frames()))
+    assert calibration["tensors_sha256"] == rendered  # the same inputs render the same digest
+    assert stale_reason(fp32, int8, rendered) is None
+    # The service's own shrink gives other calibration tensors: the recipe is what pins them.
+    fast = Detector.from_path(fp32)
+    assert fast.shrink == "fast"
+    frame = calibration_frames()[0]
+    pinned = Detector.from_path(fp32, shrink="area").prepare(frame, input_mode="fixed")
+    served = fast.prepare(frame, input_mode="fixed")
+    assert not np.array_equal(pinned.inputs[0].tensor, served.inputs[0].tensor)
+    # A copy whose sidecar has another recipe, or other tensors, is stale and says why.
+    folder = tmp_path / "copy"
+    folder.mkdir()
+    for path in (fp32, sidecar_path(fp32), int8):
+        shutil.copyfile(path, folder / path.name)
+    side = json.loads(sidecar_path(int8).read_text())
+    side["calibration"]["recipe"] = {**CALIBRATION_RECIPE, "shrink": "fast"}
+    sidecar_path(folder / int8.name).write_text(json.dumps(side))
+    copy_fp32, copy_int8 = folder / fp32.name, folder / int8.name
+    assert stale_reason(copy_fp32, copy_int8) == "made under another calibration recipe"
+    assert not is_current(copy_fp32, copy_int8)
+    side["calibration"]["recipe"] = CALIBRATION_RECIPE
+    side["calibration"]["tensors_sha256"] = "0" * 64
+    sidecar_path(copy_int8).write_text(json.dumps(side))
+    assert is_current(copy_fp32, copy_int8)  # the cheap check renders nothing
+    assert stale_reason(copy_fp32, copy_int8, rendered) == (
+        "its calibration tensors differ from the ones rendered now")
