@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from app.pipeline.annotate import draw_result, encode_jpeg
+from app.pipeline.annotate import draw_result, encode_jpeg, full_size
 from app.pipeline.estimate import FrameResult
 from app.pipeline.service import CameraEntry, Measured
 
@@ -68,7 +68,8 @@ class LatestFrames:
             return cached, kept.number
         frame = kept.result.image_bgr
         assert frame is not None
-        image = draw_result(kept.result) if annotated else frame
+        # Fixed mode may have decoded the frame at reduced size: shown at the camera's size.
+        image = draw_result(kept.result) if annotated else full_size(frame, kept.result)
         h, w = image.shape[:2]
         if 0 < width < w:
             size = (width, max(1, round(h * width / w)))

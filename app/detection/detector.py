@@ -634,6 +634,21 @@ class PreparedFrame:
         pool.give(self._held)
         self._held = []
 
+    def from_reduced(self, scale: float, width: int, height: int) -> None:
+        """This job was prepared from the frame decoded at ``scale`` (reduced px per frame
+        px, JPEG DCT scaling): from now on its placements map the model input to the full
+        ``width`` x ``height`` frame, and so do the detections ``finish`` returns.
+        ``fixed`` mode only (the other modes run native-resolution inputs)."""
+        if self.mode != "fixed":
+            raise ValueError(f"a reduced decode serves fixed mode only, not {self.mode!r}")
+        for item in self.inputs:
+            item.placements[:] = [
+                Placement((p.origin_px[0] / scale, p.origin_px[1] / scale),
+                          (p.scale[0] * scale, p.scale[1] * scale), p.pad_px)
+                for p in item.placements
+            ]
+        self.width, self.height = width, height
+
 
 @dataclass(frozen=True)
 class InferenceOutputs:

@@ -73,17 +73,27 @@ def place_labels(
 _TILE = (255, 0, 255)
 
 
+def full_size(frame: npt.NDArray[np.uint8], result: FrameResult) -> npt.NDArray[np.uint8]:
+    """A copy of ``frame`` at the result's width x height (resized when it was decoded at
+    reduced size), on which frame px coordinates land where they belong."""
+    if frame.shape[:2] == (result.height, result.width):
+        return frame.copy()
+    return np.asarray(cv2.resize(frame, (result.width, result.height),
+                                 interpolation=cv2.INTER_LINEAR), np.uint8)
+
+
 def draw_result(
     result: FrameResult, bgr: npt.NDArray[np.uint8] | None = None, *, tiles: bool = False
 ) -> npt.NDArray[np.uint8]:
     """A copy of the frame (H, W, 3) with every object drawn and the camera's ROI outlined,
     both at this frame's scale. ``bgr`` defaults to the frame the result was measured on.
     ``tiles``: also the detector's high-resolution inputs (``result.tiles_px``), dashed, with
-    a caption saying what ran."""
+    a caption saying what ran. A frame smaller than the result's (a JPEG decoded at reduced
+    size for fixed mode) is first brought back to the result's width x height."""
     frame = result.image_bgr if bgr is None else bgr
     if frame is None:
         raise ValueError("draw_result needs the frame: this result carries none")
-    canvas = frame.copy()
+    canvas = full_size(frame, result)
     roi = result.geometry.roi
     height_px, width_px = canvas.shape[:2]
     scale = max(height_px, width_px) / 1280.0

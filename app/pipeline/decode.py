@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 
@@ -29,10 +30,15 @@ GENERIC_TYPES = frozenset({"application/octet-stream", ""})
 
 @dataclass(frozen=True)
 class Frame:
-    """One decoded frame: ``bgr`` (H, W, 3) uint8, as OpenCV orders channels."""
+    """One decoded frame: ``bgr`` (H, W, 3) uint8, as OpenCV orders channels.
+
+    scale: decoded px per stored px, 1.0 unless a JPEG was decoded at reduced size
+    (``decode_image(..., reduce_to=...)``: M/8 with libjpeg's DCT scaling).
+    """
 
     bgr: npt.NDArray[np.uint8]
     format: str
+    scale: float = 1.0
 
     @property
     def width(self) -> int:
@@ -283,12 +289,18 @@ def check_frame_size(header: ImageHeader, max_pixels: int) -> None:
         )
 
 
-def decode_image(data: bytes, *, max_pixels: int) -> Frame:
+def decode_image(
+    data: bytes, *, max_pixels: int, reduce_to: tuple[int, int] | None = None
+) -> Frame:
     """Decode JPEG/PNG/WebP/BMP bytes to a BGR frame.
 
     The header's width × height is checked against ``max_pixels`` before decoding, so a
     decompression bomb never allocates its pixels. Raises ImageError (400) for empty,
     unknown, corrupt or truncated data and PayloadTooLarge (413) over the pixel limit.
+
+    reduce_to: (width, height) px the caller needs at least; a JPEG is then decoded at the
+    smallest M/8 of its size (libjpeg-turbo's DCT scaling) that still covers it, and
+    ``Frame.scale`` says which. Other formats decode at full size.
     """
     header = read_header(data)
     check_frame_size(header, max_pixels)
@@ -297,6 +309,8 @@ def decode_image(data: bytes, *, max_pixels: int) -> Frame:
         _check_jpeg_complete(data)
     # Pixels as stored, never turned by EXIF orientation: profiles describe the sensor's grid
     # (frames with an orientation tag are refused or measured as stored, see app.pipeline.admit).
+    if fmt == "jpeg" and reduce_to is not None and (reduce_to[0] < width or reduce_to[1] < height):
+        return _decode_jpeg_reduced(data, width, height, reduce_to)
     bgr = _decode_jpeg(data) if fmt == "jpeg" else _decode_other(data)
     if bgr is None or bgr.size == 0:
         raise ImageError(f"the {fmt} image is corrupt or truncated and could not be decoded")
@@ -308,18 +322,37 @@ def decode_image(data: bytes, *, max_pixels: int) -> Frame:
     return Frame(bgr=bgr, format=fmt)
 
 
-def _decode_jpeg(data: bytes) -> npt.NDArray[np.uint8]:
+def _decode_jpeg(data: bytes, min_size: tuple[int, int] = (0, 0)) -> npt.NDArray[np.uint8]:
     """JPEG -> BGR with libjpeg-turbo through simplejpeg: measured 5.7 against 10.8 ms for
     1920x1080 with cv2.imdecode, the same pixels; ``strict`` refuses what libjpeg only
-    warns about (a corrupt scan that OpenCV grey-fills and returns)."""
+    warns about (a corrupt scan that OpenCV grey-fills and returns). ``min_size`` (w, h):
+    decode at the smallest DCT scale at least that large (0, 0: full size)."""
     import simplejpeg
 
     try:
-        bgr: npt.NDArray[np.uint8] = simplejpeg.decode_jpeg(data, colorspace="BGR", strict=True)
+        bgr: npt.NDArray[np.uint8] = simplejpeg.decode_jpeg(
+            data, colorspace="BGR", strict=True, min_width=min_size[0], min_height=min_size[1])
     except ValueError as exc:
         raise ImageError(f"the jpeg image is corrupt or truncated and could not be decoded: "
                          f"{exc}") from exc
     return bgr
+
+
+def _decode_jpeg_reduced(
+    data: bytes, width: int, height: int, reduce_to: tuple[int, int]
+) -> Frame:
+    """A JPEG decoded at M/8 of its ``width`` x ``height`` (M = 1..8, the smallest whose
+    output covers ``reduce_to``). libjpeg turns each 8 x 8 block into M x M pixels, so
+    decoded px = stored px x M/8 in edge coordinates (the last, partial block rounded up)."""
+    bgr = _decode_jpeg(data, (min(reduce_to[0], width), min(reduce_to[1], height)))
+    h, w = bgr.shape[:2]
+    for m in range(1, 9):
+        if (w, h) == (math.ceil(width * m / 8), math.ceil(height * m / 8)):
+            return Frame(bgr=bgr, format="jpeg", scale=m / 8)
+    raise ImageError(
+        f"jpeg decoded to {w}×{h}, which is no DCT scale of the {width}×{height} its header "
+        "declares"
+    )
 
 
 def _decode_other(data: bytes) -> npt.NDArray[np.uint8] | None:

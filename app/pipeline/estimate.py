@@ -218,13 +218,43 @@ def prepare_frame(
     options: EstimateOptions,
     *,
     decode_ms: float = 0.0,
+    reduced: tuple[float, int, int] | None = None,
 ) -> FrameJob:
-    """Stage 1: the frame (H, W, 3) uint8 BGR as model inputs for its input mode."""
+    """Stage 1: the frame (H, W, 3) uint8 BGR as model inputs for its input mode.
+
+    reduced: (scale, width, height) when ``image_bgr`` is a width x height frame decoded at
+    ``scale`` (``reduced_decode_size``); the detections then come out in the full frame's px.
+    """
     conf = profile.confidence if options.conf is None else options.conf
     input_mode, regions = _input_plan(image_bgr, profile, detector, options)
     with _detector_errors():
         prepared = detector.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions)
+        if reduced is not None:
+            prepared.from_reduced(*reduced)
     return FrameJob(image_bgr, prepared, profile, options, decode_ms)
+
+
+def input_mode_of(profile: CameraProfile, options: EstimateOptions) -> str:
+    """The input mode a frame of this camera runs: the request's, else the profile's, else
+    the default."""
+    settings = profile.detector
+    return options.input_mode or (settings.input_mode if settings else None) or DEFAULT_INPUT_MODE
+
+
+def reduced_decode_size(
+    profile: CameraProfile, detector: DetectorLike, options: EstimateOptions,
+    width: int, height: int,
+) -> tuple[int, int] | None:
+    """The (width, height) px a width x height frame need be decoded at when its input mode
+    never looks at full resolution (``fixed``: the whole frame letterboxed into the model
+    size), else None. The caller decodes a JPEG at the smallest DCT scale covering it."""
+    if input_mode_of(profile, options) != "fixed":
+        return None
+    plan = detector.plan(width, height, "fixed")
+    r = min(plan.width_px / width, plan.height_px / height)
+    if r >= 1.0:
+        return None
+    return max(1, round(width * r)), max(1, round(height * r))
 
 
 def infer_frame(job: FrameJob, detector: DetectorLike) -> InferenceOutputs:
@@ -251,10 +281,12 @@ def estimate_frame(
     options: EstimateOptions,
     *,
     decode_ms: float = 0.0,
+    reduced: tuple[float, int, int] | None = None,
 ) -> FrameResult:
     """Detect objects in a BGR frame (H, W, 3) uint8 and measure their heights: the three
-    stages in a row on this thread."""
-    job = prepare_frame(image_bgr, profile, detector, options, decode_ms=decode_ms)
+    stages in a row on this thread. ``reduced``: as for ``prepare_frame``."""
+    job = prepare_frame(image_bgr, profile, detector, options, decode_ms=decode_ms,
+                        reduced=reduced)
     return finish_frame(job, detector, infer_frame(job, detector))
 
 
@@ -285,7 +317,7 @@ def _input_plan(
     from app.pipeline.guided import MIN_OBJECT_HEIGHT_M, guided_regions
 
     settings = profile.detector
-    mode = options.input_mode or (settings.input_mode if settings else None) or DEFAULT_INPUT_MODE
+    mode = input_mode_of(profile, options)
     if mode != "guided":
         return mode, None
     min_height = (settings.min_object_height_m if settings else None) or MIN_OBJECT_HEIGHT_M

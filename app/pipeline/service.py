@@ -61,6 +61,7 @@ from app.pipeline.estimate import (
     infer_frame,
     measure,
     prepare_frame,
+    reduced_decode_size,
 )
 from app.pipeline.keypoints import apply_keypoints, people_to_pose
 from app.pipeline.options import EstimateOptions
@@ -498,11 +499,16 @@ class MeasureService:
         entry = self.resolve(camera)
         options = options or EstimateOptions()
         self.check(entry, options)
+        reduce_to, reduced = None, None
         if not isinstance(image, np.ndarray):
-            self.admit(read_header(image), entry, options)
+            header = read_header(image)
+            self.admit(header, entry, options)
+            reduce_to = self._reduce_to(entry, options, header, annotate=annotate)
         start = time.perf_counter()
-        bgr, decode_ms = self._decode(image)
-        result = self._detect(bgr, entry, options, decode_ms)
+        bgr, decode_ms, scale = self._decode(image, reduce_to)
+        if scale != 1.0:
+            reduced = (scale, header.width, header.height)
+        result = self._detect(bgr, entry, options, decode_ms, reduced)
         if options.people == "keypoints":
             pose_job = self._pose_prepare(result)
             keypoints, infer_ms = self._pose_infer(pose_job, entry)
@@ -552,20 +558,24 @@ class MeasureService:
         frame's pixels exist. ``tiles`` draws the detector's high-resolution inputs when
         annotating."""
         self.check(entry, options)
+        reduce_to = None
         if isinstance(data, np.ndarray):
             pixels = int(data.shape[0] * data.shape[1])  # a pulled source's decoded frame
         else:
             header = read_header(data)
             self.admit(header, entry, options)
             pixels = header.width * header.height
+            reduce_to = self._reduce_to(entry, options, header, annotate=annotate)
             if pixels >= PEAK_FRAME_PX or len(data) >= 1 << 20:
                 note_peak()  # trimmed (at the next tick) once this frame is freed
         assert entry.profile is not None
         profile, detector = entry.profile, self.detector_for(entry)
 
         def prepare() -> FrameJob:
-            bgr, decode_ms = self._decode(data)
-            return prepare_frame(bgr, profile, detector, options, decode_ms=decode_ms)
+            bgr, decode_ms, scale = self._decode(data, reduce_to)
+            reduced = None if scale == 1.0 else (scale, header.width, header.height)
+            return prepare_frame(bgr, profile, detector, options, decode_ms=decode_ms,
+                                 reduced=reduced)
 
         def detected(outputs: InferenceOutputs) -> tuple[FrameResult, PoseJob | None]:
             result = finish_frame(job, detector, outputs)
@@ -608,21 +618,38 @@ class MeasureService:
             self.metrics.limit_refusals.labels(exc.code).inc()
             raise
 
-    def _decode(self, image: bytes | npt.NDArray[np.uint8]) -> tuple[npt.NDArray[np.uint8], float]:
+    def _decode(
+        self, image: bytes | npt.NDArray[np.uint8], reduce_to: tuple[int, int] | None = None
+    ) -> tuple[npt.NDArray[np.uint8], float, float]:
+        """(BGR frame, decode ms, scale): ``scale`` < 1 when a JPEG was decoded at reduced
+        size because ``reduce_to`` (w, h) px cover all the input mode looks at."""
         if isinstance(image, np.ndarray):
-            return image, 0.0
+            return image, 0.0, 1.0
         start = time.perf_counter()
-        frame = decode_image(image, max_pixels=self.settings.max_pixels)
-        return frame.bgr, (time.perf_counter() - start) * 1000.0
+        frame = decode_image(image, max_pixels=self.settings.max_pixels, reduce_to=reduce_to)
+        return frame.bgr, (time.perf_counter() - start) * 1000.0, frame.scale
+
+    def _reduce_to(
+        self, entry: CameraEntry, options: EstimateOptions, header: ImageHeader, *,
+        annotate: bool,
+    ) -> tuple[int, int] | None:
+        """What a JPEG may be decoded down to: only when nothing of this request looks at
+        full-resolution pixels (fixed mode, no annotated frame, people from boxes)."""
+        if header.format != "jpeg" or annotate or options.people != "box":
+            return None
+        assert entry.profile is not None
+        return reduced_decode_size(entry.profile, self.detector_for(entry), options,
+                                   header.width, header.height)
 
     def _detect(
         self, bgr: npt.NDArray[np.uint8], entry: CameraEntry, options: EstimateOptions,
-        decode_ms: float,
+        decode_ms: float, reduced: tuple[float, int, int] | None = None,
     ) -> FrameResult:
         assert entry.profile is not None
         try:
             return estimate_frame(
-                bgr, entry.profile, self.detector_for(entry), options, decode_ms=decode_ms
+                bgr, entry.profile, self.detector_for(entry), options, decode_ms=decode_ms,
+                reduced=reduced,
             )
         except InferenceFailed:
             self.metrics.failures.labels(entry.id).inc()

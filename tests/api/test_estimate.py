@@ -141,12 +141,12 @@ def test_decoded_frames_in_memory_are_bounded(
     lock = threading.Lock()
     original = service_module.decode_image
 
-    def tracked(data: bytes, *, max_pixels: int) -> Any:
+    def tracked(data: bytes, **kwargs: Any) -> Any:
         nonlocal live, peak
         with lock:
             live += 1
             peak = max(peak, live)
-        return original(data, max_pixels=max_pixels)
+        return original(data, **kwargs)
 
     def release(*args: Any, **kwargs: Any) -> Any:
         nonlocal live
