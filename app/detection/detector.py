@@ -69,6 +69,8 @@ UInt8Image = npt.NDArray[np.uint8]
 _DEFAULT_DYNAMIC_SIZE_PX = 640
 _EDGE_MARGIN_PX = 8.0  # model-input px: a box this close to an interior tile edge is cut
 _BUFFER_SHAPES = 8  # input shapes kept in the pool (native mode sees ever new frame sizes)
+#: Pixels normalised per ``cv2.split`` (bounds the planes' copy; 256 k px = 0.75 MB).
+_SPLIT_PX = 1 << 18
 _MAX_POOLED_BYTES = 64 << 20  # canvas (3 B/px) + tensor (12 B/px) of one pooled pair
 #: Smallest object height (model-input px) the whole-frame pass finds reliably. Measured on
 #: the bench scene (bench._frames, a person ahead of a 1280x720 camera, fixed mode): found
@@ -498,18 +500,23 @@ class Detector:
     def _normalise(self, canvas: UInt8Image, tensor: FloatArray) -> None:
         """canvas (B, H, W, 3) uint8 -> tensor (B, 3, H, W) float32, in place.
 
-        Each image is split into contiguous channel planes first (``cv2.split``): the
-        arithmetic then runs on contiguous memory instead of numpy's strided transpose,
-        0.9 instead of 1.3 ms for a 1280x352 band, with the same float32 operations.
+        Rows are split into contiguous channel planes (``cv2.split``) a band of about
+        ``_SPLIT_PX`` pixels at a time: the arithmetic then runs on contiguous memory
+        instead of numpy's strided transpose (0.9 instead of 1.3 ms for a 1280x352 band,
+        the same float32 operations), and the planes never hold more than one band, so a
+        50 MP frame's native-resolution input costs no second copy of itself.
         """
         order = (2, 1, 0) if self._norm.to_rgb else (0, 1, 2)
         mean, inv_scale = self._norm.mean, self._norm.inv_scale
+        height, width = canvas.shape[1:3]
+        step = max(1, _SPLIT_PX // width)
         for b in range(canvas.shape[0]):
-            planes = cv2.split(canvas[b])
-            for c, source in enumerate(order):
-                out = tensor[b, c]
-                np.subtract(planes[source], mean[c], out=out, dtype=np.float32)
-                np.multiply(out, inv_scale[c], out=out)
+            for y0 in range(0, height, step):
+                planes = cv2.split(canvas[b, y0 : y0 + step])
+                for c, source in enumerate(order):
+                    out = tensor[b, c, y0 : y0 + step]
+                    np.subtract(planes[source], mean[c], out=out, dtype=np.float32)
+                    np.multiply(out, inv_scale[c], out=out)
 
     def _run(self, tensor: FloatArray) -> list[FloatArray]:
         """One session.run for the whole batch, or one per image for a fixed batch of 1."""
