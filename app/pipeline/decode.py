@@ -39,6 +39,15 @@ class Frame:
     bgr: npt.NDArray[np.uint8]
     format: str
     scale: float = 1.0
+    #: (width, height) px the image has as stored; set by a reduced decode.
+    stored_size: tuple[int, int] | None = None
+
+    @property
+    def reduced(self) -> tuple[float, int, int] | None:
+        """(scale, stored width, stored height) of a reduced decode, else None."""
+        if self.stored_size is None:
+            return None
+        return self.scale, *self.stored_size
 
     @property
     def width(self) -> int:
@@ -348,7 +357,7 @@ def _decode_jpeg_reduced(
     h, w = bgr.shape[:2]
     for m in range(1, 9):
         if (w, h) == (math.ceil(width * m / 8), math.ceil(height * m / 8)):
-            return Frame(bgr=bgr, format="jpeg", scale=m / 8)
+            return Frame(bgr=bgr, format="jpeg", scale=m / 8, stored_size=(width, height))
     raise ImageError(
         f"jpeg decoded to {w}×{h}, which is no DCT scale of the {width}×{height} its header "
         "declares"

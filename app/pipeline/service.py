@@ -499,15 +499,13 @@ class MeasureService:
         entry = self.resolve(camera)
         options = options or EstimateOptions()
         self.check(entry, options)
-        reduce_to, reduced = None, None
+        reduce_to = None
         if not isinstance(image, np.ndarray):
             header = read_header(image)
             self.admit(header, entry, options)
             reduce_to = self._reduce_to(entry, options, header, annotate=annotate)
         start = time.perf_counter()
-        bgr, decode_ms, scale = self._decode(image, reduce_to)
-        if scale != 1.0:
-            reduced = (scale, header.width, header.height)
+        bgr, decode_ms, reduced = self._decode(image, reduce_to)
         result = self._detect(bgr, entry, options, decode_ms, reduced)
         if options.people == "keypoints":
             pose_job = self._pose_prepare(result)
@@ -572,8 +570,7 @@ class MeasureService:
         profile, detector = entry.profile, self.detector_for(entry)
 
         def prepare() -> FrameJob:
-            bgr, decode_ms, scale = self._decode(data, reduce_to)
-            reduced = None if scale == 1.0 else (scale, header.width, header.height)
+            bgr, decode_ms, reduced = self._decode(data, reduce_to)
             return prepare_frame(bgr, profile, detector, options, decode_ms=decode_ms,
                                  reduced=reduced)
 
@@ -620,14 +617,15 @@ class MeasureService:
 
     def _decode(
         self, image: bytes | npt.NDArray[np.uint8], reduce_to: tuple[int, int] | None = None
-    ) -> tuple[npt.NDArray[np.uint8], float, float]:
-        """(BGR frame, decode ms, scale): ``scale`` < 1 when a JPEG was decoded at reduced
-        size because ``reduce_to`` (w, h) px cover all the input mode looks at."""
+    ) -> tuple[npt.NDArray[np.uint8], float, tuple[float, int, int] | None]:
+        """(BGR frame, decode ms, reduced): ``reduced`` = (scale, stored width, stored
+        height) when a JPEG was decoded at reduced size because ``reduce_to`` (w, h) px
+        cover all the input mode looks at, else None."""
         if isinstance(image, np.ndarray):
-            return image, 0.0, 1.0
+            return image, 0.0, None
         start = time.perf_counter()
         frame = decode_image(image, max_pixels=self.settings.max_pixels, reduce_to=reduce_to)
-        return frame.bgr, (time.perf_counter() - start) * 1000.0, frame.scale
+        return frame.bgr, (time.perf_counter() - start) * 1000.0, frame.reduced
 
     def _reduce_to(
         self, entry: CameraEntry, options: EstimateOptions, header: ImageHeader, *,

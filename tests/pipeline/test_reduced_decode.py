@@ -45,6 +45,12 @@ def test_a_jpeg_decodes_at_the_smallest_dct_scale_that_covers_the_target(jpeg: b
     # The same picture: within a few grey levels of the full decode shrunk by area.
     shrunk = cv2.resize(full.bgr, (480, 270), interpolation=cv2.INTER_AREA)
     assert np.abs(reduced.bgr.astype(int) - shrunk.astype(int)).mean() < 3.0
+    assert reduced.reduced == (3 / 8, 1280, 720) and full.reduced is None
+    # A KITTI-sized frame: libjpeg rounds the partial last block up (1242 * 3/8 = 465.75 ->
+    # 466 px), and the stored size stays the header's, not the decoded size over the scale.
+    kitti = cv2.imencode(".jpg", cv2.resize(full.bgr, (1242, 375)))[1].tobytes()
+    odd = decode_image(kitti, max_pixels=10**7, reduce_to=(416, 126))
+    assert odd.bgr.shape[:2] == (141, 466) and odd.reduced == (3 / 8, 1242, 375)
     # A target as large as the frame, or a format without DCT scaling, decodes whole.
     assert decode_image(jpeg, max_pixels=10**7, reduce_to=(1280, 720)).scale == 1.0
     png = cv2.imencode(".png", full.bgr)[1].tobytes()
