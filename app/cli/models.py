@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -105,6 +106,27 @@ def _info(args: argparse.Namespace) -> int:
         meta = json.loads(side.read_text(encoding="utf-8"))
         src = meta.get("source", {})
         print(f"source   {src.get('package')}@{src.get('version')} {src.get('integrity', '')}")
-        for key, value in meta.get("licences", {}).items():
+        for key, value in (meta.get("licences") or {}).items():
             print(f"licence  {key}: {value}")
+        if "quantization" in meta.get("model", {}):
+            _print_int8(Path(path), meta)
     return 0
+
+
+def _print_int8(path: Path, meta: dict[str, Any]) -> None:
+    """What an INT8 model was made from and how, and whether it is still current (the
+    cheap check: its fp32 source and the calibration recipe; `mohe models fetch` also
+    renders the calibration tensors and compares their digest)."""
+    from app.detection import quantize
+
+    calibration = meta.get("calibration", {})
+    recipe = calibration.get("recipe") or {}
+    fp32 = path.with_name(str(meta.get("source", {}).get("file", "")))
+    print(f"int8     {meta['model']['quantization']}")
+    print(f"calib    {calibration.get('tensors', '?')} tensors from "
+          f"{calibration.get('frames', '?')} rendered frames, modes "
+          f"{', '.join(recipe.get('modes', ['?']))}, shrink {recipe.get('shrink', '?')}; "
+          f"tensors sha256 {calibration.get('tensors_sha256', '(not recorded)')}")
+    reason = quantize.stale_reason(fp32, path)
+    state = "current" if reason is None else f"STALE: {reason} (run `mohe models fetch`)"
+    print(f"made of  {fp32.name} (sha256 {meta.get('source', {}).get('sha256', '?')}); {state}")

@@ -128,3 +128,27 @@ def test_the_sidecar_pins_the_calibration_and_a_changed_one_is_stale(
     assert is_current(copy_fp32, copy_int8)  # the cheap check renders nothing
     assert stale_reason(copy_fp32, copy_int8, rendered) == (
         "its calibration tensors differ from the ones rendered now")
+
+
+def test_models_info_says_how_the_int8_model_was_made_and_whether_it_is_current(
+    made: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.cli import main
+
+    fp32, int8 = made
+    assert main(["models", "info", str(int8)]) == 0
+    out = capsys.readouterr().out
+    assert "int8     onnxruntime quantize_static: QDQ" in out
+    assert "modes tiles, fixed, shrink area" in out
+    digest = json.loads(sidecar_path(int8).read_text())["calibration"]["tensors_sha256"]
+    assert f"tensors sha256 {digest}" in out
+    assert f"made of  {fp32.name}" in out and out.rstrip().endswith("current")
+    # The same INT8 file beside another fp32 model: said to be stale, and why.
+    folder = tmp_path / "other"
+    folder.mkdir()
+    shutil.copyfile(int8, folder / int8.name)
+    shutil.copyfile(sidecar_path(int8), sidecar_path(folder / int8.name))
+    (folder / fp32.name).write_bytes(fp32.read_bytes() + b"\0")
+    assert main(["models", "info", str(folder / int8.name)]) == 0
+    out = capsys.readouterr().out
+    assert f"STALE: made from another {fp32.name} (run `mohe models fetch`)" in out
