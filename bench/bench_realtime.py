@@ -13,6 +13,10 @@ from the machine's other users hits the ratios' two halves alike:
   (ms per frame; its inverse is the session-bound rate);
 - /estimate with the 1280x720 JPEG at 1 client, then at 4 clients.
 
+A third server runs the INT8 model with MOHE_THREADS=1 and MOHE_INFERENCE_WORKERS=2 (row
+``int8 1x2``, the default mode only): the setting README recommends for many clients,
+against the same session-bound floor (a default-threads session).
+
 Printed per (model, mode): p50 / p95 latency and fps at 1 client, fps at 4 clients, the
 bare 416 p50, p50 / bare 416 (target <= 2.5 for the default mode), overhead over the
 response's own ``timings_ms.inference`` at 1 client (target <= 10 %), 4-client fps over the
@@ -48,6 +52,7 @@ from bench.bench_service import Level, load
 RESULTS = Path(__file__).resolve().parent / "results"
 MODES = ("fixed", "native", "tiles", "guided")
 DEFAULT_MODE = ("int8", "guided")
+THROUGHPUT = "int8 1x2"
 
 
 class ModeFloor:
@@ -116,16 +121,23 @@ def main(argv: list[str] | None = None) -> int:
     modes = ("tiles", "guided") if args.quick else MODES
     plan = [(m, mode) for m in models for mode in modes if m == "fp32" or mode in (
         "tiles", "guided")]
+    # name -> (model, MOHE_THREADS, MOHE_INFERENCE_WORKERS); the last one is the throughput
+    # setting for many clients, measured for the default mode against the same floor.
+    configs = {m: (m, None, 1) for m in models}
+    if "int8" in models:
+        configs[THROUGHPUT] = ("int8", 1, 2)
+        plan.append((THROUGHPUT, "guided"))
     bare416 = ModeFloor(MODEL, [np.random.default_rng(0).normal(
         size=(1, 3, 416, 416)).astype(np.float32)])
-    floors = {(m, mode): ModeFloor(models[m], mode_tensors(models[m], frame, mode))
+    floors = {(m, mode): ModeFloor(models[configs[m][0]],
+                                   mode_tensors(models[configs[m][0]], frame, mode))
               for m, mode in plan}
     samples: dict[tuple[str, str], dict[str, list[Any]]] = {
         key: {"bare416": [], "floor": [], "one": [], "four": []} for key in plan}
     with ExitStack() as stack:
-        servers = {m: stack.enter_context(serve(bench_profile(), threads=None, workers=1,
-                                                model=path))
-                   for m, path in models.items()}
+        servers = {name: stack.enter_context(serve(bench_profile(), threads=threads,
+                                                   workers=workers, model=models[m]))
+                   for name, (m, threads, workers) in configs.items()}
         for _ in range(rounds):
             for key in plan:
                 got = samples[key]
@@ -147,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         ratio = statistics.median(s["p50"] / b for s, b in zip(one, got["bare416"], strict=True))
         share = statistics.median(
             s["fps"] * f / 1e3 for s, f in zip(four, got["floor"], strict=True))
-        acc = scores.get(key, {})
+        acc = scores.get((configs[key[0]][0], key[1]), {})
         entry = {
             "model": key[0], "mode": key[1], "p50_ms": p50, "p95_ms": p95,
             "fps_1": statistics.median(s["fps"] for s in one),
@@ -173,6 +185,9 @@ def main(argv: list[str] | None = None) -> int:
          "p50/bare416", "floor ms", "ovh 1c %", "4c/floor %", "recall %", "MAE %"],
         rows,
     )
+    if THROUGHPUT in configs:
+        print(f"  {THROUGHPUT}: the default model and mode under MOHE_THREADS=1 "
+              "MOHE_INFERENCE_WORKERS=2 (for many clients), against the same floor")
     print("  targets: default p50/bare416 <= 2.5; overhead over timings_ms.inference <= 10 % at "
           "1 client; 4 clients >= 90 % of the session-bound rate (1000 / floor ms); recall and "
           "MAE from bench_eval_modes (KITTI dev split, clean cars + pedestrians)")
