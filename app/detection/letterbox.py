@@ -51,6 +51,17 @@ def boxes_to_frame(
     return out
 
 
+def fit_size(
+    w: int, h: int, canvas_w: int, canvas_h: int, *, max_scale: float | None = None
+) -> tuple[int, int]:
+    """(width, height) px a w x h region takes letterboxed into a canvas_w x canvas_h
+    canvas: one scale for both axes, never above ``max_scale``, each side rounded."""
+    r = min(canvas_w / w, canvas_h / h)
+    if max_scale is not None:
+        r = min(r, max_scale)
+    return max(1, round(w * r)), max(1, round(h * r))
+
+
 def place(
     region: UInt8Image,
     canvas: UInt8Image,
@@ -71,13 +82,7 @@ def place(
     """
     h, w = region.shape[:2]
     H, W = canvas.shape[:2]
-    if keep_ratio:
-        r = min(W / w, H / h)
-        if max_scale is not None:
-            r = min(r, max_scale)
-        new_w, new_h = max(1, round(w * r)), max(1, round(h * r))
-    else:
-        new_w, new_h = W, H
+    new_w, new_h = fit_size(w, h, W, H, max_scale=max_scale) if keep_ratio else (W, H)
     pad_x = (W - new_w) // 2 if center else 0
     pad_y = (H - new_h) // 2 if center else 0
     canvas[...] = PAD_VALUE

@@ -12,6 +12,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.core.errors import InferenceFailed, InvalidOption, MoheError
+from app.detection.letterbox import fit_size
 from app.detection.types import Detections
 
 if TYPE_CHECKING:
@@ -251,10 +252,8 @@ def reduced_decode_size(
     if input_mode_of(profile, options) != "fixed":
         return None
     plan = detector.plan(width, height, "fixed")
-    r = min(plan.width_px / width, plan.height_px / height)
-    if r >= 1.0:
-        return None
-    return max(1, round(width * r)), max(1, round(height * r))
+    size = fit_size(width, height, plan.width_px, plan.height_px)
+    return None if size[0] >= width or size[1] >= height else size
 
 
 def infer_frame(job: FrameJob, detector: DetectorLike) -> InferenceOutputs:
