@@ -501,9 +501,7 @@ class MeasureService:
         self.check(entry, options)
         reduce_to = None
         if not isinstance(image, np.ndarray):
-            header = read_header(image)
-            self.admit(header, entry, options)
-            reduce_to = self._reduce_to(entry, options, header, annotate=annotate)
+            _, reduce_to = self._admit_bytes(image, entry, options, annotate=annotate)
         start = time.perf_counter()
         bgr, decode_ms, reduced = self._decode(image, reduce_to)
         result = self._detect(bgr, entry, options, decode_ms, reduced)
@@ -560,10 +558,8 @@ class MeasureService:
         if isinstance(data, np.ndarray):
             pixels = int(data.shape[0] * data.shape[1])  # a pulled source's decoded frame
         else:
-            header = read_header(data)
-            self.admit(header, entry, options)
+            header, reduce_to = self._admit_bytes(data, entry, options, annotate=annotate)
             pixels = header.width * header.height
-            reduce_to = self._reduce_to(entry, options, header, annotate=annotate)
             if pixels >= PEAK_FRAME_PX or len(data) >= 1 << 20:
                 note_peak()  # trimmed (at the next tick) once this frame is freed
         assert entry.profile is not None
@@ -627,17 +623,19 @@ class MeasureService:
         frame = decode_image(image, max_pixels=self.settings.max_pixels, reduce_to=reduce_to)
         return frame.bgr, (time.perf_counter() - start) * 1000.0, frame.reduced
 
-    def _reduce_to(
-        self, entry: CameraEntry, options: EstimateOptions, header: ImageHeader, *,
-        annotate: bool,
-    ) -> tuple[int, int] | None:
-        """What a JPEG may be decoded down to: only when nothing of this request looks at
-        full-resolution pixels (fixed mode, no annotated frame, people from boxes)."""
+    def _admit_bytes(
+        self, data: bytes, entry: CameraEntry, options: EstimateOptions, *, annotate: bool,
+    ) -> tuple[ImageHeader, tuple[int, int] | None]:
+        """Encoded bytes admitted from their header (``admit``), and what a JPEG may be
+        decoded down to: a size only when nothing of this request looks at full-resolution
+        pixels (fixed mode, no annotated frame, people from boxes), else None."""
+        header = read_header(data)
+        self.admit(header, entry, options)
         if header.format != "jpeg" or annotate or options.people != "box":
-            return None
+            return header, None
         assert entry.profile is not None
-        return reduced_decode_size(entry.profile, self.detector_for(entry), options,
-                                   header.width, header.height)
+        return header, reduced_decode_size(entry.profile, self.detector_for(entry), options,
+                                           header.width, header.height)
 
     def _detect(
         self, bgr: npt.NDArray[np.uint8], entry: CameraEntry, options: EstimateOptions,
