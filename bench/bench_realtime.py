@@ -129,9 +129,14 @@ def main(argv: list[str] | None = None) -> int:
         plan.append((THROUGHPUT, "guided"))
     bare416 = ModeFloor(MODEL, [np.random.default_rng(0).normal(
         size=(1, 3, 416, 416)).astype(np.float32)])
-    floors = {(m, mode): ModeFloor(models[configs[m][0]],
-                                   mode_tensors(models[configs[m][0]], frame, mode))
-              for m, mode in plan}
+    # One floor session per (model, mode): the many-clients row shares the default's.
+    sessions: dict[tuple[str, str], ModeFloor] = {}
+    for m, mode in plan:
+        model = configs[m][0]
+        if (model, mode) not in sessions:
+            sessions[model, mode] = ModeFloor(models[model],
+                                              mode_tensors(models[model], frame, mode))
+    floors = {(m, mode): sessions[configs[m][0], mode] for m, mode in plan}
     samples: dict[tuple[str, str], dict[str, list[Any]]] = {
         key: {"bare416": [], "floor": [], "one": [], "four": []} for key in plan}
     with ExitStack() as stack:
