@@ -136,5 +136,8 @@ class StandInDetector:
     def finish(self, job: PreparedFrame, outputs: InferenceOutputs) -> DetectorOutput:
         return self.inner.finish(job, outputs)
 
-    def plan(self, width: int, height: int, input_mode: str | None = None) -> InputPlan:
-        return self.inner.plan(width, height, input_mode)
+    def plan(
+        self, width: int, height: int, input_mode: str | None = None,
+        regions: npt.ArrayLike | None = None,
+    ) -> InputPlan:
+        return self.inner.plan(width, height, input_mode, regions)

@@ -100,17 +100,30 @@ class ModelInfo:
 
 @dataclass(frozen=True)
 class InputPlan:
-    """What one ``detect`` call feeds the session: ``batch`` inputs of height × width px."""
+    """What one ``detect`` call feeds the session: ``batch`` inputs of height × width px,
+    or, when the inputs differ in size (``guided`` on a dynamic-size model: the band at its
+    own size and the whole-frame pass), each input's (height, width) px in ``shapes``."""
 
     mode: str
     batch: int
     height_px: int
     width_px: int
+    shapes: tuple[tuple[int, int], ...] = ()
 
     @property
     def pixels(self) -> int:
         """Model-input pixels of the whole batch: the work the session does, roughly."""
+        if self.shapes:
+            return sum(h * w for h, w in self.shapes)
         return self.batch * self.height_px * self.width_px
+
+    def describe(self) -> str:
+        """The inputs in words, e.g. ``9 input(s) of 416×416`` or ``2 inputs: 1280×256,
+        416×256`` (width × height px)."""
+        if self.shapes:
+            sizes = ", ".join(f"{w}×{h}" for h, w in self.shapes)
+            return f"{len(self.shapes)} inputs: {sizes}"
+        return f"{self.batch} input(s) of {self.width_px}×{self.height_px}"
 
 
 @dataclass(frozen=True)
@@ -390,32 +403,26 @@ class Detector:
     def _guided_inputs(
         self, image: UInt8Image, regions: IndexArray, job: PreparedFrame
     ) -> TileGrid | None:
-        """The regions at native resolution (first, for the merge) and the whole frame shrunk
-        to the model size.
+        """The regions (first, for the merge) and the whole frame shrunk to the model size.
 
         With dynamic height/width each region is one input of its own size, padded only to
         the stride (a 1280 x 251 band runs as 1280 x 256: no tile overlap and no cut inside
         the band), and the whole frame is its own input, the model size on its long side
         (416 x 256 for 16:9, not a letterboxed 416 x 416). A fixed-size model runs
-        model-size tiles over the regions and the whole frame, one batch.
+        model-size tiles over the regions and the whole frame, one batch. The regions run
+        at native resolution unless that would cost more than tiles mode (``_band_layout``).
         """
         height, width = image.shape[:2]
-        model_px = min(self._fixed_hw)
+        scale, side_px, rects = self._band_layout(width, height, regions)
         if self.info.dynamic_hw:
-            rects = regions.astype(np.int64)
             for x0, y0, x1, y1 in rects.tolist():
-                self._own_size_input(image[y0:y1, x0:x1], job, origin_px=(x0, y0))
+                self._own_size_input(image[y0:y1, x0:x1], job, scale=scale, origin_px=(x0, y0))
             # The long side at the model size; the short side padded only to the stride.
-            self._own_size_input(image, job, scale=model_px / max(width, height))
+            self._own_size_input(image, job, scale=min(self._fixed_hw) / max(width, height))
         else:
-            rects = np.concatenate(
-                [np.zeros((0, 4), np.int64)]
-                + [tile_grid(x1 - x0, y1 - y0, model_px).xyxy_px + np.array([x0, y0, x0, y0])
-                   for x0, y0, x1, y1 in regions.tolist()]
-            )
             canvas, tensor = job.take(self._pool, len(rects) + 1, *self._fixed_hw)
             placements = [
-                place(image[y0:y1, x0:x1], canvas[k], center=False, max_scale=1.0,
+                place(image[y0:y1, x0:x1], canvas[k], center=False, max_scale=scale,
                       origin_px=(float(x0), float(y0)), shrink=self.shrink)
                 for k, (x0, y0, x1, y1) in enumerate(rects.tolist())
             ]
@@ -427,7 +434,53 @@ class Detector:
         interior = np.stack(
             [rects[:, 0] > 0, rects[:, 1] > 0, rects[:, 2] < width, rects[:, 3] < height], axis=1
         )
-        return TileGrid(rects.astype(np.int64), interior, model_px)
+        return TileGrid(rects.astype(np.int64), interior, side_px)
+
+    def _band_layout(
+        self, width: int, height: int, regions: IndexArray
+    ) -> tuple[float, int, IndexArray]:
+        """How ``guided`` runs its regions on a width x height frame: (scale, side_px, rects).
+
+        scale: model px per frame px of the regions, 1.0 (native resolution) unless that
+        would feed the session more pixels than ``tiles`` mode does for the same frame; then
+        the largest scale that does not, and never coarser than the tiles' own. For the
+        demo camera native costs 0.56 M px at 1280x720 and 1.15 M at 1920x1080 (tiles: 1.56
+        M), but 4.2 M at 3840x2160, where the band then runs at 0.59 of native. So
+        ``guided`` never costs more than ``tiles``, and a large frame's work stays bounded
+        by its tile count instead of growing with its area.
+        side_px: frame px one model-size tile (or ``_EDGE_MARGIN_PX`` scaled to frame px)
+        spans at that scale, for the merge's edge margins.
+        rects: (R, 4) int64 frame px the inputs cover: the regions themselves (dynamic-size
+        models), or the model-size tiles over them (fixed-size models).
+        """
+        model_px = min(self._fixed_hw)
+        rects = regions.astype(np.int64).reshape(-1, 4)
+        tiles_side = tile_side_px(width, height, model_px)
+        floor = model_px / tiles_side  # the scale tiles mode runs at
+        budget = self.plan(width, height, "tiles").pixels
+        if self.info.dynamic_hw:
+            sizes = [(y1 - y0, x1 - x0) for x0, y0, x1, y1 in rects.tolist()]
+            whole = math.prod(self._own_size_hw(height, width, model_px / max(width, height)))
+
+            def cost(scale: float) -> int:
+                return whole + sum(math.prod(self._own_size_hw(h, w, scale)) for h, w in sizes)
+
+            scale, native = 1.0, cost(1.0) - whole
+            if native and whole + native > budget:
+                scale = max(floor, math.sqrt(max(budget - whole, 0) / native))
+                while scale > floor and cost(scale) > budget:
+                    scale = max(floor, scale * 0.99)
+            return scale, round(model_px / scale), rects
+        side = model_px
+        while True:
+            tiles = [tile_grid(x1 - x0, y1 - y0, side).xyxy_px + np.array([x0, y0, x0, y0])
+                     for x0, y0, x1, y1 in rects.tolist()]
+            count = sum(len(t) for t in tiles)
+            if side >= tiles_side or (count + 1) * model_px * model_px <= budget:
+                break
+            side = min(tiles_side, math.ceil(side * 1.05))
+        grid = np.concatenate([np.zeros((0, 4), np.int64), *tiles]).astype(np.int64)
+        return model_px / side, side, grid
 
     def _own_size_input(
         self,
@@ -440,32 +493,53 @@ class Detector:
         """``region`` (h, w, 3) at ``scale`` as one input of its own size, padded only to
         the stride (dynamic-size models): native mode, each guided region, the guided
         whole-frame pass. ``origin_px``: the region's top-left in the frame."""
-        s = self.info.stride
         h, w = region.shape[:2]
-        hw = (math.ceil(round(h * scale) / s) * s, math.ceil(round(w * scale) / s) * s)
-        canvas, tensor = job.take(self._pool, 1, *hw)
+        canvas, tensor = job.take(self._pool, 1, *self._own_size_hw(h, w, scale))
         placement = place(region, canvas[0], center=False, max_scale=scale,
                           origin_px=(float(origin_px[0]), float(origin_px[1])),
                           shrink=self.shrink)
         self._normalise(canvas, tensor)
         job.inputs.append(_Input(tensor, [placement]))
 
-    def plan(self, width: int, height: int, input_mode: str | None = None) -> InputPlan:
+    def _own_size_hw(self, h: int, w: int, scale: float) -> tuple[int, int]:
+        """(height, width) px of an h x w region's own-size input at ``scale``: padded only
+        to the stride."""
+        s = self.info.stride
+        return math.ceil(round(h * scale) / s) * s, math.ceil(round(w * scale) / s) * s
+
+    def plan(
+        self,
+        width: int,
+        height: int,
+        input_mode: str | None = None,
+        regions: npt.ArrayLike | None = None,
+    ) -> InputPlan:
         """The session input a width × height frame would get, computed from the size alone
         (no pixel touched), so a frame can be refused before it is decoded. Raises
-        ValueError for a mode this model cannot run."""
+        ValueError for a mode this model cannot run.
+
+        regions: for ``guided``, the (R, 4) frame px rectangles ``prepare`` will be given
+        (the camera's band); the plan is then exactly what runs. Without them it is the
+        bound ``guided`` never exceeds: what ``tiles`` runs for the frame.
+        """
         mode = _check_mode(input_mode or self.input_mode, self.info)
         if mode == "fixed":
             return InputPlan(mode, 1, *self._fixed_hw)
         if mode == "native":
-            s = self.info.stride
-            return InputPlan(mode, 1, math.ceil(height / s) * s, math.ceil(width / s) * s)
+            return InputPlan(mode, 1, *self._own_size_hw(height, width, 1.0))
+        if mode == "guided" and regions is None:
+            return InputPlan(mode, self.tile_batch(width, height), *self._fixed_hw)
         if mode == "guided":
-            # At most native-resolution tiles over the whole frame plus the whole-frame pass;
-            # the camera's band (app.pipeline.guided) only ever runs fewer.
-            side = min(self._fixed_hw)
-            tiles = math.ceil(width / side) * math.ceil(height / side)
-            return InputPlan(mode, tiles + 1, *self._fixed_hw)
+            scale, _, rects = self._band_layout(width, height,
+                                                _regions_array(regions, width, height))
+            if not self.info.dynamic_hw:
+                return InputPlan(mode, len(rects) + 1, *self._fixed_hw)
+            model_px = min(self._fixed_hw)
+            shapes = [self._own_size_hw(y1 - y0, x1 - x0, scale)
+                      for x0, y0, x1, y1 in rects.tolist()]
+            whole = self._own_size_hw(height, width, model_px / max(width, height))
+            shapes.append(whole)
+            return InputPlan(mode, len(shapes), *whole, shapes=tuple(shapes))
         return InputPlan(mode, self.tile_batch(width, height), *self._fixed_hw)
 
     def tile_batch(self, width: int, height: int) -> int:

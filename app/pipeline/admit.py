@@ -20,6 +20,7 @@ import orjson
 
 from app.core.errors import ImageError, InvalidOption, PayloadTooLarge
 from app.pipeline.decode import ORIENTATIONS, ImageHeader, check_frame_size, read_header
+from app.pipeline.estimate import camera_regions, input_mode_of
 
 if TYPE_CHECKING:
     from app.detection.detector import InputPlan
@@ -35,12 +36,6 @@ class FrameLimits:
     max_pixels: int
     max_work_px: int
     exif_orientation: Literal["refuse", "sensor"] = "refuse"
-
-
-def _input_mode(profile: CameraProfile, options: EstimateOptions) -> str | None:
-    if options.input_mode is not None:
-        return options.input_mode
-    return profile.detector.input_mode if profile.detector is not None else None
 
 
 def admit(
@@ -73,13 +68,16 @@ def admit(
         except ValueError as exc:
             raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
     try:
-        plan = detector.plan(width, height, _input_mode(profile, options))
+        # The mode the pipeline runs (request, else profile, else the service default) and,
+        # for guided, the camera's band: the budget is checked against what will run.
+        mode = input_mode_of(profile, options)
+        regions = camera_regions(profile, detector, width, height) if mode == "guided" else None
+        plan = detector.plan(width, height, mode, regions)
     except ValueError as exc:
         raise InvalidOption(str(exc)) from exc
     if plan.pixels > limits.max_work_px:
-        shape = f"{plan.batch} input(s) of {plan.width_px}×{plan.height_px}"
         raise PayloadTooLarge(
-            f"a {width}×{height} frame in {plan.mode} mode is {shape} = "
+            f"a {width}×{height} frame in {plan.mode} mode is {plan.describe()} = "
             f"{plan.pixels / 1e6:.1f} M detector input pixels; the limit is "
             f"{limits.max_work_px / 1e6:.1f} M (MOHE_MAX_WORK_MPX): send a smaller frame or "
             "use input_mode=tiles or fixed",

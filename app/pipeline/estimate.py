@@ -54,7 +54,10 @@ class DetectorLike(Protocol):
 
     def finish(self, job: PreparedFrame, outputs: InferenceOutputs) -> DetectorOutput: ...
 
-    def plan(self, width: int, height: int, input_mode: str | None = None) -> InputPlan: ...
+    def plan(
+        self, width: int, height: int, input_mode: str | None = None,
+        regions: npt.ArrayLike | None = None,
+    ) -> InputPlan: ...
 
 
 @dataclass(frozen=True)
@@ -313,17 +316,25 @@ def _input_plan(
 ) -> tuple[str, npt.NDArray[np.int64] | None]:
     """The input mode of this frame (request, else profile, else the default) and, for
     ``guided``, the regions the camera's geometry calls for."""
-    from app.pipeline.guided import MIN_OBJECT_HEIGHT_M, guided_regions
-
-    settings = profile.detector
     mode = input_mode_of(profile, options)
     if mode != "guided":
         return mode, None
-    min_height = (settings.min_object_height_m if settings else None) or MIN_OBJECT_HEIGHT_M
     height, width = image_bgr.shape[:2]
+    return mode, camera_regions(profile, detector, width, height)
+
+
+def camera_regions(
+    profile: CameraProfile, detector: DetectorLike, width: int, height: int
+) -> npt.NDArray[np.int64]:
+    """(R, 4) int64 frame px: the regions ``guided`` runs at native resolution for a
+    width x height frame of this camera (its band; cached per camera and size). Raises
+    InvalidOption for a frame whose aspect ratio is not the camera's."""
+    from app.pipeline.guided import MIN_OBJECT_HEIGHT_M, guided_regions
+
+    settings = profile.detector
+    min_height = (settings.min_object_height_m if settings else None) or MIN_OBJECT_HEIGHT_M
     try:
-        regions = guided_regions(profile.geometry(), width, height, detector.info.input_size,
-                                 min_height, dynamic=detector.info.dynamic_hw)
+        return guided_regions(profile.geometry(), width, height, detector.info.input_size,
+                              min_height, dynamic=detector.info.dynamic_hw)
     except ValueError as exc:  # a frame whose aspect ratio is not the camera's
         raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
-    return mode, regions

@@ -448,10 +448,19 @@ def test_oversized_text_message_closes_before_it_is_parsed(
 ) -> None:
     # A 1 MB JSON options message once stalled the event loop while parsed (8 s /healthz).
     huge = json.dumps({"classes": ["person"] * 150_000})
+    before = refusals(http, "stream_text_size")
     with _ws(server) as ws:
-        ws.send(huge)
-        code, reason = _closed(ws)
-    assert code == 1009 and "MOHE_STREAM_MAX_TEXT_KB" in reason
+        try:
+            ws.send(huge)
+        except (OSError, ConnectionClosed):
+            # The server closes at the frame's header, so on a busy machine the rest of
+            # the 1.5 MB can meet a closed socket (EPIPE) and the close frame goes with the
+            # reset; the refusal counter below still says why.
+            pass
+        else:
+            code, reason = _closed(ws)
+            assert code == 1009 and "MOHE_STREAM_MAX_TEXT_KB" in reason
+    assert refusals(http, "stream_text_size") == before + 1
     still_serving(http, valid_jpeg)
 
 

@@ -16,6 +16,7 @@ from app.core.errors import ImageError, InvalidOption, PayloadTooLarge
 from app.detection.detector import Detector
 from app.pipeline.admit import FrameLimits, admit, cap_objects, result_header
 from app.pipeline.decode import ImageHeader, decode_image, read_header
+from app.pipeline.estimate import camera_regions, input_mode_of
 from app.pipeline.options import EstimateOptions
 
 FRAME = cv2.GaussianBlur(
@@ -96,6 +97,26 @@ def test_checks_run_cheapest_first(detector: Detector) -> None:
     assert work.value.code == "over_work_budget"
     plan = _admit(png_claiming(1920, 1080), detector, input_mode="tiles")
     assert plan.pixels <= LIMITS.max_work_px  # type: ignore[attr-defined]
+
+
+def test_the_budget_plans_the_mode_that_runs(detector: Detector) -> None:
+    # The detector's own default is tiles; a request and profile naming no mode run the
+    # service's default (guided), and the work budget is checked against that: the band
+    # the camera calls for and the whole-frame pass, exactly the inputs prepare() builds.
+    profile, options = scene_profile(), EstimateOptions()
+    assert detector.input_mode != input_mode_of(profile, options) == "guided"
+    plan = _admit(png_claiming(1920, 1080), detector)
+    assert plan.mode == "guided"  # type: ignore[attr-defined]
+    frame = cv2.resize(FRAME, (1920, 1080))
+    regions = camera_regions(profile, detector, 1920, 1080)
+    assert len(regions) == 1  # the scene camera has a band of far ground
+    job = detector.prepare(frame, input_mode="guided", regions=regions)
+    ran = tuple(item.tensor.shape[2:] for item in job.inputs)
+    job.release(detector._pool)
+    assert plan.shapes == ran and len(ran) == 2  # type: ignore[attr-defined]
+    assert plan.pixels == sum(h * w for h, w in ran)  # type: ignore[attr-defined]
+    assert plan.pixels <= detector.plan(1920, 1080, "tiles").pixels  # type: ignore[attr-defined]
+    assert _admit(png_claiming(1920, 1080), detector, input_mode="fixed").mode == "fixed"  # type: ignore[attr-defined]
 
 
 def test_sensor_policy_admits_tagged_frames(detector: Detector) -> None:
