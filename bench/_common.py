@@ -127,15 +127,16 @@ def serve(
     profile: CameraProfile,
     *,
     threads: int | None,
-    workers: int,
+    workers: int | None,
     input_mode: str | None = None,
     ready_timeout_s: float = 120.0,
     model: Path = MODEL,
     extra_env: dict[str, str] | None = None,
 ) -> Iterator[Server]:
     """Start the service on a free port with one camera (``profile``), wait until /readyz
-    says 200, yield it, then stop it (SIGTERM, then SIGKILL after 10 s). ``extra_env``:
-    more MOHE_* settings."""
+    says 200, yield it, then stop it (SIGTERM, then SIGKILL after 10 s). ``threads`` /
+    ``workers``: MOHE_THREADS / MOHE_INFERENCE_WORKERS, None for the service's default.
+    ``extra_env``: more MOHE_* settings."""
     with tempfile.TemporaryDirectory(prefix="mohe-bench-") as tmp:
         data = profile.model_dump(mode="json", exclude_none=True)
         if input_mode is not None:
@@ -148,11 +149,12 @@ def serve(
             "MOHE_CALIBRATIONS": tmp,
             "MOHE_MODEL": str(model),
             "MOHE_DEFAULT_CAMERA": profile.id,
-            "MOHE_INFERENCE_WORKERS": str(workers),
             "MOHE_LOG_LEVEL": "warning",
         }
         if threads is not None:
             settings["MOHE_THREADS"] = str(threads)
+        if workers is not None:
+            settings["MOHE_INFERENCE_WORKERS"] = str(workers)
         settings.update(extra_env or {})
         env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")} | settings
         proc = subprocess.Popen([sys.executable, "-m", "app", "serve"], cwd=REPO, env=env)

@@ -432,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
     frames = {"valid": valid, "wide": blank_png(240_000, 40), "huge": blank_png(9424, 5301)}
 
     rows: list[dict[str, Any]] = []
-    with serve(profile, threads=None, workers=1, extra_env={"MOHE_API_KEY": KEY}) as server:
+    with serve(profile, threads=None, workers=None, extra_env={"MOHE_API_KEY": KEY}) as server:
         url = server.url
         port = int(url.rsplit(":", 1)[1])
         ctx = Context(url, "127.0.0.1", port, frames)

@@ -13,9 +13,12 @@ from the machine's other users hits the ratios' two halves alike:
   (ms per frame; its inverse is the session-bound rate);
 - /estimate with the 1280x720 JPEG at 1 client, then at 4 clients.
 
-A third server runs the INT8 model with MOHE_THREADS=1 and MOHE_INFERENCE_WORKERS=2 (row
-``int8 1x2``, the default mode only): the setting README recommends for many clients,
-against the same session-bound floor (a default-threads session).
+The model servers run the service's defaults (MOHE_INFERENCE_WORKERS=2: a lone frame's run
+on every thread, overlapping frames' runs on a one-thread session each). Two more servers
+run the INT8 model in the default mode only, against the same session-bound floor (a
+default-threads session): ``int8 w1`` with MOHE_INFERENCE_WORKERS=1 (the default before:
+one frame in the session at a time), and ``int8 1x2`` with MOHE_THREADS=1 and
+MOHE_INFERENCE_WORKERS=2 (every run on one thread, the many-clients setting before).
 
 Printed per (model, mode): p50 / p95 latency and fps at 1 client, fps at 4 clients, the
 bare 416 p50, p50 / bare 416 (target <= 2.5 for the default mode), overhead over the
@@ -52,7 +55,8 @@ from bench.bench_service import Level, load
 RESULTS = Path(__file__).resolve().parent / "results"
 MODES = ("fixed", "native", "tiles", "guided")
 DEFAULT_MODE = ("int8", "guided")
-THROUGHPUT = "int8 1x2"
+#: Extra rows of the default model and mode: name -> (MOHE_THREADS, MOHE_INFERENCE_WORKERS).
+VARIANTS = {"int8 w1": (None, 1), "int8 1x2": (1, 2)}
 
 
 class ModeFloor:
@@ -121,12 +125,14 @@ def main(argv: list[str] | None = None) -> int:
     modes = ("tiles", "guided") if args.quick else MODES
     plan = [(m, mode) for m in models for mode in modes if m == "fp32" or mode in (
         "tiles", "guided")]
-    # name -> (model, MOHE_THREADS, MOHE_INFERENCE_WORKERS); the last one is the throughput
-    # setting for many clients, measured for the default mode against the same floor.
-    configs = {m: (m, None, 1) for m in models}
+    # name -> (model, MOHE_THREADS, MOHE_INFERENCE_WORKERS), None: the service's default;
+    # the variants run the default mode against the same floor.
+    configs: dict[str, tuple[str, int | None, int | None]] = {
+        m: (m, None, None) for m in models}
     if "int8" in models:
-        configs[THROUGHPUT] = ("int8", 1, 2)
-        plan.append((THROUGHPUT, "guided"))
+        for name, (threads, workers) in VARIANTS.items():
+            configs[name] = ("int8", threads, workers)
+            plan.append((name, "guided"))
     bare416 = ModeFloor(MODEL, [np.random.default_rng(0).normal(
         size=(1, 3, 416, 416)).astype(np.float32)])
     # One floor session per (model, mode): the many-clients row shares the default's.
@@ -190,9 +196,10 @@ def main(argv: list[str] | None = None) -> int:
          "p50/bare416", "floor ms", "ovh 1c %", "4c/floor %", "recall %", "MAE %"],
         rows,
     )
-    if THROUGHPUT in configs:
-        print(f"  {THROUGHPUT}: the default model and mode under MOHE_THREADS=1 "
-              "MOHE_INFERENCE_WORKERS=2 (for many clients), against the same floor")
+    if "int8" in models:
+        print("  int8 w1: the default model and mode under MOHE_INFERENCE_WORKERS=1 (one frame "
+              "in the session at a time); int8 1x2: under MOHE_THREADS=1 "
+              "MOHE_INFERENCE_WORKERS=2 (every run on one thread); both against the same floor")
     print("  targets: default p50/bare416 <= 2.5; overhead over timings_ms.inference <= 10 % at "
           "1 client; 4 clients >= 90 % of the session-bound rate (1000 / floor ms); recall and "
           "MAE from bench_eval_modes (KITTI dev split, clean cars + pedestrians)")

@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     jpeg = encode_jpeg(render_frame(profile))
     rows, results = [], {}
     for name, model in models.items():
-        with serve(profile, threads=None, workers=1, model=model) as server:
+        with serve(profile, threads=None, workers=None, model=model) as server:
             got = stage_medians(server.url, jpeg, requests, warm)
         results[name] = got
         hops = got["total"] - sum(got.get(s, 0.0) for s in STAGES)

@@ -116,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--input-mode", default="fixed", choices=INPUT_MODES,
                         help="detector input mode of the stream (default fixed: real time)")
     parser.add_argument("--threads", type=int, default=None, help="MOHE_THREADS (default unset)")
-    parser.add_argument("--workers", type=int, default=1, help="MOHE_INFERENCE_WORKERS")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="MOHE_INFERENCE_WORKERS (default unset: the service default)")
     args = parser.parse_args(argv)
     seconds = args.seconds or (30.0 if args.quick else 300.0)
     jpeg = encode_jpeg(render_frame(bench_profile()))
@@ -128,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     s = summarise(raw, seconds)
     print_table(
         f"/stream, 1280x720 JPEG at {args.fps:g} fps for {seconds:g} s, input_mode="
-        f"{args.input_mode}, threads {args.threads or 'ORT default'}, workers {args.workers}",
+        f"{args.input_mode}, threads {args.threads or 'ORT default'}, "
+        f"workers {args.workers or 'default'}",
         ["sent", "processed", "fps", "dropped", "errors", "p50 ms", "p95 ms", "p99 ms",
          "frame ms", "frame p95", "p95/frame", "RSS warm MiB", "RSS end MiB", "growth MiB"],
         [[s["sent"], s["processed"], s["processed_fps"], s["dropped_reported"], s["errors"],

@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # Native input mode: the small frame is run at its own size, so 10,000 requests take
     # minutes, not the quarter hour a 416 px letterbox would on two shared cores.
-    with serve(profile, threads=None, workers=1, input_mode="native") as server:
+    with serve(profile, threads=None, workers=None, input_mode="native") as server:
         # Phase 1: valid frames only, until the deadline.
         deadline = time.monotonic() + duration_s
 

@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     profile = bench_profile()
     small = cv2.resize(render_frame(profile), SMALL_FRAME_PX, interpolation=cv2.INTER_AREA)
     jpeg = encode_jpeg(np.ascontiguousarray(small, dtype=np.uint8))
-    with serve(profile, threads=None, workers=1, input_mode="native") as server:
+    with serve(profile, threads=None, workers=None, input_mode="native") as server:
         logs, rss, active_peak = asyncio.run(soak(
             server.url, jpeg, streams=args.streams, fps=args.fps, seconds=seconds,
             slow_read_s=args.slow_read_s, rss_mib=server.rss.now_mib,

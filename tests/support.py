@@ -122,7 +122,7 @@ class StandInDetector:
                 conf: float | None = None, regions: npt.ArrayLike | None = None) -> PreparedFrame:
         return self.inner.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions)
 
-    def infer(self, job: PreparedFrame) -> InferenceOutputs:
+    def infer(self, job: PreparedFrame, *, shared: bool = False) -> InferenceOutputs:
         """The session run, where the knobs act (as a slow or failing session would)."""
         self.runs += 1
         self.gate.wait(timeout=30)
@@ -131,7 +131,7 @@ class StandInDetector:
         if self.fail_next:
             self.fail_next = False
             raise RuntimeError("[ONNXRuntimeError] : 6 : RUNTIME_EXCEPTION : simulated")
-        return self.inner.infer(job)
+        return self.inner.infer(job, shared=shared)
 
     def finish(self, job: PreparedFrame, outputs: InferenceOutputs) -> DetectorOutput:
         return self.inner.finish(job, outputs)

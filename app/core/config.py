@@ -51,11 +51,17 @@ class Settings(BaseSettings):
     api_key: str | None = None
     max_upload_mb: float = Field(20.0, gt=0)
     max_pixels: int = Field(50_000_000, gt=0)
-    threads: int | None = Field(None, ge=1, description="ONNX Runtime intra-op threads")
+    threads: int | None = Field(
+        None, ge=1, description="ONNX Runtime intra-op threads of a frame's run when it runs alone"
+    )
     providers: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="ONNX Runtime execution providers, in order"
     )
-    inference_workers: int = Field(1, ge=1, le=64, description="frames processed at once")
+    inference_workers: int = Field(
+        2, ge=1, le=64,
+        description="frames in a detector run at once; when more than one is, each runs on "
+        "threads / workers threads (a second session of the model)",
+    )
     log_level: Literal["debug", "info", "warning", "error", "critical"] = "info"
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
     strict: bool = False

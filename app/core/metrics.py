@@ -37,6 +37,12 @@ class Metrics:
         self.frames = Counter(
             "mohe_frames_processed", "Frames measured per camera", ["camera"], registry=r,
         )
+        self.session_runs = Counter(
+            "mohe_detector_runs",
+            "Detector session runs of a frame: alone (all threads) or shared (another "
+            "frame's run at the same time, on the fewer-threads session)",
+            ["lane"], registry=r,
+        )
         self.dropped = Counter(
             "mohe_frames_dropped", "Stream frames replaced by a newer one (latest frame wins)",
             ["camera"], registry=r,

@@ -192,10 +192,14 @@ class Detector:
         max_det: int,
         fixed_hw: tuple[int, int],
         shrink: str = "fast",
+        shared_session: Any = None,
     ) -> None:
         if shrink not in SHRINKS:
             raise ValueError(f"shrink must be one of {SHRINKS}, got {shrink!r}")
         self._session = session
+        #: A second session of the same model on fewer threads, for a run that shares the
+        #: CPU with another frame's (``infer(shared=True)``); None: every run uses one.
+        self._shared_session = shared_session
         self._input_name: str = session.get_inputs()[0].name
         self.info = info
         self.class_names = class_names
@@ -221,10 +225,17 @@ class Detector:
         max_det: int = 300,
         providers: Sequence[str] | None = None,
         intra_op_threads: int | None = None,
+        shared_threads: int | None = None,
         labels: Sequence[str] | None = None,
         shrink: str = "fast",
     ) -> Detector:
         """Load an ONNX model and work out its layout, size and class names.
+
+        shared_threads: also open the model with this many intra-op threads, for runs that
+        share the CPU with another frame's run (``infer(shared=True)``): two frames on
+        one thread each do more per second on two cores than one after the other on two
+        threads, while a lone frame keeps the ``intra_op_threads`` session and its latency.
+        None, or the same count as ``intra_op_threads``: one session.
 
         layout: auto|nanodet|yolov5|yolov8|nms (auto: from the output shapes).
         input_size: side px for ``fixed`` mode and tiles; only for models with dynamic
@@ -249,6 +260,12 @@ class Detector:
             options.intra_op_num_threads = intra_op_threads
         chosen = list(providers) if providers else ["CPUExecutionProvider"]
         session = ort.InferenceSession(str(model_path), options, providers=chosen)
+        shared_session = None
+        if shared_threads is not None and shared_threads != intra_op_threads:
+            shared_options = ort.SessionOptions()
+            shared_options.intra_op_num_threads = shared_threads
+            shared_session = ort.InferenceSession(str(model_path), shared_options,
+                                                  providers=chosen)
         meta = session.get_modelmeta().custom_metadata_map
 
         (inp,) = session.get_inputs()
@@ -275,6 +292,8 @@ class Detector:
         # leave them symbolic) and takes the first-call cost out of the first frame.
         zeros = np.zeros((1, 3, *fixed_hw), np.float32)
         shapes = [o.shape for o in session.run(None, {inp.name: zeros})]
+        if shared_session is not None:
+            shared_session.run(None, {inp.name: zeros})
         names = _class_names(labels, meta, model_path)
         chosen_layout = detect_layout(shapes, len(names) or None) if layout == "auto" else layout
         num_classes = _num_classes(chosen_layout, shapes, len(names) or None)
@@ -297,7 +316,13 @@ class Detector:
             stride=stride,
         )
         return cls(session, info=info, class_names=names, input_mode=input_mode, conf=conf,
-                   iou=iou, max_det=max_det, fixed_hw=fixed_hw, shrink=shrink)
+                   iou=iou, max_det=max_det, fixed_hw=fixed_hw, shrink=shrink,
+                   shared_session=shared_session)
+
+    @property
+    def has_shared_session(self) -> bool:
+        """Whether ``infer(shared=True)`` runs on a session of its own (fewer threads)."""
+        return self._shared_session is not None
 
     @property
     def input_description(self) -> str:
@@ -372,11 +397,15 @@ class Detector:
         job.preprocess_ms = (time.perf_counter() - t0) * 1e3
         return job
 
-    def infer(self, job: PreparedFrame) -> InferenceOutputs:
-        """The session runs of a prepared frame, and nothing else; gives its buffers back."""
+    def infer(self, job: PreparedFrame, *, shared: bool = False) -> InferenceOutputs:
+        """The session runs of a prepared frame, and nothing else; gives its buffers back.
+
+        shared: another frame is in a session run at the same time, so run on the
+        fewer-threads session when there is one (same model, same outputs)."""
         t0 = time.perf_counter()
+        session = self._shared_session if shared and self._shared_session else self._session
         try:
-            outs = [self._run(item.tensor) for item in job.inputs]
+            outs = [self._run(item.tensor, session) for item in job.inputs]
         finally:
             job.release(self._pool)
         return InferenceOutputs(outs, (time.perf_counter() - t0) * 1e3)
@@ -592,12 +621,13 @@ class Detector:
                     np.subtract(planes[source], mean[c], out=out, dtype=np.float32)
                     np.multiply(out, inv_scale[c], out=out)
 
-    def _run(self, tensor: FloatArray) -> list[FloatArray]:
+    def _run(self, tensor: FloatArray, session: Any = None) -> list[FloatArray]:
         """One session.run for the whole batch, or one per image for a fixed batch of 1."""
+        session = self._session if session is None else session
         if tensor.shape[0] == 1 or self.info.dynamic_batch:
-            outs: list[FloatArray] = self._session.run(None, {self._input_name: tensor})
+            outs: list[FloatArray] = session.run(None, {self._input_name: tensor})
             return outs
-        runs = [self._session.run(None, {self._input_name: tensor[k : k + 1]})
+        runs = [session.run(None, {self._input_name: tensor[k : k + 1]})
                 for k in range(tensor.shape[0])]
         return [np.concatenate(parts) for parts in zip(*runs, strict=True)]
 

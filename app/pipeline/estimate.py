@@ -50,7 +50,7 @@ class DetectorLike(Protocol):
         conf: float | None = None, regions: npt.ArrayLike | None = None,
     ) -> PreparedFrame: ...
 
-    def infer(self, job: PreparedFrame) -> InferenceOutputs: ...
+    def infer(self, job: PreparedFrame, *, shared: bool = False) -> InferenceOutputs: ...
 
     def finish(self, job: PreparedFrame, outputs: InferenceOutputs) -> DetectorOutput: ...
 
@@ -259,10 +259,11 @@ def reduced_decode_size(
     return None if size[0] >= width or size[1] >= height else size
 
 
-def infer_frame(job: FrameJob, detector: DetectorLike) -> InferenceOutputs:
-    """Stage 2: the session runs alone (what the inference executor runs)."""
+def infer_frame(job: FrameJob, detector: DetectorLike, *, shared: bool = False) -> InferenceOutputs:
+    """Stage 2: the session runs alone (what the inference executor runs); ``shared``:
+    another frame's run goes on at the same time (``Detector.infer``)."""
     with _detector_errors():
-        return detector.infer(job.prepared)
+        return detector.infer(job.prepared, shared=shared)
 
 
 def finish_frame(job: FrameJob, detector: DetectorLike, outputs: InferenceOutputs) -> FrameResult:

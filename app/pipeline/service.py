@@ -21,11 +21,13 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
+import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
@@ -121,8 +123,21 @@ def load_detector(spec: DetectorSpec, settings: Settings) -> DetectorLike:
         )
     return Detector.from_path(
         spec.model, input_size=spec.input_size, intra_op_threads=settings.threads,
-        providers=settings.providers or None,
+        shared_threads=shared_threads(settings), providers=settings.providers or None,
     )
+
+
+def shared_threads(settings: Settings) -> int | None:
+    """Intra-op threads of a detector run that shares the CPU with other frames' runs:
+    the lone run's threads (MOHE_THREADS, else one per core) split between the
+    MOHE_INFERENCE_WORKERS that can run at once, at least one; None with one worker (runs
+    never overlap). Measured on two cores (INT8, guided, 1280x720 inputs, session runs
+    only): one after the other on two threads 21-22 frames/s, two at once on one thread
+    each 28-30; a lone frame keeps its two threads, 43 ms instead of 63."""
+    if settings.inference_workers <= 1:
+        return None
+    lone = settings.threads or os.cpu_count() or 1
+    return max(1, lone // settings.inference_workers)
 
 
 #: The provisioned pose model people=keypoints runs (``HOME/models/NAME/NAME.onnx``).
@@ -293,6 +308,9 @@ class MeasureService:
         self._listeners: list[ResultListener] = []
         self._pose: PoseEstimator | None = None
         self._pose_lock = threading.Lock()
+        #: Session runs going on now on the inference executor (detector and pose).
+        self._running = 0
+        self._running_lock = threading.Lock()
 
     # -- cameras --------------------------------------------------------------------------
 
@@ -583,7 +601,7 @@ class MeasureService:
             job = await run_to_completion(None, prepare)
             try:
                 outputs = await run_to_completion(
-                    self.executor, functools.partial(infer_frame, job, detector)
+                    self.executor, functools.partial(self._infer, job, detector)
                 )
             except InferenceFailed:
                 self.metrics.failures.labels(entry.id).inc()
@@ -651,6 +669,25 @@ class MeasureService:
             self.metrics.failures.labels(entry.id).inc()
             raise
 
+    def _infer(self, job: FrameJob, detector: DetectorLike) -> InferenceOutputs:
+        """Stage 2 (the inference executor): the detector's session runs, on all threads
+        when no other run goes on, else on the shared (fewer-threads) session."""
+        with self._session_run() as shared:
+            self.metrics.session_runs.labels("shared" if shared else "alone").inc()
+            return infer_frame(job, detector, shared=shared)
+
+    @contextmanager
+    def _session_run(self) -> Iterator[bool]:
+        """Counts a session run on the executor; yields whether another was going on."""
+        with self._running_lock:
+            shared = self._running > 0
+            self._running += 1
+        try:
+            yield shared
+        finally:
+            with self._running_lock:
+                self._running -= 1
+
     def _pose_prepare(self, result: FrameResult) -> PoseJob:
         """Pose stage 1 (a worker thread): the plausible people's boxes cut out for MoveNet."""
         start = time.perf_counter()
@@ -665,7 +702,8 @@ class MeasureService:
         keypoints (P, 17, 3) x px, y px, score and the time, ms."""
         start = time.perf_counter()
         try:
-            keypoints = job.crops.to_frame(self.pose().infer(job.crops))
+            with self._session_run():
+                keypoints = job.crops.to_frame(self.pose().infer(job.crops))
         except Exception as exc:
             self.metrics.failures.labels(entry.id).inc()
             raise InferenceFailed(

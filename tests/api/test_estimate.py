@@ -19,6 +19,7 @@ from scenes import ASTRONAUT_BOX, astronaut_bgr, encode, render_person, scene_pr
 from support import StandInDetector, live_server, serving
 
 import app.pipeline.service as service_module
+from app.core.config import Settings
 from app.detection.detector import Detector
 
 TRUE_HEIGHT_M = 1.75
@@ -135,7 +136,8 @@ def test_decoded_frames_in_memory_are_bounded(
     app_for: Callable[..., FastAPI], detector: Detector, person_jpeg: bytes,
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """Eight concurrent uploads: at most workers + 1 = 2 frames are decoded at once."""
+    """Eight concurrent uploads: at most workers + 1 = 3 frames are decoded at once (the
+    default two inference workers)."""
     live = 0
     peak = 0
     lock = threading.Lock()
@@ -167,7 +169,7 @@ def test_decoded_frames_in_memory_are_bounded(
         with ThreadPoolExecutor(8) as pool:
             statuses = list(pool.map(post, range(8)))
     assert statuses == [200] * 8
-    assert peak == 2
+    assert peak == Settings(_env_file=None).inference_workers + 1 == 3
 
 
 def test_vertical_on_a_homography_camera_is_422_naming_the_ground(

@@ -71,10 +71,12 @@ class WorkLog:
         self._lock = threading.Lock()
         plain_run = detector._run
 
-        def counted(tensor: npt.NDArray[np.float32]) -> list[npt.NDArray[np.float32]]:
+        def counted(
+            tensor: npt.NDArray[np.float32], session: object = None
+        ) -> list[npt.NDArray[np.float32]]:
             with self._lock:
                 self.runs.append(int(tensor.shape[0] * tensor.shape[2] * tensor.shape[3]))
-            return plain_run(tensor)
+            return plain_run(tensor, session)
 
         detector._run = counted  # type: ignore[method-assign]
 
