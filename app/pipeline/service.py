@@ -19,15 +19,15 @@ Everything that measures goes through `MeasureService`: the HTTP routes, ``/stre
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import logging
 import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
@@ -308,9 +308,13 @@ class MeasureService:
         self._listeners: list[ResultListener] = []
         self._pose: PoseEstimator | None = None
         self._pose_lock = threading.Lock()
-        #: Session runs going on now on the inference executor (detector and pose).
-        self._running = 0
-        self._running_lock = threading.Lock()
+        #: Which detector session a frame's run takes (``_infer``): frames admitted now (from
+        #: admission to answer), and the runs going on on the lone-frame (every thread) and
+        #: the shared session.
+        self._lanes = threading.Condition()
+        self._admitted = 0
+        self._alone_running = False
+        self._shared_running = 0
 
     # -- cameras --------------------------------------------------------------------------
 
@@ -596,7 +600,7 @@ class MeasureService:
             return self._finish(entry, result, start, tracker=tracker, annotate=annotate,
                                 tiles=tiles)
 
-        async with self.pixels.hold(pixels), self.admission:
+        async with self.pixels.hold(pixels), self.admission, self._admitted_frame():
             start = time.perf_counter()
             job = await run_to_completion(None, prepare)
             try:
@@ -669,24 +673,46 @@ class MeasureService:
             self.metrics.failures.labels(entry.id).inc()
             raise
 
-    def _infer(self, job: FrameJob, detector: DetectorLike) -> InferenceOutputs:
-        """Stage 2 (the inference executor): the detector's session runs, on all threads
-        when no other run goes on, else on the shared (fewer-threads) session."""
-        with self._session_run() as shared:
-            self.metrics.session_runs.labels("shared" if shared else "alone").inc()
-            return infer_frame(job, detector, shared=shared)
-
-    @contextmanager
-    def _session_run(self) -> Iterator[bool]:
-        """Counts a session run on the executor; yields whether another was going on."""
-        with self._running_lock:
-            shared = self._running > 0
-            self._running += 1
+    @contextlib.asynccontextmanager
+    async def _admitted_frame(self) -> AsyncIterator[None]:
+        """Counts a frame from its admission to its answer (what ``_infer`` looks at)."""
+        with self._lanes:
+            self._admitted += 1
         try:
-            yield shared
+            yield
         finally:
-            with self._running_lock:
-                self._running -= 1
+            with self._lanes:
+                self._admitted -= 1
+
+    def _infer(self, job: FrameJob, detector: DetectorLike) -> InferenceOutputs:
+        """Stage 2 (the inference executor): the detector's session runs.
+
+        A frame alone in the service runs on the session with every thread (the lowest
+        latency). When other frames are admitted too, runs go on the detector's shared
+        session (fewer threads each), side by side: more frames per second on the same
+        cores. A shared run waits for a lone one to end instead of squeezing in beside it:
+        three busy threads on two cores slow the lone run's every parallel step."""
+        if not getattr(detector, "has_shared_session", False):
+            self.metrics.session_runs.labels("alone").inc()
+            return infer_frame(job, detector)
+        with self._lanes:
+            shared = self._admitted > 1 or self._shared_running > 0
+            if shared:
+                while self._alone_running:
+                    self._lanes.wait()
+                self._shared_running += 1
+            else:
+                self._alone_running = True
+        self.metrics.session_runs.labels("shared" if shared else "alone").inc()
+        try:
+            return infer_frame(job, detector, shared=shared)
+        finally:
+            with self._lanes:
+                if shared:
+                    self._shared_running -= 1
+                else:
+                    self._alone_running = False
+                self._lanes.notify_all()
 
     def _pose_prepare(self, result: FrameResult) -> PoseJob:
         """Pose stage 1 (a worker thread): the plausible people's boxes cut out for MoveNet."""
@@ -702,8 +728,7 @@ class MeasureService:
         keypoints (P, 17, 3) x px, y px, score and the time, ms."""
         start = time.perf_counter()
         try:
-            with self._session_run():
-                keypoints = job.crops.to_frame(self.pose().infer(job.crops))
+            keypoints = job.crops.to_frame(self.pose().infer(job.crops))
         except Exception as exc:
             self.metrics.failures.labels(entry.id).inc()
             raise InferenceFailed(
