@@ -5,7 +5,9 @@ Everything that measures goes through `MeasureService`: the HTTP routes, ``/stre
 
 * the cameras: profiles loaded (and reloaded) from the calibrations folder, each with its
   counters and latest result; a profile file or object can also be measured ad hoc;
-* the detector sessions: one per distinct (model, input size), shared by the cameras;
+* the detector sessions: one per distinct (model, input size), shared by the cameras, with
+  a second, fewer-threads session of the same model for runs while other frames are
+  admitted (``shared_threads``; a lone frame keeps every thread);
 * the frame path: bytes or a BGR array → decode → detect → measure → FrameResult, with
   ``run`` (synchronous, for the CLI and eval) and ``run_async`` (the service's path: frames
   refused from their header when they would cost too much, then admitted up to
