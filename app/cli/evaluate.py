@@ -6,6 +6,7 @@
     mohe eval kitti-tracking DIR --seq 0001 [--boxes gt|detector]
                         [--ground mean-plane|flat|labels] [--planes DIR]
                         [--track-height weighted|median] [--history 300] ...
+    mohe eval people [--samples DIR] [--model NAME]
 
 Both run the pipeline ``/estimate`` runs and print the per-class table over clean objects
 (truncated 0, occluded ≤ 1); the tracking one prints it per frame and per track.
@@ -36,7 +37,7 @@ TRACKING_GROUNDS = ("flat", "mean-plane", "labels")
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``mohe eval kitti`` and ``mohe eval kitti-tracking``."""
+    """Add ``mohe eval kitti``, ``mohe eval kitti-tracking`` and ``mohe eval people``."""
     parser = subparsers.add_parser(
         "eval", help="measure height accuracy on labelled data (KITTI format)",
         description="Height accuracy on KITTI-format data, through the /estimate pipeline.",
@@ -70,6 +71,18 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                                          f"(default {DEFAULT_PITCH_SIGMA_DEG}°)")
     _common(trk)
     trk.set_defaults(func=_run_tracking)
+
+    ppl = kinds.add_parser(
+        "people", help="people in stride: box vs keypoints head and foot, against hand labels",
+        description="Pixel height of hand-labelled people in OpenCV's sample data (vtest.avi, "
+                    "messi5.jpg; fetched from Debian's opencv-doc package when missing), from "
+                    "the detector's box and from MoveNet keypoints.",
+    )
+    ppl.add_argument("--samples", type=Path, default=None,
+                     help="folder with vtest.avi and messi5.jpg (default: find or fetch them)")
+    ppl.add_argument("--model", default=None,
+                     help="detector ONNX path or provisioned name (default: the served model)")
+    ppl.set_defaults(func=_run_people)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -119,6 +132,51 @@ def _run_object(args: argparse.Namespace) -> int:
              f"{'' if args.boxes == 'gt' else ' (' + args.mode + ')'} · ground {args.ground}"
              f" · method {args.method}")
     return _evaluate(args, frames, planes, title, tracking=False)
+
+
+def _run_people(args: argparse.Namespace) -> int:
+    from app.core.config import Settings
+    from app.detection.detector import Detector
+    from app.detection.package_models import resolve_model
+    from app.detection.pose import PoseEstimator
+    from app.evaluation import opencv_samples
+    from app.evaluation.people_pixels import evaluate_people, summary
+    from app.pipeline.service import pose_model_path
+
+    settings = Settings()
+    try:
+        samples = args.samples or opencv_samples.fetch(settings.home)
+    except (RuntimeError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    model = resolve_model(args.model, settings.home / "models") if args.model else settings.model
+    pose_path = pose_model_path(settings)
+    for path in (model, pose_path):
+        if not Path(path).is_file():
+            print(f"error: no model at {path}: run `mohe models fetch`", file=sys.stderr)
+            return 2
+    detector = Detector.from_path(model, intra_op_threads=settings.threads)
+    pose = PoseEstimator.from_path(pose_path, intra_op_threads=settings.threads)
+    results = evaluate_people(Path(samples), detector, pose)
+    print(f"people in stride · {samples} · detector {Path(model).name} (tiles) · pose "
+          f"{pose_path.name}")
+    print(f"{'image':<15} {'pose':<18} {'label px':>8} {'box px':>7} {'box %':>6} "
+          f"{'kp px':>6} {'kp %':>6}  kp used")
+    for r in results:
+        box, kp = r.error_pct("box"), r.error_pct("keypoints")
+        print(f"{r.image:<15} {r.label.pose:<18} {r.label.height_px:8.1f} "
+              f"{_num(r.box_height_px, 7)} {_num(box, 6, '+')} "
+              f"{_num(r.keypoints_height_px, 6)} {_num(kp, 6, '+')}  "
+              f"{'yes' if r.keypoints_used else 'no (box)'}")
+    for method, s in summary(results).items():
+        print(f"{method:<9}: {int(s['found'])}/{int(s['labelled'])} found, pixel-height MAE "
+              f"{s['mae_pct']:.1f} %, bias {s['bias_pct']:+.1f} %, worst {s['max_abs_pct']:.1f} %")
+    return 0
+
+
+def _num(value: float | None, width: int, sign: str = "") -> str:
+    """``value`` with one decimal in ``width`` characters (``sign="+"``: always signed)."""
+    return f"{'-':>{width}}" if value is None else f"{value:{sign}{width}.1f}"
 
 
 def _run_tracking(args: argparse.Namespace) -> int:
