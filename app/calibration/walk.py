@@ -593,10 +593,27 @@ def reference_sigma_m(fit: WalkFit, image_size: tuple[int, int], foot_px: F64,
     return float(distance[0]), float(sigma[0])
 
 
+#: Horizontal fields of view, degrees, of the lenses fixed cameras carry (telephoto
+#: surveillance to fisheye-free wide angle). A fitted focal length outside them is more
+#: likely a fit that traded the focal length for the distance than a real lens.
+LENS_HFOV_DEG = (15.0, 120.0)
+
+
+def fitted_hfov_deg(fit: WalkFit, image_size: tuple[int, int]) -> float:
+    """The horizontal field of view, degrees, of the fit's focal length."""
+    return float(np.degrees(2.0 * np.arctan(0.5 * image_size[0] / fit.focal_px)))
+
+
 def verdict(fit: WalkFit, image_size: tuple[int, int], foot_px: F64) -> tuple[str, str]:
     """(word, sentence): how well the fit is determined, from the calibration σ of a 1.70 m
     person at the median and the 90th-percentile distance of the inlier feet (N, 2):
-    ``well determined`` (≤ 1 % far away), ``usable`` (≤ 3 %) or ``weak``."""
+    ``well determined`` (≤ 1 % far away), ``usable`` (≤ 3 %) or ``weak``; ``doubtful`` when
+    the focal length was fitted to a field of view outside ``LENS_HFOV_DEG``.
+
+    Why the last: on a real surveillance clip (OpenCV's vtest.avi, whose ground is a grass
+    bank below a road, not one plane) the fit chose a 6° lens with people 130-190 m away at
+    1.8 px RMS, and the σ alone called it well determined. Precision is not accuracy: the
+    heights it was fitted to come out right, the distances do not."""
     inl = fit.inlier & np.isfinite(fit.distance_m)
     order = np.argsort(fit.distance_m[inl])
     feet = foot_px[inl][order]
@@ -606,6 +623,13 @@ def verdict(fit: WalkFit, image_size: tuple[int, int], foot_px: F64) -> tuple[st
     word = "well determined" if rel <= 0.01 else "usable" if rel <= 0.03 else "weak"
     advice = ("" if word == "well determined" else
               "; walk more of the scene, near and far and across, for a better one")
+    hfov = fitted_hfov_deg(fit, image_size)
+    if fit.focal_fitted and not LENS_HFOV_DEG[0] <= hfov <= LENS_HFOV_DEG[1]:
+        word = "doubtful"
+        advice = (f"; but the fitted focal length is a {hfov:.0f}° lens (fixed cameras carry "
+                  f"{LENS_HFOV_DEG[0]:.0f}-{LENS_HFOV_DEG[1]:.0f}°): give the lens with "
+                  "--hfov-deg, --focal-mm or --intrinsics, or check that the ground is one "
+                  "plane")
     return word, (f"{word}: a 1.70 m person reads ± {100 * sig_near:.1f} cm from the "
                   f"calibration at {near:.1f} m and ± {100 * sig_far:.1f} cm at {far:.1f} m"
                   f"{advice}")

@@ -125,3 +125,26 @@ def test_a_fit_on_its_bounds_is_refused() -> None:
     walk = visible_walk(rng, camera(), 20, 1.8, noise_px=1.0)
     with pytest.raises(CalibrationError, match="bound of its camera height"):
         fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=0.03, focal_px=1100.0)
+
+
+def test_a_fitted_lens_no_fixed_camera_carries_is_called_doubtful() -> None:
+    # A 1920-wide frame through a 9000 px lens (a 12° field of view): the fit can recover it,
+    # but a fitted focal length that long is more often the fit trading focal length for
+    # distance (as on vtest.avi's uneven ground) than a real lens, so the verdict says so.
+    from app.calibration.walk import verdict
+
+    rng = np.random.default_rng(11)
+    tele = camera(h=3.0, pitch=3.0, roll=0.5, f=9000.0)  # people 27-93 m away
+    walk = visible_walk(rng, tele, 30, 1.70, noise_px=1.0, max_distance_m=150.0)
+    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0)
+    word, sentence = verdict(fit, SIZE, walk.foot_px)
+    assert word == "doubtful" and "--hfov-deg" in sentence and "° lens" in sentence
+    # The same lens given: the fit is the user's, nothing to doubt.
+    given = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0,
+                     focal_px=9000.0)
+    assert verdict(given, SIZE, walk.foot_px)[0] != "doubtful"
+    # An ordinary 1500 px lens fitted: not doubtful.
+    usual = camera(h=6.0, pitch=25.0, f=1500.0)
+    walk = visible_walk(np.random.default_rng(5), usual, 30, 1.70, noise_px=1.0)
+    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0)
+    assert verdict(fit, SIZE, walk.foot_px)[0] != "doubtful"
