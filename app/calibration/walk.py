@@ -541,7 +541,14 @@ def _refine(
     J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
     dof = max(len(res.fun) - len(res.x), 1)
     scale = float(res.fun @ res.fun) / dof
-    cov = np.linalg.pinv(J.T @ J) * scale
+    # Columns scaled to unit norm before the inverse: the parameters' units differ by many
+    # orders (pitch in radians, focal in px), and pinv's cut-off, relative to the largest
+    # eigenvalue, otherwise zeroes a poorly determined focal length's direction and reports
+    # it as known to 1e-7 px (on vtest.avi: f = 7219 "± 0.0" px, really undetermined).
+    norms = np.linalg.norm(J, axis=0)
+    norms = np.where(norms > 0, norms, 1.0)
+    Js = J / norms
+    cov = np.linalg.pinv(Js.T @ Js) / np.outer(norms, norms) * scale
     x = np.asarray(res.x, dtype=np.float64)
     if problem.known_height is None:
         full = x0.copy()

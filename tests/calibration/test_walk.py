@@ -128,23 +128,40 @@ def test_a_fit_on_its_bounds_is_refused() -> None:
 
 
 def test_a_fitted_lens_no_fixed_camera_carries_is_called_doubtful() -> None:
-    # A 1920-wide frame through a 9000 px lens (a 12° field of view): the fit can recover it,
-    # but a fitted focal length that long is more often the fit trading focal length for
-    # distance (as on vtest.avi's uneven ground) than a real lens, so the verdict says so.
+    # A 1920-wide frame through a 450 px lens without distortion (a 130° field of view): the
+    # fit recovers it, but a fitted lens that wide (or one narrower than 15°) is more often
+    # the fit trading focal length for distance than a real lens, so the verdict says so.
     from app.calibration.walk import verdict
 
     rng = np.random.default_rng(11)
-    tele = camera(h=3.0, pitch=3.0, roll=0.5, f=9000.0)  # people 27-93 m away
-    walk = visible_walk(rng, tele, 30, 1.70, noise_px=1.0, max_distance_m=150.0)
+    wide = camera(h=4.0, pitch=30.0, roll=0.5, f=450.0)
+    walk = visible_walk(rng, wide, 30, 1.70, noise_px=1.0)
     fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0)
+    assert fit.focal_px == pytest.approx(450.0, rel=0.05)
     word, sentence = verdict(fit, SIZE, walk.foot_px)
-    assert word == "doubtful" and "--hfov-deg" in sentence and "° lens" in sentence
+    assert word == "doubtful" and "--hfov-deg" in sentence and "130° lens" in sentence
     # The same lens given: the fit is the user's, nothing to doubt.
     given = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0,
-                     focal_px=9000.0)
+                     focal_px=450.0)
     assert verdict(given, SIZE, walk.foot_px)[0] != "doubtful"
     # An ordinary 1500 px lens fitted: not doubtful.
     usual = camera(h=6.0, pitch=25.0, f=1500.0)
     walk = visible_walk(np.random.default_rng(5), usual, 30, 1.70, noise_px=1.0)
     fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0)
     assert verdict(fit, SIZE, walk.foot_px)[0] != "doubtful"
+
+
+def test_an_undetermined_focal_length_is_refused_not_reported_exact() -> None:
+    # A 9000 px lens on a nearly level camera (pitch 3°): the focal length trades with the
+    # distance. Its variance once came out of pinv as ~0 (a 1e-7 px σ: pinv's cut-off,
+    # relative to the largest eigenvalue, dropped the focal direction because the
+    # parameters' units differ by orders); scaled columns give it its real size, and the
+    # fit is refused asking for the lens, as for a level camera.
+    rng = np.random.default_rng(11)
+    tele = camera(h=3.0, pitch=3.0, roll=0.5, f=9000.0)  # people 27-93 m away
+    walk = visible_walk(rng, tele, 30, 1.70, noise_px=1.0, max_distance_m=150.0)
+    with pytest.raises(CalibrationError, match="focal length is not determined"):
+        fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0)
+    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0,
+                   focal_px=9000.0)
+    assert fit.height_m == pytest.approx(3.0, rel=0.05)
