@@ -53,6 +53,7 @@ def test_metrics_after_a_request(client: TestClient) -> None:
     assert 'mohe_objects_measured_total{camera="scene",label="person"}' in text
     assert 'mohe_stage_duration_seconds_count{stage="inference"} 1.0' in text
     assert "mohe_detector_inference_seconds_bucket" in text
+    assert 'mohe_detector_runs_total{lane="alone"} 1.0' in text  # one frame, on its own
     assert 'mohe_camera_up{camera="mohe-paper-00"} 1.0' in text
     assert "mohe_model_info" in text
     assert "mohe_active_streams 0.0" in text
