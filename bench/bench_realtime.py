@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             plan.append((name, "guided"))
     bare416 = ModeFloor(MODEL, [np.random.default_rng(0).normal(
         size=(1, 3, 416, 416)).astype(np.float32)])
-    # One floor session per (model, mode): the many-clients row shares the default's.
+    # One floor session per (model, mode): the variant rows share the default's.
     sessions: dict[tuple[str, str], ModeFloor] = {}
     for m, mode in plan:
         model = configs[m][0]

@@ -447,7 +447,7 @@ class Detector:
             for x0, y0, x1, y1 in rects.tolist():
                 self._own_size_input(image[y0:y1, x0:x1], job, scale=scale, origin_px=(x0, y0))
             # The long side at the model size; the short side padded only to the stride.
-            self._own_size_input(image, job, scale=min(self._fixed_hw) / max(width, height))
+            self._own_size_input(image, job, scale=self._whole_scale(width, height))
         else:
             canvas, tensor = job.take(self._pool, len(rects) + 1, *self._fixed_hw)
             placements = [
@@ -489,7 +489,7 @@ class Detector:
         budget = self.plan(width, height, "tiles").pixels
         if self.info.dynamic_hw:
             sizes = [(y1 - y0, x1 - x0) for x0, y0, x1, y1 in rects.tolist()]
-            whole = math.prod(self._own_size_hw(height, width, model_px / max(width, height)))
+            whole = math.prod(self._own_size_hw(height, width, self._whole_scale(width, height)))
 
             def cost(scale: float) -> int:
                 return whole + sum(math.prod(self._own_size_hw(h, w, scale)) for h, w in sizes)
@@ -530,6 +530,11 @@ class Detector:
         self._normalise(canvas, tensor)
         job.inputs.append(_Input(tensor, [placement]))
 
+    def _whole_scale(self, width: int, height: int) -> float:
+        """Scale of guided mode's whole-frame pass on a dynamic-size model: the frame's long
+        side at the model size."""
+        return min(self._fixed_hw) / max(width, height)
+
     def _own_size_hw(self, h: int, w: int, scale: float) -> tuple[int, int]:
         """(height, width) px of an h x w region's own-size input at ``scale``: padded only
         to the stride."""
@@ -563,10 +568,9 @@ class Detector:
                                                 _regions_array(regions, width, height))
             if not self.info.dynamic_hw:
                 return InputPlan(mode, len(rects) + 1, *self._fixed_hw)
-            model_px = min(self._fixed_hw)
             shapes = [self._own_size_hw(y1 - y0, x1 - x0, scale)
                       for x0, y0, x1, y1 in rects.tolist()]
-            whole = self._own_size_hw(height, width, model_px / max(width, height))
+            whole = self._own_size_hw(height, width, self._whole_scale(width, height))
             shapes.append(whole)
             return InputPlan(mode, len(shapes), *whole, shapes=tuple(shapes))
         return InputPlan(mode, self.tile_batch(width, height), *self._fixed_hw)

@@ -16,9 +16,10 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-SYSTEM_DIR = Path("/usr/share/doc/opencv-doc/examples/data")
 PACKAGE = "opencv-doc"
+#: Where the package puts the data, relative to the root it is unpacked into.
 _MEMBER = Path("usr/share/doc/opencv-doc/examples/data")
+SYSTEM_DIR = Path("/") / _MEMBER
 #: What `people_pixels` reads; a folder holding these counts as the samples.
 NEEDED = ("vtest.avi", "messi5.jpg")
 
