@@ -91,7 +91,9 @@ class SourceStatus(BaseModel):
     frames_skipped: int = 0
     last_frame_time: float | None = Field(None, description="epoch seconds")
     reconnects: int = 0
-    retry_in_s: float | None = None
+    retry_in_s: float | None = Field(None, description="the backoff before the next attempt")
+    retry_at: float | None = Field(None, description="epoch seconds of the next attempt")
+    next_retry_in_s: float | None = Field(None, description="seconds left to the next attempt")
 
 
 class CameraSummary(BaseModel):

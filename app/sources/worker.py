@@ -77,9 +77,15 @@ class SourceStatus:
     last_frame_time: float | None = None
     reconnects: int = 0
     retry_in_s: float | None = None
+    retry_at: float | None = None  # epoch seconds of the latest attempt scheduled
 
     def as_dict(self) -> dict[str, object]:
-        return dict(vars(self))
+        """The fields, ``retry_at`` only while failing, and ``next_retry_in_s``: seconds
+        left now until the next attempt (0 while it is under way, None: none will come)."""
+        failing = self.state in ("error", "reconnecting") and self.retry_at is not None
+        at = self.retry_at if failing else None
+        left = None if at is None else round(max(0.0, at - time.time()), 1)
+        return {**vars(self), "retry_at": at, "next_retry_in_s": left}
 
 
 class FrameSlot:
@@ -224,10 +230,11 @@ class SourceWorker:
                 reason = reason or "the stream ended or the connection was lost"
                 if self._max_failures is not None and failures >= self._max_failures:
                     self._set("error", reason)
-                    self.status.retry_in_s = None
+                    self.status.retry_in_s = self.status.retry_at = None
                     return
                 delay = self._backoff.delay(failures)
                 self.status.retry_in_s = round(delay, 3)
+                self.status.retry_at = time.time() + delay
                 self._set("reconnecting" if ever_live else "error", reason)
                 self.status.reconnects += 1
                 if self._stop.wait(delay):

@@ -11,6 +11,7 @@ let mode = "view";
 let roiDraft = [];
 let markers = []; // {u, v, x, z, residuals}
 let lastFit = null;
+const LABEL_GAP_PX = 18; // the least room on screen between two distance labels, CSS px
 
 function message(text, isError = false) {
   const node = document.getElementById("message");
@@ -26,6 +27,12 @@ function polyline(ctx, points, close = false) {
   ctx.stroke();
 }
 
+/** Do two labels' [left, right, baseline] (CSS px) come within LABEL_GAP_PX of each other? */
+function labelsClash(a, b) {
+  const apart = Math.max(a[0], b[0]) - Math.min(a[1], b[1]); // > 0: a clear gap side by side
+  return Math.abs(a[2] - b[2]) < LABEL_GAP_PX && apart < LABEL_GAP_PX;
+}
+
 function draw() {
   if (!geometry) return;
   const [w, h] = geometry.image_size;
@@ -39,13 +46,29 @@ function draw() {
   ctx.strokeStyle = "rgba(79,209,197,.8)";
   for (const line of geometry.grid) for (const seg of line.segments) polyline(ctx, seg);
   ctx.fillStyle = "rgba(79,209,197,.95)";
+  ctx.strokeStyle = "rgba(0,0,0,.7)";
+  ctx.lineWidth = 3 * px;
   ctx.font = `${Math.round(12 * px)}px system-ui, sans-serif`;
-  // Distance labels every 5 grid steps, where each z line is nearest the frame's centre.
-  for (const line of geometry.grid) {
-    if (line.axis !== "z" || line.value_m % (5 * geometry.grid_step_m) !== 0) continue;
+  // Distance labels every 5 grid steps, where each z line is nearest the frame's centre,
+  // nearest line first; towards the horizon the lines crowd together, so a label whose
+  // text would come within LABEL_GAP_PX on screen of one already drawn is left out.
+  const toScreen = view.clientWidth ? view.clientWidth / w : 1;
+  const placed = []; // [left, right, baseline] of each label drawn, CSS px
+  const labelled = geometry.grid
+    .filter((line) => line.axis === "z" && line.value_m % (5 * geometry.grid_step_m) === 0)
+    .filter((line) => line.segments.flat().length)
+    .sort((a, b) => a.value_m - b.value_m);
+  for (const line of labelled) {
     const points = line.segments.flat();
     const [u, v] = points.reduce((a, b) => (Math.abs(b[0] - w / 2) < Math.abs(a[0] - w / 2) ? b : a));
-    ctx.fillText(`z ${line.value_m} m`, u + 4 * px, v - 3 * px);
+    const text = `z ${line.value_m} m`;
+    const x = u + 4 * px;
+    const y = v - 3 * px;
+    const box = [x * toScreen, (x + ctx.measureText(text).width) * toScreen, y * toScreen];
+    if (placed.some((b) => labelsClash(b, box))) continue;
+    placed.push(box);
+    ctx.strokeText(text, x, y); // a dark rim: legible on any frame
+    ctx.fillText(text, x, y);
   }
   ctx.strokeStyle = "#f56565";
   ctx.lineWidth = 2 * px;
@@ -326,6 +349,7 @@ function wire() {
 }
 
 wire();
+window.addEventListener("resize", draw); // label spacing is measured on screen
 Mohe.ready()
   .then(() => Promise.all([loadGeometry(), loadFrame()]))
   .then(draw)

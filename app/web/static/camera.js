@@ -75,12 +75,44 @@ function drawCharts() {
   document.getElementById("tracks-legend").replaceChildren(...legend);
 }
 
+/** The live view: the newest frame, or "no frame yet" until there is one. */
+function showLive() {
+  const img = document.getElementById("live");
+  const hasFrame = Boolean(img.dataset.frames);
+  img.hidden = !hasFrame;
+  document.getElementById("live-empty").hidden = hasFrame;
+  document.getElementById("dropped-view").hidden = true;
+  document.getElementById("back-to-live").hidden = true;
+}
+
+/** The camera's pulled source, its state and, when it fails, why and when it is retried. */
+function showSource(camera, problem) {
+  const line = document.getElementById("source");
+  const source = camera.source;
+  line.className = `source-line ${problem ? problem.level : "muted"}`;
+  if (camera.status === "error") {
+    line.textContent = `This camera does not run: its ${problem.text}`;
+  } else if (!source) {
+    line.textContent = "Source: none (no pulled source; frames come from /estimate and /stream clients).";
+  } else if (problem) {
+    line.textContent = `Source ${source.url} · ${problem.text}`;
+  } else {
+    const extra = source.state === "live"
+      ? ` · ${source.frames_read} frames read, ${source.frames_measured} measured`
+      : source.reason ? ` (${source.reason})` : "";
+    line.textContent = `Source ${source.url} · ${source.state}${extra}`;
+  }
+}
+
 async function poll() {
   const message = document.getElementById("message");
   try {
     const camera = await Mohe.apiJson(`/cameras/${enc}`);
+    const problem = Mohe.cameraProblem(camera);
     document.getElementById("status").textContent =
-      `${camera.status} · ${Mohe.fmt(camera.fps_recent, 1)} fps · ${camera.frames_dropped} dropped`;
+      `${problem ? problem.badge : camera.status} · ${Mohe.fmt(camera.fps_recent, 1)} fps · ` +
+      `${camera.frames_dropped} dropped`;
+    showSource(camera, problem);
     if (camera.status === "error") message.textContent = camera.error;
     if (camera.status === "ready" && camera.frames_processed && camera.frames_processed !== lastFrames) {
       lastFrames = camera.frames_processed;
@@ -88,6 +120,7 @@ async function poll() {
       await Mohe.showJpeg(img, `/cameras/${enc}/frame.jpg?annotated=true&width=1280`);
       img.dataset.frames = String(lastFrames);
       if (!showingFile) {
+        showLive();
         document.getElementById("live-info").textContent = `frame ${lastFrames}`;
         take(await Mohe.apiJson(`/cameras/${enc}/latest`));
       }
@@ -111,6 +144,7 @@ function showMeasured(source, width, height, result) {
   const canvas = document.getElementById("dropped-view");
   canvas.hidden = false;
   document.getElementById("live").hidden = true;
+  document.getElementById("live-empty").hidden = true;
   document.getElementById("back-to-live").hidden = false;
   canvas.width = width;
   canvas.height = height;
@@ -124,26 +158,37 @@ function showMeasured(source, width, height, result) {
   take(result);
 }
 
+/** Why the browser could not read a file as a picture, in words. */
+function unreadable(file, kind) {
+  const type = file.type ? ` (${file.type})` : "";
+  return new Error(`this browser cannot read it as ${kind}${type}: drop a JPEG or PNG image, or a video`);
+}
+
 async function measureFile(file) {
   const message = document.getElementById("message");
   message.textContent = "";
   showingFile = file.name;
   document.getElementById("live-info").textContent = `${file.name}: measuring…`;
   let socket = null;
+  let measured = false;
   try {
-    socket = await Mohe.openSocket(`/stream?camera=${enc}`);
     if (file.type.startsWith("video/")) {
+      socket = await Mohe.openSocket(`/stream?camera=${enc}`);
       await measureVideo(socket, file);
+      measured = true;
     } else {
-      const bitmap = await createImageBitmap(file);
+      const bitmap = await createImageBitmap(file).catch(() => { throw unreadable(file, "an image"); });
+      socket = await Mohe.openSocket(`/stream?camera=${enc}`);
       const result = await measure(socket, await file.arrayBuffer());
       showMeasured(bitmap, bitmap.width, bitmap.height, result);
       document.getElementById("live-info").textContent = file.name;
+      measured = true;
     }
   } catch (error) {
     message.textContent = `Could not measure ${file.name}: ${error.message}`;
   } finally {
     if (socket) socket.close();
+    if (!measured) backToLive();
   }
 }
 
@@ -151,7 +196,12 @@ async function measureVideo(socket, file) {
   const video = document.getElementById("video");
   const url = URL.createObjectURL(file);
   video.src = url;
-  await video.play();
+  try {
+    await video.play();
+  } catch (_) {
+    URL.revokeObjectURL(url);
+    throw unreadable(file, "a video");
+  }
   video.pause();
   const grab = document.createElement("canvas");
   grab.width = video.videoWidth;
@@ -175,9 +225,9 @@ async function measureVideo(socket, file) {
 function backToLive() {
   showingFile = null;
   lastFrames = -1; // redraw the newest frame at the next poll
-  document.getElementById("dropped-view").hidden = true;
-  document.getElementById("live").hidden = false;
-  document.getElementById("back-to-live").hidden = true;
+  const img = document.getElementById("live");
+  document.getElementById("live-info").textContent = img.dataset.frames ? `frame ${img.dataset.frames}` : "";
+  showLive();
 }
 
 function setUpDrop() {

@@ -14,6 +14,7 @@ function card(camera) {
   node.innerHTML = `
     <header><h2><a class="name"></a></h2><span class="badge status"></span>
       <a class="calibrate" title="check and edit the calibration">calibration</a></header>
+    <p class="problem" hidden></p>
     <div class="thumb empty">no frame yet</div>
     <div class="stats">
       <span>fps <b class="fps">0</b></span><span>frames <b class="frames">0</b></span>
@@ -45,10 +46,14 @@ function showObjects(node, result) {
 async function refreshCamera(camera) {
   const node = card(camera);
   const badge = node.querySelector(".status");
-  const state = camera.status === "ready" && !camera.frames_processed ? "idle" : camera.status;
-  badge.textContent = camera.status === "error" ? "error" : state === "idle" ? "ready · idle" : "ready";
+  const problem = Mohe.cameraProblem(camera);
+  const state = problem ? problem.level : camera.frames_processed ? "ready" : "idle";
+  badge.textContent = problem ? problem.badge : state === "idle" ? "ready · idle" : "ready";
   badge.className = `badge status ${state}`;
-  badge.title = camera.error || "";
+  const line = node.querySelector(".problem");
+  line.className = `problem ${problem ? problem.level : ""}`;
+  line.textContent = problem ? problem.text : "";
+  line.hidden = !problem;
   node.querySelector(".fps").textContent = Mohe.fmt(camera.fps_recent, 1);
   node.querySelector(".frames").textContent = camera.frames_processed;
   node.querySelector(".drops").textContent = camera.frames_dropped;

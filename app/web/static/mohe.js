@@ -59,7 +59,7 @@ async function api(path, options = {}) {
     const response = await fetch(path, { ...options, headers });
     if (response.status === 401) {
       sessionStorage.removeItem(KEY_NAME);
-      await askForKey(attempt ? "That key was refused." : "");
+      await askForKey(key ? "Wrong key: the server refused it. Type the key again." : "");
       continue;
     }
     if (!response.ok) {
@@ -123,10 +123,57 @@ function fmt(value, digits = 2) {
   return value === null || value === undefined || Number.isNaN(value) ? "–" : Number(value).toFixed(digits);
 }
 
+/** Every reason the API gives for an object without a height, in words. */
+const REASON_WORDS = Object.freeze({
+  invalid_box: "unusable box",
+  foot_above_horizon: "feet above the horizon",
+  behind_camera: "behind the camera",
+  head_behind_camera: "head behind the camera",
+  outside_roi: "outside the ROI",
+  negative_height: "head below the feet",
+  not_measurable: "not measurable",
+  implausible_height: "implausible height for its class",
+  box_too_small: "box too small to measure",
+  duplicate: "duplicate of another box",
+});
+
+/** A reason code in words (a code this page does not know: its underscores as spaces). */
+function reasonText(code) {
+  if (!code) return "not measured";
+  return REASON_WORDS[code] || String(code).replaceAll("_", " ");
+}
+
 /** "1.74 ± 0.02 m", or the reason it has no height. */
 function heightText(obj) {
-  if (obj.height_m === null || obj.height_m === undefined) return obj.reason || "not measured";
+  if (obj.height_m === null || obj.height_m === undefined) return reasonText(obj.reason);
   return `${fmt(obj.height_m)} ± ${fmt(obj.height_sigma_m)} m`;
+}
+
+/** When a failing source tries again: "retry in 12 s", "retrying now" or "no more retries". */
+function retryText(source) {
+  const left = source.next_retry_in_s;
+  if (left === null || left === undefined) return "no more retries";
+  return left >= 0.5 ? `retry in ${Math.ceil(left)} s` : "retrying now";
+}
+
+/**
+ * What is wrong with a camera, in words: {level: "error" | "warn", text, badge}, or null
+ * when nothing is. The reason strings are the server's own.
+ */
+function cameraProblem(camera) {
+  if (camera.status === "error") {
+    return { level: "error", badge: "error", text: `profile error: ${camera.error || "unknown"}` };
+  }
+  const source = camera.source;
+  if (source && (source.state === "error" || source.state === "reconnecting")) {
+    const what = source.state === "error" ? "source error" : "source lost";
+    return {
+      level: source.state === "error" ? "error" : "warn",
+      badge: source.state === "error" ? "source error" : "reconnecting",
+      text: `${what}: ${source.reason || "no reason given"} · ${retryText(source)}`,
+    };
+  }
+  return null;
 }
 
 function el(tag, attrs = {}, ...children) {
@@ -163,7 +210,7 @@ function drawObjects(ctx, objects, scale) {
     const measured = obj.height_m !== null && obj.height_m !== undefined;
     ctx.strokeStyle = measured ? "#3cc83c" : "#a0a0a0";
     ctx.strokeRect(x1, y1, x2 - x1, y2 - y1);
-    const text = measured ? `${obj.label} ${fmt(obj.height_m)} m` : `${obj.label} (${obj.reason})`;
+    const text = measured ? `${obj.label} ${fmt(obj.height_m)} m` : `${obj.label} (${reasonText(obj.reason)})`;
     const w = ctx.measureText(text).width + 6;
     ctx.fillStyle = "rgba(0,0,0,.65)";
     ctx.fillRect(x1, Math.max(0, y1 - 17), w, 17);
@@ -174,5 +221,5 @@ function drawObjects(ctx, objects, scale) {
 
 window.Mohe = {
   ready, api, apiJson, sendJson, openSocket, showJpeg, fmt, heightText, el, queryParam, fitCanvas,
-  drawObjects, ApiError,
+  drawObjects, ApiError, REASON_WORDS, reasonText, retryText, cameraProblem,
 };
