@@ -32,12 +32,13 @@ class Watched:
         return [u for u in self.requests + self.sockets
                 if urlsplit(u).scheme not in ("data", "blob") and urlsplit(u).netloc != own]
 
-    def screenshot(self, name: str) -> Path:
-        """Save a PNG in test-output/screenshots (and the README's JPEG when asked)."""
+    def screenshot(self, name: str, *, docs: bool = True) -> Path:
+        """Save a PNG in test-output/screenshots (and, for a README picture (``docs``),
+        its JPEG in docs/screenshots when asked)."""
         SHOTS.mkdir(parents=True, exist_ok=True)
         path = SHOTS / f"{name}.png"
         self.page.screenshot(path=str(path))
-        if os.environ.get("MOHE_DOCS_SCREENSHOTS"):
+        if docs and os.environ.get("MOHE_DOCS_SCREENSHOTS"):
             DOCS_SHOTS.mkdir(parents=True, exist_ok=True)
             self.page.screenshot(path=str(DOCS_SHOTS / f"{name}.jpg"), type="jpeg", quality=70)
         return path

@@ -116,7 +116,7 @@ def test_fleet_cards_say_why_a_camera_is_broken(keyed: Watched, server: str) -> 
     # A camera with nothing wrong shows no problem line.
     page.locator('.card[data-camera="scene"]').wait_for()
     assert page.locator('.card[data-camera="scene"] .problem').is_hidden()
-    keyed.screenshot("fleet-faults")
+    keyed.screenshot("fleet-faults", docs=False)
     assert keyed.errors == []
 
 
@@ -134,11 +134,13 @@ def test_camera_page_names_its_source_and_why_it_fails(keyed: Watched, server: s
     assert re.search(r"retry in \d+ s|retrying now", text), text
     # The page's status says the camera does not work, not just "ready".
     assert "source error" in page.locator("#status").inner_text()
-    keyed.screenshot("camera-source-error")
+    keyed.screenshot("camera-source-error", docs=False)
 
     page.goto("/ui/camera.html?id=broken")
     error = _cameras(server)["broken"]["error"]
     page.get_by_text(error).first.wait_for()
+    assert "profile does not load" in page.locator("#source").inner_text()
+    keyed.screenshot("camera-profile-error", docs=False)
     page.goto("/ui/camera.html?id=scene")
     page.wait_for_function(
         "() => document.querySelector('#source').innerText.includes('no pulled source')"
@@ -159,7 +161,7 @@ def test_camera_page_says_no_frame_yet(keyed: Watched, server: str) -> None:
         " && !(i.complete && i.naturalWidth > 0)).length"
     )
     assert broken == 0
-    keyed.screenshot("camera-no-frame")
+    keyed.screenshot("camera-no-frame", docs=False)
     assert keyed.errors == []
 
 
@@ -183,7 +185,7 @@ def test_a_dropped_non_image_is_refused_and_the_live_view_returns(
     page.wait_for_function(
         "() => /^frame \\d+$/.test(document.querySelector('#live-info').innerText)"
     )
-    keyed.screenshot("camera-dropped-text")
+    keyed.screenshot("camera-dropped-text", docs=False)
     assert "notes.txt" in message.inner_text()
     # The error was shown, not thrown.
     assert [e for e in keyed.errors if "uncaught" in e] == []
@@ -195,7 +197,7 @@ def test_a_wrong_api_key_is_called_a_wrong_key(watched: Watched, server: str) ->
     page.locator("#key-dialog input").fill("not-the-key")
     page.locator("#key-dialog button").click()
     page.locator("#key-dialog").get_by_text(re.compile("wrong key", re.I)).wait_for()
-    watched.screenshot("wrong-key")
+    watched.screenshot("wrong-key", docs=False)
     page.locator("#key-dialog input").fill(KEY)
     page.locator("#key-dialog button").click()
     page.locator('.card[data-camera="scene"]').wait_for()
@@ -263,5 +265,5 @@ def test_distance_labels_keep_their_spacing(keyed: Watched, server: str) -> None
     near = min(line["value_m"] for line in geometry["grid"] if line["axis"] == "z"
                and line["value_m"] % (5 * step) == 0 and line["segments"])
     assert min(distances) == near
-    keyed.screenshot("calibration-labels")
+    keyed.screenshot("calibration-labels", docs=False)
     assert keyed.errors == []

@@ -45,9 +45,6 @@ function draw() {
   ctx.lineWidth = px;
   ctx.strokeStyle = "rgba(79,209,197,.8)";
   for (const line of geometry.grid) for (const seg of line.segments) polyline(ctx, seg);
-  ctx.fillStyle = "rgba(79,209,197,.95)";
-  ctx.strokeStyle = "rgba(0,0,0,.7)";
-  ctx.lineWidth = 3 * px;
   ctx.font = `${Math.round(12 * px)}px system-ui, sans-serif`;
   // Distance labels every 5 grid steps, where each z line is nearest the frame's centre,
   // nearest line first; towards the horizon the lines crowd together, so a label whose
@@ -64,10 +61,13 @@ function draw() {
     const text = `z ${line.value_m} m`;
     const x = u + 4 * px;
     const y = v - 3 * px;
-    const box = [x * toScreen, (x + ctx.measureText(text).width) * toScreen, y * toScreen];
+    const width = ctx.measureText(text).width;
+    const box = [x * toScreen, (x + width) * toScreen, y * toScreen];
     if (placed.some((b) => labelsClash(b, box))) continue;
     placed.push(box);
-    ctx.strokeText(text, x, y); // a dark rim: legible on any frame
+    ctx.fillStyle = "rgba(0,0,0,.55)"; // a dark backing: legible on any frame
+    ctx.fillRect(x - 2 * px, y - 12 * px, width + 4 * px, 15 * px);
+    ctx.fillStyle = "rgba(79,209,197,.95)";
     ctx.fillText(text, x, y);
   }
   ctx.strokeStyle = "#f56565";

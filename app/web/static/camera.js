@@ -91,7 +91,7 @@ function showSource(camera, problem) {
   const source = camera.source;
   line.className = `source-line ${problem ? problem.level : "muted"}`;
   if (camera.status === "error") {
-    line.textContent = `This camera does not run: its ${problem.text}`;
+    line.textContent = "Source: none running, the camera's profile does not load (why: below).";
   } else if (!source) {
     line.textContent = "Source: none (no pulled source; frames come from /estimate and /stream clients).";
   } else if (problem) {
@@ -113,7 +113,7 @@ async function poll() {
       `${problem ? problem.badge : camera.status} · ${Mohe.fmt(camera.fps_recent, 1)} fps · ` +
       `${camera.frames_dropped} dropped`;
     showSource(camera, problem);
-    if (camera.status === "error") message.textContent = camera.error;
+    if (camera.status === "error") message.textContent = `Profile error: ${camera.error}`;
     if (camera.status === "ready" && camera.frames_processed && camera.frames_processed !== lastFrames) {
       lastFrames = camera.frames_processed;
       const img = document.getElementById("live");

@@ -162,7 +162,7 @@ function retryText(source) {
  */
 function cameraProblem(camera) {
   if (camera.status === "error") {
-    return { level: "error", badge: "error", text: `profile error: ${camera.error || "unknown"}` };
+    return { level: "error", badge: "profile error", text: `profile error: ${camera.error || "unknown"}` };
   }
   const source = camera.source;
   if (source && (source.state === "error" || source.state === "reconnecting")) {
