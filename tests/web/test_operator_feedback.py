@@ -194,9 +194,10 @@ def test_a_dropped_non_image_is_refused_and_the_live_view_returns(
 def test_a_wrong_api_key_is_called_a_wrong_key(watched: Watched, server: str) -> None:
     page = watched.page
     page.goto("/")
-    page.locator("#key-dialog input").fill("not-the-key")
-    page.locator("#key-dialog button").click()
-    page.locator("#key-dialog").get_by_text(re.compile("wrong key", re.I)).wait_for()
+    for attempt in range(4):  # however often it is typed wrong
+        page.locator("#key-dialog input").fill(f"not-the-key-{attempt}")
+        page.locator("#key-dialog button").click()
+        page.locator("#key-dialog").get_by_text(re.compile("wrong key", re.I)).wait_for()
     watched.screenshot("wrong-key", docs=False)
     page.locator("#key-dialog input").fill(KEY)
     page.locator("#key-dialog button").click()

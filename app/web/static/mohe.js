@@ -9,6 +9,8 @@ function apiKey() {
 }
 
 let keyRequest = null;
+let keyRefused = false; // the last key sent was refused, and no request has succeeded since
+const WRONG_KEY = "Wrong key: the server refused it. Type the key again.";
 
 /** Ask for the API key in a modal form; resolves once the user submits one. */
 function askForKey(reason) {
@@ -59,9 +61,11 @@ async function api(path, options = {}) {
     const response = await fetch(path, { ...options, headers });
     if (response.status === 401) {
       sessionStorage.removeItem(KEY_NAME);
-      await askForKey(key ? "Wrong key: the server refused it. Type the key again." : "");
+      keyRefused = keyRefused || Boolean(key);
+      await askForKey(keyRefused ? WRONG_KEY : "");
       continue;
     }
+    keyRefused = false;
     if (!response.ok) {
       let body = null;
       try { body = await response.json(); } catch (_) { /* not JSON */ }
