@@ -15,13 +15,14 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import __version__
-from app.api.guard import GuardMiddleware
+from app.api.guard import GuardMiddleware, error_json
 from app.api.latest_frames import LatestFrames
 from app.api.live import Live, build_live, watch_sighup
 from app.api.live import close as close_live
-from app.api.observe import ObserveMiddleware
+from app.api.observe import ObserveMiddleware, printable
 from app.api.routes import (
     calibration,
     cameras,
@@ -80,6 +81,48 @@ async def _start_sources(warming: asyncio.Future[None], live: Live) -> None:
         await live.supervisor.sync()
     except Exception:
         log.exception("starting the pulled sources failed")
+
+
+class UnhandledErrors:
+    """An error no route handled: logged and answered with the JSON 500, not re-raised.
+
+    Innermost of the app's middleware, so the request id, metrics and access log see the
+    500. uvicorn closes any connection whose app raised, even after a complete answer, so
+    an error that reached it would cost a keep-alive client its next request; only an
+    answer already half sent (a stream) still ends the connection, the one way to end it.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = finished = False
+
+        async def watched(message: Message) -> None:
+            nonlocal started, finished
+            if message["type"] == "http.response.start":
+                started = True
+            elif message["type"] == "http.response.body" and not message.get("more_body"):
+                finished = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, watched)
+        except Exception as exc:
+            if started and not finished:
+                raise
+            log.exception("unhandled error on %s %s", scope["method"], printable(scope["path"]))
+            if finished:
+                return  # after the answer (a background task): nothing more to send
+            body = error_json("internal_error", f"{type(exc).__name__} (see the server log)")
+            await send({"type": "http.response.start", "status": 500, "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(body)).encode()),
+            ]})
+            await send({"type": "http.response.body", "body": body})
 
 
 def _error(status: int, code: str, detail: str) -> JSONResponse:
@@ -152,6 +195,7 @@ def create_app(
         docs_url=None,
     )
     _offline_docs(app)
+    app.add_middleware(UnhandledErrors)  # innermost: added first
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware, allow_origins=settings.cors_origins,

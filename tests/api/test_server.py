@@ -1,8 +1,14 @@
-"""The WebSocket text-message gate of the uvicorn protocol (app.api.server.TextMessageGate)."""
+"""The uvicorn server mohe runs under: the WebSocket text-message gate of its protocol
+(app.api.server.TextMessageGate), and connections that outlive an unhandled error."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import httpx
 import pytest
+from fastapi import FastAPI
+from support import live_server
 
 from app.api.server import TextMessageGate
 
@@ -57,3 +63,37 @@ def test_after_a_refusal_the_rest_of_the_frame_is_drained_unkept() -> None:
     assert gate.over_limit(data[:1000]) == 10_000  # header + 986 payload bytes
     assert not gate.drain(data[1000:5000])
     assert gate.drain(data[5000:])  # every payload byte has arrived: safe to close now
+
+
+
+def _local_port(response: httpx.Response) -> int:
+    """The client-side port of the connection that carried ``response``."""
+    port: int = response.extensions["network_stream"].get_extra_info("client_addr")[1]
+    return port
+
+
+def test_an_unhandled_error_is_a_json_500_and_the_connection_stays_usable(
+    app_for: Callable[..., FastAPI],
+) -> None:
+    app = app_for()
+
+    async def broken() -> None:
+        raise RuntimeError("a bug in a route")
+
+    app.add_api_route("/broken", broken, methods=["GET", "POST"])
+    ports: set[int] = set()
+    with live_server(app) as base, httpx.Client(base_url=base) as client:
+        answers = []
+        for method, path in [("GET", "/healthz"), ("GET", "/broken"), ("GET", "/healthz"),
+                             ("POST", "/broken"), ("GET", "/cameras")]:
+            answers.append(client.request(method, path, content=b"x" * 10_000
+                                          if method == "POST" else None))
+            ports.add(_local_port(answers[-1]))
+    first, failed, after, posted, last = answers
+    assert failed.status_code == 500
+    assert failed.json() == {"error": "internal_error",
+                             "detail": "RuntimeError (see the server log)"}
+    assert "close" not in failed.headers.get("connection", "")
+    assert after.status_code == 200 and posted.status_code == 500 and last.status_code == 200
+    # One connection carried all five: the server kept it open after each 500.
+    assert first.status_code == 200 and len(ports) == 1, ports
