@@ -7,6 +7,7 @@ import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote, unquote
 
 import pytest
 from fastapi import FastAPI
@@ -104,3 +105,26 @@ def test_request_id_made_when_missing_or_unfit(plain: TestClient) -> None:
     for bad in ("x" * 65, "a\tb"):
         echoed = plain.get("/healthz", headers={"X-Request-ID": bad}).headers["X-Request-ID"]
         assert re.fullmatch(r"[0-9a-f]{32}", echoed)
+
+
+@pytest.mark.parametrize("stem", ['dock "2"', "dock\r\nSet-Cookie: x=1", "quai-é", "камера;1"])
+def test_tracks_csv_file_name_survives_quotes_line_breaks_and_unicode(
+    tmp_path: Path, detector: Detector, stem: str,
+) -> None:
+    save_profile(scene_profile(), tmp_path / f"{stem}.json")
+    app = create_app(make_settings(tmp_path, default_camera=None), loader=lambda p, s: detector)
+    with serving(app) as client:
+        r = client.get(f"/cameras/{quote(stem, safe='')}/tracks", params={"format": "csv"})
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"].startswith("text/csv")
+    assert "set-cookie" not in r.headers
+    disposition = r.headers["content-disposition"]
+    assert disposition.isascii() and disposition.isprintable()
+    kind, plain, extended = (part.strip() for part in disposition.split(";"))
+    assert kind == "inline"
+    name = plain.removeprefix("filename=")
+    assert name.startswith('"') and name.endswith('"') and '"' not in name[1:-1]
+    assert "\\" not in name and name.endswith('-tracks.csv"')
+    # RFC 6266 / RFC 8187: the exact name, percent-encoded UTF-8, for clients that read it.
+    assert extended.startswith("filename*=UTF-8''")
+    assert unquote(extended.removeprefix("filename*=UTF-8''")) == f"{stem}-tracks.csv"

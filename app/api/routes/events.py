@@ -13,6 +13,7 @@ from fastapi.responses import Response
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from app.api.deps import Authorized, Service, service_of
+from app.api.headers import content_disposition
 from app.api.latest_frames import LatestFrames
 from app.api.live import live_of
 from app.api.routes.cameras import NoResultYet
@@ -43,9 +44,8 @@ async def tracks(
     entry = service.lookup(camera_id)
     rows = live_of(request).recorder.tracks(entry.id)
     if format == "csv":
-        disposition = f'inline; filename="{entry.id}-tracks.csv"'
-        return Response(tracks_csv(rows), media_type="text/csv",
-                        headers={"Content-Disposition": disposition})
+        return Response(tracks_csv(rows), media_type="text/csv", headers={
+            "Content-Disposition": content_disposition(f"{entry.id}-tracks.csv")})
     return Response(orjson.dumps({"camera": entry.id, "tracks": rows}),
                     media_type="application/json")
 
