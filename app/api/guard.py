@@ -1,16 +1,26 @@
-"""What one client may cost the app, enforced before routes run (issue 16).
+"""What one client may cost the app, and who may ask, enforced before routes run.
 
 ``GuardMiddleware`` (outermost ASGI layer of the app):
 
 - HEAD is answered as GET without a body (RFC 9110 §9.3.2), so uptime monitors that probe
   ``/healthz``, ``/readyz`` or ``/cameras`` with HEAD get 200, not 405.
+- Cross-site requests are refused (403 ``cross_site_request``): a POST, PUT, PATCH or DELETE
+  and every WebSocket handshake whose ``Origin`` is neither the service's own (its ``Host``
+  or ``X-Forwarded-Host``) nor listed in ``MOHE_CORS_ORIGINS``, or that the browser marks
+  ``Sec-Fetch-Site: cross-site`` / ``same-site`` without such an origin. A page on another
+  site (or another port) could otherwise drive the API from a visitor's browser, keyless
+  by default: a no-CORS POST needs no preflight. Clients that are not browsers (curl, the
+  Python client) send neither header and pass.
 - WebSockets are refused at the handshake, before ``websocket.accept``, so a refused client
   never gets a frame read: a missing or wrong API key (401), more than ``MOHE_MAX_STREAMS``
-  open streams (503) or more than ``MOHE_MAX_STREAMS_PER_CLIENT`` from one address (429). The
-  refusal is an HTTP response with the service's JSON error body.
+  open streams (503) or more than ``MOHE_MAX_STREAMS_PER_CLIENT`` from one address (429).
+  ``/events`` consumers count apart, up to ``MOHE_MAX_EVENT_CONSUMERS`` (503). The refusal
+  is an HTTP response with the service's JSON error body.
 - On an open stream: a text message over ``MOHE_STREAM_MAX_TEXT_KB`` closes it with 1009
   before anything parses it; no message for ``MOHE_STREAM_IDLE_TIMEOUT_S`` closes it with
-  4408. Both count in ``mohe_limit_refusals_total{limit}``.
+  4408. Both count in ``mohe_limit_refusals_total{limit}``. An ``/events`` consumer sends
+  nothing by design, so it has no idle timeout: the server's keepalive pings
+  (``MOHE_WS_PING_INTERVAL_S``) end one whose peer is gone.
 
 """
 
@@ -19,12 +29,15 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from urllib.parse import urlsplit
 
 import orjson
+from starlette.datastructures import Headers
 from starlette.requests import HTTPConnection
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.api.observe import printable
 from app.api.tickets import TicketBook, check_websocket_auth
 from app.core.config import Settings
 from app.core.errors import MoheError, error_body
@@ -43,22 +56,97 @@ class TooManyStreams(MoheError):
     code = "too_many_streams"
 
 
-class StreamSlots:
-    """Open streams overall and per client address, with the two limits."""
+class CrossSiteRequest(MoheError):
+    """A browser request from a page of another origin (403)."""
 
-    def __init__(self, total: int, per_client: int) -> None:
+    status = 403
+    code = "cross_site_request"
+
+
+#: Methods that change state: these are checked for a cross-site origin.
+UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+#: ``Sec-Fetch-Site`` values of a request the service's own pages (or a user) made.
+OWN_SITES = frozenset({"same-origin", "none"})
+_DEFAULT_PORTS = {"http": 80, "https": 443, "ws": 80, "wss": 443}
+
+
+def _authority(hostport: str, scheme: str) -> tuple[str, int] | None:
+    """(host, port) of ``host[:port]``, the port defaulting to ``scheme``'s; None if unfit."""
+    try:
+        parts = urlsplit(f"//{hostport.strip()}")
+        port = parts.port
+    except ValueError:
+        return None
+    if not parts.hostname:
+        return None
+    return parts.hostname.lower(), port or _DEFAULT_PORTS[scheme]
+
+
+def is_own_origin(origin: str, hosts: Iterable[str]) -> bool:
+    """True when ``origin`` (``scheme://host[:port]``) names one of ``hosts`` (``Host``
+    header values), default ports filled in."""
+    try:
+        parts = urlsplit(origin)
+    except ValueError:
+        return False
+    if parts.scheme not in _DEFAULT_PORTS or not parts.netloc:
+        return False
+    own = _authority(parts.netloc, parts.scheme)
+    return own is not None and any(_authority(h, parts.scheme) == own for h in hosts)
+
+
+def cross_site_refusal(headers: Headers, allowed_origins: Iterable[str]) -> str | None:
+    """Why a browser request (these ``headers``) comes from a page it may not, else None.
+
+    Allowed: no ``Origin`` and no ``Sec-Fetch-Site`` (not a browser); ``Sec-Fetch-Site``
+    same-origin or none (the browser says the service's own page, or the user, made it); an
+    ``Origin`` naming this service's ``Host`` (or ``X-Forwarded-Host``), or one listed in
+    ``allowed_origins`` (``*`` allows any)."""
+    site = headers.get("sec-fetch-site")
+    if site is not None and site.strip().lower() in OWN_SITES:
+        return None
+    origin = headers.get("origin")
+    if origin is None:
+        if site is None:
+            return None
+        return (f"a {site[:20]} request without an Origin may not change anything here; "
+                "list the page's origin in MOHE_CORS_ORIGINS")
+    listed = {o.rstrip("/").lower() for o in allowed_origins}
+    if "*" in listed or origin.rstrip("/").lower() in listed:
+        return None
+    hosts = headers.getlist("host") + [
+        h for value in headers.getlist("x-forwarded-host") for h in value.split(",")
+    ]
+    if origin != "null" and is_own_origin(origin, hosts):
+        return None
+    shown = printable(origin[:80])
+    return (f"requests from pages of origin {shown!r} are refused: it is not this "
+            "service's origin and not listed in MOHE_CORS_ORIGINS")
+
+
+class StreamSlots:
+    """Open sockets overall and per client address, with the two limits (``/stream`` by
+    default; ``/events`` has its own, with no per-address limit)."""
+
+    def __init__(
+        self, total: int, per_client: int | None, *, noun: str = "streams",
+        total_setting: str = "MOHE_MAX_STREAMS", code: str = "too_many_streams",
+    ) -> None:
         self.total = total
         self.per_client = per_client
+        self.noun = noun
+        self.total_setting = total_setting
+        self.code = code
         self.open: Counter[str] = Counter()
 
     def take(self, client: str) -> None:
-        """Count one more stream from ``client``; TooManyStreams over either limit."""
+        """Count one more socket from ``client``; TooManyStreams over either limit."""
         if sum(self.open.values()) >= self.total:
             raise TooManyStreams(
-                f"{self.total} streams are open, the most this server takes "
-                "(MOHE_MAX_STREAMS); retry later"
+                f"{self.total} {self.noun} are open, the most this server takes "
+                f"({self.total_setting}); retry later", code=self.code,
             )
-        if self.open[client] >= self.per_client:
+        if self.per_client is not None and self.open[client] >= self.per_client:
             raise TooManyStreams(
                 f"{self.per_client} streams are already open from {client}, the most one "
                 "address may hold (MOHE_MAX_STREAMS_PER_CLIENT)",
@@ -93,6 +181,10 @@ class GuardMiddleware:
         self.tickets = tickets
         self.metrics = metrics
         self.slots = StreamSlots(settings.max_streams, settings.max_streams_per_client)
+        self.event_slots = StreamSlots(
+            settings.max_event_consumers, None, noun="/events consumers",
+            total_setting="MOHE_MAX_EVENT_CONSUMERS", code="too_many_event_consumers",
+        )
 
     def refused(self, limit: str) -> None:
         """Count one refusal by ``limit`` in mohe_limit_refusals_total."""
@@ -105,8 +197,24 @@ class GuardMiddleware:
             await self._head(scope, receive, send)
         elif scope["type"] == "websocket":
             await self._websocket(scope, receive, send)
+        elif scope["type"] == "http" and scope["method"] in UNSAFE_METHODS:
+            reason = cross_site_refusal(Headers(scope=scope), self.settings.cors_origins)
+            if reason is None:
+                await self.app(scope, receive, send)
+            else:
+                self.refused("cross_site")
+                await self._forbid(send, reason)
         else:
             await self.app(scope, receive, send)
+
+    async def _forbid(self, send: Send, reason: str) -> None:
+        """Answer a cross-site request with the JSON 403 (nothing of the app runs)."""
+        body = error_json(CrossSiteRequest.code, reason)
+        await send({"type": "http.response.start", "status": 403, "headers": [
+            (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+            (b"vary", b"Origin"),
+        ]})
+        await send({"type": "http.response.body", "body": body})
 
     async def _head(self, scope: Scope, receive: Receive, send: Send) -> None:
         async def without_body(message: Message) -> None:
@@ -136,16 +244,23 @@ class GuardMiddleware:
 
     async def _websocket(self, scope: Scope, receive: Receive, send: Send) -> None:
         client = scope["client"][0] if scope.get("client") else "unknown"
+        events = scope.get("path") == "/events"
+        slots = self.event_slots if events else self.slots
         try:
+            reason = cross_site_refusal(Headers(scope=scope), self.settings.cors_origins)
+            if reason is not None:
+                raise CrossSiteRequest(reason)
             check_websocket_auth(HTTPConnection(scope), self.settings.api_key, self.tickets)
-            self.slots.take(client)
+            slots.take(client)
         except MoheError as exc:
-            self.refused("auth" if exc.status == 401 else exc.code.removeprefix("too_many_"))
+            limit = {401: "auth", 403: "cross_site"}.get(exc.status)
+            self.refused(limit or exc.code.removeprefix("too_many_"))
             await self._deny(receive, send, scope, exc)
             return
         closed = False
         text_limit = int(self.settings.stream_max_text_kb * 1024)
-        idle_s = self.settings.stream_idle_timeout_s
+        # /events consumers send nothing: no idle timeout (keepalive pings find dead peers).
+        idle_s = None if events else self.settings.stream_idle_timeout_s
 
         async def close(code: int, reason: str, limit: str) -> Message:
             nonlocal closed
@@ -162,7 +277,7 @@ class GuardMiddleware:
                 message = await asyncio.wait_for(receive(), idle_s)
             except TimeoutError:
                 return await close(
-                    CLOSE_IDLE, f"no message for {idle_s:g} s (MOHE_STREAM_IDLE_TIMEOUT_S)",
+                    CLOSE_IDLE, f"no message for {idle_s or 0:g} s (MOHE_STREAM_IDLE_TIMEOUT_S)",
                     "stream_idle",
                 )
             text = message.get("text")
@@ -184,5 +299,5 @@ class GuardMiddleware:
         try:
             await self.app(scope, guarded_receive, guarded_send)
         finally:
-            self.slots.give_back(client)
+            slots.give_back(client)
             note_peak()  # its buffers (up to MOHE_STREAM_MAX_MESSAGE_MB each) are freed now

@@ -471,6 +471,10 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: Any) -> uvicor
         # No permessage-deflate: JPEG frames do not compress, and a deflated text message
         # would announce its compressed size, slipping a 4 KB bomb past TextMessageGate.
         "ws_per_message_deflate": False,
+        # Keepalive pings find a peer that is gone: /events consumers send nothing, so no
+        # idle timeout applies to them (app.api.guard) and this is what ends a dead one.
+        "ws_ping_interval": settings.ws_ping_interval_s,
+        "ws_ping_timeout": settings.ws_ping_timeout_s,
         "http": http, "ws": ws,
         "h11_max_incomplete_event_size": limits.max_header_bytes,
         **overrides,

@@ -72,6 +72,15 @@ class Settings(BaseSettings):
     max_streams: int = Field(16, ge=1, description="open /stream connections, all clients")
     max_streams_per_client: int = Field(4, ge=1, description="open /stream per client address")
     stream_idle_timeout_s: float = Field(60.0, gt=0, description="close a silent stream")
+    max_event_consumers: int = Field(
+        64, ge=1, description="open /events connections, all clients (apart from /stream)"
+    )
+    ws_ping_interval_s: float = Field(
+        20.0, gt=0, le=3600, description="seconds between the server's WebSocket pings"
+    )
+    ws_ping_timeout_s: float = Field(
+        20.0, gt=0, le=3600, description="close a WebSocket whose pong is this late, s"
+    )
     stream_max_text_kb: float = Field(16.0, gt=0, description="largest /stream text message")
     max_connections: int = Field(512, ge=1, description="open TCP connections")
     max_connections_per_client: int = Field(

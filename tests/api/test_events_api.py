@@ -3,16 +3,21 @@
 
 from __future__ import annotations
 
+import base64
+import contextlib
 import json
+import os
+import socket
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
 from fastapi import FastAPI
 from scenes import encode, render_person, scene_profile
-from support import live_server
+from support import live_server, make_settings
 from videos import walking_person_frames
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
@@ -122,3 +127,115 @@ def test_latest_jpeg_needs_a_frame(url: str) -> None:
     r = httpx.get(f"{url}/cameras/scene/latest.jpg")
     assert r.status_code == 404 and r.json()["error"] == "no_result_yet"
     assert httpx.get(f"{url}/cameras/nope/tracks").status_code == 404
+
+
+# --- /events limits: its own consumer count, no idle timeout, pings -------------------------
+
+def _stream(base: str) -> ClientConnection:
+    return connect(base.replace("http://", "ws://") + "/stream?camera=scene", open_timeout=10)
+
+
+def _close_code(ws: ClientConnection, timeout_s: float) -> int | None:
+    """The close code ``ws`` gets within ``timeout_s`` (skipping messages), else None."""
+    deadline = time.monotonic() + timeout_s
+    try:
+        while (left := deadline - time.monotonic()) > 0:
+            ws.recv(timeout=left)
+    except TimeoutError:
+        return None
+    except ConnectionClosed as closed:
+        return closed.rcvd.code if closed.rcvd is not None else 1006
+    return None
+
+
+def test_a_silent_events_consumer_outlives_the_stream_idle_timeout(
+    app_for: Callable[..., FastAPI], calibrations: Path,
+) -> None:
+    limits = {"stream_idle_timeout_s": 0.5, "ws_ping_interval_s": 0.2, "ws_ping_timeout_s": 2.0}
+    settings = make_settings(calibrations, **limits)
+    with live_server(app_for(**limits), settings) as base, \
+            _events(base) as events, _stream(base) as stream:
+        assert json.loads(events.recv(timeout=10))["type"] == "subscribed"
+        # The stream that sends nothing is closed (4408); the consumer, which never sends
+        # anything, is kept: the server's pings (answered by the client) show it is there.
+        assert _close_code(stream, 5.0) == 4408
+        time.sleep(1.5)  # three stream idle timeouts, seven ping intervals
+        frame = encode(render_person(scene_profile(), distance_m=8.0, height_m=1.7))
+        assert httpx.post(f"{base}/estimate", content=frame, timeout=60).status_code == 200
+        assert _next(events, "frame", timeout_s=10)["camera"] == "scene"
+
+
+def test_events_consumers_have_their_own_limit_apart_from_stream_slots(
+    app_for: Callable[..., FastAPI], calibrations: Path,
+) -> None:
+    limits = {"max_streams_per_client": 1, "max_event_consumers": 3}
+    with live_server(app_for(**limits), make_settings(calibrations, **limits)) as base, \
+            contextlib.ExitStack() as held:
+        consumers = [held.enter_context(_events(base)) for _ in range(3)]
+        for ws in consumers:
+            assert json.loads(ws.recv(timeout=10))["type"] == "subscribed"
+        with pytest.raises(InvalidStatus) as refused:
+            _events(base)
+        assert refused.value.response.status_code == 503
+        body = json.loads(refused.value.response.body)
+        assert body["error"] == "too_many_event_consumers"
+        assert "MOHE_MAX_EVENT_CONSUMERS" in body["detail"]
+        # Three consumers from this address, and its one /stream slot is still free.
+        stream = held.enter_context(_stream(base))
+        frame = encode(render_person(scene_profile(), distance_m=8.0, height_m=1.7))
+        stream.send(frame)
+        assert "objects" in json.loads(stream.recv(timeout=30))
+        consumers[0].close()
+        time.sleep(0.3)
+        with _events(base) as again:  # a consumer's slot is given back when it leaves
+            assert json.loads(again.recv(timeout=10))["type"] == "subscribed"
+
+
+def _read_frame(sock: socket.socket) -> tuple[int, bytes]:
+    """One unmasked server frame: (opcode, payload)."""
+    def exactly(n: int) -> bytes:
+        data = b""
+        while len(data) < n:
+            chunk = sock.recv(n - len(data))
+            if not chunk:
+                raise ConnectionError("closed")
+            data += chunk
+        return data
+
+    head = exactly(2)
+    length = head[1] & 0x7F
+    if length == 126:
+        length = int.from_bytes(exactly(2), "big")
+    elif length == 127:
+        length = int.from_bytes(exactly(8), "big")
+    return head[0] & 0x0F, exactly(length)
+
+
+def test_an_events_consumer_that_stops_answering_pings_is_closed(
+    app_for: Callable[..., FastAPI], calibrations: Path,
+) -> None:
+    limits = {"ws_ping_interval_s": 0.3, "ws_ping_timeout_s": 0.5}
+    with live_server(app_for(**limits), make_settings(calibrations, **limits)) as base:
+        port = httpx.URL(base).port
+        assert port is not None
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+            key = base64.b64encode(os.urandom(16)).decode()
+            sock.sendall((f"GET /events HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+                          "Upgrade: websocket\r\nConnection: Upgrade\r\n"
+                          f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
+                          ).encode())
+            head = b""
+            while b"\r\n\r\n" not in head:
+                head += sock.recv(1)
+            assert head.startswith(b"HTTP/1.1 101")
+            start = time.monotonic()
+            opcodes = []
+            while True:  # never a pong: the server gives up on this peer
+                opcode, payload = _read_frame(sock)
+                opcodes.append(opcode)
+                if opcode == 0x8:
+                    break
+            elapsed = time.monotonic() - start
+    assert 0x9 in opcodes  # a ping, unanswered
+    assert int.from_bytes(payload[:2], "big") == 1011
+    assert elapsed < 5.0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 from collections.abc import Callable, Iterator
@@ -13,7 +14,11 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from scenes import scene_profile
-from support import make_settings, serving
+from support import live_server, make_settings, serving
+from websockets.exceptions import InvalidStatus
+from websockets.protocol import State
+from websockets.sync.client import connect
+from websockets.typing import Origin
 
 from app.api.app import create_app
 from app.calibration.store import save_profile
@@ -105,6 +110,80 @@ def test_request_id_made_when_missing_or_unfit(plain: TestClient) -> None:
     for bad in ("x" * 65, "a\tb"):
         echoed = plain.get("/healthz", headers={"X-Request-ID": bad}).headers["X-Request-ID"]
         assert re.fullmatch(r"[0-9a-f]{32}", echoed)
+
+
+EVIL = "http://evil.example"
+
+
+def _start(client: TestClient, **headers: str) -> int:
+    """Start a calibration of the scene camera as a page would; the status."""
+    r = client.post("/cameras/scene/calibration", headers=headers)
+    if r.status_code == 201:
+        assert client.delete("/cameras/scene/calibration").status_code == 200
+    return r.status_code
+
+
+@pytest.mark.parametrize("headers", [
+    {"Origin": EVIL},
+    {"Origin": EVIL, "Sec-Fetch-Site": "cross-site"},
+    {"Sec-Fetch-Site": "cross-site"},  # a browser that left the Origin out
+    {"Origin": "http://testserver:8001", "Sec-Fetch-Site": "same-site"},  # another port
+    {"Origin": "null"},  # a sandboxed frame or a file:// page
+])
+def test_state_changing_requests_from_another_origin_are_refused(
+    plain: TestClient, headers: dict[str, str],
+) -> None:
+    for method, path in [("POST", "/cameras/scene/calibration"), ("POST", "/cameras/reload"),
+                         ("PUT", "/cameras/planted"), ("DELETE", "/cameras/scene")]:
+        r = plain.request(method, path, headers={"Content-Type": "text/plain", **headers},
+                          content=b"{}")
+        assert r.status_code == 403, (method, path, r.text)
+        assert r.json()["error"] == "cross_site_request"
+        assert "MOHE_CORS_ORIGINS" in r.json()["detail"]
+    assert plain.get("/cameras/scene/calibration").status_code == 404  # none was started
+    assert plain.get("/cameras/planted").status_code == 404
+    assert plain.get("/cameras/scene").status_code == 200
+    metrics = plain.get("/metrics").text
+    assert re.search(r'mohe_limit_refusals_total\{limit="cross_site"\} [1-9]', metrics)
+
+
+@pytest.mark.parametrize("headers", [
+    {},  # curl, the Python client: no browser headers at all
+    {"Origin": "http://testserver"},  # the service's own pages
+    {"Origin": "http://TestServer:80", "Sec-Fetch-Site": "same-origin"},
+    {"Sec-Fetch-Site": "same-origin"},
+    {"Sec-Fetch-Site": "none"},  # typed by the user
+    {"Origin": "https://mohe.example", "X-Forwarded-Host": "mohe.example"},  # behind a proxy
+])
+def test_own_pages_and_non_browser_clients_may_change_state(
+    plain: TestClient, headers: dict[str, str],
+) -> None:
+    assert _start(plain, **headers) == 201
+    assert plain.post("/cameras/reload", headers=headers).status_code == 200
+
+
+def test_configured_cors_origins_may_change_state(with_cors: TestClient) -> None:
+    assert _start(with_cors, Origin=DASHBOARD, **{"Sec-Fetch-Site": "cross-site"}) == 201
+    assert _start(with_cors, Origin=EVIL) == 403
+    # Reading stays governed by CORS alone: the browser withholds what it may not show.
+    assert with_cors.get("/cameras", headers={"Origin": EVIL}).status_code == 200
+
+
+@pytest.mark.parametrize("path", ["/events", "/stream?camera=scene"])
+def test_websockets_check_the_origin(
+    build: Callable[..., FastAPI], path: str,
+) -> None:
+    settings = make_settings(Path("."), cors_origins=[DASHBOARD])
+    with live_server(build(cors_origins=[DASHBOARD]), settings) as base:
+        ws_url = base.replace("http://", "ws://") + path
+        for origin in (EVIL, "http://127.0.0.1:1", "null"):
+            with pytest.raises(InvalidStatus) as refused:
+                connect(ws_url, origin=Origin(origin), open_timeout=10)
+            assert refused.value.response.status_code == 403
+            assert json.loads(refused.value.response.body)["error"] == "cross_site_request"
+        for allowed in (None, Origin(base), Origin(DASHBOARD)):
+            with connect(ws_url, origin=allowed, open_timeout=10) as ws:
+                assert ws.protocol.state is State.OPEN
 
 
 @pytest.mark.parametrize("stem", ['dock "2"', "dock\r\nSet-Cookie: x=1", "quai-é", "камера;1"])
