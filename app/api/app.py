@@ -20,7 +20,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app import __version__
 from app.api.guard import GuardMiddleware, error_json
 from app.api.latest_frames import LatestFrames
-from app.api.live import Live, build_live, watch_sighup
+from app.api.live import Live, build_live, reload, watch_sighup
 from app.api.live import close as close_live
 from app.api.observe import ObserveMiddleware, printable
 from app.api.routes import (
@@ -39,6 +39,7 @@ from app.api.tickets import TicketBook
 from app.calibration.session import CalibrationSessions
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError, error_body, validation_detail
+from app.core.hangup import hold_hangups, holding_hangups, take_hangup
 from app.core.memory import TRIMMER
 from app.core.metrics import Metrics
 from app.pipeline.service import DetectorLoader, MeasureService, load_detector
@@ -71,14 +72,21 @@ def _report_warm_up(url: str, future: asyncio.Future[None]) -> None:
         log.info("mohe ready at %s (API docs at %s/docs)", url, url)
 
 
-async def _start_sources(warming: asyncio.Future[None], live: Live) -> None:
-    """Pulled sources start once the detectors are warm (a failed warm-up starts none)."""
+async def _start_sources(
+    warming: asyncio.Future[None], live: Live, service: MeasureService
+) -> None:
+    """Pulled sources start once the detectors are warm (a failed warm-up starts none). A
+    SIGHUP that came while the service started is applied now: the folder is read again."""
     try:
         await warming
     except Exception:
         return  # _report_warm_up has said why
     try:
-        await live.supervisor.sync()
+        if take_hangup():
+            log.info("SIGHUP received while starting: reading the calibrations folder again")
+            await reload(live, service)
+        else:
+            await live.supervisor.sync()
     except Exception:
         log.exception("starting the pulled sources failed")
 
@@ -177,14 +185,16 @@ def create_app(
         warming.add_done_callback(functools.partial(_report_warm_up, url))
         TRIMMER.enabled = settings.malloc_trim and TRIMMER.supported
         trimming = asyncio.create_task(TRIMMER.run())  # RSS back to the OS after peaks
-        sources = asyncio.create_task(_start_sources(warming, live))
-        watch_sighup(live, service)
+        sources = asyncio.create_task(_start_sources(warming, live, service))
+        watch_sighup(live, service)  # from here on SIGHUP reloads (app.core.hangup before)
         try:
             yield
         finally:
             trimming.cancel()
             sources.cancel()
             await close_live(live)
+            if holding_hangups():
+                hold_hangups()  # a SIGHUP while shutting down must not cut the shutdown short
             service.close()
 
     app = FastAPI(

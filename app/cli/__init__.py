@@ -26,6 +26,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the process exit code."""
+    if list(sys.argv[1:] if argv is None else argv)[:1] == ["serve"]:
+        # Before the imports below (seconds on a small machine): a `kill -HUP` must not
+        # end the service while it starts; the reload handler takes over once it runs.
+        from app.core.hangup import hold_hangups
+
+        hold_hangups()
     args = build_parser().parse_args(argv)
     code: int = args.func(args)
     return code

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -26,7 +28,7 @@ def test_serve_prints_its_url_once_ready_and_serves(calibrations: Path) -> None:
     try:
         assert proc.stderr is not None
         deadline = time.monotonic() + 90
-        lines = []
+        lines: list[str] = []
         while not any(f"ready at {url}" in line for line in lines):
             assert time.monotonic() < deadline, "".join(lines)
             line = proc.stderr.readline()
@@ -44,3 +46,63 @@ def test_serve_prints_its_url_once_ready_and_serves(calibrations: Path) -> None:
     assert proc.returncode in (0, -signal.SIGTERM)
     assert "Application shutdown complete" in rest
 
+
+
+def _catches_sighup(pid: int) -> bool:
+    """True once the process catches SIGHUP (its bit in /proc/PID/status SigCgt)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) & (1 << (signal.SIGHUP - 1)))
+    return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+def test_sighup_while_starting_neither_kills_nor_is_lost(calibrations: Path) -> None:
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")}
+    env.update({"MOHE_PORT": str(port), "MOHE_CALIBRATIONS": str(calibrations),
+                "MOHE_DEFAULT_CAMERA": "scene", "PYTHONUNBUFFERED": "1"})
+    # SIGHUP's default action (end the process), whatever this test runner inherited.
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "serve"], cwd=REPO, env=env, stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_DFL),
+    )
+    url = f"http://127.0.0.1:{port}"
+    sent = 0
+    lines: list[str] = []
+    assert proc.stderr is not None
+    reader = threading.Thread(target=lambda: lines.extend(proc.stderr or ()), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 90
+        while not _catches_sighup(proc.pid):
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.002)
+        maps = Path(f"/proc/{proc.pid}/maps").read_text()
+        # A hangup as early as the process can take one: before the model runtime loads.
+        proc.send_signal(signal.SIGHUP)
+        sent += 1
+        assert "onnxruntime" not in maps, "SIGHUP was caught only once the model had loaded"
+        # More all through the start (imports, model load, the handler taking over).
+        ready = False
+        while not ready:
+            assert proc.poll() is None, f"killed by the SIGHUP sent #{sent} while starting"
+            assert time.monotonic() < deadline, "never became ready"
+            time.sleep(0.1)
+            proc.send_signal(signal.SIGHUP)
+            sent += 1
+            with contextlib.suppress(httpx.TransportError):
+                ready = httpx.get(f"{url}/readyz", timeout=2).status_code == 200
+        assert httpx.get(f"{url}/cameras/scene").status_code == 200
+        time.sleep(0.5)
+        assert proc.poll() is None
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+        reader.join(timeout=10)
+    log = "".join(lines)
+    assert proc.returncode in (0, -signal.SIGTERM), log
+    # The hangups were not lost: the calibrations folder was read again.
+    assert "cameras reloaded" in log, log
+    assert sent > 2
