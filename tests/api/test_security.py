@@ -21,6 +21,7 @@ from websockets.sync.client import connect
 from websockets.typing import Origin
 
 from app.api.app import create_app
+from app.api.guard import is_own_origin
 from app.calibration.store import save_profile
 from app.core.config import Settings
 from app.detection.detector import Detector
@@ -117,10 +118,10 @@ EVIL = "http://evil.example"
 
 def _start(client: TestClient, **headers: str) -> int:
     """Start a calibration of the scene camera as a page would; the status."""
-    r = client.post("/cameras/scene/calibration", headers=headers)
-    if r.status_code == 201:
+    status: int = client.post("/cameras/scene/calibration", headers=headers).status_code
+    if status == 201:
         assert client.delete("/cameras/scene/calibration").status_code == 200
-    return r.status_code
+    return status
 
 
 @pytest.mark.parametrize("headers", [
@@ -207,3 +208,21 @@ def test_tracks_csv_file_name_survives_quotes_line_breaks_and_unicode(
     # RFC 6266 / RFC 8187: the exact name, percent-encoded UTF-8, for clients that read it.
     assert extended.startswith("filename*=UTF-8''")
     assert unquote(extended.removeprefix("filename*=UTF-8''")) == f"{stem}-tracks.csv"
+
+
+@pytest.mark.parametrize(("origin", "hosts", "own"), [
+    ("http://mohe.local", ["mohe.local:80"], True),
+    ("https://mohe.local", ["mohe.local"], True),
+    ("http://[::1]:8000", ["[::1]:8000"], True),
+    ("http://MOHE.local:8000", ["mohe.local:8000"], True),
+    ("http://mohe.local:8001", ["mohe.local:8000"], False),
+    ("https://mohe.local", ["mohe.local:80"], False),
+    ("http://mohe.local.evil.example", ["mohe.local"], False),
+    ("http://mohe.local:99999", ["mohe.local:99999"], False),  # not a port: never own
+    ("null", ["null"], False),
+    ("mohe.local", ["mohe.local"], False),
+])
+def test_own_origin_compares_host_and_port_with_default_ports(
+    origin: str, hosts: list[str], own: bool,
+) -> None:
+    assert is_own_origin(origin, hosts) is own
