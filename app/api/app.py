@@ -15,13 +15,14 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import __version__
-from app.api.guard import GuardMiddleware
+from app.api.guard import GuardMiddleware, error_json
 from app.api.latest_frames import LatestFrames
-from app.api.live import Live, build_live, watch_sighup
+from app.api.live import Live, build_live, reload, watch_sighup
 from app.api.live import close as close_live
-from app.api.observe import ObserveMiddleware
+from app.api.observe import ObserveMiddleware, printable
 from app.api.routes import (
     calibration,
     cameras,
@@ -38,6 +39,7 @@ from app.api.tickets import TicketBook
 from app.calibration.session import CalibrationSessions
 from app.core.config import Settings, get_settings
 from app.core.errors import MoheError, error_body, validation_detail
+from app.core.hangup import hold_hangups, holding_hangups, take_hangup
 from app.core.memory import TRIMMER
 from app.core.metrics import Metrics
 from app.pipeline.service import DetectorLoader, MeasureService, load_detector
@@ -70,16 +72,65 @@ def _report_warm_up(url: str, future: asyncio.Future[None]) -> None:
         log.info("mohe ready at %s (API docs at %s/docs)", url, url)
 
 
-async def _start_sources(warming: asyncio.Future[None], live: Live) -> None:
-    """Pulled sources start once the detectors are warm (a failed warm-up starts none)."""
+async def _start_sources(
+    warming: asyncio.Future[None], live: Live, service: MeasureService
+) -> None:
+    """Pulled sources start once the detectors are warm (a failed warm-up starts none). A
+    SIGHUP that came while the service started is applied now: the folder is read again."""
     try:
         await warming
     except Exception:
         return  # _report_warm_up has said why
     try:
-        await live.supervisor.sync()
+        if take_hangup():
+            log.info("SIGHUP received while starting: reading the calibrations folder again")
+            await reload(live, service)
+        else:
+            await live.supervisor.sync()
     except Exception:
         log.exception("starting the pulled sources failed")
+
+
+class UnhandledErrors:
+    """An error no route handled: logged and answered with the JSON 500, not re-raised.
+
+    Innermost of the app's middleware, so the request id, metrics and access log see the
+    500. uvicorn closes any connection whose app raised, even after a complete answer, so
+    an error that reached it would cost a keep-alive client its next request; only an
+    answer already half sent (a stream) still ends the connection, the one way to end it.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = finished = False
+
+        async def watched(message: Message) -> None:
+            nonlocal started, finished
+            if message["type"] == "http.response.start":
+                started = True
+            elif message["type"] == "http.response.body" and not message.get("more_body"):
+                finished = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, watched)
+        except Exception as exc:
+            if started and not finished:
+                raise
+            log.exception("unhandled error on %s %s", scope["method"], printable(scope["path"]))
+            if finished:
+                return  # after the answer (a background task): nothing more to send
+            body = error_json("internal_error", f"{type(exc).__name__} (see the server log)")
+            await send({"type": "http.response.start", "status": 500, "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(body)).encode()),
+            ]})
+            await send({"type": "http.response.body", "body": body})
 
 
 def _error(status: int, code: str, detail: str) -> JSONResponse:
@@ -134,14 +185,16 @@ def create_app(
         warming.add_done_callback(functools.partial(_report_warm_up, url))
         TRIMMER.enabled = settings.malloc_trim and TRIMMER.supported
         trimming = asyncio.create_task(TRIMMER.run())  # RSS back to the OS after peaks
-        sources = asyncio.create_task(_start_sources(warming, live))
-        watch_sighup(live, service)
+        sources = asyncio.create_task(_start_sources(warming, live, service))
+        watch_sighup(live, service)  # from here on SIGHUP reloads (app.core.hangup before)
         try:
             yield
         finally:
             trimming.cancel()
             sources.cancel()
             await close_live(live)
+            if holding_hangups():
+                hold_hangups()  # a SIGHUP while shutting down must not cut the shutdown short
             service.close()
 
     app = FastAPI(
@@ -152,6 +205,7 @@ def create_app(
         docs_url=None,
     )
     _offline_docs(app)
+    app.add_middleware(UnhandledErrors)  # innermost: added first
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware, allow_origins=settings.cors_origins,
