@@ -83,7 +83,7 @@ class SourceStatus(BaseModel):
     """A pulled source's state (app.sources.worker); the URL's password is masked."""
 
     url: str
-    state: Literal["connecting", "live", "reconnecting", "stopped", "error"]
+    state: Literal["connecting", "live", "behind", "reconnecting", "stopped", "error"]
     reason: str | None = None
     fps_target: float | None = None
     frames_read: int = 0
@@ -92,6 +92,8 @@ class SourceStatus(BaseModel):
     last_frame_time: float | None = Field(None, description="epoch seconds")
     reconnects: int = 0
     retry_in_s: float | None = None
+    fps_achieved: float | None = Field(None, description="frames measured per second, last 10 s")
+    frames_refused: int = Field(0, description="frames refused by a limit (source stopped)")
 
 
 class CameraSummary(BaseModel):

@@ -41,7 +41,7 @@ class Live:
     reloading: asyncio.Lock = field(default_factory=asyncio.Lock)
 
 
-_STATES = ("connecting", "live", "reconnecting", "stopped", "error")
+_STATES = ("connecting", "live", "behind", "reconnecting", "stopped", "error")
 
 
 class LiveCollector:
@@ -60,11 +60,13 @@ class LiveCollector:
                                          "pulled source", labels=["camera"])
         for worker in self.live.supervisor.manager.workers():
             status = worker.status
+            shown = status.as_dict()["state"]
             for name in _STATES:
-                state.add_metric([worker.camera_id, name], float(status.state == name))
+                state.add_metric([worker.camera_id, name], float(shown == name))
             for outcome, count in (("read", status.frames_read),
                                    ("measured", status.frames_measured),
-                                   ("skipped", status.frames_skipped)):
+                                   ("skipped", status.frames_skipped),
+                                   ("refused", status.frames_refused)):
                 frames.add_metric([worker.camera_id, outcome], count)
             reconnects.add_metric([worker.camera_id], status.reconnects)
         dropped = CounterMetricFamily("mohe_events_dropped", "Events dropped for consumers "
@@ -86,7 +88,7 @@ def build_live(service: MeasureService, settings: Settings) -> Live:
     service.tracker_factory = recorder.tracking(plain_trackers)
     manager = SourceManager(
         backend=settings.source_backend, timeout_s=settings.source_timeout_s,
-        backoff=Backoff(max_s=settings.source_retry_max_s),
+        backoff=Backoff(max_s=settings.source_retry_max_s), max_sources=settings.max_sources,
     )
     mqtt = None
     if settings.mqtt_url:

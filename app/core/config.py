@@ -90,6 +90,10 @@ class Settings(BaseSettings):
     source_backend: Literal["opencv", "pyav"] = "opencv"
     source_timeout_s: float = Field(5.0, gt=0, le=120, description="source open/read timeout")
     source_retry_max_s: float = Field(30.0, gt=0, description="longest reconnect backoff")
+    max_sources: int = Field(
+        16, ge=0, le=1024, description="pulled sources running at once; cameras beyond wait "
+        "with their source in state error (0: no pulled sources)"
+    )
     events_queue: int = Field(256, ge=1, description="events a consumer may fall behind by")
     track_history: int = Field(200, ge=1, description="ended tracks kept per camera")
     mqtt_url: str | None = Field(None, description="mqtt://[user:password@]host[:port]")

@@ -20,7 +20,6 @@ Everything that measures goes through `MeasureService`: the HTTP routes, ``/stre
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import functools
 import logging
@@ -41,6 +40,7 @@ from app.calibration.store import load_profile
 from app.core.config import Settings
 from app.core.errors import (
     CameraUnavailable,
+    ImageError,
     InferenceFailed,
     InvalidOption,
     NotReady,
@@ -70,6 +70,7 @@ from app.pipeline.estimate import (
 from app.pipeline.keypoints import apply_keypoints, people_to_pose
 from app.pipeline.options import EstimateOptions
 from app.pipeline.report import result_to_dict
+from app.pipeline.schedule import FrameScheduler, Origin
 
 if TYPE_CHECKING:
     from app.detection.detector import InferenceOutputs
@@ -300,8 +301,9 @@ class MeasureService:
             max_workers=settings.inference_workers, thread_name_prefix="mohe-infer"
         )
         #: Frames decoded or in the detector at once (inference workers + 1): bounds the
-        #: decoded pixels held in memory whatever the number of requests and streams.
-        self.admission = asyncio.Semaphore(settings.inference_workers + 1)
+        #: decoded pixels held in memory whatever the number of requests, streams and
+        #: sources. Client frames go first; pulled source frames hold at most all but one.
+        self.admission = FrameScheduler(settings.inference_workers + 1)
         #: Decoded pixels in flight, at most MOHE_MAX_PIXELS: one 50 MP frame at a time.
         self.pixels = PixelBudget(settings.max_pixels)
         self.limits = FrameLimits(
@@ -565,6 +567,7 @@ class MeasureService:
         tracker: TrackerLike | None = None,
         annotate: bool = False,
         tiles: bool = False,
+        origin: Origin = "client",
     ) -> Measured:
         """The service's path for encoded bytes (or a decoded BGR frame, from a pulled
         source): admitted from the header (`admit`), then in three hops: decoding and the
@@ -576,11 +579,13 @@ class MeasureService:
         people re-measured on a worker thread). Each hop runs to completion even when the caller is
         cancelled (a client gone), so the slot and the pixel budget are held as long as the
         frame's pixels exist. ``tiles`` draws the detector's high-resolution inputs when
-        annotating."""
+        annotating. ``origin`` says who waits for the frame: a ``client`` (a request, a
+        stream) is admitted before the ``source`` frames waiting (`FrameScheduler`)."""
         self.check(entry, options)
         reduce_to = None
         if isinstance(data, np.ndarray):
-            pixels = int(data.shape[0] * data.shape[1])  # a pulled source's decoded frame
+            self.admit_frame(data, entry, options)  # a pulled source's decoded frame
+            pixels = int(data.shape[0] * data.shape[1])
         else:
             header, reduce_to = self._admit_bytes(data, entry, options, annotate=annotate)
             pixels = header.width * header.height
@@ -602,7 +607,8 @@ class MeasureService:
             return self._finish(entry, result, start, tracker=tracker, annotate=annotate,
                                 tiles=tiles)
 
-        async with self.pixels.hold(pixels), self.admission, self._admitted_frame():
+        async with self.admission.slot(origin), self.pixels.hold(pixels), \
+                self._admitted_frame():
             start = time.perf_counter()
             job = await run_to_completion(None, prepare)
             try:
@@ -634,6 +640,17 @@ class MeasureService:
         except PayloadTooLarge as exc:
             self.metrics.limit_refusals.labels(exc.code).inc()
             raise
+
+    def admit_frame(
+        self, bgr: npt.NDArray[np.uint8], entry: CameraEntry, options: EstimateOptions
+    ) -> None:
+        """`admit` for a frame already decoded (a pulled source's): the same limits as an
+        upload of that size, from its shape alone. (`run`, the CLI's and eval's path,
+        measures the arrays its operator gives it as they are.)"""
+        if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
+            raise ImageError(f"a frame must be BGR (H, W, 3) uint8, got {bgr.dtype} "
+                             f"{tuple(bgr.shape)}")
+        self.admit(ImageHeader("frame", int(bgr.shape[1]), int(bgr.shape[0])), entry, options)
 
     def _decode(
         self, image: bytes | npt.NDArray[np.uint8], reduce_to: tuple[int, int] | None = None

@@ -4,7 +4,11 @@
 whose profile names a ``source`` gets one (restarted when the source changes), a camera
 removed or without a source has its source stopped. Each source frame goes through
 `MeasureService.run_async` with the camera's current entry (so a reloaded profile applies
-at the next frame) and one tracker per source, exactly as a ``/stream`` frame does.
+at the next frame) and one tracker per source, exactly as a ``/stream`` frame does, except
+that a client's frame is admitted first (``origin="source"``). A source frame is admitted
+as an upload of its size would be (MOHE_MAX_PIXELS, MOHE_MAX_WORK_MPX, the camera's aspect
+ratio): a refused one stops its source in ``error`` with the reason, before any detector
+work. At most MOHE_MAX_SOURCES sources run; the cameras beyond wait in ``error``.
 """
 
 from __future__ import annotations
@@ -13,11 +17,12 @@ import functools
 import logging
 from collections.abc import Callable
 
+from app.core.errors import MoheError
 from app.events.recorder import EventRecorder
 from app.geometry.profile import CameraProfile
 from app.pipeline.options import EstimateOptions
 from app.pipeline.service import MeasureService, TrackerLike
-from app.sources.manager import Measure, SourceConfig, SourceManager
+from app.sources.manager import Measure, SourceConfig, SourceManager, SourceRefused
 from app.sources.url import file_path, mask_url, source_kind
 from app.sources.worker import SourceFrame
 
@@ -59,7 +64,7 @@ class SourceSupervisor:
         for camera_id in [c for c in list(self.service.cameras) if c not in wanted]:
             if camera_id in self.manager:
                 await self.manager.stop(camera_id)
-        for camera_id in self.running():
+        for camera_id in self.running() + self.manager.waiting():
             if camera_id not in self.service.cameras:
                 await self.manager.stop(camera_id)
                 self.recorder.forget(camera_id)
@@ -69,6 +74,9 @@ class SourceSupervisor:
                 continue
             if current is not None:
                 await self.manager.stop(camera_id)
+            if not self.manager.has_room():
+                self.manager.refuse(camera_id, config)
+                continue
             log.info("camera %s: pulling %s%s", camera_id, mask_url(config.url),
                      f" at up to {config.fps:g} fps" if config.fps else "")
             on_stop = functools.partial(self.recorder.end_stream, camera_id, SOURCE_STREAM)
@@ -89,7 +97,13 @@ class SourceSupervisor:
             current = service.cameras.get(camera_id)
             if current is None or current.profile is None:
                 return
-            await service.run_async(frame.bgr, current, options, tracker=tracker)
+            try:
+                service.admit_frame(frame.bgr, current, options)
+            except MoheError as exc:
+                height, width = frame.bgr.shape[:2]
+                raise SourceRefused(f"frame {width}x{height} refused: {exc.detail}") from None
+            await service.run_async(frame.bgr, current, options, tracker=tracker,
+                                    origin="source")
 
         return measure
 

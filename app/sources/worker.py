@@ -10,7 +10,13 @@ States (`SourceStatus.state`):
 * ``error`` — the source could not be opened (``reason`` says why); retried with the same
   backoff, except for a URL that can never work (an unsupported scheme, ``retry_in_s`` null);
 * ``stopped`` — the worker was stopped (camera removed, service shutting down), or a file
-  without ``loop`` reached its end.
+  without ``loop`` reached its end;
+* ``behind`` — live, but the service measures fewer frames than ``fps_target`` asks
+  (``fps_achieved`` says how many): the newest frame is measured, none is queued.
+
+A source whose frames the service refuses (`SourceWorker.refuse`: over MOHE_MAX_PIXELS or
+MOHE_MAX_WORK_MPX, another aspect ratio than its camera's) stops reading and stays in
+``error`` with the reason, not retried: a changed profile or source starts it again.
 
 Latest frame wins: the reader decodes (`Capture.grab`) every frame so that a live stream
 never lags in its buffers, and converts (`Capture.retrieve`) only a frame the consumer is
@@ -35,7 +41,7 @@ from app.sources.url import mask_url, source_kind
 
 log = logging.getLogger("mohe.sources")
 
-SourceState = Literal["connecting", "live", "reconnecting", "stopped", "error"]
+SourceState = Literal["connecting", "live", "reconnecting", "stopped", "error", "behind"]
 #: Played when a file does not say its frame rate.
 _FALLBACK_FILE_FPS = 25.0
 
@@ -77,9 +83,16 @@ class SourceStatus:
     last_frame_time: float | None = None
     reconnects: int = 0
     retry_in_s: float | None = None
+    fps_achieved: float | None = None
+    frames_refused: int = 0
+    #: Set by the measuring side: a ``live`` source shows as ``behind``.
+    behind: bool = False
 
     def as_dict(self) -> dict[str, object]:
-        return dict(vars(self))
+        out = dict(vars(self))
+        if out.pop("behind") and out["state"] == "live":
+            out["state"] = "behind"
+        return out
 
 
 class FrameSlot:
@@ -191,6 +204,15 @@ class SourceWorker:
     def count_measured(self) -> None:
         """The consumer measured a frame it took."""
         self.status.frames_measured += 1
+
+    def refuse(self, reason: str) -> None:
+        """The service refused a frame of this source: stop reading (the thread ends and
+        the decoder is freed), state ``error`` with ``reason``, not retried."""
+        self.status.frames_refused += 1
+        self._stop.set()
+        self.status.retry_in_s = None
+        self._set("error", reason)
+        self.slot.deliver(None)
 
     def _set(self, state: SourceState, reason: str | None = None) -> None:
         if state != self.status.state:

@@ -1,0 +1,128 @@
+"""Who gets the next admission slot: client requests before pulled source frames.
+
+The service admits a bounded number of frames at once (decoding or in the detector). Two
+kinds of frame compete for those slots:
+
+* ``client`` — an ``/estimate`` request or a ``/stream`` frame, someone waiting for it;
+* ``source`` — a frame a pulled source (a camera the service reads itself) measures; each
+  source has at most one frame waiting or admitted at a time (its pull loop measures one
+  frame, then asks its camera for the newest one).
+
+`FrameScheduler` serves waiting clients first, so a client request is admitted before any
+source frame queued ahead of it, and waits at most for the frames already admitted. Two
+bounds keep both kinds going:
+
+* source frames hold at most ``source_slots`` slots at once (fewer than the slots): a
+  client arriving while every source is busy finds a slot free, or one held by another
+  client;
+* after ``client_burst`` clients in a row admitted while a source frame waited, the next
+  slot goes to the oldest waiting source frame: a flood of client frames slows the sources
+  (they report ``behind``) but never stops them. A client thus waits behind at most one
+  source frame admitted out of turn, never behind one frame per source.
+
+Waiters of one kind are served in arrival order. Everything here runs on the event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections import deque
+from collections.abc import AsyncIterator
+from typing import Literal
+
+Origin = Literal["client", "source"]
+
+
+class FrameScheduler:
+    """``slots`` frames admitted at once, of which at most ``source_slots`` from sources.
+
+    ``client_burst``: clients admitted in a row, while a source frame waits, before that
+    source frame gets the next slot.
+    """
+
+    def __init__(self, slots: int, source_slots: int | None = None, *,
+                 client_burst: int = 4) -> None:
+        if slots < 1:
+            raise ValueError(f"slots must be at least 1, got {slots}")
+        self.slots = slots
+        self.source_slots = max(1, min(slots, source_slots if source_slots is not None
+                                       else slots - 1))
+        self.client_burst = max(1, client_burst)
+        self.admitted: dict[Origin, int] = {"client": 0, "source": 0}
+        #: Admissions in order (``client`` / ``source``), the last 256: what tests look at.
+        self.history: deque[Origin] = deque(maxlen=256)
+        self._waiting: dict[Origin, deque[asyncio.Future[None]]] = {
+            "client": deque(), "source": deque(),
+        }
+        self._clients_in_row = 0
+
+    def waiting(self, origin: Origin) -> int:
+        """Frames of ``origin`` waiting for a slot."""
+        return sum(not f.done() for f in self._waiting[origin])
+
+    @contextlib.asynccontextmanager
+    async def slot(self, origin: Origin) -> AsyncIterator[None]:
+        """Hold one admission slot for a frame of ``origin`` (waiting for it if need be)."""
+        await self._acquire(origin)
+        try:
+            yield
+        finally:
+            self._release(origin)
+
+    def _free(self, origin: Origin) -> bool:
+        if sum(self.admitted.values()) >= self.slots:
+            return False
+        return origin == "client" or self.admitted["source"] < self.source_slots
+
+    async def _acquire(self, origin: Origin) -> None:
+        queue = self._waiting[origin]
+        if not any(not f.done() for f in self._waiting["client"]) and not queue \
+                and self._free(origin):
+            self._admit(origin)
+            return
+        future: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        queue.append(future)
+        self._grant()
+        try:
+            await future
+        except asyncio.CancelledError:
+            if future.done() and not future.cancelled():
+                self._release(origin)  # granted as the caller went away: pass it on
+            else:
+                with contextlib.suppress(ValueError):
+                    queue.remove(future)
+                self._grant()
+            raise
+
+    def _admit(self, origin: Origin) -> None:
+        self.admitted[origin] += 1
+        self.history.append(origin)
+
+    def _release(self, origin: Origin) -> None:
+        self.admitted[origin] -= 1
+        self._grant()
+
+    def _next(self) -> Origin | None:
+        """Which kind the next free slot goes to, None when no waiter can have one now."""
+        clients, sources = self._waiting["client"], self._waiting["source"]
+        for queue in (clients, sources):
+            while queue and queue[0].done():
+                queue.popleft()  # cancelled while waiting
+        source_ok = bool(sources) and self._free("source")
+        if clients and self._free("client"):
+            if source_ok and self._clients_in_row >= self.client_burst:
+                return "source"
+            return "client"
+        return "source" if source_ok else None
+
+    def _grant(self) -> None:
+        while (origin := self._next()) is not None:
+            future = self._waiting[origin].popleft()
+            if origin == "client":
+                # Only clients admitted while a source frame waits count towards its turn.
+                self._clients_in_row = self._clients_in_row + 1 if self._waiting["source"] else 0
+            else:
+                self._clients_in_row = 0
+            self._admit(origin)
+            future.set_result(None)
