@@ -17,6 +17,13 @@ and the end of the recovery. Bars (exit status 1 when one is missed): the server
 ``after`` p50 at most 2x the idle p50; RSS growth under 500 MB and back within 100 MB; no
 frame answered 200 with heights that differ from the untagged frame's (EXIF attack).
 
+Pulled sources (``looping_sources``, ``oversize_source``, ``native_source``): cameras PUT
+with a ``source`` pulling a loopback MJPEG camera, DELETEd at the attack's end (the RSS
+"after" is after the DELETEs): 24 cameras at 2 fps each (MOHE_MAX_SOURCES, 16 by default,
+leaves 8 in ``error``), 4 cameras of 16000x9000 frames (over MOHE_MAX_PIXELS), 4 of
+7680x4320 frames in native mode (over MOHE_MAX_WORK_MPX). The outcomes are the PUT
+statuses and each source's state at the window's end.
+
 Only loopback traffic; every loop ends with its attack window.
 """
 
@@ -28,6 +35,7 @@ import json
 import resource
 import socket
 import struct
+import sys
 import threading
 import time
 from collections import Counter
@@ -39,8 +47,11 @@ import cv2
 import httpx
 import numpy as np
 
-from bench._common import Server, percentiles_ms, print_table, serve, write_json
+from bench._common import REPO, Server, percentiles_ms, print_table, serve, write_json
 from bench._frames import bench_profile, encode_jpeg, render_frame
+
+sys.path.insert(0, str(REPO / "tests"))
+from mjpeg import MjpegServer  # the tests' loopback MJPEG camera
 
 KEY = "bench-abuse-key-0123456789"
 AUTH = {"X-API-Key": KEY}
@@ -95,6 +106,8 @@ class Context:
     host: str
     port: int
     frames: dict[str, bytes]
+    #: MJPEG camera URLs the source attacks pull: ``normal``, ``huge``, ``native``.
+    cameras: dict[str, str] = field(default_factory=dict)
     outcomes: Counter[str] = field(default_factory=Counter)
     lock: threading.Lock = field(default_factory=threading.Lock)
     heights_changed: int = 0
@@ -297,6 +310,46 @@ def huge_header(ctx: Context, stop: threading.Event, source: str) -> None:
             ctx.count(type(exc).__name__)
 
 
+def _pull(ctx: Context, stop: threading.Event, source: str, camera: str, count: int,
+          fps: float, input_mode: str | None = None) -> None:
+    """PUT ``count`` cameras pulling ``ctx.cameras[camera]`` at ``fps``; DELETE them at the
+    window's end, after tallying their sources' states."""
+    transport = httpx.HTTPTransport(local_address=source)
+    profile = bench_profile().model_dump(mode="json", exclude_none=True)
+    ids = [f"pull-{camera}-{k}" for k in range(count)]
+    with httpx.Client(base_url=ctx.url, headers=AUTH, timeout=60, transport=transport) as http:
+        try:
+            for k, camera_id in enumerate(ids):
+                body = dict(profile, id=camera_id,
+                            source={"url": f"{ctx.cameras[camera]}?k={k}", "fps": fps})
+                if input_mode is not None:
+                    body["detector"] = {"input_mode": input_mode}
+                ctx.count(f"PUT {http.put(f'/cameras/{camera_id}', json=body).status_code}")
+            stop.wait()
+            for camera_id in ids:
+                status = http.get(f"/cameras/{camera_id}").json().get("source") or {}
+                ctx.count(f"source {status.get('state')}")
+        finally:
+            for camera_id in ids:
+                with contextlib.suppress(httpx.HTTPError):
+                    http.delete(f"/cameras/{camera_id}")
+
+
+def looping_sources(ctx: Context, stop: threading.Event, source: str) -> None:
+    """24 cameras pulling a 1280x720 MJPEG camera at 2 fps each: /estimate once took 34 s."""
+    _pull(ctx, stop, source, "normal", 24, 2.0)
+
+
+def oversize_source(ctx: Context, stop: threading.Event, source: str) -> None:
+    """4 cameras of 16000x9000 MJPEG frames, which /estimate refuses with 413."""
+    _pull(ctx, stop, source, "huge", 4, 1.0)
+
+
+def native_source(ctx: Context, stop: threading.Event, source: str) -> None:
+    """4 cameras of 7680x4320 frames in native mode: one detector run once took 85 s."""
+    _pull(ctx, stop, source, "native", 4, 1.0, input_mode="native")
+
+
 @dataclass(frozen=True)
 class Attack:
     name: str
@@ -316,6 +369,9 @@ ATTACKS = [
     Attack("half_open", half_open, 4),
     Attack("slow_body", slow_body, 2),
     Attack("huge_header", huge_header, 2),
+    Attack("looping_sources", looping_sources, 1),
+    Attack("oversize_source", oversize_source, 1),
+    Attack("native_source", native_source, 1),
 ]
 
 
@@ -432,13 +488,30 @@ def main(argv: list[str] | None = None) -> int:
     frames = {"valid": valid, "wide": blank_png(240_000, 40), "huge": blank_png(9424, 5301)}
 
     rows: list[dict[str, Any]] = []
+    source_frames = {"normal": encode_jpeg(render_frame(profile)),
+                     "huge": encode_jpeg(np.zeros((9000, 16000, 3), np.uint8)),
+                     "native": encode_jpeg(np.zeros((4320, 7680, 3), np.uint8))}
+    with contextlib.ExitStack() as stack:
+        cameras = {name: stack.enter_context(MjpegServer([jpeg], fps=2.0)).url
+                   for name, jpeg in source_frames.items()}
+        rows = _run(profile, frames, cameras, attacks, seconds, args.recovery)
+    return _report(rows, seconds)
+
+
+_IDLE: dict[str, Any] = {}
+
+
+def _run(profile: Any, frames: dict[str, bytes], cameras: dict[str, str],
+         attacks: list[Attack], seconds: float, recovery_s: float) -> list[dict[str, Any]]:
+    """Start the server and the normal client, run each attack; the table's rows."""
+    rows: list[dict[str, Any]] = []
     with serve(profile, threads=None, workers=None, extra_env={"MOHE_API_KEY": KEY}) as server:
         url = server.url
         port = int(url.rsplit(":", 1)[1])
-        ctx = Context(url, "127.0.0.1", port, frames)
+        ctx = Context(url, "127.0.0.1", port, frames, cameras)
         timeline = Timeline()
         stop = threading.Event()
-        watchers = watch(url, valid, timeline, stop)
+        watchers = watch(url, frames["valid"], timeline, stop)
         time.sleep(seconds)  # idle baseline
         now = time.monotonic()
         idle_h = percentiles_ms(timeline.window("health", now - seconds, now), (50, 99))
@@ -446,14 +519,20 @@ def main(argv: list[str] | None = None) -> int:
         idle_rss = server.rss.now_mib()
         for attack in attacks:
             print(f"  {attack.name} ...", flush=True)
-            rows.append(run_attack(server, ctx, attack, seconds, args.recovery, timeline,
+            rows.append(run_attack(server, ctx, attack, seconds, recovery_s, timeline,
                                    idle_p50))
             if not rows[-1]["alive"]:
                 break
         stop.set()
         for t in watchers:
             t.join(timeout=60)
+    _IDLE.update(healthz=idle_h, estimate_p50=idle_p50, rss=idle_rss)
+    return rows
 
+
+def _report(rows: list[dict[str, Any]], seconds: float) -> int:
+    """Print the tables, write the JSON; 1 when a bar is missed."""
+    idle_h, idle_p50, idle_rss = _IDLE["healthz"], _IDLE["estimate_p50"], _IDLE["rss"]
     print_table(
         f"Idle: /healthz p50 {idle_h['p50']:.1f} ms, p99 {idle_h['p99']:.1f} ms; /estimate "
         f"p50 {idle_p50:.1f} ms; RSS {idle_rss:.0f} MiB ({seconds:g} s per attack)",

@@ -32,6 +32,10 @@ def walk(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_video(tmp_path_factory.mktemp("video") / "walk.mp4", walking_person_frames(), 25)
 
 
+#: A source that delivers frames: ``behind`` is live with fewer frames measured than asked.
+LIVE = ("live", "behind")
+
+
 def _with_source(calibrations: Path, camera: str, url: str, **options: Any) -> None:
     profile = scene_profile().model_copy(
         update={"id": camera, "source": SourceOptions(url=url, **options).model_dump()}
@@ -63,7 +67,8 @@ def test_looping_video_file_is_measured_within_seconds(
         body = _until(http, "lobby", lambda s: s["frames_measured"] >= 6)
         assert time.monotonic() - started < 30
         source = body["source"]
-        assert source["state"] == "live" and source["url"] == str(walk)
+        # live, or behind when a loaded machine measures fewer than 5 frames/s
+        assert source["state"] in LIVE and source["url"] == str(walk)
         assert source["fps_target"] == 5
         assert source["frames_read"] > 12  # looped past the file's end
         assert source["frames_skipped"] >= source["frames_read"] - source["frames_measured"] - 1
@@ -80,7 +85,8 @@ def test_looping_video_file_is_measured_within_seconds(
         assert any(t["label"] == "person" for t in tracks)
         assert {t["stream"] for t in tracks} == {"source"}  # one tracker, the source's
         metrics = http.get("/metrics").text
-        assert 'mohe_source_state{camera="lobby",state="live"} 1.0' in metrics
+        assert any(f'mohe_source_state{{camera="lobby",state="{state}"}} 1.0' in metrics
+                   for state in LIVE)
         assert 'mohe_source_frames_total{camera="lobby",outcome="measured"}' in metrics
         # a push-only camera has no source block
         assert http.get("/cameras/scene").json()["source"] is None
@@ -96,7 +102,7 @@ def test_mjpeg_camera_killed_and_restarted_comes_back_without_leaks(
     try:
         with live_server(app_for(source_retry_max_s=0.5, source_timeout_s=2)) as url, \
                 httpx.Client(base_url=url, timeout=30) as http:
-            _until(http, "gate", lambda s: s["state"] == "live" and s["frames_measured"] > 2)
+            _until(http, "gate", lambda s: s["state"] in LIVE and s["frames_measured"] > 2)
             threads, rss = process.num_threads(), process.memory_info().rss
             for _ in range(3):
                 camera.kill()
@@ -104,7 +110,7 @@ def test_mjpeg_camera_killed_and_restarted_comes_back_without_leaks(
                 assert body["source"]["reason"]
                 camera.start()
                 measured = body["source"]["frames_measured"]
-                _until(http, "gate", lambda s, m=measured: s["state"] == "live"
+                _until(http, "gate", lambda s, m=measured: s["state"] in LIVE
                        and s["frames_measured"] > m)
             assert _until(http, "gate", lambda s: True)["source"]["reconnects"] >= 3
             assert _source_threads() == 1

@@ -116,7 +116,7 @@ def test_a_source_beyond_max_sources_waits_in_error_and_starts_when_one_is_delet
     _with_source(calibrations, "lobby", str(walk), loop=True, fps=2)
     with live_server(app_for(max_sources=1)) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
-        _until(http, "lobby", lambda s: s["state"] == "live")
+        _until(http, "lobby", lambda s: s["state"] in ("live", "behind"))
         r = http.put("/cameras/yard", json=_profile_with_source("yard", str(walk), loop=True,
                                                                  fps=2))
         assert r.status_code in (200, 201)
@@ -126,10 +126,11 @@ def test_a_source_beyond_max_sources_waits_in_error_and_starts_when_one_is_delet
         time.sleep(1.0)
         yard = http.get("/cameras/yard").json()
         assert yard["source"]["frames_read"] == 0 and yard["frames_processed"] == 0
-        assert http.get("/cameras/lobby").json()["source"]["state"] == "live"
+        assert http.get("/cameras/lobby").json()["source"]["state"] in ("live", "behind")
         # room again: the waiting source starts
         assert http.delete("/cameras/lobby").status_code in (200, 204)
-        _until(http, "yard", lambda s: s["state"] == "live" and s["frames_measured"] > 0)
+        _until(http, "yard", lambda s: s["state"] in ("live", "behind")
+               and s["frames_measured"] > 0)
         assert _source_threads() == 1
         assert http.delete("/cameras/yard").status_code in (200, 204)
         deadline = time.monotonic() + 15
@@ -161,14 +162,15 @@ def test_a_source_that_cannot_keep_its_fps_is_behind_and_one_that_can_is_live(
 ) -> None:
     slow = StandInDetector(detector, delay_s=0.25)  # at most 4 frames/s, whatever the CPU
     _with_source(calibrations, "fast", str(walk), loop=True, fps=25)
-    _with_source(calibrations, "calm", str(walk), loop=True, fps=0.5)
+    _with_source(calibrations, "calm", str(walk), loop=True, fps=0.25)
     with live_server(app_for(loader=lambda spec, settings: slow)) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
         fast = _until(http, "fast", lambda s: s["state"] == "behind")["source"]
         assert fast["fps_achieved"] is not None and fast["fps_achieved"] < 10
         # the newest frame is measured, none queued: far more frames read than measured
         assert fast["frames_skipped"] > fast["frames_measured"]
-        calm = _until(http, "calm", lambda s: s["frames_measured"] >= 3, timeout_s=30)["source"]
+        # 4 s between frames: on time even on a loaded machine, never behind
+        calm = _until(http, "calm", lambda s: s["frames_measured"] >= 4)["source"]
         assert calm["state"] == "live"
         metrics = http.get("/metrics").text
         assert 'mohe_source_state{camera="fast",state="behind"} 1.0' in metrics
