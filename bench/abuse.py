@@ -11,11 +11,12 @@ normal client (127.0.0.1, with the key) posts a 640x360 frame of the bench camer
 per-address limits are what stop one client, the overall ones what stop many.
 
 For each attack: /healthz p50/p99 and the normal client's /estimate p50 during the attack,
-its /estimate p50 in the window from attack end + 5 s (``after``), the attack's outcomes
-(statuses / close codes), and the server's RSS at the start, the peak (attack and recovery)
-and the end of the recovery. Bars (exit status 1 when one is missed): the server is alive;
-``after`` p50 at most 2x the idle p50; RSS growth under 500 MB and back within 100 MB; no
-frame answered 200 with heights that differ from the untagged frame's (EXIF attack).
+its /estimate p50 from the end of the attack (and its clean-up) + 5 s (``after``), the
+attack's outcomes (statuses / close codes), and the server's RSS at the start, the peak
+(attack and recovery) and the end of the recovery. Bars (exit status 1 when one is
+missed): the server is alive; ``after`` p50 at most 2x the idle p50; RSS growth under
+500 MB and back within 100 MB; no frame answered 200 with heights that differ from the
+untagged frame's (EXIF attack).
 
 Pulled sources (``looping_sources``, ``oversize_source``, ``native_source``): cameras PUT
 with a ``source`` pulling a loopback MJPEG camera, DELETEd at the attack's end (the RSS
@@ -330,7 +331,7 @@ def _pull(ctx: Context, stop: threading.Event, source: str, camera: str, count: 
                 status = http.get(f"/cameras/{camera_id}").json().get("source") or {}
                 ctx.count(f"source {status.get('state')}")
         finally:
-            for camera_id in ids:
+            for camera_id in reversed(ids):  # the waiting ones first: none starts
                 with contextlib.suppress(httpx.HTTPError):
                     http.delete(f"/cameras/{camera_id}")
 
@@ -447,13 +448,14 @@ def run_attack(server: Server, ctx: Context, attack: Attack, seconds: float,
     end = time.monotonic()
     for t in threads:
         t.join(timeout=30)
-    time.sleep(max(0.0, end + recovery_s + 5.0 - time.monotonic()))
+    # Recovery counts from the attack's end or, when it cleans up (DELETEs), from then.
+    after = max(end, time.monotonic()) + 5.0
+    time.sleep(max(0.0, after + recovery_s - time.monotonic()))
     alive = server.process.is_running() and server.process.status() != "zombie"
     rss_after = server.rss.now_mib() if alive else float("nan")
     during_h = percentiles_ms(timeline.window("health", start, end), (50, 99))
     during_e = percentiles_ms(timeline.window("estimate", start, end), (50,))
-    after_e = percentiles_ms(timeline.window("estimate", end + 5.0, end + 5.0 + recovery_s),
-                             (50,))
+    after_e = percentiles_ms(timeline.window("estimate", after, after + recovery_s), (50,))
     return {
         "attack": attack.name, "alive": alive,
         "healthz_p50_ms": during_h["p50"], "healthz_p99_ms": during_h["p99"],

@@ -14,7 +14,7 @@ bounds keep both kinds going:
 
 * source frames hold at most ``source_slots`` slots at once (fewer than the slots): a
   client arriving while every source is busy finds a slot free, or one held by another
-  client;
+  client, and its detector run shares the cores with fewer source frames;
 * after ``client_burst`` clients in a row admitted while a source frame waited, the next
   slot goes to the oldest waiting source frame: a flood of client frames slows the sources
   (they report ``behind``) but never stops them. A client thus waits behind at most one
@@ -35,7 +35,10 @@ Origin = Literal["client", "source"]
 
 
 class FrameScheduler:
-    """``slots`` frames admitted at once, of which at most ``source_slots`` from sources.
+    """``slots`` frames admitted at once, of which at most ``source_slots`` from sources
+    (default ``slots - 2``, at least one: with the service's inference workers + 1 slots,
+    source frames take at most all workers but one, and a client's frame shares the
+    detector with at most that many source frames).
 
     ``client_burst``: clients admitted in a row, while a source frame waits, before that
     source frame gets the next slot.
@@ -47,7 +50,7 @@ class FrameScheduler:
             raise ValueError(f"slots must be at least 1, got {slots}")
         self.slots = slots
         self.source_slots = max(1, min(slots, source_slots if source_slots is not None
-                                       else slots - 1))
+                                       else slots - 2))
         self.client_burst = max(1, client_burst)
         self.admitted: dict[Origin, int] = {"client": 0, "source": 0}
         #: Admissions in order (``client`` / ``source``), the last 256: what tests look at.

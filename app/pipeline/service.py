@@ -302,7 +302,8 @@ class MeasureService:
         )
         #: Frames decoded or in the detector at once (inference workers + 1): bounds the
         #: decoded pixels held in memory whatever the number of requests, streams and
-        #: sources. Client frames go first; pulled source frames hold at most all but one.
+        #: sources. Client frames go first; pulled source frames hold at most
+        #: max(1, inference workers - 1) of them.
         self.admission = FrameScheduler(settings.inference_workers + 1)
         #: Decoded pixels in flight, at most MOHE_MAX_PIXELS: one 50 MP frame at a time.
         self.pixels = PixelBudget(settings.max_pixels)

@@ -32,6 +32,8 @@ class Capture(Protocol):
     native_fps: float | None
     #: Frames in a file, None for a live source or when the container does not say.
     frame_count: int | None
+    #: (width, height) of the frames as the source declares them on open, None if unknown.
+    frame_size: tuple[int, int] | None
 
     def grab(self) -> float | None:
         """Decode the next frame; its media time in seconds, None at the end or on a loss."""
@@ -70,6 +72,9 @@ class OpenCVCapture:
         self.native_fps = fps if np.isfinite(fps) and 0.5 < fps < 1000 else None
         count = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
         self.frame_count = count if count > 0 else None
+        size = (int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+                int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        self.frame_size = size if min(size) > 0 else None
 
     def grab(self) -> float | None:
         if not self._cap.grab():
@@ -109,6 +114,8 @@ class PyAVCapture:
         rate = stream.average_rate
         self.native_fps = float(rate) if rate else None
         self.frame_count = int(stream.frames) or None
+        size = (int(stream.width or 0), int(stream.height or 0))
+        self.frame_size = size if min(size) > 0 else None
         self._frames: Iterator[Any] = self._container.decode(stream)
         self._frame: Any = None
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from app.core.memory import note_peak
 from app.sources.capture import Backend
 from app.sources.url import mask_url
-from app.sources.worker import Backoff, SourceFrame, SourceStatus, SourceWorker
+from app.sources.worker import AdmitSize, Backoff, SourceFrame, SourceStatus, SourceWorker
 
 log = logging.getLogger("mohe.sources")
 
@@ -176,9 +176,10 @@ class SourceManager:
 
     def start(
         self, camera_id: str, config: SourceConfig, measure: Measure,
-        on_stop: OnStop | None = None,
+        on_stop: OnStop | None = None, admit_size: AdmitSize | None = None,
     ) -> None:
-        """Start pulling ``config`` for ``camera_id`` (on the event loop); one per camera."""
+        """Start pulling ``config`` for ``camera_id`` (on the event loop); one per camera.
+        ``admit_size`` refuses a source by the frame size it declares on open."""
         if camera_id in self._running:
             raise RuntimeError(f"camera {camera_id!r} already has a source running")
         if not self.has_room():
@@ -186,7 +187,7 @@ class SourceManager:
         self._waiting.pop(camera_id, None)
         worker = SourceWorker(
             camera_id, config.url, loop=config.loop, fps=config.fps, backend=self.backend,
-            timeout_s=self.timeout_s, backoff=self.backoff,
+            timeout_s=self.timeout_s, backoff=self.backoff, admit_size=admit_size,
         ).start()
 
         async def run() -> None:

@@ -20,6 +20,7 @@ from collections.abc import Callable
 from app.core.errors import MoheError
 from app.events.recorder import EventRecorder
 from app.geometry.profile import CameraProfile
+from app.pipeline.decode import ImageHeader
 from app.pipeline.options import EstimateOptions
 from app.pipeline.service import MeasureService, TrackerLike
 from app.sources.manager import Measure, SourceConfig, SourceManager, SourceRefused
@@ -80,10 +81,23 @@ class SourceSupervisor:
             log.info("camera %s: pulling %s%s", camera_id, mask_url(config.url),
                      f" at up to {config.fps:g} fps" if config.fps else "")
             on_stop = functools.partial(self.recorder.end_stream, camera_id, SOURCE_STREAM)
-            self.manager.start(camera_id, config, self._measure(camera_id), on_stop=on_stop)
+            self.manager.start(camera_id, config, self._measure(camera_id), on_stop=on_stop,
+                               admit_size=functools.partial(self._admit_size, camera_id))
 
     def running(self) -> list[str]:
         return [w.camera_id for w in self.manager.workers()]
+
+    def _admit_size(self, camera_id: str, width: int, height: int) -> str | None:
+        """Why frames of ``width`` x ``height`` would be refused (None: admitted), checked
+        on the reader thread when the source opens, before any frame is converted."""
+        entry = self.service.cameras.get(camera_id)
+        if entry is None or entry.profile is None:
+            return None
+        try:
+            self.service.admit(ImageHeader("frame", width, height), entry, EstimateOptions())
+        except MoheError as exc:
+            return f"frame {width}x{height} refused: {exc.detail}"
+        return None
 
     def _measure(self, camera_id: str) -> Measure:
         service = self.service

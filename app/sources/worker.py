@@ -30,6 +30,7 @@ import asyncio
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -40,6 +41,9 @@ from app.sources.capture import Backend, Capture, SourceUnavailable, open_captur
 from app.sources.url import mask_url, source_kind
 
 log = logging.getLogger("mohe.sources")
+
+#: Checks a source's declared frame size (width, height) on open: why it is refused, or None.
+AdmitSize = Callable[[int, int], "str | None"]
 
 SourceState = Literal["connecting", "live", "reconnecting", "stopped", "error", "behind"]
 #: Played when a file does not say its frame rate.
@@ -165,6 +169,7 @@ class SourceWorker:
         timeout_s: float = 5.0,
         backoff: Backoff = Backoff(),
         max_failures: int | None = None,
+        admit_size: AdmitSize | None = None,
     ) -> None:
         self.camera_id = camera_id
         self._url = url
@@ -175,6 +180,7 @@ class SourceWorker:
         self._backend = backend
         self._timeout_s = timeout_s
         self._max_failures = max_failures
+        self._admit_size = admit_size
         self._stop = threading.Event()
         self._thread = threading.Thread(
             target=self._run, name=f"mohe-source-{camera_id}", daemon=True
@@ -273,6 +279,11 @@ class SourceWorker:
             return False, str(exc)
         except Exception as exc:  # a decoder library error must not end the worker
             return False, f"cannot open {self.status.url}: {type(exc).__name__}"
+        refused = self._refused_size(capture)
+        if refused is not None:
+            capture.release()
+            self.refuse(refused)  # before any frame is converted or measured
+            return False, refused
         try:
             read_any = self._read(capture)
         except Exception as exc:
@@ -282,6 +293,16 @@ class SourceWorker:
         finally:
             capture.release()
         return read_any, None if read_any else "the source delivered no frame"
+
+    def _refused_size(self, capture: Capture) -> str | None:
+        size = getattr(capture, "frame_size", None)
+        if self._admit_size is None or size is None:
+            return None
+        try:
+            return self._admit_size(*size)
+        except Exception:
+            log.warning("camera %s: the frame size check failed", self.camera_id, exc_info=True)
+            return None
 
     def _read(self, capture: Capture) -> bool:
         """Read until stopped or the source ends; True when any frame was read."""
