@@ -83,7 +83,7 @@ class SourceStatus(BaseModel):
     """A pulled source's state (app.sources.worker); the URL's password is masked."""
 
     url: str
-    state: Literal["connecting", "live", "reconnecting", "stopped", "error"]
+    state: Literal["connecting", "live", "behind", "reconnecting", "stopped", "error"]
     reason: str | None = None
     fps_target: float | None = None
     frames_read: int = 0
@@ -94,6 +94,8 @@ class SourceStatus(BaseModel):
     retry_in_s: float | None = Field(None, description="the backoff before the next attempt")
     retry_at: float | None = Field(None, description="epoch seconds of the next attempt")
     next_retry_in_s: float | None = Field(None, description="seconds left to the next attempt")
+    fps_achieved: float | None = Field(None, description="frames measured per second, last 10 s")
+    frames_refused: int = Field(0, description="frames refused by a limit (source stopped)")
 
 
 class CameraSummary(BaseModel):

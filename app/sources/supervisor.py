@@ -4,7 +4,11 @@
 whose profile names a ``source`` gets one (restarted when the source changes), a camera
 removed or without a source has its source stopped. Each source frame goes through
 `MeasureService.run_async` with the camera's current entry (so a reloaded profile applies
-at the next frame) and one tracker per source, exactly as a ``/stream`` frame does.
+at the next frame) and one tracker per source, exactly as a ``/stream`` frame does, except
+that a client's frame is admitted first (``origin="source"``). A source frame is admitted
+as an upload of its size would be (MOHE_MAX_PIXELS, MOHE_MAX_WORK_MPX, the camera's aspect
+ratio): a refused one stops its source in ``error`` with the reason, before any detector
+work. At most MOHE_MAX_SOURCES sources run; the cameras beyond wait in ``error``.
 """
 
 from __future__ import annotations
@@ -13,11 +17,13 @@ import functools
 import logging
 from collections.abc import Callable
 
+from app.core.errors import MoheError
 from app.events.recorder import EventRecorder
 from app.geometry.profile import CameraProfile
+from app.pipeline.decode import ImageHeader
 from app.pipeline.options import EstimateOptions
 from app.pipeline.service import MeasureService, TrackerLike
-from app.sources.manager import Measure, SourceConfig, SourceManager
+from app.sources.manager import Measure, SourceConfig, SourceManager, SourceRefused
 from app.sources.url import file_path, mask_url, source_kind
 from app.sources.worker import SourceFrame
 
@@ -59,7 +65,7 @@ class SourceSupervisor:
         for camera_id in [c for c in list(self.service.cameras) if c not in wanted]:
             if camera_id in self.manager:
                 await self.manager.stop(camera_id)
-        for camera_id in self.running():
+        for camera_id in self.running() + self.manager.waiting():
             if camera_id not in self.service.cameras:
                 await self.manager.stop(camera_id)
                 self.recorder.forget(camera_id)
@@ -69,13 +75,29 @@ class SourceSupervisor:
                 continue
             if current is not None:
                 await self.manager.stop(camera_id)
+            if not self.manager.has_room():
+                self.manager.refuse(camera_id, config)
+                continue
             log.info("camera %s: pulling %s%s", camera_id, mask_url(config.url),
                      f" at up to {config.fps:g} fps" if config.fps else "")
             on_stop = functools.partial(self.recorder.end_stream, camera_id, SOURCE_STREAM)
-            self.manager.start(camera_id, config, self._measure(camera_id), on_stop=on_stop)
+            self.manager.start(camera_id, config, self._measure(camera_id), on_stop=on_stop,
+                               admit_size=functools.partial(self._admit_size, camera_id))
 
     def running(self) -> list[str]:
         return [w.camera_id for w in self.manager.workers()]
+
+    def _admit_size(self, camera_id: str, width: int, height: int) -> str | None:
+        """Why frames of ``width`` x ``height`` would be refused (None: admitted), checked
+        on the reader thread when the source opens, before any frame is converted."""
+        entry = self.service.cameras.get(camera_id)
+        if entry is None or entry.profile is None:
+            return None
+        try:
+            self.service.admit(ImageHeader("frame", width, height), entry, EstimateOptions())
+        except MoheError as exc:
+            return f"frame {width}x{height} refused: {exc.detail}"
+        return None
 
     def _measure(self, camera_id: str) -> Measure:
         service = self.service
@@ -89,7 +111,13 @@ class SourceSupervisor:
             current = service.cameras.get(camera_id)
             if current is None or current.profile is None:
                 return
-            await service.run_async(frame.bgr, current, options, tracker=tracker)
+            try:
+                service.admit_frame(frame.bgr, current, options)
+            except MoheError as exc:
+                height, width = frame.bgr.shape[:2]
+                raise SourceRefused(f"frame {width}x{height} refused: {exc.detail}") from None
+            await service.run_async(frame.bgr, current, options, tracker=tracker,
+                                    origin="source")
 
         return measure
 

@@ -10,7 +10,13 @@ States (`SourceStatus.state`):
 * ``error`` — the source could not be opened (``reason`` says why); retried with the same
   backoff, except for a URL that can never work (an unsupported scheme, ``retry_in_s`` null);
 * ``stopped`` — the worker was stopped (camera removed, service shutting down), or a file
-  without ``loop`` reached its end.
+  without ``loop`` reached its end;
+* ``behind`` — live, but the service measures fewer frames than ``fps_target`` asks
+  (``fps_achieved`` says how many): the newest frame is measured, none is queued.
+
+A source whose frames the service refuses (`SourceWorker.refuse`: over MOHE_MAX_PIXELS or
+MOHE_MAX_WORK_MPX, another aspect ratio than its camera's) stops reading and stays in
+``error`` with the reason, not retried: a changed profile or source starts it again.
 
 Latest frame wins: the reader decodes (`Capture.grab`) every frame so that a live stream
 never lags in its buffers, and converts (`Capture.retrieve`) only a frame the consumer is
@@ -24,6 +30,7 @@ import asyncio
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -35,7 +42,10 @@ from app.sources.url import mask_url, source_kind
 
 log = logging.getLogger("mohe.sources")
 
-SourceState = Literal["connecting", "live", "reconnecting", "stopped", "error"]
+#: Checks a source's declared frame size (width, height) on open: why it is refused, or None.
+AdmitSize = Callable[[int, int], "str | None"]
+
+SourceState = Literal["connecting", "live", "reconnecting", "stopped", "error", "behind"]
 #: Played when a file does not say its frame rate.
 _FALLBACK_FILE_FPS = 25.0
 
@@ -78,14 +88,23 @@ class SourceStatus:
     reconnects: int = 0
     retry_in_s: float | None = None
     retry_at: float | None = None  # epoch seconds of the latest attempt scheduled
+    fps_achieved: float | None = None
+    frames_refused: int = 0
+    #: Set by the measuring side: a ``live`` source shows as ``behind``.
+    behind: bool = False
 
     def as_dict(self) -> dict[str, object]:
-        """The fields, ``retry_at`` only while failing, and ``next_retry_in_s``: seconds
-        left now until the next attempt (0 while it is under way, None: none will come)."""
+        """The fields; ``state`` ``behind`` for a live source measured slower than its fps;
+        ``retry_at`` only while failing, and ``next_retry_in_s``: seconds left now until the
+        next attempt (0 while it is under way, None: none will come)."""
+        out = dict(vars(self))
+        if out.pop("behind") and out["state"] == "live":
+            out["state"] = "behind"
         failing = self.state in ("error", "reconnecting") and self.retry_at is not None
         at = self.retry_at if failing else None
-        left = None if at is None else round(max(0.0, at - time.time()), 1)
-        return {**vars(self), "retry_at": at, "next_retry_in_s": left}
+        out["retry_at"] = at
+        out["next_retry_in_s"] = None if at is None else round(max(0.0, at - time.time()), 1)
+        return out
 
 
 class FrameSlot:
@@ -158,6 +177,7 @@ class SourceWorker:
         timeout_s: float = 5.0,
         backoff: Backoff = Backoff(),
         max_failures: int | None = None,
+        admit_size: AdmitSize | None = None,
     ) -> None:
         self.camera_id = camera_id
         self._url = url
@@ -168,6 +188,7 @@ class SourceWorker:
         self._backend = backend
         self._timeout_s = timeout_s
         self._max_failures = max_failures
+        self._admit_size = admit_size
         self._stop = threading.Event()
         self._thread = threading.Thread(
             target=self._run, name=f"mohe-source-{camera_id}", daemon=True
@@ -197,6 +218,15 @@ class SourceWorker:
     def count_measured(self) -> None:
         """The consumer measured a frame it took."""
         self.status.frames_measured += 1
+
+    def refuse(self, reason: str) -> None:
+        """The service refused a frame of this source: stop reading (the thread ends and
+        the decoder is freed), state ``error`` with ``reason``, not retried."""
+        self.status.frames_refused += 1
+        self._stop.set()
+        self.status.retry_in_s = None
+        self._set("error", reason)
+        self.slot.deliver(None)
 
     def _set(self, state: SourceState, reason: str | None = None) -> None:
         if state != self.status.state:
@@ -258,6 +288,11 @@ class SourceWorker:
             return False, str(exc)
         except Exception as exc:  # a decoder library error must not end the worker
             return False, f"cannot open {self.status.url}: {type(exc).__name__}"
+        refused = self._refused_size(capture)
+        if refused is not None:
+            capture.release()
+            self.refuse(refused)  # before any frame is converted or measured
+            return False, refused
         try:
             read_any = self._read(capture)
         except Exception as exc:
@@ -267,6 +302,16 @@ class SourceWorker:
         finally:
             capture.release()
         return read_any, None if read_any else "the source delivered no frame"
+
+    def _refused_size(self, capture: Capture) -> str | None:
+        size = getattr(capture, "frame_size", None)
+        if self._admit_size is None or size is None:
+            return None
+        try:
+            return self._admit_size(*size)
+        except Exception:
+            log.warning("camera %s: the frame size check failed", self.camera_id, exc_info=True)
+            return None
 
     def _read(self, capture: Capture) -> bool:
         """Read until stopped or the source ends; True when any frame was read."""
