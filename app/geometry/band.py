@@ -17,6 +17,16 @@ times its height. Feet above the horizon, behind the camera or outside the ROI a
 small: nothing of the sky or outside the ROI is tiled (an object whose foot is inside the
 ROI still keeps its upper part, which may reach above the horizon by less than T).
 
+The ROI decides whose feet count, not where heads may be. The rows of the band are the
+ROI-free camera's (`small_object_band` on the geometry without its ROI), raised by
+`reach_heads` until the tallest plausible object standing on any foot of the band keeps its
+head inside; `fit_to_roi` then drops a band no foot of the ROI stands in and narrows its
+columns to the objects standing in the ROI. So an ROI never moves a band edge through the
+body of an object standing inside it: its box, and so its height, stays what it is without
+the ROI (an ROI starting below the horizon used to lower the band's top into the heads of
+people standing well inside it; the coarser whole-frame box then won, beside a
+``duplicate`` torso).
+
 Pure geometry: numpy in, numpy out; the detector that runs the band knows nothing of it.
 """
 
@@ -76,6 +86,104 @@ def small_object_band(
           min(float(width), math.ceil(x1)), min(float(height), math.ceil(y1))]]
     )
     return box.astype(np.int64)
+
+
+def reach_heads(
+    geometry: CameraGeometry,
+    regions: npt.ArrayLike,
+    *,
+    max_height_m: float,
+    step_px: int = SAMPLE_STEP_PX,
+) -> IndexArray:
+    """Regions (K, 4) x0 y0 x1 y1 frame px with each top raised so that an object
+    ``max_height_m`` tall standing on any ground foot inside the region (and inside the
+    ROI) has its head inside the region; clipped to the frame's top.
+
+    Feet are sampled ``step_px`` apart as in `small_object_band`; where no height is
+    measurable (above the horizon, behind the camera, outside the ROI) no object stands.
+    """
+    if not (math.isfinite(max_height_m) and max_height_m > 0):
+        raise ValueError(f"max_height_m must be a positive number of metres, got {max_height_m}")
+    out = np.asarray(regions, dtype=np.int64).reshape(-1, 4).copy()
+    if len(out) == 0:
+        return out
+    feet = _foot_grid(geometry.image_size, step_px)
+    head_v = _head_rows(geometry, feet, max_height_m)
+    standing = np.isfinite(head_v)
+    u, v = feet[:, 0], feet[:, 1]
+    # (K, N) feet inside each region; the highest head among them is the region's top.
+    inside = (
+        (u[None] >= out[:, 0:1]) & (u[None] <= out[:, 2:3])
+        & (v[None] >= out[:, 1:2]) & (v[None] <= out[:, 3:4]) & standing[None]
+    )
+    top = np.where(inside, head_v[None], np.inf).min(axis=1)
+    reached = np.isfinite(top)
+    out[reached, 1] = np.minimum(out[reached, 1], np.maximum(0, np.floor(top[reached] - step_px)))
+    return out
+
+
+def fit_to_roi(
+    geometry: CameraGeometry,
+    regions: npt.ArrayLike,
+    *,
+    max_height_m: float,
+    width_ratio: float = WIDTH_RATIO,
+    step_px: int = SAMPLE_STEP_PX,
+) -> IndexArray:
+    """Regions (K, 4) frame px narrowed to what objects standing in the camera's ROI need.
+
+    A region keeps its rows. Its columns shrink to the feet inside it that stand in the ROI
+    (on the ground ahead), each widened by half the width of an object ``max_height_m``
+    tall standing there and ``width_ratio`` times as wide as tall; a region holding no
+    such foot is dropped. Without an ROI the regions come back unchanged.
+    Returns (K', 4) int64, K' ≤ K.
+    """
+    out = np.asarray(regions, dtype=np.int64).reshape(-1, 4).copy()
+    if geometry.roi is None or len(out) == 0:
+        return out
+    if not (math.isfinite(max_height_m) and max_height_m > 0):
+        raise ValueError(f"max_height_m must be a positive number of metres, got {max_height_m}")
+    feet = _foot_grid(geometry.image_size, step_px)
+    head_v = _head_rows(geometry, feet, max_height_m)  # NaN outside the ROI
+    standing = np.isfinite(head_v)
+    feet, head_v = feet[standing], head_v[standing]
+    u, v = feet[:, 0], feet[:, 1]
+    half_w = 0.5 * width_ratio * (v - head_v) + step_px
+    inside = (
+        (u[None] >= out[:, 0:1]) & (u[None] <= out[:, 2:3])
+        & (v[None] >= out[:, 1:2]) & (v[None] <= out[:, 3:4])
+    )
+    keep = inside.any(axis=1)
+    left = np.where(inside, (u - half_w)[None], np.inf).min(axis=1)
+    right = np.where(inside, (u + half_w)[None], -np.inf).max(axis=1)
+    out[keep, 0] = np.maximum(out[keep, 0], np.floor(left[keep]))
+    out[keep, 2] = np.minimum(out[keep, 2], np.ceil(right[keep]))
+    return out[keep]
+
+
+def _head_rows(geometry: CameraGeometry, feet_px: F64, height_m: float) -> F64:
+    """(N,) image row of the head of an object ``height_m`` tall standing upright at each
+    foot (N, 2) px, by bisection on its box height (a head above the frame reads 0; NaN
+    where no object stands: above the horizon, behind the camera, outside the ROI)."""
+    n = len(feet_px)
+    lo = np.zeros(n)
+    hi = feet_px[:, 1].copy()  # the head at the frame's top row
+
+    def height_at(box_px: F64) -> F64:
+        heads = feet_px - np.column_stack([np.zeros(n), box_px])
+        return estimate_heights_from_points(feet_px, heads, geometry, sigma_px=0.0).height_m
+
+    standing = np.isfinite(height_at(np.full(n, 1.0)))
+    # A head that would lie above the frame: the whole column up to row 0.
+    short = height_at(hi) < height_m
+    for _ in range(12):  # hi - lo under a quarter pixel for frames up to 1000 rows
+        mid = 0.5 * (lo + hi)
+        # NaN (the head ray past where heights are defined) counts as too tall.
+        tall = ~(height_at(mid) < height_m)
+        hi = np.where(tall, mid, hi)
+        lo = np.where(tall, lo, mid)
+    rows = np.where(short, 0.0, feet_px[:, 1] - hi)
+    return np.where(standing, rows, np.nan)
 
 
 def small_feet(

@@ -330,12 +330,13 @@ def camera_regions(
     """(R, 4) int64 frame px: the regions ``guided`` runs at native resolution for a
     width x height frame of this camera (its band; cached per camera and size). Raises
     InvalidOption for a frame whose aspect ratio is not the camera's."""
-    from app.pipeline.guided import MIN_OBJECT_HEIGHT_M, guided_regions
+    from app.pipeline.guided import MIN_OBJECT_HEIGHT_M, guided_regions, tallest_object_m
 
     settings = profile.detector
     min_height = (settings.min_object_height_m if settings else None) or MIN_OBJECT_HEIGHT_M
     try:
         return guided_regions(profile.geometry(), width, height, detector.info.input_size,
-                              min_height, dynamic=detector.info.dynamic_hw)
+                              min_height, dynamic=detector.info.dynamic_hw,
+                              max_height_m=tallest_object_m(profile))
     except ValueError as exc:  # a frame whose aspect ratio is not the camera's
         raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc

@@ -9,19 +9,36 @@ the camera geometry and the profile's minimum object height on the other.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
 from app.detection.detector import RELIABLE_HEIGHT_PX
-from app.geometry.band import small_object_band
+from app.geometry.band import fit_to_roi, reach_heads, small_object_band
 from app.geometry.camera import CameraGeometry
+from app.pipeline.plausibility import rules_for
+
+if TYPE_CHECKING:
+    from app.geometry.profile import CameraProfile
 
 #: The smallest object of interest by default, metres: a child, a crouching adult, a low
 #: car (1.4 m) all stand taller; a profile sets its own (detector.min_object_height_m).
 MIN_OBJECT_HEIGHT_M = 1.0
+
+
+def tallest_object_m(profile: CameraProfile) -> float | None:
+    """The tallest plausible height, metres, of the camera's classes of interest (its
+    plausibility ranges); a profile naming no classes measures everything, and its band
+    reaches for people (the tallest plausible person), not for the rare tall class (an
+    airplane's 25 m would tile the whole frame). None: no class has a range."""
+    ranges = rules_for(profile).ranges_m
+    names = profile.classes if profile.classes is not None else ["person"]
+    highs = [bounds[1] for name in names if (bounds := ranges.get(name)) is not None]
+    return max(highs) if highs else None
 
 
 def reliable_frame_px(width: int, height: int, model_px: int) -> float:
@@ -39,6 +56,7 @@ def guided_regions(
     min_height_m: float,
     *,
     dynamic: bool = True,
+    max_height_m: float | None = None,
 ) -> npt.NDArray[np.int64]:
     """(K, 4) int64 frame px rectangles to run at native resolution for a width x height
     frame of this camera (``geometry`` at the profile's size; K = 0 or 1).
@@ -47,17 +65,29 @@ def guided_regions(
     and is grown down by the reliable size (``grow_below``); a fixed-size model runs
     model-size tiles, and the band is grown to the full tile rows it pays for anyway
     (``fill_tile_rows``).
+    max_height_m: the tallest plausible object of interest, metres; the band's top is
+    raised until such an object standing on any foot of the band has its head inside
+    (``reach_heads``). None: no raise.
+    The rows are those of the camera without its ROI; the ROI drops a band no foot of it
+    stands in and narrows the columns (``fit_to_roi``): it decides whose feet are tiled,
+    never where their heads may be, so an object standing in the ROI measures the same
+    with or without it.
     Cached: ``geometry`` is the profile's compiled geometry, the same object for every frame
     of a camera, so the band is computed once per camera, frame size and model.
     """
     scaled = geometry if (width, height) == geometry.image_size else geometry.scaled_to(
         width, height)
     reliable_px = reliable_frame_px(width, height, model_px)
-    band = small_object_band(scaled, min_height_m=min_height_m, reliable_px=reliable_px)
+    # The rows come from the camera without its ROI; the ROI only narrows them (band.py).
+    free = scaled if scaled.roi is None else dataclasses.replace(scaled, roi=None)
+    band = small_object_band(free, min_height_m=min_height_m, reliable_px=reliable_px)
+    if max_height_m is not None:
+        band = reach_heads(free, band, max_height_m=max_height_m)
     if dynamic:
         regions = grow_below(band, height, reliable_px)
     else:
         regions = fill_tile_rows(band, height, model_px)
+    regions = fit_to_roi(scaled, regions, max_height_m=max_height_m or min_height_m)
     regions.setflags(write=False)  # shared by every frame of the camera
     return regions
 

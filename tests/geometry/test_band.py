@@ -7,7 +7,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.geometry.band import SAMPLE_STEP_PX, WIDTH_RATIO, small_object_band
+from app.geometry.band import (
+    SAMPLE_STEP_PX,
+    WIDTH_RATIO,
+    fit_to_roi,
+    reach_heads,
+    small_object_band,
+)
 from app.geometry.camera import CameraGeometry
 from app.geometry.profile import CameraProfile
 
@@ -72,3 +78,32 @@ def test_camera_looking_down_at_near_ground_needs_no_band() -> None:
 def test_bad_arguments_are_named(kwargs: dict[str, float], name: str) -> None:
     with pytest.raises(ValueError, match=name):
         small_object_band(geometry(), **kwargs)
+
+
+def test_the_top_reaches_the_head_of_a_taller_object_than_the_camera() -> None:
+    # Level camera 1.5 m up: an object h tall with its foot at row v has its head at
+    # cy - (h - 1.5)·(v - cy)/1.5, above the horizon when h > 1.5 m and the higher the
+    # nearer it stands; the region's top must hold the head of its lowest foot row.
+    region = np.array([[0, 400, 1280, 500]])
+    (got,) = reach_heads(geometry(), region, max_height_m=2.3)
+    lowest_foot = 496.0  # the last sampled row inside the region
+    head = CY_PX - (2.3 - CAM_HEIGHT_M) * (lowest_foot - CY_PX) / CAM_HEIGHT_M
+    assert head - 2 * STEP <= got[1] <= head
+    assert got[[0, 2, 3]].tolist() == [0, 1280, 500]
+    # A short object only needs its own few rows above the region's top foot row.
+    (short,) = reach_heads(geometry(), region, max_height_m=0.2)
+    assert 400 - 2 * STEP <= short[1] <= 400
+
+
+def test_the_roi_narrows_the_columns_and_keeps_the_rows() -> None:
+    roi = [[640.0, 360.0], [1280.0, 360.0], [1280.0, 720.0], [640.0, 720.0]]
+    region = np.array([[0, 200, 1280, 600]])
+    (got,) = fit_to_roi(geometry(roi=roi), region, max_height_m=1.0)
+    assert got[1] == 200 and got[3] == 600 and got[2] == 1280
+    # An object at the ROI's left edge keeps its width beside it, no more than the widest
+    # (the nearest foot's) object needs.
+    assert 0 < got[0] < 640
+    # A region no foot of the ROI stands in is dropped; without an ROI nothing changes.
+    far_left = np.array([[0, 400, 300, 600]])
+    assert fit_to_roi(geometry(roi=roi), far_left, max_height_m=1.0).shape == (0, 4)
+    assert fit_to_roi(geometry(), far_left, max_height_m=1.0).tolist() == far_left.tolist()

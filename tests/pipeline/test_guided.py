@@ -2,20 +2,31 @@
 
 from __future__ import annotations
 
+import json
+import math
+from pathlib import Path
+
+import cv2
 import numpy as np
 import pytest
 from scenes import render_person, scene_profile
 
 from app.detection.detector import Detector
+from app.geometry.band import SAMPLE_STEP_PX
+from app.geometry.henet import estimate_heights_from_points
 from app.geometry.profile import CameraProfile
 from app.pipeline.estimate import (
+    camera_regions,
     estimate_frame,
     finish_frame,
     infer_frame,
     prepare_frame,
 )
-from app.pipeline.guided import guided_regions
+from app.pipeline.guided import guided_regions, reliable_frame_px, tallest_object_m
 from app.pipeline.options import EstimateOptions
+from app.pipeline.plausibility import DUPLICATE
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _input_px(detector: Detector, frame: np.ndarray, profile: CameraProfile, mode: str) -> int:
@@ -115,3 +126,53 @@ def test_near_person_reaching_out_of_the_band_is_measured_whole(detector: Detect
     ((_, _, _, band_bottom),) = guided_regions(profile.geometry(), 1280, 720, 416, 1.0).tolist()
     assert result.heights.foot_px[people[0], 1] > band_bottom
     assert result.heights.height_m[people[0]] == pytest.approx(1.75, rel=0.03)
+
+
+def _demo_profile(roi: list[list[float]] | None = None) -> CameraProfile:
+    """The shipped demo camera (examples/frame.jpg is one of its frames), with an ROI."""
+    body = json.loads((ROOT / "calibrations" / "demo.json").read_text(encoding="utf-8"))
+    return CameraProfile.model_validate({**body, "id": "demo", "roi": roi})
+
+
+@pytest.mark.parametrize("roi", [
+    [[0.0, 360.0], [1280.0, 360.0], [1280.0, 720.0], [0.0, 720.0]],  # the lower half
+    [[0.0, 470.0], [1280.0, 470.0], [1280.0, 720.0], [0.0, 720.0]],  # just above the feet
+])
+def test_an_roi_holding_the_feet_leaves_the_height_unchanged(
+    detector: Detector, roi: list[list[float]]
+) -> None:
+    # The ROI decides whose feet count, not where heads may be: the band keeps reaching
+    # the head of the person standing inside it, so their box and height stay the same and
+    # no torso fragment appears beside them.
+    frame = cv2.imread(str(ROOT / "examples" / "frame.jpg"))
+    assert frame is not None
+    plain = estimate_frame(frame, _demo_profile(), detector, EstimateOptions())
+    inside = estimate_frame(frame, _demo_profile(roi), detector, EstimateOptions())
+    best = _person(plain.detections.labels, plain.detections.confidence)
+    assert plain.heights.height_m[best] == pytest.approx(1.75, abs=0.02)
+    measured = np.flatnonzero(np.isfinite(inside.heights.height_m))
+    assert len(measured) == 1
+    assert inside.heights.height_m[measured[0]] == pytest.approx(
+        plain.heights.height_m[best], abs=0.001)
+    assert DUPLICATE not in inside.heights.reason
+
+
+def test_the_band_reaches_the_head_of_the_tallest_plausible_person(detector: Detector) -> None:
+    # A camera 1.5 m up with an ROI starting below the horizon: a person of the tallest
+    # plausible height standing on any small-object foot of the band inside the ROI has
+    # their head inside it (the band's rows below those feet are its growth for accuracy).
+    profile = _demo_profile([[0.0, 400.0], [1280.0, 400.0], [1280.0, 720.0], [0.0, 720.0]])
+    tallest = tallest_object_m(profile)
+    assert tallest == pytest.approx(2.3)
+    ((_, y0, _, y1),) = camera_regions(profile, detector, 1280, 720).tolist()
+    small_bottom = y1 - math.ceil(reliable_frame_px(1280, 720, detector.info.input_size))
+    geometry = profile.geometry()
+    for foot_v in range(400, small_bottom - SAMPLE_STEP_PX, 8):
+        foot = np.array([[640.0, foot_v]])
+        # The head row where this box measures the tallest height: scan up from the foot.
+        for box_px in range(1, foot_v):
+            got = estimate_heights_from_points(foot, foot - [0.0, box_px], geometry,
+                                               sigma_px=0.0).height_m[0]
+            if got >= tallest:
+                break
+        assert y0 <= foot_v - box_px, f"head of a {tallest} m person at row {foot_v} cut"
