@@ -23,9 +23,10 @@ ROI-free camera's (`small_object_band` on the geometry without its ROI), raised 
 head inside; `fit_to_roi` then drops a band no foot of the ROI stands in and narrows its
 columns to the objects standing in the ROI. So an ROI never moves a band edge through the
 body of an object standing inside it: its box, and so its height, stays what it is without
-the ROI (an ROI starting below the horizon used to lower the band's top into the heads of
-people standing well inside it; the coarser whole-frame box then won, beside a
-``duplicate`` torso).
+the ROI. (Rows taken from the ROI's feet alone would put the top of the band of an ROI
+starting below the horizon through the heads of people standing well inside it: their
+native box is cut, and the coarser whole-frame box is measured, beside a ``duplicate``
+torso.)
 
 Pure geometry: numpy in, numpy out; the detector that runs the band knows nothing of it.
 """
