@@ -54,7 +54,6 @@ class VideoJob:
     max_frames: int | None = None
     as_json: bool = False
     tracks_csv: Path | None = None
-    max_missed: int = 5
 
 
 def file_frames(
@@ -99,7 +98,8 @@ class _Run:
         self.job = job
         self.out = out
         self.tracker: TrackerLike = job.service.new_tracker(job.entry)
-        self.log = TrackLog(job.entry.id, "cli", max_missed=job.max_missed)
+        # Tracks end when the tracker forgets them: one track id, one row.
+        self.log = TrackLog.for_tracker(job.entry.id, "cli", self.tracker)
         self.ended: list[TrackRecord] = []
         self.measured = 0
 
@@ -130,7 +130,7 @@ def write_tracks_csv(path: Path, records: list[TrackRecord]) -> None:
     """One row per track (`TRACK_COLUMNS`), by track id."""
     path.parent.mkdir(parents=True, exist_ok=True)
     rows = [r.as_dict() for r in sorted(records, key=lambda r: r.track_id)]
-    path.write_text(tracks_csv(rows), encoding="utf-8")
+    path.write_text(tracks_csv(rows), encoding="utf-8", newline="")
 
 
 def measure_video(target: str, job: VideoJob, out: IO[str] | None = None) -> int:

@@ -26,8 +26,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from app.events.hub import EventHub
-from app.events.tracks import SettleRule, TrackLog, TrackRecord
+from app.events.tracks import SettleRule, TrackLog, TrackRecord, tracker_retention
 from app.pipeline.estimate import FrameResult
+from app.tracking.defaults import DEFAULT_MAX_MISSED
 
 if TYPE_CHECKING:
     from app.geometry.profile import CameraProfile
@@ -56,12 +57,12 @@ class RecordedTracker:
         self.camera = camera
         self.stream = stream
         self._recorder = recorder
-        self._max_missed = int(getattr(inner, "max_missed", 5))
+        self.max_missed = tracker_retention(inner)
         weakref.finalize(self, recorder.end_stream, camera, stream)
 
     def update(self, result: FrameResult) -> FrameResult:
         tracked = self.inner.update(result)
-        self._recorder.track(self.camera, self.stream, tracked, max_missed=self._max_missed)
+        self._recorder.track(self.camera, self.stream, tracked, max_missed=self.max_missed)
         _current.tagged = (id(tracked), self.stream)
         return tracked
 
@@ -120,8 +121,8 @@ class EventRecorder:
             seq = history.seq
         self.hub.publish(_frame_summary(entry.id, stream, seq, now, result, entry.fps_recent()))
 
-    def track(self, camera: str, stream: str, result: FrameResult, *, max_missed: int = 5,
-              time_s: float | None = None) -> None:
+    def track(self, camera: str, stream: str, result: FrameResult, *,
+              max_missed: int = DEFAULT_MAX_MISSED, time_s: float | None = None) -> None:
         """One tracked frame of ``stream``: its track events, ended tracks into history."""
         now = time.time() if time_s is None else time_s
         with self._lock:

@@ -12,7 +12,9 @@ robust to a few bad boxes) and what the per-frame pixel noise alone allows
 A height *settles* once the track has at least ``settle_frames`` measured heights and its σ
 is at most ``settle_sigma_m`` or ``settle_fraction`` of the height, whichever is larger.
 A track *ends* once it has been missing for more frames than the tracker keeps it
-(``max_missed``), or when its stream ends.
+(``max_missed``, read from the tracker by `TrackLog.for_tracker`, so one tracker id is one
+track, never two), or when its stream ends. Objects in no track (track id −1: those the
+plausibility screen rejected) start, continue and end nothing.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from app.pipeline.estimate import FrameResult
+from app.tracking.defaults import DEFAULT_MAX_MISSED
 
 #: Most recent per-frame heights a live track keeps for its σ (a few kB per track).
 _KEPT_HEIGHTS = 120
@@ -97,11 +100,23 @@ TRACK_COLUMNS = ("camera", "stream", "track_id", "label", "frames", "measured_fr
                  "first_time", "last_time", "height_m", "height_sigma_m", "settled", "ended")
 
 
+#: A text cell starting with one of these is a formula to a spreadsheet (or, for tab and
+#: CR, hides one behind whitespace).
+_FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
 def tracks_csv(tracks: Iterable[dict[str, Any]]) -> str:
-    """Track dicts (`TrackRecord.as_dict`) as CSV text with a header; empty cells for
-    unknown heights, ``true``/``false`` for flags."""
+    """Track dicts (`TrackRecord.as_dict`) as CSV text (RFC 4180, CRLF rows) with a
+    header; empty cells for unknown heights, ``true``/``false`` for flags.
+
+    Text cells (camera, stream, label: strings) that a spreadsheet would run as a formula
+    (starting with ``=``, ``+``, ``-``, ``@``, tab or CR) get a leading ``'``, which the
+    spreadsheet shows as text; numbers are written as numbers, so a ``-1.5`` stays a
+    number a spreadsheet can add up. Numbers are never neutralised: they come from the
+    service, never from a client, and a number cell cannot hold a formula."""
     out = io.StringIO()
-    writer = csv.writer(out, lineterminator="\n")
+    # CRLF rows (RFC 4180): the writer then quotes a cell holding either CR or LF.
+    writer = csv.writer(out, lineterminator="\r\n")
     writer.writerow(TRACK_COLUMNS)
     for track in tracks:
         writer.writerow([_csv_cell(track[c]) for c in TRACK_COLUMNS])
@@ -113,6 +128,8 @@ def _csv_cell(value: Any) -> str:
         return ""
     if isinstance(value, bool):
         return "true" if value else "false"
+    if isinstance(value, str):
+        return "'" + value if value.startswith(_FORMULA_STARTS) else value
     return str(value)
 
 
@@ -135,6 +152,13 @@ class SettleRule:
         return sigma <= max(self.settle_sigma_m, self.settle_fraction * height)
 
 
+def tracker_retention(tracker: object) -> int:
+    """Frames ``tracker`` keeps a track without a detection (its ``max_missed``; the
+    default tracker's for one that does not say)."""
+    retention = getattr(tracker, "max_missed", DEFAULT_MAX_MISSED)
+    return int(retention)
+
+
 class TrackLog:
     """Lifecycle of the tracks of one stream (one tracker). Not thread-safe.
 
@@ -143,13 +167,23 @@ class TrackLog:
     """
 
     def __init__(
-        self, camera: str, stream: str, *, max_missed: int = 5, rule: SettleRule = SettleRule()
+        self, camera: str, stream: str, *, max_missed: int = DEFAULT_MAX_MISSED,
+        rule: SettleRule = SettleRule(),
     ) -> None:
+        if max_missed < 0:
+            raise ValueError(f"max_missed must be ≥ 0 frames, got {max_missed}")
         self.camera = camera
         self.stream = stream
         self.max_missed = max_missed
         self.rule = rule
         self.open: dict[int, TrackRecord] = {}
+
+    @classmethod
+    def for_tracker(
+        cls, camera: str, stream: str, tracker: object, *, rule: SettleRule = SettleRule()
+    ) -> TrackLog:
+        """The log of ``tracker``'s stream, ending tracks when the tracker forgets them."""
+        return cls(camera, stream, max_missed=tracker_retention(tracker), rule=rule)
 
     def update(self, result: FrameResult, time_s: float) -> tuple[list[dict[str, Any]],
                                                                   list[TrackRecord]]:
@@ -167,6 +201,8 @@ class TrackLog:
         measured = h.in_roi & np.isfinite(h.height_m)
         seen: set[int] = set()
         for i, tid in enumerate(result.track_id.tolist()):
+            if tid < 0:  # in no track: rejected by the plausibility screen
+                continue
             record = self.open.get(tid)
             if record is None:
                 record = TrackRecord(self.camera, self.stream, tid, time_s, time_s)

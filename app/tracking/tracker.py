@@ -55,7 +55,12 @@ import numpy.typing as npt
 
 from app.detection.boxes import box_iou
 from app.tracking.association import greedy_match
-from app.tracking.defaults import DEFAULT_HISTORY, DEFAULT_PITCH_SIGMA_DEG, TRACK_ESTIMATORS
+from app.tracking.defaults import (
+    DEFAULT_HISTORY,
+    DEFAULT_MAX_MISSED,
+    DEFAULT_PITCH_SIGMA_DEG,
+    TRACK_ESTIMATORS,
+)
 from app.tracking.robust import huber_location
 
 if TYPE_CHECKING:
@@ -92,7 +97,7 @@ class HeightTracker:
         *,
         iou_threshold: float = 0.3,
         centroid_gate: float = 1.0,
-        max_missed: int = 10,
+        max_missed: int = DEFAULT_MAX_MISSED,
         history: int = DEFAULT_HISTORY,
         estimator: str = "weighted",
         pitch_sigma_deg: float = DEFAULT_PITCH_SIGMA_DEG,

@@ -11,7 +11,7 @@ from typing import Any
 import httpx
 import pytest
 from fastapi import FastAPI
-from scenes import encode, render_person, scene_profile
+from scenes import encode, render_people, render_person, scene_profile
 from support import live_server
 from videos import walking_person_frames
 from websockets.exceptions import ConnectionClosed, InvalidStatus
@@ -82,6 +82,25 @@ def test_stream_tracks_start_settle_and_end(url: str) -> None:
     header, *rows = csv_text.splitlines()
     assert header.split(",")[:4] == ["camera", "stream", "track_id", "label"]
     assert f"scene,{ended['stream']},{ended['track_id']},person,8," in "\n".join(rows)
+
+
+def test_rejected_objects_make_no_track_and_no_track_event(url: str) -> None:
+    # A 3.2 m "person" beside a 1.75 m one: the screen rejects it, so it is in no track.
+    frame = encode(render_people(scene_profile(), [(8.0, 1.75, -1.5), (9.0, 3.2, 2.0)]))
+    track_events: list[dict[str, Any]] = []
+    with _events(url, "?camera=scene") as events:
+        json.loads(events.recv(timeout=10))
+        ws_url = url.replace("http://", "ws://") + "/stream?camera=scene"
+        with connect(ws_url, max_size=None, open_timeout=10) as stream:
+            for _ in range(4):
+                stream.send(frame)
+                body = json.loads(stream.recv(timeout=60))
+        assert "implausible_height" in {o["reason"] for o in body["objects"]}
+        while not any(e["event"] == "ended" for e in track_events):
+            track_events.append(_next(events, "track"))
+    assert track_events and all(e["track_id"] > 0 for e in track_events), track_events
+    history = httpx.get(f"{url}/cameras/scene/tracks").json()["tracks"]
+    assert history and all(t["track_id"] > 0 for t in history), history
 
 
 def test_camera_filter(url: str) -> None:

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 from mjpeg import MjpegServer
-from scenes import encode
+from scenes import encode, render_people, scene_profile
 from support import REPO
 from videos import walking_person_frames, write_video
 
@@ -100,3 +100,33 @@ def test_video_through_url_mode_is_refused(walk: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["estimate", str(walk), "--url", "http://127.0.0.1:9"]) == 2
     assert "measured in process" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def gap_walk(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 1.75 m person 8 m ahead beside a 3.2 m one (implausible for a person), for 3
+    frames; both gone for 8 frames (longer than 5, shorter than the tracker's retention);
+    the 1.75 m person back for 3 frames."""
+    profile = scene_profile()
+    both = render_people(profile, [(8.0, 1.75, -1.5), (9.0, 3.2, 2.0)])
+    empty = render_people(profile, [])
+    alone = render_people(profile, [(8.0, 1.75, -1.5)])
+    frames = [both] * 3 + [empty] * 8 + [alone] * 3
+    return write_video(tmp_path_factory.mktemp("video") / "gap.mp4", frames, 10)
+
+
+def test_tracks_csv_has_one_row_per_track_and_none_for_rejected_objects(
+    gap_walk: Path, calibrations: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "tracks.csv"
+    assert _estimate(calibrations, str(gap_walk), "--json", "--tracks-csv", str(out)) == 0
+    lines = _lines(capsys)
+    reasons = {o["reason"] for b in lines for o in b["objects"]}
+    assert "implausible_height" in reasons  # the tall one is seen, and rejected
+    rows = list(csv.DictReader(out.open()))
+    ids = [int(r["track_id"]) for r in rows]
+    assert len(ids) == len(set(ids)), f"one track id in several rows: {ids}"
+    assert all(i > 0 for i in ids), f"a rejected object's track in the table: {ids}"
+    person = max(rows, key=lambda r: int(r["frames"]))
+    assert int(person["frames"]) == 6  # before and after the gap, one track
+    assert float(person["height_m"]) == pytest.approx(1.75, rel=0.05)

@@ -3,6 +3,8 @@ measured by the real pipeline from boxes and tracked by the real HeightTracker."
 
 from __future__ import annotations
 
+import csv
+import io
 from typing import Any
 
 import numpy as np
@@ -100,3 +102,73 @@ def test_untracked_results_make_no_track_events(boxes: list[list[float]]) -> Non
     )
     result = measure(detections, PROFILE, EstimateOptions(), width=1280, height=720)
     assert TrackLog("scene", "estimate").update(result, 0.0) == ([], [])
+
+
+def _recorded(frames: list[list[list[float]]]) -> tuple[EventRecorder, list[dict[str, Any]]]:
+    """The frames fed through a recorded default tracker, as the server's streams are;
+    the stream then ends. Returns the recorder and the track events it published."""
+    hub = EventHub()
+    published: list[dict[str, Any]] = []
+    hub.add_sink(published.append)
+    recorder = EventRecorder(hub)
+    tracker = recorder.wrap(HeightTracker(), "scene", "stream-1")
+    detections_of = [
+        Detections(xyxy=np.array(b, np.float32).reshape(-1, 4),
+                   confidence=np.full(len(b), 0.9), class_id=np.full(len(b), PERSON),
+                   class_names=COCO80)
+        for b in frames
+    ]
+    for detections in detections_of:
+        # The wrapper reports each tracked frame to the recorder.
+        tracker.update(measure(detections, PROFILE, EstimateOptions(), width=1280, height=720))
+    recorder.end_stream("scene", "stream-1")
+    return recorder, [e for e in published if e["type"] == "track"]
+
+
+def test_rejected_objects_are_in_no_track_and_no_event() -> None:
+    # A "person" box reaching the top of the frame reads over 3 m: implausible, so it
+    # belongs to no track; the walker beside it is track 1.
+    tall = [900.0, 0.0, 1000.0, 520.0]
+    frames = [[*box, tall] for box in _walk(6, np.random.default_rng(3))]
+    recorder, events = _recorded(frames)
+    ids = {t["track_id"] for t in recorder.tracks("scene")}
+    assert ids == {1}
+    assert {e["track_id"] for e in events} == {1}
+    assert [e["event"] for e in events] == ["started", "settled", "ended"]
+
+
+def test_a_track_the_tracker_keeps_through_a_gap_is_one_record() -> None:
+    # Gone for 8 frames, fewer than the default tracker keeps a track: one track, one
+    # record, one started and one ended event.
+    rng = np.random.default_rng(4)
+    frames = _walk(3, rng) + [[]] * 8 + _walk(3, rng)
+    recorder, events = _recorded(frames)
+    (record,) = recorder.tracks("scene")
+    assert record["track_id"] == 1 and record["frames"] == 6
+    assert [e["event"] for e in events if e["event"] != "settled"] == ["started", "ended"]
+
+
+def test_the_log_of_a_tracker_ends_tracks_when_the_tracker_forgets_them() -> None:
+    assert TrackLog.for_tracker("scene", "s", HeightTracker(max_missed=3)).max_missed == 3
+    assert TrackLog.for_tracker("scene", "s", object()).max_missed == HeightTracker().max_missed
+
+
+def test_tracks_csv_neutralises_formula_text_and_keeps_numbers() -> None:
+    row = {
+        "camera": "=HYPERLINK(\"http://x\")", "stream": "+stream", "track_id": -1,
+        "label": "@SUM(A1)", "frames": 3, "measured_frames": 2, "first_time": -1.5,
+        "last_time": 2.0, "height_m": -0.25, "height_sigma_m": None, "settled": False,
+        "ended": True,
+    }
+    tabbed = {**row, "camera": "\tcam", "stream": "\r-1", "label": "-person"}
+    plain = {**row, "camera": "door", "stream": "stream-1", "label": "person"}
+    lines = list(csv.reader(io.StringIO(tracks_csv([row, tabbed, plain]), newline="")))
+    header, first, second, third = lines
+    cells = dict(zip(header, first, strict=True))
+    assert cells["camera"] == "'=HYPERLINK(\"http://x\")"
+    assert (cells["stream"], cells["label"]) == ("'+stream", "'@SUM(A1)")
+    # Numbers stay numbers, minus sign and all.
+    assert (cells["track_id"], cells["first_time"], cells["height_m"]) == ("-1", "-1.5", "-0.25")
+    assert cells["height_sigma_m"] == "" and cells["settled"] == "false"
+    assert second[:2] == ["'\tcam", "'\r-1"] and second[3] == "'-person"
+    assert third[:2] == ["door", "stream-1"] and third[3] == "person"
