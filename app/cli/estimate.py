@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -99,6 +102,32 @@ def _remote(args: argparse.Namespace) -> int:
     return code
 
 
+@contextmanager
+def _held_logs(held: list[logging.LogRecord]) -> Iterator[None]:
+    """The service's log records while it loads the folder, held in ``held``, not shown."""
+    logger = logging.getLogger("mohe")
+
+    def hold(record: logging.LogRecord) -> bool:
+        held.append(record)
+        return False
+
+    logger.addFilter(hold)
+    try:
+        yield
+    finally:
+        logger.removeFilter(hold)
+
+
+def _replay(held: list[logging.LogRecord], broken: dict[str, str]) -> None:
+    """Show the held records except the per-camera profile errors: the camera in use
+    reports its own (one line, exit 2), the folder's other cameras are not this run's."""
+    about = tuple(f"camera {camera}: " for camera in broken)
+    for record in held:
+        if not (about and record.getMessage().startswith(about)):
+            logging.getLogger(record.name).handle(record)
+    held.clear()
+
+
 def _local(args: argparse.Namespace) -> int:
     from app.cli.video import VideoJob, is_video, measure_video
     from app.core.config import Settings
@@ -113,14 +142,20 @@ def _local(args: argparse.Namespace) -> int:
     }
     settings = Settings(**overrides)
     service = MeasureService(settings)
+    broken: dict[str, str] = {}
+    held: list[logging.LogRecord] = []
     try:
         options = EstimateOptions.parse(_options(args))
-        service.load()
-        entry = service.resolve(args.camera)
+        # Other profiles of the folder may be broken: their errors are not this run's.
+        with _held_logs(held):
+            broken = service.load().errors
+        entry = service.resolve(args.camera)  # the camera in use: its own error, if any
         service.check(entry, options)  # an option this camera cannot serve: one line, exit 2
     except (MoheError, FileNotFoundError, ValueError) as exc:
         print(f"mohe: {getattr(exc, 'detail', exc)}", file=sys.stderr)
         return 2
+    finally:
+        _replay(held, broken)
     many = len(args.images) > 1
     code = 0
     for target in args.images:

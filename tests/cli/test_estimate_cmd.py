@@ -151,3 +151,29 @@ def test_an_unknown_people_value_lists_the_choices(capsys: pytest.CaptureFixture
     err = capsys.readouterr().err  # the choices' quoting differs between Python versions
     assert "--people: invalid choice: 'skeleton' (choose from" in err
     assert "box" in err.rsplit("choose from", 1)[1] and "keypoints" in err
+
+
+def test_only_the_camera_in_use_reports_its_profile_errors(
+    images: list[Path], calibrations: Path
+) -> None:
+    # Two broken profiles beside the camera in use: their errors are theirs, not this run's.
+    (calibrations / "broken.json").write_text('{"image_size": [10]}', encoding="utf-8")
+    (calibrations / "junk.json").write_text("not json", encoding="utf-8")
+
+    def estimate(camera: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "app", "estimate", str(images[0]), "--camera", camera,
+             "--calibrations", str(calibrations)],
+            capture_output=True, text=True, cwd=REPO, timeout=120,
+        )
+
+    fine = estimate("scene")
+    assert fine.returncode == 0, fine.stderr
+    assert "person" in fine.stdout
+    assert "broken" not in fine.stderr and "junk" not in fine.stderr, fine.stderr
+    # The camera in use is the broken one: its error, once, and nothing of the others.
+    broken = estimate("broken")
+    assert broken.returncode == 2
+    lines = broken.stderr.strip().splitlines()
+    assert len(lines) == 1 and "broken" in lines[0] and "image_size" in lines[0], broken.stderr
+    assert "junk" not in broken.stderr
