@@ -108,7 +108,7 @@ def reach_heads(
     out = np.asarray(regions, dtype=np.int64).reshape(-1, 4).copy()
     if len(out) == 0:
         return out
-    feet = _foot_grid(geometry.image_size, step_px)
+    feet = _feet_within(_foot_grid(geometry.image_size, step_px), out)
     head_v = _head_rows(geometry, feet, max_height_m)
     standing = np.isfinite(head_v)
     u, v = feet[:, 0], feet[:, 1]
@@ -144,7 +144,7 @@ def fit_to_roi(
         return out
     if not (math.isfinite(max_height_m) and max_height_m > 0):
         raise ValueError(f"max_height_m must be a positive number of metres, got {max_height_m}")
-    feet = _foot_grid(geometry.image_size, step_px)
+    feet = _feet_within(_foot_grid(geometry.image_size, step_px), out)
     head_v = _head_rows(geometry, feet, max_height_m)  # NaN outside the ROI
     standing = np.isfinite(head_v)
     feet, head_v = feet[standing], head_v[standing]
@@ -160,6 +160,13 @@ def fit_to_roi(
     out[keep, 0] = np.maximum(out[keep, 0], np.floor(left[keep]))
     out[keep, 2] = np.minimum(out[keep, 2], np.ceil(right[keep]))
     return out[keep]
+
+
+def _feet_within(feet: F64, regions: IndexArray) -> F64:
+    """The feet (N, 2) px inside the bounding box of all regions (K, 4), K ≥ 1."""
+    lo, hi = regions[:, :2].min(axis=0), regions[:, 2:].max(axis=0)
+    inside = ((feet >= lo) & (feet <= hi)).all(axis=1)
+    return feet[inside]
 
 
 def _head_rows(geometry: CameraGeometry, feet_px: F64, height_m: float) -> F64:
