@@ -109,6 +109,8 @@ def reach_heads(
     if len(out) == 0:
         return out
     feet = _feet_within(_foot_grid(geometry.image_size, step_px), out)
+    if len(feet) == 0:
+        return out
     head_v = _head_rows(geometry, feet, max_height_m)
     standing = np.isfinite(head_v)
     u, v = feet[:, 0], feet[:, 1]
@@ -145,9 +147,13 @@ def fit_to_roi(
     if not (math.isfinite(max_height_m) and max_height_m > 0):
         raise ValueError(f"max_height_m must be a positive number of metres, got {max_height_m}")
     feet = _feet_within(_foot_grid(geometry.image_size, step_px), out)
+    if len(feet) == 0:
+        return np.zeros((0, 4), np.int64)
     head_v = _head_rows(geometry, feet, max_height_m)  # NaN outside the ROI
     standing = np.isfinite(head_v)
     feet, head_v = feet[standing], head_v[standing]
+    if len(feet) == 0:
+        return np.zeros((0, 4), np.int64)
     u, v = feet[:, 0], feet[:, 1]
     half_w = 0.5 * width_ratio * (v - head_v) + step_px
     inside = (
@@ -166,7 +172,8 @@ def _feet_within(feet: F64, regions: IndexArray) -> F64:
     """The feet (N, 2) px inside the bounding box of all regions (K, 4), K ≥ 1."""
     lo, hi = regions[:, :2].min(axis=0), regions[:, 2:].max(axis=0)
     inside = ((feet >= lo) & (feet <= hi)).all(axis=1)
-    return feet[inside]
+    within: F64 = feet[inside]
+    return within
 
 
 def _head_rows(geometry: CameraGeometry, feet_px: F64, height_m: float) -> F64:
