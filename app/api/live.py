@@ -2,8 +2,10 @@
 
 `build_live` joins them to a `MeasureService`: the recorder listens to every measured frame
 and wraps every stream's tracker; the supervisor starts each camera's source; the MQTT
-bridge, when ``MOHE_MQTT_URL`` is set, is one more consumer of the events. `reload` is the
-one way cameras change at run time (``POST /cameras/reload``, ``PUT``/``DELETE``, SIGHUP).
+bridge, when ``MOHE_MQTT_URL`` is set, is one more consumer of the events. `change` is the
+one way cameras change at run time: every write to the calibrations folder (``PUT``,
+``DELETE``, an ROI, markers or a calibration saved) and every reload (``POST
+/cameras/reload``, SIGHUP) runs through it, one at a time.
 """
 
 from __future__ import annotations
@@ -12,8 +14,9 @@ import asyncio
 import contextlib
 import logging
 import signal
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from starlette.requests import HTTPConnection
@@ -29,6 +32,8 @@ from app.sources.worker import Backoff
 
 log = logging.getLogger("mohe")
 
+T = TypeVar("T")
+
 
 @dataclass
 class Live:
@@ -39,6 +44,22 @@ class Live:
     supervisor: SourceSupervisor
     mqtt: MqttBridge | None = None
     reloading: asyncio.Lock = field(default_factory=asyncio.Lock)
+    #: Told when their camera is removed (open /stream connections), by camera id.
+    watchers: dict[str, set[Callable[[], None]]] = field(default_factory=dict)
+
+    def on_removed(self, camera_id: str, callback: Callable[[], None]) -> Callable[[], None]:
+        """Call ``callback()`` (on the event loop) once ``camera_id`` is removed; returns
+        the function that stops watching."""
+        self.watchers.setdefault(camera_id, set()).add(callback)
+
+        def unwatch() -> None:
+            callbacks = self.watchers.get(camera_id)
+            if callbacks is not None:
+                callbacks.discard(callback)
+                if not callbacks:
+                    del self.watchers[camera_id]
+
+        return unwatch
 
 
 _STATES = ("connecting", "live", "reconnecting", "stopped", "error")
@@ -98,16 +119,54 @@ def build_live(service: MeasureService, settings: Settings) -> Live:
     return live
 
 
+async def change(
+    live: Live, service: MeasureService, write: Callable[[], T]
+) -> tuple[T, LoadReport]:
+    """Run ``write`` (a change to the calibrations folder, on a worker thread), then read the
+    folder again (on a worker thread too: sessions load off the event loop) and start or
+    stop sources to match: one change at a time, whoever asks. A ``write`` that raises
+    changes nothing and reloads nothing. A caller that goes away (a client disconnecting)
+    does not stop a change half-way."""
+    task = asyncio.ensure_future(_change(live, service, write))
+    task.add_done_callback(_retrieve)
+    return await asyncio.shield(task)
+
+
 async def reload(live: Live, service: MeasureService) -> LoadReport:
     """Read the calibrations folder again and start/stop sources to match (one at a time)."""
+    _, report = await change(live, service, _nothing)
+    return report
+
+
+def _nothing() -> None:
+    return None
+
+
+def _retrieve(task: asyncio.Future[Any]) -> None:
+    if not task.cancelled():
+        task.exception()  # looked at: a change whose caller left still logs nothing twice
+
+
+async def _change(
+    live: Live, service: MeasureService, write: Callable[[], T]
+) -> tuple[T, LoadReport]:
     async with live.reloading:
-        report = service.reload()
+        result = await asyncio.to_thread(write)
+        report = await asyncio.to_thread(service.reload)
         await live.supervisor.sync()
     for camera_id in report.removed:
         live.recorder.forget(camera_id)
-    log.info("cameras reloaded: %s (added %s, changed %s, removed %s)", report.summary(),
-             list(report.added), list(report.changed), list(report.removed))
-    return report
+        for callback in list(live.watchers.get(camera_id, ())):
+            try:
+                callback()
+            except Exception:
+                log.exception("a watcher of camera %s failed", camera_id)
+    if report.added or report.changed or report.removed or report.errors:
+        log.info("cameras reloaded: %s (added %s, changed %s, removed %s)", report.summary(),
+                 list(report.added), list(report.changed), list(report.removed))
+    else:
+        log.info("cameras reloaded: %s, none changed", report.summary())
+    return result, report
 
 
 def watch_sighup(live: Live, service: MeasureService) -> bool:

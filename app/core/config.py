@@ -94,6 +94,12 @@ class Settings(BaseSettings):
     track_history: int = Field(200, ge=1, description="ended tracks kept per camera")
     mqtt_url: str | None = Field(None, description="mqtt://[user:password@]host[:port]")
     mqtt_topic_prefix: str = Field("mohe", min_length=1)
+    max_sessions: int = Field(
+        4, ge=1, le=64, description="distinct detector sessions (model, input size) loaded at once"
+    )
+    profile_history: int = Field(
+        5, ge=0, le=100, description="earlier versions of a profile file kept (.bak, .bak.1, …)"
+    )
 
     @field_validator("cors_origins", "providers", mode="before")
     @classmethod

@@ -28,6 +28,17 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 Point = tuple[float, float]
 
 _STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+#: Bounds on what one profile may hold, whichever way it arrives (PUT, a file, a reload):
+#: the ROI's self-intersection check is quadratic in its vertices and a marker table is
+#: fitted by RANSAC, so both are capped; text fields are capped so a profile stays small.
+MAX_ROI_VERTICES = 256
+MAX_MARKERS = 512
+MAX_CLASSES = 80
+MAX_NAME_CHARS = 64
+MAX_DESCRIPTION_CHARS = 2000
+MAX_MODEL_CHARS = 512
+Name = Annotated[str, Field(max_length=MAX_NAME_CHARS)]
 _COEFFICIENT_COUNT: dict[str, int] = {"none": 0, "plumb_bob": 5, "fisheye": 4}
 
 
@@ -142,7 +153,7 @@ class Ground(BaseModel):
 
     homography: list[list[Finite]] | None = None
     camera_position: list[Finite] | None = None
-    markers: list[Marker] | None = None
+    markers: Annotated[list[Marker], Field(max_length=MAX_MARKERS)] | None = None
     ransac_threshold_m: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
     pnp_threshold_px: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
     mount: Mount | None = None
@@ -220,7 +231,7 @@ class DetectorOptions(BaseModel):
 
     model_config = _STRICT
 
-    model: str | None = None
+    model: Annotated[str, Field(min_length=1, max_length=MAX_MODEL_CHARS)] | None = None
     input_mode: InputMode | None = None
     input_size: Annotated[int, Field(gt=0)] | None = None
     #: ``guided`` mode: the smallest object of interest, metres (default 1.0).
@@ -234,7 +245,8 @@ class Plausibility(BaseModel):
 
     model_config = _STRICT
 
-    heights_m: dict[str, tuple[Finite, Finite] | None] = Field(default_factory=dict)
+    heights_m: Annotated[dict[Name, tuple[Finite, Finite] | None],
+                         Field(max_length=MAX_CLASSES)] = Field(default_factory=dict)
     min_box_height_px: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
 
     @field_validator("heights_m")
@@ -318,8 +330,8 @@ class SourceOptions(BaseModel):
 class CameraProfile(BaseModel):
     """One camera: see the module docstring for the file form and Ground for the ground.
 
-    image_size: [width, height] px. roi: polygon in undistorted pixels (≥ 3 vertices, not
-    self-intersecting), None = the whole frame. classes: COCO names to measure, None = all.
+    image_size: [width, height] px. roi: polygon in undistorted pixels (3 to 256 vertices,
+    not self-intersecting), None = the whole frame. classes: COCO names to measure, None = all.
     confidence: the detector threshold c0. sigma_px: image noise for height_sigma_m.
     plausibility: per-class height ranges and the least box height, over the defaults.
     source: a camera the service pulls frames from, None for push-only cameras.
@@ -327,14 +339,14 @@ class CameraProfile(BaseModel):
 
     model_config = _STRICT
 
-    id: str = ""
-    description: str | None = None
+    id: Annotated[str, Field(max_length=MAX_NAME_CHARS)] = ""
+    description: Annotated[str, Field(max_length=MAX_DESCRIPTION_CHARS)] | None = None
     image_size: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]]
     intrinsics: Intrinsics
     distortion: Distortion = Field(default_factory=Distortion)
     ground: Ground
-    roi: list[tuple[Finite, Finite]] | None = None
-    classes: list[str] | None = None
+    roi: Annotated[list[tuple[Finite, Finite]], Field(max_length=MAX_ROI_VERTICES)] | None = None
+    classes: Annotated[list[Name], Field(max_length=MAX_CLASSES)] | None = None
     confidence: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.25
     detector: DetectorOptions | None = None
     plausibility: Plausibility | None = None
@@ -423,6 +435,15 @@ class CameraProfile(BaseModel):
             except ValueError as exc:
                 raise ValueError(f"ground.markers: {exc}") from exc
         return self
+
+    def __eq__(self, other: object) -> bool:
+        """Profiles are equal when they declare the same camera: the fields as given; the
+        compiled geometry (built on first use) is not part of a profile's identity."""
+        if not isinstance(other, CameraProfile):
+            return NotImplemented
+        return type(self) is type(other) and self.__dict__ == other.__dict__
+
+    __hash__ = None  # type: ignore[assignment]  # profiles hold lists: never hashable
 
     def geometry(self) -> CameraGeometry:
         """The compiled numpy form, built once per profile (a marker table is fitted once,

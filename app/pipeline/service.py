@@ -24,6 +24,7 @@ import asyncio
 import contextlib
 import functools
 import logging
+import math
 import os
 import threading
 import time
@@ -43,6 +44,7 @@ from app.core.errors import (
     CameraUnavailable,
     InferenceFailed,
     InvalidOption,
+    MoheError,
     NotReady,
     PayloadTooLarge,
     UnknownCamera,
@@ -173,6 +175,8 @@ class CameraEntry:
     frames_processed: int = 0
     frames_dropped: int = 0
     latest: dict[str, Any] | None = None
+    #: Served from the calibrations folder (set by the service), not an ad-hoc profile.
+    registered: bool = False
     _stamps: deque[float] = field(default_factory=lambda: deque(maxlen=512))
 
     @property
@@ -207,6 +211,32 @@ def _load_error(exc: Exception) -> str:
     if isinstance(exc, ValidationError):
         return validation_detail(exc)
     return f"{type(exc).__name__}: {exc}"
+
+
+class DetectorRefused(MoheError):
+    """A profile's detector that may not or cannot be loaded (422); the detail names the
+    field."""
+
+    status = 422
+    code = "invalid_profile"
+
+
+class SessionLimit(MoheError):
+    """One more distinct detector session would be over MOHE_MAX_SESSIONS (409)."""
+
+    status = 409
+    code = "session_limit"
+
+
+def _session_error(exc: Exception) -> str:
+    """Why a camera's detector session is not there, in one line (at most 300 characters)."""
+    text = exc.detail if isinstance(exc, MoheError) else f"{type(exc).__name__}: {exc}"
+    text = " ".join(text.split())
+    return text if len(text) <= 300 else text[:299] + "…"
+
+
+def _describe_specs(specs: set[DetectorSpec]) -> str:
+    return ", ".join(sorted(f"{s.model.stem}@{s.input_size or 'default'}" for s in specs))
 
 
 def load_entry(path: Path, *, strict: bool = False) -> CameraEntry:
@@ -310,6 +340,8 @@ class MeasureService:
         self._listeners: list[ResultListener] = []
         self._pose: PoseEstimator | None = None
         self._pose_lock = threading.Lock()
+        #: Held while a detector session loads or the session cache changes.
+        self._loading = threading.Lock()
         #: Which detector session a frame's run takes (``_infer``): frames admitted now (from
         #: admission to answer), and the runs going on on the lone-frame (every thread) and
         #: the shared session.
@@ -323,10 +355,11 @@ class MeasureService:
     def load(self) -> LoadReport:
         """Load every ``*.json`` profile of the calibrations folder and their detectors.
 
-        Raises on a missing folder or model, and on a bad profile with MOHE_STRICT=1, so a
-        server refuses to start with one clear line.
+        Raises on a missing folder or default model (MOHE_MODEL), and on a bad profile with
+        MOHE_STRICT=1, so a server refuses to start with one clear line. A profile naming a
+        model of its own that does not load leaves that camera in error; the rest start.
         """
-        report = self.reload()
+        report = self._reload(startup=True)
         wanted = self.settings.default_camera
         if wanted is not None:
             self.lookup(wanted)
@@ -337,54 +370,103 @@ class MeasureService:
 
     def reload(self) -> LoadReport:
         """Read the calibrations folder again: new files are added, changed ones replaced
-        (counters kept), removed ones dropped. A file that no longer loads keeps the
-        camera's previous profile running and reports the error."""
+        (counters kept), removed ones dropped; files whose profile compares equal to the
+        running one leave their camera untouched. A file that no longer loads (or whose
+        detector session does not) keeps the camera's previous profile running and reports
+        the error; a new camera in that state is in error. Sessions no camera uses any more
+        are freed.
+
+        The slow parts (reading, validating, loading sessions) run here, on the caller's
+        thread; the cameras and sessions then change in one step each, so readers on other
+        threads see the registry before or after, never half-way. Call it from one writer at
+        a time (the service's API serialises every write and reload)."""
+        return self._reload(startup=False)
+
+    def _reload(self, *, startup: bool) -> LoadReport:
         folder = self.settings.calibrations
         if not folder.is_dir():
             raise FileNotFoundError(f"MOHE_CALIBRATIONS={str(folder)!r} is not a folder")
         found = {p.stem: p for p in sorted(folder.glob("*.json"))}
+        current = self.cameras
+        cameras: dict[str, CameraEntry] = {}
         added, changed, errors = [], [], {}
-        for camera_id, path in found.items():
+        # Sessions the running cameras keep first, so a new profile cannot push them out.
+        planned: set[DetectorSpec] = set()
+        for camera_id in sorted(found, key=lambda c: (c not in current, c)):
+            path, old = found[camera_id], current.get(camera_id)
             fresh = load_entry(path, strict=self.settings.strict)
-            old = self.cameras.get(camera_id)
+            fresh.registered = True
+            if fresh.profile is not None:
+                if old is not None and old.profile == fresh.profile and old.error is None:
+                    cameras[camera_id] = old  # unchanged: same entry, source, counters
+                    if old.detector is not None:
+                        planned.add(old.detector)
+                    continue
+                try:
+                    fresh.detector = self._spec(fresh.profile)
+                    self._reserve(fresh.detector, planned)
+                    self._session(fresh.detector)
+                    planned.add(fresh.detector)
+                except Exception as exc:
+                    if startup and fresh.detector is not None and \
+                            fresh.detector.model == self.settings.model:
+                        raise  # the service's own model: nothing could be measured
+                    if self.settings.strict:
+                        raise ValueError(f"camera profile {path} is invalid: "
+                                         f"{_load_error(exc)}") from exc
+                    fresh.profile, fresh.detector = None, None
+                    fresh.error = _session_error(exc)
             if fresh.error is not None:
                 errors[camera_id] = fresh.error
                 log.warning("camera %s: %s", camera_id, fresh.error)
                 if old is not None and old.profile is not None:
-                    continue  # keep serving the last good profile
+                    cameras[camera_id] = old  # keep serving the last good profile
+                    if old.detector is not None:
+                        planned.add(old.detector)
+                    continue
+                if old is not None and old.error == fresh.error:
+                    cameras[camera_id] = old
+                    continue
             if old is None:
                 added.append(camera_id)
-            elif old.profile != fresh.profile or old.error != fresh.error:
+            else:
                 changed.append(camera_id)
                 fresh.frames_processed, fresh.frames_dropped = (
                     old.frames_processed, old.frames_dropped
                 )
                 fresh.latest, fresh._stamps = old.latest, old._stamps
-            else:
-                continue
-            self.install(fresh)
-        removed = [c for c in self.cameras if c not in found]
-        for camera_id in removed:
-            self.remove(camera_id)
+            cameras[camera_id] = fresh
+        removed = [c for c in current if c not in found]
+        self._swap({c: cameras[c] for c in found})
         return LoadReport(
             cameras=tuple(found), errors=errors, added=tuple(added), changed=tuple(changed),
             removed=tuple(removed),
         )
+
+    def _swap(self, cameras: dict[str, CameraEntry]) -> None:
+        """Serve ``cameras`` from now on (one assignment) and free the sessions none uses."""
+        previous, self.cameras = self.cameras, cameras
+        for camera_id, entry in cameras.items():
+            self.metrics.camera_up.labels(camera_id).set(1 if entry.profile is not None else 0)
+        for camera_id in previous:
+            if camera_id not in cameras:
+                self.metrics.camera_up.remove(camera_id)
+                if self.default_camera == camera_id:
+                    self.default_camera = None
+        self.free_sessions()
 
     def install(self, entry: CameraEntry) -> None:
         """Register (or replace) a camera, loading its detector session if new."""
         if entry.profile is not None:
             entry.detector = self._spec(entry.profile)
             self._session(entry.detector)
-        self.cameras[entry.id] = entry
-        self.metrics.camera_up.labels(entry.id).set(1 if entry.profile is not None else 0)
+        entry.registered = True
+        self._swap({**self.cameras, entry.id: entry})
 
     def remove(self, camera_id: str) -> CameraEntry:
-        """Unregister a camera (its detector session stays for the others)."""
-        entry = self.cameras.pop(camera_id)
-        self.metrics.camera_up.remove(camera_id)
-        if self.default_camera == camera_id:
-            self.default_camera = None
+        """Unregister a camera (its detector session is freed when no other camera uses it)."""
+        entry = self.lookup(camera_id)
+        self._swap({c: e for c, e in self.cameras.items() if c != camera_id})
         return entry
 
     def lookup(self, camera_id: str | None) -> CameraEntry:
@@ -438,20 +520,94 @@ class MeasureService:
     def _spec(self, profile: CameraProfile) -> DetectorSpec:
         return detector_spec(profile, self.settings.model)
 
-    def _session(self, spec: DetectorSpec) -> DetectorLike:
-        detector = self.detectors.get(spec)
-        if detector is None:
-            from app import __version__
-
-            detector = self.detectors[spec] = self.loader(spec, self.settings)
-            self.metrics.model_info.labels(spec.model.stem).info(
-                {"name": spec.model.stem, "version": __version__}
+    def check_spec(self, spec: DetectorSpec) -> None:
+        """Refuse a detector a profile may not ask for (`DetectorRefused`, 422), before
+        anything is loaded: a model outside the models folders, or an input size whose
+        every frame would be over MOHE_MAX_WORK_MPX (and whose session alone would take
+        gigabytes)."""
+        if spec.model != self.settings.model:
+            roots = {self.settings.home / "models", self.settings.model.parent.parent}
+            where = spec.model if spec.model.is_absolute() else Path.cwd() / spec.model
+            resolved = Path(os.path.realpath(where))
+            if not any(resolved.is_relative_to(os.path.realpath(r)) for r in roots):
+                shown = " or ".join(sorted(str(r) for r in roots))
+                raise DetectorRefused(
+                    f"detector.model: a profile's model is a name (such as 'centernet') or "
+                    f"an .onnx file under {shown}; got {str(spec.model)[:200]!r}"
+                )
+        size = spec.input_size
+        if size is not None and size * size > self.settings.max_work_px:
+            raise DetectorRefused(
+                f"detector.input_size: {size} px is {size * size / 1e6:.1f} M detector input "
+                f"pixels per frame, over the {self.settings.max_work_mpx:g} M of "
+                f"MOHE_MAX_WORK_MPX: at most {math.isqrt(self.settings.max_work_px)} px"
             )
+
+    def reserve_session(self, spec: DetectorSpec, camera_id: str) -> None:
+        """Check that ``camera_id`` may use ``spec`` (`check_spec`, and MOHE_MAX_SESSIONS
+        counting the sessions the other cameras use) and load its session: what PUT does
+        before it writes a profile. Raises DetectorRefused (422) or SessionLimit (409)."""
+        self.check_spec(spec)
+        others = {e.detector for c, e in self.cameras.items()
+                  if c != camera_id and e.detector is not None}
+        self._reserve(spec, others)
+        try:
+            self._session(spec)
+        except Exception as exc:
+            raise DetectorRefused(f"detector.model: {_session_error(exc)}") from exc
+
+    def _reserve(self, spec: DetectorSpec, in_use: set[DetectorSpec]) -> None:
+        self.check_spec(spec)
+        cap = self.settings.max_sessions
+        if spec not in in_use and len(in_use) >= cap:
+            raise SessionLimit(
+                f"detector session limit reached: {len(in_use)} distinct (model, input size) "
+                f"sessions are in use, MOHE_MAX_SESSIONS={cap}; use the model and input size "
+                f"of another camera ({_describe_specs(in_use)}) or raise MOHE_MAX_SESSIONS"
+            )
+
+    def _session(self, spec: DetectorSpec) -> DetectorLike:
+        """The cached session for ``spec``, loaded (once, under a lock) when missing."""
+        detector = self.detectors.get(spec)
+        if detector is not None:
+            return detector
+        with self._loading:
+            detector = self.detectors.get(spec)
+            if detector is None:
+                from app import __version__
+
+                self.check_spec(spec)
+                detector = self.loader(spec, self.settings)
+                self.detectors = {**self.detectors, spec: detector}
+                self.metrics.model_info.labels(spec.model.stem).info(
+                    {"name": spec.model.stem, "version": __version__}
+                )
         return detector
 
+    def free_sessions(self) -> list[DetectorSpec]:
+        """Drop the detector sessions no registered camera uses (frames in flight keep
+        theirs until they end); returns the specs freed."""
+        with self._loading:
+            used = {e.detector for e in self.cameras.values() if e.detector is not None}
+            unused = [spec for spec in self.detectors if spec not in used]
+            if unused:
+                self.detectors = {s: d for s, d in self.detectors.items() if s in used}
+        if unused:
+            note_peak()  # the sessions' memory goes back to the OS at the next trim
+            log.info("detector sessions freed: %s", _describe_specs(set(unused)))
+        return unused
+
     def detector_for(self, entry: CameraEntry) -> DetectorLike:
-        """The shared detector session serving this camera (loaded on first use)."""
+        """The shared detector session serving this camera. A camera replaced or removed
+        since (a frame that was already on its way) gets 503 rather than loading a session
+        nobody would free; an ad-hoc profile's session is loaded on first use."""
         assert entry.detector is not None, f"camera {entry.id!r} has no profile"
+        detector = self.detectors.get(entry.detector)
+        if detector is not None:
+            return detector
+        if entry.registered and self.cameras.get(entry.id) is not entry:
+            raise CameraUnavailable(f"camera {entry.id!r} was changed or removed meanwhile; "
+                                    "send the frame again")
         return self._session(entry.detector)
 
     def model_names(self) -> list[str]:

@@ -109,15 +109,17 @@ def test_strict_serve_exits_non_zero_naming_the_profile(folder: Path) -> None:
     assert "Traceback" not in done.stderr
 
 
-def test_missing_per_camera_model_refuses_to_start(tmp_path: Path) -> None:
+def test_missing_per_camera_model_leaves_that_camera_in_error(tmp_path: Path) -> None:
     folder = tmp_path / "calibrations"
     folder.mkdir()
+    save_profile(scene_profile(), folder / "scene.json")
     profile = {**scene_profile().model_dump(mode="json"),
-               "detector": {"model": str(tmp_path / "gone.onnx")}}
-    (folder / "scene.json").write_text(json.dumps(profile))
-    app = create_app(make_settings(folder))
-    with pytest.raises(FileNotFoundError, match=r"gone\.onnx.*not found"), TestClient(app):
-        pass
+               "detector": {"model": str(REPO / "models" / "gone" / "gone.onnx")}}
+    (folder / "gone.json").write_text(json.dumps(profile))
+    with serving(create_app(make_settings(folder))) as client:
+        gone = client.get("/cameras/gone").json()
+        assert gone["status"] == "error" and re.search(r"gone\.onnx.*not found", gone["error"])
+        assert client.get("/cameras/scene").json()["status"] == "ready"
 
 
 def test_warm_up_failure_leaves_the_service_alive_but_not_ready(

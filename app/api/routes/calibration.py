@@ -15,6 +15,7 @@ from fastapi import APIRouter, Body, Depends, Path, Request
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.api.deps import Authorized, Service, error_docs
+from app.api.live import change, live_of
 from app.calibration.auto import AutoOptions
 from app.calibration.session import CalibrationSession, CalibrationSessions
 from app.calibration.walk import PRIORS
@@ -85,14 +86,17 @@ async def progress(service: Service, sessions: Sessions, camera_id: CameraId) ->
 
 @router.post("/cameras/{camera_id}/calibration/commit", responses=_ERRORS,
              summary="Apply the fit: write the profile (the old one kept as .bak)")
-async def commit(service: Service, sessions: Sessions, camera_id: CameraId) -> dict[str, Any]:
+async def commit(
+    request: Request, service: Service, sessions: Sessions, camera_id: CameraId
+) -> dict[str, Any]:
     entry = service.camera(camera_id)
     session = sessions.get(entry.id)
-    assert entry.path is not None  # registered cameras come from profile files
-    done = await asyncio.to_thread(session.commit, entry.path)
+    path = entry.path
+    assert path is not None  # registered cameras come from profile files
+    # Written and reloaded as every change of the folder is, one at a time: the camera
+    # measures with the new fit at once.
+    done, _ = await change(live_of(request), service, lambda: session.commit(path))
     sessions.stop(entry.id)
-    # The service reloads the changed file: the camera measures with the new fit at once.
-    await asyncio.to_thread(service.reload)
     fit = done.fit
     return {
         "camera": entry.id, "profile": str(done.path),

@@ -7,13 +7,16 @@ POST /cameras/{id}/markers: fit ground markers, show residuals, optionally save 
 
 from __future__ import annotations
 
+import asyncio
+from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field, ValidationError
 
 from app.api.deps import Authorized, Service
+from app.api.live import change, live_of
 from app.calibration.ground_grid import ground_grid, ground_to_image, horizon
 from app.calibration.store import save_profile
 from app.core.errors import MoheError
@@ -119,21 +122,40 @@ def overlay(profile: CameraProfile) -> dict[str, Any]:
     }
 
 
-def replace_profile(entry: CameraEntry, profile: CameraProfile) -> None:
-    """Write ``profile`` over the camera's file (atomically, the old one kept as ``.bak``)
-    and serve it from now on; 409 when the file cannot be written."""
+class ProfileChanged(MoheError):
+    """The camera's profile changed while this edit was made from it (409)."""
+
+    status = 409
+    code = "profile_changed"
+
+
+async def replace_profile(
+    request: Request, service: MeasureService, entry: CameraEntry, make: Callable[[], CameraProfile]
+) -> CameraProfile:
+    """Build the new profile with ``make`` and write it over the camera's file (atomically,
+    the old one kept in the history), through the service's one change at a time; the
+    folder is then reloaded, so streams and sources measure their next frame with it.
+    409 when the file cannot be written or the camera changed since ``entry`` was read."""
     if entry.path is None:
         raise ProfileNotWritable(f"camera {entry.id!r} was not loaded from a file")
-    try:
-        save_profile(profile, entry.path, backup=True)
-    except OSError as exc:
-        raise ProfileNotWritable(
-            f"cannot write {entry.path.name} ({exc.strerror}); is the calibrations folder "
-            "mounted read-only?"
-        ) from exc
-    # In place: streams open on this camera measure their next frame with the new ROI or
-    # ground, and its counters go on. Neither part changes the detector session.
-    entry.profile = profile
+    path = entry.path
+
+    def write() -> CameraProfile:
+        if service.cameras.get(entry.id) is not entry:
+            raise ProfileChanged(f"camera {entry.id!r} was changed or removed meanwhile; "
+                                 "read it again and repeat the edit")
+        profile = make()
+        try:
+            save_profile(profile, path, backup=True, keep=service.settings.profile_history)
+        except OSError as exc:
+            raise ProfileNotWritable(
+                f"cannot write {path.name} ({exc.strerror}); is the calibrations folder "
+                "mounted read-only?"
+            ) from exc
+        return profile
+
+    profile, _ = await change(live_of(request), service, write)
+    return profile
 
 
 def changed(profile: CameraProfile, **change: Any) -> CameraProfile:
@@ -158,22 +180,27 @@ async def get_geometry(camera_id: str, service: Service) -> dict[str, Any]:
 
 
 @router.put("/{camera_id}/roi", summary="Replace the camera's ROI and save it into its profile")
-async def put_roi(camera_id: str, change: RoiChange, service: Service) -> dict[str, Any]:
+async def put_roi(
+    camera_id: str, roi_change: RoiChange, request: Request, service: Service
+) -> dict[str, Any]:
     entry, profile = _entry(service, camera_id)
-    roi: list[list[float]] | None = None
-    if change.roi is not None:
-        points = np.asarray(change.roi, dtype=np.float64)
-        if change.space == "image":
-            points = profile.geometry().undistort(points)
-        roi = np.round(points, 2).tolist()
-    new = changed(profile, roi=roi)
-    replace_profile(entry, new)
-    return overlay(new)
+
+    def make() -> CameraProfile:
+        roi: list[list[float]] | None = None
+        if roi_change.roi is not None:
+            points = np.asarray(roi_change.roi, dtype=np.float64)
+            if roi_change.space == "image":
+                points = profile.geometry().undistort(points)
+            roi = np.round(points, 2).tolist()
+        return changed(profile, roi=roi)
+
+    new = await replace_profile(request, service, entry, make)
+    return await asyncio.to_thread(overlay, new)
 
 
 @router.post("/{camera_id}/markers", summary="Fit ground markers; with save, write them")
 async def post_markers(
-    camera_id: str, request: MarkerFitRequest, service: Service
+    camera_id: str, request: MarkerFitRequest, http: Request, service: Service
 ) -> dict[str, Any]:
     entry, profile = _entry(service, camera_id)
     pixels = np.array([[m.u, m.v] for m in request.markers], dtype=np.float64).reshape(-1, 2)
@@ -213,7 +240,7 @@ async def post_markers(
             "markers": [m.model_dump() for m in request.markers],
             "ransac_threshold_m": request.threshold_m, "pnp_threshold_px": request.threshold_px,
         }
-        new = changed(profile, ground=ground_section)
-        replace_profile(entry, new)
+        await replace_profile(http, service, entry,
+                              lambda: changed(profile, ground=ground_section))
         body["saved"] = True
     return body

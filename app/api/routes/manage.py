@@ -1,16 +1,18 @@
 """Camera management without a restart: PUT/DELETE /cameras/{id}, POST /cameras/reload.
 
 The calibrations folder stays the one source of truth: PUT validates a profile and writes
-it there atomically (the previous file kept as ``<id>.json.bak``), DELETE removes the file
-(kept as ``.bak`` too), and both then reload the folder, which is also what
-``POST /cameras/reload`` and SIGHUP do. A profile that does not validate is refused with 422
-naming the field, before anything is written, so the running camera keeps its profile.
+it there atomically (the previous file kept as ``<id>.json.bak``, the older ones as
+``.bak.1`` … up to MOHE_PROFILE_HISTORY versions), DELETE removes the file (kept as ``.bak``
+too), and both then reload the folder, which is also what ``POST /cameras/reload`` and
+SIGHUP do; one change runs at a time (`app.api.live.change`). A profile that does not
+validate, or whose detector session cannot be loaded, is refused with 422 naming the field
+(409 over MOHE_MAX_SESSIONS), before anything is written, so the running camera keeps its
+profile. Validation and session loading run off the event loop.
 """
 
 from __future__ import annotations
 
 import asyncio
-import shutil
 from typing import Annotated, Any
 
 import orjson
@@ -20,11 +22,11 @@ from pydantic import BaseModel, ValidationError
 
 from app.api.body import read_limited
 from app.api.deps import Authorized, Service
-from app.api.live import live_of, reload
+from app.api.live import change, live_of, reload
 from app.api.routes.cameras import summarise
 from app.api.routes.estimate import ERRORS
-from app.calibration.store import save_profile
-from app.core.errors import MoheError, validation_detail
+from app.calibration.store import MAX_PROFILE_BYTES, keep_version, save_profile
+from app.core.errors import MoheError, UnknownCamera, validation_detail
 from app.geometry.profile import CameraProfile
 from app.pipeline.service import detector_spec
 from app.schemas import CameraSummary
@@ -33,7 +35,6 @@ router = APIRouter(prefix="/cameras", tags=["cameras"], dependencies=[Authorized
 
 #: A camera id is a file stem in the calibrations folder: no path separators, no dot first.
 CAMERA_ID = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
-_MAX_PROFILE_BYTES = 1024 * 1024
 CameraId = Annotated[str, Path(pattern=CAMERA_ID, description="camera id (file stem)")]
 
 
@@ -85,15 +86,21 @@ def parse_profile(body: bytes, camera_id: str) -> CameraProfile:
     summary="Add or replace a camera: profile validated, written atomically, loaded live",
 )
 async def put_camera(camera_id: CameraId, request: Request, service: Service) -> Response:
-    profile = parse_profile(await read_limited(request, _MAX_PROFILE_BYTES), camera_id)
+    raw = await read_limited(request, MAX_PROFILE_BYTES)
+    profile = await asyncio.to_thread(parse_profile, raw, camera_id)
     spec = detector_spec(profile, service.settings.model)
-    if not spec.model.is_file():
-        raise InvalidProfile(f"detector.model: no model file at {str(spec.model)!r}")
-    folder = service.settings.calibrations
-    existed = camera_id in service.cameras
-    await asyncio.to_thread(save_profile, profile, folder / f"{camera_id}.json", backup=True)
+    settings = service.settings
+    path = settings.calibrations / f"{camera_id}.json"
+
+    def write() -> bool:
+        # Under the change lock: the session is loaded (or refused) before the file is written.
+        existed = camera_id in service.cameras
+        service.reserve_session(spec, camera_id)
+        save_profile(profile, path, backup=True, keep=settings.profile_history)
+        return existed
+
     live = live_of(request)
-    await reload(live, service)
+    existed, _ = await change(live, service, write)
     entry = service.lookup(camera_id)
     body = summarise(entry, live.supervisor.status(camera_id)).model_dump(mode="json")
     return Response(orjson.dumps(body), status_code=200 if existed else 201,
@@ -105,11 +112,17 @@ async def put_camera(camera_id: CameraId, request: Request, service: Service) ->
     summary="Remove a camera (its profile file is kept as <id>.json.bak); its source stops",
 )
 async def delete_camera(camera_id: CameraId, request: Request, service: Service) -> Response:
-    entry = service.lookup(camera_id)
-    if entry.path is not None and entry.path.exists():
-        await asyncio.to_thread(shutil.move, entry.path, entry.path.with_name(
-            entry.path.name + ".bak"))
-    await reload(live_of(request), service)
+    settings = service.settings
+    path = settings.calibrations / f"{camera_id}.json"
+
+    def write() -> None:
+        # Any profile file in the folder can go, loaded or not (a camera in error too).
+        if not path.is_file() and camera_id not in service.cameras:
+            service.lookup(camera_id)  # 404 naming the known cameras
+            raise UnknownCamera(f"unknown camera {camera_id!r}")
+        keep_version(path, keep=settings.profile_history, move=True)
+
+    await change(live_of(request), service, write)
     return Response(status_code=204)
 
 

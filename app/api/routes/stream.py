@@ -1,4 +1,9 @@
-"""WS /stream: encoded frames in, one JSON result per processed frame out; latest frame wins."""
+"""WS /stream: encoded frames in, one JSON result per processed frame out; latest frame wins.
+
+Each frame is measured with the camera's profile as it is when the frame's turn comes (a
+PUT, an ROI or a reload applies from the next frame on); a stream whose camera is removed
+is closed with 4404.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +18,7 @@ from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from app.api.deps import service_of
+from app.api.live import live_of
 from app.api.tickets import accepted_subprotocol
 from app.core.errors import MoheError, validation_detail
 from app.pipeline.options import EstimateOptions, StreamMessage
@@ -25,6 +31,7 @@ log = logging.getLogger("mohe")
 CLOSE_UNSUPPORTED = 1003
 CLOSE_INVALID_PAYLOAD = 1007
 CLOSE_TOO_BIG = 1009
+CLOSE_CAMERA_REMOVED = 4404
 
 
 class ProtocolViolation(Exception):
@@ -112,6 +119,15 @@ def parse_text(text: str, session: StreamSession) -> int | None:
     return message.seq
 
 
+def current_entry(service: MeasureService, entry: CameraEntry) -> CameraEntry | None:
+    """The camera's entry now (its latest profile), None once it is removed; a camera
+    whose new profile failed to load keeps serving the one it had."""
+    now = service.cameras.get(entry.id)
+    if now is None:
+        return None
+    return now if now.profile is not None else entry
+
+
 async def _receive(
     websocket: WebSocket, box: Mailbox, session: StreamSession, limit: int,
     service: MeasureService, entry: CameraEntry,
@@ -125,6 +141,7 @@ async def _receive(
         text, data = message.get("text"), message.get("bytes")
         if text is not None:
             seq = parse_text(text, session)
+            entry = current_entry(service, entry) or entry
             try:
                 service.check(entry, session.options)
             except MoheError as exc:
@@ -141,6 +158,7 @@ async def _receive(
         seq = next_seq if next_seq is not None else counted
         next_seq = None
         if box.put(seq, data):
+            entry = current_entry(service, entry) or entry
             entry.frames_dropped += 1
             service.metrics.dropped.labels(entry.id).inc()
 
@@ -152,6 +170,10 @@ async def _process(
     tracker = service.new_tracker(entry)
     while (item := await box.take()) is not None:
         seq, data = item
+        now = current_entry(service, entry)
+        if now is None:
+            return  # removed: the stream is being closed with 4404
+        entry = now
         try:
             measured = await service.run_async(data, entry, session.options, tracker=tracker)
             message = {"seq": seq, **measured.body, "dropped": box.dropped}
@@ -180,6 +202,17 @@ async def _process_or_close(
             await websocket.close(code=1011, reason="internal error (see the server log)")
 
 
+async def _close_when_removed(
+    websocket: WebSocket, removed: asyncio.Event, box: Mailbox, camera_id: str
+) -> None:
+    """Close the stream with 4404 once its camera is removed (no frame needs to arrive)."""
+    await removed.wait()
+    box.close()
+    with contextlib.suppress(Exception):
+        await websocket.close(code=CLOSE_CAMERA_REMOVED,
+                              reason=f"camera {camera_id[:64]!r} was removed")
+
+
 @router.websocket("/stream")
 async def stream(websocket: WebSocket, camera: str | None = None) -> None:
     """Stream frames (binary messages); an optional first text message carries JSON options."""
@@ -196,7 +229,10 @@ async def stream(websocket: WebSocket, camera: str | None = None) -> None:
     session = StreamSession()
     limit = int(service.settings.stream_max_message_mb * 1024 * 1024)
     service.metrics.active_streams.inc()
+    removed = asyncio.Event()
+    unwatch = live_of(websocket).on_removed(entry.id, removed.set)
     worker = asyncio.create_task(_process_or_close(websocket, box, session, service, entry))
+    closer = asyncio.create_task(_close_when_removed(websocket, removed, box, entry.id))
     try:
         await _receive(websocket, box, session, limit, service, entry)
     except ProtocolViolation as exc:
@@ -211,9 +247,13 @@ async def stream(websocket: WebSocket, camera: str | None = None) -> None:
     finally:
         # Nobody is listening any more: stop processing rather than finish the waiting frame.
         box.close()
+        unwatch()
+        closer.cancel()
         worker.cancel()
         with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
             await worker
+        with contextlib.suppress(asyncio.CancelledError):
+            await closer
         service.metrics.active_streams.dec()
         if websocket.client_state == WebSocketState.CONNECTED:
             with contextlib.suppress(Exception):
