@@ -1,4 +1,4 @@
-"""Load and abuse (issue 16): each attack against a live server, while a normal client works.
+"""Load and abuse: each attack against a live server, while a normal client works.
 
     python -m bench.abuse             # 15 s per attack, 5 s recovery each (~5 min)
     python -m bench.abuse --quick     # 5 s per attack
@@ -15,7 +15,9 @@ its /estimate p50 in the window from attack end + 5 s (``after``), the attack's 
 (statuses / close codes), and the server's RSS at the start, the peak (attack and recovery)
 and the end of the recovery. Bars (exit status 1 when one is missed): the server is alive;
 ``after`` p50 at most 2x the idle p50; RSS growth under 500 MB and back within 100 MB; no
-frame answered 200 with heights that differ from the untagged frame's (EXIF attack).
+frame answered 200 with heights that differ from the untagged frame's (EXIF attack); no
+5xx for the camera management attacks (bad_detector, large_roi, session_churn,
+put_delete_race).
 
 Only loopback traffic; every loop ends with its attack window.
 """
@@ -297,6 +299,73 @@ def huge_header(ctx: Context, stop: threading.Event, source: str) -> None:
             ctx.count(type(exc).__name__)
 
 
+# --- camera management: each PUT/DELETE/reload goes through one change at a time ---------------
+
+def _camera_body(**update: Any) -> dict[str, Any]:
+    data = bench_profile().model_dump(mode="json", exclude_none=True)
+    data.pop("id", None)
+    data.pop("source", None)
+    return {**data, **update}
+
+
+def _manage_loop(ctx: Context, stop: threading.Event, source: str,
+                 step: Callable[[httpx.Client, int], list[httpx.Response]]) -> None:
+    transport = httpx.HTTPTransport(local_address=source)
+    with httpx.Client(base_url=ctx.url, headers=AUTH, timeout=120, transport=transport) as http:
+        i = 0
+        while not stop.is_set():
+            try:
+                for r in step(http, i):
+                    ctx.count(str(r.status_code))
+            except httpx.HTTPError as exc:
+                ctx.count(type(exc).__name__)
+            i += 1
+
+
+def bad_detector(ctx: Context, stop: threading.Event, source: str) -> None:
+    """Profiles naming a file that is no model, or a gigantic input size: 422 before any
+    file is written; the camera's DELETE then answers 404 (nothing was left behind)."""
+    camera = f"bad-{source.replace('.', '-')}"
+    bodies = [_camera_body(detector={"model": "/etc/passwd"}),
+              _camera_body(detector={"input_mode": "fixed", "input_size": 1_000_000_000}),
+              _camera_body(detector={"input_mode": "fixed", "input_size": 8000})]
+    _manage_loop(ctx, stop, source, lambda http, i: [
+        http.put(f"/cameras/{camera}", json=bodies[i % len(bodies)]),
+        http.delete(f"/cameras/{camera}")])
+
+
+def large_roi(ctx: Context, stop: threading.Event, source: str) -> None:
+    """A 6000-vertex ROI (its self-intersection check is quadratic): 422 at once."""
+    n = 6000
+    ring = [[640 + 200 * np.cos(2 * np.pi * i / n), 500 + 200 * np.sin(2 * np.pi * i / n)]
+            for i in range(n)]
+    body = _camera_body(roi=ring)
+    camera = f"roi-{source.replace('.', '-')}"
+    _manage_loop(ctx, stop, source, lambda http, i: [http.put(f"/cameras/{camera}", json=body)])
+
+
+def session_churn(ctx: Context, stop: threading.Event, source: str) -> None:
+    """A camera PUT with a new fixed input size each time, then deleted: each size is a new
+    detector session (409 over MOHE_MAX_SESSIONS); a deleted camera's session is freed."""
+    camera = f"size-{source.replace('.', '-')}"
+
+    def step(http: httpx.Client, i: int) -> list[httpx.Response]:
+        size = 320 + 32 * (i % 20)
+        fixed = {"input_mode": "fixed", "input_size": size}
+        return [http.put(f"/cameras/{camera}", json=_camera_body(detector=fixed)),
+                http.delete(f"/cameras/{camera}")]
+
+    _manage_loop(ctx, stop, source, step)
+
+
+def put_delete_race(ctx: Context, stop: threading.Event, source: str) -> None:
+    """PUT, DELETE and reload of one camera id from several clients at once: never a 500."""
+    body = _camera_body(description="r" * 2000)
+    _manage_loop(ctx, stop, source, lambda http, i: [
+        http.put("/cameras/race", json=body) if i % 3 == 0 else
+        http.delete("/cameras/race") if i % 3 == 1 else http.post("/cameras/reload")])
+
+
 @dataclass(frozen=True)
 class Attack:
     name: str
@@ -316,7 +385,14 @@ ATTACKS = [
     Attack("half_open", half_open, 4),
     Attack("slow_body", slow_body, 2),
     Attack("huge_header", huge_header, 2),
+    Attack("bad_detector", bad_detector, 2),
+    Attack("large_roi", large_roi, 2),
+    Attack("session_churn", session_churn, 2),
+    Attack("put_delete_race", put_delete_race, 3),
 ]
+
+
+MANAGEMENT = ("bad_detector", "large_roi", "session_churn", "put_delete_race")
 
 
 # --- the normal client and the prober --------------------------------------------------------
@@ -407,6 +483,7 @@ def run_attack(server: Server, ctx: Context, attack: Attack, seconds: float,
         "rss_before_mib": rss_before, "rss_peak_mib": server.rss.peak_mib,
         "rss_after_mib": rss_after,
         "outcomes": dict(ctx.outcomes.most_common(4)),
+        "server_errors": sum(n for k, n in ctx.outcomes.items() if k.startswith("5")),
         "heights_changed": ctx.heights_changed,
         "recovered": bool(after_e["p50"] <= 2 * idle_p50_ms),
     }
@@ -488,6 +565,8 @@ def _verdict(row: dict[str, Any]) -> str:
         problems.append("RSS kept")
     if row["heights_changed"]:
         problems.append("heights changed")
+    if row["attack"] in MANAGEMENT and row["server_errors"]:
+        problems.append("5xx")
     return ", ".join(problems) or "yes"
 
 
