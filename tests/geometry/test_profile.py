@@ -235,3 +235,72 @@ def test_save_is_atomic_and_keeps_a_backup(tmp_path: Path) -> None:
     assert load_profile(path).confidence == 0.5
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cam.json", "cam.json.bak"]
     assert path.stat().st_mode & 0o777 == 0o644  # readable by a service of another user
+
+
+def test_profiles_compare_by_what_they_declare_not_by_their_compiled_geometry(
+    tmp_path: Path,
+) -> None:
+    data = {**base(), "id": "cam"}
+    used, fresh = CameraProfile.model_validate(data), CameraProfile.model_validate(data)
+    used.geometry()  # compiled once measured; the file it came from is unchanged
+    assert used == fresh
+    assert not used != fresh  # noqa: SIM202 (both operators are defined)
+    path = tmp_path / "cam.json"
+    save_profile(used, path)
+    assert load_profile(path) == used
+    assert used != fresh.model_copy(update={"confidence": 0.5})
+
+
+def _ring(n: int) -> list[list[float]]:
+    return [[640 + 200 * math.cos(2 * math.pi * i / n), 500 + 200 * math.sin(2 * math.pi * i / n)]
+            for i in range(n)]
+
+
+def test_an_roi_over_256_vertices_is_refused_at_once_wherever_it_comes_from(
+    tmp_path: Path,
+) -> None:
+    import time
+
+    assert len(CameraProfile.model_validate({**base(), "roi": _ring(256)}).roi or []) == 256
+    path = tmp_path / "cam.json"
+    path.write_text(json.dumps({**base(), "roi": _ring(3000)}))
+    start = time.perf_counter()
+    with pytest.raises(ValidationError, match=r"roi\n.*at most 256 items"):
+        load_profile(path)
+    assert time.perf_counter() - start < 1.0
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("description", "d" * 2001), ("classes", ["c" * 65]), ("classes", ["person"] * 81),
+    ("ground.markers", [{"u": 1, "v": 2, "x": 3, "z": 4}] * 513),
+    ("detector.model", "m" * 513), ("plausibility.heights_m", {"x" * 65: [0, 1]}),
+])
+def test_text_and_list_fields_are_capped(field: str, value: Any) -> None:
+    data = copy.deepcopy(base())
+    *parents, last = field.split(".")
+    node = data
+    for key in parents:
+        node = node.setdefault(key, {})
+    if field == "ground.markers":
+        data["ground"] = {"markers": value}
+    else:
+        node[last] = value
+    with pytest.raises(ValidationError, match="at most"):
+        CameraProfile.model_validate(data)
+
+
+def test_history_keeps_the_latest_versions_newest_first(tmp_path: Path) -> None:
+    from app.calibration.store import keep_version
+
+    path = tmp_path / "cam.json"
+    profile = CameraProfile.model_validate(base())
+    for i in range(8):
+        save_profile(profile.model_copy(update={"description": f"v{i}"}), path, backup=True,
+                     keep=3)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["cam.json", "cam.json.bak", "cam.json.bak.1", "cam.json.bak.2"]
+    assert [load_profile(tmp_path / n).description for n in names[1:]] == ["v6", "v5", "v4"]
+    assert keep_version(path, keep=3, move=True) == tmp_path / "cam.json.bak"
+    assert not path.exists()
+    assert load_profile(tmp_path / "cam.json.bak").description == "v7"
+    assert keep_version(path, keep=3, move=True) is None  # nothing left to keep
