@@ -551,6 +551,8 @@ class MeasureService:
         others = {e.detector for c, e in self.cameras.items()
                   if c != camera_id and e.detector is not None}
         self._reserve(spec, others)
+        if spec not in self.detectors and not spec.model.is_file():
+            raise DetectorRefused(f"detector.model: no model file at {str(spec.model)!r}")
         try:
             self._session(spec)
         except Exception as exc:
