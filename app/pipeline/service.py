@@ -521,20 +521,9 @@ class MeasureService:
         return detector_spec(profile, self.settings.model)
 
     def check_spec(self, spec: DetectorSpec) -> None:
-        """Refuse a detector a profile may not ask for (`DetectorRefused`, 422), before
-        anything is loaded: a model outside the models folders, or an input size whose
-        every frame would be over MOHE_MAX_WORK_MPX (and whose session alone would take
-        gigabytes)."""
-        if spec.model != self.settings.model:
-            roots = {self.settings.home / "models", self.settings.model.parent.parent}
-            where = spec.model if spec.model.is_absolute() else Path.cwd() / spec.model
-            resolved = Path(os.path.realpath(where))
-            if not any(resolved.is_relative_to(os.path.realpath(r)) for r in roots):
-                shown = " or ".join(sorted(str(r) for r in roots))
-                raise DetectorRefused(
-                    f"detector.model: a profile's model is a name (such as 'centernet') or "
-                    f"an .onnx file under {shown}; got {str(spec.model)[:200]!r}"
-                )
+        """Refuse an input size whose every frame would be over MOHE_MAX_WORK_MPX (and whose
+        session alone would take gigabytes) before anything is loaded (`DetectorRefused`,
+        422)."""
         size = spec.input_size
         if size is not None and size * size > self.settings.max_work_px:
             raise DetectorRefused(
@@ -543,11 +532,27 @@ class MeasureService:
                 f"MOHE_MAX_WORK_MPX: at most {math.isqrt(self.settings.max_work_px)} px"
             )
 
+    def check_model_place(self, spec: DetectorSpec) -> None:
+        """A model a client names (PUT) lies in a models folder: HOME/models or the folder
+        holding MOHE_MODEL's model folder; nothing else on the disk is opened for a request."""
+        if spec.model == self.settings.model:
+            return
+        roots = {self.settings.home / "models", self.settings.model.parent.parent}
+        where = spec.model if spec.model.is_absolute() else Path.cwd() / spec.model
+        resolved = Path(os.path.realpath(where))
+        if not any(resolved.is_relative_to(os.path.realpath(r)) for r in roots):
+            shown = " or ".join(sorted(str(r) for r in roots))
+            raise DetectorRefused(
+                f"detector.model: a profile's model is a name (such as 'centernet') or an "
+                f".onnx file under {shown}; got {str(spec.model)[:200]!r}"
+            )
+
     def reserve_session(self, spec: DetectorSpec, camera_id: str) -> None:
-        """Check that ``camera_id`` may use ``spec`` (`check_spec`, and MOHE_MAX_SESSIONS
-        counting the sessions the other cameras use) and load its session: what PUT does
-        before it writes a profile. Raises DetectorRefused (422) or SessionLimit (409)."""
-        self.check_spec(spec)
+        """Check that ``camera_id`` may use ``spec`` (`check_model_place`, `check_spec`, and
+        MOHE_MAX_SESSIONS counting the sessions the other cameras use) and load its session:
+        what PUT does before it writes a profile. Raises DetectorRefused (422) or
+        SessionLimit (409)."""
+        self.check_model_place(spec)
         others = {e.detector for c, e in self.cameras.items()
                   if c != camera_id and e.detector is not None}
         self._reserve(spec, others)

@@ -19,6 +19,7 @@ from typing import Any
 import httpx
 import pytest
 from fastapi import FastAPI
+from mjpeg import MjpegServer
 from scenes import encode, render_person, scene_profile
 from support import REPO, live_server, make_settings
 from websockets.exceptions import ConnectionClosed
@@ -286,20 +287,34 @@ def test_a_reload_with_nothing_changed_changes_nothing(
 ) -> None:
     http, app = served
     frame = encode(render_person(scene_profile(), distance_m=8.0, height_m=1.7))
-    assert http.post("/estimate?camera=scene", content=frame).status_code == 200
-    before = dict(_service(app).cameras)
-    first = http.post("/cameras/reload").json()
-    second = http.post("/cameras/reload").json()
-    assert first["changed"] == second["changed"] == []
-    assert first["added"] == first["removed"] == []
-    after = _service(app).cameras
-    assert all(after[c] is before[c] for c in before)
-    assert http.get("/cameras/scene").json()["frames_processed"] == 1
-    # a PUT of one camera leaves the others as they were
-    assert http.put("/cameras/mohe-paper-00", json=json.loads(
-        (calibrations / "mohe-paper-00.json").read_text())).status_code == 200
-    assert _service(app).cameras["scene"] is before["scene"]
-    assert _service(app).cameras["mohe-paper-00"] is before["mohe-paper-00"]
+    with MjpegServer([frame], fps=10) as camera:
+        r = http.put("/cameras/gate", json=_profile(source={"url": camera.url, "fps": 5}))
+        assert r.status_code == 201, r.text
+        deadline = time.monotonic() + 60
+        while http.get("/cameras/gate").json()["frames_processed"] < 2:
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        assert http.post("/estimate?camera=scene", content=frame).status_code == 200
+        before = dict(_service(app).cameras)
+        workers = {w.camera_id: w for w in app.state.live.supervisor.manager.workers()}
+        counted = http.get("/cameras/gate").json()["frames_processed"]
+        first = http.post("/cameras/reload").json()
+        second = http.post("/cameras/reload").json()
+        assert first["changed"] == second["changed"] == []
+        assert first["added"] == first["removed"] == []
+        after = _service(app).cameras
+        assert all(after[c] is before[c] for c in before)
+        # the source was not restarted and its counters go on
+        assert {w.camera_id: w for w in app.state.live.supervisor.manager.workers()} == workers
+        assert http.get("/cameras/gate").json()["frames_processed"] >= counted
+        assert http.get("/cameras/scene").json()["frames_processed"] == 1
+        # a PUT of one camera leaves the others as they were
+        assert http.put("/cameras/mohe-paper-00", json=json.loads(
+            (calibrations / "mohe-paper-00.json").read_text())).status_code == 200
+        assert _service(app).cameras["scene"] is before["scene"]
+        assert _service(app).cameras["gate"] is before["gate"]
+        assert _service(app).cameras["mohe-paper-00"] is before["mohe-paper-00"]
+        assert http.delete("/cameras/gate").status_code == 204
 
 
 def test_an_open_stream_follows_its_camera_and_closes_when_it_is_removed(
@@ -323,6 +338,7 @@ def test_an_open_stream_follows_its_camera_and_closes_when_it_is_removed(
         assert people and not any(o["in_roi"] for o in people)
         assert http.put("/cameras/live", json=_profile(classes=["car"])).status_code == 200
         assert not any(o["label"] == "person" for o in measure())
+        assert http.get("/cameras/live").json()["frames_processed"] == 3  # all counted
         assert http.delete("/cameras/live").status_code == 204
         with pytest.raises(ConnectionClosed) as info:
             ws.recv(timeout=10)
