@@ -343,3 +343,43 @@ def test_an_open_stream_follows_its_camera_and_closes_when_it_is_removed(
         with pytest.raises(ConnectionClosed) as info:
             ws.recv(timeout=10)
     assert info.value.rcvd is not None and info.value.rcvd.code == 4404
+
+
+def test_a_calibration_commit_racing_puts_and_deletes_never_fails(
+    tmp_path: Path, detector: Detector
+) -> None:
+    truth = scene_profile(pitch_deg=8.0)
+    frames = [encode(render_person(truth, distance_m=d, height_m=1.75, lateral_m=x))
+              for d in (4.0, 6.0, 9.0, 13.0) for x in (-1.5, 0.5, 2.0)]
+    folder = tmp_path / "calibrations"
+    folder.mkdir()
+    guessed = _profile(ground={"mount": {"height_m": 2.5, "pitch_deg": 0.0, "roll_deg": 0.0}},
+                       detector={"input_mode": "tiles"})
+    (folder / "scene.json").write_text(json.dumps(guessed))
+    app = create_app(make_settings(folder, api_key=KEY), loader=lambda spec, s: detector)
+    with live_server(app) as url, MjpegServer(frames[:1], fps=10) as camera, \
+            httpx.Client(base_url=url, headers=AUTH, timeout=120) as http:
+        calibration = "/cameras/scene/calibration"
+        assert http.post(calibration, json={"height_m": 1.75, "min_aspect": 1.0}).status_code \
+            == 201
+        for jpeg in frames:
+            assert http.post("/estimate?camera=scene", content=jpeg).status_code == 200
+        assert http.get(calibration).json()["fit"] is not None
+        gate = _profile(source={"url": camera.url, "fps": 5})
+
+        def churn(i: int) -> int:
+            if i % 2:
+                return http.delete("/cameras/gate").status_code
+            return http.put("/cameras/gate", json=gate).status_code
+
+        with concurrent.futures.ThreadPoolExecutor(4) as pool:
+            jobs = [pool.submit(churn, i) for i in range(12)]
+            commit = pool.submit(http.post, calibration + "/commit")
+            statuses = [j.result() for j in jobs]
+            done = commit.result()
+        assert done.status_code == 200, done.text
+        assert set(statuses) <= {200, 201, 204, 404}, statuses
+        _consistent(http, folder)
+        written = json.loads((folder / "scene.json").read_text())
+        assert written["calibration"]["method"] == "auto"
+        assert http.get("/cameras/scene").json()["status"] == "ready"
