@@ -14,9 +14,9 @@ import asyncio
 import contextlib
 import logging
 import signal
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, Generic, TypeVar
 
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from starlette.requests import HTTPConnection
@@ -25,7 +25,7 @@ from app.core.config import Settings
 from app.events.hub import EventHub
 from app.events.mqtt import MqttBridge
 from app.events.recorder import EventRecorder
-from app.pipeline.service import LoadReport, MeasureService
+from app.pipeline.service import CameraEntry, LoadReport, MeasureService
 from app.sources.manager import SourceManager
 from app.sources.supervisor import SourceSupervisor
 from app.sources.worker import Backoff
@@ -119,9 +119,17 @@ def build_live(service: MeasureService, settings: Settings) -> Live:
     return live
 
 
-async def change(
-    live: Live, service: MeasureService, write: Callable[[], T]
-) -> tuple[T, LoadReport]:
+@dataclass(frozen=True)
+class Changed(Generic[T]):
+    """What a change gave: ``write``'s result, the reload's report, and the cameras as the
+    reload left them (before any later change)."""
+
+    result: T
+    report: LoadReport
+    cameras: Mapping[str, CameraEntry]
+
+
+async def change(live: Live, service: MeasureService, write: Callable[[], T]) -> Changed[T]:
     """Run ``write`` (a change to the calibrations folder, on a worker thread), then read the
     folder again (on a worker thread too: sessions load off the event loop) and start or
     stop sources to match: one change at a time, whoever asks. A ``write`` that raises
@@ -134,8 +142,7 @@ async def change(
 
 async def reload(live: Live, service: MeasureService) -> LoadReport:
     """Read the calibrations folder again and start/stop sources to match (one at a time)."""
-    _, report = await change(live, service, _nothing)
-    return report
+    return (await change(live, service, _nothing)).report
 
 
 def _nothing() -> None:
@@ -147,12 +154,11 @@ def _retrieve(task: asyncio.Future[Any]) -> None:
         task.exception()  # looked at: a change whose caller left still logs nothing twice
 
 
-async def _change(
-    live: Live, service: MeasureService, write: Callable[[], T]
-) -> tuple[T, LoadReport]:
+async def _change(live: Live, service: MeasureService, write: Callable[[], T]) -> Changed[T]:
     async with live.reloading:
         result = await asyncio.to_thread(write)
         report = await asyncio.to_thread(service.reload)
+        cameras = service.cameras  # replaced, never changed in place, by a reload
         await live.supervisor.sync()
     for camera_id in report.removed:
         live.recorder.forget(camera_id)
@@ -166,7 +172,7 @@ async def _change(
                  list(report.added), list(report.changed), list(report.removed))
     else:
         log.info("cameras reloaded: %s, none changed", report.summary())
-    return result, report
+    return Changed(result, report, cameras)
 
 
 def watch_sighup(live: Live, service: MeasureService) -> bool:

@@ -95,7 +95,7 @@ async def commit(
     assert path is not None  # registered cameras come from profile files
     # Written and reloaded as every change of the folder is, one at a time: the camera
     # measures with the new fit at once.
-    done, _ = await change(live_of(request), service, lambda: session.commit(path))
+    done = (await change(live_of(request), service, lambda: session.commit(path))).result
     sessions.stop(entry.id)
     fit = done.fit
     return {

@@ -154,8 +154,7 @@ async def replace_profile(
             ) from exc
         return profile
 
-    profile, _ = await change(live_of(request), service, write)
-    return profile
+    return (await change(live_of(request), service, write)).result
 
 
 def changed(profile: CameraProfile, **change: Any) -> CameraProfile:

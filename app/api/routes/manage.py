@@ -100,10 +100,10 @@ async def put_camera(camera_id: CameraId, request: Request, service: Service) ->
         return existed
 
     live = live_of(request)
-    existed, _ = await change(live, service, write)
-    entry = service.lookup(camera_id)
+    done = await change(live, service, write)
+    entry = done.cameras[camera_id]  # as this PUT left it, whatever came after
     body = summarise(entry, live.supervisor.status(camera_id)).model_dump(mode="json")
-    return Response(orjson.dumps(body), status_code=200 if existed else 201,
+    return Response(orjson.dumps(body), status_code=200 if done.result else 201,
                     media_type="application/json")
 
 
