@@ -24,6 +24,7 @@ from app.events.mqtt import MqttBridge
 from app.events.recorder import EventRecorder
 from app.pipeline.service import LoadReport, MeasureService
 from app.sources.manager import SourceManager
+from app.sources.policy import SourcePolicy
 from app.sources.supervisor import SourceSupervisor
 from app.sources.worker import Backoff
 
@@ -87,6 +88,7 @@ def build_live(service: MeasureService, settings: Settings) -> Live:
     manager = SourceManager(
         backend=settings.source_backend, timeout_s=settings.source_timeout_s,
         backoff=Backoff(max_s=settings.source_retry_max_s),
+        policy=SourcePolicy.from_settings(settings),
     )
     mqtt = None
     if settings.mqtt_url:

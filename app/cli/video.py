@@ -185,5 +185,6 @@ def _pull_live(url: str, run: _Run) -> None:
         if worker.status.last_frame_time is not None:
             last = worker.status.last_frame_time
         if worker.status.state == "error" and run.measured == 0:
-            raise SourceUnavailable(worker.status.reason or "the source failed")
+            raise SourceUnavailable(f"{worker.status.url}: "
+                                    f"{worker.status.reason or 'the source failed'}")
         run.finish(last)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
@@ -14,6 +16,9 @@ from app.detection.quantize import INT8_MODEL_PATH
 #: The folder the package was installed from: a source checkout (or the Docker image's
 #: /app) holds models/ and calibrations/ beside app/.
 _PACKAGE_ROOT = Path(__file__).resolve().parents[2]
+#: One MOHE_SOURCE_HOSTS entry: a host name or IPv4 (optionally ``*.`` first), or [IPv6],
+#: with an optional port.
+_HOST_PATTERN = re.compile(r"(\*\.)?[a-zA-Z0-9_.-]+(:\d{1,5})?|\[[0-9a-fA-F:.]+\](:\d{1,5})?")
 
 
 def default_home() -> Path:
@@ -90,6 +95,16 @@ class Settings(BaseSettings):
     source_backend: Literal["opencv", "pyav"] = "opencv"
     source_timeout_s: float = Field(5.0, gt=0, le=120, description="source open/read timeout")
     source_retry_max_s: float = Field(30.0, gt=0, description="longest reconnect backoff")
+    source_dirs: Annotated[list[Path], NoDecode] = Field(
+        default_factory=list,
+        description="folders file sources may be read from, separated by ':' (default "
+        "CALIBRATIONS/media and HOME/var)",
+    )
+    source_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="hosts network sources may reach, comma-separated (host, host:port or "
+        "*.domain); empty: any host first, redirects and playlists only to the same host",
+    )
     events_queue: int = Field(256, ge=1, description="events a consumer may fall behind by")
     track_history: int = Field(200, ge=1, description="ended tracks kept per camera")
     mqtt_url: str | None = Field(None, description="mqtt://[user:password@]host[:port]")
@@ -101,6 +116,29 @@ class Settings(BaseSettings):
         if isinstance(value, str):
             return [o.strip() for o in value.split(",") if o.strip()]
         return value
+
+    @field_validator("source_dirs", mode="before")
+    @classmethod
+    def _split_dirs(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [d.strip() for d in value.split(os.pathsep) if d.strip()]
+        return value
+
+    @field_validator("source_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [h.strip() for h in value.split(",") if h.strip()]
+        return value
+
+    @field_validator("source_hosts")
+    @classmethod
+    def _check_hosts(cls, value: list[str]) -> list[str]:
+        for host in value:
+            if not _HOST_PATTERN.fullmatch(host):
+                raise ValueError(f"MOHE_SOURCE_HOSTS: {host!r} is not host, host:port, "
+                                 "[ipv6]:port or *.domain (no scheme, no path)")
+        return [h.lower() for h in value]
 
     @field_validator("log_level", mode="before")
     @classmethod
@@ -122,6 +160,11 @@ class Settings(BaseSettings):
             if "*" in self.cors_origins:
                 raise ValueError("MOHE_CORS_ORIGINS='*' is refused in production")
         return self
+
+    @property
+    def source_folders(self) -> list[Path]:
+        """The folders file sources may be read from (MOHE_SOURCE_DIRS, or the defaults)."""
+        return self.source_dirs or [self.calibrations / "media", self.home / "var"]
 
     @property
     def max_work_px(self) -> int:

@@ -7,11 +7,10 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from app.sources.url import mask_text
+from app.core.redact import is_secret_name, mask_text
 
 #: Where FastAPI says a value came from: not part of the field's name for the user.
 _SOURCES = frozenset({"query", "path", "body", "header"})
-_SECRET_WORDS = ("key", "password", "secret", "token")
 
 
 class MoheError(Exception):
@@ -112,7 +111,7 @@ def validation_detail(
             message = "unknown key" + (f"; allowed: {known}" if known else "")
         got = mask_text(repr(err.get("input")))
         got = got if len(got) <= 60 else got[:57] + "..."
-        if any(word in where.lower() for word in _SECRET_WORDS):
+        if is_secret_name(where):
             got = "a hidden value"  # a key or password never reaches a log or a terminal
         parts.append(f"{where or 'value'}: {message} (got {got})")
     return "; ".join(parts) or "invalid value"

@@ -4,25 +4,62 @@ Both decode in process with the FFmpeg libraries their wheels ship (no ``ffmpeg`
 process to leak). A `Capture` splits reading into `grab` (demux and decode the next frame:
 always done, so a live stream never lags behind in its buffers) and `retrieve` (convert the
 grabbed frame to BGR: done only for frames that will be measured).
+
+What is opened is what a `SourcePolicy` allows (`SourcePolicy.open_target`), with the
+decoder options of `DECODER_OPTIONS`; once the service's egress proxy runs (`egress`),
+every HTTP(S) connection of a decoder goes through it, and each open holds a lease for
+where its source may go. OpenCV's and FFmpeg's own logging is off (a source
+retrying every few seconds would write their lines each time); the worker logs one line
+per state change instead. Setting ``OPENCV_LOG_LEVEL`` or ``OPENCV_FFMPEG_LOGLEVEL`` turns
+theirs back on.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from typing import Any, Literal, Protocol
+from urllib.parse import urlsplit
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 
-from app.sources.url import file_path, mask_url, source_kind
+from app.sources import egress
+from app.sources.policy import (
+    CANNOT_OPEN,
+    DECODER_OPTIONS,
+    UNRESTRICTED,
+    SourcePolicy,
+    SourceUnavailable,
+)
+from app.sources.url import source_kind
+
+
+def decoder_options(proxy: egress.EgressProxy | None) -> dict[str, str]:
+    """FFmpeg's options for an open: `DECODER_OPTIONS`, and the proxy when one runs."""
+    return {**DECODER_OPTIONS, "http_proxy": proxy.url} if proxy else dict(DECODER_OPTIONS)
+
+
+def _opencv_options(proxy: egress.EgressProxy | None) -> None:
+    """OpenCV's FFmpeg backend reads its options from the environment at every open; they
+    are process-wide, so they change only when the proxy starts."""
+    value = "|".join(f"{name};{v}" for name, v in decoder_options(proxy).items())
+    if os.environ.get("OPENCV_FFMPEG_CAPTURE_OPTIONS") != value:
+        os.environ["OPENCV_FFMPEG_CAPTURE_OPTIONS"] = value
+
+
+# Read by OpenCV's FFmpeg backend when it first initialises (at the first capture).
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET
+_opencv_options(None)
+
+if "OPENCV_LOG_LEVEL" not in os.environ:
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+
+__all__ = ["BACKENDS", "Backend", "Capture", "SourceUnavailable", "open_capture"]
 
 Backend = Literal["opencv", "pyav"]
 BACKENDS: tuple[Backend, ...] = ("opencv", "pyav")
-
-
-class SourceUnavailable(Exception):
-    """The source could not be opened or read; ``str`` is safe to show (URL masked)."""
 
 
 class Capture(Protocol):
@@ -46,26 +83,18 @@ class Capture(Protocol):
         ...
 
 
-def _check_openable(url: str) -> str:
-    if source_kind(url) == "file":
-        path = file_path(url)
-        if not path.is_file():
-            raise SourceUnavailable(f"video file {str(path)!r} not found")
-        return str(path)
-    return url
-
-
 class OpenCVCapture:
     """cv2.VideoCapture with the FFmpeg backend, open and read timeouts set."""
 
-    def __init__(self, url: str, *, timeout_s: float) -> None:
-        target = _check_openable(url)
+    def __init__(self, target: str, *, timeout_s: float,
+                 proxy: egress.EgressProxy | None = None) -> None:
+        _opencv_options(proxy)
         ms = int(timeout_s * 1000)
         params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms]
         self._cap = cv2.VideoCapture(target, cv2.CAP_FFMPEG, params)
         if not self._cap.isOpened():
             self._cap.release()
-            raise SourceUnavailable(f"cannot open {mask_url(url)} (OpenCV FFmpeg backend)")
+            raise SourceUnavailable(CANNOT_OPEN)
         fps = float(self._cap.get(cv2.CAP_PROP_FPS))
         self.native_fps = fps if np.isfinite(fps) and 0.5 < fps < 1000 else None
         count = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -89,22 +118,21 @@ class OpenCVCapture:
 class PyAVCapture:
     """PyAV (libav* bindings): the container's first video stream, decoded frame by frame."""
 
-    def __init__(self, url: str, *, timeout_s: float) -> None:
+    def __init__(self, target: str, *, timeout_s: float,
+                 proxy: egress.EgressProxy | None = None) -> None:
         try:
             import av
         except ImportError as exc:
             raise SourceUnavailable("the pyav backend needs `pip install av`") from exc
-        target = _check_openable(url)
-        options = {"rtsp_transport": "tcp"} if source_kind(url) == "rtsp" else {}
         try:
-            self._container: Any = av.open(target, options=options, timeout=timeout_s)
-        except Exception as exc:
-            raise SourceUnavailable(f"cannot open {mask_url(url)} (PyAV): "
-                                    f"{type(exc).__name__}") from exc
+            self._container: Any = av.open(target, options=decoder_options(proxy),
+                                           timeout=timeout_s)
+        except Exception:
+            raise SourceUnavailable(CANNOT_OPEN) from None
         stream = self._container.streams.video[0] if self._container.streams.video else None
         if stream is None:
             self._container.close()
-            raise SourceUnavailable(f"{mask_url(url)} has no video stream")
+            raise SourceUnavailable("the source has no video stream")
         stream.thread_type = "AUTO"
         rate = stream.average_rate
         self.native_fps = float(rate) if rate else None
@@ -130,13 +158,53 @@ class PyAVCapture:
         self._container.close()
 
 
-def open_capture(url: str, *, backend: Backend = "opencv", timeout_s: float = 5.0) -> Capture:
-    """Open ``url`` (rtsp://, http(s)://, a file path) with ``backend``.
+class _Leased:
+    """A capture that gives its egress lease back when released."""
 
-    timeout_s bounds both opening and each read. Raises SourceUnavailable (URL masked).
+    def __init__(self, capture: Capture, lease: egress.Lease) -> None:
+        self._capture = capture
+        self._lease = lease
+        self.native_fps = capture.native_fps
+        self.frame_count = capture.frame_count
+
+    def grab(self) -> float | None:
+        return self._capture.grab()
+
+    def retrieve(self) -> npt.NDArray[np.uint8]:
+        return self._capture.retrieve()
+
+    def release(self) -> None:
+        try:
+            self._capture.release()
+        finally:
+            self._lease.release()
+
+
+def open_capture(
+    url: str, *, backend: Backend = "opencv", timeout_s: float = 5.0,
+    policy: SourcePolicy = UNRESTRICTED,
+) -> Capture:
+    """Open ``url`` (rtsp://, http(s)://, a file path) with ``backend``, as ``policy``
+    allows (the service passes its own; the default opens any file or host).
+
+    timeout_s bounds both opening and each read. Raises SourceUnavailable: `CANNOT_OPEN`
+    whatever the reason a source cannot be opened, or what the policy refuses.
     """
-    if backend == "opencv":
-        return OpenCVCapture(url, timeout_s=timeout_s)
-    if backend == "pyav":
-        return PyAVCapture(url, timeout_s=timeout_s)
-    raise ValueError(f"source backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend not in BACKENDS:
+        raise ValueError(f"source backend must be one of {', '.join(BACKENDS)}, got "
+                         f"{backend!r}")
+    network = "://" in url and source_kind(url) == "http"
+    proxy = egress.shared() if policy.egress and network else egress.running()
+    lease = None
+    if proxy is not None and network:
+        origin = (urlsplit(url).hostname or "").lower()
+        lease = proxy.lease(lambda where: policy.follows(origin, where))
+    try:
+        target = policy.open_target(url, timeout_s=timeout_s)
+        kind = OpenCVCapture if backend == "opencv" else PyAVCapture
+        capture: Capture = kind(target, timeout_s=timeout_s, proxy=proxy)
+    except BaseException:
+        if lease is not None:
+            lease.release()
+        raise
+    return _Leased(capture, lease) if lease is not None else capture

@@ -16,6 +16,7 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
 from app.sources.capture import Backend
+from app.sources.policy import UNRESTRICTED, SourcePolicy
 from app.sources.worker import Backoff, SourceFrame, SourceWorker
 
 log = logging.getLogger("mohe.sources")
@@ -75,13 +76,14 @@ class SourceManager:
     """Starts, stops and reports the sources of the service's cameras.
 
     backend: the decoder (``opencv`` or ``pyav``); timeout_s: open and read timeout;
-    backoff: reconnect delays.
+    backoff: reconnect delays; policy: which sources may be opened.
     """
 
     def __init__(
         self, *, backend: Backend = "opencv", timeout_s: float = 5.0,
-        backoff: Backoff | None = None,
+        backoff: Backoff | None = None, policy: SourcePolicy = UNRESTRICTED,
     ) -> None:
+        self.policy = policy
         self.backend = backend
         self.timeout_s = timeout_s
         self.backoff = backoff or Backoff()
@@ -99,7 +101,7 @@ class SourceManager:
             raise RuntimeError(f"camera {camera_id!r} already has a source running")
         worker = SourceWorker(
             camera_id, config.url, loop=config.loop, fps=config.fps, backend=self.backend,
-            timeout_s=self.timeout_s, backoff=self.backoff,
+            timeout_s=self.timeout_s, backoff=self.backoff, policy=self.policy,
         ).start()
 
         async def run() -> None:

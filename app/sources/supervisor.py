@@ -18,7 +18,7 @@ from app.geometry.profile import CameraProfile
 from app.pipeline.options import EstimateOptions
 from app.pipeline.service import MeasureService, TrackerLike
 from app.sources.manager import Measure, SourceConfig, SourceManager
-from app.sources.url import file_path, mask_url, source_kind
+from app.sources.url import mask_url
 from app.sources.worker import SourceFrame
 
 log = logging.getLogger("mohe.sources")
@@ -41,17 +41,21 @@ class SourceSupervisor:
         self.tracker_factory = tracker_factory
 
     def wanted(self) -> dict[str, SourceConfig]:
-        """The source each loaded camera's profile names; a relative file path is taken
-        from MOHE_HOME (the checkout by default), as the calibrations and models are."""
+        """The source each loaded camera's profile names, as it names it: the manager's
+        `SourcePolicy` takes a relative file path from MOHE_HOME (the checkout by default),
+        as the calibrations and models are, and shows it relative."""
         out = {}
         for camera_id, entry in self.service.cameras.items():
             source = entry.profile.source if entry.profile is not None else None
             if source is not None:
-                url = source.url
-                if source_kind(url) == "file" and not file_path(url).is_absolute():
-                    url = str(self.service.settings.home / file_path(url))
-                out[camera_id] = SourceConfig(url, source.fps, source.loop)
+                out[camera_id] = SourceConfig(source.url, source.fps, source.loop)
         return out
+
+    def check(self, profile: CameraProfile) -> None:
+        """Refuse a profile whose source the policy never opens (SourceRefused: 422 naming
+        ``source.url``), before it is written."""
+        if profile.source is not None:
+            self.manager.policy.check(profile.source.url)
 
     async def sync(self) -> None:
         """Start, restart and stop sources to match the cameras (on the event loop)."""

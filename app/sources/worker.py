@@ -8,7 +8,8 @@ States (`SourceStatus.state`):
 * ``reconnecting`` — the source was live and was lost; the next attempt comes after a
   capped exponential backoff (``reason`` says what failed, ``retry_in_s`` when);
 * ``error`` — the source could not be opened (``reason`` says why); retried with the same
-  backoff, except for a URL that can never work (an unsupported scheme, ``retry_in_s`` null);
+  backoff, except for a URL that can never work (an unsupported scheme, a file or host the
+  `SourcePolicy` refuses: ``retry_in_s`` null);
 * ``stopped`` — the worker was stopped (camera removed, service shutting down), or a file
   without ``loop`` reached its end.
 
@@ -31,6 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.sources.capture import Backend, Capture, SourceUnavailable, open_capture
+from app.sources.policy import CANNOT_OPEN, UNRESTRICTED, SourcePolicy, SourceRefused
 from app.sources.url import mask_url, source_kind
 
 log = logging.getLogger("mohe.sources")
@@ -138,7 +140,13 @@ class SourceWorker:
     fps: the most frames per second the consumer will ask for (for the status only, the
     consumer paces itself); timeout_s: open and read timeout; backoff: reconnect delays;
     max_failures: give up (state ``error``) after this many failed attempts in a row
-    (None: never, as the service does).
+    (None: never, as the service does); policy: what may be opened (a source it refuses
+    is a permanent ``error``). The status shows ``url`` masked, as it was given (a relative
+    file path stays relative).
+
+    Logs one line per change of state or reason (WARNING for ``error`` and
+    ``reconnecting`` and for coming back ``live`` after them, INFO otherwise), never one
+    per retry.
     """
 
     def __init__(
@@ -152,6 +160,7 @@ class SourceWorker:
         timeout_s: float = 5.0,
         backoff: Backoff = Backoff(),
         max_failures: int | None = None,
+        policy: SourcePolicy = UNRESTRICTED,
     ) -> None:
         self.camera_id = camera_id
         self._url = url
@@ -162,6 +171,8 @@ class SourceWorker:
         self._backend = backend
         self._timeout_s = timeout_s
         self._max_failures = max_failures
+        self._policy = policy
+        self._troubled = False
         self._stop = threading.Event()
         self._thread = threading.Thread(
             target=self._run, name=f"mohe-source-{camera_id}", daemon=True
@@ -193,17 +204,23 @@ class SourceWorker:
         self.status.frames_measured += 1
 
     def _set(self, state: SourceState, reason: str | None = None) -> None:
-        if state != self.status.state:
-            log.info("camera %s source %s: %s%s", self.camera_id, self.status.url, state,
-                     f" ({reason})" if reason else "")
+        if (state, reason) != (self.status.state, self.status.reason):
+            bad = state in ("error", "reconnecting")
+            level = logging.WARNING if bad or (state == "live" and self._troubled) else (
+                logging.INFO)
+            self._troubled = bad or (self._troubled and state != "live")
+            log.log(level, "camera %s source %s: %s%s", self.camera_id, self.status.url,
+                    state, f" ({reason})" if reason else "")
         self.status.state = state
         self.status.reason = reason
 
     def _run(self) -> None:
         try:
             self._is_file = source_kind(self._url) == "file"
-        except ValueError as exc:
-            self._set("error", str(exc))
+            self._policy.check(self._url)
+        except (ValueError, SourceRefused) as exc:
+            self.status.retry_in_s = None
+            self._set("error", str(exc).removeprefix("source.url: "))
             self.slot.deliver(None)
             return
         failures = 0
@@ -246,16 +263,17 @@ class SourceWorker:
         Returns (read any frame, why it failed: None for a plain end of stream).
         """
         try:
-            capture = open_capture(self._url, backend=self._backend, timeout_s=self._timeout_s)
+            capture = open_capture(self._url, backend=self._backend,
+                                   timeout_s=self._timeout_s, policy=self._policy)
         except SourceUnavailable as exc:
-            return False, str(exc)
-        except Exception as exc:  # a decoder library error must not end the worker
-            return False, f"cannot open {self.status.url}: {type(exc).__name__}"
+            return False, str(exc).removeprefix("source.url: ")
+        except Exception:  # a decoder library error must not end the worker
+            log.debug("camera %s: opening the source failed", self.camera_id, exc_info=True)
+            return False, CANNOT_OPEN
         try:
             read_any = self._read(capture)
         except Exception as exc:
-            log.warning("camera %s source %s failed while reading", self.camera_id,
-                        self.status.url, exc_info=True)
+            log.debug("camera %s: reading the source failed", self.camera_id, exc_info=True)
             return True, f"read failed: {type(exc).__name__}"
         finally:
             capture.release()

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import os
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -18,9 +21,11 @@ from videos import walking_person_frames, write_video
 
 from app.sources.capture import BACKENDS, Backend, SourceUnavailable, open_capture
 from app.sources.manager import pull
+from app.sources.policy import CANNOT_OPEN, SourcePolicy
 from app.sources.worker import Backoff, SourceFrame, SourceWorker
 
 FAST = Backoff(initial_s=0.05, max_s=0.4)
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -98,16 +103,26 @@ def test_fps_skips_frames_instead_of_queueing(clip: Path) -> None:
     assert [f.index for f in frames] == sorted(f.index for f in frames)
 
 
-def test_missing_file_is_an_error_that_is_retried() -> None:
-    worker = SourceWorker("gone", "/nonexistent/lobby.mp4", backoff=FAST).start()
+def test_missing_file_is_an_error_that_is_retried(tmp_path: Path) -> None:
+    policy = SourcePolicy(home=tmp_path, dirs=(tmp_path,))
+    worker = SourceWorker("gone", "lobby.mp4", backoff=FAST, policy=policy).start()
     try:
         _wait_for(lambda: worker.status.reconnects >= 3)
         assert worker.status.state == "error"
-        assert "/nonexistent/lobby.mp4" in (worker.status.reason or "")
+        assert worker.status.reason == CANNOT_OPEN
+        assert worker.status.url == "lobby.mp4"  # as the profile says it
         assert worker.status.retry_in_s == pytest.approx(0.2, abs=0.21)
     finally:
         assert worker.stop(timeout_s=5)
     assert worker.status.state == "stopped"
+
+
+def test_a_file_outside_the_source_folders_is_a_permanent_error(tmp_path: Path) -> None:
+    policy = SourcePolicy(home=tmp_path, dirs=(tmp_path / "media",))
+    worker = SourceWorker("outside", "/etc/passwd", backoff=FAST, policy=policy).start()
+    _wait_for(lambda: not worker.alive)
+    assert worker.status.state == "error" and worker.status.retry_in_s is None
+    assert (worker.status.reason or "").startswith("a file source must lie under the source")
 
 
 def test_unsupported_scheme_is_a_permanent_error() -> None:
@@ -127,7 +142,8 @@ def test_unreachable_network_source_is_an_error_with_its_masked_url() -> None:
         _wait_for(lambda: worker.status.reconnects >= 1)
         assert worker.status.state == "error"
         assert "topsecret" not in str(worker.status.as_dict())
-        assert "cam:***@127.0.0.1" in (worker.status.reason or "")
+        assert worker.status.url.startswith("http://cam:***@127.0.0.1")
+        assert worker.status.reason == CANNOT_OPEN
     finally:
         assert worker.stop(timeout_s=5)
 
@@ -144,7 +160,8 @@ def _source_threads() -> int:
 def _own_threads() -> int:
     """Python threads of this process, less the test camera's server threads."""
     return sum(
-        not (t.name == "mjpeg-server" or "process_request_thread" in t.name)
+        not (t.name == "mjpeg-server" or "process_request_thread" in t.name
+             or t.name.startswith("mohe-egress"))
         for t in threading.enumerate()
     )
 
@@ -184,3 +201,30 @@ def test_mjpeg_camera_killed_and_restarted_comes_back_live_without_leaks() -> No
 def test_open_capture_refuses_a_missing_file() -> None:
     with pytest.raises(SourceUnavailable, match="not found"):
         open_capture("/nonexistent/clip.mp4")
+
+
+def test_a_retrying_source_logs_one_line_of_ours_and_nothing_of_the_decoders() -> None:
+    """Run in a fresh process: the decoders' logging is set up when they first open. RTSP
+    goes straight to the decoder, which fails on each attempt."""
+    with MjpegServer([b"x"]) as server:
+        port = server.port  # closed again: every attempt is refused
+    script = f"""
+import logging, time
+logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s %(message)s")
+from app.sources.worker import Backoff, SourceWorker
+worker = SourceWorker("door", "rtsp://cam:pw@127.0.0.1:{port}/x",
+                      backoff=Backoff(0.05, 0.1), timeout_s=1).start()
+while worker.status.reconnects < 6:
+    time.sleep(0.02)
+worker.stop()
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=60, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert done.returncode == 0, done.stderr
+    lines = [line for line in done.stderr.splitlines() if "Deprecat" not in line
+             and "from starlette" not in line]
+    assert lines == [
+        f"WARNING mohe.sources camera door source rtsp://cam:***@127.0.0.1:{port}/x: error "
+        "(cannot open the source)",
+        f"INFO mohe.sources camera door source rtsp://cam:***@127.0.0.1:{port}/x: stopped",
+    ]

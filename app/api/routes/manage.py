@@ -86,6 +86,7 @@ def parse_profile(body: bytes, camera_id: str) -> CameraProfile:
 )
 async def put_camera(camera_id: CameraId, request: Request, service: Service) -> Response:
     profile = parse_profile(await read_limited(request, _MAX_PROFILE_BYTES), camera_id)
+    live_of(request).supervisor.check(profile)
     spec = detector_spec(profile, service.settings.model)
     if not spec.model.is_file():
         raise InvalidProfile(f"detector.model: no model file at {str(spec.model)!r}")
