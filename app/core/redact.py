@@ -21,7 +21,7 @@ SECRET_WORDS = (
 
 # name=value after ``?``, ``&`` or ``;`` (query and path parameters); the value stops at the
 # next separator or fragment.
-_PARAMETER = re.compile(r"(?P<lead>[?&;])(?P<name>[^=?&;#/]*)=(?P<value>[^&;#]*)")
+_PARAMETER = re.compile(r"(?P<lead>[?&;])(?P<name>[^=?&;#/]*)=(?P<value>[^?&;#]*)")
 _URL_IN_TEXT = re.compile(r"\b[a-zA-Z][a-zA-Z0-9+.-]*://[^\s'\"<>()\[\]]+")
 
 

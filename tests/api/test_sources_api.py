@@ -58,7 +58,7 @@ def test_looping_video_file_is_measured_within_seconds(
     calibrations: Path, app_for: Callable[..., FastAPI], walk: Path
 ) -> None:
     _with_source(calibrations, "lobby", str(walk), loop=True, fps=5)
-    with live_server(app_for()) as url, httpx.Client(base_url=url, timeout=30) as http:
+    with live_server(app_for(source_dirs=[walk.parent])) as url, httpx.Client(base_url=url, timeout=30) as http:
         started = time.monotonic()
         body = _until(http, "lobby", lambda s: s["frames_measured"] >= 6)
         assert time.monotonic() - started < 30
@@ -122,22 +122,26 @@ def test_source_password_is_never_shown_or_logged(
 ) -> None:
     with MjpegServer([b"x"]) as camera:
         port = camera.port  # closed again: the source stays unreachable
-    secret_url = f"http://admin:hunter2@127.0.0.1:{port}/stream.mjpg"
+    secret_url = (f"http://admin:hunter2@127.0.0.1:{port}/stream.mjpg;password=hunter3?psw="
+                  "hunter4&api_key=hunter5&access_token=hunter6&apikey=hunter7&secret=hunter8")
     _with_source(calibrations, "yard", secret_url)
     caplog.set_level(logging.INFO)
     with live_server(app_for(source_retry_max_s=0.2)) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
         body = _until(http, "yard", lambda s: s["state"] == "error" and s["reconnects"] >= 2)
-        assert body["source"]["url"] == f"http://admin:***@127.0.0.1:{port}/stream.mjpg"
-        assert "admin:***@" in body["source"]["reason"]
+        assert body["source"]["url"] == (
+            f"http://admin:***@127.0.0.1:{port}/stream.mjpg;password=***?psw=***&api_key=***"
+            "&access_token=***&apikey=***&secret=***")
+        assert body["source"]["reason"] == "cannot open the source"
         shown = [http.get("/cameras").text, http.get("/cameras/yard").text]
         bad = json.loads((calibrations / "yard.json").read_text())
         bad["source"]["fps"] = -1
         refused = http.put("/cameras/yard", json=bad)
         assert refused.status_code == 422
         shown.append(refused.text)
-    assert all("hunter2" not in text for text in shown)
-    assert "hunter2" not in caplog.text
+    for secret in (f"hunter{i}" for i in range(2, 9)):
+        assert all(secret not in text for text in shown)
+        assert secret not in caplog.text
     assert "admin:***@" in caplog.text
 
 
@@ -151,3 +155,64 @@ def test_bad_source_scheme_is_refused_naming_the_field(
     assert r.status_code == 422
     assert r.json()["error"] == "invalid_profile"
     assert r.json()["detail"].startswith("source.url: unsupported source scheme 'ftp'")
+
+
+def test_local_files_outside_the_source_folders_are_refused_before_anything_is_written(
+    calibrations: Path, app_for: Callable[..., FastAPI], walk: Path, tmp_path: Path
+) -> None:
+    (calibrations / "media").mkdir()
+    (calibrations / "media" / "up").symlink_to(tmp_path)
+    profile = json.loads((calibrations / "scene.json").read_text())
+    outside = ["/etc/passwd", "/nonexistent/lobby.mp4", str(walk),
+               str(Path(__file__).resolve().parents[2] / "examples" / "frame.jpg"),
+               "var/../../../../../../etc/hostname", f"file://{walk}",
+               str(calibrations / "media" / "up" / "calibrations" / "scene.json")]
+    with live_server(app_for()) as url, httpx.Client(base_url=url, timeout=30) as http:
+        answers = set()
+        for source in outside:
+            profile["source"] = {"url": source}
+            r = http.put("/cameras/probe", json=profile)
+            assert r.status_code == 422, source
+            assert r.json()["error"] == "source_not_allowed"
+            answers.add(r.json()["detail"])
+        assert http.get("/cameras/probe").status_code == 404
+    assert not (calibrations / "probe.json").exists()
+    assert len(answers) == 1  # the same whether the file exists or not
+    detail = answers.pop()
+    assert detail.startswith("source.url: a file source must lie under the source folders")
+    assert "/" not in detail.split("(")[0].removeprefix("source.url: ")
+
+
+def test_relative_sources_are_shown_as_declared_and_unopenable_ones_say_only_that(
+    calibrations: Path, app_for: Callable[..., FastAPI], walk: Path, tmp_path: Path
+) -> None:
+    home = tmp_path / "home"
+    (home / "var").mkdir(parents=True)
+    (home / "var" / "walk.mp4").write_bytes(walk.read_bytes())
+    (home / "var" / "folder.mp4").mkdir()
+    _with_source(calibrations, "lobby", "var/walk.mp4", loop=True, fps=5)
+    _with_source(calibrations, "gone", "var/missing.mp4")
+    _with_source(calibrations, "dir", "var/folder.mp4")
+    with live_server(app_for(home=home)) as url, httpx.Client(base_url=url, timeout=30) as http:
+        body = _until(http, "lobby", lambda s: s["frames_measured"] >= 2)
+        assert body["source"]["url"] == "var/walk.mp4"
+        for camera in ("gone", "dir"):
+            failed = _until(http, camera, lambda s: s["state"] == "error")["source"]
+            assert failed["reason"] == "cannot open the source"
+        listing = http.get("/cameras").text
+    assert str(home) not in listing and str(tmp_path) not in listing
+
+
+def test_hosts_off_the_allow_list_are_refused_at_put(
+    calibrations: Path, app_for: Callable[..., FastAPI]
+) -> None:
+    profile = json.loads((calibrations / "scene.json").read_text())
+    with live_server(app_for(source_hosts="cams.example,10.0.0.5:554")) as url, \
+            httpx.Client(base_url=url, timeout=30) as http:
+        profile["source"] = {"url": "http://169.254.169.254/latest/meta-data"}
+        r = http.put("/cameras/probe", json=profile)
+        assert r.status_code == 422
+        assert r.json() == {"error": "source_not_allowed", "detail": "source.url: host "
+                            "'169.254.169.254' is not in MOHE_SOURCE_HOSTS"}
+        profile["source"] = {"url": "rtsp://10.0.0.5:554/stream1"}
+        assert http.put("/cameras/probe", json=profile).status_code == 201
