@@ -24,11 +24,12 @@ pytestmark = [
 
 
 def test_settled_car_heights_from_the_tracking_sequence_as_a_video(
-    calibrations: Path, app_for: Callable[..., FastAPI], tmp_path: Path
+    calibrations: Path, app_for: Callable[..., FastAPI]
 ) -> None:
     # Played at 2 fps (15.5 s) rather than KITTI's 10, so that a loaded CI machine measures
     # nearly every frame: a source plays in real time and skips what it cannot measure.
-    video = write_video(tmp_path / "kitti-0001.mp4", kitti_frames("0001"), 2)
+    (calibrations / "media").mkdir()  # a source folder: file sources are read only there
+    video = write_video(calibrations / "media" / "kitti-0001.mp4", kitti_frames("0001"), 2)
     profile = json.loads((REPO / "calibrations" / "kitti.json").read_text())
     profile["source"] = {"url": str(video)}
     (calibrations / "kitti.json").write_text(json.dumps(profile))
