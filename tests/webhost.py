@@ -4,9 +4,11 @@ so a test can tell whether the service ever reached it."""
 
 from __future__ import annotations
 
+import ssl
 import threading
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
 from typing import Any
 
 #: A route answers (status, headers, body); called once per request.
@@ -60,9 +62,11 @@ class _Server(ThreadingHTTPServer):
 
 
 class WebHost:
-    """Serves ``routes`` (path → Route) on ``address`` (a 127.x.y.z), a free port."""
+    """Serves ``routes`` (path → Route) on ``address`` (a 127.x.y.z), a free port; over
+    TLS with ``tls`` (a PEM file holding a certificate and its key)."""
 
-    def __init__(self, address: str = "127.0.0.1", routes: dict[str, Route] | None = None):
+    def __init__(self, address: str = "127.0.0.1", routes: dict[str, Route] | None = None,
+                 tls: Path | None = None):
         self.routes: dict[str, Route] = dict(routes or {})
         self.hits: list[str] = []
         self.lock = threading.Lock()
@@ -70,11 +74,17 @@ class WebHost:
         self._server.owner = self
         self.address = address
         self.port = self._server.server_address[1]
+        self.scheme = "http"
+        if tls is not None:
+            context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+            context.load_cert_chain(tls)
+            self._server.socket = context.wrap_socket(self._server.socket, server_side=True)
+            self.scheme = "https"
         self._thread = threading.Thread(target=self._server.serve_forever, daemon=True,
                                         name="web-host")
 
     def url(self, path: str) -> str:
-        return f"http://{self.address}:{self.port}{path}"
+        return f"{self.scheme}://{self.address}:{self.port}{path}"
 
     def __enter__(self) -> WebHost:
         self._thread.start()

@@ -55,7 +55,9 @@ class EgressProxy:
         self._listener = socket.create_server(("127.0.0.1", 0))
         self.port = self._listener.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
+        #: Connections refused, and connections made, since the proxy started.
         self.refused = 0
+        self.forwarded = 0
         self._thread = threading.Thread(target=self._accept, name="mohe-egress", daemon=True)
         self._thread.start()
 
@@ -107,6 +109,7 @@ class EgressProxy:
                 client.sendall(b"HTTP/1.1 502 Bad Gateway\r\nContent-Length: 0\r\n"
                                b"Connection: close\r\n\r\n")
                 return
+            self.forwarded += 1
             if forward is None:
                 client.sendall(b"HTTP/1.1 200 Connection established\r\n\r\n")
             else:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import base64
 import http.client
 import re
+import ssl
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +41,7 @@ CANNOT_OPEN = "cannot open the source"
 DECODER_OPTIONS = {
     "rtsp_transport": "tcp",
     "max_redirects": "0",
-    "protocol_whitelist": "file,http,https,tcp,tls,rtsp,rtsps,rtp,srtp,udp,crypto",
+    "protocol_whitelist": "file,http,https,httpproxy,tcp,tls,rtsp,rtsps,rtp,srtp,udp,crypto",
 }
 _MAX_REDIRECTS = 5
 _MAX_PLAYLISTS = 16
@@ -237,9 +238,15 @@ class _HttpCheck:
     def _get(self, url: str) -> tuple[int, str | None, bytes]:
         self.fetched += 1
         parts = urlsplit(url)
-        connection_type = (http.client.HTTPSConnection if parts.scheme.lower() == "https"
-                           else http.client.HTTPConnection)
-        connection = connection_type(parts.hostname or "", parts.port, timeout=self.timeout_s)
+        connection: http.client.HTTPConnection
+        if parts.scheme.lower() == "https":
+            # Certificates verified, as the decoder verifies them (system CAs, SSL_CERT_FILE).
+            connection = http.client.HTTPSConnection(
+                parts.hostname or "", parts.port, timeout=self.timeout_s,
+                context=ssl.create_default_context())
+        else:
+            connection = http.client.HTTPConnection(parts.hostname or "", parts.port,
+                                                    timeout=self.timeout_s)
         target = (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
         headers = {"User-Agent": "mohe", "Accept": "*/*"}
         if parts.username is not None:

@@ -58,7 +58,8 @@ def test_looping_video_file_is_measured_within_seconds(
     calibrations: Path, app_for: Callable[..., FastAPI], walk: Path
 ) -> None:
     _with_source(calibrations, "lobby", str(walk), loop=True, fps=5)
-    with live_server(app_for(source_dirs=[walk.parent])) as url, httpx.Client(base_url=url, timeout=30) as http:
+    with live_server(app_for(source_dirs=[walk.parent])) as url, \
+            httpx.Client(base_url=url, timeout=30) as http:
         started = time.monotonic()
         body = _until(http, "lobby", lambda s: s["frames_measured"] >= 6)
         assert time.monotonic() - started < 30

@@ -8,6 +8,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -225,3 +227,39 @@ def test_what_the_decoder_fetches_on_its_own_stays_on_allowed_hosts(
         assert other.hits == []
         proxy = egress.running()
         assert proxy is not None and proxy.refused > 0
+
+
+@pytest.fixture
+def tls(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A certificate for 127.0.0.1 and 127.0.0.2 that the process trusts (SSL_CERT_FILE)."""
+    if shutil.which("openssl") is None:
+        pytest.skip("needs the openssl command")
+    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+                    "-keyout", str(key), "-out", str(cert), "-subj", "/CN=127.0.0.1",
+                    "-addext", f"subjectAltName=IP:127.0.0.1,IP:{OTHER_HOST}"],
+                   check=True, capture_output=True)
+    monkeypatch.setenv("SSL_CERT_FILE", str(cert))
+    both = tmp_path / "server.pem"
+    both.write_bytes(cert.read_bytes() + key.read_bytes())
+    return both
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_https_sources_go_through_the_egress_proxy(
+    tls: Path, jpegs: list[bytes], backend: Backend
+) -> None:
+    with WebHost(OTHER_HOST, {"/s.mjpg": mjpeg(jpegs)}, tls=tls) as other, \
+            WebHost(routes={"/s.mjpg": mjpeg(jpegs), "/away": redirect(other.url("/s.mjpg"))},
+                    tls=tls) as cam:
+        policy = SourcePolicy(egress=True)
+        before = egress.shared().forwarded
+        capture = open_capture(cam.url("/s.mjpg"), policy=policy, backend=backend, timeout_s=3)
+        try:
+            assert capture.grab() is not None
+        finally:
+            capture.release()
+        assert egress.shared().forwarded > before  # the decoder's tunnel went through it
+        with pytest.raises(SourceUnavailable, match="redirects to a host that is not allowed"):
+            open_capture(cam.url("/away"), policy=policy, backend=backend, timeout_s=3)
+    assert other.hits == []
