@@ -22,6 +22,7 @@ import base64
 import http.client
 import re
 import ssl
+import stat
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -94,11 +95,11 @@ class HostRule:
 
 
 def _host_port(url: str) -> tuple[str, int]:
-    parts = urlsplit(url)
     try:
+        parts = urlsplit(url)
         port = parts.port
     except ValueError:
-        raise SourceRefused("source.url: the port is not a number") from None
+        raise SourceRefused("source.url: not a valid URL (its host or port)") from None
     if not parts.hostname:
         raise SourceRefused("source.url: a network source needs a host")
     return parts.hostname.lower(), port or _DEFAULT_PORTS.get(parts.scheme.lower(), 0)
@@ -149,7 +150,10 @@ class SourcePolicy:
         path = file_path(url)
         if not path.is_absolute():
             path = self.home / path
-        resolved = path.resolve()
+        try:
+            resolved = path.resolve()
+        except (OSError, ValueError, RuntimeError):  # a NUL byte, a symlink loop
+            raise SourceRefused(f"source.url: a file source must lie {_FOLDERS_HINT}") from None
         if self.dirs is not None and not any(
             resolved.is_relative_to(folder.resolve()) for folder in self.dirs
         ):
@@ -164,6 +168,8 @@ class SourcePolicy:
         if source_kind(url) == "file":
             path = self.file_target(url)
             try:
+                if not stat.S_ISREG(path.stat().st_mode):  # a folder, a FIFO, a device
+                    raise IsADirectoryError
                 with path.open("rb") as handle:
                     head = handle.read(len(_HLS_MAGIC))
             except OSError:
@@ -183,14 +189,13 @@ class SourcePolicy:
     def follows(self, origin: str, url: str) -> bool:
         """May a source on host ``origin`` be sent on to ``url`` (a redirect, a playlist
         entry)? Only http(s), and only to the same host or an allowed one."""
-        parts = urlsplit(url)
-        if parts.scheme.lower() not in ("http", "https"):
-            return False
-        if self.any_redirect:
-            return True
         try:
+            if urlsplit(url).scheme.lower() not in ("http", "https"):
+                return False
+            if self.any_redirect:
+                return True
             host, port = _host_port(url)
-        except SourceRefused:
+        except (SourceRefused, ValueError):
             return False
         return host == origin or self._listed(host, port)
 
@@ -211,9 +216,12 @@ class _HttpCheck:
         self.fetched = 0
 
     def run(self) -> str:
-        final, body = self._follow(self.url)
-        if body.startswith(_HLS_MAGIC):
-            self._check_playlist(final, body, depth=0)
+        try:
+            final, body = self._follow(self.url)
+            if body.startswith(_HLS_MAGIC):
+                self._check_playlist(final, body, depth=0)
+        except ValueError:  # a Location or playlist entry that is not a URL
+            raise SourceUnavailable(CANNOT_OPEN) from None
         return final
 
     def _follow(self, url: str) -> tuple[str, bytes]:

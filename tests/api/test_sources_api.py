@@ -217,3 +217,20 @@ def test_hosts_off_the_allow_list_are_refused_at_put(
                             "'169.254.169.254' is not in MOHE_SOURCE_HOSTS"}
         profile["source"] = {"url": "rtsp://10.0.0.5:554/stream1"}
         assert http.put("/cameras/probe", json=profile).status_code == 201
+
+
+def test_malformed_source_urls_are_refused_not_a_server_error(
+    calibrations: Path, app_for: Callable[..., FastAPI]
+) -> None:
+    (calibrations / "media").mkdir()
+    (calibrations / "media" / "loop.mp4").symlink_to(calibrations / "media" / "loop.mp4")
+    profile = json.loads((calibrations / "scene.json").read_text())
+    urls = ["http://[::1/x", "rtsp://cam:99999999/x", "http:///x.mjpg", "/media/a\u0000.mp4",
+            str(calibrations / "media" / "loop.mp4") + "/x"]
+    with live_server(app_for()) as url, httpx.Client(base_url=url, timeout=30) as http:
+        for source in urls:
+            profile["source"] = {"url": source}
+            r = http.put("/cameras/probe", json=profile)
+            assert r.status_code == 422, (source, r.text)
+            assert r.json()["detail"].startswith("source.url: ")
+        assert http.get("/healthz").status_code == 200

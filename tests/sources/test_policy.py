@@ -113,8 +113,9 @@ def test_every_file_that_cannot_be_opened_gives_the_same_answer(home: Path) -> N
     (media / "folder.mp4").mkdir()
     (media / "garbage.mp4").write_bytes(os.urandom(4096))
     (media / "list.m3u8").write_text(f"#EXTM3U\n#EXTINF:1,\nfile://{home}/private.mp4\n")
+    os.mkfifo(media / "fifo.mp4")  # opening it for reading would wait for a writer forever
     policy = _policy(home)
-    for name in ("missing.mp4", "folder.mp4", "garbage.mp4", "list.m3u8"):
+    for name in ("missing.mp4", "folder.mp4", "garbage.mp4", "list.m3u8", "fifo.mp4"):
         with pytest.raises(SourceUnavailable) as failed:
             open_capture(f"media/{name}", policy=policy)
         assert str(failed.value) == CANNOT_OPEN
