@@ -264,3 +264,27 @@ def test_https_sources_go_through_the_egress_proxy(
         with pytest.raises(SourceUnavailable, match="redirects to a host that is not allowed"):
             open_capture(cam.url("/away"), policy=policy, backend=backend, timeout_s=3)
     assert other.hits == []
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_an_hls_stream_on_its_own_host_plays_through_the_egress_proxy(
+    tmp_path: Path, backend: Backend
+) -> None:
+    ts = write_video(tmp_path / "seg.ts", walking_person_frames(6), 6).read_bytes()
+    media = "#EXTM3U\n#EXT-X-VERSION:3\n#EXT-X-TARGETDURATION:1\n" + "".join(
+        f"#EXTINF:1.0,\nseg{i}.ts\n" for i in range(3)) + "#EXT-X-ENDLIST\n"
+    routes = {"/live.m3u8": playlist(media)}
+    routes.update({f"/seg{i}.ts": lambda: (200, {"Content-Type": "video/mp2t"}, ts)
+                   for i in range(3)})
+    with WebHost(routes=routes) as cam:
+        before = egress.shared().forwarded
+        capture = open_capture(cam.url("/live.m3u8"), policy=SourcePolicy(egress=True),
+                               backend=backend, timeout_s=3)
+        frames = 0
+        try:
+            while capture.grab() is not None:
+                frames += 1
+        finally:
+            capture.release()
+    assert frames == 18
+    assert egress.shared().forwarded - before >= 4  # the playlist and the three segments
