@@ -9,7 +9,6 @@ every URL quoted inside a message.
 from __future__ import annotations
 
 import re
-from urllib.parse import urlsplit, urlunsplit
 
 MASK = "***"
 
@@ -44,18 +43,19 @@ def mask_url(url: str) -> str:
     goes whole (``https://***@host/…``, often a token); every query or path parameter whose
     name looks like a secret (`is_secret_name`) keeps its name only. A URL without secrets,
     or a plain file path, comes back unchanged.
+
+    The userinfo is taken to end at the last ``@`` before any ``?`` or ``#``, so that a
+    password holding ``/`` or ``@`` is masked whole, even where a parser would not see it.
     """
-    if "://" in url:
-        try:
-            parts = urlsplit(url)
-        except ValueError:  # an unparseable netloc: mask what looks like userinfo
-            return _PARAMETER.sub(_mask_parameter, re.sub(r"//[^/@]*@", f"//{MASK}@", url))
-        netloc = parts.netloc
-        if "@" in netloc:
-            userinfo, host = netloc.rsplit("@", 1)
-            user, colon, _ = userinfo.partition(":")
-            netloc = f"{user}:{MASK}@{host}" if colon else f"{MASK}@{host}"
-        url = urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
+    scheme, sep, rest = url.partition("://")
+    if sep:
+        head = re.split(r"[?#]", rest, maxsplit=1)[0]
+        at = head.rfind("@")
+        if at >= 0:
+            user, colon, _ = rest[:at].partition(":")
+            keep = colon and "/" not in user
+            rest = (f"{user}:{MASK}" if keep else MASK) + rest[at:]
+        url = f"{scheme}{sep}{rest}"
     return _PARAMETER.sub(_mask_parameter, url)
 
 

@@ -171,7 +171,7 @@ def _splice(a: socket.socket, b: socket.socket) -> None:
         if not ready:
             return
         for sock in ready:
-            data = sock.recv(65536)
+            data = sock.recv(262144)
             if not data:
                 return
             peers[sock].sendall(data)

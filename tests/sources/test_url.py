@@ -23,6 +23,8 @@ from app.sources.url import mask_text, mask_url, source_kind
     ("http://cam.local/snap.cgi?user=ops&pwd=hunter2&res=hd",
      "http://cam.local/snap.cgi?user=ops&pwd=***&res=hd"),
     ("rtsp://10.0.0.5/stream1", "rtsp://10.0.0.5/stream1"),
+    ("rtsp://admin:hunter2/x@10.0.0.5/s", "rtsp://admin:***@10.0.0.5/s"),
+    ("rtsp://admin:hunter2@x@[fe80::1]:554/s", "rtsp://admin:***@[fe80::1]:554/s"),
     ("/videos/lobby.mp4", "/videos/lobby.mp4"),
 ])
 def test_password_is_masked(url: str, shown: str) -> None:
