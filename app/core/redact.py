@@ -14,7 +14,7 @@ MASK = "***"
 
 #: A parameter whose name contains one of these (case-insensitive) holds a secret.
 SECRET_WORDS = (
-    "pass", "psw", "pwd", "secret", "token", "key", "auth", "cred", "sig", "session",
+    "pass", "psw", "pwd", "secret", "token", "key", "auth", "cred", "signature", "session",
     "cookie", "ticket", "bearer", "private",
 )
 

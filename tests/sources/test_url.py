@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from app.core.redact import is_secret_name
 from app.sources.url import mask_text, mask_url, source_kind
 
 
@@ -52,3 +53,12 @@ def test_kinds(url: str, kind: str) -> None:
 def test_unsupported_scheme_is_named() -> None:
     with pytest.raises(ValueError, match="unsupported source scheme 'ftp'"):
         source_kind("ftp://h/clip.mp4")
+
+
+@pytest.mark.parametrize(("name", "secret"), [
+    ("psw", True), ("API_KEY", True), ("x-amz-signature", True), ("AuthToken", True),
+    ("sessionid", True), ("ticket", True), ("sigma_px", False), ("res", False),
+    ("channel", False), ("fps", False),
+])
+def test_secret_names(name: str, secret: bool) -> None:
+    assert is_secret_name(name) is secret
