@@ -267,13 +267,16 @@ class SourceWorker:
                                    timeout_s=self._timeout_s, policy=self._policy)
         except SourceUnavailable as exc:
             return False, str(exc).removeprefix("source.url: ")
-        except Exception:  # a decoder library error must not end the worker
-            log.debug("camera %s: opening the source failed", self.camera_id, exc_info=True)
+        except Exception as exc:  # a decoder library error must not end the worker
+            # Its type only: a decoder's message may quote the URL with its password.
+            log.debug("camera %s: opening the source failed: %s", self.camera_id,
+                      type(exc).__name__)
             return False, CANNOT_OPEN
         try:
             read_any = self._read(capture)
         except Exception as exc:
-            log.debug("camera %s: reading the source failed", self.camera_id, exc_info=True)
+            log.debug("camera %s: reading the source failed: %s", self.camera_id,
+                      type(exc).__name__)
             return True, f"read failed: {type(exc).__name__}"
         finally:
             capture.release()
