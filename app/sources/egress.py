@@ -25,6 +25,8 @@ import threading
 from collections.abc import Callable
 from urllib.parse import urlsplit
 
+from app.core.redact import mask_url
+
 log = logging.getLogger("mohe.sources")
 
 #: Decides whether a connection to ``scheme://host:port/`` may be made.
@@ -99,7 +101,7 @@ class EgressProxy:
             url, host, port, forward = request
             if not self.allows(url):
                 self.refused += 1
-                log.debug("egress refused: %s", url.split("/")[2])
+                log.debug("egress refused: %s", mask_url(url))
                 client.sendall(b"HTTP/1.1 403 Forbidden\r\nContent-Length: 0\r\n"
                                b"Connection: close\r\n\r\n")
                 return
