@@ -8,7 +8,7 @@ callback, the same one /stream uses), so a source costs the detector no more tha
 
 At most ``max_sources`` (MOHE_MAX_SOURCES) run at once: a camera's source beyond them is
 not started and shows state ``error`` with the reason, until another source stops.
-A frame `measure` refuses (`SourceRefused`) stops its source in ``error``.
+A frame `measure` refuses (`FrameRefused`) stops its source in ``error``.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 from app.core.memory import note_peak
 from app.sources.capture import Backend
+from app.sources.policy import UNRESTRICTED, SourcePolicy
 from app.sources.url import mask_url
 from app.sources.worker import AdmitSize, Backoff, SourceFrame, SourceStatus, SourceWorker
 
@@ -40,7 +41,7 @@ BEHIND_AFTER = 3
 FPS_WINDOW_S = 10.0
 
 
-class SourceRefused(Exception):
+class FrameRefused(Exception):
     """`measure` refused a source's frame (its size, its cost): ``str`` says why."""
 
 
@@ -112,7 +113,7 @@ async def pull(worker: SourceWorker, measure: Measure, fps: float | None) -> Non
             await measure(frame)
         except asyncio.CancelledError:
             raise
-        except SourceRefused as exc:
+        except FrameRefused as exc:
             log.warning("camera %s: source frames refused, source stopped: %s",
                         worker.camera_id, exc)
             del frame
@@ -138,13 +139,15 @@ class SourceManager:
     """Starts, stops and reports the sources of the service's cameras.
 
     backend: the decoder (``opencv`` or ``pyav``); timeout_s: open and read timeout;
-    backoff: reconnect delays.
+    backoff: reconnect delays; policy: which sources may be opened.
     """
 
     def __init__(
         self, *, backend: Backend = "opencv", timeout_s: float = 5.0,
         backoff: Backoff | None = None, max_sources: int | None = None,
+        policy: SourcePolicy = UNRESTRICTED,
     ) -> None:
+        self.policy = policy
         self.backend = backend
         self.timeout_s = timeout_s
         self.backoff = backoff or Backoff()
@@ -188,6 +191,7 @@ class SourceManager:
         worker = SourceWorker(
             camera_id, config.url, loop=config.loop, fps=config.fps, backend=self.backend,
             timeout_s=self.timeout_s, backoff=self.backoff, admit_size=admit_size,
+            policy=self.policy,
         ).start()
 
         async def run() -> None:

@@ -88,6 +88,7 @@ def parse_profile(body: bytes, camera_id: str) -> CameraProfile:
 async def put_camera(camera_id: CameraId, request: Request, service: Service) -> Response:
     raw = await read_limited(request, MAX_PROFILE_BYTES)
     profile = await asyncio.to_thread(parse_profile, raw, camera_id)
+    live_of(request).supervisor.check(profile)
     spec = detector_spec(profile, service.settings.model)
     settings = service.settings
     path = settings.calibrations / f"{camera_id}.json"
