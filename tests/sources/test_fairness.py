@@ -114,7 +114,7 @@ def test_a_source_beyond_max_sources_waits_in_error_and_starts_when_one_is_delet
     calibrations: Path, app_for: Callable[..., FastAPI], walk: Path
 ) -> None:
     _with_source(calibrations, "lobby", str(walk), loop=True, fps=2)
-    with live_server(app_for(max_sources=1)) as url, \
+    with live_server(app_for(max_sources=1, source_dirs=[walk.parent])) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
         _until(http, "lobby", lambda s: s["state"] in ("live", "behind"))
         r = http.put("/cameras/yard", json=_profile_with_source("yard", str(walk), loop=True,
@@ -143,7 +143,7 @@ def test_max_sources_zero_starts_no_source(
     calibrations: Path, app_for: Callable[..., FastAPI], walk: Path
 ) -> None:
     _with_source(calibrations, "lobby", str(walk), loop=True, fps=2)
-    with live_server(app_for(max_sources=0)) as url, \
+    with live_server(app_for(max_sources=0, source_dirs=[walk.parent])) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
         source = _until(http, "lobby", lambda s: s["state"] == "error")["source"]
         assert "MOHE_MAX_SOURCES" in source["reason"]
@@ -163,7 +163,8 @@ def test_a_source_that_cannot_keep_its_fps_is_behind_and_one_that_can_is_live(
     slow = StandInDetector(detector, delay_s=0.25)  # at most 4 frames/s, whatever the CPU
     _with_source(calibrations, "fast", str(walk), loop=True, fps=25)
     _with_source(calibrations, "calm", str(walk), loop=True, fps=0.25)
-    with live_server(app_for(loader=lambda spec, settings: slow)) as url, \
+    app = app_for(loader=lambda spec, settings: slow, source_dirs=[walk.parent])
+    with live_server(app) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
         fast = _until(http, "fast", lambda s: s["state"] == "behind")["source"]
         assert fast["fps_achieved"] is not None and fast["fps_achieved"] < 10

@@ -44,7 +44,7 @@ def calibrations(tmp_path_factory: pytest.TempPathFactory) -> Path:
     save_profile(level, folder / "level.json")  # ground out to the horizon: crowded lines
     (folder / "broken.json").write_text(json.dumps({"image_size": [1280, 720]}))
     base = scene_profile().model_dump(mode="json", exclude_none=True)
-    missing = tmp_path_factory.mktemp("videos") / "gone.mp4"
+    missing = folder / "media" / "gone.mp4"  # an allowed source folder, the file gone
     sources = {"lost-file": {"url": str(missing), "fps": 2.0},
                "refused": {"url": f"rtsp://127.0.0.1:{free_port()}/live", "fps": 2.0}}
     for name, source in sources.items():
@@ -80,7 +80,7 @@ def _post(server: str, camera: str, frame: bytes) -> dict[str, Any]:
 
 def test_the_api_gives_a_source_failure_and_its_retry_countdown(server: str) -> None:
     source = _wait_source_error(server, "lost-file")
-    assert "gone.mp4" in source["reason"]
+    assert source["reason"] == "cannot open the source"  # whatever the cause, no path
     assert source["retry_at"] is not None
     assert 0.0 <= source["next_retry_in_s"] <= 30.0
 
@@ -106,7 +106,7 @@ def test_fleet_cards_say_why_a_camera_is_broken(keyed: Watched, server: str) -> 
         badge = page.locator(f'.card[data-camera="{camera}"] .status')
         assert "idle" not in badge.inner_text()
         assert "error" in (badge.get_attribute("class") or "")
-    assert "gone.mp4" in problems["lost-file"]
+    assert "cannot open the source" in problems["lost-file"]
     # The countdown moves between polls.
     first = problems["lost-file"]
     page.wait_for_function(
