@@ -226,7 +226,7 @@ def _fit_pose(
             f"markers: no camera pose agrees with 4 or more markers within {threshold_px} px"
         )
     inl = np.zeros(len(xz), dtype=bool)
-    inl[np.asarray(idx).reshape(-1)] = True
+    inl[np.asarray(idx, dtype=np.intp).reshape(-1)] = True
     _, rvec, tvec = cv2.solvePnP(world[inl], undist[inl], K, None, flags=cv2.SOLVEPNP_IPPE)
     rvec, tvec = cv2.solvePnPRefineLM(world[inl], undist[inl], K, None, rvec, tvec)
     R = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)

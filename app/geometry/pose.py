@@ -100,5 +100,5 @@ class GroundPose:
     def image_to_ground(self, K: F64) -> F64:
         """The 3x3 homography undistorted pixels -> ground (x, z) that this pose implies."""
         ground_to_image = K @ np.column_stack([self.right, self.forward, -self.height_m * self.up])
-        H = np.linalg.inv(ground_to_image)
-        return H / np.linalg.norm(H)
+        H: F64 = np.linalg.inv(ground_to_image)
+        return H / float(np.linalg.norm(H))

@@ -124,7 +124,7 @@ def result_header(body: dict[str, Any], max_bytes: int) -> tuple[str, int]:
         return text, 0
     objects = body.get("objects", [])
     lo, hi = 0, len(objects)  # largest kept count that fits, by bisection
-    fitted = dict(body, objects=[])
+    fitted: dict[str, Any] = dict(body, objects=[])
     while lo < hi:
         mid = (lo + hi + 1) // 2
         trial = dict(body)
