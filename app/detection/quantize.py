@@ -26,8 +26,10 @@ one calibration value is caught too. Why so strict: MinMax ranges follow the ext
 values, and a recalibration on inputs one grey level apart measured KITTI cars at 5.7 %
 instead of 5.1 %.
 
-Needs the ``onnx`` package (a dev dependency) at provisioning time only; serving needs
-ONNX Runtime alone.
+Needs the ``onnx`` package (mohe's ``int8`` extra: in the dev venv and the image) at
+provisioning time only; serving needs ONNX Runtime alone. The calibration frames need OpenCV
+and numpy only (the renderer ships its person image), so the image's model stage, which has
+no dev packages, makes the INT8 model too.
 """
 
 from __future__ import annotations
@@ -219,7 +221,7 @@ def ensure_int8_model(fp32_path: Path, log: Log, *, verify_inputs: bool = False)
         import onnx  # noqa: F401  (quant_pre_process and quantize_static need it)
     except ImportError:
         log(f"skipped {out_path.name}: INT8 quantisation needs the onnx package "
-            "(pip install onnx, or install mohe with its dev extras)")
+            "(pip install 'mohe[int8]', or pip install onnx)")
         return None
     log(f"[int8] {out_path.name}: {reason}; rendering calibration frames and quantising "
         f"{fp32_path.name}")

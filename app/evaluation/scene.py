@@ -3,22 +3,37 @@
 Used where the project needs frames of its own (no licence ties, the same on every run):
 the benchmark frame (``bench._frames``) and the calibration frames of the INT8 detector
 (``app.detection.quantize``). The frame is rendered from a camera profile with the public
-geometry API; the person is scikit-image's astronaut photo cut out and stood upright.
+geometry API; the person is the astronaut photo (Eileen Collins, NASA, public domain; the one
+scikit-image ships as ``skimage.data.astronaut``) cut out to ``person.png`` beside this module,
+so rendering needs OpenCV and numpy only, and stood upright.
 """
 
 from __future__ import annotations
 
+from functools import cache
+from pathlib import Path
+
 import cv2
 import numpy as np
 import numpy.typing as npt
-from skimage import data as skdata
 
 from app.geometry.profile import CameraProfile
 
 UInt8Image = npt.NDArray[np.uint8]
 
-#: Where the person in scikit-image's astronaut photo is (x1, y1, x2, y2 px).
-_PERSON_BOX = (14, 14, 364, 507)
+#: The person: rows 14-506, columns 14-363 of the 512x512 astronaut photo, BGR, lossless.
+_PERSON_PNG = Path(__file__).with_name("person.png")
+
+
+@cache
+def _person() -> UInt8Image:
+    """The (493, 350, 3) uint8 BGR cut-out of the person, read once, read-only."""
+    cut = cv2.imread(str(_PERSON_PNG), cv2.IMREAD_COLOR)
+    if cut is None:
+        raise FileNotFoundError(f"{_PERSON_PNG}: the rendered scene's person image is missing")
+    person: UInt8Image = np.asarray(cut, dtype=np.uint8)
+    person.setflags(write=False)
+    return person
 
 
 def render_frame(
@@ -50,9 +65,7 @@ def render_frame(
     foot = pose.ground_to_camera(np.array([[0.0, distance_m]]))[0]
     points = np.stack([foot, foot + height_m * pose.up]) @ geo.K.T
     (foot_u, foot_v), (_, head_v) = points[:, :2] / points[:, 2:]
-    x1, y1, x2, y2 = _PERSON_BOX
-    photo = skdata.astronaut()  # type: ignore[no-untyped-call]  # scikit-image is untyped
-    cut = cv2.cvtColor(photo, cv2.COLOR_RGB2BGR)[y1:y2, x1:x2]
+    cut = _person()
     tall_px = round(float(foot_v - head_v))
     wide_px = round(tall_px * cut.shape[1] / cut.shape[0])
     left, top = round(float(foot_u) - wide_px / 2), round(float(head_v))
