@@ -7,9 +7,14 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 ENV MOHE_HOME=/src
+# The locked packages (the service and its `int8` extra, exact versions, hashes checked), then
+# mohe itself without dependencies. No dev package: the model stage needs none.
+COPY requirements.lock ./
+RUN python -m venv /opt/venv \
+ && /opt/venv/bin/pip install --no-cache-dir --require-hashes -r requirements.lock
 COPY pyproject.toml README.md ./
 COPY app ./app
-RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir . onnx
+RUN /opt/venv/bin/pip install --no-cache-dir --no-deps --no-build-isolation .
 RUN /opt/venv/bin/mohe models fetch
 
 # Stage 2: the slim runtime, no npm, no TensorFlow, running as a non-root user.

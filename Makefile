@@ -6,12 +6,19 @@ STAMP  := $(VENV)/.installed
 MODEL  ?= models/nanodet-m/nanodet-m-int8.onnx
 DEMO   := var/demo-walk.mp4
 
-.PHONY: venv model run test bench lint clean screenshots
+LOCK   := requirements-dev.lock
+# Resolved for the machines this runs on (CPython 3.11, Linux x86_64); hashes of every file.
+LOCK_FLAGS := --quiet --generate-hashes --python-version 3.11 \
+	--python-platform x86_64-manylinux_2_28 --custom-compile-command 'make lock' $(LOCK_ARGS)
+BUILD_DEPS := printf 'setuptools>=77\nwheel\n'
 
-$(STAMP): pyproject.toml
+.PHONY: venv model run test bench lint lock clean screenshots
+
+# The venv: every package at the version and hash in the lock, then mohe itself (no deps).
+$(STAMP): $(LOCK) pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev]'
+	$(BIN)/python -m pip install -q --require-hashes -r $(LOCK)
+	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -43,6 +50,16 @@ bench: $(STAMP) $(MODEL)
 lint: $(STAMP)
 	$(BIN)/ruff check app tests bench
 	$(BIN)/mypy app
+
+# The lock files, from pyproject.toml (existing pins kept; `make lock LOCK_ARGS=--upgrade` moves
+# every package to its newest allowed version): the dev venv's, the image's (the service and
+# its `int8` extra, at the dev lock's versions) and the model conversion's build venv.
+lock: $(STAMP)
+	$(BUILD_DEPS) | $(BIN)/uv pip compile pyproject.toml - --extra dev $(LOCK_FLAGS) -o $(LOCK)
+	$(BUILD_DEPS) | $(BIN)/uv pip compile pyproject.toml - --extra int8 -c $(LOCK) \
+	    $(LOCK_FLAGS) -o requirements.lock
+	$(BIN)/python -c 'from app.detection.provision import BUILD_REQUIREMENTS as r; print(*r, sep="\n")' \
+	    | $(BIN)/uv pip compile - $(LOCK_FLAGS) -o app/detection/build-venv.lock
 
 clean:
 	rm -rf $(VENV) .build-venv models var

@@ -1,17 +1,64 @@
-"""What can be checked of the container files without Docker: the runtime stage runs as a
-non-root user with a /healthz HEALTHCHECK, and the compose file mounts the calibrations."""
+"""What can be checked of the install and container files without Docker: every install goes
+through a lock file with hashes that covers pyproject.toml, the model stage's code runs without
+the dev-only packages, the runtime stage runs as a non-root user with a /healthz HEALTHCHECK,
+and the compose file mounts the calibrations."""
 
 from __future__ import annotations
 
+import importlib.metadata
+import json
+import os
 import re
 import shlex
+import subprocess
+import sys
+import tomllib
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
+
+from app.detection.provision import BUILD_LOCK, BUILD_REQUIREMENTS
+from app.detection.quantize import int8_path, stale_reason
 
 REPO = Path(__file__).resolve().parents[1]
+DEV_LOCK = REPO / "requirements-dev.lock"
+IMAGE_LOCK = REPO / "requirements.lock"
+_PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==(\S+?)\s*(?:\\|$)")
+
+
+def lock_pins(path: Path) -> dict[str, str]:
+    """{canonical name: version} of a pip-style lock; asserts every pin carries a sha256."""
+    pins: dict[str, str] = {}
+    for block in re.split(r"\n(?=\S)", path.read_text(encoding="utf-8")):
+        if block.startswith("#") or not block.strip():
+            continue
+        pin = _PIN.match(block)
+        assert pin, f"{path.name}: not an exact pin: {block.splitlines()[0]}"
+        assert "--hash=sha256:" in block, f"{path.name}: {pin[1]} has no hash"
+        pins[canonicalize_name(pin[1])] = pin[2]
+    return pins
+
+
+def pyproject() -> dict[str, Any]:
+    data: dict[str, Any] = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
+    return data
+
+
+def assert_satisfied(requirements: list[str], pins: dict[str, str], lock: str) -> None:
+    """Each requirement (other than mohe's own extras) is pinned in the lock, inside its range."""
+    for text in requirements:
+        req = Requirement(text)
+        name = canonicalize_name(req.name)
+        if name == "mohe":
+            continue
+        assert name in pins, f"{lock} lacks {text} (run `make lock`)"
+        assert req.specifier.contains(pins[name], prereleases=True), (
+            f"{lock} pins {name}=={pins[name]}, outside {text} (run `make lock`)"
+        )
 
 
 def _instructions(text: str) -> list[tuple[str, str]]:
@@ -87,3 +134,127 @@ def test_compose_prometheus_scrapes_metrics(compose: dict[str, Any]) -> None:
     assert job["metrics_path"] == "/metrics"
     port = compose["services"]["mohe"]["ports"][0].split(":")[-1]
     assert job["static_configs"][0]["targets"] == [f"mohe:{port}"]
+
+
+def test_locks_pin_every_dependency_with_hashes() -> None:
+    meta = pyproject()
+    runtime = meta["project"]["dependencies"]
+    extras = meta["project"]["optional-dependencies"]
+    build = meta["build-system"]["requires"]
+    dev, image = lock_pins(DEV_LOCK), lock_pins(IMAGE_LOCK)
+    assert_satisfied(runtime + extras["int8"] + extras["dev"] + build, dev, DEV_LOCK.name)
+    assert_satisfied(runtime + extras["int8"] + build, image, IMAGE_LOCK.name)
+    # The image runs the versions the tests ran: a subset of the dev lock, same versions.
+    assert {name: dev.get(name) for name in image} == image
+    # No dev-only package slipped into the image.
+    assert not {"pytest", "mypy", "scikit-image"} & set(image)
+    # The model conversion's throwaway venv: pinned too, TensorFlow and tf2onnx as provision says.
+    assert_satisfied(list(BUILD_REQUIREMENTS), lock_pins(BUILD_LOCK), BUILD_LOCK.name)
+
+
+def test_linters_are_pinned_exactly() -> None:
+    dev = pyproject()["project"]["optional-dependencies"]["dev"]
+    for tool in ("mypy", "ruff"):
+        (spec,) = [Requirement(r).specifier for r in dev if Requirement(r).name == tool]
+        assert [s.operator for s in spec] == ["=="], f"{tool} is not pinned exactly: {spec}"
+
+
+def _make_rule(target: str) -> tuple[str, list[str]]:
+    """(prerequisites, recipe lines) of one Makefile rule."""
+    text = (REPO / "Makefile").read_text().replace("\\\n", " ")
+    found = re.search(rf"^{re.escape(target)}:([^\n]*)\n((?:\t[^\n]*\n)*)", text, re.M)
+    assert found, f"no {target} rule in the Makefile"
+    return found[1], [line.strip() for line in found[2].splitlines()]
+
+
+def test_make_installs_the_venv_from_the_lock() -> None:
+    prerequisites, recipe = _make_rule("$(STAMP)")
+    assert "$(LOCK)" in prerequisites.split() and "pyproject.toml" in prerequisites.split()
+    assert re.search(r"^LOCK\s*:?=\s*requirements-dev\.lock$",
+                     (REPO / "Makefile").read_text(), re.M)
+    installs = [line for line in recipe if "pip install" in line]
+    assert installs[0].endswith("--require-hashes -r $(LOCK)")
+    assert all("--no-deps" in line for line in installs[1:]), installs
+    for target in ("run", "test", "lint"):
+        assert "$(STAMP)" in _make_rule(target)[0].split(), target
+
+
+def test_ci_lints_before_it_tests() -> None:
+    steps = [line.strip() for line in (REPO / ".ci" / "run").read_text().splitlines()
+             if line.strip().startswith("make ")]
+    assert steps[:2] == ["make lint", "make test"]
+
+
+def test_image_installs_from_the_lock() -> None:
+    steps = _instructions((REPO / "Dockerfile").read_text())
+    installs = [args for word, args in steps if word == "RUN" and "pip install" in args]
+    assert len(installs) == 2, installs
+    assert "--require-hashes -r requirements.lock" in installs[0]
+    assert "--no-deps" in installs[1]
+    copied = " ".join(args for word, args in steps if word == "COPY")
+    assert "requirements.lock" in copied
+
+
+def _blocker(modules: set[str]) -> str:
+    """Python source that makes ``modules`` (top-level names) unimportable."""
+    return (
+        "import importlib.abc, sys\n"
+        f"BLOCKED = {sorted(modules)!r}\n"
+        "class Blocker(importlib.abc.MetaPathFinder):\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.partition('.')[0] in BLOCKED:\n"
+        "            raise ModuleNotFoundError(f'{name} is not in the image', name=name)\n"
+        "        return None\n"
+        "sys.meta_path.insert(0, Blocker())\n"
+    )
+
+
+def dev_only_modules() -> set[str]:
+    """Top-level import names of the packages in the dev lock but not in the image's lock."""
+    dev_only = set(lock_pins(DEV_LOCK)) - set(lock_pins(IMAGE_LOCK))
+    modules = {
+        module for module, dists in importlib.metadata.packages_distributions().items()
+        if dists and all(canonicalize_name(d) in dev_only for d in dists)
+    }
+    assert {"skimage", "pytest", "matplotlib", "PIL"} <= modules
+    return modules
+
+
+@pytest.mark.model
+def test_model_stage_runs_without_dev_packages(nanodet_path: Path, tmp_path: Path) -> None:
+    """The image's model stage (`mohe models fetch` in a venv from requirements.lock) imports
+    and runs only what the image installs: here with every dev-only package unimportable, on
+    the provisioned models (linked into a fresh home), it checks the fp32 model, renders the
+    INT8 calibration tensors, finds the digest its sidecar records, and can load the
+    quantiser."""
+    assert stale_reason(nanodet_path, int8_path(nanodet_path)) is None, "run `make model`"
+    home = tmp_path / "home"
+    for model in (REPO / "models").iterdir():
+        (home / "models" / model.name).mkdir(parents=True)
+        for file in model.iterdir():
+            (home / "models" / model.name / file.name).symlink_to(file)
+    blocked = dev_only_modules()
+    script = _blocker(blocked) + (
+        "try:\n"
+        "    import skimage\n"
+        "except ModuleNotFoundError:\n"
+        "    pass\n"
+        "else:\n"
+        "    raise SystemExit('the blocker let scikit-image through')\n"
+        "import onnx, onnxruntime.quantization, onnxruntime.quantization.shape_inference\n"
+        "from app.cli import main\n"
+        "code = main(['models', 'fetch'])\n"
+        "print('dev-only modules loaded:', sorted(set(sys.modules) & set(BLOCKED)))\n"
+        "raise SystemExit(code)\n"
+    )
+    env = {**os.environ, "MOHE_HOME": str(home), "PYTHONPATH": str(REPO)}
+    done = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=300, check=False)
+    out = done.stdout + done.stderr
+    assert done.returncode == 0, out
+    assert "nanodet-m-int8.onnx is up to date" in out, out
+    assert "dev-only modules loaded: []" in out, out
+    # Nothing was made again: the links still point at the provisioned files.
+    side = home / "models" / "nanodet-m" / "nanodet-m-int8.json"
+    assert side.is_symlink()
+    assert json.loads(side.read_text())["calibration"]["tensors"] > 0

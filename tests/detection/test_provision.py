@@ -5,6 +5,8 @@ from __future__ import annotations
 import io
 import json
 import shutil
+import subprocess
+import sys
 import tarfile
 import time
 from pathlib import Path
@@ -170,3 +172,30 @@ def test_cli_info(nanodet_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert "layout   nanodet" in out
     assert "classes  80 (person" in out
     assert "MIT" in out and "Apache-2.0" in out
+
+
+def test_build_venv_is_reused_only_when_installed_from_the_lock(tmp_path: Path) -> None:
+    """A real venv holding the converter's versions is reused when its stamp names today's
+    build-venv.lock, and made again when it was installed from another lock or by hand."""
+    venv = tmp_path / "bv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    (site,) = venv.glob("lib/python3*/site-packages")
+    for name, version in (("tensorflow_cpu", "2.15.1"), ("tf2onnx", "1.16.1")):
+        info = site / f"{name}-{version}.dist-info"
+        info.mkdir()
+        (info / "METADATA").write_text(
+            f"Metadata-Version: 2.1\nName: {name.replace('_', '-')}\nVersion: {version}\n"
+        )
+    assert not provision.build_venv_is_current(venv)  # installed by hand: no stamp
+    stamp = venv / "mohe-build-venv.lock.sha256"
+    stamp.write_text("0" * 64 + "\n")
+    assert not provision.build_venv_is_current(venv)  # from another lock
+    stamp.write_text(sha256_file(provision.BUILD_LOCK) + "\n")
+    assert provision.build_venv_is_current(venv)
+    lines: list[str] = []
+    assert provision.ensure_build_venv(venv, lines.append) == venv / "bin" / "python"
+    assert lines == [f"  build venv {venv} reused"]
+    # The lock pins every package of the build venv, the converter's own versions included.
+    text = provision.BUILD_LOCK.read_text()
+    assert "tensorflow-cpu==2.15.1" in text and "tf2onnx==1.16.1" in text
+    assert "--hash=sha256:" in text
