@@ -51,6 +51,16 @@ def server(detector: Detector) -> Iterator[str]:
         yield url
 
 
+def assert_writes_only_under_out(workdir: Path) -> None:
+    """The examples left nothing in the checkout but the git-ignored out/, and nothing there
+    shares its name with a shipped profile (copying it into calibrations/ replaces none)."""
+    assert sorted(p.name for p in workdir.iterdir()) == [
+        ".venv", "calibrations", "examples", "out"
+    ]
+    shipped = {p.name for p in (REPO / "calibrations").iterdir()}
+    assert not shipped & {p.name for p in (workdir / "out").iterdir()}
+
+
 def _json_objects(text: str) -> list[dict[str, object]]:
     """Every top-level JSON object in the output, in order (curl prints no newline after a
     body, so they may run together; the X-Mohe-Result header holds one too)."""
@@ -81,8 +91,9 @@ def test_server_examples(server: str, workdir: Path) -> None:
         for body in bodies:
             assert "error" not in body, body
             assert _person_height(body) == pytest.approx(1.75, rel=0.05)
-    annotated = cv2.imread(str(workdir / "annotated.jpg"))
+    annotated = cv2.imread(str(workdir / "out" / "annotated.jpg"))
     assert annotated is not None and annotated.shape == (720, 1280, 3)
+    assert_writes_only_under_out(workdir)
 
 
 def test_cli_examples(workdir: Path) -> None:
@@ -90,7 +101,24 @@ def test_cli_examples(workdir: Path) -> None:
         out = run_block(block, workdir)
         assert "person" in out and "1.7" in out, out
         assert _person_height(_json_objects(out)[0]) == pytest.approx(1.75, rel=0.05)
-    drawn = cv2.imread(str(workdir / "out.jpg"))
+    drawn = cv2.imread(str(workdir / "out" / "estimate.jpg"))
     original = cv2.imread(str(REPO / "examples" / "frame.jpg"))
     assert drawn is not None and drawn.shape == original.shape
     assert np.mean(np.any(drawn != original, axis=2)) > 0.001  # boxes and labels drawn
+    assert_writes_only_under_out(workdir)
+
+
+def test_shipped_list_names_every_shipped_profile() -> None:
+    text = README.read_text(encoding="utf-8")
+    start = text.index("\nShipped: ")
+    paragraph = text[start : text.index("\n\n", start)]
+    for profile in sorted((REPO / "calibrations").glob("*.json")):
+        assert f"`{profile.name}`" in paragraph, f"README's Shipped: list omits {profile.name}"
+
+
+def test_examples_output_folder_is_git_ignored() -> None:
+    if not (REPO / ".git").exists():
+        pytest.skip("not a git checkout")
+    done = subprocess.run(["git", "check-ignore", "-q", "out/estimate.jpg"], cwd=REPO,
+                          check=False)
+    assert done.returncode == 0, "out/ (where the README's examples write) is not git-ignored"
