@@ -258,3 +258,15 @@ def test_model_stage_runs_without_dev_packages(nanodet_path: Path, tmp_path: Pat
     side = home / "models" / "nanodet-m" / "nanodet-m-int8.json"
     assert side.is_symlink()
     assert json.loads(side.read_text())["calibration"]["tensors"] > 0
+
+
+def test_every_data_file_of_the_package_is_installed() -> None:
+    """The image installs mohe as a wheel, not from the checkout: each non-Python file under
+    app/ (web pages, the scene's person image, the build venv's lock) is package data."""
+    patterns: dict[str, list[str]] = pyproject()["tool"]["setuptools"]["package-data"]
+    installed = {path for package, globs in patterns.items() for glob in globs
+                 for path in (REPO / package.replace(".", "/")).glob(glob)}
+    data = {path for path in (REPO / "app").rglob("*") if path.is_file()
+            and path.suffix not in (".py", ".pyc") and "__pycache__" not in path.parts}
+    missing = sorted(str(path.relative_to(REPO)) for path in data - installed)
+    assert not missing, f"not package data, so a wheel install (the image) lacks: {missing}"
