@@ -225,8 +225,8 @@ def test_model_stage_runs_without_dev_packages(nanodet_path: Path, tmp_path: Pat
     """The image's model stage (`mohe models fetch` in a venv from requirements.lock) imports
     and runs only what the image installs: here with every dev-only package unimportable, on
     the provisioned models (linked into a fresh home), it checks the fp32 model, renders the
-    INT8 calibration tensors, finds the digest its sidecar records, and can load the
-    quantiser."""
+    INT8 calibration tensors and finds the digest its sidecar records; then it quantises
+    the fp32 model on two of those tensors, as a stale INT8 model would be made again."""
     assert stale_reason(nanodet_path, int8_path(nanodet_path)) is None, "run `make model`"
     home = tmp_path / "home"
     for model in (REPO / "models").iterdir():
@@ -241,9 +241,14 @@ def test_model_stage_runs_without_dev_packages(nanodet_path: Path, tmp_path: Pat
         "    pass\n"
         "else:\n"
         "    raise SystemExit('the blocker let scikit-image through')\n"
-        "import onnx, onnxruntime.quantization, onnxruntime.quantization.shape_inference\n"
+        "from pathlib import Path\n"
         "from app.cli import main\n"
+        "from app.detection import quantize\n"
         "code = main(['models', 'fetch'])\n"
+        "fp32 = Path('home/models/nanodet-m/nanodet-m.onnx')\n"
+        "frames = quantize.calibration_frames()[:1]\n"
+        "quantize.quantize_int8(fp32, Path('small-int8.onnx'),\n"
+        "                       quantize.calibration_tensors(fp32, frames)[:2])\n"
         "print('dev-only modules loaded:', sorted(set(sys.modules) & set(BLOCKED)))\n"
         "raise SystemExit(code)\n"
     )
@@ -258,6 +263,7 @@ def test_model_stage_runs_without_dev_packages(nanodet_path: Path, tmp_path: Pat
     side = home / "models" / "nanodet-m" / "nanodet-m-int8.json"
     assert side.is_symlink()
     assert json.loads(side.read_text())["calibration"]["tensors"] > 0
+    assert (tmp_path / "small-int8.onnx").stat().st_size > 1_000_000
 
 
 def test_every_data_file_of_the_package_is_installed() -> None:
