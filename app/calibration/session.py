@@ -1,18 +1,25 @@
 """Calibrating a running camera: collect walk observations from the frames it measures.
 
 A session (one per camera) is fed every `FrameResult` the service produces for its camera
-(``/estimate`` and ``/stream``). It keeps the boxes `auto` would keep — confident, whole,
-upright people (`app.calibration.auto.select_boxes`) — in the profile's pixels (a frame of
-another size is mapped back), at most one per track per ``min_move`` of foot motion (frames
-without track ids: none within ``min_move`` of an earlier foot), and fits the walk model
-(`fit_walk`, the profile's intrinsics) on demand. ``commit`` writes the fitted mount and its
-covariance into the profile file, atomically, keeping the old file as ``<name>.bak``.
+(``/estimate``, ``/stream`` and its pulled source). Its boxes go through the same
+`ObservationCollector` and the same fit (`fit_collected`) as ``mohe calibrate auto``, so
+the same frames give the same answer in both.
+
+A session belongs to the camera as it was when it started: its image size, intrinsics and
+distortion (what the observations' pixels mean) and its ground and calibration (what the
+fit replaces). When the camera's current profile differs in any of them — it was replaced,
+or deleted and added again — the session has ended: it takes no more frames, and its
+progress and commit answer 409 with what changed. ``commit`` merges the fitted mount and
+its covariance into the camera's *current* profile file (every other field — ROI,
+description, source, detector — as it is now), atomically, keeping the old file as
+``<name>.bak``.
 
 Thread-safe: observations arrive from the service's workers while the API reads progress.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 import time
@@ -23,9 +30,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from app.calibration.auto import AutoOptions, select_boxes
+from app.calibration.auto import (
+    AutoOptions,
+    Collected,
+    ObservationCollector,
+    fit_collected,
+    profile_camera,
+)
 from app.calibration.chessboard import CalibrationError
-from app.calibration.walk import PRIORS, HeightPrior, WalkFit, fit_walk, verdict
+from app.calibration.walk import WalkFit, verdict
 from app.core.errors import MoheError
 
 if TYPE_CHECKING:
@@ -34,9 +47,10 @@ if TYPE_CHECKING:
     from app.pipeline.service import CameraEntry, Measured
 
 F64 = npt.NDArray[np.float64]
-MAX_OBSERVATIONS = 5000
 # Coverage is counted in a grid of this many cells a side over the image.
 _COVERAGE_CELLS = 4
+#: The profile fields a session depends on: the pixels' meaning, and what the fit sets.
+BASIS_FIELDS = ("image_size", "intrinsics", "distortion", "ground", "calibration")
 
 
 class CalibrationConflict(MoheError):
@@ -44,6 +58,10 @@ class CalibrationConflict(MoheError):
 
     status = 409
     code = "calibration_conflict"
+
+
+class CalibrationEnded(CalibrationConflict):
+    """The session's camera changed since it started, which ended it (409)."""
 
 
 class NoCalibration(MoheError):
@@ -63,6 +81,20 @@ class Committed:
     fit: WalkFit
 
 
+def basis(profile: CameraProfile) -> dict[str, Any]:
+    """The fields of ``profile`` a session depends on (``BASIS_FIELDS``), as JSON data."""
+    data = profile.model_dump(mode="json", include=set(BASIS_FIELDS))
+    return {k: data.get(k) for k in BASIS_FIELDS}
+
+
+def changed_fields(before: dict[str, Any], profile: CameraProfile | None) -> list[str]:
+    """The basis fields that differ between ``before`` and ``profile`` (all: no profile)."""
+    if profile is None:
+        return list(BASIS_FIELDS)
+    now = basis(profile)
+    return [k for k in BASIS_FIELDS if now[k] != before[k]]
+
+
 class CalibrationSession:
     """Observations of one camera and the walk fit over them (module docstring)."""
 
@@ -78,112 +110,83 @@ class CalibrationSession:
             raise ValueError(f"height_m must lie in (0.3, 3.0) metres, got {height_m}")
         self.camera = camera
         self.profile = profile
+        self.basis = basis(profile)
         self.height_m = height_m
         self.options = options or AutoOptions()
         self.started = time.time()
-        self.frames = 0
         self._lock = threading.Lock()
-        self._head: list[tuple[float, float]] = []
-        self._foot: list[tuple[float, float]] = []
-        self._track: list[str] = []
-        self._label: list[str] = []
-        self._last_foot: dict[str, tuple[float, float]] = {}
-        self._per_track: dict[str, int] = {}
+        w, h = profile.image_size
+        self._collector = ObservationCollector(self.options, (int(w), int(h)))
         self._fit: tuple[int, WalkFit | CalibrationError] | None = None
+        self._matched: CameraProfile | None = profile
+
+    @property
+    def frames(self) -> int:
+        """Frames seen so far."""
+        with self._lock:
+            return self._collector.frames
 
     @property
     def observations(self) -> int:
         """Observations kept so far."""
-        with self._lock:
-            return len(self._track)
+        return len(self._collected().track)
+
+    def conflict(self, current: CameraProfile | None) -> CalibrationEnded | None:
+        """Why this session no longer fits the camera's ``current`` profile (None: it does)."""
+        if current is not None and current is self._matched:
+            return None
+        changed = changed_fields(self.basis, current)
+        if not changed:
+            self._matched = current
+            return None
+        what = ("the camera was removed or failed to load" if current is None
+                else f"the camera's {', '.join(changed)} changed")
+        return CalibrationEnded(
+            f"the calibration of camera {self.camera!r} has ended: {what} since it started; "
+            f"POST /cameras/{self.camera}/calibration to start a new one")
 
     def observe(self, result: FrameResult) -> int:
         """Keep the qualifying boxes of one frame; returns how many were kept."""
-        w0, h0 = self.profile.image_size
-        sx, sy = w0 / result.width, h0 / result.height
-        det = result.detections
-        good = select_boxes(det, (result.width, result.height), self.options)
-        min_move = self.options.min_move * math.hypot(w0, h0)
-        kept = 0
         with self._lock:
-            self.frames += 1
-            for j in np.flatnonzero(good).tolist():
-                if len(self._foot) >= MAX_OBSERVATIONS:
-                    break
-                x1, y1, x2, y2 = (float(v) for v in det.xyxy[j])
-                # Back to the profile's pixels (pixel centres kept, as cv2.resize does).
-                u = (0.5 * (x1 + x2) + 0.5) * sx - 0.5
-                foot = (u, (y2 + 0.5) * sy - 0.5)
-                head = (u, (y1 + 0.5) * sy - 0.5)
-                label = det.labels[j]
-                if result.track_id is not None:
-                    key = f"{label}:{int(result.track_id[j])}"
-                    last = self._last_foot.get(key)
-                    if last is not None and math.dist(last, foot) < min_move:
-                        continue
-                    if self._per_track.get(key, 0) >= self.options.max_per_track:
-                        continue
-                else:
-                    key = f"{label}@{self.frames}:{j}"
-                    if self._foot and np.min(np.hypot(*(np.array(self._foot) - foot).T)) < (
-                            min_move):
-                        continue
-                self._last_foot[key] = foot
-                self._per_track[key] = self._per_track.get(key, 0) + 1
-                self._head.append(head)
-                self._foot.append(foot)
-                self._track.append(key)
-                self._label.append(label)
-                kept += 1
-        return kept
+            return self._collector.add(result.detections, (result.width, result.height))
 
-    def _snapshot(self) -> tuple[F64, F64, list[str], list[str]]:
+    def _collected(self) -> Collected:
         with self._lock:
-            return (np.array(self._head, dtype=np.float64).reshape(-1, 2),
-                    np.array(self._foot, dtype=np.float64).reshape(-1, 2),
-                    list(self._track), list(self._label))
+            return self._collector.collected()
 
     def fit(self) -> WalkFit:
         """The walk fit over the observations so far (cached until new ones arrive).
 
         Raises CalibrationError with what is missing when no fit can be made yet.
         """
-        from app.geometry.camera import undistort_points
-
-        head, foot, track, label = self._snapshot()
-        if self._fit is not None and self._fit[0] == len(track):
+        found = self._collected()
+        key = self._collector.candidates
+        if self._fit is not None and self._fit[0] == key:
             cached = self._fit[1]
             if isinstance(cached, CalibrationError):
                 raise cached
             return cached
-        profile = self.profile
-        K = profile.intrinsics.matrix()
-        coefficients = np.array(profile.distortion.coefficients, dtype=np.float64)
-        head_u = undistort_points(head, K, profile.distortion.model, coefficients)
-        foot_u = undistort_points(foot, K, profile.distortion.model, coefficients)
-        counts: dict[str, int] = {}
-        for t in track:
-            counts[t] = counts.get(t, 0) + 1
-        priors: list[HeightPrior] = [PRIORS.get(name, PRIORS["person"]) for name in label]
+        K, model, coefficients = profile_camera(self.profile)
+        w, h = self.profile.image_size
         try:
-            if len(track) == 0:
-                raise CalibrationError("no observations yet: have a person walk through the "
-                                       "view while frames are sent to this camera")
-            fit = fit_walk(
-                head_u, foot_u, profile.image_size, height_m=self.height_m, track=track,
-                prior=priors, focal_px=float(K[0, 0]), principal_px=(float(K[0, 2]),
-                                                                     float(K[1, 2])),
-                sigma_px=1.5, weight=np.array([counts[t] ** -0.25 for t in track]),
-            )
+            if found.frames == 0 or found.boxes == 0:
+                raise CalibrationError(
+                    f"no observations yet ({found.frames} frames, {found.boxes} "
+                    f"{'/'.join(self.options.classes)} boxes): have a person walk through "
+                    "the view while frames are sent to this camera")
+            fit = fit_collected(found, self.options, image_size=(int(w), int(h)), K=K,
+                                distortion_model=model, coefficients=coefficients,
+                                height_m=self.height_m, sigma_px=1.5, style="api")
         except CalibrationError as exc:
-            self._fit = (len(track), exc)
+            self._fit = (key, exc)
             raise
-        self._fit = (len(track), fit)
+        self._fit = (key, fit)
         return fit
 
     def progress(self) -> dict[str, Any]:
         """What a client polls: counts, how much of the image the feet cover, the fit."""
-        _, foot, track, _ = self._snapshot()
+        found = self._collected()
+        foot, track = found.foot_px, found.track
         w, h = self.profile.image_size
         coverage_rows = 0.0
         cells = 0
@@ -198,9 +201,11 @@ class CalibrationSession:
             "height_m": self.height_m,
             "classes": list(self.options.classes),
             "started": round(self.started, 3),
-            "frames": self.frames,
+            "frames": found.frames,
+            "boxes": found.boxes,
             "observations": len(track),
             "tracks": len(set(track)),
+            "dropped": {k: v for k, v in found.dropped.items() if v},
             "coverage": {"rows": round(coverage_rows, 3),
                          "cells": cells, "of_cells": _COVERAGE_CELLS**2},
             "fit": None,
@@ -213,10 +218,9 @@ class CalibrationSession:
             return body
         from app.geometry.camera import undistort_points
 
-        K = self.profile.intrinsics.matrix()
-        coefficients = np.array(self.profile.distortion.coefficients, dtype=np.float64)
-        word, sentence = verdict(fit, self.profile.image_size, undistort_points(
-            foot, K, self.profile.distortion.model, coefficients))
+        K, model, coefficients = profile_camera(self.profile)
+        word, sentence = verdict(fit, self.profile.image_size,
+                                 undistort_points(foot, K, model, coefficients))
         body["fit"] = {
             "height_m": round(fit.height_m, 4), "pitch_deg": round(fit.pitch_deg, 3),
             "roll_deg": round(fit.roll_deg, 3),
@@ -227,16 +231,28 @@ class CalibrationSession:
         return body
 
     def commit(self, path: Path) -> Committed:
-        """Write the fitted mount and covariance into the profile at ``path`` (atomic, with
-        a backup). Raises CalibrationConflict (409) when no fit can be made yet."""
-        from app.calibration.store import save_profile
+        """Merge the fitted mount and covariance into the profile file at ``path`` as it is
+        now (atomic, with a backup). Raises CalibrationConflict (409) when no fit can be
+        made yet, or when the file's image size, intrinsics, distortion, ground or
+        calibration are no longer those the session started with."""
+        from app.calibration.store import load_profile, save_profile
         from app.geometry.profile import CameraProfile
 
+        try:
+            current = load_profile(path)
+        except (OSError, ValueError) as exc:
+            raise CalibrationEnded(
+                f"the profile of camera {self.camera!r} cannot be read now ({type(exc).__name__}"
+                "); the calibration was not written") from exc
+        stale = self.conflict(current)
+        if stale is not None:
+            raise stale
         try:
             fit = self.fit()
         except CalibrationError as exc:
             raise CalibrationConflict(f"no calibration can be fitted yet: {exc}") from exc
-        data = self.profile.model_dump(mode="json", exclude_none=True)
+        data = json.loads(path.read_text(encoding="utf-8"))
+        data.setdefault("id", path.stem)
         data["ground"] = {"mount": {"height_m": round(fit.height_m, 6),
                                     "pitch_deg": round(fit.pitch_deg, 6),
                                     "roll_deg": round(fit.roll_deg, 6)}}
@@ -259,23 +275,31 @@ class CalibrationSessions:
         self._sessions: dict[str, CalibrationSession] = {}
 
     def start(self, session: CalibrationSession) -> CalibrationSession:
-        """Register a new session; CalibrationConflict when the camera already has one."""
+        """Register a new session; CalibrationConflict when the camera already has one
+        (an ended one, of the camera as it was before a change, is replaced)."""
         with self._lock:
             running = self._sessions.get(session.camera)
-            if running is not None:
+            if running is not None and running.basis == session.basis:
                 raise CalibrationConflict(
                     f"camera {session.camera!r} is already collecting a calibration "
                     f"({running.observations} observations); commit or DELETE it first")
             self._sessions[session.camera] = session
         return session
 
-    def get(self, camera: str) -> CalibrationSession:
-        """The camera's session; NoCalibration (404) when none runs."""
+    def get(self, camera: str, current: CameraProfile | None = None) -> CalibrationSession:
+        """The camera's session; NoCalibration (404) when none runs. With the camera's
+        ``current`` profile: CalibrationConflict (409) when the session has ended because
+        the camera changed (it is then dropped)."""
         with self._lock:
             session = self._sessions.get(camera)
         if session is None:
             raise NoCalibration(f"no calibration is running for camera {camera!r}; POST "
                                 f"/cameras/{camera}/calibration to start one")
+        if current is not None:
+            stale = session.conflict(current)
+            if stale is not None:
+                self.end(camera, session)
+                raise stale
         return session
 
     def stop(self, camera: str) -> CalibrationSession:
@@ -286,9 +310,19 @@ class CalibrationSessions:
             raise NoCalibration(f"no calibration is running for camera {camera!r}")
         return session
 
+    def end(self, camera: str, session: CalibrationSession | None = None) -> bool:
+        """Drop the camera's session (only ``session``, when given); whether one was."""
+        with self._lock:
+            running = self._sessions.get(camera)
+            if running is None or (session is not None and running is not session):
+                return False
+            del self._sessions[camera]
+            return True
+
     def on_result(self, entry: CameraEntry, measured: Measured) -> None:
-        """The service's result listener: feed a measured frame to its camera's session."""
+        """The service's result listener: feed a measured frame to its camera's session
+        (a session of the camera as it was before a change takes no more frames)."""
         with self._lock:
             session = self._sessions.get(entry.id)
-        if session is not None:
+        if session is not None and session.conflict(entry.profile) is None:
             session.observe(measured.result)

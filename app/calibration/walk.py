@@ -32,7 +32,8 @@ fit that ends on its bounds.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -282,6 +283,7 @@ def fit_walk(
     principal_px: tuple[float, float] | None = None,
     sigma_px: float = 1.0,
     weight: npt.ArrayLike | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> WalkFit:
     """Fit a camera mount (and focal length) to N head/foot pixel pairs.
 
@@ -291,6 +293,8 @@ def fit_walk(
         when None); a track takes the prior of its first row.
     focal_px: known focal length (None: fitted); principal_px: (cx, cy), default the centre.
     sigma_px: the expected noise of one head or foot coordinate; weight: (N,) ≥ 0 per row.
+    progress: told in one line what the fit is doing, at each stage and every few seconds
+    of a long one (fitting the focal length to many observations takes minutes), or None.
     Raises CalibrationError with what to do when the data cannot determine the camera.
     """
     head = np.asarray(head_px, dtype=np.float64).reshape(-1, 2)
@@ -332,7 +336,11 @@ def fit_walk(
         weight=weights[usable],
     )
     lower, upper = _bounds(problem, w)
-    robust = _robust_fit(problem, image_size, lower, upper)
+    report = _Progress(progress)
+    unknowns = ("focal length, " if focal_px is None else "") + "height, pitch and roll"
+    report.say(f"fitting {unknowns} to {len(problem.head)} observations of "
+               f"{problem.n_tracks} track{'s' if problem.n_tracks != 1 else ''}")
+    robust = _robust_fit(problem, image_size, lower, upper, report)
 
     raw = problem.residuals(robust.x)[: 2 * len(problem.head)].reshape(-1, 2)
     raw = raw * problem.sigma_obs / np.maximum(problem.weight, 1e-12)[:, None]
@@ -345,7 +353,8 @@ def fit_walk(
             f"(the rest are over {OUTLIER_SIGMAS:.1f}σ off); check that the rows are head "
             "and foot of the same upright person, in raw image pixels"
         )
-    final, cov_full = _refine(problem, robust.x, inlier, lower, upper)
+    report.say(f"refining on {int(inlier.sum())} inliers of {len(inlier)}")
+    final, cov_full = _refine(problem, robust.x, inlier, lower, upper, report)
     _check_bounds(final, lower, upper, problem)
 
     h_cam, pitch, roll, f, all_heights = problem.unpack(final)
@@ -498,17 +507,65 @@ def _robust_cost(problem: _Problem, x: F64) -> float:
     return float(np.sum(np.log1p(r * r)))
 
 
+def _sparse(problem: _Problem) -> bool:
+    """Whether the Jacobian is worth passing as sparse: many per-track heights (known
+    heights have no such columns, and then every column is dense)."""
+    return problem.known_height is None and problem.n_tracks > _SPARSE_TRACKS
+
+
+class _Progress:
+    """Progress lines for a caller's callback: each stage, and while a least-squares run
+    goes on, its evaluations every ``every_s`` seconds."""
+
+    def __init__(self, tell: Callable[[str], None] | None, every_s: float = 5.0) -> None:
+        self.tell = tell
+        self.every_s = every_s
+        self.start = time.monotonic()
+        self.stage = ""
+
+    def say(self, stage: str) -> None:
+        """A new stage: told when it is the first, or once the fit has taken a second."""
+        first = not self.stage
+        self.stage = stage
+        elapsed = time.monotonic() - self.start
+        if self.tell is not None and (first or elapsed >= 1.0):
+            self.tell(f"{stage} ({elapsed:.0f} s)")
+
+    def counting(self, func: Callable[[F64], F64]) -> Callable[[F64], F64]:
+        """``func`` that reports how often it ran, at most every ``every_s`` seconds."""
+        if self.tell is None:
+            return func
+        calls = 0
+        last = time.monotonic()
+
+        def counted(x: F64) -> F64:
+            nonlocal calls, last
+            calls += 1
+            now = time.monotonic()
+            if now - last >= self.every_s and self.tell is not None:
+                last = now
+                self.tell(f"{self.stage}: {calls} evaluations ({now - self.start:.0f} s)")
+            return func(x)
+
+        return counted
+
+
 def _robust_fit(
-    problem: _Problem, image_size: tuple[int, int], lower: F64, upper: F64
+    problem: _Problem, image_size: tuple[int, int], lower: F64, upper: F64,
+    report: _Progress | None = None,
 ) -> OptimizeResult:
     """Least squares with a Cauchy loss from the best few closed-form starts."""
+    report = report or _Progress(None)
     starts = sorted(_starts(problem, image_size), key=lambda x: _robust_cost(problem, x))
-    sparsity = problem.sparsity() if problem.n_tracks > _SPARSE_TRACKS else None
+    sparsity = problem.sparsity() if _sparse(problem) else None
     best: OptimizeResult | None = None
-    for x0 in starts[:3]:
+    tried = starts[:3]
+    for k, x0 in enumerate(tried, start=1):
         x0 = np.clip(x0, lower + 1e-9 * (upper - lower), upper - 1e-9 * (upper - lower))
+        report.say(f"robust fit from start {k} of {len(tried)}")
         res = least_squares(
-            problem.residuals, x0, bounds=(lower, upper), loss="cauchy", f_scale=LOSS_SCALE,
+            report.counting(problem.residuals), x0, bounds=(lower, upper), loss="cauchy",
+            f_scale=LOSS_SCALE,
             x_scale="jac", jac_sparsity=sparsity, max_nfev=200 * len(x0),
         )
         if best is None or res.cost < best.cost:
@@ -518,7 +575,8 @@ def _robust_fit(
 
 
 def _refine(
-    problem: _Problem, x0: F64, inlier: Mask, lower: F64, upper: F64
+    problem: _Problem, x0: F64, inlier: Mask, lower: F64, upper: F64,
+    report: _Progress | None = None,
 ) -> tuple[F64, F64]:
     """Plain least squares on the inliers; returns x (of the whole problem: tracks with no
     inlier keep their robust heights) and the covariance (P, P) of the inliers' parameters.
@@ -535,8 +593,9 @@ def _refine(
     else:
         x_sub, lo, hi = x0.copy(), lower, upper
     x_sub = np.clip(x_sub, lo, hi)
-    sparsity = sub.sparsity() if sub.n_tracks > _SPARSE_TRACKS else None
-    res = least_squares(sub.residuals, x_sub, bounds=(lo, hi), x_scale="jac",
+    sparsity = sub.sparsity() if _sparse(sub) else None
+    residuals = sub.residuals if report is None else report.counting(sub.residuals)
+    res = least_squares(residuals, x_sub, bounds=(lo, hi), x_scale="jac",
                         jac_sparsity=sparsity, max_nfev=100 * len(x_sub))
     J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
     dof = max(len(res.fun) - len(res.x), 1)

@@ -15,7 +15,8 @@ from ``--intrinsics``, ``--hfov-deg``, ``--focal-mm`` with ``--sensor-width-mm``
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -23,6 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 if TYPE_CHECKING:
+    from app.calibration.auto import AutoOptions, Collected
     from app.calibration.overlay import Observations
     from app.calibration.walk import HeightPrior
     from app.geometry.profile import CameraProfile
@@ -48,6 +50,8 @@ def register_walk(
                              help="fit the focal length even when the profile has one")
     fit_options.add_argument("--sigma-px", type=float, default=1.5,
                              help="expected noise of a head or foot pixel (1.5)")
+    fit_options.add_argument("--quiet", action="store_true",
+                             help="no progress bar or progress lines on stderr")
 
     p = sub.add_parser("walk", parents=[common, fit_options],
                        help="camera from head/foot pixel pairs (CSV)",
@@ -65,16 +69,16 @@ def register_walk(
                    help="COCO classes to use, comma-separated, each with its prior (person)")
     p.add_argument("--min-confidence", type=float, default=0.5,
                    help="least detector confidence of a box used (0.5)")
-    p.add_argument("--min-aspect", type=float, default=1.8,
-                   help="least height/width of a person box, to keep upright people only "
-                   "(1.8; lower it for a camera looking steeply down)")
+    p.add_argument("--min-aspect", type=float, metavar="R",
+                   help="a fixed least height/width of a person box, to keep upright people "
+                   "only (default: 80 %% of each walker's own median, at least 1)")
     p.add_argument("--every", type=int, default=1, help="use every n-th video frame")
-    p.add_argument("--input-mode", choices=("fixed", "native", "tiles"),
-                   help="detector input (default: the profile's, else tiles)")
+    p.add_argument("--input-mode", choices=("guided", "fixed", "native", "tiles"),
+                   help="detector input (default: the profile's detector.input_mode, else "
+                   "tiles; a calibration session sees what its camera runs)")
     p.add_argument("--model", type=Path, help="ONNX detector (MOHE_MODEL)")
     p.add_argument("--save-points", type=Path, metavar="CSV",
                    help="write the observations used, for `calibrate walk`")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_guard(_auto))
 
     p = sub.add_parser("check", help="draw a profile on a frame to check it",
@@ -180,6 +184,17 @@ def _camera_inputs(
     return data, size, section
 
 
+def _progress_line(args: argparse.Namespace) -> Callable[[str], None] | None:
+    """Progress lines of a long fit on stderr (plain lines: they read well in a log too)."""
+    if getattr(args, "quiet", False):
+        return None
+
+    def tell(line: str) -> None:
+        print(f"mohe calibrate {args.part}: {line}", file=sys.stderr, flush=True)
+
+    return tell
+
+
 def _fit_and_write(
     args: argparse.Namespace,
     head_px: F64,
@@ -192,11 +207,15 @@ def _fit_and_write(
     weight: F64 | None = None,
     frame: U8 | None = None,
     method: str = "walk",
+    found: Collected | None = None,
+    options: AutoOptions | None = None,
 ) -> int:
     """Fit, print the report, write the profile (mount, covariance and intrinsics when
-    fitted) and the overlay."""
+    fitted) and the overlay. ``found`` (with its ``options``): observations ``auto``
+    collected, fitted as a calibration session fits them."""
+    from app.calibration.auto import fit_collected
     from app.calibration.overlay import Observations
-    from app.calibration.walk import fit_walk, format_walk_report
+    from app.calibration.walk import PRIORS, fit_walk, format_walk_report
     from app.cli.calibrate import _intrinsics_section, _run
     from app.geometry.camera import undistort_points
     from app.geometry.profile import Distortion, Intrinsics
@@ -205,6 +224,8 @@ def _fit_and_write(
     focal: float | None = None
     principal: tuple[float, float] | None = None
     head_u, foot_u = head_px, foot_px
+    K: F64 | None = None
+    lens = Distortion()
     if section is not None:
         K = Intrinsics.model_validate(section["intrinsics"]).matrix()
         lens = Distortion.model_validate(section.get("distortion", {}))
@@ -214,8 +235,19 @@ def _fit_and_write(
         coefficients = np.array(lens.coefficients, dtype=np.float64)
         head_u = undistort_points(head_px, K, lens.model, coefficients)
         foot_u = undistort_points(foot_px, K, lens.model, coefficients)
-    fit = fit_walk(head_u, foot_u, size, height_m=heights, track=track, prior=priors,
-                   focal_px=focal, principal_px=principal, sigma_px=args.sigma_px, weight=weight)
+    progress = _progress_line(args)
+    if found is not None:
+        assert options is not None
+        prior = None if args.prior is None else _parse_prior(args.prior, PRIORS["person"])
+        fit = fit_collected(
+            found, options, image_size=size, K=K, distortion_model=lens.model,
+            coefficients=np.array(lens.coefficients, dtype=np.float64),
+            height_m=args.height_m, prior=prior, sigma_px=args.sigma_px, style="cli",
+            progress=progress)
+    else:
+        fit = fit_walk(head_u, foot_u, size, height_m=heights, track=track, prior=priors,
+                       focal_px=focal, principal_px=principal, sigma_px=args.sigma_px,
+                       weight=weight, progress=progress)
     print(format_walk_report(fit, size, foot_u))
     change: dict[str, Any] = {"ground": {"mount": {
         "height_m": round(fit.height_m, 6), "pitch_deg": round(fit.pitch_deg, 6),
@@ -264,15 +296,41 @@ def _expand_sources(sources: Sequence[Path]) -> list[Path]:
     return out
 
 
+def _detection_profile(
+    args: argparse.Namespace, classes: Sequence[str], frame_size: tuple[int, int]
+) -> CameraProfile:
+    """The profile frames are detected with: the existing one, else a stand-in with the
+    given intrinsics (else a 60° field of view) and mount (else a nominal one), run in
+    tiles (which need neither)."""
+    from app.calibration.lens import centred_k, focal_px_from_hfov
+    from app.cli.calibrate import _existing_or_new, _intrinsics_section
+    from app.geometry.profile import CameraProfile
+
+    if args.profile.exists():
+        from app.calibration.store import load_profile
+
+        return load_profile(args.profile)
+    data = _existing_or_new(args)
+    data.setdefault("image_size", list(frame_size))
+    if "intrinsics" not in data:
+        size = (int(data["image_size"][0]), int(data["image_size"][1]))
+        data.update(_intrinsics_section(centred_k(focal_px_from_hfov(60.0, size[0]), size),
+                                        "none", []))
+    data.setdefault("ground", {"mount": {"height_m": 3.0, "pitch_deg": 10.0, "roll_deg": 0.0}})
+    data["classes"] = list(classes)
+    data["detector"] = {"input_mode": "tiles"}
+    return CameraProfile.model_validate(data)
+
+
 def _auto(args: argparse.Namespace) -> int:
-    from app.calibration.auto import AutoOptions, collect_observations
+    from app.calibration.auto import AutoOptions, collect_observations, detector_boxes
     from app.calibration.chessboard import count_frames, iter_frames
     from app.calibration.observations import PointTable, write_points_csv
     from app.calibration.progress import progress_bar
-    from app.calibration.store import load_profile
     from app.calibration.walk import PRIORS
     from app.core.config import Settings
-    from app.pipeline.service import DetectorSpec, load_detector
+    from app.detection.types import Detections
+    from app.pipeline.service import DetectorSpec, detector_spec, load_detector
 
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
     unknown = [c for c in classes if c not in PRIORS]
@@ -281,44 +339,50 @@ def _auto(args: argparse.Namespace) -> int:
                      f"{args.classes!r}")
     if args.every < 1:
         raise _usage(f"--every must be >= 1, got {args.every}")
+    if args.min_aspect is not None and not 0 < args.min_aspect <= 10:
+        raise _usage(f"--min-aspect must lie in (0, 10], got {args.min_aspect}")
     sources = _expand_sources(args.sources)
     settings = Settings()
-    input_mode, input_size = args.input_mode, None
-    if args.profile.exists():
-        detector_options = load_profile(args.profile).detector
-        if detector_options is not None:
-            input_mode = input_mode or detector_options.input_mode
-            input_size = detector_options.input_size
-    try:
-        detector = load_detector(DetectorSpec(args.model or settings.model, input_size), settings)
-    except FileNotFoundError as exc:
-        raise _usage(str(exc)) from exc
+    detect: Callable[[U8], Detections] | None = None
+
+    def run(image: U8) -> Detections:
+        # The frames are run as the service runs them for this camera, so a calibration
+        # session fed the same frames keeps the same boxes.
+        nonlocal detect
+        if detect is None:
+            profile = _detection_profile(args, classes, (image.shape[1], image.shape[0]))
+            spec = detector_spec(profile, settings.model)
+            if args.model is not None:
+                spec = DetectorSpec(args.model, spec.input_size)
+            try:
+                detector = load_detector(spec, settings)
+            except FileNotFoundError as exc:
+                raise _usage(str(exc)) from exc
+            settings_of = profile.detector
+            mode = args.input_mode or (settings_of.input_mode if settings_of else None)
+            detect = detector_boxes(detector, profile, input_mode=mode or "tiles",
+                                    classes=classes)
+        return detect(image)
+
     options = AutoOptions(classes=classes, min_confidence=args.min_confidence,
                           min_person_aspect=args.min_aspect)
     with progress_bar(count_frames(sources, args.every), "frames",
                       enabled=not args.quiet) as bar:
-        found = collect_observations(iter_frames(sources, args.every), detector, options,
-                                     input_mode=input_mode or "tiles", on_frame=bar.update)
-    n_tracks = len(set(found.track))
-    print(f"{found.frames} frames, {found.boxes} {'/'.join(classes)} boxes, "
-          f"{len(found.track)} observations kept from {n_tracks} track"
-          f"{'s' if n_tracks != 1 else ''} "
-          "(confident, whole, upright, moving)")
+        found = collect_observations(iter_frames(sources, args.every), run, options,
+                                     on_frame=bar.update)
+    print(found.summary(classes))
     if args.save_points is not None:
         write_points_csv(args.save_points, PointTable(
             found.head_px, found.foot_px, None, np.array(found.track)))
         print(f"wrote {args.save_points}")
     heights = None if args.height_m is None else np.full(len(found.track), args.height_m)
-    default = PRIORS[classes[0]] if len(classes) == 1 else None
-    if args.prior is not None:
-        priors: Sequence[HeightPrior] | HeightPrior = _parse_prior(args.prior, PRIORS["person"])
-    elif default is not None:
-        priors = default
-    else:
-        priors = [PRIORS[label] for label in found.label]
+    priors: Sequence[HeightPrior] | HeightPrior = (
+        _parse_prior(args.prior, PRIORS["person"]) if args.prior is not None
+        else [PRIORS[label] for label in found.label])
     return _fit_and_write(args, found.head_px, found.foot_px, frame_size=found.image_size,
                           heights=heights, track=found.track, priors=priors,
-                          weight=found.weight, frame=found.example, method="auto")
+                          weight=found.weight, frame=found.example, method="auto",
+                          found=found, options=options)
 
 
 def _check(args: argparse.Namespace) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 from scenes import encode, render_person, scene_profile
@@ -71,7 +72,7 @@ def test_collect_check_and_commit_a_calibration(
         done = client.post(url + "/commit")
         assert done.status_code == 200, done.text
         body = done.json()
-        assert body["backup"] == str(folder / "scene.json.bak")
+        assert body["backup"] == "scene.json.bak"
         old = json.loads((folder / "scene.json.bak").read_text())
         assert old["ground"]["mount"]["height_m"] == 2.5
         written = load_profile(folder / "scene.json")
@@ -113,3 +114,95 @@ def test_calibration_needs_the_api_key(folder: Path, detector: Detector) -> None
         assert client.post(url + "/commit").status_code == 401
         assert client.delete(url).status_code == 401
         assert client.post(url, headers={"X-API-Key": "calibration-key-1"}).status_code == 201
+
+
+def _put(client: Any, folder: Path, **changes: Any) -> dict[str, Any]:
+    """PUT the scene camera: its file as it is, with ``changes``; returns the body sent."""
+    data = json.loads((folder / "scene.json").read_text())
+    data.update(changes)
+    answer = client.put("/cameras/scene", json=data)
+    assert answer.status_code in (200, 201), answer.text
+    return data
+
+
+def _send(client: Any, frames: list[bytes]) -> None:
+    for jpeg in frames:
+        assert client.post("/estimate?camera=scene", content=jpeg,
+                           headers={"Content-Type": "image/jpeg"}).status_code == 200
+
+
+def test_commit_merges_the_fit_into_the_current_profile(
+    folder: Path, detector: Detector, frames: list[bytes]
+) -> None:
+    app = create_app(make_settings(folder), loader=lambda spec, settings: detector)
+    with serving(app) as client:
+        url = "/cameras/scene/calibration"
+        assert client.post(url, json=START).status_code == 201
+        _send(client, frames[:6])
+        # Edited while the session runs: what the fit does not set.
+        roi = [[0, 300], [1279, 300], [1279, 719], [0, 719]]
+        source = {"url": "rtsp://127.0.0.1:9/entrance", "fps": 1.0}
+        _put(client, folder, roi=roi, description="entrance, after the re-aim", source=source)
+        _send(client, frames[6:])
+        done = client.post(url + "/commit")
+        assert done.status_code == 200, done.text
+        body = done.json()
+        # No absolute path leaves the service: the camera, and paths in its folder.
+        assert body["camera"] == "scene"
+        assert body["profile"] == "scene.json" and body["backup"] == "scene.json.bak"
+        written = json.loads((folder / "scene.json").read_text())
+        assert written["roi"] == roi
+        assert written["description"] == "entrance, after the re-aim"
+        assert written["source"]["url"] == source["url"]
+        assert written["ground"]["mount"]["height_m"] == pytest.approx(1.5, rel=0.05)
+        assert written["calibration"]["method"] == "auto"
+        camera = client.get("/cameras/scene").json()
+        assert camera["source"] is not None and "127.0.0.1:9/entrance" in json.dumps(
+            camera["source"])
+
+
+def test_commit_refuses_when_the_ground_changed_meanwhile(
+    folder: Path, detector: Detector, frames: list[bytes]
+) -> None:
+    app = create_app(make_settings(folder), loader=lambda spec, settings: detector)
+    with serving(app) as client:
+        url = "/cameras/scene/calibration"
+        assert client.post(url, json=START).status_code == 201
+        _send(client, frames)
+        mount = {"height_m": 1.6, "pitch_deg": 7.0, "roll_deg": 0.5}
+        _put(client, folder, ground={"mount": mount})
+        refused = client.post(url + "/commit")
+        assert refused.status_code == 409, refused.text
+        assert "ground changed" in refused.json()["detail"]
+        assert json.loads((folder / "scene.json").read_text())["ground"]["mount"] == mount
+        assert client.get(url).status_code == 404  # that session has ended
+        assert client.post(url, json=START).status_code == 201  # a new one starts
+
+
+def test_a_session_ends_with_its_camera_deleted_or_resized(
+    folder: Path, detector: Detector, frames: list[bytes]
+) -> None:
+    app = create_app(make_settings(folder), loader=lambda spec, settings: detector)
+    with serving(app) as client:
+        url = "/cameras/scene/calibration"
+        assert client.post(url, json=START).status_code == 201
+        _send(client, frames)
+        profile = json.loads((folder / "scene.json").read_text())
+        assert client.delete("/cameras/scene").status_code == 204
+        assert client.get(url).status_code == 404
+        # Back, at half the size: the old session must not come back with it.
+        half = {**profile, "image_size": [640, 360],
+                "intrinsics": {"fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 180.0}}
+        assert client.put("/cameras/scene", json=half).status_code == 201
+        assert client.get(url).status_code == 404
+        assert client.post(url + "/commit").status_code == 404
+        assert json.loads((folder / "scene.json").read_text())["image_size"] == [640, 360]
+
+        # Replaced with another image size while no request looked: ended all the same.
+        assert client.post(url, json=START).status_code == 201
+        assert client.put("/cameras/scene", json=profile).status_code == 200
+        _send(client, frames)
+        ended = client.post(url + "/commit")
+        assert ended.status_code == 409 and "image_size" in ended.json()["detail"]
+        assert json.loads((folder / "scene.json").read_text())["image_size"] == [1280, 720]
+        assert client.get(url).status_code == 404
