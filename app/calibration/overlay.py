@@ -9,7 +9,9 @@ Drawn on the frame as the camera sees it (distorted pixels):
 * ground markers, when the profile has them: the clicked pixel (circle), where the fitted
   ground puts the surveyed point (cross) and a line between the two;
 * the observations used by a fit: the foot–head segment, green for inliers, red for
-  outliers, with the height the fitted camera measures for it.
+  outliers, with the height the fitted camera measures for it; of many, a sample spread
+  over the image (one per patch of it, outliers first) is drawn, every foot as a dot, and
+  the caption says how many of how many are drawn.
 
 A right calibration puts the grid's squares square on the floor's own lines, its rows
 level with the kerbs, the horizon on the vanishing point of the scene's long lines, and
@@ -43,6 +45,11 @@ OUTLIER = (40, 40, 255)
 _MIN_ROWS_PER_M = 3.0
 _MAX_FAR_M = 150.0
 _SAMPLES = 120
+#: At most this many foot–head segments are drawn, of which at most _MAX_LABELS labelled;
+#: the sample takes one observation per square patch of 1/_SAMPLE_CELLS of the image side.
+_MAX_SEGMENTS = 120
+_MAX_LABELS = 40
+_SAMPLE_CELLS = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -233,10 +240,50 @@ def _draw_markers(image: U8, geometry: CameraGeometry, markers: tuple[F64, F64],
             cv2.drawMarker(image, f, REPROJECTED, cv2.MARKER_CROSS, 2 * r, 2, cv2.LINE_AA)
 
 
+def sample_observations(obs: Observations, image_size: tuple[int, int],
+                        limit: int = _MAX_SEGMENTS) -> npt.NDArray[np.int64]:
+    """Indices of at most ``limit`` observations spread over the image: one per square
+    patch (1/_SAMPLE_CELLS of the longer side) of the foot, outliers' patches first, then
+    evenly thinned; all of them when there are no more than ``limit``."""
+    n = len(obs.foot_px)
+    if n <= limit:
+        return np.arange(n, dtype=np.int64)
+    cell = max(image_size) / _SAMPLE_CELLS
+    foot = np.nan_to_num(obs.foot_px, nan=-1.0)
+    patch = np.floor(foot / cell).astype(np.int64)
+    key = patch[:, 0] * (_SAMPLE_CELLS * 4 + 1) + patch[:, 1]
+    chosen: list[npt.NDArray[np.int64]] = []
+    for group in (np.flatnonzero(~obs.inlier), np.flatnonzero(obs.inlier)):
+        _, first = np.unique(key[group], return_index=True)
+        chosen.append(np.sort(group[first]))
+    outliers, inliers = chosen
+    outliers = outliers[np.linspace(0, len(outliers) - 1, min(len(outliers), limit // 4))
+                        .round().astype(np.int64)] if len(outliers) else outliers
+    room = limit - len(outliers)
+    if len(inliers) > room:
+        inliers = inliers[np.linspace(0, len(inliers) - 1, room).round().astype(np.int64)]
+    return np.sort(np.concatenate([outliers, inliers])).astype(np.int64)
+
+
 def _draw_observations(image: U8, obs: Observations, scale: float) -> None:
     n = len(obs.head_px)
-    labelled = set(np.linspace(0, n - 1, min(n, 40)).round().astype(int).tolist()) if n else set()
-    for i in range(n):
+    h, w = image.shape[:2]
+    drawn = sample_observations(obs, (w, h))
+    if len(drawn) < n:
+        # Every foot as a dot: where the walkers went, under the sample's segments.
+        dots = image.copy()
+        for i in range(n):
+            foot = obs.foot_px[i]
+            if np.isfinite(foot).all():
+                cv2.circle(dots, (round(foot[0]), round(foot[1])), 1,
+                           INLIER if obs.inlier[i] else OUTLIER, -1)
+        cv2.addWeighted(dots, 0.6, image, 0.4, 0.0, dst=image)
+        _label(image, f"{len(drawn)} of {n} observations drawn", (10, h - 12 * scale),
+               (255, 255, 255), 0.5 * scale)
+    picks = drawn[np.linspace(0, len(drawn) - 1, min(len(drawn), _MAX_LABELS)).round()
+                  .astype(np.int64)] if len(drawn) else drawn
+    labelled = set(picks.tolist())
+    for i in drawn.tolist():
         color = INLIER if obs.inlier[i] else OUTLIER
         head = (round(obs.head_px[i, 0]), round(obs.head_px[i, 1]))
         foot = (round(obs.foot_px[i, 0]), round(obs.foot_px[i, 1]))
