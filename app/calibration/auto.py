@@ -211,8 +211,11 @@ class ObservationCollector:
             bar = np.full(n, options.min_person_aspect)
         else:
             medians = np.zeros(int(index.max()) + 1 if n else 0)
-            for t in range(len(medians)):
-                medians[t] = np.median(aspect[index == t])
+            by_track = np.argsort(index, kind="stable")
+            starts = np.searchsorted(index[by_track], np.arange(len(medians)))
+            if n:
+                for t, group in enumerate(np.split(aspect[by_track], starts[1:])):
+                    medians[t] = np.median(group)
             bar = np.maximum(ASPECT_FLOOR, options.aspect_share * medians[index])
         upright = ~person | (aspect >= bar)
         # The first max_per_track upright candidates of each track.

@@ -159,8 +159,9 @@ class CalibrationSession:
 
         Raises CalibrationError with what is missing when no fit can be made yet.
         """
-        found = self._collected()
-        key = self._collector.candidates
+        with self._lock:
+            found = self._collector.collected()
+            key = self._collector.candidates
         if self._fit is not None and self._fit[0] == key:
             cached = self._fit[1]
             if isinstance(cached, CalibrationError):

@@ -146,16 +146,16 @@ def test_commit_merges_the_fit_into_the_current_profile(
         _send(client, frames[6:])
         done = client.post(url + "/commit")
         assert done.status_code == 200, done.text
-        body = done.json()
-        # No absolute path leaves the service: the camera, and paths in its folder.
-        assert body["camera"] == "scene"
-        assert body["profile"] == "scene.json" and body["backup"] == "scene.json.bak"
         written = json.loads((folder / "scene.json").read_text())
         assert written["roi"] == roi
         assert written["description"] == "entrance, after the re-aim"
         assert written["source"]["url"] == source["url"]
         assert written["ground"]["mount"]["height_m"] == pytest.approx(1.5, rel=0.05)
         assert written["calibration"]["method"] == "auto"
+        body = done.json()
+        # No absolute path leaves the service: the camera, and paths in its folder.
+        assert body["camera"] == "scene"
+        assert body["profile"] == "scene.json" and body["backup"] == "scene.json.bak"
         camera = client.get("/cameras/scene").json()
         assert camera["source"] is not None and "127.0.0.1:9/entrance" in json.dumps(
             camera["source"])
