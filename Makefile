@@ -58,8 +58,8 @@ lock: $(STAMP)
 	$(BUILD_DEPS) | $(BIN)/uv pip compile pyproject.toml - --extra dev $(LOCK_FLAGS) -o $(LOCK)
 	$(BUILD_DEPS) | $(BIN)/uv pip compile pyproject.toml - --extra int8 -c $(LOCK) \
 	    $(LOCK_FLAGS) -o requirements.lock
-	$(BIN)/python -c 'from app.detection.provision import BUILD_REQUIREMENTS as r; print(*r, sep="\n")' \
-	    | $(BIN)/uv pip compile - $(LOCK_FLAGS) -o app/detection/build-venv.lock
+	$(BIN)/python -c 'from app.models.provision import BUILD_REQUIREMENTS as r; print(*r, sep="\n")' \
+	    | $(BIN)/uv pip compile - $(LOCK_FLAGS) -o app/models/build-venv.lock
 
 clean:
 	rm -rf $(VENV) .build-venv models var

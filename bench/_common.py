@@ -25,8 +25,8 @@ import httpx
 import numpy as np
 import psutil
 
-from app.detection.provision import DEFAULT_MODEL_PATH
-from app.geometry.profile import CameraProfile
+from app.camera.profile import CameraProfile
+from app.core.paths import DEFAULT_MODEL_PATH
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench" / "results"

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from app.evaluation.scene import render_frame
-from app.geometry.profile import CameraProfile
+from app.camera.profile import CameraProfile
+from app.camera.scene import render_frame
 
 __all__ = ["HEIGHT_PX", "WIDTH_PX", "bench_profile", "encode_jpeg", "render_frame"]
 

@@ -40,8 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from app.core.config import Settings
-    from app.detection.provision import DEFAULT_MODEL_PATH, ensure_default_model
-    from app.detection.quantize import int8_path
+    from app.core.paths import DEFAULT_MODEL_PATH
     from app.evaluation.report import ObjectScores, class_statistics
     from app.evaluation.runner import (
         detector_options,
@@ -49,6 +48,8 @@ def main(argv: list[str] | None = None) -> int:
         object_frames,
         score_frames,
     )
+    from app.models.provision import ensure_default_model
+    from app.models.quantize import int8_path
     from app.pipeline.options import EstimateOptions
     from app.pipeline.service import MeasureService
 

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from app.core.config import Settings
-from app.detection.package_models import package_model_path
+from app.core.paths import package_model_path
 from app.pipeline.estimate import FrameResult
 from app.pipeline.options import EstimateOptions
 from app.pipeline.service import MeasureService

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from app.calibration.store import load_profile
+from app.camera.store import load_profile
 from app.core.names import MethodChoice
 from app.geometry.camera import CameraGeometry
 from app.geometry.henet import estimate_heights

@@ -45,7 +45,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.detection.detector import Detector
-from app.detection.quantize import int8_path
+from app.models.quantize import int8_path
 from app.pipeline.estimate import prepare_frame
 from app.pipeline.options import EstimateOptions
 from bench._common import MODEL, print_table, serve, write_json

@@ -19,7 +19,7 @@ import time
 
 import httpx
 
-from app.detection.quantize import int8_path
+from app.models.quantize import int8_path
 from bench._common import MODEL, print_table, serve, write_json
 from bench._frames import bench_profile, encode_jpeg, render_frame
 

@@ -15,10 +15,11 @@ from scenes import astronaut_bgr, encode, render_person, scene_profile
 from support import REPO, live_server, make_settings, serving
 
 from app.api.app import create_app
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 from app.core.config import Settings
+from app.core.paths import DEFAULT_MODEL_PATH
 from app.detection.detector import Detector
-from app.detection.provision import DEFAULT_MODEL_PATH, ensure_default_model
+from app.models.provision import ensure_default_model
 from app.pipeline.estimate import DetectorLike
 from app.pipeline.service import DetectorSpec
 

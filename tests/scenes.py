@@ -8,7 +8,7 @@ import numpy as np
 import numpy.typing as npt
 from skimage import data as skdata
 
-from app.geometry.profile import CameraProfile
+from app.camera.profile import CameraProfile
 
 #: The person box NanoDet finds in the astronaut photo (issue 3), used as the cut-out.
 ASTRONAUT_BOX = (14, 14, 364, 507)

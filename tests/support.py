@@ -17,8 +17,8 @@ import uvicorn
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-from app.api.server import uvicorn_config
 from app.core.config import Settings
+from app.core.paths import DEFAULT_MODEL_PATH
 from app.detection.detector import (
     Detector,
     DetectorOutput,
@@ -27,7 +27,7 @@ from app.detection.detector import (
     ModelInfo,
     PreparedFrame,
 )
-from app.detection.provision import DEFAULT_MODEL_PATH
+from app.server.protocols import uvicorn_config
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI = REPO.parent / "shared" / "data" / "kitti"

@@ -21,8 +21,8 @@ import yaml
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
-from app.detection.provision import BUILD_LOCK, BUILD_REQUIREMENTS
-from app.detection.quantize import int8_path, stale_reason
+from app.models.provision import BUILD_LOCK, BUILD_REQUIREMENTS
+from app.models.quantize import int8_path, stale_reason
 
 REPO = Path(__file__).resolve().parents[1]
 DEV_LOCK = REPO / "requirements-dev.lock"
@@ -243,7 +243,7 @@ def test_model_stage_runs_without_dev_packages(nanodet_path: Path, tmp_path: Pat
         "    raise SystemExit('the blocker let scikit-image through')\n"
         "from pathlib import Path\n"
         "from app.cli import main\n"
-        "from app.detection import quantize\n"
+        "from app.models import quantize\n"
         "code = main(['models', 'fetch'])\n"
         "fp32 = Path('home/models/nanodet-m/nanodet-m.onnx')\n"
         "frames = quantize.calibration_frames()[:1]\n"

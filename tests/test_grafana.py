@@ -58,7 +58,7 @@ def client_with_traffic(
     from support import make_settings, serving
 
     from app.api.app import create_app
-    from app.calibration.store import save_profile
+    from app.camera.store import save_profile
 
     folder = tmp_path_factory.mktemp("calibrations")
     save_profile(scene_profile(), folder / "scene.json")

@@ -30,20 +30,18 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-import numpy.typing as npt
 
 from app.calibration.chessboard import CalibrationError
 from app.calibration.walk import MIN_OBSERVATIONS, PRIORS, HeightPrior, WalkFit, fit_walk
+from app.core.types import F64, U8
 from app.detection.types import Detections
 from app.tracking.tracker import HeightTracker
 
 if TYPE_CHECKING:
+    from app.camera.profile import CameraProfile
     from app.geometry.camera import DistortionModel
-    from app.geometry.profile import CameraProfile
     from app.pipeline.estimate import DetectorLike
 
-F64 = npt.NDArray[np.float64]
-U8 = npt.NDArray[np.uint8]
 Style = Literal["cli", "api"]
 
 #: A person box wider than tall is never an upright walker, whatever the walker's median.

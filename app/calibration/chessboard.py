@@ -11,9 +11,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.calibration.progress import progress_bar
-
-F64 = npt.NDArray[np.float64]
-U8 = npt.NDArray[np.uint8]
+from app.core.types import F64, U8
 
 VIDEO_SUFFIXES = frozenset({".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm"})
 MIN_VIEWS = 10

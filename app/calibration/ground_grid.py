@@ -11,12 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
+from app.core.types import F64, Mask
 from app.geometry.camera import CameraGeometry, apply_homography, distort_points
-
-F64 = npt.NDArray[np.float64]
-Mask = npt.NDArray[np.bool_]
 
 #: Undistorted pixels further than this share of the frame outside it are not drawn: a
 #: strong lens model (the paper camera's k3 = 7.6) folds back on itself out there.

@@ -8,13 +8,11 @@ from typing import Any
 
 import cv2
 import numpy as np
-import numpy.typing as npt
 import yaml
 
 from app.calibration.chessboard import CalibrationError
+from app.core.types import F64
 from app.geometry.camera import DistortionModel
-
-F64 = npt.NDArray[np.float64]
 
 
 @dataclass(frozen=True, eq=False)

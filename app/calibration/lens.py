@@ -17,9 +17,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import numpy.typing as npt
 
-F64 = npt.NDArray[np.float64]
+from app.core.types import F64
 
 
 def focal_px_from_hfov(hfov_deg: float, width_px: int) -> float:

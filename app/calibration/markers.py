@@ -6,13 +6,12 @@ import csv
 from pathlib import Path
 
 import numpy as np
-import numpy.typing as npt
 
 from app.calibration.chessboard import CalibrationError
+from app.core.types import F64
 from app.geometry.camera import DistortionModel, apply_homography, undistort_points
 from app.geometry.fitting import MarkerFit, ground_to_world_homography
 
-F64 = npt.NDArray[np.float64]
 COLUMNS = ("u", "v", "x", "z")
 
 

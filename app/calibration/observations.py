@@ -16,8 +16,8 @@ import numpy as np
 import numpy.typing as npt
 
 from app.calibration.chessboard import CalibrationError
+from app.core.types import F64
 
-F64 = npt.NDArray[np.float64]
 POINT_COLUMNS = ("head_u", "head_v", "foot_u", "foot_v")
 
 

@@ -28,10 +28,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from app.core.types import F64, U8
 from app.geometry.camera import CameraGeometry, distort_points
-
-F64 = npt.NDArray[np.float64]
-U8 = npt.NDArray[np.uint8]
 
 GRID = (60, 200, 60)
 GRID_MAJOR = (40, 255, 40)

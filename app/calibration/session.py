@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import numpy.typing as npt
 
 from app.calibration.auto import (
     AutoOptions,
@@ -39,14 +38,15 @@ from app.calibration.auto import (
 )
 from app.calibration.chessboard import CalibrationError
 from app.calibration.walk import WalkFit, verdict
+from app.camera.edit import ProfileChangeError, apply_change
+from app.camera.store import DEFAULT_HISTORY, load_profile
 from app.core.errors import MoheError
 
 if TYPE_CHECKING:
-    from app.geometry.profile import CameraProfile
+    from app.camera.profile import CameraProfile
     from app.pipeline.estimate import FrameResult
     from app.pipeline.service import CameraEntry, Measured
 
-F64 = npt.NDArray[np.float64]
 # Coverage is counted in a grid of this many cells a side over the image.
 _COVERAGE_CELLS = 4
 #: The profile fields a session depends on: the pixels' meaning, and what the fit sets.
@@ -231,13 +231,12 @@ class CalibrationSession:
         }
         return body
 
-    def commit(self, path: Path) -> Committed:
+    def commit(self, path: Path, keep: int = DEFAULT_HISTORY) -> Committed:
         """Merge the fitted mount and covariance into the profile file at ``path`` as it is
         now (atomic, with a backup). Raises CalibrationConflict (409) when no fit can be
         made yet, or when the file's image size, intrinsics, distortion, ground or
-        calibration are no longer those the session started with."""
-        from app.calibration.store import load_profile, save_profile
-        from app.geometry.profile import CameraProfile
+        calibration are no longer those the session started with. ``keep``: earlier versions
+        of the file kept."""
 
         try:
             current = load_profile(path)
@@ -254,17 +253,21 @@ class CalibrationSession:
             raise CalibrationConflict(f"no calibration can be fitted yet: {exc}") from exc
         data = json.loads(path.read_text(encoding="utf-8"))
         data.setdefault("id", path.stem)
-        data["ground"] = {"mount": {"height_m": round(fit.height_m, 6),
-                                    "pitch_deg": round(fit.pitch_deg, 6),
-                                    "roll_deg": round(fit.roll_deg, 6)}}
-        data["calibration"] = {
-            "method": "auto", "parameters": list(fit.parameters),
-            "covariance": fit.covariance.tolist(), "rms_px": round(fit.rms_px, 4),
-            "observations": len(fit.inlier), "inliers": int(fit.inlier.sum()),
+        fitted = {
+            "ground": {"mount": {"height_m": round(fit.height_m, 6),
+                                 "pitch_deg": round(fit.pitch_deg, 6),
+                                 "roll_deg": round(fit.roll_deg, 6)}},
+            "calibration": {
+                "method": "auto", "parameters": list(fit.parameters),
+                "covariance": fit.covariance.tolist(), "rms_px": round(fit.rms_px, 4),
+                "observations": len(fit.inlier), "inliers": int(fit.inlier.sum()),
+            },
         }
-        profile = CameraProfile.model_validate(data)
-        profile.geometry()
-        backup = save_profile(profile, path, backup=True)
+        try:
+            edited = apply_change(data, fitted, path=path, keep=keep)
+        except ProfileChangeError as exc:
+            raise CalibrationConflict(f"the fit makes no valid profile: {exc}") from exc
+        profile, backup = edited.profile, edited.backup
         return Committed(profile=profile, path=path, backup=backup, fit=fit)
 
 

@@ -42,12 +42,9 @@ from scipy.optimize import OptimizeResult, least_squares
 from scipy.sparse import lil_matrix
 
 from app.calibration.chessboard import CalibrationError
+from app.core.types import F64, I64, Mask
 from app.geometry.pose import GroundPose
 from app.geometry.uncertainty import calibration_height_sigma, mount_geometry
-
-F64 = npt.NDArray[np.float64]
-I64 = npt.NDArray[np.int64]
-Mask = npt.NDArray[np.bool_]
 
 MIN_OBSERVATIONS = 5
 # A 2-D head residual longer than this many robust standard deviations of one coordinate

@@ -28,7 +28,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from app.calibration.store import load_profile, save_profile
+from app.camera.store import load_profile, save_profile
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -129,25 +129,19 @@ def _run(
     """Merge ``change`` into the profile (or a new one), validate, save, report, and draw
     the ``--overlay`` (with ``observations``, an overlay.Observations, on ``frame`` when
     given and no --frame is)."""
-    from pydantic import ValidationError
-
-    from app.core.errors import validation_detail
-    from app.geometry.profile import CameraProfile
+    from app.camera.edit import ProfileChangeError, apply_change
 
     path: Path = args.profile
     data = _existing_or_new(args)
-    if ("ground" in change or "intrinsics" in change) and "calibration" not in change:
-        data.pop("calibration", None)  # a fitted covariance no longer describes the camera
-    data.update(change)
-    missing = [k for k in ("image_size", "intrinsics", "ground") if k not in data]
+    missing = [k for k in ("image_size", "intrinsics", "ground") if k not in {**data, **change}]
     if missing:
         hint = ("--intrinsics FILE (or --hfov-deg D --image-size WxH)"
                 if "ground" not in missing else "--mount HEIGHT[,PITCH,ROLL]")
         raise _UsageError(f"{path} does not exist yet and {missing} are not known; give {hint}")
     try:
-        profile = CameraProfile.model_validate(data)
-    except ValidationError as exc:
-        raise _UsageError(validation_detail(exc)) from exc
+        profile = apply_change(data, change).profile
+    except ProfileChangeError as exc:
+        raise _UsageError(str(exc)) from exc
     save_profile(profile, path)
     if note:
         print(note)
@@ -277,8 +271,8 @@ def _intrinsics_from_json(path: Path) -> dict[str, Any]:
     (a ground or anything else in it is neither needed nor checked)."""
     from pydantic import ValidationError
 
+    from app.camera.profile import Distortion, Intrinsics
     from app.core.errors import validation_detail
-    from app.geometry.profile import Distortion, Intrinsics
 
     data = json.loads(path.read_text(encoding="utf-8"))
     if not isinstance(data, dict):
@@ -345,8 +339,8 @@ def _markers(args: argparse.Namespace) -> int:
         marker_pose_covariance,
         read_marker_csv,
     )
+    from app.camera.profile import Distortion, Intrinsics
     from app.geometry.fitting import fit_markers
-    from app.geometry.profile import Distortion, Intrinsics
 
     pixels, ground = read_marker_csv(args.csv)
     data = _existing_or_new(args)

@@ -21,16 +21,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import numpy.typing as npt
+
+from app.core.types import F64, U8
 
 if TYPE_CHECKING:
     from app.calibration.auto import AutoOptions, Collected
     from app.calibration.overlay import Observations
     from app.calibration.walk import HeightPrior
-    from app.geometry.profile import CameraProfile
+    from app.camera.profile import CameraProfile
 
-F64 = npt.NDArray[np.float64]
-U8 = npt.NDArray[np.uint8]
 _IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff"})
 
 
@@ -216,9 +215,9 @@ def _fit_and_write(
     from app.calibration.auto import fit_collected
     from app.calibration.overlay import Observations
     from app.calibration.walk import PRIORS, fit_walk, format_walk_report
+    from app.camera.profile import Distortion, Intrinsics
     from app.cli.calibrate import _intrinsics_section, _run
     from app.geometry.camera import undistort_points
-    from app.geometry.profile import Distortion, Intrinsics
 
     _, size, section = _camera_inputs(args, frame_size)
     focal: float | None = None
@@ -303,11 +302,11 @@ def _detection_profile(
     given intrinsics (else a 60° field of view) and mount (else a nominal one), run in
     tiles (which need neither)."""
     from app.calibration.lens import centred_k, focal_px_from_hfov
+    from app.camera.profile import CameraProfile
     from app.cli.calibrate import _existing_or_new, _intrinsics_section
-    from app.geometry.profile import CameraProfile
 
     if args.profile.exists():
-        from app.calibration.store import load_profile
+        from app.camera.store import load_profile
 
         return load_profile(args.profile)
     data = _existing_or_new(args)
@@ -388,7 +387,7 @@ def _auto(args: argparse.Namespace) -> int:
 def _check(args: argparse.Namespace) -> int:
     from app.calibration.observations import read_points_csv
     from app.calibration.overlay import Observations
-    from app.calibration.store import load_profile
+    from app.camera.store import load_profile
     from app.geometry.henet import estimate_heights_from_points
 
     profile = load_profile(args.profile)

@@ -132,7 +132,7 @@ def _local(args: argparse.Namespace) -> int:
     from app.cli.video import VideoJob, is_video, measure_video
     from app.core.config import Settings
     from app.core.errors import MoheError
-    from app.detection.package_models import resolve_model
+    from app.core.paths import resolve_model
     from app.pipeline.options import EstimateOptions
     from app.pipeline.service import MeasureService
 

@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from app.geometry.profile import CameraProfile
+from app.camera.profile import CameraProfile
 
 
 def camera_profile(camera: str | None, folder: Path, default: str | None) -> CameraProfile:

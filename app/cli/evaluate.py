@@ -136,8 +136,8 @@ def _run_object(args: argparse.Namespace) -> int:
 
 def _run_people(args: argparse.Namespace) -> int:
     from app.core.config import Settings
+    from app.core.paths import resolve_model
     from app.detection.detector import Detector
-    from app.detection.package_models import resolve_model
     from app.detection.pose import PoseEstimator
     from app.evaluation import opencv_samples
     from app.evaluation.people_pixels import evaluate_people, summary
@@ -234,7 +234,7 @@ def _evaluate(
     )
     from app.evaluation.runner import every_class_options, score_frames
     from app.pipeline.options import EstimateOptions
-    from app.tracking.tracker import HeightTracker
+    from app.pipeline.track import FrameTracker
 
     if args.classes is not None:
         unknown = [c for c in args.classes if c not in KITTI_FAMILY]
@@ -251,7 +251,7 @@ def _evaluate(
     if tracking:
         # The camera's height above the (single) plane used for every frame of the sequence.
         a, b, c, d = planes[0]
-        tracker = HeightTracker(
+        tracker = FrameTracker(
             history=args.history, estimator=args.track_height,
             pitch_sigma_deg=args.pitch_sigma, camera_height_m=abs(d) / np.hypot(np.hypot(a, b), c),
         )
@@ -326,8 +326,8 @@ def _service(model: str | None) -> MeasureService:
     ``centernet``), or on the model the service serves by default (provisioned here when
     missing), with MOHE_PROVIDERS / MOHE_THREADS as the server would use them."""
     from app.core.config import Settings
-    from app.detection.package_models import resolve_model
-    from app.detection.quantize import ensure_served_model
+    from app.core.paths import resolve_model
+    from app.models.quantize import ensure_served_model
     from app.pipeline.service import MeasureService
 
     settings = Settings()

@@ -46,17 +46,18 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def _package_names() -> tuple[str, ...]:
-    from app.detection.package_models import PACKAGE_MODELS
+    from app.models.package_models import PACKAGE_MODELS
 
     return tuple(PACKAGE_MODELS)
 
 
 def _fetch(args: argparse.Namespace) -> int:
     from app.core.config import Settings
-    from app.detection import package_models, provision, quantize
+    from app.core.paths import DEFAULT_MODEL_PATH
+    from app.models import package_models, provision, quantize
 
     # The embedded fp32 model in HOME (the INT8 copy that is served goes beside it).
-    home_model = Settings().home / provision.DEFAULT_MODEL_PATH
+    home_model = Settings().home / DEFAULT_MODEL_PATH
     path = home_model if args.dir is None else args.dir / "nanodet-m.onnx"
     build_venv = args.build_venv or provision.DEFAULT_BUILD_VENV
     try:
@@ -81,8 +82,8 @@ def _fetch(args: argparse.Namespace) -> int:
 
 def _info(args: argparse.Namespace) -> int:
     from app.core.config import Settings
-    from app.detection import provision
     from app.detection.detector import Detector
+    from app.models import provision
 
     path = args.path or Settings().model
     if not Path(path).is_file():
@@ -117,7 +118,7 @@ def _print_int8(path: Path, meta: dict[str, Any]) -> None:
     """What an INT8 model was made from and how, and whether it is still current (the
     cheap check: its fp32 source and the calibration recipe; `mohe models fetch` also
     renders the calibration tensors and compares their digest)."""
-    from app.detection import quantize
+    from app.models import quantize
 
     calibration = meta.get("calibration", {})
     recipe = calibration.get("recipe") or {}

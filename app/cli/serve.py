@@ -22,10 +22,10 @@ def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from app.api.app import build_service, create_app
-    from app.api.server import raise_file_limit, uvicorn_config
     from app.core.config import Settings
     from app.core.errors import validation_detail
     from app.core.memory import limit_arenas
+    from app.server.protocols import raise_file_limit, uvicorn_config
 
     flags: dict[str, Any] = {
         name: value for name in ("host", "port", "calibrations", "model")

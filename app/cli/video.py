@@ -20,12 +20,12 @@ import numpy as np
 import numpy.typing as npt
 
 from app.core.errors import MoheError
+from app.core.urls import mask_url, source_kind
 from app.events.tracks import TrackLog, TrackRecord, tracks_csv
 from app.pipeline.options import EstimateOptions
 from app.pipeline.service import CameraEntry, MeasureService, TrackerLike
 from app.sources.capture import SourceUnavailable, open_capture
 from app.sources.manager import pull
-from app.sources.url import mask_url, source_kind
 from app.sources.worker import SourceFrame, SourceWorker
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".webp", ".bmp"})

@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from app.detection.quantize import INT8_MODEL_PATH
+from app.core.paths import INT8_MODEL_PATH
 
 #: The folder the package was installed from: a source checkout (or the Docker image's
 #: /app) holds models/ and calibrations/ beside app/.

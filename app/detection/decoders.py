@@ -21,10 +21,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-import numpy.typing as npt
 
-FloatArray = npt.NDArray[np.float32]
-IndexArray = npt.NDArray[np.int64]
+from app.core.types import F32, I64
+
 Dim = int | str | None
 
 LAYOUTS = ("nanodet", "yolov5", "yolov8", "nms")
@@ -39,10 +38,10 @@ class Candidates:
     score: (M,) float32; class_id: (M,) int64.
     """
 
-    batch: IndexArray
-    xyxy: FloatArray
-    score: FloatArray
-    class_id: IndexArray
+    batch: I64
+    xyxy: F32
+    score: F32
+    class_id: I64
 
     def __len__(self) -> int:
         return int(self.score.shape[0])
@@ -75,14 +74,14 @@ def detect_layout(shapes: Sequence[Sequence[Dim]], num_classes: int | None = Non
     )
 
 
-def _cxcywh_to_xyxy(b: FloatArray) -> FloatArray:
+def _cxcywh_to_xyxy(b: F32) -> F32:
     half = b[:, 2:4] * 0.5
     return np.concatenate([b[:, :2] - half, b[:, :2] + half], axis=1).astype(np.float32)
 
 
 def _best_class(
-    scores: FloatArray, conf: float
-) -> tuple[IndexArray, IndexArray, FloatArray, IndexArray]:
+    scores: F32, conf: float
+) -> tuple[I64, I64, F32, I64]:
     """scores (B, N, C) -> batch (M,), anchor (M,), best score (M,), best class (M,) where the
     best class score exceeds ``conf``.
 
@@ -102,7 +101,7 @@ def _best_class(
     )
 
 
-def decode_yolov5(out: FloatArray, conf: float) -> Candidates:
+def decode_yolov5(out: F32, conf: float) -> Candidates:
     """(B, N, 5 + C) -> Candidates; score = objectness × class score."""
     obj = out[..., 4]
     b, n = np.nonzero(obj > conf)  # a box can only pass if its objectness alone does
@@ -116,7 +115,7 @@ def decode_yolov5(out: FloatArray, conf: float) -> Candidates:
     )
 
 
-def decode_yolov8(out: FloatArray, conf: float) -> Candidates:
+def decode_yolov8(out: F32, conf: float) -> Candidates:
     """(B, 4 + C, N) -> Candidates."""
     cls_scores = out[:, 4:, :].transpose(0, 2, 1)
     b, n, score, cls = _best_class(cls_scores, conf)
@@ -124,7 +123,7 @@ def decode_yolov8(out: FloatArray, conf: float) -> Candidates:
     return Candidates(b, _cxcywh_to_xyxy(boxes), score, cls)
 
 
-def decode_nms(out: FloatArray, conf: float) -> Candidates:
+def decode_nms(out: F32, conf: float) -> Candidates:
     """(B, K, 6) -> Candidates (already suppressed by the model; NMS again is harmless)."""
     b, k = np.nonzero(out[..., 4] > conf)
     rows = out[b, k]
@@ -139,7 +138,7 @@ def decode_nms(out: FloatArray, conf: float) -> Candidates:
 @lru_cache(maxsize=32)
 def _nanodet_cells(
     height: int, width: int, counts: tuple[int, ...]
-) -> tuple[FloatArray, FloatArray, tuple[int, ...]]:
+) -> tuple[F32, F32, tuple[int, ...]]:
     """Cell centres (Σg², 2) px and strides (Σg²,) px of all levels, for an input size.
 
     ``counts`` are the cells per level in output order; the stride of a level is the one
@@ -163,12 +162,12 @@ def _nanodet_cells(
 
 
 def split_nanodet_outputs(
-    outs: Sequence[FloatArray], num_classes: int | None
-) -> tuple[list[FloatArray], list[FloatArray]]:
+    outs: Sequence[F32], num_classes: int | None
+) -> tuple[list[F32], list[F32]]:
     """Pair score and distribution outputs by their cell count; returns (scores, regs) lists
     in the same level order. The distribution is the output whose last dim is not the class
     count (or, without a class count, is one of NANODET_REG_DIMS)."""
-    by_cells: dict[int, list[FloatArray]] = {}
+    by_cells: dict[int, list[F32]] = {}
     for o in outs:
         by_cells.setdefault(o.shape[1], []).append(o)
     scores, regs = [], []
@@ -187,7 +186,7 @@ def split_nanodet_outputs(
 
 
 def decode_nanodet(
-    outs: Sequence[FloatArray], input_hw: tuple[int, int], conf: float, num_classes: int | None
+    outs: Sequence[F32], input_hw: tuple[int, int], conf: float, num_classes: int | None
 ) -> Candidates:
     """NanoDet multi-output -> Candidates, for an input of ``input_hw`` (H, W) px."""
     scores, regs = split_nanodet_outputs(outs, num_classes)
@@ -216,7 +215,7 @@ def decode_nanodet(
 
 def decode(
     layout: str,
-    outs: Sequence[FloatArray],
+    outs: Sequence[F32],
     input_hw: tuple[int, int],
     conf: float,
     num_classes: int | None,

@@ -45,12 +45,13 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from app.core.digest import sha256_file
 from app.core.names import INPUT_MODES
+from app.core.types import F32, I64, U8
 from app.detection.coco import COCO80
 from app.detection.decoders import LAYOUTS, Candidates, decode, detect_layout
 from app.detection.letterbox import SHRINKS, Placement, boxes_to_frame, place
 from app.detection.nms import nms
-from app.detection.provision import sha256_file
 from app.detection.tiling import (
     TileGrid,
     held_by_a_crossing_box,
@@ -61,10 +62,6 @@ from app.detection.tiling import (
     touches_interior_edge,
 )
 from app.detection.types import NANODET_MEAN_BGR, NANODET_STD_BGR, Detections
-
-FloatArray = npt.NDArray[np.float32]
-IndexArray = npt.NDArray[np.int64]
-UInt8Image = npt.NDArray[np.uint8]
 
 _DEFAULT_DYNAMIC_SIZE_PX = 640
 _EDGE_MARGIN_PX = 8.0  # model-input px: a box this close to an interior tile edge is cut
@@ -138,7 +135,7 @@ class DetectorOutput:
     timings_ms: dict[str, float] = field(default_factory=dict)
     #: (T, 4) int64 frame px of the high-resolution inputs that ran (tiles, guided regions);
     #: None for a single whole-frame input (fixed, native).
-    tiles_px: IndexArray | None = None
+    tiles_px: I64 | None = None
 
 
 @dataclass(frozen=True)
@@ -146,8 +143,8 @@ class _Normalise:
     """tensor = (pixel[channel order] - mean) * inv_scale, NCHW float32."""
 
     to_rgb: bool
-    mean: FloatArray
-    inv_scale: FloatArray
+    mean: F32
+    inv_scale: F32
 
 
 # NanoDet: BGR, the ImageNet statistics in BGR order (measured: RGB/255 is clearly worse).
@@ -343,7 +340,7 @@ class Detector:
 
     def detect(
         self,
-        image_bgr: UInt8Image,
+        image_bgr: U8,
         *,
         input_mode: str | None = None,
         conf: float | None = None,
@@ -362,7 +359,7 @@ class Detector:
 
     def prepare(
         self,
-        image_bgr: UInt8Image,
+        image_bgr: U8,
         *,
         input_mode: str | None = None,
         conf: float | None = None,
@@ -430,7 +427,7 @@ class Detector:
         return DetectorOutput(detections, timings, None if job.grid is None else job.grid.xyxy_px)
 
     def _guided_inputs(
-        self, image: UInt8Image, regions: IndexArray, job: PreparedFrame
+        self, image: U8, regions: I64, job: PreparedFrame
     ) -> TileGrid | None:
         """The regions (first, for the merge) and the whole frame shrunk to the model size.
 
@@ -466,8 +463,8 @@ class Detector:
         return TileGrid(rects.astype(np.int64), interior, side_px)
 
     def _band_layout(
-        self, width: int, height: int, regions: IndexArray
-    ) -> tuple[float, int, IndexArray]:
+        self, width: int, height: int, regions: I64
+    ) -> tuple[float, int, I64]:
         """How ``guided`` runs its regions on a width x height frame: (scale, side_px, rects).
 
         scale: model px per frame px of the regions, 1.0 (native resolution) unless that
@@ -513,7 +510,7 @@ class Detector:
 
     def _own_size_input(
         self,
-        region: UInt8Image,
+        region: U8,
         job: PreparedFrame,
         *,
         scale: float = 1.0,
@@ -585,7 +582,7 @@ class Detector:
         grid = tile_grid(width, height, tile_side_px(width, height, min(self._fixed_hw)))
         return grid, bool(grid.interior[:, 1].any())
 
-    def _tile_inputs(self, image: UInt8Image, job: PreparedFrame) -> TileGrid:
+    def _tile_inputs(self, image: U8, job: PreparedFrame) -> TileGrid:
         """Tiles (plus the whole-frame pass when there is more than one row) into one batch."""
         height, width = image.shape[:2]
         model_px = min(self._fixed_hw)
@@ -604,7 +601,7 @@ class Detector:
         job.inputs.append(_Input(tensor, placements))
         return grid
 
-    def _normalise(self, canvas: UInt8Image, tensor: FloatArray) -> None:
+    def _normalise(self, canvas: U8, tensor: F32) -> None:
         """canvas (B, H, W, 3) uint8 -> tensor (B, 3, H, W) float32, in place.
 
         Rows are split into contiguous channel planes (``cv2.split``) a band of about
@@ -625,11 +622,11 @@ class Detector:
                     np.subtract(planes[source], mean[c], out=out, dtype=np.float32)
                     np.multiply(out, inv_scale[c], out=out)
 
-    def _run(self, tensor: FloatArray, session: Any = None) -> list[FloatArray]:
+    def _run(self, tensor: F32, session: Any = None) -> list[F32]:
         """One session.run for the whole batch, or one per image for a fixed batch of 1."""
         session = self._session if session is None else session
         if tensor.shape[0] == 1 or self.info.dynamic_batch:
-            outs: list[FloatArray] = session.run(None, {self._input_name: tensor})
+            outs: list[F32] = session.run(None, {self._input_name: tensor})
             return outs
         runs = [session.run(None, {self._input_name: tensor[k : k + 1]})
                 for k in range(tensor.shape[0])]
@@ -682,7 +679,7 @@ class Detector:
 class _Input:
     """One session.run's input: the (B, 3, H, W) tensor and where each item came from."""
 
-    tensor: FloatArray
+    tensor: F32
     placements: list[Placement]
 
     @property
@@ -690,7 +687,7 @@ class _Input:
         return int(self.tensor.shape[2]), int(self.tensor.shape[3])
 
 
-_Pair = tuple[UInt8Image, FloatArray]
+_Pair = tuple[U8, F32]
 
 
 class BufferPool:
@@ -778,7 +775,7 @@ class PreparedFrame:
 class InferenceOutputs:
     """The raw outputs of each session.run of a prepared frame, and their time in ms."""
 
-    outs: list[list[FloatArray]]
+    outs: list[list[F32]]
     inference_ms: float
 
 
@@ -792,7 +789,7 @@ def _concat(parts: Sequence[Candidates]) -> Candidates:
     )
 
 
-def _regions_array(regions: npt.ArrayLike | None, width: int, height: int) -> IndexArray:
+def _regions_array(regions: npt.ArrayLike | None, width: int, height: int) -> I64:
     """(R, 4) int64 regions, each checked to be a non-empty rectangle inside the frame."""
     if regions is None:
         return np.zeros((0, 4), np.int64)

@@ -14,14 +14,13 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-FloatArray = npt.NDArray[np.float32]
-UInt8Image = npt.NDArray[np.uint8]
+from app.core.types import F32, U8
 
 PAD_VALUE = 114  # Ultralytics' letterbox grey; also a neutral value after NanoDet's mean/std
 #: How a region is shrunk: "fast" averages exact 2 x 2 halvings first (OpenCV's integer fast
 #: path) and resamples the rest with INTER_AREA; "area" is one INTER_AREA resize. Both are box
 #: filters and pure scales in edge coordinates. The service uses "fast"; the INT8 calibration
-#: recipe is pinned to "area" (app.detection.quantize).
+#: recipe is pinned to "area" (app.models.quantize).
 SHRINKS = ("fast", "area")
 
 
@@ -40,14 +39,14 @@ class Placement:
 
 
 def boxes_to_frame(
-    xyxy: FloatArray, placements: Sequence[Placement], batch: npt.NDArray[np.int64]
-) -> FloatArray:
+    xyxy: F32, placements: Sequence[Placement], batch: npt.NDArray[np.int64]
+) -> F32:
     """Model-input boxes (N, 4) px -> frame boxes (N, 4) px, box k through
     ``placements[batch[k]]`` (the inverse of each placement, vectorised over boxes)."""
     origin = np.array([p.origin_px * 2 for p in placements], np.float32).reshape(-1, 4)
     scale = np.array([p.scale * 2 for p in placements], np.float32).reshape(-1, 4)
     pad = np.array([p.pad_px * 2 for p in placements], np.float32).reshape(-1, 4)
-    out: FloatArray = ((xyxy - pad[batch]) / scale[batch] + origin[batch]).astype(np.float32)
+    out: F32 = ((xyxy - pad[batch]) / scale[batch] + origin[batch]).astype(np.float32)
     return out
 
 
@@ -63,8 +62,8 @@ def fit_size(
 
 
 def place(
-    region: UInt8Image,
-    canvas: UInt8Image,
+    region: U8,
+    canvas: U8,
     *,
     keep_ratio: bool = True,
     center: bool = True,
@@ -97,7 +96,7 @@ def place(
     return Placement(origin_px, (new_w / w, new_h / h), (float(pad_x), float(pad_y)))
 
 
-def _halve_for(region: UInt8Image, new_w: int, new_h: int) -> UInt8Image:
+def _halve_for(region: U8, new_w: int, new_h: int) -> U8:
     """``region`` averaged over 2 x 2 pixels while it stays at least twice the target size.
 
     Why: OpenCV's INTER_AREA at a non-integer ratio costs about 5 ms for 1280x720 -> 416x234

@@ -4,20 +4,18 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-import numpy.typing as npt
 
-FloatArray = npt.NDArray[np.float32]
-IndexArray = npt.NDArray[np.int64]
+from app.core.types import F32, I64
 
 
 def nms(
-    xyxy: FloatArray,
-    score: FloatArray,
-    class_id: IndexArray,
+    xyxy: F32,
+    score: F32,
+    class_id: I64,
     *,
     iou: float = 0.45,
     max_det: int = 300,
-) -> IndexArray:
+) -> I64:
     """Greedy class-aware NMS; returns indices (K,) of the kept boxes, best score first.
 
     xyxy (N, 4) px, score (N,), class_id (N,); boxes of different classes never suppress each

@@ -1,6 +1,6 @@
 """MoveNet SinglePose on person boxes: 17 COCO keypoints per box, in frame pixels.
 
-The provisioned ``movenet-lightning`` (:mod:`app.detection.package_models`) takes one
+The provisioned ``movenet-lightning`` (:mod:`app.models.package_models`) takes one
 (1, 192, 192, 3) int32 RGB crop and returns (1, 1, 17, 3): y, x in 0..1 of the crop and a
 score, keypoints in COCO order (nose, eyes, ears, shoulders, elbows, wrists, hips, knees,
 ankles; left before right). Each box is cropped as a square around its centre, ``CROP_SCALE``
@@ -20,7 +20,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-F64 = npt.NDArray[np.float64]
+from app.core.types import F64
+
 CROP_SCALE = 1.25
 NUM_KEYPOINTS = 17
 

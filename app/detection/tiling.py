@@ -20,14 +20,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
+from app.core.types import F32, I64, Mask
 from app.detection.boxes import box_area, box_intersection
 from app.detection.nms import nms
-
-FloatArray = npt.NDArray[np.float32]
-IndexArray = npt.NDArray[np.int64]
-BoolArray = npt.NDArray[np.bool_]
 
 
 @dataclass(frozen=True)
@@ -40,8 +36,8 @@ class TileGrid:
     beyond it). side_px: tile side in frame px.
     """
 
-    xyxy_px: IndexArray
-    interior: BoolArray
+    xyxy_px: I64
+    interior: Mask
     side_px: int
 
     def __len__(self) -> int:
@@ -80,8 +76,8 @@ def tile_grid(width: int, height: int, side_px: int, *, overlap: float = 0.25) -
 
 
 def touches_interior_edge(
-    xyxy: FloatArray, tile_index: IndexArray, grid: TileGrid, margin_px: float
-) -> BoolArray:
+    xyxy: F32, tile_index: I64, grid: TileGrid, margin_px: float
+) -> Mask:
     """(N,) whether each box (frame px) lies within ``margin_px`` of an interior edge of the
     tile it was found in (``tile_index`` (N,); -1 = not from a tile, never cut)."""
     from_tile = tile_index >= 0
@@ -99,7 +95,7 @@ def touches_interior_edge(
     return from_tile & (near & grid.interior[t]).any(axis=1)
 
 
-def inside_any_tile(xyxy: FloatArray, grid: TileGrid, margin_px: float) -> BoolArray:
+def inside_any_tile(xyxy: F32, grid: TileGrid, margin_px: float) -> Mask:
     """(N,) whether each box (frame px) lies inside some tile, at least ``margin_px`` from
     that tile's interior edges (a frame edge needs no margin: nothing lies beyond it)."""
     if len(grid) == 0 or len(xyxy) == 0:
@@ -109,19 +105,19 @@ def inside_any_tile(xyxy: FloatArray, grid: TileGrid, margin_px: float) -> BoolA
     lo, hi = edges[:, :2] + inset[:, :2], edges[:, 2:] - inset[:, 2:]
     above_lo = np.all(xyxy[:, None, :2] >= lo[None], axis=2)
     below_hi = np.all(xyxy[:, None, 2:] <= hi[None], axis=2)
-    result: BoolArray = np.any(above_lo & below_hi, axis=1)
+    result: Mask = np.any(above_lo & below_hi, axis=1)
     return result
 
 
 def held_by_a_crossing_box(
-    xyxy: FloatArray,
-    class_id: IndexArray,
-    tile_index: IndexArray,
+    xyxy: F32,
+    class_id: I64,
+    tile_index: I64,
     grid: TileGrid,
     margin_px: float,
     *,
     contain: float = 0.8,
-) -> BoolArray:
+) -> Mask:
     """(N,) whether each tile box is a fragment by another look: a box of the same class
     from outside the tiles (``tile_index`` -1, the whole-frame pass) holds at least
     ``contain`` of its area and reaches across an interior edge of its tile.
@@ -153,17 +149,17 @@ def held_by_a_crossing_box(
     return result
 
 
-def _extent_iou(a: FloatArray, b: FloatArray, axis: int) -> FloatArray:
+def _extent_iou(a: F32, b: F32, axis: int) -> F32:
     """(N, M) IoU of the boxes' 1-D extents along x (axis 0) or y (axis 1)."""
     lo_a, hi_a = a[:, None, axis], a[:, None, axis + 2]
     lo_b, hi_b = b[None, :, axis], b[None, :, axis + 2]
     inter = np.clip(np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b), 0, None)
     union = np.maximum(hi_a, hi_b) - np.minimum(lo_a, lo_b)
-    iou: FloatArray = inter / np.maximum(union, 1e-9)
+    iou: F32 = inter / np.maximum(union, 1e-9)
     return iou
 
 
-def _components(n: int, a: IndexArray, b: IndexArray) -> IndexArray:
+def _components(n: int, a: I64, b: I64) -> I64:
     """Connected-component label (n,) of an undirected graph given by edges a[k]-b[k]."""
     label = np.arange(n)
     while True:
@@ -178,16 +174,16 @@ def _components(n: int, a: IndexArray, b: IndexArray) -> IndexArray:
 
 
 def merge_tile_boxes(
-    xyxy: FloatArray,
-    score: FloatArray,
-    class_id: IndexArray,
-    cut: BoolArray,
+    xyxy: F32,
+    score: F32,
+    class_id: I64,
+    cut: Mask,
     *,
     iou: float = 0.45,
     contain: float = 0.5,
     max_det: int = 300,
-    prefer: BoolArray | None = None,
-) -> tuple[FloatArray, FloatArray, IndexArray]:
+    prefer: Mask | None = None,
+) -> tuple[F32, F32, I64]:
     """Merge boxes from all tiles (frame px, (N, 4)); ``cut`` (N,) marks fragments.
 
     prefer: (N,) boxes that outrank the others of their kind (whole or fragment) whatever

@@ -8,8 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-FloatArray = npt.NDArray[np.float32]
-IntArray = npt.NDArray[np.int64]
+from app.core.types import F32, I64
 
 #: NanoDet's input normalisation, (pixel - mean) / std per BGR channel: the ImageNet
 #: statistics in BGR order, as the model was trained.
@@ -27,9 +26,9 @@ class Detections:
     class_names: the model's label list (COCO-80 for the embedded model).
     """
 
-    xyxy: FloatArray
-    confidence: FloatArray
-    class_id: IntArray
+    xyxy: F32
+    confidence: F32
+    class_id: I64
     class_names: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:

@@ -13,8 +13,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-F64 = npt.NDArray[np.float64]
-I64 = npt.NDArray[np.int64]
+from app.core.types import F64, I64
 
 # A label that marks a region nobody annotated, not an object (its height is -1).
 DONT_CARE = "DontCare"

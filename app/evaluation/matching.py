@@ -17,11 +17,9 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+from app.core.types import F64, I64
 from app.detection.boxes import box_area, box_intersection, box_iou
 from app.tracking.association import greedy_match
-
-F64 = npt.NDArray[np.float64]
-I64 = npt.NDArray[np.int64]
 
 KITTI_FAMILY: dict[str, str] = {
     "Car": "car",

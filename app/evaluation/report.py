@@ -10,11 +10,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from app.core.types import F64, I64, Mask
 from app.evaluation.matching import KITTI_FAMILY
-
-F64 = npt.NDArray[np.float64]
-I64 = npt.NDArray[np.int64]
-B = npt.NDArray[np.bool_]
 
 CSV_COLUMNS: tuple[str, ...] = (
     "frame", "type", "truncated", "occluded", "gt_height_m", "gt_distance_m", "matched", "iou",
@@ -39,10 +36,10 @@ class ObjectScores:
     type: tuple[str, ...]
     truncated: F64
     occluded: I64
-    clean: B
+    clean: Mask
     gt_height_m: F64
     gt_distance_m: F64
-    matched: B
+    matched: Mask
     iou: F64
     label: tuple[str, ...]
     confidence: F64
@@ -213,7 +210,7 @@ def class_statistics(
     return rows
 
 
-def _stats_of(name: str, mask: B, scores: ObjectScores, error: F64) -> ClassStats:
+def _stats_of(name: str, mask: Mask, scores: ObjectScores, error: F64) -> ClassStats:
     measured = mask & scores.matched & np.isfinite(error)
     return error_stats(
         name, int(mask.sum()), int((mask & scores.matched).sum()), error[measured],

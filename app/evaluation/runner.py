@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
+from app.core.types import F64, I64
 from app.detection.types import Detections
 from app.evaluation.kitti import (
     KittiCalib,
@@ -41,14 +42,12 @@ from app.evaluation.matching import (
 from app.evaluation.report import ObjectScores
 
 if TYPE_CHECKING:
-    from app.geometry.profile import CameraProfile
+    from app.camera.profile import CameraProfile
     from app.pipeline.estimate import FrameResult
     from app.pipeline.options import EstimateOptions
     from app.pipeline.service import MeasureService
-    from app.tracking.tracker import HeightTracker
+    from app.pipeline.track import FrameTracker
 
-F64 = npt.NDArray[np.float64]
-I64 = npt.NDArray[np.int64]
 
 
 @dataclass(frozen=True)
@@ -111,7 +110,7 @@ def frame_profile(
     frame: KittiFrame, plane_cam0: F64, *, input_mode: str | None = None
 ) -> CameraProfile:
     """The camera profile of one frame: K from P2, ``plane_cam0`` moved to camera 2."""
-    from app.geometry.profile import CameraProfile, DetectorOptions, Ground, Intrinsics
+    from app.camera.profile import CameraProfile, DetectorOptions, Ground, Intrinsics
 
     width, height = png_size(frame.image_path)
     plane = plane_in_cam2(plane_cam0, frame.calib.cam2_offset_m)
@@ -147,7 +146,7 @@ def score_frames(
     *,
     service: MeasureService,
     use_detector: bool = True,
-    tracker: HeightTracker | None = None,
+    tracker: FrameTracker | None = None,
     input_mode: str | None = None,
 ) -> Iterator[FrameScore]:
     """Measure and score each frame in order through ``service`` (the code /estimate runs):

@@ -22,8 +22,8 @@ from urllib.parse import unquote, urlsplit
 
 import orjson
 
+from app.core.urls import mask_url
 from app.events.hub import Event
-from app.sources.url import mask_url
 
 log = logging.getLogger("mohe.events")
 

@@ -31,7 +31,7 @@ from app.pipeline.estimate import FrameResult
 from app.tracking.defaults import DEFAULT_MAX_MISSED
 
 if TYPE_CHECKING:
-    from app.geometry.profile import CameraProfile
+    from app.camera.profile import CameraProfile
     from app.pipeline.service import CameraEntry, Measured, TrackerLike
 
 #: The stream whose frame this thread is finishing: the service updates a stream's tracker

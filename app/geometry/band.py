@@ -38,11 +38,9 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from app.core.types import F64, I64
 from app.geometry.camera import CameraGeometry
 from app.geometry.henet import estimate_heights_from_points
-
-F64 = npt.NDArray[np.float64]
-IndexArray = npt.NDArray[np.int64]
 
 #: Foot positions are sampled on a grid this many frame px apart (rows and columns).
 SAMPLE_STEP_PX = 8
@@ -57,7 +55,7 @@ def small_object_band(
     reliable_px: float,
     step_px: int = SAMPLE_STEP_PX,
     width_ratio: float = WIDTH_RATIO,
-) -> IndexArray:
+) -> I64:
     """The rectangle of the frame where objects of ``min_height_m`` are under ``reliable_px``.
 
     geometry: the camera at the frame's resolution (``image_size`` = the frame's size).
@@ -95,7 +93,7 @@ def reach_heads(
     *,
     max_height_m: float,
     step_px: int = SAMPLE_STEP_PX,
-) -> IndexArray:
+) -> I64:
     """Regions (K, 4) x0 y0 x1 y1 frame px with each top raised so that an object
     ``max_height_m`` tall standing on any ground foot inside the region (and inside the
     ROI) has its head inside the region; clipped to the frame's top.
@@ -132,7 +130,7 @@ def fit_to_roi(
     max_height_m: float,
     width_ratio: float = WIDTH_RATIO,
     step_px: int = SAMPLE_STEP_PX,
-) -> IndexArray:
+) -> I64:
     """Regions (K, 4) frame px narrowed to what objects standing in the camera's ROI need.
 
     A region keeps its rows. Its columns shrink to the feet inside it that stand in the ROI
@@ -168,7 +166,7 @@ def fit_to_roi(
     return out[keep]
 
 
-def _feet_within(feet: F64, regions: IndexArray) -> F64:
+def _feet_within(feet: F64, regions: I64) -> F64:
     """The feet (N, 2) px inside the bounding box of all regions (K, 4), K ≥ 1."""
     lo, hi = regions[:, :2].min(axis=0), regions[:, 2:].max(axis=0)
     inside = ((feet >= lo) & (feet <= hi)).all(axis=1)

@@ -13,12 +13,11 @@ from typing import Literal
 
 import cv2
 import numpy as np
-import numpy.typing as npt
 
+from app.core.types import F64
 from app.geometry.polygon import PolygonEdges
 from app.geometry.pose import GroundPose
 
-F64 = npt.NDArray[np.float64]
 DistortionModel = Literal["none", "plumb_bob", "fisheye"]
 Method = Literal["mohe", "vertical"]
 

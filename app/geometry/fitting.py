@@ -17,13 +17,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import numpy.typing as npt
 
+from app.core.types import F64, Mask
 from app.geometry.camera import DistortionModel, apply_homography, distort_points, undistort_points
 from app.geometry.pose import GroundPose
-
-F64 = npt.NDArray[np.float64]
-Mask = npt.NDArray[np.bool_]
 
 MIN_MARKERS = 4
 # Smallest/largest singular value of a centred point set below which it counts as a line.

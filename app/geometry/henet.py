@@ -34,10 +34,10 @@ import numpy as np
 import numpy.typing as npt
 
 from app.core.names import METHODS, MethodChoice
+from app.core.types import F64, Mask
 from app.geometry.camera import CameraGeometry, Method, apply_homography
-
-F64 = npt.NDArray[np.float64]
-Mask = npt.NDArray[np.bool_]
+from app.geometry.uncertainty import calibration_height_sigma
+from app.geometry.vertical import vertical_heights
 
 # Why a height is null, in order of precedence (the first that applies is reported).
 REASONS: tuple[str, ...] = (
@@ -242,8 +242,6 @@ def _calibration_sigma(foot_u: F64, head_u: F64, geometry: CameraGeometry, heigh
     pose = geometry.pose
     if cov is None or pose is None or len(foot_u) == 0:
         return np.zeros(len(foot_u))
-    from app.geometry.uncertainty import calibration_height_sigma
-
     ok = np.isfinite(height) & np.isfinite(foot_u).all(axis=1) & np.isfinite(head_u).all(axis=1)
     out = np.zeros(len(foot_u))
     if ok.any():
@@ -291,16 +289,8 @@ def _vertical(r_foot: F64, r_head: F64, geometry: CameraGeometry, n: int) -> _Co
     """Foot on the ground plane, height along the normal to the head ray's closest point."""
     pose = geometry.pose
     assert pose is not None  # _resolve_method only picks vertical with a pose
-    up, h = pose.up, pose.height_m
-    down = r_foot @ up
-    above = down >= 0.0
-    x_foot = (h / np.where(above, -1.0, -down))[:, None] * r_foot
-    # Minimise |s·r_h − (X_f + λ·up)|² over (s, λ), using up·X_f = −h on the ground;
-    # the denominator |r_h|² − (r_h·up)² is > 0 unless the head ray runs along the normal.
-    b = r_head @ up
-    denom = np.einsum("ij,ij->i", r_head, r_head) - b * b
-    s_head = (np.einsum("ij,ij->i", r_head, x_foot) + b * h) / np.where(denom > 0, denom, np.nan)
-    height = b * s_head + h
-    ground = (x_foot[:n] + h * up) @ pose.ground_axes
+    height, x_foot, s_head = vertical_heights(r_foot, r_head, pose.up, pose.height_m)
+    above = r_foot[:n] @ pose.up >= 0.0
+    ground = (x_foot[:n] + pose.height_m * pose.up) @ pose.ground_axes
     # Head behind the camera: the closest point on its ray has s <= 0 (checked after `above`).
-    return height, x_foot[:n, 2], ground, above[:n], ~(s_head[:n] > 0.0)
+    return height, x_foot[:n, 2], ground, above, ~(s_head[:n] > 0.0)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-F64 = npt.NDArray[np.float64]
+from app.core.types import F64
 
 
 @dataclass(frozen=True, eq=False)

@@ -14,10 +14,10 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+from app.core.types import F64
 from app.geometry.camera import CameraGeometry
 from app.geometry.pose import GroundPose
-
-F64 = npt.NDArray[np.float64]
+from app.geometry.vertical import vertical_heights
 
 MOUNT_PARAMETERS: tuple[str, ...] = ("height_m", "pitch_deg", "roll_deg", "focal_px")
 # Central-difference steps: degrees for the angles, a share of f for the focal length.
@@ -32,14 +32,17 @@ def mount_geometry(image_size: tuple[int, int], K: F64, pose: GroundPose) -> Cam
 
 
 def _vertical_heights(
-    foot_px: F64, head_px: F64, image_size: tuple[int, int], K: F64, mount: F64
+    foot_px: F64, head_px: F64, K: F64, mount: F64
 ) -> F64:
-    from app.geometry.henet import estimate_heights_from_points
-
+    """(N,) heights of undistorted foot/head pixels for a mount (h, pitch, roll); NaN where
+    HE-Net's ``vertical`` method would give no height."""
     pose = GroundPose.from_mount(float(mount[0]), float(mount[1]), float(mount[2]))
-    return estimate_heights_from_points(
-        foot_px, head_px, mount_geometry(image_size, K, pose), method="vertical", sigma_px=0.0
-    ).height_m
+    K_inv = np.linalg.inv(K)
+    r_foot = foot_px @ K_inv[:, :2].T + K_inv[:, 2]
+    r_head = head_px @ K_inv[:, :2].T + K_inv[:, 2]
+    height, _, s_head = vertical_heights(r_foot, r_head, pose.up, pose.height_m)
+    ok = (r_foot @ pose.up < 0.0) & (s_head > 0.0) & (height >= 0.0)
+    return np.where(ok, height, np.nan)
 
 
 def calibration_height_sigma(
@@ -63,21 +66,21 @@ def calibration_height_sigma(
     if cov.shape != (p, p) or p not in (3, 4):
         raise ValueError(f"covariance must be 3x3 or 4x4 (h, pitch, roll[, f]), got {cov.shape}")
     x = np.array(mount, dtype=np.float64)
-    base = _vertical_heights(foot, head, image_size, K, x)
+    base = _vertical_heights(foot, head, K, x)
     jac = np.empty((len(foot), p))
     jac[:, 0] = base / x[0]
     for i in (1, 2):
         step = np.zeros(3)
         step[i] = _ANGLE_STEP_DEG
-        up = _vertical_heights(foot, head, image_size, K, x + step)
-        down = _vertical_heights(foot, head, image_size, K, x - step)
+        up = _vertical_heights(foot, head, K, x + step)
+        down = _vertical_heights(foot, head, K, x - step)
         jac[:, i] = (up - down) / (2 * _ANGLE_STEP_DEG)
     if p == 4:
         df = _FOCAL_STEP * K[0, 0]
         bigger, smaller = K.copy(), K.copy()
         bigger[0, 0] = bigger[1, 1] = K[0, 0] + df
         smaller[0, 0] = smaller[1, 1] = K[0, 0] - df
-        jac[:, 3] = (_vertical_heights(foot, head, image_size, bigger, x)
-                     - _vertical_heights(foot, head, image_size, smaller, x)) / (2 * df)
+        jac[:, 3] = (_vertical_heights(foot, head, bigger, x)
+                     - _vertical_heights(foot, head, smaller, x)) / (2 * df)
     variance = np.einsum("ni,ij,nj->n", jac, cov, jac)
     return np.asarray(np.sqrt(np.maximum(variance, 0.0)), dtype=np.float64)

@@ -23,8 +23,8 @@ from app.pipeline.decode import ORIENTATIONS, ImageHeader, check_frame_size, rea
 from app.pipeline.estimate import camera_regions, input_mode_of
 
 if TYPE_CHECKING:
+    from app.camera.profile import CameraProfile
     from app.detection.detector import InputPlan
-    from app.geometry.profile import CameraProfile
     from app.pipeline.estimate import DetectorLike
     from app.pipeline.options import EstimateOptions
 

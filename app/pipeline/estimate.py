@@ -16,6 +16,7 @@ from app.detection.letterbox import fit_size
 from app.detection.types import Detections
 
 if TYPE_CHECKING:
+    from app.camera.profile import CameraProfile
     from app.detection.detector import (
         DetectorOutput,
         InferenceOutputs,
@@ -25,7 +26,6 @@ if TYPE_CHECKING:
     )
     from app.geometry.camera import CameraGeometry
     from app.geometry.henet import HeightEstimates
-    from app.geometry.profile import CameraProfile
     from app.pipeline.options import EstimateOptions
 
 #: The input mode when neither the request nor the camera's profile names one.

@@ -23,7 +23,7 @@ from app.geometry.camera import CameraGeometry
 from app.pipeline.plausibility import rules_for
 
 if TYPE_CHECKING:
-    from app.geometry.profile import CameraProfile
+    from app.camera.profile import CameraProfile
 
 #: The smallest object of interest by default, metres: a child, a crouching adult, a low
 #: car (1.4 m) all stand taller; a profile sets its own (detector.min_object_height_m).

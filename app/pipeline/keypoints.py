@@ -27,13 +27,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
+from app.core.types import F64, Mask
+
 if TYPE_CHECKING:
-    from app.geometry.profile import CameraProfile
+    from app.camera.profile import CameraProfile
     from app.pipeline.estimate import FrameResult
     from app.pipeline.options import EstimateOptions
 
-F64 = npt.NDArray[np.float64]
-Mask = npt.NDArray[np.bool_]
 
 NOSE, EYES, EARS, ANKLES = 0, (1, 2), (3, 4), (15, 16)
 MIN_KEYPOINT_SCORE = 0.3

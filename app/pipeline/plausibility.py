@@ -43,13 +43,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
+from app.core.types import F64, Mask
+
 if TYPE_CHECKING:
+    from app.camera.profile import CameraProfile
     from app.detection.types import Detections
     from app.geometry.henet import HeightEstimates
-    from app.geometry.profile import CameraProfile
 
-F64 = npt.NDArray[np.float64]
-Mask = npt.NDArray[np.bool_]
 
 IMPLAUSIBLE_HEIGHT = "implausible_height"
 BOX_TOO_SMALL = "box_too_small"

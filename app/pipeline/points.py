@@ -16,10 +16,9 @@ import numpy.typing as npt
 from app.core.errors import InvalidOption
 
 if TYPE_CHECKING:
+    from app.camera.profile import CameraProfile
     from app.core.names import MethodChoice
-    from app.geometry.profile import CameraProfile
 
-F64 = npt.NDArray[np.float64]
 
 
 def _number(value: float, digits: int) -> float | None:

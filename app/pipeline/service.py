@@ -37,7 +37,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from app.calibration.store import load_profile
+from app.camera.profile import CameraProfile
+from app.camera.store import load_profile
 from app.core.config import Settings
 from app.core.errors import (
     CameraUnavailable,
@@ -53,8 +54,9 @@ from app.core.errors import (
 from app.core.inflight import PixelBudget, run_to_completion
 from app.core.memory import PEAK_FRAME_PX, note_peak
 from app.core.metrics import Metrics
+from app.core.paths import POSE_MODEL, package_model_path, resolve_model
+from app.core.types import F64
 from app.detection.types import Detections
-from app.geometry.profile import CameraProfile
 from app.pipeline.admit import FrameLimits, admit, cap_objects
 from app.pipeline.decode import ImageHeader, decode_image, read_header
 from app.pipeline.estimate import (
@@ -80,7 +82,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("mohe")
 
-F64 = npt.NDArray[np.float64]
 
 _FPS_WINDOW_S = 10.0
 
@@ -103,7 +104,6 @@ def detector_spec(profile: CameraProfile, default_model: Path) -> DetectorSpec:
 
     A model given by name (``centernet``) is the provisioned one beside the default model.
     """
-    from app.detection.package_models import resolve_model
 
     options = profile.detector
     model = (
@@ -146,22 +146,21 @@ def shared_threads(settings: Settings) -> int | None:
 
 
 #: The provisioned pose model people=keypoints runs (``HOME/models/NAME/NAME.onnx``).
-POSE_MODEL = "movenet-lightning"
 
 
 def pose_model_path(settings: Settings) -> Path:
     """Where `mohe models fetch` puts the pose model under MOHE_HOME."""
-    from app.detection.package_models import package_model_path
 
     return package_model_path(POSE_MODEL, settings.home / "models")
 
 
 def default_tracker(profile: CameraProfile) -> TrackerLike:
     """A fresh per-stream height tracker, weighting frames by this camera's height."""
-    from app.tracking.tracker import DEFAULT_CAMERA_HEIGHT_M, HeightTracker
+    from app.pipeline.track import FrameTracker
+    from app.tracking.tracker import DEFAULT_CAMERA_HEIGHT_M
 
     pose = profile.geometry().pose
-    return HeightTracker(camera_height_m=pose.height_m if pose else DEFAULT_CAMERA_HEIGHT_M)
+    return FrameTracker(camera_height_m=pose.height_m if pose else DEFAULT_CAMERA_HEIGHT_M)
 
 
 @dataclass

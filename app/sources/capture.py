@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from app.core.urls import source_kind
 from app.sources import egress
 from app.sources.policy import (
     CANNOT_OPEN,
@@ -33,7 +34,6 @@ from app.sources.policy import (
     SourcePolicy,
     SourceUnavailable,
 )
-from app.sources.url import source_kind
 
 
 def decoder_options(proxy: egress.EgressProxy | None) -> dict[str, str]:

@@ -22,9 +22,9 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
 from app.core.memory import note_peak
+from app.core.urls import mask_url
 from app.sources.capture import Backend
 from app.sources.policy import UNRESTRICTED, SourcePolicy
-from app.sources.url import mask_url
 from app.sources.worker import AdmitSize, Backoff, SourceFrame, SourceStatus, SourceWorker
 
 log = logging.getLogger("mohe.sources")

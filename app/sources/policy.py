@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 from urllib.parse import unquote, urljoin, urlsplit, urlunsplit
 
 from app.core.errors import MoheError
-from app.sources.url import file_path, source_kind
+from app.core.urls import file_path, source_kind
 
 if TYPE_CHECKING:
     from app.core.config import Settings

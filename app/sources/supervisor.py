@@ -16,18 +16,34 @@ from __future__ import annotations
 import functools
 import logging
 from collections.abc import Callable
+from typing import Protocol
 
+from app.camera.profile import CameraProfile
 from app.core.errors import MoheError
-from app.events.recorder import EventRecorder
-from app.geometry.profile import CameraProfile
+from app.core.urls import mask_url
 from app.pipeline.decode import ImageHeader
 from app.pipeline.options import EstimateOptions
 from app.pipeline.service import MeasureService, TrackerLike
 from app.sources.manager import FrameRefused, Measure, SourceConfig, SourceManager
-from app.sources.url import mask_url
 from app.sources.worker import SourceFrame
 
 log = logging.getLogger("mohe.sources")
+
+
+class StreamRecorder(Protocol):
+    """What the supervisor tells of each source's stream (`app.events.recorder` does it)."""
+
+    def wrap(self, tracker: TrackerLike, camera: str, stream: str) -> TrackerLike:
+        """``tracker`` reporting its tracks as ``stream`` of ``camera``."""
+        ...
+
+    def end_stream(self, camera: str, stream: str) -> None:
+        """``stream`` of ``camera`` ended: its open tracks end."""
+        ...
+
+    def forget(self, camera: str) -> None:
+        """The camera was removed: its streams end and its history goes."""
+        ...
 
 #: The stream name of a camera's pulled source in events and track history.
 SOURCE_STREAM = "source"
@@ -37,7 +53,7 @@ class SourceSupervisor:
     """The sources of ``service``'s cameras, run by ``manager``, reporting to ``recorder``."""
 
     def __init__(
-        self, service: MeasureService, manager: SourceManager, recorder: EventRecorder,
+        self, service: MeasureService, manager: SourceManager, recorder: StreamRecorder,
         tracker_factory: Callable[[CameraProfile], TrackerLike],
     ) -> None:
         self.service = service

@@ -38,9 +38,9 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from app.core.urls import mask_url, source_kind
 from app.sources.capture import Backend, Capture, SourceUnavailable, open_capture
 from app.sources.policy import CANNOT_OPEN, UNRESTRICTED, SourcePolicy, SourceRefused
-from app.sources.url import mask_url, source_kind
 
 log = logging.getLogger("mohe.sources")
 

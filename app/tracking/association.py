@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-import numpy.typing as npt
 
-F64 = npt.NDArray[np.float64]
-I64 = npt.NDArray[np.int64]
+from app.core.types import F64, I64
 
 
 def greedy_match(score: F64, threshold: float) -> tuple[I64, I64]:

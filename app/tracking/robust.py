@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-F64 = npt.NDArray[np.float64]
+from app.core.types import F64
 
 # Huber's threshold in standard deviations (Huber 1964; 1.345 gives 95% efficiency on
 # Gaussian noise, 1.5 is the common rounder choice with nearly the same efficiency).

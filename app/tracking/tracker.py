@@ -46,13 +46,12 @@ longer occlusions.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
-from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
+from app.core.types import F64, I64
 from app.detection.boxes import box_iou
 from app.tracking.association import greedy_match
 from app.tracking.defaults import (
@@ -62,12 +61,6 @@ from app.tracking.defaults import (
     TRACK_ESTIMATORS,
 )
 from app.tracking.robust import huber_location
-
-if TYPE_CHECKING:
-    from app.pipeline.estimate import FrameResult
-
-F64 = npt.NDArray[np.float64]
-I64 = npt.NDArray[np.int64]
 
 # COCO vehicle classes one object flips between from frame to frame (a van is "car" in one
 # frame and "truck" in the next); they share tracks. Other classes only pair with themselves.
@@ -141,29 +134,6 @@ class HeightTracker:
     def __len__(self) -> int:
         """Number of live tracks (including coasting ones)."""
         return int(self._id.size)
-
-    def update(self, result: FrameResult) -> FrameResult:
-        """The next frame of this stream -> a copy with ``track_id`` and ``track_height_m``.
-
-        Only heights of boxes whose foot lies in the ROI and that are finite enter a track;
-        each is weighted by its pixel-noise σ (``height_sigma_pixel_m``: a calibration
-        error is the same in every frame, no weighting removes it) and ``distance_m``.
-        Objects the plausibility check flagged take no part at all (track id -1, no track
-        height).
-        """
-        h = result.heights
-        valid = h.in_roi & np.isfinite(h.height_m)
-        plausible = np.flatnonzero(result.plausible)
-        labels = result.detections.labels
-        track_id = np.full(len(valid), -1, np.int64)
-        track_height = np.full(len(valid), np.nan)
-        track_id[plausible], track_height[plausible] = self.step(
-            result.detections.xyxy[plausible], [labels[i] for i in plausible.tolist()],
-            h.height_m[plausible], valid[plausible],
-            height_sigma_m=h.height_sigma_pixel_m[plausible],
-            distance_m=h.distance_m[plausible],
-        )
-        return dataclasses.replace(result, track_id=track_id, track_height_m=track_height)
 
     def step(
         self,

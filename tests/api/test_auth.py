@@ -20,7 +20,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from app.api.app import create_app
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 from app.client import MoheAPIError, MoheClient
 from app.detection.detector import Detector
 

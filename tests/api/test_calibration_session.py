@@ -11,7 +11,7 @@ from scenes import encode, render_person, scene_profile
 from support import make_settings, serving
 
 from app.api.app import create_app
-from app.calibration.store import load_profile, save_profile
+from app.camera.store import load_profile, save_profile
 from app.detection.detector import Detector
 
 # The astronaut cut-out is a half-length portrait, wider than a standing person.

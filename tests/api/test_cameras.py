@@ -10,8 +10,8 @@ from scenes import encode, render_person, scene_profile
 from support import make_settings, serving
 
 from app.api.app import create_app
-from app.calibration.store import save_profile
-from app.geometry.profile import DetectorOptions
+from app.camera.profile import DetectorOptions
+from app.camera.store import save_profile
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 from scenes import encode, render_person, scene_profile
 from support import KITTI, REPO, serving
 
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 
 POSE_MODEL = REPO / "models" / "movenet-lightning" / "movenet-lightning.onnx"
 needs_pose = pytest.mark.skipif(

@@ -22,7 +22,7 @@ from support import REPO, StandInDetector, free_port, live_server, make_settings
 from websockets.sync.client import connect
 
 from app.api.app import create_app
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 from app.core.config import Settings
 from app.detection.detector import Detector
 

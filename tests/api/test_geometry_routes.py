@@ -6,14 +6,16 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from scenes import encode, render_person, scene_profile
+from support import serving
 
 from app.calibration.ground_grid import ground_to_image
-from app.calibration.store import load_profile
+from app.camera.store import load_profile
 
 MARKERS_XZ = [[-2.0, 4.0], [2.0, 4.0], [-3.0, 9.0], [3.0, 9.0], [0.0, 6.0], [1.0, 12.0]]
 
@@ -116,3 +118,25 @@ def test_poor_marker_sets_are_refused_as_the_cli_does(
     assert response.status_code == 422
     assert response.json()["error"] == "poor_fit" and detail in response.json()["detail"]
     assert client.get("/cameras/scene/geometry").json()["ground"] == "mount"
+
+
+def test_markers_saved_as_the_ground_drop_the_old_grounds_calibration(
+    app_for: Any, calibrations: Path
+) -> None:
+    """A fitted mount's covariance describes that mount: once markers replace the ground,
+    heights must not carry the σ of a pose that is no longer used."""
+    fitted = scene_profile().model_dump(mode="json", exclude_none=True)
+    fitted["calibration"] = {"method": "walk", "parameters": ["height_m", "pitch_deg", "roll_deg"],
+                             "covariance": [[0.01, 0, 0], [0, 0.25, 0], [0, 0, 0.25]]}
+    (calibrations / "scene.json").write_text(json.dumps(fitted))
+    points = {"points": [{"head_px": [640.0, 250.0], "foot_px": [640.0, 500.0]}]}
+    with serving(app_for()) as client:
+        before = client.post("/measure?camera=scene", json=points).json()["objects"][0]
+        assert before["height_sigma_calibration_m"] > 0.01
+        saved = client.post("/cameras/scene/markers",
+                            json={"markers": _markers(MARKERS_XZ), "save": True})
+        assert saved.status_code == 200 and saved.json()["saved"] is True
+        assert load_profile(calibrations / "scene.json").calibration is None
+        after = client.post("/measure?camera=scene", json=points).json()["objects"][0]
+        assert after["height_sigma_calibration_m"] == 0.0
+        assert abs(after["height_m"] - before["height_m"]) < 0.01  # the same camera, re-surveyed

@@ -16,7 +16,7 @@ from support import make_settings, serving
 
 from app.api.app import create_app
 from app.api.guard import StreamSlots, TooManyStreams
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 from app.core.inflight import PixelBudget, run_to_completion
 from app.detection.detector import Detector
 

@@ -27,7 +27,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
 from app.api.app import create_app
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 from app.detection.detector import Detector
 
 #: Small limits so "over the limit" is cheap to send; the valid frame stays well under them.

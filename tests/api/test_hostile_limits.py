@@ -38,10 +38,10 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from app.api.app import create_app
-from app.calibration.store import save_profile
+from app.camera.profile import CameraProfile
+from app.camera.store import save_profile
 from app.core.config import Settings
 from app.detection.detector import Detector
-from app.geometry.profile import CameraProfile
 
 #: Small limits, so every one of them is cheap to reach from a test.
 LIMITS: dict[str, Any] = {

@@ -21,7 +21,7 @@ from scenes import encode, render_person, scene_profile
 from support import REPO, free_port, live_server
 from videos import walking_person_frames
 
-from app.calibration.store import profile_json
+from app.camera.store import profile_json
 
 KEY = "manage-key-0123"
 AUTH = {"X-API-Key": KEY}

@@ -26,10 +26,10 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from app.api.app import create_app
-from app.calibration.store import profile_json
+from app.camera.store import profile_json
 from app.core.config import Settings
+from app.core.paths import DEFAULT_MODEL_PATH
 from app.detection.detector import Detector
-from app.detection.provision import DEFAULT_MODEL_PATH
 from app.pipeline.estimate import DetectorLike
 from app.pipeline.service import DetectorSpec, MeasureService, load_detector
 

@@ -10,7 +10,7 @@ import pytest
 from fastapi.testclient import TestClient
 from scenes import scene_profile
 
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 from app.cli import main
 
 

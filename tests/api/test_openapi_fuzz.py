@@ -17,7 +17,7 @@ from schemathesis.python.asgi import get_client
 from support import make_settings, wait_ready
 
 from app.api.app import create_app
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 from app.detection.detector import Detector
 
 EXAMPLES_PER_MODE = 60

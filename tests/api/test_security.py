@@ -22,7 +22,7 @@ from websockets.typing import Origin
 
 from app.api.app import create_app
 from app.api.guard import is_own_origin
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 from app.core.config import Settings
 from app.detection.detector import Detector
 

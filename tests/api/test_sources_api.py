@@ -22,8 +22,8 @@ from scenes import encode, scene_profile
 from support import live_server
 from videos import walking_person_frames, write_video
 
-from app.calibration.store import save_profile
-from app.geometry.profile import SourceOptions
+from app.camera.profile import SourceOptions
+from app.camera.store import save_profile
 
 
 @pytest.fixture(scope="module")

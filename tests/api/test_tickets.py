@@ -16,7 +16,7 @@ from websockets.sync.client import connect
 
 from app.api.app import create_app
 from app.api.tickets import MAX_OUTSTANDING, TicketBook
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 from app.detection.detector import Detector
 
 KEY = "ticket-test-key-0123456789"

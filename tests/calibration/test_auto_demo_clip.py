@@ -19,7 +19,7 @@ from support import REPO, make_settings, serving
 
 from app.api.app import create_app
 from app.calibration.chessboard import iter_frames
-from app.calibration.store import load_profile
+from app.camera.store import load_profile
 from app.cli import main
 from app.detection.detector import Detector
 from bench.demo_video import write_demo

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from app.calibration.markers import read_marker_csv
-from app.calibration.store import load_profile
+from app.camera.store import load_profile
 from app.cli import main
 from app.geometry.pose import GroundPose
 

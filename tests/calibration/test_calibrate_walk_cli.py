@@ -13,7 +13,7 @@ from support import KITTI, REPO
 
 from app.calibration.lens import centred_k, focal_px_from_hfov, focal_px_from_mm
 from app.calibration.observations import PointTable, read_points_csv, write_points_csv
-from app.calibration.store import load_profile, save_profile
+from app.camera.store import load_profile, save_profile
 from app.cli import main
 from app.geometry.pose import GroundPose
 from bench.walk_scenes import Camera, visible_walk

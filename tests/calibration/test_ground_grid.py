@@ -18,7 +18,7 @@ from app.calibration.ground_grid import (
     horizon,
     image_to_ground,
 )
-from app.calibration.store import load_profile
+from app.camera.store import load_profile
 
 SHIPPED = sorted(p.stem for p in (REPO / "calibrations").glob("*.json"))
 

@@ -14,7 +14,7 @@ from test_readme import (  # noqa: F401 - workdir: the shared fixture
     workdir,
 )
 
-from app.calibration.store import load_profile
+from app.camera.store import load_profile
 
 
 def test_calibrate_examples(workdir: Path) -> None:  # noqa: F811

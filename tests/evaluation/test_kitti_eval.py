@@ -16,7 +16,7 @@ from app.evaluation.report import ObjectScores, class_statistics, whole_track_he
 from app.evaluation.runner import object_frames, score_frames, tracking_frames
 from app.pipeline.options import EstimateOptions
 from app.pipeline.service import MeasureService
-from app.tracking.tracker import HeightTracker
+from app.pipeline.track import FrameTracker
 
 KITTI = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti"
 pytestmark = [
@@ -88,7 +88,7 @@ def test_tracking_ids_and_whole_track_heights_on_0001() -> None:
     plane = fit_label_plane(labels)
     scores = ObjectScores.concat([r.scores for r in score_frames(
         frames, [plane] * len(frames), MOHE, service=SERVICE, use_detector=False,
-        tracker=HeightTracker(),
+        tracker=FrameTracker(),
     )])
     assert len(scores) == 247
     # Most ground-truth tracks keep one tracker id from start to end.

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from support import REPO
 
+from app.core.paths import POSE_MODEL
 from app.detection.detector import Detector
 from app.detection.pose import PoseEstimator
 from app.evaluation import opencv_samples
@@ -22,7 +23,6 @@ from app.evaluation.people_pixels import (
     match_person,
     summary,
 )
-from app.pipeline.service import POSE_MODEL
 
 
 @pytest.fixture(scope="module")

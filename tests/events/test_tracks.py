@@ -18,13 +18,13 @@ from app.events.recorder import EventRecorder
 from app.events.tracks import TrackLog, tracks_csv
 from app.pipeline.estimate import FrameResult, measure
 from app.pipeline.options import EstimateOptions
-from app.tracking.tracker import HeightTracker
+from app.pipeline.track import FrameTracker
 
 PERSON = COCO80.index("person")
 PROFILE = scene_profile()
 
 
-def _frame(boxes: list[list[float]], tracker: HeightTracker) -> FrameResult:
+def _frame(boxes: list[list[float]], tracker: FrameTracker) -> FrameResult:
     detections = Detections(
         xyxy=np.array(boxes, np.float32).reshape(-1, 4), confidence=np.full(len(boxes), 0.9),
         class_id=np.full(len(boxes), PERSON), class_names=COCO80,
@@ -40,7 +40,7 @@ def _walk(n: int, rng: np.random.Generator) -> list[list[list[float]]]:
 
 
 def test_started_settled_ended() -> None:
-    tracker = HeightTracker(max_missed=2)
+    tracker = FrameTracker(max_missed=2)
     log = TrackLog("scene", "stream-1", max_missed=2)
     events: list[dict[str, Any]] = []
     frames = _walk(8, np.random.default_rng(0)) + [[]] * 3
@@ -61,7 +61,7 @@ def test_started_settled_ended() -> None:
 
 
 def test_a_scattered_track_does_not_settle() -> None:
-    tracker = HeightTracker()
+    tracker = FrameTracker()
     log = TrackLog("scene", "s")
     rng = np.random.default_rng(1)
     events = []
@@ -81,7 +81,7 @@ def test_close_ends_open_tracks_and_history_is_bounded() -> None:
     recorder = EventRecorder(hub, history=2)
     rng = np.random.default_rng(2)
     for stream in ("a", "b", "c"):
-        tracker = HeightTracker()
+        tracker = FrameTracker()
         for t, boxes in enumerate(_walk(3, rng)):
             recorder.track("scene", stream, _frame(boxes, tracker), time_s=float(t))
         recorder.end_stream("scene", stream)
@@ -111,7 +111,7 @@ def _recorded(frames: list[list[list[float]]]) -> tuple[EventRecorder, list[dict
     published: list[dict[str, Any]] = []
     hub.add_sink(published.append)
     recorder = EventRecorder(hub)
-    tracker = recorder.wrap(HeightTracker(), "scene", "stream-1")
+    tracker = recorder.wrap(FrameTracker(), "scene", "stream-1")
     detections_of = [
         Detections(xyxy=np.array(b, np.float32).reshape(-1, 4),
                    confidence=np.full(len(b), 0.9), class_id=np.full(len(b), PERSON),
@@ -149,8 +149,8 @@ def test_a_track_the_tracker_keeps_through_a_gap_is_one_record() -> None:
 
 
 def test_the_log_of_a_tracker_ends_tracks_when_the_tracker_forgets_them() -> None:
-    assert TrackLog.for_tracker("scene", "s", HeightTracker(max_missed=3)).max_missed == 3
-    assert TrackLog.for_tracker("scene", "s", object()).max_missed == HeightTracker().max_missed
+    assert TrackLog.for_tracker("scene", "s", FrameTracker(max_missed=3)).max_missed == 3
+    assert TrackLog.for_tracker("scene", "s", object()).max_missed == FrameTracker().max_missed
 
 
 def test_tracks_csv_neutralises_formula_text_and_keeps_numbers() -> None:

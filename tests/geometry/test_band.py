@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from app.camera.profile import CameraProfile
 from app.geometry.band import (
     SAMPLE_STEP_PX,
     WIDTH_RATIO,
@@ -15,7 +16,6 @@ from app.geometry.band import (
     small_object_band,
 )
 from app.geometry.camera import CameraGeometry
-from app.geometry.profile import CameraProfile
 
 F_PX, CY_PX, CAM_HEIGHT_M = 1000.0, 360.0, 1.5
 STEP = SAMPLE_STEP_PX

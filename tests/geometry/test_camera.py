@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.calibration.store import load_profile
+from app.camera.store import load_profile
 from app.geometry.camera import distort_points, undistort_points
 from app.geometry.henet import estimate_heights
 

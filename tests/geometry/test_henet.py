@@ -11,7 +11,7 @@ from geometry_synthetic import make_geometry, random_scene
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.calibration.store import load_profile
+from app.camera.store import load_profile
 from app.geometry.camera import CameraGeometry
 from app.geometry.henet import (
     REASONS,

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from app.calibration.walk import predict_head_px
+from app.camera.profile import CameraProfile
 from app.geometry.henet import estimate_heights_from_points
-from app.geometry.profile import CameraProfile
 
 COV = np.diag([0.03, 0.3, 0.2, 15.0]) ** 2
 

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from scenes import render_person, scene_profile
 
+from app.camera.profile import CameraProfile
 from app.detection.detector import Detector
 from app.geometry.band import SAMPLE_STEP_PX
 from app.geometry.henet import estimate_heights_from_points
-from app.geometry.profile import CameraProfile
 from app.pipeline.estimate import (
     camera_regions,
     estimate_frame,

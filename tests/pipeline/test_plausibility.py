@@ -18,7 +18,7 @@ from app.pipeline.plausibility import (
     implausible_reasons,
 )
 from app.pipeline.report import result_to_dict
-from app.tracking.tracker import HeightTracker
+from app.pipeline.track import FrameTracker
 
 NAMES = ("person", "car", "truck", "traffic light", "forklift")
 
@@ -88,7 +88,7 @@ def test_report_tracks_and_counts_leave_implausible_objects_out() -> None:
     boxes = [[600, foot - f * 1.75 / z, 660, foot], [800, foot - f * 0.3 / z, 820, foot]]
     det = _labelled(boxes, ["person", "person"], [0.5, 0.3])
     result = measure(det, profile, EstimateOptions(), width=1280, height=720)
-    body = result_to_dict(HeightTracker().update(result), model="m")
+    body = result_to_dict(FrameTracker().update(result), model="m")
     walker, cone = body["objects"]
     assert walker["height_m"] == pytest.approx(1.75, abs=0.01) and walker["track_id"] == 1
     assert cone["height_m"] is None and cone["reason"] == IMPLAUSIBLE_HEIGHT
@@ -105,7 +105,7 @@ def test_report_tracks_and_counts_leave_implausible_objects_out() -> None:
 def test_a_profile_overrides_ranges_and_refuses_bad_ones() -> None:
     from pydantic import ValidationError
 
-    from app.geometry.profile import CameraProfile
+    from app.camera.profile import CameraProfile
 
     base = scene_profile(0.0).model_dump()
     toys = CameraProfile.model_validate(

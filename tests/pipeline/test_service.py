@@ -14,7 +14,7 @@ import pytest
 from scenes import render_person, scene_profile
 from support import KITTI, REPO, make_settings
 
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 from app.core.errors import InvalidOption
 from app.detection.detector import Detector
 from app.evaluation.runner import frame_profile, object_frames

@@ -22,9 +22,9 @@ from scenes import encode, render_person, scene_profile
 from support import StandInDetector, live_server, make_settings
 from videos import walking_person_frames, write_video
 
-from app.calibration.store import save_profile
+from app.camera.profile import SourceOptions
+from app.camera.store import save_profile
 from app.detection.detector import Detector
-from app.geometry.profile import SourceOptions
 from app.pipeline.options import EstimateOptions
 from app.pipeline.schedule import FrameScheduler, Origin
 from app.pipeline.service import MeasureService

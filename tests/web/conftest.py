@@ -23,7 +23,7 @@ from scenes import scene_profile
 from support import REPO, live_server, make_settings
 
 from app.api.app import create_app
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 from app.detection.detector import Detector
 
 VIEWPORT = {"width": 1360, "height": 860}

@@ -22,7 +22,7 @@ from scenes import encode, render_person, scene_profile
 from support import KITTI, REPO
 
 from app.calibration.ground_grid import ground_to_image
-from app.calibration.store import load_profile
+from app.camera.store import load_profile
 from app.client import MoheClient
 from app.geometry.fitting import fit_markers
 

@@ -23,7 +23,7 @@ from browsing import KEY, Watched
 from scenes import encode, render_people, render_person, scene_profile
 from support import free_port
 
-from app.calibration.store import save_profile
+from app.camera.store import save_profile
 from app.geometry.henet import REASONS as GEOMETRY_REASONS
 from app.pipeline.plausibility import IMPLAUSIBLE_HEIGHT
 from app.pipeline.plausibility import REASONS as PLAUSIBILITY_REASONS

@@ -126,7 +126,9 @@ async def commit(
     # Merged into the current file, written and reloaded as every change of the folder is,
     # one at a time: the camera measures with the new fit at once, its source follows.
     try:
-        done = (await change(live_of(request), service, lambda: session.commit(path))).result
+        keep = service.settings.profile_history
+        done = (await change(live_of(request), service,
+                             lambda: session.commit(path, keep=keep))).result
     except CalibrationEnded:
         sessions.end(entry.id, session)
         raise

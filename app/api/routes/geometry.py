@@ -13,16 +13,17 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Request
-from pydantic import BaseModel, Field, ValidationError
+from pydantic import BaseModel, Field
 
 from app.api.deps import Authorized, Service
 from app.api.live import change, live_of
 from app.calibration.ground_grid import ground_grid, ground_to_image, horizon
-from app.calibration.store import save_profile
+from app.camera.edit import ProfileChangeError, apply_change
+from app.camera.profile import CameraProfile
+from app.camera.store import save_profile
 from app.core.errors import MoheError
 from app.geometry.camera import distort_points
 from app.geometry.fitting import fit_markers
-from app.geometry.profile import CameraProfile
 from app.pipeline.service import CameraEntry, MeasureService
 
 router = APIRouter(prefix="/cameras", tags=["calibration"], dependencies=[Authorized])
@@ -158,18 +159,12 @@ async def replace_profile(
 
 
 def changed(profile: CameraProfile, **change: Any) -> CameraProfile:
-    """A validated, compiled copy of ``profile`` with ``change``; 422 naming the field."""
-    data = profile.model_dump(mode="json", exclude_none=True)
-    data.update(change)
+    """A validated, compiled copy of ``profile`` with ``change`` (`apply_change`: a new
+    ground drops the covariance of the old one); 422 naming the field."""
     try:
-        new = CameraProfile.model_validate(data)
-        new.geometry()
-    except ValidationError as exc:
-        parts = [f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()]
-        raise InvalidProfileChange("; ".join(parts)) from exc
-    except ValueError as exc:
+        return apply_change(profile, change).profile
+    except ProfileChangeError as exc:
         raise InvalidProfileChange(str(exc)) from exc
-    return new
 
 
 @router.get("/{camera_id}/geometry", summary="Ground grid, horizon, ROI and markers in pixels")

@@ -18,16 +18,17 @@ from typing import Annotated, Any
 import orjson
 from fastapi import APIRouter, Path, Request
 from fastapi.responses import Response
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel
 
 from app.api.body import read_limited
 from app.api.deps import Authorized, Service
 from app.api.live import change, live_of, reload
 from app.api.routes.cameras import summarise
 from app.api.routes.estimate import ERRORS
-from app.calibration.store import MAX_PROFILE_BYTES, keep_version, save_profile
-from app.core.errors import MoheError, UnknownCamera, validation_detail
-from app.geometry.profile import CameraProfile
+from app.camera.edit import ProfileChangeError, apply_change
+from app.camera.profile import CameraProfile
+from app.camera.store import MAX_PROFILE_BYTES, keep_version, save_profile
+from app.core.errors import MoheError, UnknownCamera
 from app.pipeline.service import detector_spec
 from app.schemas import CameraSummary
 
@@ -67,11 +68,8 @@ def parse_profile(body: bytes, camera_id: str) -> CameraProfile:
         raise InvalidProfile(f"id: {given!r} does not match the camera id {camera_id!r} "
                              "of the URL (leave it out)")
     try:
-        profile = CameraProfile.model_validate(data)
-        profile.geometry()
-    except ValidationError as exc:
-        raise InvalidProfile(validation_detail(exc)) from exc
-    except ValueError as exc:
+        profile = apply_change(None, data).profile
+    except ProfileChangeError as exc:
         raise InvalidProfile(str(exc)) from exc
     return profile
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from app.core.redact import is_secret_name
-from app.sources.url import mask_text, mask_url, source_kind
+from app.core.urls import mask_text, mask_url, source_kind
 
 
 @pytest.mark.parametrize(("url", "shown"), [

@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from app.geometry.profile import CameraProfile
+from app.camera.profile import CameraProfile
 
 #: The largest profile file or body read: a profile within the field caps is a few kB.
 MAX_PROFILE_BYTES = 1024 * 1024

@@ -1,8 +1,8 @@
 """Source URLs: what kind each is, and the form that may be logged or returned.
 
 A camera URL often carries a password (``rtsp://admin:secret@10.0.0.5/stream1``); it must
-never reach a log line, an API response or an event. `mask_url` is the only form of a URL
-that leaves this package (`app.core.redact`, re-exported here).
+never reach a log line, an API response or an event. `mask_url` (`app.core.redact`,
+re-exported here) is the only form of a URL that leaves the service.
 """
 
 from __future__ import annotations

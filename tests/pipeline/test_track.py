@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from app.camera.profile import CameraProfile, Ground, Intrinsics, Mount
 from app.detection.types import Detections
-from app.geometry.profile import CameraProfile, Ground, Intrinsics, Mount
 from app.pipeline.estimate import measure
 from app.pipeline.options import EstimateOptions
-from app.tracking.tracker import HeightTracker
+from app.pipeline.track import FrameTracker
 
 NAMES = ("person", "car")
 
@@ -31,7 +31,7 @@ def _frame(profile: CameraProfile, x: float) -> Detections:
 
 
 def test_update_fills_track_fields_without_touching_the_rest() -> None:
-    profile, tracker = _profile(), HeightTracker()
+    profile, tracker = _profile(), FrameTracker()
     ids = []
     for t in range(4):
         result = measure(_frame(profile, 300.0 + 4 * t), profile, EstimateOptions(),
@@ -49,7 +49,7 @@ def test_update_ignores_heights_outside_the_roi() -> None:
     profile = _profile(roi=[(0.0, 240.0), (320.0, 240.0), (320.0, 480.0), (0.0, 480.0)])
     result = measure(_frame(profile, 500.0), profile, EstimateOptions(), width=640, height=480)
     assert not result.heights.in_roi[0]
-    tracked = HeightTracker().update(result)
+    tracked = FrameTracker().update(result)
     assert tracked.track_id is not None and tracked.track_id[0] >= 1
     assert tracked.track_height_m is not None and np.isnan(tracked.track_height_m[0])
 
@@ -57,7 +57,7 @@ def test_update_ignores_heights_outside_the_roi() -> None:
 def test_update_on_an_empty_frame() -> None:
     profile = _profile()
     result = measure(Detections.empty(NAMES), profile, EstimateOptions(), width=640, height=480)
-    tracked = HeightTracker().update(result)
+    tracked = FrameTracker().update(result)
     assert tracked.track_id is not None and tracked.track_id.shape == (0,)
 
 
@@ -67,7 +67,7 @@ def test_update_weights_each_frame_by_its_distance() -> None:
     # so it carries 16× the weight: the track sits near 1.5 m, not at the median 2.25 m.
     near, far = _profile(), _profile()
     far = far.model_copy(update={"ground": Ground(mount=Mount(height_m=3.0))})
-    tracker = HeightTracker()
+    tracker = FrameTracker()
     for profile in (near, far):
         # A 3 m "car" is implausible; the weighting is what this test is about.
         result = measure(_frame(profile, 300.0), profile,

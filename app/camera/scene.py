@@ -2,7 +2,7 @@
 
 Used where the project needs frames of its own (no licence ties, the same on every run):
 the benchmark frame (``bench._frames``) and the calibration frames of the INT8 detector
-(``app.detection.quantize``). The frame is rendered from a camera profile with the public
+(``app.models.quantize``). The frame is rendered from a camera profile with the public
 geometry API; the person is the astronaut photo (Eileen Collins, NASA, public domain; the one
 scikit-image ships as ``skimage.data.astronaut``) cut out to ``person.png`` beside this module,
 so rendering needs OpenCV and numpy only, and stood upright.
@@ -15,30 +15,28 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import numpy.typing as npt
 
-from app.geometry.profile import CameraProfile
-
-UInt8Image = npt.NDArray[np.uint8]
+from app.camera.profile import CameraProfile
+from app.core.types import U8
 
 #: The person: rows 14-506, columns 14-363 of the 512x512 astronaut photo, BGR, lossless.
 _PERSON_PNG = Path(__file__).with_name("person.png")
 
 
 @cache
-def _person() -> UInt8Image:
+def _person() -> U8:
     """The (493, 350, 3) uint8 BGR cut-out of the person, read once, read-only."""
     cut = cv2.imread(str(_PERSON_PNG), cv2.IMREAD_COLOR)
     if cut is None:
         raise FileNotFoundError(f"{_PERSON_PNG}: the rendered scene's person image is missing")
-    person: UInt8Image = np.asarray(cut, dtype=np.uint8)
+    person: U8 = np.asarray(cut, dtype=np.uint8)
     person.setflags(write=False)
     return person
 
 
 def render_frame(
     profile: CameraProfile, *, distance_m: float = 7.0, height_m: float = 1.75
-) -> UInt8Image:
+) -> U8:
     """BGR (H, W, 3) uint8: noisy checkerboard ground, sky, and a person ``height_m`` tall
     standing ``distance_m`` straight ahead (drawn as an upright cut-out, foot on the ground)."""
     geo = profile.geometry()

@@ -16,8 +16,8 @@ import pytest
 from onnx_graphs import constant_model
 
 from app.cli import main
-from app.detection import provision
-from app.detection.provision import (
+from app.models import provision
+from app.models.provision import (
     ProvisionError,
     check_model,
     ensure_default_model,

@@ -6,7 +6,7 @@ the service serves the INT8 model by default.
 
 How it is made:
 
-1. calibration frames the project renders itself (``app.evaluation.scene``: a 1280x720
+1. calibration frames the project renders itself (``app.camera.scene``: a 1280x720
    camera over textured ground, a person at 5 to 30 m, two mounts), fed through the
    detector's own pre-processing in ``tiles`` and ``fixed`` modes (native-resolution tiles
    and the whole frame shrunk), with the shrink pinned to one INTER_AREA resize (the service
@@ -43,16 +43,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
-from app.detection.provision import sha256_file, sidecar_path
+from app.core.digest import sha256_file
+from app.core.paths import DEFAULT_MODEL_PATH
+from app.core.types import F32, U8
+from app.models.provision import sidecar_path
 
-FloatArray = npt.NDArray[np.float32]
-UInt8Image = npt.NDArray[np.uint8]
 Log = Callable[[str], None]
 
 #: The INT8 model beside the embedded fp32 one; what the service serves by default.
-INT8_MODEL_PATH = Path("models/nanodet-m/nanodet-m-int8.onnx")
 #: Person distances (m) and camera mounts (height m, pitch deg) of the calibration frames.
 CALIBRATION_DISTANCES_M = (5.0, 8.0, 12.0, 20.0, 30.0)
 CALIBRATION_MOUNTS = ((1.5, 4.0), (1.65, 0.0))
@@ -64,7 +63,7 @@ QUANTIZATION = ("onnxruntime quantize_static: QDQ, per-channel QInt8 weights, QU
 #: Everything that decides the INT8 model besides the fp32 file; kept in the sidecar (JSON
 #: types, so a stored copy compares equal). Change it and existing INT8 models are stale.
 CALIBRATION_RECIPE: dict[str, Any] = {
-    "frames": "app.evaluation.scene.render_frame, 1280x720, fx = fy = 1000 px, "
+    "frames": "app.camera.scene.render_frame, 1280x720, fx = fy = 1000 px, "
     "one person per frame",
     "distances_m": list(CALIBRATION_DISTANCES_M),
     "mounts_height_m_pitch_deg": [list(m) for m in CALIBRATION_MOUNTS],
@@ -79,10 +78,10 @@ def int8_path(fp32_path: Path) -> Path:
     return fp32_path.with_name(fp32_path.stem + "-int8.onnx")
 
 
-def calibration_frames() -> list[UInt8Image]:
+def calibration_frames() -> list[U8]:
     """(720, 1280, 3) uint8 BGR frames rendered by the project: every mount x distance."""
-    from app.evaluation.scene import render_frame
-    from app.geometry.profile import CameraProfile
+    from app.camera.profile import CameraProfile
+    from app.camera.scene import render_frame
 
     frames = []
     for height_m, pitch_deg in CALIBRATION_MOUNTS:
@@ -96,14 +95,14 @@ def calibration_frames() -> list[UInt8Image]:
     return frames
 
 
-def calibration_tensors(fp32_path: Path, frames: Sequence[UInt8Image]) -> list[FloatArray]:
+def calibration_tensors(fp32_path: Path, frames: Sequence[U8]) -> list[F32]:
     """The (1, 3, H, W) float32 inputs the detector builds for each frame in
     ``CALIBRATION_MODES`` (its own resize, padding and normalisation, the shrink pinned to
     ``CALIBRATION_SHRINK``), one tensor per image."""
     from app.detection.detector import Detector
 
     detector = Detector.from_path(fp32_path, shrink=CALIBRATION_SHRINK)
-    tensors: list[FloatArray] = []
+    tensors: list[F32] = []
     for frame in frames:
         for mode in CALIBRATION_MODES:
             job = detector.prepare(frame, input_mode=mode)
@@ -112,7 +111,7 @@ def calibration_tensors(fp32_path: Path, frames: Sequence[UInt8Image]) -> list[F
     return tensors
 
 
-def tensors_sha256(tensors: Sequence[FloatArray]) -> str:
+def tensors_sha256(tensors: Sequence[F32]) -> str:
     """SHA-256 over the calibration tensors in order: each one's shape, then its bytes."""
     digest = hashlib.sha256()
     for tensor in tensors:
@@ -124,16 +123,16 @@ def tensors_sha256(tensors: Sequence[FloatArray]) -> str:
 class _Reader:
     """ONNX Runtime's CalibrationDataReader protocol over a list of input tensors."""
 
-    def __init__(self, input_name: str, tensors: Sequence[FloatArray]) -> None:
+    def __init__(self, input_name: str, tensors: Sequence[F32]) -> None:
         self._name = input_name
-        self._items: Iterator[FloatArray] = iter(tensors)
+        self._items: Iterator[F32] = iter(tensors)
 
-    def get_next(self) -> dict[str, FloatArray] | None:
+    def get_next(self) -> dict[str, F32] | None:
         item = next(self._items, None)
         return None if item is None else {self._name: item}
 
 
-def quantize_int8(fp32_path: Path, out_path: Path, tensors: Sequence[FloatArray]) -> None:
+def quantize_int8(fp32_path: Path, out_path: Path, tensors: Sequence[F32]) -> None:
     """Static INT8 quantisation of ``fp32_path`` to ``out_path`` (see the module docstring),
     calibrated on ``tensors``; written atomically."""
     import onnxruntime as ort
@@ -208,7 +207,7 @@ def ensure_int8_model(fp32_path: Path, log: Log, *, verify_inputs: bool = False)
     digest with the sidecar's (``mohe models fetch`` does; serving and ``mohe eval`` take
     the cheap check)."""
     out_path = int8_path(fp32_path)
-    tensors: list[FloatArray] | None = None
+    tensors: list[F32] | None = None
     digest = None
     if verify_inputs and out_path.is_file():
         tensors = calibration_tensors(fp32_path, calibration_frames())
@@ -265,7 +264,7 @@ def ensure_served_model(home: Path, log: Log) -> Path:
     """The model the service serves by default under ``home``: the embedded fp32 NanoDet-m
     provisioned (``ensure_default_model``), then its INT8 copy; the fp32 model when the
     INT8 one cannot be made here (no ``onnx`` package)."""
-    from app.detection.provision import DEFAULT_MODEL_PATH, ensure_default_model
+    from app.models.provision import ensure_default_model
 
     fp32 = ensure_default_model(home / DEFAULT_MODEL_PATH, log=log)
     return ensure_int8_model(fp32, log) or fp32

@@ -2,9 +2,9 @@
 
 A profile holds the intrinsics, lens distortion, the ground (exactly one of a homography,
 ground markers, a mount or a plane), the ROI and the detection options of one camera.
-`CameraProfile.geometry()` compiles it (app.geometry.compile) to the numpy `CameraGeometry`
+`CameraProfile.geometry()` compiles it (app.camera.compile) to the numpy `CameraGeometry`
 HE-Net runs on. This module is the schema and its validation only: files are read and
-written by app.calibration.store.
+written by app.camera.store.
 """
 
 from __future__ import annotations
@@ -14,16 +14,15 @@ from collections.abc import Mapping
 from typing import Annotated, Any, Literal, Self
 
 import numpy as np
-import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator, model_validator
 
+from app.camera.compile import compile_profile, ground_pose
 from app.core.names import InputMode
+from app.core.types import F64
 from app.geometry.camera import CameraGeometry, DistortionModel, apply_homography, undistort_points
-from app.geometry.compile import compile_profile, ground_pose
 from app.geometry.fitting import check_marker_layout
 from app.geometry.polygon import polygon_self_intersects
 
-F64 = npt.NDArray[np.float64]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Point = tuple[float, float]
 
@@ -321,7 +320,7 @@ class SourceOptions(BaseModel):
     @field_validator("url")
     @classmethod
     def _check_url(cls, value: str) -> str:
-        from app.sources.url import source_kind
+        from app.core.urls import source_kind
 
         source_kind(value)  # names an unsupported scheme
         return value

@@ -13,8 +13,8 @@ from scenes import render_person, scene_profile
 
 from app.detection.boxes import box_iou
 from app.detection.detector import Detector
-from app.detection.provision import sidecar_path
-from app.detection.quantize import (
+from app.models.provision import sidecar_path
+from app.models.quantize import (
     CALIBRATION_RECIPE,
     calibration_frames,
     calibration_tensors,

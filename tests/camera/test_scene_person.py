@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 from skimage import data as skdata
 
-from app.evaluation import scene
+from app.camera import scene
 
 
 def test_person_image_is_the_astronaut_cut_out_unchanged() -> None:

@@ -1,5 +1,5 @@
 """The uvicorn server mohe runs under: the WebSocket text-message gate of its protocol
-(app.api.server.TextMessageGate), and connections that outlive an unhandled error."""
+(app.server.protocols.TextMessageGate), and connections that outlive an unhandled error."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from fastapi import FastAPI
 from support import live_server
 
-from app.api.server import TextMessageGate
+from app.server.protocols import TextMessageGate
 
 
 def frame(payload_len: int, opcode: int = 0x1, *, fin: bool = True, masked: bool = True) -> bytes:

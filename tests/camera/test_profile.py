@@ -13,10 +13,10 @@ import pytest
 from geometry_synthetic import project
 from pydantic import ValidationError
 
-from app.calibration.store import load_profile, save_profile
+from app.camera.profile import CameraProfile
+from app.camera.store import load_profile, save_profile
 from app.geometry.henet import estimate_heights
 from app.geometry.pose import GroundPose
-from app.geometry.profile import CameraProfile
 
 CALIBRATIONS = Path(__file__).resolve().parents[2] / "calibrations"
 SHIPPED = ["mohe-paper-00", "mohe-paper-01", "kitti"]
@@ -202,7 +202,7 @@ def test_markers_profile_fits_both_ways_and_defaults_to_vertical() -> None:
 
 
 def test_markers_are_fitted_once_per_load(monkeypatch: pytest.MonkeyPatch) -> None:
-    import app.geometry.compile as compile_module
+    import app.camera.compile as compile_module
 
     K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
     pose = GroundPose.from_mount(2.0, 10.0, 0.0)
@@ -290,7 +290,7 @@ def test_text_and_list_fields_are_capped(field: str, value: Any) -> None:
 
 
 def test_history_keeps_the_latest_versions_newest_first(tmp_path: Path) -> None:
-    from app.calibration.store import keep_version
+    from app.camera.store import keep_version
 
     path = tmp_path / "cam.json"
     profile = CameraProfile.model_validate(base())

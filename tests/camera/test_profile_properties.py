@@ -12,8 +12,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from app.calibration.store import profile_json
-from app.geometry.profile import CameraProfile
+from app.camera.profile import CameraProfile
+from app.camera.store import profile_json
 
 BASE: dict[str, Any] = {
     "id": "prop",

@@ -28,7 +28,7 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 try:
-    from app.detection.nanodet_export import drop_unused, write_metadata
+    from app.models.nanodet_export import drop_unused, write_metadata
 except ImportError:  # run by path in the build venv, where the sibling script is importable
     from nanodet_export import (  # type: ignore[no-redef]
         drop_unused,

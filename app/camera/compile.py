@@ -6,19 +6,86 @@ homography, mount or plane ground is turned into matrices directly.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 
-from app.geometry.camera import CameraGeometry
+from app.core.types import F64
+from app.geometry.camera import CameraGeometry, DistortionModel
 from app.geometry.fitting import fit_markers
 from app.geometry.pose import GroundPose
 
-if TYPE_CHECKING:
-    from app.geometry.profile import CameraProfile, Ground
+# What compiling reads of a profile (`app.camera.profile`), as read-only shapes: the schema
+# depends on this module, never the other way round.
 
 
-def ground_pose(ground: Ground) -> GroundPose | None:
+class MountSpec(Protocol):
+    @property
+    def height_m(self) -> float: ...
+    @property
+    def pitch_deg(self) -> float: ...
+    @property
+    def roll_deg(self) -> float: ...
+
+
+class MarkerSpec(Protocol):
+    @property
+    def u(self) -> float: ...
+    @property
+    def v(self) -> float: ...
+    @property
+    def x(self) -> float: ...
+    @property
+    def z(self) -> float: ...
+
+
+class GroundSpec(Protocol):
+    @property
+    def homography(self) -> Sequence[Sequence[float]] | None: ...
+    @property
+    def camera_position(self) -> Sequence[float] | None: ...
+    @property
+    def markers(self) -> Sequence[MarkerSpec] | None: ...
+    @property
+    def ransac_threshold_m(self) -> float | None: ...
+    @property
+    def pnp_threshold_px(self) -> float | None: ...
+    @property
+    def mount(self) -> MountSpec | None: ...
+    @property
+    def plane(self) -> Sequence[float] | None: ...
+
+
+class _Matrix(Protocol):
+    def matrix(self) -> F64: ...
+
+
+class _Lens(Protocol):
+    @property
+    def model(self) -> DistortionModel: ...
+    @property
+    def coefficients(self) -> Sequence[float]: ...
+
+
+class ProfileSpec(Protocol):
+    @property
+    def image_size(self) -> tuple[int, int]: ...
+    @property
+    def intrinsics(self) -> _Matrix: ...
+    @property
+    def distortion(self) -> _Lens: ...
+    @property
+    def ground(self) -> GroundSpec: ...
+    @property
+    def roi(self) -> Sequence[tuple[float, float]] | None: ...
+    @property
+    def sigma_px(self) -> float: ...
+    @property
+    def calibration(self) -> _Matrix | None: ...
+
+
+def ground_pose(ground: GroundSpec) -> GroundPose | None:
     """The rigid ground pose of a mount or plane ground (None for the other two kinds)."""
     if ground.mount is not None:
         m = ground.mount
@@ -28,7 +95,7 @@ def ground_pose(ground: Ground) -> GroundPose | None:
     return None
 
 
-def compile_profile(profile: CameraProfile) -> CameraGeometry:
+def compile_profile(profile: ProfileSpec) -> CameraGeometry:
     """Fit or convert the profile's ground and build its geometry (raises ValueError)."""
     K = profile.intrinsics.matrix()
     model = profile.distortion.model

@@ -9,12 +9,9 @@ import numpy as np
 import pytest
 from support import REPO
 
-from app.detection.package_models import (
-    fix_tfjs_graph,
-    package_model_path,
-    resolve_model,
-)
-from app.detection.provision import ProvisionError
+from app.core.paths import package_model_path, resolve_model
+from app.models.package_models import fix_tfjs_graph
+from app.models.provision import ProvisionError
 
 CENTERNET = package_model_path("centernet", REPO / "models")
 
@@ -48,7 +45,7 @@ def test_models_are_named_or_given_by_path(tmp_path: Path) -> None:
 
 
 def test_unknown_package_models_are_refused() -> None:
-    from app.detection.package_models import ensure_package_model
+    from app.models.package_models import ensure_package_model
 
     with pytest.raises(ProvisionError, match="unknown model 'yolo'; choose from centernet"):
         ensure_package_model("yolo")
@@ -70,7 +67,7 @@ def test_converted_centernet_finds_the_astronaut(astronaut: np.ndarray) -> None:
 
 
 def test_a_profile_names_its_model(tmp_path: Path) -> None:
-    from app.geometry.profile import CameraProfile
+    from app.camera.profile import CameraProfile
     from app.pipeline.service import detector_spec
 
     profile = json.loads((REPO / "calibrations" / "kitti.json").read_text())

@@ -1,0 +1,39 @@
+"""Tracking a stream's frame results: `HeightTracker` (arrays in, ids out) fed from and
+written back into a `FrameResult`."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from app.pipeline.estimate import FrameResult
+from app.tracking.tracker import HeightTracker
+
+
+class FrameTracker(HeightTracker):
+    """A `HeightTracker` that takes a stream's `FrameResult`s in order."""
+
+    def update(self, result: FrameResult) -> FrameResult:
+        """The next frame of this stream -> a copy with ``track_id`` and ``track_height_m``.
+
+        Only heights of boxes whose foot lies in the ROI and that are finite enter a track;
+        each is weighted by its pixel-noise σ (``height_sigma_pixel_m``: a calibration
+        error is the same in every frame, no weighting removes it) and ``distance_m``.
+        Objects the plausibility check flagged take no part at all (track id -1, no track
+        height).
+        """
+        h = result.heights
+        valid = h.in_roi & np.isfinite(h.height_m)
+        plausible = np.flatnonzero(result.plausible)
+        labels = result.detections.labels
+        track_id = np.full(len(valid), -1, np.int64)
+        track_height = np.full(len(valid), np.nan)
+        track_id[plausible], track_height[plausible] = self.step(
+            result.detections.xyxy[plausible], [labels[i] for i in plausible.tolist()],
+            h.height_m[plausible], valid[plausible],
+            height_sigma_m=h.height_sigma_pixel_m[plausible],
+            distance_m=h.distance_m[plausible],
+        )
+        return dataclasses.replace(result, track_id=track_id, track_height_m=track_height)
+
