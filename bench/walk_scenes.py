@@ -1,9 +1,11 @@
 """Synthetic walks for the walk calibration: random cameras and people seen by them.
 
 Used by ``bench.bench_walk`` and the tests of ``app.calibration.walk``. A camera is a mount
-(height, pitch, roll) and a focal length over flat ground, no distortion; a person is a
-vertical segment from a ground point to ``height_m`` above it, projected exactly; noise
-is Gaussian on every head and foot coordinate; outliers are pairs a detector gets wrong.
+(height, pitch, roll), a focal length and one radial coefficient (``kappa``: the share by
+which the half diagonal moves, k1 · (R / f)², negative for barrel) over flat ground; a
+person is a vertical segment from a ground point to ``height_m`` above it (plus a per-frame
+posture and gait scatter), projected exactly; noise is Gaussian on every head and foot
+coordinate; outliers are pairs a detector gets wrong.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.calibration.lens import centred_k
-from app.calibration.walk import predict_head_px
+from app.calibration.walk import predict_head_px, radial_distort
 from app.geometry.pose import GroundPose
 
 F64 = npt.NDArray[np.float64]
@@ -32,10 +34,27 @@ class Camera:
     height_m: float
     pitch_deg: float
     roll_deg: float
+    kappa: float = 0.0
 
     @property
     def focal_px(self) -> float:
         return float(self.K[0, 0])
+
+    @property
+    def radius_px(self) -> float:
+        return 0.5 * math.hypot(*self.image_size)
+
+    @property
+    def k1(self) -> float:
+        """OpenCV's k1 of the camera's lens."""
+        return self.kappa * (self.focal_px / self.radius_px) ** 2
+
+    def distort(self, px: F64) -> F64:
+        """Ideal pinhole pixels (N, 2) -> pixels through the camera's lens."""
+        if self.kappa == 0.0:
+            return px
+        return radial_distort(px, (float(self.K[0, 2]), float(self.K[1, 2])), self.radius_px,
+                              self.kappa)
 
 
 @dataclass(frozen=True)
@@ -62,6 +81,7 @@ def visible_walk(
     height_m: float | F64,
     *,
     noise_px: float = 1.5,
+    posture_m: float = 0.0,
     outlier_share: float = 0.0,
     max_distance_m: float = 60.0,
     min_height_px: float = 25.0,
@@ -72,6 +92,8 @@ def visible_walk(
     (closer than ``max_distance_m``), the head is inside the frame and the person at least
     ``min_height_px`` tall. A share ``outlier_share`` of the rows is replaced by a detector's
     mistakes: a head 15–80 px off, a box cut to 55–85 % of the person, or a random pair.
+    ``posture_m``: each frame's head stands that much (σ, metres) above or below the
+    person's height (gait bob and posture). Heads and feet are seen through the lens.
     """
     w, h = camera.image_size
     heights = np.broadcast_to(np.asarray(height_m, dtype=np.float64), (n,)).copy()
@@ -91,7 +113,8 @@ def visible_walk(
         ok = ahead & (depth * np.linalg.norm(rays, axis=1) < max_distance_m)
         want = heights[len(foot):len(foot) + m]
         want = np.resize(want, m) if want.size else np.resize(heights, m)
-        top = predict_head_px(px, want, camera.K, camera.pose)
+        seen = want + rng.normal(0.0, posture_m, m) if posture_m > 0 else want
+        top = predict_head_px(px, seen, camera.K, camera.pose)
         ok &= (top[:, 0] >= 0) & (top[:, 0] <= w - 1) & (top[:, 1] >= 0)
         ok &= (px[:, 1] - top[:, 1]) >= min_height_px
         take = np.flatnonzero(ok)[: n - len(foot)]
@@ -100,7 +123,8 @@ def visible_walk(
         kept_heights = np.concatenate([kept_heights, want[take]])
     if len(foot) < n:
         raise RuntimeError("camera sees too little ground for the walk")
-    head = head + rng.normal(0, noise_px, head.shape)
+    head = camera.distort(head) + rng.normal(0, noise_px, head.shape)
+    foot = camera.distort(foot)
     foot = foot + rng.normal(0, noise_px, foot.shape)
     outlier = np.zeros(n, dtype=bool)
     bad = rng.choice(n, size=round(outlier_share * n), replace=False)

@@ -1,39 +1,45 @@
-"""A camera from people walking through the scene: head and foot pixels -> mount and focal.
+"""A camera from people walking through the scene: head and foot pixels -> mount, focal, k1.
 
 Model (camera coordinates x right, y down, z forward; the mount as `GroundPose.from_mount`):
-the foot pixel's ray r_f = K⁻¹(u_f, v_f, 1)ᵀ meets the ground ``up · X = −h`` at
-X_f = h · r_f / (−up · r_f); the head stands ``H`` metres above it, X_h = X_f + H · up, and is
-seen at K · X_h. The residual of an observation is that predicted head minus the observed
-head, in pixels. Unknowns: the camera height h, pitch and roll, and the focal length f when
-no intrinsics are given (square pixels, principal point at the image centre).
+the foot pixel, undistorted, gives the ray r_f = K⁻¹(u_f, v_f, 1)ᵀ, which meets the ground
+``up · X = −h`` at X_f = h · r_f / (−up · r_f); the head stands ``H`` metres above it,
+X_h = X_f + H · up, and is seen at K · X_h, distorted again. The residual of a row is that
+predicted head minus the observed head, split along the person (a height error) and across.
 
-Heights: each observation's H is known (a reference walker), or the class prior holds
-(person 1.70 ± 0.07 m): then every track (every row when there is no track column) has its
-own height, a nuisance parameter tied to the prior by the residual (H_t − μ) / σ_H. The
-absolute scale comes from the known heights or the prior's mean; the angles and the focal
-length come from how the head–foot lines converge (the vertical vanishing point) and how
-their pixel length changes along the image.
+Intrinsics: a given K (any fx, fy, skew and principal point) with its distortion is used as
+given, the points undistorted through it. Otherwise the principal point is the image
+centre and the focal length is fitted under a weak log-normal prior on the horizontal
+field of view (``HFOV_PRIOR_DEG`` as ±2σ): a nearly level camera, whose head–foot lines are
+parallel for every focal length, still gets heights (they barely depend on f there), with
+the prior's uncertainty. One radial coefficient k1 (OpenCV's) is fitted with the pose when
+no distortion is given: a weak prior, bounded to a lens that stays monotonic to the image
+corner, and tied to straight edges of the scene when a frame gives them.
 
-The fit: scipy's trust-region least squares with a Cauchy loss on residuals whitened by
-σ_px (head and foot noise: √2 · σ_px on the predicted-minus-observed head), started from a
-closed form: the vertical vanishing point, found by RANSAC over the head–foot lines, gives
-the ground normal for each focal length tried (one when f is known, a sweep of fields of
-view otherwise), and the median height ratio gives h. Observations whose residual exceeds
-``OUTLIER_SIGMAS`` robust standard deviations are marked as outliers and the parameters
-refitted on the inliers with a plain squared loss, whose Jacobian gives the covariance
-(scaled by the residuals' own variance, so noisier data reports larger σ).
+Heights: rows of known height (a reference walker) fix the scale; every other track has its
+own unknown height, loosely tied to the class prior when a height is known (every person
+shapes the geometry, the walker sets the scale), or tied to it (person 1.70 ± 0.07 m) when
+none is.
 
-A focal length is not observable from a level camera (the head–foot lines are parallel and
-every focal length explains them), nor a roll from feet on one image line; such data is
-refused with what to do, as is too little of it, too little spread in rows or depth, and a
-fit that ends on its bounds.
+Noise: a row's head residual has the marking noise of head and foot (σ_m per coordinate,
+both directions) plus, along the person, gait and posture scatter σ_p in metres (about
+1.7 cm: a height scatter, so its pixels scale with the person's pixel height). Both are
+fitted from the residuals of ``MIN_ROWS_FOR_NOISE`` rows or more. The fit: trust-region
+least squares with a Cauchy loss from closed-form starts (the vertical vanishing point for
+each focal length tried; the median height ratio for h), then rows beyond
+``OUTLIER_SIGMAS`` robust σ marked as outliers (only with ``MIN_ROWS_FOR_OUTLIERS`` rows or
+more: a short walk cannot tell its outliers), then a soft-L1 fit of the inliers whose
+Jacobian gives the covariance. Two fits to the two halves of the rows give a model-error
+floor: their disagreement beyond their own noise.
+
+Refused, with what to do: too few rows, too little spread in rows or depth, marks outside
+the image, a non-physical k1 and a fit that ends on its bounds.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -41,6 +47,7 @@ from scipy.optimize import OptimizeResult, least_squares
 from scipy.sparse import lil_matrix
 
 from app.calibration.chessboard import CalibrationError
+from app.geometry.camera import DistortionModel, undistort_points
 from app.geometry.pose import GroundPose
 from app.geometry.uncertainty import calibration_height_sigma, mount_geometry
 
@@ -49,18 +56,39 @@ I64 = npt.NDArray[np.int64]
 Mask = npt.NDArray[np.bool_]
 
 MIN_OBSERVATIONS = 5
-# A 2-D head residual longer than this many robust standard deviations of one coordinate
-# marks an outlier (a χ²₂ tail of 4e-6 for Gaussian noise: detector noise is heavier-tailed).
+# Outliers are only told from the rest with this many rows, the noise fitted with this many.
+MIN_ROWS_FOR_OUTLIERS = 15
+MIN_ROWS_FOR_NOISE = 15
+# A whitened 2-D head residual longer than this many robust standard deviations marks an
+# outlier (gross detector mistakes; the soft-L1 loss handles the rest).
 OUTLIER_SIGMAS = 5.0
-# Cauchy loss scale in standard deviations: residuals well beyond it barely pull.
+# Cauchy loss scale of the robust start and soft-L1 scale of the final fit, in σ.
 LOSS_SCALE = 2.0
+SOFT_L1_SCALE = 2.0
 # Refusals: feet must span this share of the image rows, distances this ratio (p90 / p10),
 # and the second principal axis of the feet this share of the first (else roll is unseen).
 MIN_ROW_SPAN = 0.10
 MIN_DEPTH_RATIO = 1.15
 MIN_FOOT_ASPECT = 0.03
-# A focal length whose σ exceeds this share of it is not determined by the data.
-MAX_FOCAL_REL_SIGMA = 0.15
+# Marks inside this share of the width and height only (feet included): a smaller image's.
+CROWDED_SHARE = 0.6
+# The weak lens prior: horizontal fields of view of CCTV lenses, degrees, as ±2σ of a
+# log-normal; a fitted f whose σ exceeds FOCAL_FROM_PRIOR_REL of it is the prior's.
+HFOV_PRIOR_DEG = (40.0, 100.0)
+HFOV_PRIOR_LOG_MEAN = 0.5 * (math.log(HFOV_PRIOR_DEG[0]) + math.log(HFOV_PRIOR_DEG[1]))
+HFOV_PRIOR_LOG_SIGMA = 0.25 * (math.log(HFOV_PRIOR_DEG[1]) - math.log(HFOV_PRIOR_DEG[0]))
+FOCAL_FROM_PRIOR_REL = 0.10
+# Radial distortion κ = k1 · (R / f)², the share by which the half-diagonal R moves: a weak
+# prior, and bounds short of −4/27, where the lens stops being monotonic at the corner.
+KAPPA_PRIOR_SIGMA = 0.05
+KAPPA_BOUNDS = (-0.135, 0.25)
+# Posture and gait scatter of a walker's height, m: the start and the fitted range; the
+# marking noise's fitted range, px. Free heights' prior widened when a height is known.
+POSTURE_SIGMA_M = 0.017
+POSTURE_BOUNDS_M = (0.0, 0.08)
+_POSTURE_OF_HEIGHT_M = 1.70  # the posture scatter scales with the object: σ_p / 1.70 m
+MARKING_BOUNDS_PX = (0.3, 20.0)
+FREE_PRIOR_WIDENING = 5.0
 # Search bounds: h m, pitch and roll degrees, focal in image widths.
 HEIGHT_BOUNDS_M = (0.2, 200.0)
 PITCH_BOUNDS_DEG = (-45.0, 89.0)
@@ -106,7 +134,12 @@ class WalkFit:
     predicted-minus-observed head; inlier (N,); object_height_m (N,) the height the fit
     gives each row (known, or its track's); measured_height_m (N,) each row measured with
     the fitted camera; distance_m (N,) the foot's depth; rms_px over inliers; sigma_px the
-    per-coordinate noise the residuals show.
+    per-coordinate marking noise and posture_sigma_m the height scatter (m, of a 1.70 m person) the residuals
+    show; k1 (± k1_sigma) the fitted radial coefficient (OpenCV's, None when not fitted);
+    K_matrix the full K; foot_undistorted_px (N, 2) the feet through the lens model;
+    focal_from_prior: f is mostly the lens prior's; coverage: the image region (foot_u_px,
+    foot_v_px) and depth_m range the inliers cover; noise_scale the whitened residuals'
+    variance; model_sigma_rel the split-half model-error floor, a share of a height.
     """
 
     height_m: float
@@ -125,6 +158,15 @@ class WalkFit:
     distance_m: F64
     rms_px: float
     sigma_px: float
+    posture_sigma_m: float = POSTURE_SIGMA_M
+    k1: float | None = None
+    k1_sigma: float | None = None
+    K_matrix: F64 | None = None
+    foot_undistorted_px: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+    focal_from_prior: bool = False
+    coverage: dict[str, list[float]] = field(default_factory=dict)
+    noise_scale: float = 1.0
+    model_sigma_rel: float = 0.0
 
     @property
     def sigma(self) -> dict[str, float]:
@@ -134,7 +176,9 @@ class WalkFit:
 
     @property
     def K(self) -> F64:  # noqa: N802 - the field's name for it
-        """(3, 3) the fitted intrinsic matrix."""
+        """(3, 3) the fitted (or given) intrinsic matrix of the undistorted image."""
+        if self.K_matrix is not None:
+            return self.K_matrix
         return np.array([[self.focal_px, 0.0, self.cx], [0.0, self.focal_px, self.cy],
                          [0.0, 0.0, 1.0]])
 
@@ -211,63 +255,160 @@ def _mount_from_vanishing_point(v: F64, K: F64) -> tuple[float, float] | None:
     return pitch, roll
 
 
+def radial_undistort(px: F64, centre: tuple[float, float], radius_px: float, kappa: float) -> F64:
+    """(N, 2) pixels of the ideal pinhole camera seen through one radial coefficient.
+
+    The lens model is OpenCV's k1 alone, written on pixel radii relative to ``radius_px``
+    (the half diagonal): ``p_d − c = (p_u − c)(1 + κ ρ_u²)`` with ρ_u = |p_u − c| / R, so
+    k1 = κ f² / R². Solved for ρ_u by Newton's method (monotonic for κ > −4/27)."""
+    c = np.asarray(centre, dtype=np.float64)
+    d = np.asarray(px, dtype=np.float64) - c
+    if kappa == 0.0:
+        return np.asarray(px, dtype=np.float64).copy()
+    rho_d = np.linalg.norm(d, axis=1) / radius_px
+    rho = rho_d.copy()
+    for _ in range(12):
+        g = rho * (1.0 + kappa * rho * rho) - rho_d
+        slope = np.maximum(1.0 + 3.0 * kappa * rho * rho, 0.05)
+        rho = np.maximum(rho - g / slope, 0.0)
+    scale = np.where(rho_d > 0, rho / np.where(rho_d > 0, rho_d, 1.0), 1.0)
+    return np.asarray(c + d * scale[:, None], dtype=np.float64)
+
+
+def radial_distort(px: F64, centre: tuple[float, float], radius_px: float, kappa: float) -> F64:
+    """Inverse of `radial_undistort`: ideal pixels (N, 2) -> pixels through the lens."""
+    c = np.asarray(centre, dtype=np.float64)
+    d = np.asarray(px, dtype=np.float64) - c
+    rho2 = np.einsum("ij,ij->i", d, d) / (radius_px * radius_px)
+    return np.asarray(c + d * (1.0 + kappa * rho2)[:, None], dtype=np.float64)
+
+
+def kappa_to_k1(kappa: float, focal_px: float, radius_px: float) -> float:
+    """OpenCV's k1 of the pixel-radius coefficient κ for a focal length and half diagonal."""
+    return float(kappa * focal_px * focal_px / (radius_px * radius_px))
+
+
 @dataclass(frozen=True)
 class _Problem:
-    """What the residual function needs; x = [h, pitch rad, roll rad, (f), (heights)]."""
+    """What the residual function needs; x = [h, pitch rad, roll rad, (f), (κ), (heights)].
+
+    head, foot: (N, 2) pixels (raw, or undistorted by a given lens). row_height (N,): the
+    known heights, NaN where the row's track height is a parameter (track_index ≥ 0).
+    s_along (N,) and s_across: the standard deviation, px, of the head residual along and
+    across the person (marking noise of head and foot plus posture scatter along)."""
 
     head: F64
     foot: F64
-    known_height: F64 | None
+    row_height: F64
     track_index: I64
     n_tracks: int
     prior_mean_m: F64
     prior_sigma_m: F64
+    K_fixed: F64 | None
     cx: float
     cy: float
-    focal_px: float | None
-    sigma_obs: float
+    fit_kappa: bool
+    radius_px: float
+    width: int
+    s_along: F64
+    s_across: float
     weight: F64
+    line_points: tuple[F64, ...] = ()
+    line_sigma_px: float = 1.0
 
     @property
     def n_camera(self) -> int:
-        return 3 if self.focal_px is not None else 4
+        return 3 + (self.K_fixed is None) + self.fit_kappa
 
-    def unpack(self, x: F64) -> tuple[float, float, float, float, F64]:
+    @property
+    def free(self) -> Mask:
+        return np.asarray(self.track_index >= 0, dtype=np.bool_)
+
+    def unpack(self, x: F64) -> tuple[float, float, float, F64, float, F64]:
         h, pitch, roll = float(x[0]), float(x[1]), float(x[2])
-        f = self.focal_px if self.focal_px is not None else float(x[3])
-        if self.known_height is not None:
-            heights = self.known_height
+        i = 3
+        if self.K_fixed is None:
+            K = self.K(float(x[i]))
+            i += 1
         else:
-            heights = x[self.n_camera:][self.track_index]
-        return h, pitch, roll, f, heights
+            K = self.K_fixed
+        kappa = float(x[i]) if self.fit_kappa else 0.0
+        heights = self.row_height.copy()
+        free = self.free
+        if self.n_tracks:
+            heights[free] = x[self.n_camera:][self.track_index[free]]
+        return h, pitch, roll, K, kappa, heights
 
     def K(self, f: float) -> F64:  # noqa: N802
         return np.array([[f, 0.0, self.cx], [0.0, f, self.cy], [0.0, 0.0, 1.0]])
 
-    def residuals(self, x: F64) -> F64:
-        h, pitch, roll, f, heights = self.unpack(x)
+    def undistort(self, px: F64, kappa: float) -> F64:
+        return radial_undistort(px, (self.cx, self.cy), self.radius_px, kappa) if kappa else px
+
+    def head_error(self, x: F64) -> tuple[F64, F64]:
+        """(along, across) (N,) pixels: predicted minus observed head, along the person
+        (foot to head, positive when predicted taller) and across."""
+        h, pitch, roll, K, kappa, heights = self.unpack(x)
         pose = GroundPose.from_mount(h, math.degrees(pitch), math.degrees(roll))
-        predicted = predict_head_px(self.foot, heights, self.K(f), pose)
-        r = ((predicted - self.head) / self.sigma_obs * self.weight[:, None]).ravel()
-        if self.known_height is None:
-            prior = (x[self.n_camera:] - self.prior_mean_m) / self.prior_sigma_m
-            r = np.concatenate([r, prior])
-        return np.asarray(r, dtype=np.float64)
+        foot_u = self.undistort(self.foot, kappa)
+        predicted = predict_head_px(foot_u, heights, K, pose)
+        if kappa:
+            predicted = radial_distort(predicted, (self.cx, self.cy), self.radius_px, kappa)
+        d = predicted - self.head
+        axis = self.head - self.foot
+        axis = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-9)
+        along = -(d[:, 0] * axis[:, 0] + d[:, 1] * axis[:, 1])
+        across = d[:, 0] * axis[:, 1] - d[:, 1] * axis[:, 0]
+        return along, across
+
+    def residuals(self, x: F64) -> F64:
+        along, across = self.head_error(x)
+        r = np.column_stack([along / self.s_along, across / self.s_across]) * self.weight[:, None]
+        parts = [r.ravel()]
+        if self.n_tracks:
+            parts.append((x[self.n_camera:] - self.prior_mean_m) / self.prior_sigma_m)
+        i = 3
+        if self.K_fixed is None:
+            hfov = 2.0 * math.atan(0.5 * self.width / float(x[i]))
+            parts.append(np.array([(math.log(math.degrees(hfov)) - HFOV_PRIOR_LOG_MEAN)
+                                   / HFOV_PRIOR_LOG_SIGMA]))
+            i += 1
+        if self.fit_kappa:
+            kappa = float(x[i])
+            parts.append(np.array([kappa / KAPPA_PRIOR_SIGMA]))
+            if self.line_points:
+                parts.append(_line_residuals(self, kappa))
+        return np.asarray(np.concatenate(parts), dtype=np.float64)
 
     def sparsity(self) -> lil_matrix:
-        """Which parameters each residual depends on (camera: all; heights: their rows).
-        Only used with per-track heights (known heights have no such columns)."""
+        """Which parameters each residual depends on (camera: all; heights: their rows)."""
         n = len(self.head)
-        rows = 2 * n + (self.n_tracks if self.known_height is None else 0)
-        cols = self.n_camera + (self.n_tracks if self.known_height is None else 0)
-        s = lil_matrix((rows, cols), dtype=int)
-        s[: 2 * n, : self.n_camera] = 1
+        n_cam = self.n_camera
+        n_extra = (self.K_fixed is None) + self.fit_kappa
+        n_lines = sum(len(p) for p in self.line_points) if self.fit_kappa else 0
+        rows = 2 * n + self.n_tracks + n_extra + n_lines
+        s = lil_matrix((rows, n_cam + self.n_tracks), dtype=int)
+        s[: 2 * n, :n_cam] = 1
         for i, t in enumerate(self.track_index.tolist()):
-            s[2 * i, self.n_camera + t] = 1
-            s[2 * i + 1, self.n_camera + t] = 1
+            if t >= 0:
+                s[2 * i, n_cam + t] = 1
+                s[2 * i + 1, n_cam + t] = 1
         for t in range(self.n_tracks):
-            s[2 * n + t, self.n_camera + t] = 1
+            s[2 * n + t, n_cam + t] = 1
+        s[2 * n + self.n_tracks:, 3:n_cam] = 1
         return s
+
+
+def _line_residuals(problem: _Problem, kappa: float) -> F64:
+    """Distances, over ``line_sigma_px``, of each straight edge's points from the best
+    line through them once undistorted with κ."""
+    out = []
+    for pts in problem.line_points:
+        u = radial_undistort(pts, (problem.cx, problem.cy), problem.radius_px, kappa)
+        centred = u - u.mean(axis=0)
+        normal = np.linalg.svd(centred, full_matrices=False)[2][-1]
+        out.append(centred @ normal / problem.line_sigma_px)
+    return np.concatenate(out) if out else np.zeros(0)
 
 
 def fit_walk(
@@ -280,17 +421,34 @@ def fit_walk(
     prior: HeightPrior | Sequence[HeightPrior] = PRIORS["person"],
     focal_px: float | None = None,
     principal_px: tuple[float, float] | None = None,
+    K: npt.ArrayLike | None = None,
+    distortion: tuple[DistortionModel, Sequence[float]] | None = None,
+    fit_k1: bool | None = None,
+    lines: Sequence[npt.ArrayLike] = (),
     sigma_px: float = 1.0,
     weight: npt.ArrayLike | None = None,
+    split_check: bool = True,
 ) -> WalkFit:
-    """Fit a camera mount (and focal length) to N head/foot pixel pairs.
+    """Fit a camera mount (and focal length and radial k1) to N head/foot pixel pairs.
 
-    head_px, foot_px: (N, 2) undistorted pixels. image_size: (w, h) px.
-    height_m: one height for every row or (N,) per row, metres; None: ``prior`` (one, or
-        one per row) with one unknown height per ``track`` (N,) label (every row its own
-        when None); a track takes the prior of its first row.
-    focal_px: known focal length (None: fitted); principal_px: (cx, cy), default the centre.
-    sigma_px: the expected noise of one head or foot coordinate; weight: (N,) ≥ 0 per row.
+    head_px, foot_px: (N, 2) pixels of the image as recorded (through ``distortion`` when
+        given; undistorted when the caller removed the lens already).
+    image_size: (w, h) px; every mark must lie inside it.
+    height_m: one height for every row or (N,) per row, metres, NaN for rows of unknown
+        height; None: all unknown. Rows of unknown height get one unknown height per
+        ``track`` (N,) label (every row its own when None), tied to ``prior`` (one, or one per
+        row; a track takes its first row's), loosely when any height is known (the known
+        walker sets the scale, every other person still shapes the geometry).
+    K: the full (3, 3) intrinsic matrix (any fx, fy, skew, principal point) with its
+        ``distortion`` (model, coefficients), used as given. Else ``focal_px`` (square
+        pixels, ``principal_px`` or the centre) or, without it, a fitted focal length under
+        a weak prior on the field of view (`HFOV_PRIOR_DEG` as ±2σ).
+    fit_k1: fit one radial coefficient with the pose (weak prior, monotonic to the corner).
+        Default: when neither K nor focal_px is given. lines: (M_i, 2) pixel chains of edges
+        straight in the scene (`app.calibration.lines`) that also constrain k1.
+    sigma_px: the marking noise of one head or foot coordinate for fewer than
+        ``MIN_ROWS_FOR_NOISE`` rows (more rows fit their own); weight: (N,) ≥ 0 per row.
+    split_check: add a model-error floor from fits to two halves of the rows.
     Raises CalibrationError with what to do when the data cannot determine the camera.
     """
     head = np.asarray(head_px, dtype=np.float64).reshape(-1, 2)
@@ -303,108 +461,254 @@ def fit_walk(
     weights = np.ones(n_all) if weight is None else np.asarray(weight, float).reshape(-1)
     if weights.shape != (n_all,):
         raise ValueError(f"weight must have one value per row ({n_all}), got {weights.shape}")
+    check_marks_in_image(head, foot, image_size)
+    K_given = None if K is None else np.asarray(K, dtype=np.float64).reshape(3, 3)
+    if K_given is None and focal_px is not None:
+        cx0, cy0 = (principal_px if principal_px is not None
+                    else (0.5 * (w - 1), 0.5 * (h_img - 1)))
+        K_given = np.array([[focal_px, 0.0, cx0], [0.0, focal_px, cy0], [0.0, 0.0, 1.0]])
+    fit_kappa = (K_given is None) if fit_k1 is None else bool(fit_k1)
+    if distortion is not None and distortion[0] != "none":
+        if K_given is None:
+            raise ValueError("distortion needs the K it was calibrated with")
+        fit_kappa = False
+        coefficients = np.asarray(distortion[1], dtype=np.float64)
+        head = undistort_points(head, K_given, distortion[0], coefficients)
+        foot = undistort_points(foot, K_given, distortion[0], coefficients)
     usable = (np.isfinite(head).all(axis=1) & np.isfinite(foot).all(axis=1)
               & (foot[:, 1] - head[:, 1] > 2.0) & (weights > 0))
-    if known is not None:
-        usable &= np.isfinite(known) & (known > 0)
+    usable &= ~np.isfinite(known) | (known > 0)
     if int(usable.sum()) < MIN_OBSERVATIONS:
         raise CalibrationError(
             f"only {int(usable.sum())} usable head/foot pairs of {n_all} (head above foot, "
             f"finite); need at least {MIN_OBSERVATIONS}. Record the walker at more places"
         )
     _check_spread(foot[usable], h_img)
-    cx, cy = principal_px if principal_px is not None else (0.5 * (w - 1), 0.5 * (h_img - 1))
+    if K_given is not None:
+        cx, cy = float(K_given[0, 2]), float(K_given[1, 2])
+    else:
+        cx, cy = (principal_px if principal_px is not None
+                  else (0.5 * (w - 1), 0.5 * (h_img - 1)))
     labels = (np.arange(n_all) if track is None else np.asarray(track).reshape(-1))
     if labels.shape != (n_all,):
         raise ValueError(f"track must have one label per row ({n_all}), got {labels.shape}")
-    _, first, track_index = np.unique(labels[usable], return_index=True, return_inverse=True)
     priors = [prior] * n_all if isinstance(prior, HeightPrior) else list(prior)
     if len(priors) != n_all:
         raise ValueError(f"prior must be one HeightPrior or one per row ({n_all})")
-    track_priors = [priors[i] for i in np.flatnonzero(usable)[first]]
+    rows = np.flatnonzero(usable)
+    row_known = known[rows]
+    free_rows = ~np.isfinite(row_known)
+    track_index = np.full(len(rows), -1, dtype=np.int64)
+    n_tracks = 0
+    prior_mean = np.zeros(0)
+    prior_sigma = np.zeros(0)
+    if free_rows.any():
+        _, first, inverse = np.unique(labels[rows][free_rows], return_index=True,
+                                      return_inverse=True)
+        track_index[free_rows] = inverse
+        n_tracks = len(first)
+        track_priors = [priors[i] for i in rows[free_rows][first]]
+        prior_mean = np.array([p.mean_m for p in track_priors])
+        prior_sigma = np.array([p.sigma_m for p in track_priors])
+        if (~free_rows).any():
+            prior_sigma = np.maximum(prior_sigma * FREE_PRIOR_WIDENING, 0.3)
     problem = _Problem(
-        head=head[usable], foot=foot[usable],
-        known_height=None if known is None else known[usable],
-        track_index=track_index.astype(np.int64), n_tracks=len(first),
-        prior_mean_m=np.array([p.mean_m for p in track_priors]),
-        prior_sigma_m=np.array([p.sigma_m for p in track_priors]), cx=cx, cy=cy,
-        focal_px=focal_px, sigma_obs=math.sqrt(2.0) * sigma_px,
-        weight=weights[usable],
+        head=head[rows], foot=foot[rows], row_height=row_known, track_index=track_index,
+        n_tracks=n_tracks, prior_mean_m=prior_mean, prior_sigma_m=prior_sigma,
+        K_fixed=K_given, cx=cx, cy=cy, fit_kappa=fit_kappa,
+        radius_px=0.5 * math.hypot(w, h_img), width=w,
+        s_along=np.zeros(len(rows)), s_across=1.0, weight=weights[rows],
+        line_points=tuple(np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in lines),
     )
+    problem = _with_noise(problem, sigma_px, POSTURE_SIGMA_M)
     lower, upper = _bounds(problem, w)
     robust = _robust_fit(problem, image_size, lower, upper)
 
-    raw = problem.residuals(robust.x)[: 2 * len(problem.head)].reshape(-1, 2)
-    raw = raw * problem.sigma_obs / np.maximum(problem.weight, 1e-12)[:, None]
-    norm_px = np.linalg.norm(raw, axis=1)
-    robust_sigma = max(1.4826 * float(np.median(np.abs(raw))), 0.5 * sigma_px)
-    inlier = norm_px <= OUTLIER_SIGMAS * robust_sigma
-    if int(inlier.sum()) < MIN_OBSERVATIONS:
-        raise CalibrationError(
-            f"only {int(inlier.sum())} of {len(inlier)} observations agree with one camera "
-            f"(the rest are over {OUTLIER_SIGMAS:.1f}σ off); check that the rows are head "
-            "and foot of the same upright person, in raw image pixels"
-        )
-    final, cov_full = _refine(problem, robust.x, inlier, lower, upper)
+    n = len(rows)
+    inlier = np.ones(n, dtype=bool)
+    if n >= MIN_ROWS_FOR_OUTLIERS:
+        r = problem.residuals(robust.x)[: 2 * n].reshape(-1, 2)
+        norm = np.linalg.norm(r, axis=1)
+        robust_sigma = max(1.4826 * float(np.median(np.abs(r))), 0.5)
+        inlier = norm <= OUTLIER_SIGMAS * robust_sigma
+        if int(inlier.sum()) < MIN_OBSERVATIONS:
+            raise CalibrationError(
+                f"only {int(inlier.sum())} of {n} observations agree with one camera "
+                f"(the rest are over {OUTLIER_SIGMAS:.1f}σ off); check that the rows are "
+                "head and foot of the same upright person, in raw image pixels")
+    marking, posture = sigma_px, POSTURE_SIGMA_M
+    x = robust.x
+    if int(inlier.sum()) >= MIN_ROWS_FOR_NOISE:
+        marking, posture = _fitted_noise(problem, x, inlier, sigma_px)
+        problem = _with_noise(problem, marking, posture)
+    final, cov_full, scale = _refine(problem, x, inlier, lower, upper)
     _check_bounds(final, lower, upper, problem)
 
-    h_cam, pitch, roll, f, all_heights = problem.unpack(final)
+    h_cam, pitch, roll, K_fit, kappa, all_heights = problem.unpack(final)
     pose = GroundPose.from_mount(h_cam, math.degrees(pitch), math.degrees(roll))
-    K = problem.K(f)
-    predicted = predict_head_px(problem.foot, all_heights, K, pose)
-    residual = np.linalg.norm(predicted - problem.head, axis=1)
+    along, across = problem.head_error(final)
+    residual = np.hypot(along, across)
     rms = float(np.sqrt(np.mean(residual[inlier] ** 2)))
     n_cam = problem.n_camera
-    to_units = np.array([1.0, math.degrees(1.0), math.degrees(1.0), 1.0][:n_cam])
-    cov = cov_full[:n_cam, :n_cam] * np.outer(to_units, to_units)
+    n_pose = 3 + (problem.K_fixed is None)
+    to_units = np.array([1.0, math.degrees(1.0), math.degrees(1.0), 1.0][:n_pose])
+    cov = cov_full[:n_pose, :n_pose] * np.outer(to_units, to_units)
     cov = 0.5 * (cov + cov.T)
-    names = ("height_m", "pitch_deg", "roll_deg", "focal_px")[:n_cam]
+    names = ("height_m", "pitch_deg", "roll_deg", "focal_px")[:n_pose]
+    f = float(K_fit[0, 0])
+    k1 = kappa_to_k1(kappa, f, problem.radius_px) if fit_kappa else None
+    k1_sigma = None
+    if fit_kappa:
+        k1_sigma = abs(kappa_to_k1(math.sqrt(max(cov_full[n_cam - 1, n_cam - 1], 0.0)), f,
+                                   problem.radius_px))
 
     from app.geometry.henet import estimate_heights_from_points
 
+    foot_u = problem.undistort(problem.foot, kappa)
+    head_u = problem.undistort(problem.head, kappa)
     measured = estimate_heights_from_points(
-        problem.foot, problem.head, mount_geometry(image_size, K, pose),
-        method="vertical", sigma_px=0.0,
-    )
+        foot_u, head_u, mount_geometry(image_size, K_fit, pose), method="vertical",
+        sigma_px=0.0)
     distance = measured.distance_m
     _check_depth(distance[inlier])
-    if focal_px is None:
-        rel = math.sqrt(max(cov[3, 3], 0.0)) / f
-        if rel > MAX_FOCAL_REL_SIGMA:
-            raise CalibrationError(
-                f"the focal length is not determined by these observations (f = {f:.0f} px "
-                f"± {100 * rel:.0f} %): the camera is nearly level (pitch {math.degrees(pitch):.1f}"
-                "°), so its head–foot lines are parallel for every focal length. Give "
-                "--hfov-deg, --focal-px, --focal-mm with --sensor-width-mm, or --intrinsics"
-            )
+    focal_sigma_rel = (math.sqrt(max(cov[3, 3], 0.0)) / f) if problem.K_fixed is None else 0.0
 
     def expand(values: F64, fill: float) -> F64:
-        out = np.full(n_all, fill)
+        out = np.full((n_all, *values.shape[1:]), fill)
         out[usable] = values
         return out
 
-    return WalkFit(
+    fit = WalkFit(
         height_m=h_cam, pitch_deg=math.degrees(pitch), roll_deg=math.degrees(roll),
-        focal_px=f, cx=cx, cy=cy, focal_fitted=focal_px is None, parameters=names,
+        focal_px=f, cx=float(K_fit[0, 2]), cy=float(K_fit[1, 2]),
+        focal_fitted=problem.K_fixed is None, parameters=names,
         covariance=cov, residual_px=expand(residual, math.nan),
         inlier=expand(inlier.astype(float), 0.0).astype(bool),
         object_height_m=expand(all_heights, math.nan),
         measured_height_m=expand(measured.height_m, math.nan),
         distance_m=expand(distance, math.nan), rms_px=rms,
-        # The head residual carries head and foot noise in both coordinates: |r|² ≈ 4σ².
-        sigma_px=float(np.sqrt(np.mean(residual[inlier] ** 2) / 4.0)),
+        sigma_px=float(marking), posture_sigma_m=float(posture), k1=k1, k1_sigma=k1_sigma,
+        K_matrix=K_fit.copy(), foot_undistorted_px=expand(foot_u, math.nan),
+        focal_from_prior=focal_sigma_rel > FOCAL_FROM_PRIOR_REL,
+        coverage=_coverage(foot_u[inlier], distance[inlier]),
+        noise_scale=scale,
     )
+    if split_check and int(inlier.sum()) >= 2 * MIN_ROWS_FOR_OUTLIERS:
+        fit = _with_split_floor(fit, problem, final, inlier, lower, upper, image_size)
+    return fit
 
 
-def _known_heights(height_m: npt.ArrayLike | float | None, n: int) -> F64 | None:
+def _with_noise(problem: _Problem, marking_px: float, posture_m: float) -> _Problem:
+    """The problem with the residuals whitened for this marking noise and posture scatter
+    (of a 1.70 m person; a share of the height, so the same share of the pixel height)."""
+    length = np.linalg.norm(problem.head - problem.foot, axis=1)
+    px_per_m = length / _POSTURE_OF_HEIGHT_M
+    s_along = np.sqrt(2.0 * marking_px ** 2 + (posture_m * px_per_m) ** 2)
+    return replace(problem, s_along=s_along, s_across=math.sqrt(2.0) * marking_px)
+
+
+def _fitted_noise(problem: _Problem, x: F64, inlier: Mask, given_px: float) -> tuple[float, float]:
+    """(marking px, posture scatter m) the inliers' residuals show: the marking from the
+    spread across the person (robust), the posture from what the spread along adds."""
+    along, across = problem.head_error(x)
+    a, c = along[inlier], across[inlier]
+    marking = math.sqrt(float(np.median(c * c)) / 0.455 / 2.0)
+    marking = float(np.clip(marking, MARKING_BOUNDS_PX[0], MARKING_BOUNDS_PX[1]))
+    length = np.linalg.norm(problem.head - problem.foot, axis=1)[inlier]
+    g2 = (length / _POSTURE_OF_HEIGHT_M) ** 2
+    # a² ≈ 2σ_m² + σ_p² g² on average; the median of a² / 0.455 resists the odd bad row.
+    excess = np.median(a * a / (2.0 * marking ** 2 + POSTURE_SIGMA_M ** 2 * g2)) / 0.455
+    posture2 = ((excess * (2.0 * marking ** 2 + POSTURE_SIGMA_M ** 2 * g2) - 2.0 * marking ** 2)
+                / g2)
+    posture = math.sqrt(max(float(np.median(posture2)), 0.0))
+    return marking, float(np.clip(posture, POSTURE_BOUNDS_M[0], POSTURE_BOUNDS_M[1]))
+
+
+def _coverage(foot_u: F64, distance: F64) -> dict[str, list[float]]:
+    """The image region (2nd–98th percentile box of the feet, undistorted px) and the
+    depth range, m, the calibration's observations cover."""
+    ok = np.isfinite(distance) & np.isfinite(foot_u).all(axis=1)
+    u = np.percentile(foot_u[ok, 0], [2, 98])
+    v = np.percentile(foot_u[ok, 1], [2, 98])
+    d = np.percentile(distance[ok], [2, 98])
+    return {"foot_u_px": [round(float(u[0]), 1), round(float(u[1]), 1)],
+            "foot_v_px": [round(float(v[0]), 1), round(float(v[1]), 1)],
+            "depth_m": [round(float(d[0]), 3), round(float(d[1]), 3)]}
+
+
+def _with_split_floor(fit: WalkFit, problem: _Problem, x: F64, inlier: Mask, lower: F64,
+                      upper: F64, image_size: tuple[int, int]) -> WalkFit:
+    """The fit with ``model_sigma_rel``: how much two fits, each to one half of the rows
+    (alternate rows of every track), disagree on a person's height beyond what their own
+    σ explains. A model error (a lens or a ground the model lacks, a posture bias)
+    shows as disagreement; noise alone does not."""
+    idx = np.flatnonzero(inlier)
+    halves = [idx[0::2], idx[1::2]]
+    inl = fit.inlier & np.isfinite(fit.distance_m)
+    order = np.argsort(fit.distance_m[inl])
+    feet = fit.foot_undistorted_px[inl][order]
+    probe = feet[[len(feet) // 2, int(0.9 * (len(feet) - 1))]]
+    # A 1.70 m person's head on the full fit, measured by each half's camera.
+    head_full = predict_head_px(probe, np.full(2, 1.70), fit.K, fit.pose)
+    measured = []
+    for half in halves:
+        mask = np.zeros(len(inlier), dtype=bool)
+        mask[half] = True
+        try:
+            xh, _, _ = _refine(problem, x, mask, lower, upper)
+        except (ValueError, np.linalg.LinAlgError):
+            return fit
+        h, pitch, roll, K, _, _ = problem.unpack(xh)
+        pose = GroundPose.from_mount(h, math.degrees(pitch), math.degrees(roll))
+        from app.geometry.henet import estimate_heights_from_points
+
+        est = estimate_heights_from_points(probe, head_full, mount_geometry(image_size, K, pose),
+                                           method="vertical", sigma_px=0.0).height_m
+        measured.append(est)
+    diff = np.abs(measured[0] - measured[1]) / 1.70
+    own = np.array([reference_sigma_m(fit, image_size, p)[1] for p in probe]) / 1.70
+    # Each half has twice the full fit's variance: their difference 4×; beyond that, model.
+    floor = np.sqrt(np.maximum((diff / 2.0) ** 2 - own ** 2, 0.0))
+    return replace(fit, model_sigma_rel=float(np.max(floor)))
+
+
+def _known_heights(height_m: npt.ArrayLike | float | None, n: int) -> F64:
+    """(n,) known heights, NaN where unknown."""
     if height_m is None:
-        return None
+        return np.full(n, np.nan)
     values = np.asarray(height_m, dtype=np.float64).reshape(-1)
     if values.size == 1:
         values = np.full(n, float(values[0]))
     if values.shape != (n,):
         raise ValueError(f"height_m must be one value or one per row ({n}), got {values.shape}")
     return values
+
+
+def check_marks_in_image(head_px: F64, foot_px: F64, image_size: tuple[int, int]) -> None:
+    """Refuse marks that cannot belong to a ``image_size`` image: outside it, or all of
+    them crowded into its top-left corner (marks of a smaller image given a larger size)."""
+    w, h = image_size
+    pts = np.concatenate([head_px, foot_px])
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if not len(pts):
+        return
+    margin_u, margin_v = 0.02 * w + 2.0, 0.02 * h + 2.0
+    out = ((pts[:, 0] < -margin_u) | (pts[:, 0] > w - 1 + margin_u)
+           | (pts[:, 1] < -margin_v) | (pts[:, 1] > h - 1 + margin_v))
+    umax, vmax = pts.max(axis=0)
+    if out.any():
+        raise CalibrationError(
+            f"{int(out.sum())} of {len(pts)} head/foot points lie outside the {w}x{h} image "
+            f"(up to u = {umax:.0f}, v = {vmax:.0f}): give the camera's real --image-size "
+            "(the size of the frames the points were marked on)")
+    fp = foot_px[np.isfinite(foot_px).all(axis=1)]
+    if len(fp) >= MIN_OBSERVATIONS and umax < CROWDED_SHARE * w and fp[:, 1].max() < (
+            CROWDED_SHARE * h):
+        raise CalibrationError(
+            f"every point lies in the top-left {100 * umax / w:.0f} % x "
+            f"{100 * fp[:, 1].max() / h:.0f} % of the {w}x{h} image, feet included: the "
+            f"points look marked on a smaller image (about {umax:.0f}x{vmax:.0f} or more). "
+            "Give the camera's real --image-size")
 
 
 def _check_spread(foot: F64, image_height: int) -> None:
@@ -440,29 +744,32 @@ def _check_depth(distance: F64) -> None:
 def _bounds(problem: _Problem, width: int) -> tuple[F64, F64]:
     lo = [HEIGHT_BOUNDS_M[0], math.radians(PITCH_BOUNDS_DEG[0]), math.radians(ROLL_BOUNDS_DEG[0])]
     hi = [HEIGHT_BOUNDS_M[1], math.radians(PITCH_BOUNDS_DEG[1]), math.radians(ROLL_BOUNDS_DEG[1])]
-    if problem.focal_px is None:
+    if problem.K_fixed is None:
         lo.append(FOCAL_BOUNDS_WIDTHS[0] * width)
         hi.append(FOCAL_BOUNDS_WIDTHS[1] * width)
-    if problem.known_height is None:
-        lo += (0.2 * problem.prior_mean_m).tolist()
-        hi += (5.0 * problem.prior_mean_m).tolist()
+    if problem.fit_kappa:
+        lo.append(KAPPA_BOUNDS[0])
+        hi.append(KAPPA_BOUNDS[1])
+    lo += (0.2 * problem.prior_mean_m).tolist()
+    hi += (5.0 * problem.prior_mean_m).tolist()
     return np.array(lo), np.array(hi)
 
 
 def _starts(problem: _Problem, image_size: tuple[int, int]) -> list[F64]:
     """Closed-form starting points: angles from the vertical vanishing point for each focal
-    length tried, and the camera height from the median height ratio."""
+    length tried (no lens distortion), and the camera height from the median height ratio."""
     w = image_size[0]
-    focals = ([problem.focal_px] if problem.focal_px is not None else
-              [0.5 * w / math.tan(math.radians(a) / 2) for a in _START_HFOV_DEG])
+    Ks = ([problem.K_fixed] if problem.K_fixed is not None else
+          [problem.K(0.5 * w / math.tan(math.radians(a) / 2)) for a in _START_HFOV_DEG])
     v = vertical_vanishing_point(problem.head, problem.foot, float(w))
-    heights = (problem.known_height if problem.known_height is not None
-               else problem.prior_mean_m[problem.track_index])
+    free = problem.free
+    heights = problem.row_height.copy()
+    if problem.n_tracks:
+        heights[free] = problem.prior_mean_m[problem.track_index[free]]
     from app.geometry.henet import estimate_heights_from_points
 
     starts: list[F64] = []
-    for f in focals:
-        K = problem.K(f)
+    for K in Ks:
         from_v = _mount_from_vanishing_point(v, K) if v is not None else None
         angles = ([from_v] if from_v is not None else []) + [(10.0, 0.0), (30.0, 0.0)]
         for pitch, roll in angles:
@@ -480,10 +787,11 @@ def _starts(problem: _Problem, image_size: tuple[int, int]) -> list[F64]:
             h0 = float(np.clip(np.median(ratio), HEIGHT_BOUNDS_M[0] * 1.01,
                                HEIGHT_BOUNDS_M[1] * 0.99))
             x = [h0, math.radians(pitch), math.radians(roll)]
-            if problem.focal_px is None:
-                x.append(f)
-            if problem.known_height is None:
-                x += problem.prior_mean_m.tolist()
+            if problem.K_fixed is None:
+                x.append(float(K[0, 0]))
+            if problem.fit_kappa:
+                x.append(0.0)
+            x += problem.prior_mean_m.tolist()
             starts.append(np.array(x))
     if not starts:
         raise CalibrationError(
@@ -519,64 +827,63 @@ def _robust_fit(
 
 def _refine(
     problem: _Problem, x0: F64, inlier: Mask, lower: F64, upper: F64
-) -> tuple[F64, F64]:
-    """Plain least squares on the inliers; returns x (of the whole problem: tracks with no
-    inlier keep their robust heights) and the covariance (P, P) of the inliers' parameters.
-
-    The covariance is (JᵀJ)⁻¹ scaled by the variance of the whitened residuals.
-    """
-    sub = _subset(problem, inlier)
-    keep_tracks = np.unique(problem.track_index[inlier])
+) -> tuple[F64, F64, float]:
+    """Soft-L1 least squares on the inliers; returns x (of the whole problem: tracks with no
+    inlier keep their heights), the covariance (P, P) of the inliers' parameters and the
+    variance of the whitened residuals it is scaled by (1 when the noise model is right)."""
+    sub, keep_tracks = _subset(problem, inlier)
     n_cam = problem.n_camera
-    if problem.known_height is None:
-        x_sub = np.concatenate([x0[:n_cam], x0[n_cam:][keep_tracks]])
-        lo = np.concatenate([lower[:n_cam], lower[n_cam:][keep_tracks]])
-        hi = np.concatenate([upper[:n_cam], upper[n_cam:][keep_tracks]])
-    else:
-        x_sub, lo, hi = x0.copy(), lower, upper
-    x_sub = np.clip(x_sub, lo, hi)
+    x_sub = np.concatenate([x0[:n_cam], x0[n_cam:][keep_tracks]])
+    lo = np.concatenate([lower[:n_cam], lower[n_cam:][keep_tracks]])
+    hi = np.concatenate([upper[:n_cam], upper[n_cam:][keep_tracks]])
+    x_sub = np.clip(x_sub, lo + 1e-12 * (hi - lo), hi - 1e-12 * (hi - lo))
     sparsity = sub.sparsity() if sub.n_tracks > _SPARSE_TRACKS else None
-    res = least_squares(sub.residuals, x_sub, bounds=(lo, hi), x_scale="jac",
-                        jac_sparsity=sparsity, max_nfev=100 * len(x_sub))
+    res = least_squares(sub.residuals, x_sub, bounds=(lo, hi), x_scale="jac", loss="soft_l1",
+                        f_scale=SOFT_L1_SCALE, jac_sparsity=sparsity, max_nfev=100 * len(x_sub))
     J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
-    dof = max(len(res.fun) - len(res.x), 1)
-    scale = float(res.fun @ res.fun) / dof
+    n_data = 2 * len(sub.head)
+    dof = max(n_data - len(res.x), 1)
+    data = res.fun[:n_data]
+    scale = float(data @ data) / dof
     # Columns scaled to unit norm before the inverse: the parameters' units differ by many
     # orders (pitch in radians, focal in px), and pinv's cut-off, relative to the largest
-    # eigenvalue, otherwise zeroes a poorly determined focal length's direction and reports
-    # it as known to 1e-7 px (on vtest.avi: f = 7219 "± 0.0" px, really undetermined).
+    # eigenvalue, otherwise zeroes a poorly determined focal length's direction.
     norms = np.linalg.norm(J, axis=0)
     norms = np.where(norms > 0, norms, 1.0)
     Js = J / norms
-    cov = np.linalg.pinv(Js.T @ Js) / np.outer(norms, norms) * scale
+    cov = np.linalg.pinv(Js.T @ Js) / np.outer(norms, norms) * max(scale, 1.0)
     x = np.asarray(res.x, dtype=np.float64)
-    if problem.known_height is None:
-        full = x0.copy()
-        full[:n_cam] = x[:n_cam]
-        full[n_cam:][keep_tracks] = x[n_cam:]
-        x_out = full
-    else:
-        x_out = x
-    return x_out, cov
+    full = x0.copy()
+    full[:n_cam] = x[:n_cam]
+    full[n_cam:][keep_tracks] = x[n_cam:]
+    return full, cov, scale
 
 
-def _subset(problem: _Problem, rows: Mask) -> _Problem:
-    tracks, index = np.unique(problem.track_index[rows], return_inverse=True)
-    return _Problem(
-        head=problem.head[rows], foot=problem.foot[rows],
-        known_height=None if problem.known_height is None else problem.known_height[rows],
-        track_index=index.astype(np.int64), n_tracks=len(tracks),
+def _subset(problem: _Problem, rows: Mask) -> tuple[_Problem, I64]:
+    """The problem on some rows, and which of its track heights they keep."""
+    t = problem.track_index[rows]
+    tracks, index = np.unique(t[t >= 0], return_inverse=True)
+    new_index = np.full(len(t), -1, dtype=np.int64)
+    new_index[t >= 0] = index
+    return replace(
+        problem, head=problem.head[rows], foot=problem.foot[rows],
+        row_height=problem.row_height[rows], track_index=new_index, n_tracks=len(tracks),
         prior_mean_m=problem.prior_mean_m[tracks], prior_sigma_m=problem.prior_sigma_m[tracks],
-        cx=problem.cx, cy=problem.cy, focal_px=problem.focal_px, sigma_obs=problem.sigma_obs,
-        weight=problem.weight[rows],
-    )
+        s_along=problem.s_along[rows], weight=problem.weight[rows],
+    ), np.asarray(tracks, dtype=np.int64)
 
 
 def _check_bounds(x: F64, lower: F64, upper: F64, problem: _Problem) -> None:
-    names = ["camera height", "pitch", "roll", "focal length"][: problem.n_camera]
+    names = ["camera height", "pitch", "roll"] + (["focal length"] if problem.K_fixed is None
+                                                 else []) + (["k1"] if problem.fit_kappa else [])
     span = upper[: problem.n_camera] - lower[: problem.n_camera]
     at = [name for i, name in enumerate(names)
           if min(x[i] - lower[i], upper[i] - x[i]) < 1e-4 * span[i]]
+    if "k1" in at:
+        raise CalibrationError(
+            "the fitted lens distortion k1 is not physical (the image would fold before its "
+            "corner): the observations do not fit one lens. Check that the rows are raw "
+            "pixels of this camera, or give --intrinsics from a chessboard")
     if at:
         raise CalibrationError(
             f"the fit ended on the bound of its {', '.join(at)}: the observations do not "
@@ -587,7 +894,8 @@ def _check_bounds(x: F64, lower: F64, upper: F64, problem: _Problem) -> None:
 
 def reference_sigma_m(fit: WalkFit, image_size: tuple[int, int], foot_px: F64,
                       height_m: float = 1.70) -> tuple[float, float]:
-    """(distance m, calibration σ m) of a ``height_m`` person standing on ``foot_px`` (2,)."""
+    """(distance m, calibration σ m) of a ``height_m`` person standing on the undistorted
+    ``foot_px`` (2,): the fit's covariance and its model-error floor."""
     foot = np.asarray(foot_px, dtype=np.float64).reshape(1, 2)
     head = predict_head_px(foot, np.array([height_m]), fit.K, fit.pose)
     sigma = calibration_height_sigma(foot, head, image_size, fit.K,
@@ -597,7 +905,8 @@ def reference_sigma_m(fit: WalkFit, image_size: tuple[int, int], foot_px: F64,
     distance = estimate_heights_from_points(
         foot, head, mount_geometry(image_size, fit.K, fit.pose), method="vertical",
         sigma_px=0.0).distance_m
-    return float(distance[0]), float(sigma[0])
+    total = math.hypot(float(sigma[0]), fit.model_sigma_rel * height_m)
+    return float(distance[0]), total
 
 
 #: Horizontal fields of view, degrees, of the lenses fixed cameras carry (telephoto
@@ -611,19 +920,23 @@ def fitted_hfov_deg(fit: WalkFit, image_size: tuple[int, int]) -> float:
     return float(np.degrees(2.0 * np.arctan(0.5 * image_size[0] / fit.focal_px)))
 
 
-def verdict(fit: WalkFit, image_size: tuple[int, int], foot_px: F64) -> tuple[str, str]:
+def verdict(fit: WalkFit, image_size: tuple[int, int], foot_px: F64 | None = None
+            ) -> tuple[str, str]:
     """(word, sentence): how well the fit is determined, from the calibration σ of a 1.70 m
-    person at the median and the 90th-percentile distance of the inlier feet (N, 2):
-    ``well determined`` (≤ 1 % far away), ``usable`` (≤ 3 %) or ``weak``; ``doubtful`` when
-    the focal length was fitted to a field of view outside ``LENS_HFOV_DEG``.
+    person at the median and the 90th-percentile distance of the inlier feet (undistorted,
+    N × 2; default the fit's own): ``well determined`` (≤ 1 % far away), ``usable``
+    (≤ 3 %) or ``weak``; ``doubtful`` when the focal length was fitted to a field of view
+    outside ``LENS_HFOV_DEG``. The sentence names the rows and depths the walk covered
+    (people measured outside them are extrapolated) and a focal length that comes from the
+    lens prior rather than the walk (a nearly level camera: heights barely depend on it).
 
-    Why the last: on a real surveillance clip (OpenCV's vtest.avi, whose ground is a grass
-    bank below a road, not one plane) the fit chose a 6° lens with people 130-190 m away at
-    1.8 px RMS, and the σ alone called it well determined. Precision is not accuracy: the
-    heights it was fitted to come out right, the distances do not."""
+    Why ``doubtful``: on a real surveillance clip (OpenCV's vtest.avi, whose ground is a
+    grass bank below a road, not one plane) the fit chose a 6° lens with people 130-190 m
+    away at 1.8 px RMS, and the σ alone called it well determined."""
+    feet_all = fit.foot_undistorted_px if foot_px is None else foot_px
     inl = fit.inlier & np.isfinite(fit.distance_m)
     order = np.argsort(fit.distance_m[inl])
-    feet = foot_px[inl][order]
+    feet = feet_all[inl][order]
     near, sig_near = reference_sigma_m(fit, image_size, feet[len(feet) // 2])
     far, sig_far = reference_sigma_m(fit, image_size, feet[int(0.9 * (len(feet) - 1))])
     rel = sig_far / 1.70
@@ -631,32 +944,49 @@ def verdict(fit: WalkFit, image_size: tuple[int, int], foot_px: F64) -> tuple[st
     advice = ("" if word == "well determined" else
               "; walk more of the scene, near and far and across, for a better one")
     hfov = fitted_hfov_deg(fit, image_size)
-    if fit.focal_fitted and not LENS_HFOV_DEG[0] <= hfov <= LENS_HFOV_DEG[1]:
+    if fit.focal_fitted and not fit.focal_from_prior and not (
+            LENS_HFOV_DEG[0] <= hfov <= LENS_HFOV_DEG[1]):
         word = "doubtful"
         advice = (f"; but the fitted focal length is a {hfov:.0f}° lens (fixed cameras carry "
                   f"{LENS_HFOV_DEG[0]:.0f}-{LENS_HFOV_DEG[1]:.0f}°): give the lens with "
                   "--hfov-deg, --focal-mm or --intrinsics, or check that the ground is one "
                   "plane")
+    c = fit.coverage
+    covered = (f"; covered feet in rows {c['foot_v_px'][0]:.0f}-{c['foot_v_px'][1]:.0f}, "
+               f"columns {c['foot_u_px'][0]:.0f}-{c['foot_u_px'][1]:.0f}, at "
+               f"{c['depth_m'][0]:.1f}-{c['depth_m'][1]:.1f} m (people elsewhere are "
+               "extrapolated)") if c else ""
+    lens = ("; the focal length is the lens prior's (a nearly level camera: heights barely "
+            "depend on it, distances do)") if fit.focal_fitted and fit.focal_from_prior else ""
     return word, (f"{word}: a 1.70 m person reads ± {100 * sig_near:.1f} cm from the "
                   f"calibration at {near:.1f} m and ± {100 * sig_far:.1f} cm at {far:.1f} m"
-                  f"{advice}")
+                  f"{advice}{lens}{covered}")
 
 
-def format_walk_report(fit: WalkFit, image_size: tuple[int, int], foot_px: F64) -> str:
-    """Parameters ± 1σ, RMS residual, inliers and a one-line verdict, for the CLI.
+def format_walk_report(fit: WalkFit, image_size: tuple[int, int],
+                       foot_px: F64 | None = None) -> str:
+    """Parameters ± 1σ, RMS residual, noise, inliers and a one-line verdict, for the CLI.
 
-    foot_px: (N, 2) the undistorted feet given to the fit (for the verdict's distances).
+    foot_px: (N, 2) undistorted feet for the verdict's distances (default the fit's own).
     """
     s = fit.sigma
     lines = [
         f"camera height {fit.height_m:.3f} ± {s['height_m']:.3f} m",
         f"pitch         {fit.pitch_deg:.2f} ± {s['pitch_deg']:.2f}° (down)",
         f"roll          {fit.roll_deg:.2f} ± {s['roll_deg']:.2f}°",
-        (f"focal length  {fit.focal_px:.1f} ± {s['focal_px']:.1f} px (fitted)" if fit.focal_fitted
-         else f"focal length  {fit.focal_px:.1f} px (given)"),
-        f"RMS residual  {fit.rms_px:.2f} px on the head over inliers "
-        f"(noise ≈ {fit.sigma_px:.2f} px per coordinate)",
+        (f"focal length  {fit.focal_px:.1f} ± {s['focal_px']:.1f} px (fitted"
+         f"{', mostly from the lens prior' if fit.focal_from_prior else ''})"
+         if fit.focal_fitted else f"focal length  {fit.focal_px:.1f} px (given)"),
+    ]
+    if fit.k1 is not None:
+        lines.append(f"lens k1       {fit.k1:+.3f} ± {fit.k1_sigma or 0.0:.3f} (fitted)")
+    lines += [
+        f"RMS residual  {fit.rms_px:.2f} px on the head over inliers (marking noise ≈ "
+        f"{fit.sigma_px:.2f} px per coordinate, posture ≈ {100 * fit.posture_sigma_m:.1f} cm)",
         f"inliers       {int(fit.inlier.sum())}/{len(fit.inlier)}",
     ]
+    if fit.model_sigma_rel > 0:
+        lines.append(f"model floor   ± {100 * fit.model_sigma_rel:.1f} % of a height (two "
+                     "halves of the walk disagree by more than their noise)")
     lines.append(f"verdict       {verdict(fit, image_size, foot_px)[1]}")
     return "\n".join(lines)

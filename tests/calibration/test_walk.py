@@ -109,16 +109,6 @@ def test_feet_along_one_line_are_refused_for_roll() -> None:
         fit_walk(head, foot, SIZE, height_m=1.7, focal_px=cam.focal_px)
 
 
-def test_level_camera_without_intrinsics_asks_for_a_field_of_view() -> None:
-    rng = np.random.default_rng(3)
-    cam = camera(h=3.0, pitch=0.0, roll=0.0)
-    walk = visible_walk(rng, cam, 30, 1.7, noise_px=1.0)
-    with pytest.raises(CalibrationError, match="--hfov-deg"):
-        fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.7)
-    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.7, focal_px=cam.focal_px)
-    assert fit.height_m == pytest.approx(3.0, rel=0.02)
-
-
 def test_a_fit_on_its_bounds_is_refused() -> None:
     # Heights of 3 cm claimed for people 1.8 m tall: the camera would be 7 cm up.
     rng = np.random.default_rng(1)
@@ -151,17 +141,140 @@ def test_a_fitted_lens_no_fixed_camera_carries_is_called_doubtful() -> None:
     assert verdict(fit, SIZE, walk.foot_px)[0] != "doubtful"
 
 
-def test_an_undetermined_focal_length_is_refused_not_reported_exact() -> None:
-    # A 9000 px lens on a nearly level camera (pitch 3°): the focal length trades with the
-    # distance. Its variance once came out of pinv as ~0 (a 1e-7 px σ: pinv's cut-off,
-    # relative to the largest eigenvalue, dropped the focal direction because the
-    # parameters' units differ by orders); scaled columns give it its real size, and the
-    # fit is refused asking for the lens, as for a level camera.
-    rng = np.random.default_rng(11)
-    tele = camera(h=3.0, pitch=3.0, roll=0.5, f=9000.0)  # people 27-93 m away
-    walk = visible_walk(rng, tele, 30, 1.70, noise_px=1.0, max_distance_m=150.0)
-    with pytest.raises(CalibrationError, match="focal length is not determined"):
-        fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0)
-    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0,
-                   focal_px=9000.0)
-    assert fit.height_m == pytest.approx(3.0, rel=0.05)
+def others_error(fit_cam: Camera | object, cam: Camera, rng: np.random.Generator,
+                 heights: tuple[float, ...] = (1.55, 1.68, 1.80, 1.92)) -> float:
+    """Largest relative error of other people's mean heights measured with a fit."""
+    from app.calibration.walk import WalkFit
+
+    assert isinstance(fit_cam, WalkFit)
+    worst = 0.0
+    for true_h in heights:
+        walk = visible_walk(rng, cam, 15, true_h, noise_px=1.0)
+        foot = fit_undistort(fit_cam, walk.foot_px)
+        head = fit_undistort(fit_cam, walk.head_px)
+        est = estimate_heights_from_points(foot, head,
+                                           mount_geometry(SIZE, fit_cam.K, fit_cam.pose),
+                                           method="vertical", sigma_px=0.0)
+        worst = max(worst, abs(float(np.mean(est.height_m)) / true_h - 1.0))
+    return worst
+
+
+def fit_undistort(fit: object, px: np.ndarray) -> np.ndarray:
+    from app.calibration.walk import WalkFit, radial_undistort
+
+    assert isinstance(fit, WalkFit)
+    if fit.k1 is None or fit.k1 == 0:
+        return px
+    radius = 0.5 * float(np.hypot(*SIZE))
+    kappa = fit.k1 * (radius / fit.focal_px) ** 2
+    return radial_undistort(px, (fit.cx, fit.cy), radius, kappa)
+
+
+@pytest.mark.parametrize(("pitch", "f"), [(0.0, 1100.0), (3.0, 9000.0), (18.0, 2600.0)])
+def test_nearly_level_camera_is_calibrated_with_the_lens_prior(pitch: float, f: float) -> None:
+    # Level or telephoto cameras: every focal length explains the parallel head-foot lines,
+    # but the heights of other people barely depend on it; the lens prior sets f and its σ.
+    rng = np.random.default_rng(3)
+    cam = camera(h=3.0, pitch=pitch, roll=0.5, f=f)
+    walk = visible_walk(rng, cam, 30, 1.70, noise_px=1.0, max_distance_m=150.0)
+    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0)
+    assert fit.focal_fitted and np.isfinite(fit.sigma["focal_px"])
+    assert others_error(fit, cam, rng) < 0.01
+    from app.calibration.walk import fitted_hfov_deg, verdict
+
+    word, sentence = verdict(fit, SIZE)
+    assert word != "doubtful" or fitted_hfov_deg(fit, SIZE) < 15  # a 12° telephoto is doubted
+    if pitch < 2:
+        assert fit.focal_from_prior and "lens prior" in sentence
+
+
+def test_a_short_walk_with_one_rough_mark_is_not_refused() -> None:
+    # Five rows, one marked 6 px off: too few to tell an outlier from the noise.
+    rng = np.random.default_rng(4)
+    cam = camera(h=3.5, pitch=20.0, roll=0.0)
+    walk = visible_walk(rng, cam, 5, 1.75, noise_px=0.3)
+    walk.head_px[2, 1] -= 6.0
+    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.75, focal_px=cam.focal_px)
+    assert fit.inlier.all()
+    assert fit.height_m == pytest.approx(3.5, rel=0.05)
+
+
+def test_chessboard_intrinsics_with_unequal_focal_lengths_are_used_as_given() -> None:
+    # The paper's camera: fx != fy, principal point off-centre, plumb-bob distortion.
+    from app.geometry.camera import distort_points
+
+    K = np.array([[1184.145, 0.0, 951.2], [0.0, 1184.044, 555.7], [0.0, 0.0, 1.0]])
+    coefficients = np.array([-0.21, 0.05, 0.0005, -0.0003, 0.0])
+    pose = GroundPose.from_mount(4.2, 22.0, 1.0)
+    cam = Camera(SIZE, K, pose, 4.2, 22.0, 1.0)
+    rng = np.random.default_rng(8)
+    walk = visible_walk(rng, cam, 30, 1.78, noise_px=0.0)
+    head = distort_points(walk.head_px, K, "plumb_bob", coefficients) + rng.normal(0, 1, (30, 2))
+    foot = distort_points(walk.foot_px, K, "plumb_bob", coefficients) + rng.normal(0, 1, (30, 2))
+    fit = fit_walk(head, foot, SIZE, height_m=1.78, K=K,
+                   distortion=("plumb_bob", coefficients.tolist()))
+    assert not fit.focal_fitted and fit.k1 is None
+    np.testing.assert_allclose(fit.K, K)
+    assert fit.height_m == pytest.approx(4.2, rel=0.02)
+    assert abs(fit.pitch_deg - 22.0) < 0.5
+
+
+@pytest.mark.parametrize("kappa", [-0.12, -0.06])
+def test_barrel_distortion_is_fitted_with_the_pose(kappa: float) -> None:
+    rng = np.random.default_rng(21)
+    cam = Camera(SIZE, centred_k(1000.0, SIZE), GroundPose.from_mount(5.0, 24.0, 1.0), 5.0,
+                 24.0, 1.0, kappa=kappa)
+    walk = visible_walk(rng, cam, 60, 1.74, noise_px=1.0)
+    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.74, focal_px=1000.0,
+                   fit_k1=True)
+    assert fit.k1 is not None and fit.k1_sigma is not None
+    assert abs(fit.k1 - cam.k1) < max(3 * fit.k1_sigma, 0.03)
+    plain = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.74, focal_px=1000.0,
+                     fit_k1=False)
+    assert others_error(fit, cam, np.random.default_rng(2)) < 0.01
+    assert others_error(fit, cam, np.random.default_rng(2)) < others_error(
+        plain, cam, np.random.default_rng(2))
+
+
+def test_every_track_shapes_the_geometry_and_the_walker_sets_the_scale() -> None:
+    rng = np.random.default_rng(12)
+    cam = camera(h=4.0, pitch=15.0, roll=1.0)
+    walker = visible_walk(rng, cam, 8, 1.78, noise_px=1.0)
+    crowd_heights = np.repeat([1.55, 1.62, 1.85, 1.93], 12)
+    crowd = visible_walk(rng, cam, 48, crowd_heights, noise_px=1.0)
+    head = np.concatenate([walker.head_px, crowd.head_px])
+    foot = np.concatenate([walker.foot_px, crowd.foot_px])
+    heights = np.concatenate([np.full(8, 1.78), np.full(48, np.nan)])
+    track = ["walker"] * 8 + [f"p{i // 12}" for i in range(48)]
+    fit = fit_walk(head, foot, SIZE, height_m=heights, track=track, focal_px=cam.focal_px)
+    assert fit.height_m == pytest.approx(4.0, rel=0.02)
+    # Each unknown person keeps their own height, not the prior's 1.70 m.
+    per_track = [float(np.mean(fit.object_height_m[8 + 12 * i: 20 + 12 * i])) for i in range(4)]
+    np.testing.assert_allclose(per_track, [1.55, 1.62, 1.85, 1.93], rtol=0.015)
+
+
+def test_noise_and_posture_scatter_are_fitted() -> None:
+    rng = np.random.default_rng(30)
+    cam = camera(h=3.0, pitch=18.0, roll=0.0, f=1400.0)
+    walk = visible_walk(rng, cam, 200, 1.70, noise_px=1.0, posture_m=0.03)
+    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, focal_px=1400.0,
+                   sigma_px=3.0)
+    assert fit.sigma_px == pytest.approx(1.0, rel=0.25)
+    assert fit.posture_sigma_m == pytest.approx(0.03, rel=0.3)
+    assert fit.noise_scale == pytest.approx(1.0, rel=0.3)
+    cov = fit.coverage
+    assert cov["depth_m"][0] < cov["depth_m"][1]
+    assert 0 <= cov["foot_v_px"][0] < cov["foot_v_px"][1] <= SIZE[1]
+
+
+def test_marks_outside_the_image_size_are_refused() -> None:
+    rng = np.random.default_rng(0)
+    walk = visible_walk(rng, camera(), 20, 1.7)
+    with pytest.raises(CalibrationError, match="outside the 1280x720 image.*--image-size"):
+        fit_walk(walk.head_px, walk.foot_px, (1280, 720), height_m=1.7)
+    # Marks of a 720x480 camera given 1920x1080: all crowded into the top-left corner.
+    small = Camera((720, 480), centred_k(600.0, (720, 480)), GroundPose.from_mount(3, 15, 0),
+                   3.0, 15.0, 0.0)
+    walk = visible_walk(rng, small, 20, 1.7)
+    with pytest.raises(CalibrationError, match="smaller image.*--image-size"):
+        fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.7)
