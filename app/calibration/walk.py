@@ -89,6 +89,9 @@ POSTURE_BOUNDS_M = (0.0, 0.08)
 _POSTURE_OF_HEIGHT_M = 1.70  # the posture scatter scales with the object: σ_p / 1.70 m
 MARKING_BOUNDS_PX = (0.3, 20.0)
 FREE_PRIOR_WIDENING = 5.0
+# An edge of the frame is kept for the lens when straight to this RMS, px, under the k1 of
+# the robust fit (curved things in the scene are not).
+LINE_STRAIGHT_PX = 1.5
 # Search bounds: h m, pitch and roll degrees, focal in image widths.
 HEIGHT_BOUNDS_M = (0.2, 200.0)
 PITCH_BOUNDS_DEG = (-45.0, 89.0)
@@ -134,12 +137,14 @@ class WalkFit:
     predicted-minus-observed head; inlier (N,); object_height_m (N,) the height the fit
     gives each row (known, or its track's); measured_height_m (N,) each row measured with
     the fitted camera; distance_m (N,) the foot's depth; rms_px over inliers; sigma_px the
-    per-coordinate marking noise and posture_sigma_m the height scatter (m, of a 1.70 m person) the residuals
-    show; k1 (± k1_sigma) the fitted radial coefficient (OpenCV's, None when not fitted);
+    per-coordinate marking noise and posture_sigma_m the height scatter (m, of a 1.70 m
+    person) the residuals show; k1 (± k1_sigma) the fitted radial coefficient (OpenCV's,
+    None when not fitted);
     K_matrix the full K; foot_undistorted_px (N, 2) the feet through the lens model;
     focal_from_prior: f is mostly the lens prior's; coverage: the image region (foot_u_px,
     foot_v_px) and depth_m range the inliers cover; noise_scale the whitened residuals'
-    variance; model_sigma_rel the split-half model-error floor, a share of a height.
+    variance; model_sigma_rel the split-half model-error floor, a share of a height;
+    lines_used: the frame's straight edges that constrained k1.
     """
 
     height_m: float
@@ -167,6 +172,7 @@ class WalkFit:
     coverage: dict[str, list[float]] = field(default_factory=dict)
     noise_scale: float = 1.0
     model_sigma_rel: float = 0.0
+    lines_used: int = 0
 
     @property
     def sigma(self) -> dict[str, float]:
@@ -407,8 +413,15 @@ def _line_residuals(problem: _Problem, kappa: float) -> F64:
         u = radial_undistort(pts, (problem.cx, problem.cy), problem.radius_px, kappa)
         centred = u - u.mean(axis=0)
         normal = np.linalg.svd(centred, full_matrices=False)[2][-1]
-        out.append(centred @ normal / problem.line_sigma_px)
+        # Neighbouring points of one edge share its errors: an edge counts as a few rows.
+        out.append(centred @ normal / (problem.line_sigma_px * math.sqrt(len(pts) / 8.0)))
     return np.concatenate(out) if out else np.zeros(0)
+
+
+def _straightness_px(chain: F64) -> float:
+    centred = chain - chain.mean(axis=0)
+    normal = np.linalg.svd(centred, full_matrices=False)[2][-1]
+    return float(np.sqrt(np.mean((centred @ normal) ** 2)))
 
 
 def fit_walk(
@@ -524,6 +537,11 @@ def fit_walk(
     lower, upper = _bounds(problem, w)
     robust = _robust_fit(problem, image_size, lower, upper)
 
+    if problem.line_points:
+        kappa0 = problem.unpack(robust.x)[4]
+        straight = tuple(p for p in problem.line_points if _straightness_px(
+            radial_undistort(p, (cx, cy), problem.radius_px, kappa0)) <= LINE_STRAIGHT_PX)
+        problem = replace(problem, line_points=straight)
     n = len(rows)
     inlier = np.ones(n, dtype=bool)
     if n >= MIN_ROWS_FOR_OUTLIERS:
@@ -591,7 +609,7 @@ def fit_walk(
         K_matrix=K_fit.copy(), foot_undistorted_px=expand(foot_u, math.nan),
         focal_from_prior=focal_sigma_rel > FOCAL_FROM_PRIOR_REL,
         coverage=_coverage(foot_u[inlier], distance[inlier]),
-        noise_scale=scale,
+        noise_scale=scale, lines_used=len(problem.line_points) if fit_kappa else 0,
     )
     if split_check and int(inlier.sum()) >= 2 * MIN_ROWS_FOR_OUTLIERS:
         fit = _with_split_floor(fit, problem, final, inlier, lower, upper, image_size)

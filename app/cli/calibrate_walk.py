@@ -195,28 +195,28 @@ def _fit_and_write(
 ) -> int:
     """Fit, print the report, write the profile (mount, covariance and intrinsics when
     fitted) and the overlay."""
+    from app.calibration.lines import find_straight_edges
     from app.calibration.overlay import Observations
     from app.calibration.walk import fit_walk, format_walk_report
     from app.cli.calibrate import _intrinsics_section, _run
-    from app.geometry.camera import undistort_points
     from app.geometry.profile import Distortion, Intrinsics
 
     _, size, section = _camera_inputs(args, frame_size)
-    focal: float | None = None
-    principal: tuple[float, float] | None = None
-    head_u, foot_u = head_px, foot_px
+    K: F64 | None = None
+    distortion: tuple[Any, list[float]] | None = None
     if section is not None:
         K = Intrinsics.model_validate(section["intrinsics"]).matrix()
         lens = Distortion.model_validate(section.get("distortion", {}))
-        if abs(K[0, 0] - K[1, 1]) > 1e-6 * K[0, 0] or K[0, 1] != 0:
-            raise _usage("the walk fit takes square pixels without skew (fx = fy)")
-        focal, principal = float(K[0, 0]), (float(K[0, 2]), float(K[1, 2]))
-        coefficients = np.array(lens.coefficients, dtype=np.float64)
-        head_u = undistort_points(head_px, K, lens.model, coefficients)
-        foot_u = undistort_points(foot_px, K, lens.model, coefficients)
-    fit = fit_walk(head_u, foot_u, size, height_m=heights, track=track, prior=priors,
-                   focal_px=focal, principal_px=principal, sigma_px=args.sigma_px, weight=weight)
-    print(format_walk_report(fit, size, foot_u))
+        distortion = (lens.model, list(lens.coefficients))
+    # One radial k1 is fitted unless a calibrated lens (a chessboard's) is given.
+    fit_k1 = args.intrinsics is None and (distortion is None or distortion[0] == "none")
+    lines = find_straight_edges(frame) if frame is not None and fit_k1 else []
+    fit = fit_walk(head_px, foot_px, size, height_m=heights, track=track, prior=priors,
+                   K=K, distortion=distortion, fit_k1=fit_k1, lines=lines,
+                   sigma_px=args.sigma_px, weight=weight)
+    if lines:
+        print(f"{len(lines)} straight edges in the frame constrain the lens")
+    print(format_walk_report(fit, size))
     change: dict[str, Any] = {"ground": {"mount": {
         "height_m": round(fit.height_m, 6), "pitch_deg": round(fit.pitch_deg, 6),
         "roll_deg": round(fit.roll_deg, 6)}}}
@@ -224,9 +224,14 @@ def _fit_and_write(
         "method": method, "parameters": list(fit.parameters),
         "covariance": fit.covariance.tolist(), "rms_px": round(fit.rms_px, 4),
         "observations": len(fit.inlier), "inliers": int(fit.inlier.sum()),
+        "posture_sigma_m": round(fit.posture_sigma_m, 4),
+        "model_sigma_rel": round(fit.model_sigma_rel, 5), "coverage": fit.coverage,
     }
-    if fit.focal_fitted:
-        change.update(_intrinsics_section(fit.K, "none", []))
+    change["sigma_px"] = round(fit.sigma_px, 3)
+    if fit.focal_fitted or fit.k1 is not None:
+        coefficients = [] if fit.k1 is None else [fit.k1, 0.0, 0.0, 0.0, 0.0]
+        change.update(_intrinsics_section(fit.K, "none" if fit.k1 is None else "plumb_bob",
+                                          coefficients))
         change["image_size"] = list(size)
     elif section is not None:
         change.update(section)

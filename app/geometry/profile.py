@@ -258,6 +258,9 @@ class Calibration(BaseModel):
     mount parameters in the order of ``covariance``: height_m, pitch_deg, roll_deg and,
     when the focal length was fitted too, focal_px. covariance: (P, P) in m, degrees and px.
     rms_px: RMS residual of the fit; observations / inliers: rows given and kept.
+    posture_sigma_m: the walkers' fitted height scatter; model_sigma_rel: the model-error
+    floor (a share of a height) two halves of the walk showed; coverage: the feet's image
+    box (foot_u_px, foot_v_px, undistorted) and depth_m range the calibration covered.
     HE-Net adds the height uncertainty this covariance implies to ``height_sigma_m``.
     """
 
@@ -269,6 +272,10 @@ class Calibration(BaseModel):
     rms_px: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
     observations: Annotated[int, Field(ge=0)] | None = None
     inliers: Annotated[int, Field(ge=0)] | None = None
+    posture_sigma_m: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    model_sigma_rel: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    coverage: dict[Literal["foot_u_px", "foot_v_px", "depth_m"],
+                   Annotated[list[Finite], Field(min_length=2, max_length=2)]] | None = None
 
     @model_validator(mode="after")
     def _check(self) -> Self:

@@ -270,11 +270,11 @@ def test_noise_and_posture_scatter_are_fitted() -> None:
 def test_marks_outside_the_image_size_are_refused() -> None:
     rng = np.random.default_rng(0)
     walk = visible_walk(rng, camera(), 20, 1.7)
-    with pytest.raises(CalibrationError, match="outside the 1280x720 image.*--image-size"):
+    with pytest.raises(CalibrationError, match=r"outside the 1280x720 image.*--image-size"):
         fit_walk(walk.head_px, walk.foot_px, (1280, 720), height_m=1.7)
     # Marks of a 720x480 camera given 1920x1080: all crowded into the top-left corner.
     small = Camera((720, 480), centred_k(600.0, (720, 480)), GroundPose.from_mount(3, 15, 0),
                    3.0, 15.0, 0.0)
     walk = visible_walk(rng, small, 20, 1.7)
-    with pytest.raises(CalibrationError, match="smaller image.*--image-size"):
+    with pytest.raises(CalibrationError, match=r"smaller image.*--image-size"):
         fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.7)
