@@ -1,95 +1,155 @@
-"""Walk calibration on synthetic scenes: the issue's targets, measured over random cameras.
+"""Walk calibration on synthetic scenes like real CCTV: random cameras, barrel lenses, gait.
 
-Each trial draws a camera (2–10 m up, pitch 5–40°, roll ±5°, focal 600–2500 px, 1920×1080),
-a walker of known height (1.60–1.90 m) seen 10–30 times with 1–2 px noise on head and foot
-and 20 % outlier pairs, and fits the camera with ``fit_walk`` — once with the focal length
-given, once fitted. Five other people (1.50–1.95 m, 15 noisy views each) are then measured
-with the fitted camera (method vertical) and each one's height is the σ-weighted Huber
-mean of their per-frame heights, as a track's height. A third fit uses no known height but
-the person prior (walkers of 1.62–1.78 m, 3 tracks), to show what the prior alone gives.
+Each trial draws a camera (2–10 m up, pitch 10–25°, roll ±5°, focal 600–2500 px,
+1920×1080) with a barrel lens of k1 in [−0.35, 0] (OpenCV's k1; limited, for wide lenses,
+to what stays monotonic to the image corner: κ = k1 (R/f)² ≥ −0.12), a walker of known
+height (1.60–1.90 m) seen 10–30 times with 1–2 px marking noise, a per-frame gait and
+posture scatter of 1.7 cm and 20 % outlier pairs, and fits the camera with ``fit_walk`` —
+with the focal length given, with it fitted, and with no height known but the person
+prior (3 tracks of 1.62–1.78 m). Five other people (1.50–1.95 m, 15 views each, the same
+noise and gait) are then measured with the fitted camera (method vertical, through the
+fitted lens); each one's height is the mean of their per-frame heights (the anchor's
+protocol), and its σ the calibration's σ at their median place (the fit's covariance
+and model floor) with the per-frame scatter over √15.
 
-    python -m bench.bench_walk [--trials 200] [--quick]
+    python -m bench.bench_walk [--trials 200] [--quick] [--baseline old_walk.py]
 
-Targets (issue 11): camera height within 2 % and pitch within 0.5° with a known walker;
-other people within 1 % of their heights. Prints tables, writes bench/results/walk.json.
+Targets: camera height within 2 % in 95 % of trials with a known walker; other people
+within their 1σ 68 % of the time and within 2σ 95 %. ``--baseline`` runs a walk module
+of another version (its ``fit_walk`` with the arguments it takes) on the same scenes.
+Prints tables, writes bench/results/walk.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import math
+import sys
 import time
+from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
 
 from app.calibration.chessboard import CalibrationError
-from app.calibration.walk import WalkFit, fit_walk, verdict
+from app.calibration.lens import centred_k
+from app.calibration.walk import radial_undistort
 from app.geometry.henet import estimate_heights_from_points
+from app.geometry.pose import GroundPose
 from app.geometry.uncertainty import mount_geometry
-from app.tracking.robust import huber_location
 from bench._common import print_table, write_json
-from bench.walk_scenes import Camera, random_camera, visible_walk
+from bench.walk_scenes import IMAGE_SIZE, Camera, visible_walk
 
 OTHERS = 5
 OTHER_VIEWS = 15
+POSTURE_M = 0.017
+K1_RANGE = (-0.35, 0.0)
+KAPPA_MIN = -0.12
+MODES = ("known focal", "fitted focal", "prior")
 
 
-def measure_others(rng: np.random.Generator, camera: Camera, fit: WalkFit) -> list[float]:
-    """Relative errors of OTHERS people's robust heights measured with the fitted camera."""
+def draw_camera(rng: np.random.Generator) -> Camera:
+    """Height 2–10 m, pitch 10–25°, roll ±5°, focal 600–2500 px, barrel k1 ≤ 0."""
+    h, pitch, roll = rng.uniform(2, 10), rng.uniform(10, 25), rng.uniform(-5, 5)
+    f = float(rng.uniform(600, 2500))
+    radius = 0.5 * math.hypot(*IMAGE_SIZE)
+    kappa = max(float(rng.uniform(*K1_RANGE)) * (radius / f) ** 2, KAPPA_MIN)
+    return Camera(IMAGE_SIZE, centred_k(f, IMAGE_SIZE), GroundPose.from_mount(h, pitch, roll),
+                  h, pitch, roll, kappa=kappa)
+
+
+def _undistorter(fit: Any, camera: Camera) -> Any:
+    k1 = getattr(fit, "k1", None)
+    if not k1:
+        return lambda px: px
+    radius = camera.radius_px
+    kappa = k1 * (radius / fit.focal_px) ** 2
+    return lambda px: radial_undistort(px, (fit.cx, fit.cy), radius, kappa)
+
+
+def measure_others(rng: np.random.Generator, camera: Camera, fit: Any,
+                   module: ModuleType) -> tuple[list[float], list[float]]:
+    """(relative errors, z-scores) of OTHERS people's mean heights with the fitted camera."""
     geometry = mount_geometry(camera.image_size, fit.K, fit.pose)
-    errors = []
+    undistort = _undistorter(fit, camera)
+    errors, z = [], []
     for _ in range(OTHERS):
         true_h = float(rng.uniform(1.50, 1.95))
-        walk = visible_walk(rng, camera, OTHER_VIEWS, true_h, noise_px=float(rng.uniform(1, 2)))
-        est = estimate_heights_from_points(walk.foot_px, walk.head_px, geometry,
-                                           method="vertical", sigma_px=1.5)
-        robust = huber_location(est.height_m[None, :], est.height_sigma_m[None, :])[0]
-        errors.append(float(robust / true_h - 1.0))
-    return errors
+        walk = visible_walk(rng, camera, OTHER_VIEWS, true_h, noise_px=float(rng.uniform(1, 2)),
+                            posture_m=POSTURE_M)
+        foot, head = undistort(walk.foot_px), undistort(walk.head_px)
+        est = estimate_heights_from_points(foot, head, geometry, method="vertical",
+                                           sigma_px=0.0).height_m
+        ok = np.isfinite(est)
+        mean = float(np.mean(est[ok]))
+        middle = foot[ok][np.argsort(foot[ok, 1])[ok.sum() // 2]]
+        _, sigma_cal = module.reference_sigma_m(fit, camera.image_size, middle, height_m=mean)
+        sigma = math.hypot(sigma_cal, float(np.std(est[ok], ddof=1)) / math.sqrt(ok.sum()))
+        errors.append(mean / true_h - 1.0)
+        z.append((mean - true_h) / sigma)
+    return errors, z
 
 
-def run_trial(rng: np.random.Generator, mode: str) -> dict[str, Any]:
+def _fit(module: ModuleType, walk: Any, camera: Camera, kwargs: dict[str, Any]) -> Any:
+    try:
+        return module.fit_walk(walk.head_px, walk.foot_px, camera.image_size, sigma_px=1.5,
+                               **kwargs)
+    except TypeError:  # a version without fit_k1
+        kwargs = {k: v for k, v in kwargs.items() if k != "fit_k1"}
+        return module.fit_walk(walk.head_px, walk.foot_px, camera.image_size, sigma_px=1.5,
+                               **kwargs)
+
+
+def run_trial(rng: np.random.Generator, mode: str, module: ModuleType) -> dict[str, Any]:
     while True:
         try:
-            return _trial(rng, mode)
+            return _trial(rng, mode, module)
         except RuntimeError:  # a camera that never sees a person whole: draw another
             continue
 
 
-def _trial(rng: np.random.Generator, mode: str) -> dict[str, Any]:
-    camera = random_camera(rng)
+def _trial(rng: np.random.Generator, mode: str, module: ModuleType) -> dict[str, Any]:
+    camera = draw_camera(rng)
     n = int(rng.integers(10, 31))
     noise = float(rng.uniform(1, 2))
     if mode == "prior":
         heights = np.repeat(rng.uniform(1.62, 1.78, 3), -(-n // 3))[:n]
-        walk = visible_walk(rng, camera, n, heights, noise_px=noise, outlier_share=0.2)
+        walk = visible_walk(rng, camera, n, heights, noise_px=noise, outlier_share=0.2,
+                            posture_m=POSTURE_M)
         track = np.repeat(np.arange(3), -(-n // 3))[:n]
-        kwargs: dict[str, Any] = {"track": track, "focal_px": camera.focal_px}
+        kwargs: dict[str, Any] = {"track": track, "focal_px": camera.focal_px, "fit_k1": True}
     else:
         walker = float(rng.uniform(1.60, 1.90))
-        walk = visible_walk(rng, camera, n, walker, noise_px=noise, outlier_share=0.2)
-        kwargs = {"height_m": walker,
+        walk = visible_walk(rng, camera, n, walker, noise_px=noise, outlier_share=0.2,
+                            posture_m=POSTURE_M)
+        kwargs = {"height_m": walker, "fit_k1": True,
                   "focal_px": camera.focal_px if mode == "known focal" else None}
     start = time.perf_counter()
     try:
-        fit = fit_walk(walk.head_px, walk.foot_px, camera.image_size, sigma_px=1.5, **kwargs)
+        fit = _fit(module, walk, camera, kwargs)
     except CalibrationError as exc:
         return {"refused": str(exc)}
     ms = (time.perf_counter() - start) * 1e3
-    found = ~fit.inlier
+    errors, z = measure_others(rng, camera, fit, module)
+    k1 = getattr(fit, "k1", None)
     return {
         "refused": None, "ms": ms, "n": n,
-        "verdict": verdict(fit, camera.image_size, walk.foot_px)[0],
         "height_err": fit.height_m / camera.height_m - 1.0,
         "pitch_err": fit.pitch_deg - camera.pitch_deg,
-        "roll_err": fit.roll_deg - camera.roll_deg,
-        "focal_err": fit.focal_px / camera.focal_px - 1.0,
-        "height_sigma_rel": fit.sigma["height_m"] / fit.height_m,
-        "outliers_found": int((found & walk.outlier).sum()),
-        "outliers": int(walk.outlier.sum()),
-        "inliers_dropped": int((found & ~walk.outlier).sum()),
-        "others": measure_others(rng, camera, fit),
+        "k1_err": (0.0 if k1 is None else k1) - camera.k1,
+        "others": errors, "z": z,
     }
+
+
+def _load(path: Path) -> ModuleType:
+    spec = importlib.util.spec_from_file_location("walk_baseline", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["walk_baseline"] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,55 +158,54 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--trials", type=int, default=200)
     parser.add_argument("--quick", action="store_true", help="20 trials")
     parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument("--baseline", type=Path, metavar="WALK.py",
+                        help="also run this walk module (another version) on the same scenes")
     args = parser.parse_args(argv)
     trials = 20 if args.quick else args.trials
+    import app.calibration.walk as current
+
+    versions: list[tuple[str, ModuleType]] = [("this", current)]
+    if args.baseline is not None:
+        versions.insert(0, ("baseline", _load(args.baseline)))
     rows = []
-    verdict_rows = []
     payload: dict[str, Any] = {"trials": trials, "seed": args.seed, "modes": {}}
-    for mode in ("known focal", "fitted focal", "prior"):
-        rng = np.random.default_rng(args.seed)
-        results = [run_trial(rng, mode) for _ in range(trials)]
-        ok = [r for r in results if r["refused"] is None]
-        h = np.abs([r["height_err"] for r in ok]) * 100
-        p = np.abs([r["pitch_err"] for r in ok])
-        others = np.abs([e for r in ok for e in r["others"]]) * 100
-        sure = [r for r in ok if r["verdict"] == "well determined"]
-        hs = np.abs([r["height_err"] for r in sure]) * 100
-        ps = np.abs([r["pitch_err"] for r in sure])
-        verdict_rows.append([
-            mode, f"{len(sure)}/{len(ok)}",
-            f"{100 * np.mean((hs <= 2) & (ps <= 0.5)):.0f} %" if sure else "-",
-            f"{100 * np.mean((h <= 2) & (p <= 0.5)):.0f} %",
-        ])
-        rows.append([
-            mode, f"{len(ok)}/{trials}",
-            f"{np.median(h):.2f} / {np.percentile(h, 90):.2f}", f"{100 * np.mean(h <= 2):.0f} %",
-            f"{np.median(p):.2f} / {np.percentile(p, 90):.2f}", f"{100 * np.mean(p <= 0.5):.0f} %",
-            f"{np.median(others):.2f} / {np.percentile(others, 90):.2f}",
-            f"{100 * np.mean(others <= 1):.0f} %",
-            f"{sum(r['outliers_found'] for r in ok)}/{sum(r['outliers'] for r in ok)}",
-            sum(r["inliers_dropped"] for r in ok),
-            f"{np.median([r['ms'] for r in ok]):.0f}",
-        ])
-        refusals: dict[str, int] = {}
-        for r in results:
-            if r["refused"] is not None:
-                key = r["refused"].split(";")[0].split("(")[0][:60]
-                refusals[key] = refusals.get(key, 0) + 1
-        payload["modes"][mode] = {"results": results, "refusals": refusals}
+    for name, module in versions:
+        for mode in MODES:
+            rng = np.random.default_rng(args.seed)
+            results = [run_trial(rng, mode, module) for _ in range(trials)]
+            ok = [r for r in results if r["refused"] is None]
+            payload["modes"][f"{name}: {mode}"] = {"results": results}
+            if not ok:
+                rows.append([name, mode, f"0/{trials}"] + ["-"] * 8)
+                continue
+            h = np.abs([r["height_err"] for r in ok]) * 100
+            p = np.abs([r["pitch_err"] for r in ok])
+            k1 = np.abs([r["k1_err"] for r in ok])
+            others = np.abs([e for r in ok for e in r["others"]]) * 100
+            z = np.abs([e for r in ok for e in r["z"]])
+            rows.append([
+                name, mode, f"{len(ok)}/{trials}",
+                f"{np.median(h):.2f} / {np.percentile(h, 95):.2f}",
+                f"{100 * np.mean(h <= 2):.0f} %",
+                f"{np.median(p):.2f} / {np.percentile(p, 90):.2f}",
+                f"{np.median(k1):.3f}",
+                f"{np.mean(others):.2f} / {np.percentile(others, 90):.2f}",
+                f"{100 * np.mean(z <= 1):.0f} % / {100 * np.mean(z <= 2):.0f} %",
+                f"{np.median([r['ms'] for r in ok]):.0f}",
+            ])
+            refusals: dict[str, int] = {}
+            for r in results:
+                if r["refused"] is not None:
+                    key = r["refused"].split(";")[0].split("(")[0][:60]
+                    refusals[key] = refusals.get(key, 0) + 1
+            payload["modes"][f"{name}: {mode}"]["refusals"] = refusals
     print_table(
-        f"walk calibration, {trials} random cameras per row (median / p90; share within target)",
-        ["heights", "fitted", "|Δh| %", "≤ 2 %", "|Δpitch| °", "≤ 0.5°", "others |e| %",
-         "≤ 1 %", "outliers found", "good dropped", "ms"],
-        rows,
-    )
-    print_table(
-        "the verdict: fits it calls 'well determined' (1.70 m person ±1 % at the far "
-        "distance) and their share within both targets",
-        ["heights", "well determined", "within 2 % and 0.5°", "all fits within"], verdict_rows,
-    )
+        f"walk calibration, {trials} random cameras per row: barrel k1 to −0.35, gait and "
+        "posture 1.7 cm, pitch 10–25° (camera height |Δh| median / p95)",
+        ["fit", "heights", "calibrated", "|Δh| %", "≤ 2 %", "|Δpitch| ° med/p90", "|Δk1| med",
+         "others |e| % mean/p90", "others in 1σ / 2σ", "ms"], rows)
     for mode, data in payload["modes"].items():
-        for reason, count in data["refusals"].items():
+        for reason, count in data.get("refusals", {}).items():
             print(f"  refused ({mode}): {count} × {reason}")
     write_json("walk", payload)
     return 0

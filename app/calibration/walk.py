@@ -81,7 +81,7 @@ FOCAL_FROM_PRIOR_REL = 0.10
 # Radial distortion κ = k1 · (R / f)², the share by which the half-diagonal R moves: a weak
 # prior, and bounds short of −4/27, where the lens stops being monotonic at the corner.
 KAPPA_PRIOR_SIGMA = 0.05
-KAPPA_BOUNDS = (-0.135, 0.25)
+KAPPA_BOUNDS = (-0.145, 0.25)
 # Posture and gait scatter of a walker's height, m: the start and the fitted range; the
 # marking noise's fitted range, px. Free heights' prior widened when a height is known.
 POSTURE_SIGMA_M = 0.017
@@ -559,7 +559,9 @@ def fit_walk(
     if int(inlier.sum()) >= MIN_ROWS_FOR_NOISE:
         marking, posture = _fitted_noise(problem, x, inlier, sigma_px)
         problem = _with_noise(problem, marking, posture)
-    final, cov_full, scale = _refine(problem, x, inlier, lower, upper)
+    # A walk too short to tell its outliers keeps the Cauchy loss that discounts them.
+    final, cov_full, scale = _refine(problem, x, inlier, lower, upper,
+                                     "soft_l1" if n >= MIN_ROWS_FOR_OUTLIERS else "cauchy")
     _check_bounds(final, lower, upper, problem)
 
     h_cam, pitch, roll, K_fit, kappa, all_heights = problem.unpack(final)
@@ -844,10 +846,11 @@ def _robust_fit(
 
 
 def _refine(
-    problem: _Problem, x0: F64, inlier: Mask, lower: F64, upper: F64
+    problem: _Problem, x0: F64, inlier: Mask, lower: F64, upper: F64, loss: str = "soft_l1"
 ) -> tuple[F64, F64, float]:
-    """Soft-L1 least squares on the inliers; returns x (of the whole problem: tracks with no
-    inlier keep their heights), the covariance (P, P) of the inliers' parameters and the
+    """Soft-L1 (or ``loss``) least squares on the inliers; returns x (of the whole problem:
+    tracks with no inlier keep their heights), the covariance (P, P) of the inliers'
+    parameters and the
     variance of the whitened residuals it is scaled by (1 when the noise model is right)."""
     sub, keep_tracks = _subset(problem, inlier)
     n_cam = problem.n_camera
@@ -856,8 +859,9 @@ def _refine(
     hi = np.concatenate([upper[:n_cam], upper[n_cam:][keep_tracks]])
     x_sub = np.clip(x_sub, lo + 1e-12 * (hi - lo), hi - 1e-12 * (hi - lo))
     sparsity = sub.sparsity() if sub.n_tracks > _SPARSE_TRACKS else None
-    res = least_squares(sub.residuals, x_sub, bounds=(lo, hi), x_scale="jac", loss="soft_l1",
-                        f_scale=SOFT_L1_SCALE, jac_sparsity=sparsity, max_nfev=100 * len(x_sub))
+    res = least_squares(sub.residuals, x_sub, bounds=(lo, hi), x_scale="jac", loss=loss,
+                        f_scale=SOFT_L1_SCALE if loss == "soft_l1" else LOSS_SCALE,
+                        jac_sparsity=sparsity, max_nfev=100 * len(x_sub))
     J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
     n_data = 2 * len(sub.head)
     dof = max(n_data - len(res.x), 1)
