@@ -176,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
             ok = [r for r in results if r["refused"] is None]
             payload["modes"][f"{name}: {mode}"] = {"results": results}
             if not ok:
-                rows.append([name, mode, f"0/{trials}"] + ["-"] * 8)
+                rows.append([name, mode, f"0/{trials}"] + ["-"] * 9)
                 continue
             h = np.abs([r["height_err"] for r in ok]) * 100
             p = np.abs([r["pitch_err"] for r in ok])
@@ -190,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{np.median(p):.2f} / {np.percentile(p, 90):.2f}",
                 f"{np.median(k1):.3f}",
                 f"{np.mean(others):.2f} / {np.percentile(others, 90):.2f}",
+                f"{100 * np.mean(others <= 2):.0f} %",
                 f"{100 * np.mean(z <= 1):.0f} % / {100 * np.mean(z <= 2):.0f} %",
                 f"{np.median([r['ms'] for r in ok]):.0f}",
             ])
@@ -203,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         f"walk calibration, {trials} random cameras per row: barrel k1 to −0.35, gait and "
         "posture 1.7 cm, pitch 10–25° (camera height |Δh| median / p95)",
         ["fit", "heights", "calibrated", "|Δh| %", "≤ 2 %", "|Δpitch| ° med/p90", "|Δk1| med",
-         "others |e| % mean/p90", "others in 1σ / 2σ", "ms"], rows)
+         "others |e| % mean/p90", "≤ 2 %", "others in 1σ / 2σ", "ms"], rows)
     for mode, data in payload["modes"].items():
         for reason, count in data.get("refusals", {}).items():
             print(f"  refused ({mode}): {count} × {reason}")
