@@ -25,9 +25,9 @@ filter dropped and names the option that changes the one that dropped most.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -328,8 +328,9 @@ def fit_collected(
     *,
     image_size: tuple[int, int],
     K: F64 | None,
-    distortion_model: DistortionModel = "none",
-    coefficients: F64 | None = None,
+    distortion: tuple[DistortionModel, Sequence[float]] | None = None,
+    fit_k1: bool | None = None,
+    lines: Sequence[npt.ArrayLike] = (),
     height_m: float | None = None,
     prior: HeightPrior | None = None,
     sigma_px: float = 1.5,
@@ -339,38 +340,43 @@ def fit_collected(
     """The walk fit over collected observations: the one fit of ``calibrate auto`` and of a
     camera's calibration session.
 
-    K: the camera matrix (3, 3) with square pixels, or None to fit the focal length
-    (principal point at the centre, no distortion); the observations are undistorted with
-    ``distortion_model`` and ``coefficients`` first. height_m: the walker's height for
-    every observation, else ``prior`` (None: each class's own) per track. progress: told
-    what the fit is doing (``fit_walk``). Raises CalibrationError with what to change.
+    K: the full camera matrix (3, 3) (any fx, fy, skew and principal point) with its
+    ``distortion`` (model, coefficients), used as given; None to fit the focal length
+    (principal point at the centre). fit_k1, lines: a fitted radial k1 and the straight
+    edges that constrain it (``fit_walk``; by default k1 is fitted when K is None).
+    height_m: the walker's height for every observation, else ``prior`` (None: each
+    class's own) per track. progress: told what the fit is doing (``fit_walk``). Raises
+    CalibrationError with what to change.
     """
-    from app.geometry.camera import undistort_points
-
     if len(found.track) < MIN_OBSERVATIONS:
         raise CalibrationError(too_few_observations(found, options, style))
-    head, foot = found.head_px, found.foot_px
-    focal: float | None = None
-    principal: tuple[float, float] | None = None
-    if K is not None:
-        lens = np.zeros(0) if coefficients is None else np.asarray(coefficients, np.float64)
-        head = undistort_points(head, K, distortion_model, lens)
-        foot = undistort_points(foot, K, distortion_model, lens)
-        focal, principal = float(K[0, 0]), (float(K[0, 2]), float(K[1, 2]))
     priors: HeightPrior | list[HeightPrior] = (
         prior if prior is not None else [PRIORS.get(name, PRIORS["person"])
                                          for name in found.label])
     return fit_walk(
-        head, foot, image_size, height_m=height_m, track=found.track, prior=priors,
-        focal_px=focal, principal_px=principal, sigma_px=sigma_px, weight=found.weight,
-        progress=progress,
+        found.head_px, found.foot_px, image_size, height_m=height_m, track=found.track,
+        prior=priors, K=K, distortion=distortion, fit_k1=fit_k1, lines=lines,
+        sigma_px=sigma_px, weight=found.weight, progress=progress,
     )
 
 
-def profile_camera(profile: CameraProfile) -> tuple[F64, DistortionModel, F64]:
-    """(K, distortion model, coefficients) of a profile, for ``fit_collected``."""
-    return (profile.intrinsics.matrix(), profile.distortion.model,
-            np.array(profile.distortion.coefficients, dtype=np.float64))
+def profile_camera(profile: CameraProfile) -> tuple[F64, tuple[DistortionModel, list[float]]]:
+    """(K, (distortion model, coefficients)) of a profile, for ``fit_collected``."""
+    return (profile.intrinsics.matrix(),
+            (profile.distortion.model, [float(c) for c in profile.distortion.coefficients]))
+
+
+def calibration_record(fit: WalkFit, method: str) -> dict[str, Any]:
+    """The profile's ``calibration`` block of a walk fit: the fitted parameters with their
+    covariance, residual, rows kept, the fitted posture scatter, the model-error floor and
+    the image region and depths the walk covered."""
+    return {
+        "method": method, "parameters": list(fit.parameters),
+        "covariance": fit.covariance.tolist(), "rms_px": round(fit.rms_px, 4),
+        "observations": len(fit.inlier), "inliers": int(fit.inlier.sum()),
+        "posture_sigma_m": round(fit.posture_sigma_m, 4),
+        "model_sigma_rel": round(fit.model_sigma_rel, 5), "coverage": fit.coverage,
+    }
 
 
 def detector_boxes(

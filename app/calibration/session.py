@@ -34,6 +34,7 @@ from app.calibration.auto import (
     AutoOptions,
     Collected,
     ObservationCollector,
+    calibration_record,
     fit_collected,
     profile_camera,
 )
@@ -167,7 +168,7 @@ class CalibrationSession:
             if isinstance(cached, CalibrationError):
                 raise cached
             return cached
-        K, model, coefficients = profile_camera(self.profile)
+        K, distortion = profile_camera(self.profile)
         w, h = self.profile.image_size
         try:
             if found.frames == 0 or found.boxes == 0:
@@ -176,8 +177,8 @@ class CalibrationSession:
                     f"{'/'.join(self.options.classes)} boxes): have a person walk through "
                     "the view while frames are sent to this camera")
             fit = fit_collected(found, self.options, image_size=(int(w), int(h)), K=K,
-                                distortion_model=model, coefficients=coefficients,
-                                height_m=self.height_m, sigma_px=1.5, style="api")
+                                distortion=distortion, height_m=self.height_m, sigma_px=1.5,
+                                style="api")
         except CalibrationError as exc:
             self._fit = (key, exc)
             raise
@@ -217,11 +218,7 @@ class CalibrationSession:
         except CalibrationError as exc:
             body["fit_error"] = str(exc)
             return body
-        from app.geometry.camera import undistort_points
-
-        K, model, coefficients = profile_camera(self.profile)
-        word, sentence = verdict(fit, self.profile.image_size,
-                                 undistort_points(foot, K, model, coefficients))
+        word, sentence = verdict(fit, self.profile.image_size)
         body["fit"] = {
             "height_m": round(fit.height_m, 4), "pitch_deg": round(fit.pitch_deg, 3),
             "roll_deg": round(fit.roll_deg, 3),
@@ -257,11 +254,8 @@ class CalibrationSession:
         data["ground"] = {"mount": {"height_m": round(fit.height_m, 6),
                                     "pitch_deg": round(fit.pitch_deg, 6),
                                     "roll_deg": round(fit.roll_deg, 6)}}
-        data["calibration"] = {
-            "method": "auto", "parameters": list(fit.parameters),
-            "covariance": fit.covariance.tolist(), "rms_px": round(fit.rms_px, 4),
-            "observations": len(fit.inlier), "inliers": int(fit.inlier.sum()),
-        }
+        data["calibration"] = calibration_record(fit, "auto")
+        data["sigma_px"] = round(fit.sigma_px, 3)
         profile = CameraProfile.model_validate(data)
         profile.geometry()
         backup = save_profile(profile, path, backup=True)

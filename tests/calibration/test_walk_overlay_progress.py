@@ -57,7 +57,7 @@ def test_walk_fitting_the_focal_length_says_what_it_does_on_stderr(
     assert main(["calibrate", "walk", str(tmp_path / "cam.json"), str(points), "--height-m",
                  "1.78", "--image-size", "1920x1080"]) == 0
     err = capsys.readouterr().err
-    assert "fitting focal length, height, pitch and roll to 60 observations" in err
+    assert "fitting focal length, lens k1, height, pitch and roll to 60 observations" in err
     assert main(["calibrate", "walk", str(tmp_path / "quiet.json"), str(points),
                  "--height-m", "1.78", "--image-size", "1920x1080", "--quiet"]) == 0
     assert capsys.readouterr().err == ""
