@@ -79,6 +79,9 @@ def test_collect_check_and_commit_a_calibration(
         assert written.ground.mount is not None
         assert written.ground.mount.height_m == pytest.approx(1.5, rel=0.05)
         assert written.calibration is not None and written.calibration.method == "auto"
+        # The same calibration block as `calibrate auto` writes: what the walk covered.
+        assert written.calibration.coverage is not None
+        assert written.calibration.posture_sigma_m is not None
         # The service measures with the new calibration at once, with its σ.
         obj = client.post("/estimate?camera=scene", content=frames[4],
                           headers={"Content-Type": "image/jpeg"}).json()["objects"][0]

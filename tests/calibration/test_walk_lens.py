@@ -143,3 +143,34 @@ def test_a_wrong_image_size_is_refused(tmp_path: Path,
                  "1.78", "--image-size", "1280x720"])
     assert code != 0
     assert "--image-size" in capsys.readouterr().err
+
+
+def test_collected_observations_are_fitted_through_the_full_camera_matrix(
+    tmp_path: Path,
+) -> None:
+    # `calibrate auto` and a calibration session fit what they collected through the
+    # profile's own K (fx != fy) and lens, not a square-pixel stand-in.
+    from app.calibration.auto import AutoOptions, Collected, fit_collected, profile_camera
+    from app.geometry.profile import CameraProfile
+
+    intrinsics, csv = paper_walk_csv(tmp_path)
+    from app.calibration.observations import read_points_csv
+
+    table = read_points_csv(csv)
+    data = json.loads(intrinsics.read_text())
+    profile = CameraProfile.model_validate(
+        {**data, "id": "paper", "ground": {"mount": {"height_m": 3.0, "pitch_deg": 10.0,
+                                                     "roll_deg": 0.0}}})
+    K, distortion = profile_camera(profile)
+    assert K[0, 0] != K[1, 1] and distortion[0] != "none"
+    n = len(table.head_px)
+    found = Collected(head_px=table.head_px, foot_px=table.foot_px, label=["person"] * n,
+                      track=[f"person:{i}" for i in range(n)], frame=list(range(n)),
+                      weight=np.ones(n), frames=n, boxes=n,
+                      image_size=profile.image_size)
+    fit = fit_collected(found, AutoOptions(), image_size=profile.image_size, K=K,
+                        distortion=distortion, height_m=1.76)
+    assert not fit.focal_fitted and fit.k1 is None
+    np.testing.assert_allclose(fit.K, K)
+    assert fit.height_m == pytest.approx(3.2, rel=0.03)
+    assert fit.pitch_deg == pytest.approx(16.0, abs=0.5)
