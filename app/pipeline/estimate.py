@@ -187,7 +187,7 @@ def measure(
     raw = None
     if not options.include_implausible:
         raw = heights.height_m
-        heights = screen(kept, heights, rules_for(profile))
+        heights = screen(kept, heights, rules_for(profile, options.classes))
     timings["geometry"] = (time.perf_counter() - start) * 1000.0
     return FrameResult(
         camera=profile.id,

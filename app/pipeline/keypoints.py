@@ -144,7 +144,8 @@ def apply_keypoints(
         if options.include_implausible:
             result = dataclasses.replace(result, heights=merged)
         else:
-            result = dataclasses.replace(result, heights=screen(det, merged, rules_for(profile)),
+            rules = rules_for(profile, options.classes)
+            result = dataclasses.replace(result, heights=screen(det, merged, rules),
                                          height_raw_m=merged.height_m)
     timings = dict(result.timings_ms)
     timings["pose"] = pose_ms + (time.perf_counter() - start) * 1000.0

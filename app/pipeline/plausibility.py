@@ -18,9 +18,10 @@ Three checks, vectorised over the N boxes of a frame:
   calibration instead of hiding it (KITTI tracking 0001 with the mean plane: cars 30 %
   short on the left, see the README). A class whose range is None never stands on the
   ground with the
-  bottom of its box (a traffic light, a kite, a cup on a table): the foot point is not a
-  ground contact, so no height from it is plausible. A class absent from the table (a
-  custom model's own class) is not checked;
+  bottom of its box (a traffic light, a kite, a tie): the foot point is not a ground
+  contact, so no height from it is plausible, unless the request names that class
+  (:meth:`PlausibilityRules.measuring`: then it is measured unchecked). A class absent
+  from the table (a custom model's own class) is not checked;
 * **duplicates** — a box lying at least ``PART_OVERLAP`` inside, or overlapping at IoU
   ``DUPLICATE_IOU`` or more, a more confident box of the same class group (``CLASS_GROUPS``)
   that passed the first two checks is ``duplicate``: a detector run on tiles or at low c0
@@ -31,7 +32,9 @@ Default ranges are typical real-world heights as the box shows them for an objec
 on the ground, wide enough for the spread of the class: adult stature (NCD-RisC 2016) and
 children from about 3 years for people; passenger cars (EU M1, 1.2–2.0 m) plus SUVs; COCO's
 "truck" includes pickups and vans (1.6 m) up to the EU 4 m limit plus loads; buses up to
-double-deckers (4.4 m); bicycles with saddle and bars 0.7–1.5 m (the issue's figures).
+double-deckers (4.4 m); bicycles with saddle and bars 0.7–1.5 m. Objects people set down
+stand on the ground too and are measured there (bottles 0.1–0.6 m, balls 0.05–0.4 m, cups,
+bags, suitcases, low chairs from 0.35 m): held by a person they are ``held`` instead.
 """
 
 from __future__ import annotations
@@ -54,7 +57,8 @@ Mask = npt.NDArray[np.bool_]
 IMPLAUSIBLE_HEIGHT = "implausible_height"
 BOX_TOO_SMALL = "box_too_small"
 DUPLICATE = "duplicate"
-REASONS: tuple[str, ...] = (BOX_TOO_SMALL, IMPLAUSIBLE_HEIGHT, DUPLICATE)
+HELD = "held"
+REASONS: tuple[str, ...] = (BOX_TOO_SMALL, IMPLAUSIBLE_HEIGHT, DUPLICATE, HELD)
 DEFAULT_MIN_BOX_HEIGHT_PX = 10.0
 RANGE_SIGMAS = 2.0
 # Share of a box's area inside a more confident box of its class that makes it a part of
@@ -67,6 +71,22 @@ CLASS_GROUPS: Mapping[str, str] = {
     "bench": "chair",
 }
 
+#: Classes a person carries: measurable where they stand on the ground, ``held`` where a
+#: person's box holds them (their foot is then a hand, a hip or a back, not the ground).
+HOLDABLE: frozenset[str] = frozenset({
+    "bottle", "cup", "sports ball", "backpack", "handbag", "suitcase", "umbrella",
+    "wine glass", "frisbee", "teddy bear", "cell phone", "book",
+})
+#: The class whose boxes hold the HOLDABLE ones.
+HOLDER = "person"
+#: Share of a box's area inside a person's box from which a foot above the person's foot
+#: makes it held: a bottle in a hand lies wholly inside, a handbag at the side sticks out.
+HELD_TOUCH = 0.25
+#: How far (a share of the person's box height) above the person's foot row a foot may lie
+#: and still stand on the ground beside the person: an object 1 m behind a walker 10 m
+#: from a car's camera sits about 8 % of the walker's height higher in the image.
+GROUND_TOLERANCE = 0.1
+
 Range = tuple[float, float] | None
 
 #: Plausible heights in metres of every COCO-80 class (None: never measurable from its box).
@@ -77,14 +97,16 @@ DEFAULT_HEIGHT_RANGES_M: Mapping[str, Range] = {
     "stop sign": None, "parking meter": None, "bench": (0.4, 1.2), "bird": None,
     "cat": (0.15, 0.5), "dog": (0.2, 1.1), "horse": (1.0, 2.5), "sheep": (0.5, 1.3),
     "cow": (1.0, 2.0), "elephant": (1.8, 4.0), "bear": (0.6, 3.0), "zebra": (1.0, 1.8),
-    "giraffe": (2.5, 6.0), "backpack": None, "umbrella": None, "handbag": None, "tie": None,
+    "giraffe": (2.5, 6.0), "backpack": (0.25, 0.7), "umbrella": None, "handbag": (0.15, 0.5),
+    "tie": None,
     "suitcase": (0.3, 1.0), "frisbee": None, "skis": None, "snowboard": None,
-    "sports ball": None, "kite": None, "baseball bat": None, "baseball glove": None,
-    "skateboard": None, "surfboard": None, "tennis racket": None, "bottle": None,
-    "wine glass": None, "cup": None, "fork": None, "knife": None, "spoon": None, "bowl": None,
+    "sports ball": (0.05, 0.4), "kite": None, "baseball bat": None, "baseball glove": None,
+    "skateboard": None, "surfboard": None, "tennis racket": None, "bottle": (0.1, 0.6),
+    "wine glass": None, "cup": (0.06, 0.25), "fork": None, "knife": None, "spoon": None,
+    "bowl": None,
     "banana": None, "apple": None, "sandwich": None, "orange": None, "broccoli": None,
     "carrot": None, "hot dog": None, "pizza": None, "donut": None, "cake": None,
-    "chair": (0.6, 1.3), "couch": (0.6, 1.2), "potted plant": (0.2, 2.5), "bed": (0.3, 1.4),
+    "chair": (0.35, 1.3), "couch": (0.6, 1.2), "potted plant": (0.15, 2.5), "bed": (0.3, 1.4),
     "dining table": (0.6, 1.2), "toilet": (0.6, 1.0), "tv": None, "laptop": None,
     "mouse": None, "remote": None, "keyboard": None, "cell phone": None, "microwave": None,
     "oven": None, "toaster": None, "sink": None, "refrigerator": (1.4, 2.1), "book": None,
@@ -140,15 +162,31 @@ class PlausibilityRules:
         return low, high
 
 
+    def measuring(self, named: Sequence[str] | None) -> PlausibilityRules:
+        """These rules for a request that names ``named`` classes: a named class is never
+        unmeasurable, so one whose range is None is measured without a range check."""
+        never = [name for name in named or () if name in self.ranges_m
+                 and self.ranges_m[name] is None]
+        if not never:
+            return self
+        return PlausibilityRules(
+            ranges_m={k: v for k, v in self.ranges_m.items() if k not in never},
+            min_box_height_px=self.min_box_height_px,
+        )
+
+
 DEFAULT_RULES = PlausibilityRules()
 
 
-def rules_for(profile: CameraProfile) -> PlausibilityRules:
-    """The camera's rules: the defaults with the profile's overrides."""
+def rules_for(
+    profile: CameraProfile, named: Sequence[str] | None = None
+) -> PlausibilityRules:
+    """The camera's rules: the defaults with the profile's overrides, for a request naming
+    the ``named`` classes (None: the profile's classes, if any)."""
     options = profile.plausibility
-    if options is None:
-        return DEFAULT_RULES
-    return DEFAULT_RULES.with_overrides(options.heights_m, options.min_box_height_px)
+    rules = (DEFAULT_RULES if options is None
+             else DEFAULT_RULES.with_overrides(options.heights_m, options.min_box_height_px))
+    return rules.measuring(profile.classes if named is None else named)
 
 
 def implausible_reasons(
@@ -160,15 +198,15 @@ def implausible_reasons(
     confidence: npt.ArrayLike | None = None,
     height_sigma_m: npt.ArrayLike | None = None,
 ) -> npt.NDArray[np.object_]:
-    """(N,) object array: ``box_too_small``, ``implausible_height``, ``duplicate`` or None
-    per box.
+    """(N,) object array: ``box_too_small``, ``implausible_height``, ``held``,
+    ``duplicate`` or None per box.
 
     box_xyxy: (N, 4) px; class_id: (N,) indices into ``class_names``; height_m: (N,) metres,
     NaN where the geometry could not measure (None here: their geometric reason stands,
     except for a class that is never plausible); confidence: (N,) scores for the duplicates
     check (None: no duplicates check); height_sigma_m: (N,) standard deviations in metres
     that widen each range by RANGE_SIGMAS of them (None: 0). The size check comes first,
-    duplicates last.
+    then the range, then ``held`` (see :func:`held_by_a_person`), duplicates last.
     """
     boxes = np.asarray(box_xyxy, dtype=np.float64).reshape(-1, 4)
     ids = np.asarray(class_id, dtype=np.int64).reshape(-1)
@@ -191,6 +229,9 @@ def implausible_reasons(
     reasons = np.full(boxes.shape[0], None, dtype=object)
     reasons[outside] = IMPLAUSIBLE_HEIGHT
     reasons[small & ~never] = BOX_TOO_SMALL
+    held = held_by_a_person(boxes, ids, class_names) & ~small
+    reasons[held] = HELD
+    outside |= held
     if confidence is not None:
         group_of = {name: i for i, name in enumerate(dict.fromkeys(
             CLASS_GROUPS.get(c, c) for c in class_names))}
@@ -200,6 +241,35 @@ def implausible_reasons(
                          np.asarray(confidence, np.float64).reshape(-1), ok)
         reasons[dup] = DUPLICATE
     return reasons
+
+
+def held_by_a_person(
+    box_xyxy: F64, class_id: npt.NDArray[np.int64], class_names: Sequence[str]
+) -> Mask:
+    """(N,) True for a box of a HOLDABLE class that a person's box of the same frame holds:
+    at least HELD_TOUCH of its area inside that box and its foot (bottom edge) more than
+    GROUND_TOLERANCE of the person's box height above the person's foot row, so not on the
+    ground where the person stands (a bottle at a walker's feet, wholly inside the walker's
+    box, stays measurable; one in the hand does not).
+
+    box_xyxy (N, 4) px, class_id (N,) into ``class_names``.
+    """
+    from app.detection.boxes import box_area, box_intersection
+
+    names = np.array([*class_names, ""], dtype=object)
+    label = names[np.minimum(class_id, len(class_names))]
+    holdable = np.isin(label, list(HOLDABLE))
+    person = label == HOLDER
+    if not (holdable.any() and person.any()):
+        return np.zeros(box_xyxy.shape[0], np.bool_)
+    held_boxes, people = box_xyxy[holdable], box_xyxy[person]
+    share = box_intersection(held_boxes, people) / np.maximum(box_area(held_boxes), 1e-9)[:, None]
+    person_h = people[:, 3] - people[:, 1]
+    raised = held_boxes[:, 3, None] < people[None, :, 3] - GROUND_TOLERANCE * person_h[None, :]
+    hit = (share >= HELD_TOUCH) & raised
+    out = np.zeros(box_xyxy.shape[0], np.bool_)
+    out[holdable] = hit.any(axis=1)
+    return out
 
 
 def duplicates(

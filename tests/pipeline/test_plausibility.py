@@ -13,7 +13,9 @@ from app.pipeline.options import EstimateOptions
 from app.pipeline.plausibility import (
     BOX_TOO_SMALL,
     DUPLICATE,
+    HELD,
     IMPLAUSIBLE_HEIGHT,
+    REASONS,
     PlausibilityRules,
     implausible_reasons,
 )
@@ -134,3 +136,61 @@ def test_paper_like_scene_measures_only_the_walker(detector: Detector) -> None:
         assert result.heights.height_m[people[0]] == pytest.approx(1.75, rel=0.05)
         raw = estimate_frame(frame, profile, detector, EstimateOptions(include_implausible=True))
         assert np.isfinite(raw.heights.height_m).sum() > 6  # what today's users saw
+
+
+GROUND_NAMES = ("person", "bottle", "sports ball", "handbag", "traffic light", "chair",
+                "suitcase", "cup", "backpack", "potted plant")
+
+
+def _ground_reasons(boxes: list[list[float]], names: list[str], heights: list[float],
+                    rules: PlausibilityRules | None = None) -> list[str | None]:
+    ids = np.array([GROUND_NAMES.index(n) for n in names], int)
+    return list(implausible_reasons(np.array(boxes, float).reshape(-1, 4), ids, GROUND_NAMES,
+                                    np.array(heights, float), rules or PlausibilityRules()))
+
+
+@pytest.mark.parametrize(("name", "height_m"), [
+    ("bottle", 0.21), ("sports ball", 0.24), ("chair", 0.44), ("suitcase", 0.53),
+    ("cup", 0.1), ("backpack", 0.45), ("handbag", 0.3), ("potted plant", 0.4),
+])
+def test_objects_standing_on_the_ground_are_measurable(name: str, height_m: float) -> None:
+    """The paper's Table 1 objects (a 20 cm bottle, a 25 cm ball, a 40 cm chair, a 48 cm
+    suitcase) and their kin, alone on the ground, keep their height."""
+    assert _ground_reasons([[100, 300, 120, 330]], [name], [height_m]) == [None]
+    assert _ground_reasons([[100, 300, 120, 330]], [name], [3.0]) == [IMPLAUSIBLE_HEIGHT]
+
+
+def test_objects_a_person_holds_are_held_not_heights() -> None:
+    walker = [100.0, 100.0, 160.0, 400.0]
+    in_hand = [150.0, 230.0, 170.0, 270.0]       # a bottle at hip height, half outside
+    on_back = [110.0, 140.0, 150.0, 220.0]       # a backpack wholly inside
+    at_feet = [130.0, 370.0, 145.0, 399.0]       # a bottle on the ground at the feet
+    far_away = [400.0, 300.0, 420.0, 330.0]      # a ball on the ground elsewhere
+    reasons = _ground_reasons([walker, in_hand, on_back, at_feet, far_away],
+                              ["person", "bottle", "backpack", "bottle", "sports ball"],
+                              [1.75, 0.2, 0.45, 0.2, 0.24])
+    assert reasons == [None, HELD, HELD, None, None]
+    assert HELD in REASONS
+
+
+def test_a_class_the_request_names_is_never_unmeasurable() -> None:
+    """A traffic light's box never stands on the ground, so by default it has no height;
+    a camera asked for traffic lights measures them, without a range check."""
+    box = [[100, 300, 120, 330]]
+    assert _ground_reasons(box, ["traffic light"], [0.8]) == [IMPLAUSIBLE_HEIGHT]
+    named = PlausibilityRules().measuring(["person", "traffic light"])
+    assert _ground_reasons(box, ["traffic light"], [0.8], named) == [None]
+    assert _ground_reasons(box, ["person"], [0.3], named) == [IMPLAUSIBLE_HEIGHT]
+
+
+def test_a_named_class_is_measured_end_to_end() -> None:
+    profile = scene_profile(0.0).model_copy(update={"classes": None})
+    f, cy, z = 1000.0, 360.0, 8.0
+    foot = cy + f * 1.5 / z
+    det = Detections(np.array([[600, foot - f * 0.8 / z, 620, foot]], np.float32),
+                     np.array([0.5], np.float32), np.array([4], np.int64), GROUND_NAMES)
+    plain = measure(det, profile, EstimateOptions(), width=1280, height=720)
+    assert plain.heights.reason == (IMPLAUSIBLE_HEIGHT,)
+    named = measure(det, profile, EstimateOptions(classes=["traffic light"]),
+                    width=1280, height=720)
+    assert named.heights.height_m[0] == pytest.approx(0.8, abs=0.02)

@@ -139,6 +139,7 @@ const REASON_WORDS = Object.freeze({
   implausible_height: "implausible height for its class",
   box_too_small: "box too small to measure",
   duplicate: "duplicate of another box",
+  held: "held by a person",
 });
 
 /** A reason code in words (a code this page does not know: its underscores as spaces). */
