@@ -16,9 +16,16 @@ class FrameSize(BaseModel):
 
 
 class MeasuredObject(BaseModel):
-    label: str = Field(description="class name, e.g. 'person'")
+    label: str = Field(description="class name, e.g. 'person': the class the box's size and "
+                       "the detector's scores agree on")
     class_id: int
-    confidence: float = Field(ge=0, le=1)
+    confidence: float = Field(ge=0, le=1, description="the detector's score for the box")
+    detector_label: str | None = Field(
+        None, description="the detector's own class, sent only where it differs from label "
+        "(a 0.21 m 'person' whose runner-up class was 'bottle' is a bottle)")
+    label_confidence: float | None = Field(
+        None, ge=0, le=1, description="posterior probability of label among the detector's "
+        "top classes for the box, weighed by how likely each class is at the measured height")
     box: list[float] = Field(description="[x1, y1, x2, y2] in pixels of the frame sent")
     foot_px: list[float] = Field(description="undistorted foot point (bottom middle) [u, v], px")
     head_px: list[float] = Field(description="undistorted head point (top middle) [u, v], px")

@@ -10,8 +10,11 @@ Layouts (B = batch; C = classes; N = anchors or cells):
 - ``yolov8`` (also YOLO11): (B, 4 + C, N): cx, cy, w, h, class scores.
 - ``nms`` (end-to-end exports): (B, K, 6): x1, y1, x2, y2, score, class.
 
-Every decoder keeps, per cell/anchor, the best class only, and only where its score exceeds
+Every decoder keeps, per cell/anchor, the best class, and only where its score exceeds
 the confidence threshold, before any per-box work: that filter is what keeps decoding cheap.
+Of the cells that pass it also keeps the ``TOP_K`` best classes and their scores (the
+second opinions a size-aware relabelling weighs: a 20 cm "person" whose runner-up is
+"bottle"), found on those few hundred rows only.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ Dim = int | str | None
 
 LAYOUTS = ("nanodet", "yolov5", "yolov8", "nms")
 NANODET_REG_DIMS = (44, 32)  # 4 sides x 11 bins (this model), 4 x 8 (upstream reg_max 7)
+#: Classes (best first) whose scores each candidate box keeps.
+TOP_K = 3
 
 
 @dataclass(frozen=True)
@@ -36,16 +41,40 @@ class Candidates:
     """Boxes that passed the confidence threshold, before NMS.
 
     batch: (M,) int64 index of the image in the batch; xyxy: (M, 4) float32 model-input px;
-    score: (M,) float32; class_id: (M,) int64.
+    score: (M,) float32; class_id: (M,) int64; top_class, top_score: (M, K) int64 and
+    float32, the K best classes of each box and their scores, best first (column 0 is
+    class_id and score), or None where the layout gives one class per box.
     """
 
     batch: IndexArray
     xyxy: FloatArray
     score: FloatArray
     class_id: IndexArray
+    top_class: IndexArray | None = None
+    top_score: FloatArray | None = None
 
     def __len__(self) -> int:
         return int(self.score.shape[0])
+
+    def take(self, index: IndexArray) -> Candidates:
+        """The candidates at ``index`` (M',) int64, their top classes included."""
+        return Candidates(
+            self.batch[index], self.xyxy[index], self.score[index], self.class_id[index],
+            None if self.top_class is None else self.top_class[index],
+            None if self.top_score is None else self.top_score[index],
+        )
+
+
+def top_classes(scores: FloatArray, k: int = TOP_K) -> tuple[IndexArray, FloatArray]:
+    """scores (M, C) -> the k (at most C) best class ids (M, k) int64 and their scores
+    (M, k) float32, best first."""
+    k = min(k, scores.shape[1])
+    part = np.argpartition(-scores, k - 1, axis=1)[:, :k] if k < scores.shape[1] else (
+        np.broadcast_to(np.arange(scores.shape[1]), scores.shape).copy())
+    picked = np.take_along_axis(scores, part, axis=1)
+    order = np.argsort(-picked, axis=1, kind="stable")
+    return (np.take_along_axis(part, order, axis=1).astype(np.int64),
+            np.take_along_axis(picked, order, axis=1).astype(np.float32))
 
 
 def _is_int(d: Dim) -> bool:
@@ -82,9 +111,9 @@ def _cxcywh_to_xyxy(b: FloatArray) -> FloatArray:
 
 def _best_class(
     scores: FloatArray, conf: float
-) -> tuple[IndexArray, IndexArray, FloatArray, IndexArray]:
-    """scores (B, N, C) -> batch (M,), anchor (M,), best score (M,), best class (M,) where the
-    best class score exceeds ``conf``.
+) -> tuple[IndexArray, IndexArray, FloatArray, IndexArray, IndexArray, FloatArray]:
+    """scores (B, N, C) -> batch (M,), anchor (M,), best score (M,), best class (M,), top
+    classes (M, K) and their scores (M, K) where the best class score exceeds ``conf``.
 
     The cells are found from one flat comparison, not a max over the class axis first: a
     reduction over 80 classes per cell is the slow part in numpy, and only a few hundred of
@@ -94,11 +123,10 @@ def _best_class(
     flat = scores.reshape(batch * cells, classes)
     rows = np.unique(np.flatnonzero(flat.reshape(-1) > conf) // classes)
     passed = flat[rows]
-    cls = passed.argmax(axis=1)
-    best = passed[np.arange(len(rows)), cls]
+    top_cls, top_score = top_classes(passed)
     return (
         (rows // cells).astype(np.int64), (rows % cells).astype(np.int64),
-        best.astype(np.float32), cls.astype(np.int64),
+        top_score[:, 0].copy(), top_cls[:, 0].copy(), top_cls, top_score,
     )
 
 
@@ -108,20 +136,20 @@ def decode_yolov5(out: FloatArray, conf: float) -> Candidates:
     b, n = np.nonzero(obj > conf)  # a box can only pass if its objectness alone does
     rows = out[b, n]
     scores = rows[:, 5:] * rows[:, 4:5]
-    cls = scores.argmax(axis=1)
-    score = scores[np.arange(len(cls)), cls].astype(np.float32)
-    ok = score > conf
+    top_cls, top_score = top_classes(scores)
+    ok = top_score[:, 0] > conf
     return Candidates(
-        b[ok].astype(np.int64), _cxcywh_to_xyxy(rows[ok, :4]), score[ok], cls[ok].astype(np.int64)
+        b[ok].astype(np.int64), _cxcywh_to_xyxy(rows[ok, :4]), top_score[ok, 0],
+        top_cls[ok, 0], top_cls[ok], top_score[ok],
     )
 
 
 def decode_yolov8(out: FloatArray, conf: float) -> Candidates:
     """(B, 4 + C, N) -> Candidates."""
     cls_scores = out[:, 4:, :].transpose(0, 2, 1)
-    b, n, score, cls = _best_class(cls_scores, conf)
+    b, n, score, cls, top_cls, top_score = _best_class(cls_scores, conf)
     boxes = out[b, :4, n]
-    return Candidates(b, _cxcywh_to_xyxy(boxes), score, cls)
+    return Candidates(b, _cxcywh_to_xyxy(boxes), score, cls, top_cls, top_score)
 
 
 def decode_nms(out: FloatArray, conf: float) -> Candidates:
@@ -203,6 +231,8 @@ def decode_nanodet(
     n = np.concatenate([p[1] + o for p, _, o in picked])
     score = np.concatenate([p[2] for p, _, _ in picked])
     cls = np.concatenate([p[3] for p, _, _ in picked])
+    top_cls = np.concatenate([p[4] for p, _, _ in picked])
+    top_score = np.concatenate([p[5] for p, _, _ in picked])
     bins = regs[0].shape[2] // 4
     dist = np.concatenate([r[p[0], p[1]] for p, r, _ in picked]).reshape(-1, 4, bins)
     # Softmax over the bins, then the expected bin index = distance in strides.
@@ -211,7 +241,7 @@ def decode_nanodet(
     ltrb = (dist @ np.arange(bins, dtype=np.float32)) * strides[n, None]
     c = centres[n]
     xyxy = np.concatenate([c - ltrb[:, :2], c + ltrb[:, 2:]], axis=1).astype(np.float32)
-    return Candidates(b, xyxy, score, cls)
+    return Candidates(b, xyxy, score, cls, top_cls, top_score)
 
 
 def decode(

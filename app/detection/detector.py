@@ -55,7 +55,7 @@ from app.detection.tiling import (
     TileGrid,
     held_by_a_crossing_box,
     inside_any_tile,
-    merge_tile_boxes,
+    merge_tile_boxes_indexed,
     tile_grid,
     tile_side_px,
     touches_interior_edge,
@@ -647,17 +647,17 @@ class Detector:
     ) -> Detections:
         """Candidates (input px, per batch item) -> merged Detections in frame px."""
         if len(cand) > MAX_CANDIDATES:
-            top = np.argpartition(-cand.score, MAX_CANDIDATES - 1)[:MAX_CANDIDATES]
-            cand = Candidates(cand.batch[top], cand.xyxy[top], cand.score[top], cand.class_id[top])
+            cand = cand.take(np.argpartition(-cand.score, MAX_CANDIDATES - 1)[:MAX_CANDIDATES])
         b = cand.batch
         xyxy = boxes_to_frame(cand.xyxy, placements, b)
         xyxy = np.clip(xyxy, 0, np.array([width, height, width, height], np.float32))
         if grid is None:
             keep = nms(xyxy, cand.score, cand.class_id, iou=self.iou, max_det=self.max_det)
-            return Detections(xyxy[keep], cand.score[keep], cand.class_id[keep], self.class_names)
+            return self._detections(xyxy[keep], cand.take(keep))
         tile_index = np.where(b < len(grid), b, -1)
         margin_px = _EDGE_MARGIN_PX * grid.side_px / min(self._fixed_hw)
         score, class_id = cand.score, cand.class_id
+        source = np.arange(len(cand), dtype=np.int64)
         prefer: npt.NDArray[np.bool_] | None = None
         if guided:
             # The whole-frame pass is there for what the tiles cannot hold. A box of it lying
@@ -665,17 +665,24 @@ class Detector:
             # second, coarser look: on the scene camera at 640x360 it added a 0.29 "person"
             # on the upper half of the person the tile found whole (0.80).
             needed = (tile_index >= 0) | ~inside_any_tile(xyxy, grid, margin_px)
-            xyxy, score, class_id, tile_index = (
-                xyxy[needed], score[needed], class_id[needed], tile_index[needed])
+            xyxy, score, class_id, tile_index, source = (
+                xyxy[needed], score[needed], class_id[needed], tile_index[needed],
+                source[needed])
             # Where both see an object whole, the native-resolution box is the more precise.
             prefer = tile_index >= 0
         cut = touches_interior_edge(xyxy, tile_index, grid, margin_px)
         if guided:
             cut |= held_by_a_crossing_box(xyxy, class_id, tile_index, grid, margin_px)
-        boxes, score, cls = merge_tile_boxes(
+        boxes, _, _, merged = merge_tile_boxes_indexed(
             xyxy, score, class_id, cut, iou=self.iou, max_det=self.max_det, prefer=prefer
         )
-        return Detections(boxes, score, cls, self.class_names)
+        return self._detections(boxes, cand.take(source[merged]))
+
+    def _detections(self, xyxy: FloatArray, cand: Candidates) -> Detections:
+        """Frame-px boxes (K, 4) and the candidates they came from as Detections, each with
+        its top classes."""
+        return Detections(xyxy, cand.score, cand.class_id, self.class_names,
+                          cand.top_class, cand.top_score)
 
 
 @dataclass(frozen=True)
@@ -784,11 +791,17 @@ class InferenceOutputs:
 
 def _concat(parts: Sequence[Candidates]) -> Candidates:
     """Candidates of several session runs as one (batch indices already made distinct)."""
+    tops = [p.top_class for p in parts]
+    scores = [p.top_score for p in parts]
+    width = min((t.shape[1] for t in tops if t is not None), default=0)
+    whole = width > 0 and all(t is not None for t in tops)
     return Candidates(
         np.concatenate([p.batch for p in parts]),
         np.concatenate([p.xyxy for p in parts]),
         np.concatenate([p.score for p in parts]),
         np.concatenate([p.class_id for p in parts]),
+        np.concatenate([t[:, :width] for t in tops if t is not None]) if whole else None,
+        np.concatenate([t[:, :width] for t in scores if t is not None]) if whole else None,
     )
 
 

@@ -194,6 +194,25 @@ def merge_tile_boxes(
     the scores: those found at native resolution, whose edges are the more precise.
     Returns xyxy (K, 4), score (K,), class_id (K,), best score first, K ≤ max_det.
     """
+    boxes, out_score, out_cls, _ = merge_tile_boxes_indexed(
+        xyxy, score, class_id, cut, iou=iou, contain=contain, max_det=max_det, prefer=prefer)
+    return boxes, out_score, out_cls
+
+
+def merge_tile_boxes_indexed(
+    xyxy: FloatArray,
+    score: FloatArray,
+    class_id: IndexArray,
+    cut: BoolArray,
+    *,
+    iou: float = 0.45,
+    contain: float = 0.5,
+    max_det: int = 300,
+    prefer: BoolArray | None = None,
+) -> tuple[FloatArray, FloatArray, IndexArray, IndexArray]:
+    """:func:`merge_tile_boxes`, plus (K,) int64 the input box each output comes from (for
+    a union of fragments, its most confident fragment), so per-box data such as the
+    detector's other class scores can follow the merge."""
     # Whole boxes outrank fragments whatever their scores (scores are ≤ 1).
     rank = score + (~cut).astype(np.float32) * 4.0
     if prefer is not None:
@@ -202,7 +221,7 @@ def merge_tile_boxes(
     xyxy, score, class_id, cut = xyxy[keep], score[keep], class_id[keep], cut[keep]
     n = len(score)
     if n == 0 or not cut.any():
-        return xyxy[:max_det], score[:max_det], class_id[:max_det]
+        return xyxy[:max_det], score[:max_det], class_id[:max_det], keep[:max_det]
 
     frag = np.flatnonzero(cut)
     inter = box_intersection(xyxy[frag], xyxy)
@@ -224,15 +243,21 @@ def merge_tile_boxes(
     union_groups = np.unique(label[~group_has_whole[label]])
     lo = np.full((n, 2), np.inf, np.float32)
     hi = np.full((n, 2), -np.inf, np.float32)
-    best = np.zeros(n, np.float32)
     np.minimum.at(lo, label, xyxy[:, :2])
     np.maximum.at(hi, label, xyxy[:, 2:])
-    np.maximum.at(best, label, score)
+    # The most confident member of each group: sorted by group, then score descending.
+    order = np.lexsort((-score, label))
+    first = np.ones(n, bool)
+    first[1:] = label[order][1:] != label[order][:-1]
+    best_member = np.zeros(n, np.int64)
+    best_member[label[order][first]] = order[first]
     out_xyxy = np.concatenate(
         [xyxy[is_whole_member], np.concatenate([lo, hi], axis=1)[union_groups]]
     ).astype(np.float32)
-    out_score = np.concatenate([score[is_whole_member], best[union_groups]]).astype(np.float32)
-    out_cls = np.concatenate([class_id[is_whole_member], class_id[union_groups]]).astype(np.int64)
+    source = np.concatenate(
+        [np.flatnonzero(is_whole_member), best_member[union_groups]]).astype(np.int64)
+    out_score = score[source].astype(np.float32)
+    out_cls = class_id[source].astype(np.int64)
     # A reassembled union can now overlap another box: one last plain NMS.
     final = nms(out_xyxy, out_score, out_cls, iou=iou, max_det=max_det)
-    return out_xyxy[final], out_score[final], out_cls[final]
+    return out_xyxy[final], out_score[final], out_cls[final], keep[source[final]]

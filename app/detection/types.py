@@ -25,12 +25,17 @@ class Detections:
     confidence: (N,) float32 in [0, 1].
     class_id: (N,) int64 indices into ``class_names``.
     class_names: the model's label list (COCO-80 for the embedded model).
+    top_class_id, top_score: (N, K) int64 and float32, each box's K best classes and their
+    scores, best first (the detector's second opinions, kept through NMS); None where the
+    detector gives one class per box. Column 0 is ``class_id`` as the detector called it.
     """
 
     xyxy: FloatArray
     confidence: FloatArray
     class_id: IntArray
     class_names: tuple[str, ...] = field(default=())
+    top_class_id: IntArray | None = None
+    top_score: FloatArray | None = None
 
     def __post_init__(self) -> None:
         xyxy = np.asarray(self.xyxy, dtype=np.float32)
@@ -51,6 +56,25 @@ class Detections:
                 f"class_id must lie in [0, {known}), "
                 f"got values {class_id.min()}..{class_id.max()}"
             )
+        if (self.top_class_id is None) != (self.top_score is None):
+            raise ValueError("top_class_id and top_score come together (both or neither)")
+        if self.top_class_id is not None and self.top_score is not None:
+            top_id = np.asarray(self.top_class_id, dtype=np.int64)
+            top_score = np.asarray(self.top_score, dtype=np.float32)
+            if top_id.ndim != 2 or top_id.shape[0] != n or top_id.shape[1] < 1:
+                raise ValueError(f"top_class_id must have shape ({n}, K >= 1), got {top_id.shape}")
+            if top_score.shape != top_id.shape:
+                raise ValueError(
+                    f"top_score must have the shape of top_class_id {top_id.shape}, "
+                    f"got {top_score.shape}"
+                )
+            if known and top_id.size and (top_id.min() < 0 or top_id.max() >= known):
+                raise ValueError(
+                    f"top_class_id must lie in [0, {known}), "
+                    f"got values {top_id.min()}..{top_id.max()}"
+                )
+            object.__setattr__(self, "top_class_id", top_id)
+            object.__setattr__(self, "top_score", top_score)
         object.__setattr__(self, "xyxy", xyxy)
         object.__setattr__(self, "confidence", confidence)
         object.__setattr__(self, "class_id", class_id)
@@ -80,5 +104,7 @@ class Detections:
     ) -> Detections:
         """Select boxes by a boolean mask or an index array."""
         return Detections(
-            self.xyxy[index], self.confidence[index], self.class_id[index], self.class_names
+            self.xyxy[index], self.confidence[index], self.class_id[index], self.class_names,
+            None if self.top_class_id is None else self.top_class_id[index],
+            None if self.top_score is None else self.top_score[index],
         )

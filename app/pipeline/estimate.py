@@ -27,6 +27,7 @@ if TYPE_CHECKING:
     from app.geometry.henet import HeightEstimates
     from app.geometry.profile import CameraProfile
     from app.pipeline.options import EstimateOptions
+    from app.pipeline.plausibility import PlausibilityRules
 
 #: The input mode when neither the request nor the camera's profile names one.
 DEFAULT_INPUT_MODE = "guided"
@@ -89,6 +90,12 @@ class FrameResult:
     #: (N,) True where the foot and head came from the person's keypoints
     #: (:mod:`app.pipeline.keypoints`); None when no pose was asked for (people=box).
     keypoints_used: npt.NDArray[np.bool_] | None = None
+    #: (N,) the class the detector gave each box, where ``detections.class_id`` is the
+    #: size-aware label (:mod:`app.pipeline.labels`); None when no box was relabelled.
+    detector_class_id: npt.NDArray[np.int64] | None = None
+    #: (N,) posterior probability of each box's label among its top classes (the
+    #: detector's score share where no height weighs in); None without top classes.
+    label_confidence: npt.NDArray[np.float64] | None = None
 
     @property
     def plausible(self) -> npt.NDArray[np.bool_]:
@@ -178,16 +185,22 @@ def measure(
     class_ids = check_options(options, profile, detections.class_names)
     conf = profile.confidence if options.conf is None else options.conf
     keep = detections.confidence >= conf
+    top = detections.top_class_id
     if class_ids is not None:
-        keep &= np.isin(detections.class_id, class_ids)
+        # A box whose runner-up class is wanted may turn out to be one (labels below).
+        keep &= (np.isin(detections.class_id, class_ids) if top is None
+                 else np.isin(top, class_ids).any(axis=1))
     kept = detections[keep]
     geometry = frame_geometry(profile, width, height)
     sigma = options.sigma_px if options.sigma_px is not None else profile.sigma_px
     heights = estimate_heights(kept.xyxy, geometry, method=options.method, sigma_px=sigma)
+    rules = rules_for(profile, options.classes)
+    kept, heights, detector_ids, label_conf = _size_labels(kept, heights, rules, class_ids,
+                                                           conf)
     raw = None
     if not options.include_implausible:
         raw = heights.height_m
-        heights = screen(kept, heights, rules_for(profile, options.classes))
+        heights = screen(kept, heights, rules)
     timings["geometry"] = (time.perf_counter() - start) * 1000.0
     return FrameResult(
         camera=profile.id,
@@ -199,6 +212,52 @@ def measure(
         geometry=geometry,
         timings_ms=timings,
         height_raw_m=raw,
+        detector_class_id=detector_ids,
+        label_confidence=label_conf,
+    )
+
+
+def _size_labels(
+    kept: Detections, heights: HeightEstimates, rules: PlausibilityRules,
+    class_ids: npt.NDArray[np.int64] | None, conf: float,
+) -> tuple[Detections, HeightEstimates, npt.NDArray[np.int64] | None,
+           npt.NDArray[np.float64] | None]:
+    """The boxes relabelled to the class their size and scores agree on, without those
+    whose label is then not a wanted class; with the detector's own class ids (None where
+    none changed) and each label's confidence (None without top classes). A runner-up
+    class needs the score ``conf``, a class the request names MIN_ALTERNATIVE_SCORE."""
+    from app.pipeline.labels import MIN_ALTERNATIVE_SCORE, size_labels
+
+    if kept.top_class_id is None or kept.top_score is None:
+        return kept, heights, None, None
+    least = np.full(len(kept.class_names), conf)
+    if class_ids is not None:
+        least[class_ids] = min(conf, MIN_ALTERNATIVE_SCORE)
+    labels = size_labels(kept.top_class_id, kept.top_score, heights.height_m,
+                         heights.height_sigma_m, kept.class_names, rules, class_ids, least)
+    relabelled = replace(kept, class_id=labels.class_id)
+    wanted = (np.ones(len(kept), np.bool_) if class_ids is None
+              else np.isin(labels.class_id, class_ids))
+    changed = bool((labels.class_id != labels.detector_class_id)[wanted].any())
+    if wanted.all():
+        return (relabelled, heights, labels.detector_class_id if changed else None,
+                labels.label_confidence)
+    return (relabelled[wanted], take_heights(heights, wanted),
+            labels.detector_class_id[wanted] if changed else None,
+            labels.label_confidence[wanted])
+
+
+def take_heights(heights: HeightEstimates, index: npt.NDArray[np.bool_]) -> HeightEstimates:
+    """The estimates of the boxes a (N,) mask selects."""
+    return replace(
+        heights,
+        foot_px=heights.foot_px[index], head_px=heights.head_px[index],
+        in_roi=heights.in_roi[index], distance_m=heights.distance_m[index],
+        ground_xz_m=heights.ground_xz_m[index], height_m=heights.height_m[index],
+        height_sigma_m=heights.height_sigma_m[index],
+        height_sigma_pixel_m=heights.height_sigma_pixel_m[index],
+        height_sigma_calibration_m=heights.height_sigma_calibration_m[index],
+        reason=tuple(r for r, k in zip(heights.reason, index.tolist(), strict=True) if k),
     )
 
 

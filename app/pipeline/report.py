@@ -22,7 +22,10 @@ def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
     Heights are null where not measurable (outside the ROI, foot above the horizon, …) or
     implausible, with ``reason`` saying why; ``height_raw_m`` is the geometry's value before
     the plausibility check (equal to ``height_m`` for a plausible object); every number is
-    in metres or pixels as its name says. ``counts`` is the measured objects by class. With
+    in metres or pixels as its name says. ``label`` is the class the box's size and scores
+    agree on; where the detector called it otherwise its class is ``detector_label``, and
+    ``label_confidence`` is the label's posterior share. ``counts`` is the measured objects
+    by class. With
     people=keypoints each object also says what it was ``measured_from`` (box or keypoints).
     """
     det, h = result.detections, result.heights
@@ -77,6 +80,15 @@ def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
         }
         for i in range(n)
     ]
+    names = det.class_names
+    if result.detector_class_id is not None:
+        for obj, own, now in zip(objects, result.detector_class_id.tolist(), class_ids,
+                                 strict=True):
+            if own != now:
+                obj["detector_label"] = names[own] if own < len(names) else str(own)
+    if result.label_confidence is not None:
+        for obj, p in zip(objects, np.round(result.label_confidence, 4).tolist(), strict=True):
+            obj["label_confidence"] = p
     if result.keypoints_used is not None:  # people=keypoints; a box response stays as it was
         for obj, used in zip(objects, result.keypoints_used.tolist(), strict=True):
             obj["measured_from"] = "keypoints" if used else "box"

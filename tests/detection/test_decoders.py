@@ -176,3 +176,32 @@ def test_parse_names() -> None:
     assert parse_names("['a', 'b']") == ("a", "b")
     with pytest.raises(ValueError, match=r"keys must be 0\.\.N-1"):
         parse_names("{1: 'a'}")
+
+
+def test_each_box_keeps_its_best_classes_through_nms(tmp_path: Path) -> None:
+    """The detector's runner-up classes survive NMS with their box: a small box called
+    "person" at 0.5 whose second guess is "bottle" at 0.3 says so in its Detections."""
+    out = _v8_tensor()
+    out[0, 4 + 39, 0] = 0.3   # bottle, the person's runner-up
+    out[0, 4 + 56, 0] = 0.1   # chair, third
+    out[0, 4 + 7, 2] = 0.5    # the car's runner-up: truck
+    det = Detector.from_path(constant_model(tmp_path / "v8.onnx", [out]), input_mode="fixed")
+    got = det.detect(FRAME).detections
+    assert got.labels == ["person", "car"]
+    assert got.top_class_id is not None and got.top_score is not None
+    assert got.top_class_id.shape == (2, 3) and got.top_score.shape == (2, 3)
+    np.testing.assert_array_equal(got.top_class_id[:, 0], got.class_id)
+    assert [COCO80[c] for c in got.top_class_id[0]] == ["person", "bottle", "chair"]
+    np.testing.assert_allclose(got.top_score[0], [0.9, 0.3, 0.1], atol=1e-6)
+    assert COCO80[got.top_class_id[1, 1]] == "truck"
+    kept = got[np.array([1])]
+    assert kept.top_class_id is not None and COCO80[kept.top_class_id[0, 1]] == "truck"
+
+
+def test_nanodet_boxes_keep_their_best_classes(tmp_path: Path) -> None:
+    outs, _ = _nanodet_outputs()
+    model = constant_model(tmp_path / "nd.onnx", outs, input_hw=(416, 416))
+    got = Detector.from_path(model, input_mode="fixed").detect(
+        np.zeros((416, 416, 3), np.uint8)).detections
+    assert got.top_class_id is not None and got.top_class_id.shape == (1, 3)
+    assert got.top_class_id[0, 0] == 2

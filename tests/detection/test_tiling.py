@@ -101,3 +101,19 @@ def test_a_tile_box_held_by_a_box_crossing_its_tile_edge_is_a_fragment() -> None
     class_id = np.array([0, 0, 0, 0, 2])
     got = held_by_a_crossing_box(boxes, class_id, tile_index, grid, 8.0)
     assert got.tolist() == [True, False, False, False, False]
+
+
+def test_merged_boxes_say_which_input_box_they_come_from() -> None:
+    """A union of fragments comes from its most confident fragment, a whole box from
+    itself: the box's other class scores follow it through the merge."""
+    from app.detection.tiling import merge_tile_boxes_indexed
+
+    boxes = np.array([[200, 80, 416, 200], [312, 82, 600, 198], [700, 90, 760, 200]],
+                     np.float32)
+    xyxy, score, cls, source = merge_tile_boxes_indexed(
+        boxes, np.array([0.4, 0.7, 0.9], np.float32), np.array([5, 5, 0], np.int64),
+        np.array([True, True, False]))
+    np.testing.assert_allclose(xyxy, [[700, 90, 760, 200], [200, 80, 600, 200]])
+    assert source.tolist() == [2, 1]
+    np.testing.assert_allclose(score, [0.9, 0.7])
+    assert cls.tolist() == [0, 5]

@@ -39,3 +39,23 @@ def test_validation_names_expected_and_actual(
 ) -> None:
     with pytest.raises(ValueError, match=message):
         Detections(xyxy, conf, cls, COCO80)
+
+
+def test_top_classes_are_validated_with_their_shapes() -> None:
+    import re
+
+    box = np.zeros((2, 4), np.float32)
+    conf, ids = np.ones(2, np.float32), np.zeros(2, np.int64)
+    names = ("person", "bottle", "chair")
+    ok = Detections(box, conf, ids, names, np.array([[0, 1], [0, 2]]), np.ones((2, 2)))
+    assert ok.top_class_id is not None and ok.top_class_id.dtype == np.int64
+    assert ok.top_score is not None and ok.top_score.dtype == np.float32
+    assert Detections(box, conf, ids, names).top_class_id is None
+    with pytest.raises(ValueError, match="come together"):
+        Detections(box, conf, ids, names, np.zeros((2, 2), np.int64))
+    with pytest.raises(ValueError, match=re.escape("top_class_id must have shape (2, K >= 1)")):
+        Detections(box, conf, ids, names, np.zeros((3, 2), np.int64), np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="top_score must have the shape"):
+        Detections(box, conf, ids, names, np.zeros((2, 2), np.int64), np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"top_class_id must lie in \[0, 3\)"):
+        Detections(box, conf, ids, names, np.full((2, 2), 5), np.zeros((2, 2)))

@@ -38,7 +38,10 @@ def test_far_person_is_found_by_the_band_tiles_at_less_cost_than_tiles(
     profile = scene_profile()
     frame = render_person(profile, distance_m=30.0, height_m=1.75)
     fixed = estimate_frame(frame, profile, detector, EstimateOptions(input_mode="fixed"))
-    assert "person" not in fixed.detections.labels
+    # The detector alone does not call it a person there (at best a runner-up class).
+    own = (fixed.detections.class_id if fixed.detector_class_id is None
+           else fixed.detector_class_id)
+    assert "person" not in [detector.class_names[i] for i in own.tolist()]
     guided = estimate_frame(frame, profile, detector, EstimateOptions(input_mode="guided"))
     best = _person(guided.detections.labels, guided.detections.confidence)
     assert guided.heights.height_m[best] == pytest.approx(1.75, rel=0.1)

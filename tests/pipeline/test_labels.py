@@ -1,0 +1,97 @@
+"""Labels that agree with the size: a 20 cm "person" whose runner-up is "bottle" is a bottle."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scenes import scene_profile
+
+from app.detection.coco import COCO80
+from app.detection.types import Detections
+from app.pipeline.estimate import measure
+from app.pipeline.labels import size_labels
+from app.pipeline.options import EstimateOptions
+from app.pipeline.plausibility import IMPLAUSIBLE_HEIGHT, PlausibilityRules
+from app.pipeline.report import result_to_dict
+from app.schemas import EstimateResponse
+
+PERSON, BOTTLE, CHAIR, CAR, TRUCK = (COCO80.index(n) for n in
+                                     ("person", "bottle", "chair", "car", "truck"))
+F, CY, Z, CAM_H = 1000.0, 360.0, 8.0, 1.5  # the level scene camera, 8 m ahead
+
+
+def _box(x: float, height_m: float, width_px: float = 20.0) -> list[float]:
+    foot = CY + F * CAM_H / Z
+    return [x, foot - F * height_m / Z, x + width_px, foot]
+
+
+def _detections(rows: list[tuple[list[float], list[int], list[float]]]) -> Detections:
+    boxes = np.array([r[0] for r in rows], np.float32)
+    top_id = np.array([r[1] for r in rows], np.int64)
+    top_score = np.array([r[2] for r in rows], np.float32)
+    return Detections(boxes, top_score[:, 0], top_id[:, 0], COCO80, top_id, top_score)
+
+
+def _labels(ids: list[int], scores: list[float], height_m: float,
+            **kwargs: object) -> tuple[str, float]:
+    out = size_labels(np.array([ids]), np.array([scores]), np.array([height_m]),
+                      np.array([0.005]), COCO80, PlausibilityRules(), **kwargs)  # type: ignore[arg-type]
+    return COCO80[int(out.class_id[0])], float(out.label_confidence[0])
+
+
+def test_a_small_person_whose_runner_up_is_a_bottle_is_a_bottle() -> None:
+    label, p = _labels([PERSON, BOTTLE, CHAIR], [0.5, 0.3, 0.1], 0.21)
+    assert label == "bottle" and p > 0.9
+    # A 1.75 m "person" whose runner-up is "bottle" stays a person.
+    assert _labels([PERSON, BOTTLE, CHAIR], [0.5, 0.3, 0.1], 1.75)[0] == "person"
+
+
+def test_faint_runner_ups_and_implausible_sizes_keep_the_detector_label() -> None:
+    # A knee-high cone called "person", runner-up "chair" at 0.05: not a chair.
+    assert _labels([PERSON, CHAIR, BOTTLE], [0.4, 0.05, 0.02], 0.4)[0] == "person"
+    # No class of the box fits 3 m: the detector's label stays (and is rejected later).
+    assert _labels([PERSON, BOTTLE, CHAIR], [0.5, 0.3, 0.2], 3.0)[0] == "person"
+    # A runner-up the request does not allow is never taken.
+    assert _labels([PERSON, BOTTLE, CHAIR], [0.5, 0.3, 0.1], 0.21,
+                   allowed=np.array([PERSON]))[0] == "person"
+    # Without a height the label and the detector's score share stand.
+    label, p = _labels([PERSON, BOTTLE, CHAIR], [0.6, 0.3, 0.1], float("nan"))
+    assert label == "person" and p == pytest.approx(0.6)
+
+
+def test_the_profile_s_ranges_shape_the_likelihood() -> None:
+    tall_bottles = PlausibilityRules().with_overrides({"bottle": (1.0, 2.0)})
+    out = size_labels(np.array([[PERSON, BOTTLE]]), np.array([[0.3, 0.29]]),
+                      np.array([1.45]), np.array([0.01]), COCO80, tall_bottles)
+    assert COCO80[int(out.class_id[0])] == "bottle"
+
+
+def test_named_small_objects_are_measured_with_their_labels_in_the_json() -> None:
+    profile = scene_profile(0.0).model_copy(update={"classes": None})
+    det = _detections([
+        (_box(300, 0.21), [PERSON, BOTTLE, CHAIR], [0.5, 0.2, 0.05]),   # a bottle
+        (_box(500, 1.75, 60), [PERSON, BOTTLE, CHAIR], [0.7, 0.02, 0.01]),  # a walker
+        (_box(700, 0.3), [PERSON, CHAIR, BOTTLE], [0.4, 0.05, 0.02]),   # a cone
+        (_box(900, 1.6, 150), [CAR, TRUCK, PERSON], [0.6, 0.2, 0.1]),   # a car
+    ])
+    named = EstimateOptions(classes=["person", "bottle", "car"])
+    body = result_to_dict(measure(det, profile, named, width=1280, height=720), model="m")
+    EstimateResponse.model_validate(body)
+    bottle, walker, cone, car = body["objects"]
+    assert bottle["label"] == "bottle" and bottle["detector_label"] == "person"
+    assert bottle["height_m"] == pytest.approx(0.21, abs=0.01)
+    assert bottle["label_confidence"] > 0.5 and bottle["confidence"] == pytest.approx(0.5)
+    assert walker["label"] == "person" and "detector_label" not in walker
+    assert cone["label"] == "person" and cone["reason"] == IMPLAUSIBLE_HEIGHT
+    assert car["label"] == "car" and car["height_m"] == pytest.approx(1.6, abs=0.02)
+    assert body["counts"] == {"bottle": 1, "person": 1, "car": 1}
+    # Not named, a runner-up needs the detector's own threshold: the 0.2 bottle stays an
+    # implausible person.
+    plain = result_to_dict(measure(det, profile, EstimateOptions(), width=1280, height=720),
+                           model="m")
+    assert plain["objects"][0]["label"] == "person"
+    assert plain["objects"][0]["reason"] == IMPLAUSIBLE_HEIGHT
+    # Asked for bottles only, the walker, cone and car are not reported at all.
+    only = measure(det, profile, EstimateOptions(classes=["bottle"]), width=1280, height=720)
+    assert only.detections.labels == ["bottle"]
+    assert only.heights.height_m[0] == pytest.approx(0.21, abs=0.01)
