@@ -7,6 +7,7 @@
                         [--ground mean-plane|flat|labels] [--planes DIR]
                         [--track-height weighted|median] [--history 300] ...
     mohe eval people [--samples DIR] [--model NAME]
+    mohe eval scene [--samples DIR] [--model NAME] [--mode guided|tiles|...]
 
 Both run the pipeline ``/estimate`` runs and print the per-class table over clean objects
 (truncated 0, occluded ≤ 1); the tracking one prints it per frame and per track.
@@ -83,6 +84,21 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     ppl.add_argument("--model", default=None,
                      help="detector ONNX path or provisioned name (default: the served model)")
     ppl.set_defaults(func=_run_people)
+
+    scn = kinds.add_parser(
+        "scene", help="small objects on the ground: real photos placed at known distances",
+        description="Balls and cups (real photographs from OpenCV's and scikit-image's sample "
+                    "data) standing on a rendered ground 5-15 m ahead beside a walker, on a "
+                    "car-park camera and through mohe-paper-01's own K, D and H; a table per "
+                    "class: recall, MAE cm, false objects, held objects measured.",
+    )
+    scn.add_argument("--samples", type=Path, default=None,
+                     help="folder with OpenCV's messi5.jpg (default: find or fetch opencv-doc)")
+    scn.add_argument("--model", default=None,
+                     help="detector ONNX path or provisioned name (default: the served model)")
+    scn.add_argument("--mode", choices=INPUT_MODES, default="guided",
+                     help="detector input mode (default guided, as the service)")
+    scn.set_defaults(func=_run_scene)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -171,6 +187,53 @@ def _run_people(args: argparse.Namespace) -> int:
     for method, s in summary(results).items():
         print(f"{method:<9}: {int(s['found'])}/{int(s['labelled'])} found, pixel-height MAE "
               f"{s['mae_pct']:.1f} %, bias {s['bias_pct']:+.1f} %, worst {s['max_abs_pct']:.1f} %")
+    return 0
+
+
+def _run_scene(args: argparse.Namespace) -> int:
+    import time
+
+    from app.core.config import Settings
+    from app.detection.detector import Detector
+    from app.detection.package_models import resolve_model
+    from app.evaluation import opencv_samples
+    from app.evaluation.small_objects import (
+        SCENE_CLASSES,
+        ClassScore,
+        format_scores,
+        merge_scores,
+        render_scenes,
+        score_frame,
+    )
+    from app.pipeline.estimate import estimate_frame
+    from app.pipeline.options import EstimateOptions
+
+    settings = Settings()
+    try:
+        samples = args.samples or opencv_samples.fetch(settings.home)
+    except (RuntimeError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    model = resolve_model(args.model, settings.home / "models") if args.model else settings.model
+    if not Path(model).is_file():
+        print(f"error: no model at {model}: run `mohe models fetch`", file=sys.stderr)
+        return 2
+    detector = Detector.from_path(model, intra_op_threads=settings.threads)
+    options = EstimateOptions(classes=list(SCENE_CLASSES), input_mode=args.mode)
+    by_camera: dict[str, list[dict[str, ClassScore]]] = {}
+    ms: list[float] = []
+    for profile, frame, truths in render_scenes(Path(samples), Path(__file__).parents[2]):
+        start = time.perf_counter()
+        result = estimate_frame(frame, profile, detector, options)
+        ms.append((time.perf_counter() - start) * 1000.0)
+        by_camera.setdefault(profile.id, []).append(score_frame(
+            truths, result.detections.labels, result.detections.xyxy.astype(float),
+            result.heights.height_m))
+    print(f"small objects on the ground · detector {Path(model).name} ({args.mode}) · "
+          f"classes {', '.join(SCENE_CLASSES)}")
+    for camera, parts in by_camera.items():
+        print(format_scores(merge_scores(parts), f"camera {camera} · {len(parts)} frames"))
+    print(f"pipeline time per frame: mean {sum(ms) / len(ms):.1f} ms")
     return 0
 
 

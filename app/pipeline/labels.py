@@ -39,7 +39,7 @@ I64 = npt.NDArray[np.int64]
 #: The plausible range spans this many log-σ either side of the median.
 RANGE_LOG_SIGMAS = 2.0
 #: Least score of a runner-up class for it to become the label.
-MIN_ALTERNATIVE_SCORE = 0.1
+MIN_ALTERNATIVE_SCORE = 0.2
 #: Heights a class without a range spreads its (flat, in log-height) likelihood over.
 FLAT_LOW_M = 0.05
 FLAT_HIGH_M = 50.0

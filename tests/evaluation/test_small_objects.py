@@ -1,0 +1,75 @@
+"""Small objects on the ground: real photographed balls and cups placed at known distances,
+on a car-park camera and through mohe-paper-01's own K, D and H."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.detection.detector import Detector
+from app.evaluation import small_objects as so
+from app.evaluation.opencv_samples import find
+from app.geometry.henet import estimate_heights
+from app.pipeline.estimate import estimate_frame
+from app.pipeline.options import EstimateOptions
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def samples() -> Path:
+    found = find(REPO)
+    if found is None:
+        pytest.skip("OpenCV's sample data (opencv-doc) is not on this machine")
+    return found
+
+
+def test_cutouts_are_real_photographs(samples: Path) -> None:
+    for cut in (so.sports_ball(samples), so.cup()):
+        assert cut.mask.shape == cut.bgr.shape[:2] and 0.5 < cut.mask.mean() < 1.0
+        assert cut.bgr[cut.mask].std() > 20  # a photo's texture, not a flat drawing
+
+
+def test_the_paper_camera_renders_through_its_own_lens_and_homography(samples: Path) -> None:
+    """Truth boxes of the recorded (distorted) frame, measured by the pipeline's geometry of
+    mohe-paper-01, give back the heights and distances the objects were placed at."""
+    profile = so.paper_profile(REPO)
+    frame, truths = so.render_through_homography(profile, so.scene_objects(samples))
+    assert frame.shape == (720, 1280, 3) and len(truths) >= 8
+    est = estimate_heights(np.array([t.box for t in truths]), profile.geometry(),
+                           method="mohe")
+    placed = np.array([t.height_m for t in truths])
+    np.testing.assert_allclose(est.height_m, placed, rtol=0.06)
+    np.testing.assert_allclose(est.distance_m, [t.distance_m for t in truths], rtol=0.05)
+
+
+@pytest.mark.parametrize("camera", ["carpark", "mohe-paper-01"])
+def test_balls_on_the_ground_are_measured_and_held_ones_are_not(
+    samples: Path, detector: Detector, camera: str
+) -> None:
+    scenes = [s for s in so.render_scenes(samples, REPO) if s[0].id == camera]
+    options = EstimateOptions(classes=list(so.SCENE_CLASSES))
+    parts = []
+    for profile, frame, truths in scenes:
+        result = estimate_frame(frame, profile, detector, options)
+        parts.append(so.score_frame(truths, result.detections.labels,
+                                    result.detections.xyxy.astype(float),
+                                    result.heights.height_m))
+    scores = so.merge_scores(parts)
+    ball, walker = scores["sports ball"], scores["person"]
+    assert ball.recall >= 0.8
+    assert ball.mae_cm <= 0.05 * 100 * so.BALL_HEIGHT_M
+    assert walker.recall == 1.0 and walker.false_objects == 0
+    assert sum(s.held_measured for s in scores.values()) == 0
+
+
+def test_eval_scene_prints_a_table_per_class(
+    samples: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["eval", "scene", "--samples", str(samples)]) == 0
+    out = capsys.readouterr().out
+    assert "camera carpark" in out and "camera mohe-paper-01" in out
+    assert "sports ball" in out and "MAE cm" in out and "held measured" in out
