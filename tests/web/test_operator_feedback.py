@@ -226,6 +226,7 @@ def test_reasons_are_shown_in_words(keyed: Watched, server: str) -> None:
     text = card.inner_text()
     assert not any(code in text for code in REASON_CODES), text
     page.goto("/ui/camera.html?id=scene")
+    page.locator("#objects button.fold").click()  # the objects without a height, unfolded
     page.wait_for_function(
         "t => document.querySelector('#objects').innerText.includes(t)",
         arg=words[IMPLAUSIBLE_HEIGHT],

@@ -12,13 +12,58 @@ const trackSeries = new Map(); // "label #id" -> [[t s, height m]]
 let lastFrames = -1;
 let showingFile = null; // the name of the dropped file on view, null for the live view
 
-function showTable(objects) {
-  const rows = objects.map((o) => Mohe.el("tr", {},
-    Mohe.el("td", { text: o.label }),
+/** Short words for a reason in the folded count ("4 implausible, 1 too small, 1 held"). */
+const SHORT_REASONS = Object.freeze({
+  implausible_height: "implausible",
+  box_too_small: "too small",
+  held: "held",
+  duplicate: "duplicate",
+  outside_roi: "outside the ROI",
+});
+
+function measured(o) {
+  return o.height_m !== null && o.height_m !== undefined;
+}
+
+/** "6 not measured: 4 implausible, 1 too small, 1 held" (most frequent reason first). */
+function notMeasuredText(rejected) {
+  const counts = new Map();
+  for (const o of rejected) {
+    const word = SHORT_REASONS[o.reason] || Mohe.reasonText(o.reason);
+    counts.set(word, (counts.get(word) || 0) + 1);
+  }
+  const parts = [...counts].sort((a, b) => b[1] - a[1]).map(([word, n]) => `${n} ${word}`);
+  return `${rejected.length} not measured: ${parts.join(", ")}`;
+}
+
+function objectRow(o) {
+  const label = o.detector_label ? `${o.label} (detector: ${o.detector_label})` : o.label;
+  return Mohe.el("tr", { class: measured(o) ? "measured" : "not-measured" },
+    Mohe.el("td", { text: label }),
     Mohe.el("td", { class: "num", text: Mohe.heightText(o) }),
     Mohe.el("td", { class: "num", text: o.distance_m === null ? "–" : `${Mohe.fmt(o.distance_m, 1)} m` }),
     Mohe.el("td", { class: "num", text: o.track_id === null || o.track_id === undefined ? "–" : `#${o.track_id}` }),
-    Mohe.el("td", { class: "num", text: o.track_height_m ? `${Mohe.fmt(o.track_height_m)} m` : "–" })));
+    Mohe.el("td", { class: "num", text: o.track_height_m ? `${Mohe.fmt(o.track_height_m)} m` : "–" }));
+}
+
+let rejectedOpen = false; // the operator's choice survives the next frame
+
+/** Measured objects first; the ones without a height folded under one count row. */
+function showTable(objects) {
+  const rows = objects.filter(measured).map(objectRow);
+  const rejected = objects.filter((o) => !measured(o));
+  if (rejected.length) {
+    const toggle = Mohe.el("button", { type: "button", class: "fold", text: notMeasuredText(rejected) });
+    toggle.setAttribute("aria-expanded", String(rejectedOpen));
+    const folded = rejected.map(objectRow);
+    for (const row of folded) row.hidden = !rejectedOpen;
+    toggle.addEventListener("click", () => {
+      rejectedOpen = !rejectedOpen;
+      toggle.setAttribute("aria-expanded", String(rejectedOpen));
+      for (const row of folded) row.hidden = !rejectedOpen;
+    });
+    rows.push(Mohe.el("tr", { class: "not-measured-count" }, Mohe.el("td", { colspan: "5" }, toggle)), ...folded);
+  }
   if (!rows.length) rows.push(Mohe.el("tr", {}, Mohe.el("td", { colspan: "5", class: "muted", text: "no objects" })));
   document.querySelector("#objects tbody").replaceChildren(...rows);
 }
