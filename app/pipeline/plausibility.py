@@ -41,6 +41,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -125,6 +126,9 @@ class PlausibilityRules:
 
     ranges_m: Mapping[str, Range] = field(default_factory=lambda: dict(DEFAULT_HEIGHT_RANGES_M))
     min_box_height_px: float = DEFAULT_MIN_BOX_HEIGHT_PX
+    #: bounds_for by class-name list: a model's 80 names are looked up once, not per frame.
+    _bounds: dict[tuple[str, ...], tuple[F64, F64]] = field(
+        default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.min_box_height_px) and self.min_box_height_px >= 0.0):
@@ -152,6 +156,16 @@ class PlausibilityRules:
     def bounds_for(self, class_names: Sequence[str]) -> tuple[F64, F64]:
         """(C,) low and (C,) high metres for a model's C class names: unchecked classes get
         [0, inf], never-plausible ones [inf, -inf] (nothing lies inside)."""
+        key = tuple(class_names)
+        cached = self._bounds.get(key)
+        if cached is None:
+            cached = self._bounds_of(key)
+            cached[0].setflags(write=False)
+            cached[1].setflags(write=False)
+            self._bounds[key] = cached
+        return cached
+
+    def _bounds_of(self, class_names: Sequence[str]) -> tuple[F64, F64]:
         low = np.zeros(len(class_names))
         high = np.full(len(class_names), np.inf)
         for i, name in enumerate(class_names):
@@ -256,10 +270,11 @@ def held_by_a_person(
     """
     from app.detection.boxes import box_area, box_intersection
 
-    names = np.array([*class_names, ""], dtype=object)
-    label = names[np.minimum(class_id, len(class_names))]
-    holdable = np.isin(label, list(HOLDABLE))
-    person = label == HOLDER
+    holdable_class, holder_class = _holding_classes(tuple(class_names))
+    known = class_id < len(holdable_class)
+    safe = np.where(known, class_id, 0)
+    holdable = known & holdable_class[safe]
+    person = known & holder_class[safe]
     if not (holdable.any() and person.any()):
         return np.zeros(box_xyxy.shape[0], np.bool_)
     held_boxes, people = box_xyxy[holdable], box_xyxy[person]
@@ -270,6 +285,13 @@ def held_by_a_person(
     out = np.zeros(box_xyxy.shape[0], np.bool_)
     out[holdable] = hit.any(axis=1)
     return out
+
+
+@lru_cache(maxsize=16)
+def _holding_classes(class_names: tuple[str, ...]) -> tuple[Mask, Mask]:
+    """(C,) HOLDABLE and (C,) HOLDER flags of a model's class names."""
+    return (np.array([c in HOLDABLE for c in class_names], np.bool_),
+            np.array([c == HOLDER for c in class_names], np.bool_))
 
 
 def duplicates(
