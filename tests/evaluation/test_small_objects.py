@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
+from app.detection.boxes import box_iou
 from app.detection.detector import Detector
 from app.evaluation import small_objects as so
 from app.evaluation.opencv_samples import find
@@ -53,8 +54,13 @@ def test_balls_on_the_ground_are_measured_and_held_ones_are_not(
     scenes = [s for s in so.render_scenes(samples, REPO) if s[0].id == camera]
     options = EstimateOptions(classes=list(so.SCENE_CLASSES))
     parts = []
+    held_reasons = []
     for profile, frame, truths in scenes:
         result = estimate_frame(frame, profile, detector, options)
+        for t in truths:
+            if t.held:
+                over = box_iou(result.detections.xyxy.astype(float), np.array([t.box]))[:, 0]
+                held_reasons += [result.heights.reason[i] for i in np.flatnonzero(over > 0.3)]
         parts.append(so.score_frame(truths, result.detections.labels,
                                     result.detections.xyxy.astype(float),
                                     result.heights.height_m))
@@ -64,6 +70,8 @@ def test_balls_on_the_ground_are_measured_and_held_ones_are_not(
     assert ball.mae_cm <= 0.05 * 100 * so.BALL_HEIGHT_M
     assert walker.recall == 1.0 and walker.false_objects == 0
     assert sum(s.held_measured for s in scores.values()) == 0
+    if camera == "carpark":  # the ball in the walker's hand is seen, and called held
+        assert held_reasons and set(held_reasons) == {"held"}
 
 
 def test_eval_scene_prints_a_table_per_class(

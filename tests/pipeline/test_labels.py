@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scenes import scene_profile
+from scenes import render_people, scene_profile
 
 from app.detection.coco import COCO80
+from app.detection.detector import Detector
 from app.detection.types import Detections
-from app.pipeline.estimate import measure
+from app.pipeline.estimate import estimate_frame, measure
 from app.pipeline.labels import size_labels
 from app.pipeline.options import EstimateOptions
 from app.pipeline.plausibility import IMPLAUSIBLE_HEIGHT, PlausibilityRules
@@ -95,3 +96,20 @@ def test_named_small_objects_are_measured_with_their_labels_in_the_json() -> Non
     only = measure(det, profile, EstimateOptions(classes=["bottle"]), width=1280, height=720)
     assert only.detections.labels == ["bottle"]
     assert only.heights.height_m[0] == pytest.approx(0.21, abs=0.01)
+
+
+def test_knee_high_person_like_figures_stay_rejected_when_small_classes_are_named(
+    detector: Detector,
+) -> None:
+    """The paper-like walker scene asked for the paper's Table 1 classes: the cones the
+    detector calls "person" are not turned into bottles or balls; only the walker is
+    measured."""
+    profile = scene_profile(4.0)
+    cones = [(d, 0.3, x) for d in (5.0, 7.0, 9.0) for x in (-3.0, -1.5, 1.5, 3.0)]
+    table1 = EstimateOptions(classes=["person", "bottle", "chair", "suitcase", "sports ball"])
+    for lateral_m in (-2.0, 0.0, 2.0):
+        frame = render_people(profile, [(8.0, 1.75, lateral_m), *cones])
+        result = estimate_frame(frame, profile, detector, table1)
+        measured = np.flatnonzero(np.isfinite(result.heights.height_m))
+        assert [result.detections.labels[i] for i in measured] == ["person"]
+        assert result.heights.height_m[measured[0]] == pytest.approx(1.75, rel=0.05)
