@@ -76,6 +76,10 @@ _MAX_POOLED_BYTES = 64 << 20  # canvas (3 B/px) + tensor (12 B/px) of one pooled
 #: the bench scene (bench._frames, a person ahead of a 1280x720 camera, fixed mode): found
 #: at 47, 41, 36, 32 and 28 px (confidence 0.36 at 28), missed at 24 and 20 px.
 RELIABLE_HEIGHT_PX = 32
+#: Scale (model px per frame px) of guided mode's zoom regions: where the smallest class
+#: asked for is under the reliable size even at native resolution (a 20 cm bottle 10 m
+#: away is about 20 px), those rows run upscaled (dynamic-size models).
+GUIDED_ZOOM = 2.0
 #: Candidates kept for NMS and tile merging, best scores first (NanoDet's own nms_pre is
 #: 1000 per image). Without it conf=0 sent every anchor of every tile into the merge: on
 #: one 1280x720 noise frame (9 tiles) 1.6 s of postprocess, with it 45 ms (timings_ms of
@@ -348,16 +352,20 @@ class Detector:
         input_mode: str | None = None,
         conf: float | None = None,
         regions: npt.ArrayLike | None = None,
+        zoom_regions: npt.ArrayLike | None = None,
     ) -> DetectorOutput:
         """Detect objects in one frame: ``prepare``, ``infer`` and ``finish`` in a row.
 
         image_bgr: (H, W, 3) uint8 BGR, as ``cv2.imdecode`` gives.
         regions: (R, 4) x0 y0 x1 y1 frame px run at native resolution in ``guided`` mode
             (None or empty: the whole-frame pass alone); ignored by the other modes.
+        zoom_regions: (Z, 4) frame px run at GUIDED_ZOOM in ``guided`` mode on a
+            dynamic-size model (ignored otherwise): where small objects are.
         Returns Detections in frame px, timings_ms (preprocess, inference, postprocess) and
         the frame rectangles of the high-resolution inputs.
         """
-        job = self.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions)
+        job = self.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions,
+                           zoom_regions=zoom_regions)
         return self.finish(job, self.infer(job))
 
     def prepare(
@@ -367,6 +375,7 @@ class Detector:
         input_mode: str | None = None,
         conf: float | None = None,
         regions: npt.ArrayLike | None = None,
+        zoom_regions: npt.ArrayLike | None = None,
     ) -> PreparedFrame:
         """Resize, pad and normalise the frame into the model inputs of its mode.
 
@@ -392,7 +401,8 @@ class Detector:
         elif mode == "tiles":
             grid = self._tile_inputs(image_bgr, job)
         else:
-            grid = self._guided_inputs(image_bgr, _regions_array(regions, width, height), job)
+            grid = self._guided_inputs(image_bgr, _regions_array(regions, width, height), job,
+                                       self._zoom_rects(zoom_regions, width, height))
         job.grid = grid
         job.preprocess_ms = (time.perf_counter() - t0) * 1e3
         return job
@@ -421,7 +431,7 @@ class Detector:
             offset += len(item.placements)
         cand = parts[0] if len(parts) == 1 else _concat(parts)
         detections = self._postprocess(cand, placements, job.grid, job.width, job.height,
-                                       guided=job.mode == "guided")
+                                       guided=job.mode == "guided", zoom_count=job.zoom_count)
         timings = {
             "preprocess": job.preprocess_ms,
             "inference": outputs.inference_ms,
@@ -429,8 +439,17 @@ class Detector:
         }
         return DetectorOutput(detections, timings, None if job.grid is None else job.grid.xyxy_px)
 
+    def _zoom_rects(
+        self, zoom_regions: npt.ArrayLike | None, width: int, height: int
+    ) -> IndexArray:
+        """The zoom regions guided mode runs: none on a fixed-size model (its inputs are
+        model-size tiles at native resolution or coarser)."""
+        rects = _regions_array(zoom_regions, width, height)
+        return rects if self.info.dynamic_hw else rects[:0]
+
     def _guided_inputs(
-        self, image: UInt8Image, regions: IndexArray, job: PreparedFrame
+        self, image: UInt8Image, regions: IndexArray, job: PreparedFrame,
+        zoom: IndexArray | None = None,
     ) -> TileGrid | None:
         """The regions (first, for the merge) and the whole frame shrunk to the model size.
 
@@ -440,12 +459,22 @@ class Detector:
         (416 x 256 for 16:9, not a letterboxed 416 x 416). A fixed-size model runs
         model-size tiles over the regions and the whole frame, one batch. The regions run
         at native resolution unless that would cost more than tiles mode (``_band_layout``).
+        ``zoom`` (Z, 4) regions (dynamic-size models) run after them at GUIDED_ZOOM.
         """
         height, width = image.shape[:2]
         scale, side_px, rects = self._band_layout(width, height, regions)
         if self.info.dynamic_hw:
             for x0, y0, x1, y1 in rects.tolist():
                 self._own_size_input(image[y0:y1, x0:x1], job, scale=scale, origin_px=(x0, y0))
+            zoomed = np.zeros((0, 4), np.int64) if zoom is None else zoom
+            for x0, y0, x1, y1 in zoomed.tolist():
+                self._own_size_input(image[y0:y1, x0:x1], job, scale=GUIDED_ZOOM,
+                                     origin_px=(x0, y0))
+            if len(zoomed):
+                if not len(rects):
+                    side_px = round(min(self._fixed_hw) / GUIDED_ZOOM)
+                rects = np.concatenate([rects, zoomed]).astype(np.int64)
+                job.zoom_count = len(zoomed)
             # The long side at the model size; the short side padded only to the stride.
             self._own_size_input(image, job, scale=self._whole_scale(width, height))
         else:
@@ -547,6 +576,7 @@ class Detector:
         height: int,
         input_mode: str | None = None,
         regions: npt.ArrayLike | None = None,
+        zoom_regions: npt.ArrayLike | None = None,
     ) -> InputPlan:
         """The session input a width × height frame would get, computed from the size alone
         (no pixel touched), so a frame can be refused before it is decoded. Raises
@@ -554,14 +584,15 @@ class Detector:
 
         regions: for ``guided``, the (R, 4) frame px rectangles ``prepare`` will be given
         (the camera's band); the plan is then exactly what runs. Without them it is the
-        bound ``guided`` never exceeds: what ``tiles`` runs for the frame.
+        bound ``guided`` never exceeds: what ``tiles`` runs for the frame. zoom_regions: the
+        (Z, 4) rectangles ``prepare`` will run at GUIDED_ZOOM, on top of that.
         """
         mode = _check_mode(input_mode or self.input_mode, self.info)
         if mode == "fixed":
             return InputPlan(mode, 1, *self._fixed_hw)
         if mode == "native":
             return InputPlan(mode, 1, *self._own_size_hw(height, width, 1.0))
-        if mode == "guided" and regions is None:
+        if mode == "guided" and regions is None and zoom_regions is None:
             return InputPlan(mode, self.tile_batch(width, height), *self._fixed_hw)
         if mode == "guided":
             scale, _, rects = self._band_layout(width, height,
@@ -570,6 +601,8 @@ class Detector:
                 return InputPlan(mode, len(rects) + 1, *self._fixed_hw)
             shapes = [self._own_size_hw(y1 - y0, x1 - x0, scale)
                       for x0, y0, x1, y1 in rects.tolist()]
+            shapes += [self._own_size_hw(y1 - y0, x1 - x0, GUIDED_ZOOM) for x0, y0, x1, y1
+                       in self._zoom_rects(zoom_regions, width, height).tolist()]
             whole = self._own_size_hw(height, width, self._whole_scale(width, height))
             shapes.append(whole)
             return InputPlan(mode, len(shapes), *whole, shapes=tuple(shapes))
@@ -644,8 +677,10 @@ class Detector:
         height: int,
         *,
         guided: bool = False,
+        zoom_count: int = 0,
     ) -> Detections:
-        """Candidates (input px, per batch item) -> merged Detections in frame px."""
+        """Candidates (input px, per batch item) -> merged Detections in frame px; the last
+        ``zoom_count`` rectangles of ``grid`` are guided zoom regions."""
         if len(cand) > MAX_CANDIDATES:
             cand = cand.take(np.argpartition(-cand.score, MAX_CANDIDATES - 1)[:MAX_CANDIDATES])
         b = cand.batch
@@ -664,7 +699,9 @@ class Detector:
             # inside a tile was in view of that tile at native resolution, so it is a
             # second, coarser look: on the scene camera at 640x360 it added a 0.29 "person"
             # on the upper half of the person the tile found whole (0.80).
-            needed = (tile_index >= 0) | ~inside_any_tile(xyxy, grid, margin_px)
+            looks = grid if not zoom_count else TileGrid(
+                grid.xyxy_px[:-zoom_count], grid.interior[:-zoom_count], grid.side_px)
+            needed = (tile_index >= 0) | ~inside_any_tile(xyxy, looks, margin_px)
             xyxy, score, class_id, tile_index, source = (
                 xyxy[needed], score[needed], class_id[needed], tile_index[needed],
                 source[needed])
@@ -752,6 +789,10 @@ class PreparedFrame:
     inputs: list[_Input] = field(default_factory=list)
     grid: TileGrid | None = None
     preprocess_ms: float = 0.0
+    #: How many of the grid's last rectangles are guided zoom regions: extra looks, so the
+    #: whole-frame pass's boxes inside them are kept (a 40 px ball upscaled 2x can turn
+    #: into a "kite"; the whole-frame pass saw it as a ball).
+    zoom_count: int = 0
     _held: list[_Pair] = field(default_factory=list, repr=False)
 
     def take(self, pool: BufferPool, batch: int, height: int, width: int) -> _Pair:

@@ -20,7 +20,7 @@ import orjson
 
 from app.core.errors import ImageError, InvalidOption, PayloadTooLarge
 from app.pipeline.decode import ORIENTATIONS, ImageHeader, check_frame_size, read_header
-from app.pipeline.estimate import camera_regions, input_mode_of
+from app.pipeline.estimate import camera_regions, camera_zoom_regions, input_mode_of
 
 if TYPE_CHECKING:
     from app.detection.detector import InputPlan
@@ -72,7 +72,9 @@ def admit(
         # for guided, the camera's band: the budget is checked against what will run.
         mode = input_mode_of(profile, options)
         regions = camera_regions(profile, detector, width, height) if mode == "guided" else None
-        plan = detector.plan(width, height, mode, regions)
+        zoom = (camera_zoom_regions(profile, detector, options, width, height)
+                if mode == "guided" else None)
+        plan = detector.plan(width, height, mode, regions, zoom)
     except ValueError as exc:
         raise InvalidOption(str(exc)) from exc
     if plan.pixels > limits.max_work_px:

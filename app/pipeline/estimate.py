@@ -44,11 +44,13 @@ class DetectorLike(Protocol):
     def detect(
         self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
         conf: float | None = None, regions: npt.ArrayLike | None = None,
+        zoom_regions: npt.ArrayLike | None = None,
     ) -> DetectorOutput: ...
 
     def prepare(
         self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
         conf: float | None = None, regions: npt.ArrayLike | None = None,
+        zoom_regions: npt.ArrayLike | None = None,
     ) -> PreparedFrame: ...
 
     def infer(self, job: PreparedFrame, *, shared: bool = False) -> InferenceOutputs: ...
@@ -57,7 +59,7 @@ class DetectorLike(Protocol):
 
     def plan(
         self, width: int, height: int, input_mode: str | None = None,
-        regions: npt.ArrayLike | None = None,
+        regions: npt.ArrayLike | None = None, zoom_regions: npt.ArrayLike | None = None,
     ) -> InputPlan: ...
 
 
@@ -290,8 +292,13 @@ def prepare_frame(
     """
     conf = profile.confidence if options.conf is None else options.conf
     input_mode, regions = _input_plan(image_bgr, profile, detector, options)
+    zoom = None
+    if input_mode == "guided":
+        height, width = image_bgr.shape[:2]
+        zoom = camera_zoom_regions(profile, detector, options, width, height)
     with _detector_errors():
-        prepared = detector.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions)
+        prepared = detector.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions,
+                                    zoom_regions=zoom)
         if reduced is not None:
             prepared.from_reduced(*reduced)
     return FrameJob(image_bgr, prepared, profile, options, decode_ms)
@@ -396,5 +403,35 @@ def camera_regions(
     try:
         return guided_regions(profile.geometry(), width, height, detector.info.input_size,
                               min_height, dynamic=detector.info.dynamic_hw)
+    except ValueError as exc:  # a frame whose aspect ratio is not the camera's
+        raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
+
+
+def camera_zoom_regions(
+    profile: CameraProfile, detector: DetectorLike, options: EstimateOptions,
+    width: int, height: int,
+) -> npt.NDArray[np.int64] | None:
+    """(Z, 4) int64 frame px ``guided`` runs upscaled (``GUIDED_ZOOM``) for a request: where
+    the smallest class it names (the request's classes, else the profile's) is under the
+    detector's reliable size at native resolution, nearest rows first within
+    ``ZOOM_BUDGET_PX``. None when no named class is smaller than the height the band is
+    planned for (a camera of people and vehicles pays nothing extra) or the model has a
+    fixed input size."""
+    from app.detection.detector import GUIDED_ZOOM
+    from app.pipeline.guided import MIN_OBJECT_HEIGHT_M, typical_height_m, zoom_regions
+    from app.pipeline.plausibility import rules_for
+
+    named = options.classes if options.classes is not None else profile.classes
+    if not named or not detector.info.dynamic_hw:
+        return None
+    rules = rules_for(profile, named)
+    typical = [typical_height_m(*bounds) for name in named
+               if (bounds := rules.ranges_m.get(name)) is not None]
+    settings = profile.detector
+    planned = (settings.min_object_height_m if settings else None) or MIN_OBJECT_HEIGHT_M
+    if not typical or min(typical) >= planned:
+        return None
+    try:
+        return zoom_regions(profile.geometry(), width, height, min(typical), zoom=GUIDED_ZOOM)
     except ValueError as exc:  # a frame whose aspect ratio is not the camera's
         raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc

@@ -100,3 +100,54 @@ def fill_tile_rows(
     top = np.minimum(out[:, 1], height - want)
     out[:, 1], out[:, 3] = top, top + want
     return out
+
+
+#: Detector input pixels the zoom regions may add to a frame (at GUIDED_ZOOM); nearest rows
+#: first. Guided mode then costs about 0.5 + 0.5 M px on a 1280x720 camera, under tiles
+#: mode's 1.6 M and the default MOHE_MAX_WORK_MPX (4 M). Measured on `mohe eval scene`
+#: (INT8, a loaded 2-core machine): 1 M px raised the time per frame about 2.7x for 3 of
+#: 10 cups more, 0.5 M about 1.6x for 2 of 10; balls and the walker unchanged.
+ZOOM_BUDGET_PX = 500_000
+
+
+def typical_height_m(low_m: float, high_m: float) -> float:
+    """The typical height of a class whose plausible heights are [low, high] metres: their
+    geometric mean (the median of the log-normal the labels use)."""
+    return math.sqrt(max(low_m, 0.01) * high_m)
+
+
+@lru_cache(maxsize=64)
+def zoom_regions(
+    geometry: CameraGeometry,
+    width: int,
+    height: int,
+    small_height_m: float,
+    *,
+    zoom: float,
+    budget_px: int = ZOOM_BUDGET_PX,
+) -> npt.NDArray[np.int64]:
+    """(K, 4) int64 frame px to run at ``zoom`` for a width x height frame of this camera
+    (K = 0 or 1): the rows where an object ``small_height_m`` tall is under the detector's
+    reliable size at native resolution but reaches it at ``zoom`` (farther, it is too small
+    either way; nearer, upscaling a well-sized object only blurs it), from the nearest
+    (lowest) row up as far as ``budget_px`` of detector input (area times zoom²) allows.
+    Cached like :func:`guided_regions`.
+    """
+    scaled = geometry if (width, height) == geometry.image_size else geometry.scaled_to(
+        width, height)
+    band = small_object_band(scaled, min_height_m=small_height_m,
+                             reliable_px=float(RELIABLE_HEIGHT_PX))
+    if not len(band):
+        band.setflags(write=False)
+        return band
+    x0, y0, x1, y1 = (int(v) for v in band[0])
+    hopeless = small_object_band(scaled, min_height_m=small_height_m,
+                                 reliable_px=RELIABLE_HEIGHT_PX / zoom)
+    if len(hopeless):  # feet above its lowest row stay small even zoomed; heads reach up
+        y0 = max(y0, int(hopeless[0, 3]) - RELIABLE_HEIGHT_PX)
+    rows = int(budget_px // max(1.0, (x1 - x0) * zoom * zoom))
+    out = np.array([[x0, max(y0, y1 - rows), x1, y1]], np.int64)
+    if rows <= 0:
+        out = out[:0]
+    out.setflags(write=False)
+    return out
