@@ -74,7 +74,8 @@ def admit(
         regions = camera_regions(profile, detector, width, height) if mode == "guided" else None
         zoom = (camera_zoom_regions(profile, detector, options, width, height)
                 if mode == "guided" else None)
-        plan = detector.plan(width, height, mode, regions, zoom)
+        plan = (detector.plan(width, height, mode, regions) if zoom is None
+                else detector.plan(width, height, mode, regions, zoom))
     except ValueError as exc:
         raise InvalidOption(str(exc)) from exc
     if plan.pixels > limits.max_work_px:

@@ -297,8 +297,12 @@ def prepare_frame(
         height, width = image_bgr.shape[:2]
         zoom = camera_zoom_regions(profile, detector, options, width, height)
     with _detector_errors():
-        prepared = detector.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions,
-                                    zoom_regions=zoom)
+        if zoom is None:  # as every detector takes it
+            prepared = detector.prepare(image_bgr, input_mode=input_mode, conf=conf,
+                                        regions=regions)
+        else:
+            prepared = detector.prepare(image_bgr, input_mode=input_mode, conf=conf,
+                                        regions=regions, zoom_regions=zoom)
         if reduced is not None:
             prepared.from_reduced(*reduced)
     return FrameJob(image_bgr, prepared, profile, options, decode_ms)
