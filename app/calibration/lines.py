@@ -17,10 +17,8 @@ import math
 
 import cv2
 import numpy as np
-import numpy.typing as npt
 
-F64 = npt.NDArray[np.float64]
-U8 = npt.NDArray[np.uint8]
+from app.core.types import F64, U8
 
 MIN_LENGTH_SHARE = 0.10
 # The bow allowed before the fit: a share of the diagonal (k1 at the corner of a strongly

@@ -27,6 +27,7 @@ if TYPE_CHECKING:
     from app.geometry.camera import CameraGeometry
     from app.geometry.henet import HeightEstimates
     from app.pipeline.options import EstimateOptions
+    from app.pipeline.plausibility import PlausibilityRules
 
 #: The input mode when neither the request nor the camera's profile names one.
 DEFAULT_INPUT_MODE = "guided"
@@ -43,11 +44,13 @@ class DetectorLike(Protocol):
     def detect(
         self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
         conf: float | None = None, regions: npt.ArrayLike | None = None,
+        zoom_regions: npt.ArrayLike | None = None,
     ) -> DetectorOutput: ...
 
     def prepare(
         self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
         conf: float | None = None, regions: npt.ArrayLike | None = None,
+        zoom_regions: npt.ArrayLike | None = None,
     ) -> PreparedFrame: ...
 
     def infer(self, job: PreparedFrame, *, shared: bool = False) -> InferenceOutputs: ...
@@ -56,7 +59,7 @@ class DetectorLike(Protocol):
 
     def plan(
         self, width: int, height: int, input_mode: str | None = None,
-        regions: npt.ArrayLike | None = None,
+        regions: npt.ArrayLike | None = None, zoom_regions: npt.ArrayLike | None = None,
     ) -> InputPlan: ...
 
 
@@ -89,6 +92,12 @@ class FrameResult:
     #: (N,) True where the foot and head came from the person's keypoints
     #: (:mod:`app.pipeline.keypoints`); None when no pose was asked for (people=box).
     keypoints_used: npt.NDArray[np.bool_] | None = None
+    #: (N,) the class the detector gave each box, where ``detections.class_id`` is the
+    #: size-aware label (:mod:`app.pipeline.labels`); None when no box was relabelled.
+    detector_class_id: npt.NDArray[np.int64] | None = None
+    #: (N,) posterior probability of each box's label among its top classes (the
+    #: detector's score share where no height weighs in); None without top classes.
+    label_confidence: npt.NDArray[np.float64] | None = None
 
     @property
     def plausible(self) -> npt.NDArray[np.bool_]:
@@ -178,16 +187,22 @@ def measure(
     class_ids = check_options(options, profile, detections.class_names)
     conf = profile.confidence if options.conf is None else options.conf
     keep = detections.confidence >= conf
+    top = detections.top_class_id
     if class_ids is not None:
-        keep &= np.isin(detections.class_id, class_ids)
+        # A box whose runner-up class is wanted may turn out to be one (labels below).
+        keep &= (np.isin(detections.class_id, class_ids) if top is None
+                 else np.isin(top, class_ids).any(axis=1))
     kept = detections[keep]
     geometry = frame_geometry(profile, width, height)
     sigma = options.sigma_px if options.sigma_px is not None else profile.sigma_px
     heights = estimate_heights(kept.xyxy, geometry, method=options.method, sigma_px=sigma)
+    rules = rules_for(profile, options.classes)
+    kept, heights, detector_ids, label_conf = _size_labels(kept, heights, rules, class_ids,
+                                                           conf)
     raw = None
     if not options.include_implausible:
         raw = heights.height_m
-        heights = screen(kept, heights, rules_for(profile))
+        heights = screen(kept, heights, rules)
     timings["geometry"] = (time.perf_counter() - start) * 1000.0
     return FrameResult(
         camera=profile.id,
@@ -199,6 +214,52 @@ def measure(
         geometry=geometry,
         timings_ms=timings,
         height_raw_m=raw,
+        detector_class_id=detector_ids,
+        label_confidence=label_conf,
+    )
+
+
+def _size_labels(
+    kept: Detections, heights: HeightEstimates, rules: PlausibilityRules,
+    class_ids: npt.NDArray[np.int64] | None, conf: float,
+) -> tuple[Detections, HeightEstimates, npt.NDArray[np.int64] | None,
+           npt.NDArray[np.float64] | None]:
+    """The boxes relabelled to the class their size and scores agree on, without those
+    whose label is then not a wanted class; with the detector's own class ids (None where
+    none changed) and each label's confidence (None without top classes). A runner-up
+    class needs the score ``conf``, a class the request names MIN_ALTERNATIVE_SCORE."""
+    from app.pipeline.labels import MIN_ALTERNATIVE_SCORE, size_labels
+
+    if kept.top_class_id is None or kept.top_score is None:
+        return kept, heights, None, None
+    least = np.full(len(kept.class_names), conf)
+    if class_ids is not None:
+        least[class_ids] = min(conf, MIN_ALTERNATIVE_SCORE)
+    labels = size_labels(kept.top_class_id, kept.top_score, heights.height_m,
+                         heights.height_sigma_m, kept.class_names, rules, class_ids, least)
+    relabelled = replace(kept, class_id=labels.class_id)
+    wanted = (np.ones(len(kept), np.bool_) if class_ids is None
+              else np.isin(labels.class_id, class_ids))
+    changed = bool((labels.class_id != labels.detector_class_id)[wanted].any())
+    if wanted.all():
+        return (relabelled, heights, labels.detector_class_id if changed else None,
+                labels.label_confidence)
+    return (relabelled[wanted], take_heights(heights, wanted),
+            labels.detector_class_id[wanted] if changed else None,
+            labels.label_confidence[wanted])
+
+
+def take_heights(heights: HeightEstimates, index: npt.NDArray[np.bool_]) -> HeightEstimates:
+    """The estimates of the boxes a (N,) mask selects."""
+    return replace(
+        heights,
+        foot_px=heights.foot_px[index], head_px=heights.head_px[index],
+        in_roi=heights.in_roi[index], distance_m=heights.distance_m[index],
+        ground_xz_m=heights.ground_xz_m[index], height_m=heights.height_m[index],
+        height_sigma_m=heights.height_sigma_m[index],
+        height_sigma_pixel_m=heights.height_sigma_pixel_m[index],
+        height_sigma_calibration_m=heights.height_sigma_calibration_m[index],
+        reason=tuple(r for r, k in zip(heights.reason, index.tolist(), strict=True) if k),
     )
 
 
@@ -231,8 +292,17 @@ def prepare_frame(
     """
     conf = profile.confidence if options.conf is None else options.conf
     input_mode, regions = _input_plan(image_bgr, profile, detector, options)
+    zoom = None
+    if input_mode == "guided":
+        height, width = image_bgr.shape[:2]
+        zoom = camera_zoom_regions(profile, detector, options, width, height)
     with _detector_errors():
-        prepared = detector.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions)
+        if zoom is None:  # as every detector takes it
+            prepared = detector.prepare(image_bgr, input_mode=input_mode, conf=conf,
+                                        regions=regions)
+        else:
+            prepared = detector.prepare(image_bgr, input_mode=input_mode, conf=conf,
+                                        regions=regions, zoom_regions=zoom)
         if reduced is not None:
             prepared.from_reduced(*reduced)
     return FrameJob(image_bgr, prepared, profile, options, decode_ms)
@@ -338,5 +408,35 @@ def camera_regions(
         return guided_regions(profile.geometry(), width, height, detector.info.input_size,
                               min_height, dynamic=detector.info.dynamic_hw,
                               max_height_m=tallest_object_m(profile))
+    except ValueError as exc:  # a frame whose aspect ratio is not the camera's
+        raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
+
+
+def camera_zoom_regions(
+    profile: CameraProfile, detector: DetectorLike, options: EstimateOptions,
+    width: int, height: int,
+) -> npt.NDArray[np.int64] | None:
+    """(Z, 4) int64 frame px ``guided`` runs upscaled (``GUIDED_ZOOM``) for a request: where
+    the smallest class it names (the request's classes, else the profile's) is under the
+    detector's reliable size at native resolution, nearest rows first within
+    ``ZOOM_BUDGET_PX``. None when no named class is smaller than the height the band is
+    planned for (a camera of people and vehicles pays nothing extra) or the model has a
+    fixed input size."""
+    from app.detection.detector import GUIDED_ZOOM
+    from app.pipeline.guided import MIN_OBJECT_HEIGHT_M, typical_height_m, zoom_regions
+    from app.pipeline.plausibility import rules_for
+
+    named = options.classes if options.classes is not None else profile.classes
+    if not named or not detector.info.dynamic_hw:
+        return None
+    rules = rules_for(profile, named)
+    typical = [typical_height_m(*bounds) for name in named
+               if (bounds := rules.ranges_m.get(name)) is not None]
+    settings = profile.detector
+    planned = (settings.min_object_height_m if settings else None) or MIN_OBJECT_HEIGHT_M
+    if not typical or min(typical) >= planned:
+        return None
+    try:
+        return zoom_regions(profile.geometry(), width, height, min(typical), zoom=GUIDED_ZOOM)
     except ValueError as exc:  # a frame whose aspect ratio is not the camera's
         raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
