@@ -392,6 +392,6 @@ def detector_boxes(
         {"input_mode": input_mode, "classes": None if classes is None else tuple(classes)})
 
     def detect(image: U8) -> Detections:
-        return estimate_frame(image, profile, detector, options).detections
+        return estimate_frame(image, profile, detector, options).detector_detections
 
     return detect

@@ -149,7 +149,7 @@ class CalibrationSession:
     def observe(self, result: FrameResult) -> int:
         """Keep the qualifying boxes of one frame; returns how many were kept."""
         with self._lock:
-            return self._collector.add(result.detections, (result.width, result.height))
+            return self._collector.add(result.detector_detections, (result.width, result.height))
 
     def _collected(self) -> Collected:
         with self._lock:

@@ -109,6 +109,15 @@ class FrameResult:
         return np.array([r not in REASONS for r in self.heights.reason], dtype=np.bool_)
 
     @property
+    def detector_detections(self) -> Detections:
+        """The boxes with the classes the detector gave them, before any size-aware
+        relabelling: what a calibration of this very camera may trust (the sizes that
+        relabel a box come from the geometry being fitted)."""
+        if self.detector_class_id is None:
+            return self.detections
+        return replace(self.detections, class_id=self.detector_class_id)
+
+    @property
     def counts(self) -> dict[str, int]:
         """Measured objects (a finite, plausible height) by class name."""
         measured = np.flatnonzero(np.isfinite(self.heights.height_m))

@@ -22,11 +22,21 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from app.cli.calibrate.profiles import (
+    UsageError,
+    existing_or_new,
+    guard,
+    intrinsics_from_file,
+    intrinsics_from_lens,
+    intrinsics_section,
+    read_image,
+    write_change,
+    write_overlay,
+)
 from app.core.types import F64, U8
 
 if TYPE_CHECKING:
     from app.calibration.auto import AutoOptions, Collected
-    from app.calibration.overlay import Observations
     from app.calibration.walk import HeightPrior
     from app.camera.profile import CameraProfile
     from app.geometry.camera import DistortionModel
@@ -38,8 +48,6 @@ def register_walk(
     sub: argparse._SubParsersAction[argparse.ArgumentParser], common: argparse.ArgumentParser
 ) -> None:
     """Add ``walk``, ``auto`` and ``check`` to ``mohe calibrate``."""
-    from app.cli.calibrate import _guard
-
     fit_options = argparse.ArgumentParser(add_help=False)
     fit_options.add_argument("--height-m", type=float, metavar="H",
                              help="the reference walker's height, metres (every observation)")
@@ -58,7 +66,7 @@ def register_walk(
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("points", type=Path,
                    help="CSV with head_u,head_v,foot_u,foot_v[,height_m][,track], raw pixels")
-    p.set_defaults(func=_guard(_walk))
+    p.set_defaults(func=guard(_walk))
 
     p = sub.add_parser("auto", parents=[common, fit_options],
                        help="camera from people (or cars) the detector finds in a video",
@@ -79,7 +87,7 @@ def register_walk(
     p.add_argument("--model", type=Path, help="ONNX detector (MOHE_MODEL)")
     p.add_argument("--save-points", type=Path, metavar="CSV",
                    help="write the observations used, for `calibrate walk`")
-    p.set_defaults(func=_guard(_auto))
+    p.set_defaults(func=guard(_auto))
 
     p = sub.add_parser("check", help="draw a profile on a frame to check it",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -88,57 +96,7 @@ def register_walk(
     p.add_argument("--overlay", type=Path, required=True, metavar="OUT.png")
     p.add_argument("--points", type=Path, metavar="CSV",
                    help="head/foot pairs to measure and draw (head_u,head_v,foot_u,foot_v)")
-    p.set_defaults(func=_guard(_check))
-
-
-def _usage(message: str) -> Exception:
-    from app.cli.calibrate import _UsageError
-
-    return _UsageError(message)
-
-
-def _read_image(path: Path) -> U8:
-    import cv2
-
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise _usage(f"{path}: not an image OpenCV can read")
-    return np.asarray(image, dtype=np.uint8)
-
-
-def write_overlay(
-    args: argparse.Namespace,
-    profile: CameraProfile,
-    observations: Observations | None = None,
-    frame: U8 | None = None,
-) -> None:
-    """Draw ``profile`` on --frame (else ``frame``, else a grey canvas) to --overlay."""
-    import cv2
-
-    from app.calibration.overlay import draw_calibration_overlay
-
-    geometry = profile.geometry()
-    if getattr(args, "frame", None) is not None:
-        frame = _read_image(args.frame)
-    if frame is None:
-        w, h = profile.image_size
-        frame = np.full((h, w, 3), 96, np.uint8)
-    g = profile.ground
-    markers = None
-    if g.markers is not None:
-        markers = (np.array([[m.u, m.v] for m in g.markers]),
-                   np.array([[m.x, m.z] for m in g.markers]))
-    title = profile.id or args.profile.stem
-    if geometry.pose is not None:
-        # OpenCV's Hershey fonts have no degree sign.
-        title += (f": {geometry.pose.height_m:.2f} m up, pitch {geometry.pose.pitch_deg:.1f} deg, "
-                  f"roll {geometry.pose.roll_deg:.1f} deg, f {geometry.K[0, 0]:.0f} px")
-    image = draw_calibration_overlay(frame, geometry, markers=markers,
-                                     observations=observations, title=title)
-    args.overlay.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(args.overlay), image):
-        raise _usage(f"--overlay: cannot write {args.overlay}")
-    print(f"wrote {args.overlay}")
+    p.set_defaults(func=guard(_check))
 
 
 def _parse_prior(text: str | None, default: HeightPrior) -> HeightPrior:
@@ -150,7 +108,7 @@ def _parse_prior(text: str | None, default: HeightPrior) -> HeightPrior:
         mean, sigma = (float(v) for v in text.split(","))
         return HeightPrior(mean, sigma)
     except ValueError as exc:
-        raise _usage(f"--prior: expected MEAN,SIGMA in metres (e.g. 1.70,0.07), got {text!r}; "
+        raise UsageError(f"--prior: expected MEAN,SIGMA in metres (e.g. 1.70,0.07), got {text!r}; "
                      f"{exc}") from exc
 
 
@@ -159,15 +117,13 @@ def _camera_inputs(
 ) -> tuple[dict[str, Any], tuple[int, int], dict[str, Any] | None]:
     """(profile data so far, image size, known intrinsics section or None = fit f)."""
     from app.calibration.lens import parse_image_size
-    from app.cli.calibrate import _existing_or_new, _intrinsics_from_file, _intrinsics_from_lens
-
-    data = _existing_or_new(args)
+    data = existing_or_new(args)
     section: dict[str, Any] | None = None
     if args.intrinsics is not None:
-        section = _intrinsics_from_file(args.intrinsics)
+        section = intrinsics_from_file(args.intrinsics)
     size_hint = data.get("image_size") or (list(frame_size) if frame_size else None)
     if section is None:
-        section = _intrinsics_from_lens(args, size_hint)
+        section = intrinsics_from_lens(args, size_hint)
     if section is None and "intrinsics" in data and not args.fit_focal:
         section = {k: data[k] for k in ("image_size", "intrinsics", "distortion") if k in data}
     if section is not None:
@@ -177,9 +133,9 @@ def _camera_inputs(
     elif size_hint is not None:
         size = (int(size_hint[0]), int(size_hint[1]))
     else:
-        raise _usage("the image size is not known: give --image-size WxH (or --frame)")
+        raise UsageError("the image size is not known: give --image-size WxH (or --frame)")
     if frame_size is not None and frame_size != size:
-        raise _usage(f"the frames are {frame_size[0]}x{frame_size[1]} but the camera's image "
+        raise UsageError(f"the frames are {frame_size[0]}x{frame_size[1]} but the camera's image "
                      f"is {size[0]}x{size[1]}")
     return data, size, section
 
@@ -218,8 +174,6 @@ def _fit_and_write(
     from app.calibration.overlay import Observations
     from app.calibration.walk import PRIORS, fit_walk, format_walk_report
     from app.camera.profile import Distortion, Intrinsics
-    from app.cli.calibrate import _intrinsics_section, _run
-
     _, size, section = _camera_inputs(args, frame_size)
     K: F64 | None = None
     distortion: tuple[DistortionModel, list[float]] | None = None
@@ -252,13 +206,13 @@ def _fit_and_write(
     change["sigma_px"] = round(fit.sigma_px, 3)
     if fit.focal_fitted or fit.k1 is not None:
         coefficients = [] if fit.k1 is None else [fit.k1, 0.0, 0.0, 0.0, 0.0]
-        change.update(_intrinsics_section(fit.K, "none" if fit.k1 is None else "plumb_bob",
+        change.update(intrinsics_section(fit.K, "none" if fit.k1 is None else "plumb_bob",
                                           coefficients))
         change["image_size"] = list(size)
     elif section is not None:
         change.update(section)
     observations = Observations(head_px, foot_px, fit.measured_height_m, fit.inlier)
-    return _run(args, change, observations=observations, frame=frame)
+    return write_change(args, change, observations=observations, frame=frame)
 
 
 def _walk(args: argparse.Namespace) -> int:
@@ -268,7 +222,7 @@ def _walk(args: argparse.Namespace) -> int:
     table = read_points_csv(args.points)
     heights = (np.full(len(table), args.height_m) if args.height_m is not None
                else table.height_m)
-    frame = _read_image(args.frame) if args.frame is not None else None
+    frame = read_image(args.frame) if args.frame is not None else None
     frame_size = (frame.shape[1], frame.shape[0]) if frame is not None else None
     track = None if table.track is None else [str(t) for t in table.track]
     return _fit_and_write(args, table.head_px, table.foot_px, frame_size=frame_size,
@@ -282,10 +236,10 @@ def _expand_sources(sources: Sequence[Path]) -> list[Path]:
         if src.is_dir():
             frames = sorted(p for p in src.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
             if not frames:
-                raise _usage(f"{src}: a folder without image files")
+                raise UsageError(f"{src}: a folder without image files")
             out.extend(frames)
         elif not src.exists():
-            raise _usage(f"{src}: no such file")
+            raise UsageError(f"{src}: no such file")
         else:
             out.append(src)
     return out
@@ -299,17 +253,15 @@ def _detection_profile(
     tiles (which need neither)."""
     from app.calibration.lens import centred_k, focal_px_from_hfov
     from app.camera.profile import CameraProfile
-    from app.cli.calibrate import _existing_or_new, _intrinsics_section
-
     if args.profile.exists():
         from app.camera.store import load_profile
 
         return load_profile(args.profile)
-    data = _existing_or_new(args)
+    data = existing_or_new(args)
     data.setdefault("image_size", list(frame_size))
     if "intrinsics" not in data:
         size = (int(data["image_size"][0]), int(data["image_size"][1]))
-        data.update(_intrinsics_section(centred_k(focal_px_from_hfov(60.0, size[0]), size),
+        data.update(intrinsics_section(centred_k(focal_px_from_hfov(60.0, size[0]), size),
                                         "none", []))
     data.setdefault("ground", {"mount": {"height_m": 3.0, "pitch_deg": 10.0, "roll_deg": 0.0}})
     data["classes"] = list(classes)
@@ -330,12 +282,12 @@ def _auto(args: argparse.Namespace) -> int:
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
     unknown = [c for c in classes if c not in PRIORS]
     if not classes or unknown:
-        raise _usage(f"--classes: a height prior is known for {', '.join(PRIORS)}; got "
+        raise UsageError(f"--classes: a height prior is known for {', '.join(PRIORS)}; got "
                      f"{args.classes!r}")
     if args.every < 1:
-        raise _usage(f"--every must be >= 1, got {args.every}")
+        raise UsageError(f"--every must be >= 1, got {args.every}")
     if args.min_aspect is not None and not 0 < args.min_aspect <= 10:
-        raise _usage(f"--min-aspect must lie in (0, 10], got {args.min_aspect}")
+        raise UsageError(f"--min-aspect must lie in (0, 10], got {args.min_aspect}")
     sources = _expand_sources(args.sources)
     settings = Settings()
     detect: Callable[[U8], Detections] | None = None
@@ -352,7 +304,7 @@ def _auto(args: argparse.Namespace) -> int:
             try:
                 detector = load_detector(spec, settings)
             except FileNotFoundError as exc:
-                raise _usage(str(exc)) from exc
+                raise UsageError(str(exc)) from exc
             settings_of = profile.detector
             mode = args.input_mode or (settings_of.input_mode if settings_of else None)
             detect = detector_boxes(detector, profile, input_mode=mode or "tiles",
@@ -387,7 +339,7 @@ def _check(args: argparse.Namespace) -> int:
     from app.geometry.henet import estimate_heights_from_points
 
     profile = load_profile(args.profile)
-    frame = _read_image(args.image)
+    frame = read_image(args.image)
     observations = None
     if args.points is not None:
         table = read_points_csv(args.points)
