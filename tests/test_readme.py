@@ -122,3 +122,13 @@ def test_examples_output_folder_is_git_ignored() -> None:
     done = subprocess.run(["git", "check-ignore", "-q", "out/estimate.jpg"], cwd=REPO,
                           check=False)
     assert done.returncode == 0, "out/ (where the README's examples write) is not git-ignored"
+
+
+def test_every_page_the_readme_links_to_exists() -> None:
+    """The README is a guide that sends readers to docs/: a link to a missing page or
+    anchor-less file is a dead end."""
+    text = README.read_text(encoding="utf-8")
+    targets = re.findall(r"\]\(((?:docs|calibrations|examples|deploy)/[^)#\s]*)", text)
+    assert targets, "the README links to no page under docs/"
+    missing = sorted({t for t in targets if not (REPO / t).exists()})
+    assert not missing, f"README links to missing files: {missing}"
