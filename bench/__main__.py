@@ -76,8 +76,11 @@ def machine() -> str:
     for name in ("onnxruntime", "numpy", "cv2"):
         with contextlib.suppress(ImportError):
             versions.append(f"{name} {importlib.import_module(name).__version__}")
+    load = ""
+    with contextlib.suppress(OSError):
+        load = f"; load average {os.getloadavg()[0]:.1f} when the run began"
     return (f"{cpu}, {os.cpu_count()} cores{mem}; {platform.system()} {platform.release()}; "
-            + ", ".join(versions))
+            + ", ".join(versions) + load)
 
 
 def section(name: str, output: str, seconds: float, code: int) -> str:
