@@ -94,6 +94,16 @@ class Settings(BaseSettings):
     track_history: int = Field(200, ge=1, description="ended tracks kept per camera")
     mqtt_url: str | None = Field(None, description="mqtt://[user:password@]host[:port]")
     mqtt_topic_prefix: str = Field("mohe", min_length=1)
+    # Fleet mode (app.fleet): set MOHE_REDIS_URL to share cameras and profiles among replicas.
+    redis_url: str | None = Field(None, description="redis://[user:password@]host[:port][/db]")
+    lease_ttl_s: float = Field(
+        10.0, ge=3.0, le=300.0,
+        description="camera lease TTL; a holder stops measuring 2 s before it lapses unrenewed",
+    )
+    max_cameras: int | None = Field(None, ge=1, description="cameras one replica may own")
+    replica_id: str | None = Field(
+        None, min_length=1, max_length=128, description="default: hostname plus a boot nonce"
+    )
 
     @field_validator("cors_origins", "providers", mode="before")
     @classmethod
@@ -112,6 +122,30 @@ class Settings(BaseSettings):
     def _key_not_blank(cls, value: str | None) -> str | None:
         if value is not None and len(value) < 8:
             raise ValueError("MOHE_API_KEY must be at least 8 characters (or unset)")
+        return value
+
+    @field_validator("redis_url")
+    @classmethod
+    def _redis_url_scheme(cls, value: str | None) -> str | None:
+        if value is None or not value.strip():
+            return None
+        value = value.strip()
+        scheme, sep, rest = value.partition("://")
+        if not sep or scheme not in ("redis", "rediss", "unix") or not rest:
+            raise ValueError(
+                f"MOHE_REDIS_URL must look like redis://host:port/db (or rediss://, unix://), "
+                f"got scheme {scheme!r}"
+            )
+        return value
+
+    @field_validator("replica_id")
+    @classmethod
+    def _replica_id_chars(cls, value: str | None) -> str | None:
+        if value is not None and not all(c.isalnum() or c in "-_.:" for c in value):
+            raise ValueError(
+                "MOHE_REPLICA_ID may hold only letters, digits and - _ . : "
+                f"(got {value!r})"
+            )
         return value
 
     @model_validator(mode="after")
