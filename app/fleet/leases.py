@@ -112,8 +112,10 @@ class Lease:
         self.failed = True
 
 
-def parse_token(value: str | None) -> tuple[str, int] | None:
+def parse_token(value: str | bytes | None) -> tuple[str, int] | None:
     """``(holder, epoch)`` from a lease key's value, None when absent or malformed."""
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
     if not value:
         return None
     holder, sep, epoch = value.rpartition("/")

@@ -1,0 +1,195 @@
+"""Replicas sharing cameras through a real Redis: never two holders, quick handover on
+release, and leases re-asserted after a Redis restart."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections import Counter
+from collections.abc import Callable
+
+from conftest import RedisServer
+
+from app.fleet.client import connect
+from app.fleet.leases import LeaseManager
+from app.fleet.metrics import FleetMetrics
+from app.fleet.placement import Rules
+from app.fleet.replica import LoseReason, Replica
+
+CAMERAS = [f"cam{i}" for i in range(8)]
+TTL_S = 3.0
+MARGIN_S = 1.0
+
+
+class Cameras:
+    """What the replicas run, as their callbacks report it; fails a test on any overlap."""
+
+    def __init__(self) -> None:
+        self.running: dict[str, tuple[str, int]] = {}
+        self.overlaps: list[str] = []
+        self.epochs: dict[str, list[int]] = {}
+        self.lost: list[tuple[str, str, LoseReason]] = []
+
+    def hooks(self, rid: str) -> tuple[Callable[[str, int], None], Callable[..., None]]:
+        def on_acquire(cam: str, epoch: int) -> None:
+            if cam in self.running:
+                self.overlaps.append(f"{cam}: {rid}@{epoch} while {self.running[cam]}")
+            self.running[cam] = (rid, epoch)
+            seen = self.epochs.setdefault(cam, [])
+            if seen and epoch <= seen[-1]:
+                self.overlaps.append(f"{cam}: epoch {epoch} after {seen[-1]}")
+            seen.append(epoch)
+
+        def on_lose(cam: str, epoch: int, why: LoseReason) -> None:
+            assert self.running.get(cam) == (rid, epoch), (cam, rid, epoch, self.running)
+            del self.running[cam]
+            self.lost.append((rid, cam, why))
+
+        return on_acquire, on_lose
+
+    def per_replica(self) -> Counter[str]:
+        return Counter(rid for rid, _ in self.running.values())
+
+
+def _replica(url: str, rid: str, cams: Cameras, **kw: object) -> Replica:
+    on_acquire, on_lose = cams.hooks(rid)
+    rules = kw.pop("rules", Rules(hold_off_s=0.5, max_moves=2))
+    return Replica(
+        connect(url, timeout_s=0.5), rid, lambda: CAMERAS, on_acquire, on_lose,
+        ttl_s=TTL_S, margin_s=MARGIN_S, rules=rules, **kw,  # type: ignore[arg-type]
+    )
+
+
+async def _until(cond: Callable[[], bool], timeout_s: float, step_s: float = 0.02) -> float:
+    """Seconds until ``cond()`` held; raises after ``timeout_s``."""
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout_s:
+            raise AssertionError(f"not within {timeout_s} s")
+        await asyncio.sleep(step_s)
+    return time.monotonic() - t0
+
+
+def test_two_replicas_share_the_cameras_and_never_hold_one_at_once(redis_url: str) -> None:
+    async def scenario() -> None:
+        cams = Cameras()
+        a, b = _replica(redis_url, "rep-a", cams), _replica(redis_url, "rep-b", cams)
+        await a.start()
+        await _until(lambda: len(cams.running) == len(CAMERAS), 3)
+        assert cams.per_replica() == {"rep-a": 8}
+        await b.start()  # joins, waits out its hold-off, then takes its half, two at a time
+        await _until(lambda: cams.per_replica() == {"rep-a": 4, "rep-b": 4}, 8)
+        # Balanced: nothing moves any more.
+        moves = len(cams.lost)
+        await asyncio.sleep(2.5)
+        assert len(cams.lost) == moves
+        assert cams.overlaps == []
+        assert set(a.owned()) | set(b.owned()) == set(CAMERAS)
+        assert not set(a.owned()) & set(b.owned())
+        assert a.metrics.events["acquired"] == 8 and a.metrics.events["released"] == 4
+        assert a.metrics.events["renewed"] > 0 and a.metrics.redis_up
+        holders = await LeaseManager(a.client, "probe", ttl_s=5).holders(CAMERAS)
+        assert {c: h[0] for c, h in holders.items() if h} == {
+            c: r for c, (r, _) in cams.running.items()
+        }
+        await a.stop()
+        await b.stop()
+
+    asyncio.run(scenario())
+
+
+def test_release_all_hands_the_cameras_over_within_a_second(redis_url: str) -> None:
+    async def scenario() -> None:
+        cams = Cameras()
+        a, b = _replica(redis_url, "rep-a", cams), _replica(redis_url, "rep-b", cams)
+        await a.start()
+        await b.start()
+        await _until(lambda: cams.per_replica() == {"rep-a": 4, "rep-b": 4}, 8)
+        await a.stop()  # SIGTERM: stop the cameras, free the leases, leave, wake rep-b
+        assert a.owned() == {}
+        took = await _until(lambda: cams.per_replica() == {"rep-b": 8}, 3)
+        assert took < 1.0, f"handover took {took:.2f} s"
+        assert cams.overlaps == []
+        assert {why for rid, _, why in cams.lost if rid == "rep-a"} >= {"released"}
+        await b.stop()
+
+    asyncio.run(scenario())
+
+
+def test_a_killed_replica_cameras_move_after_its_leases_lapse(redis_url: str) -> None:
+    async def scenario() -> None:
+        cams = Cameras()
+        a, b = _replica(redis_url, "rep-a", cams), _replica(redis_url, "rep-b", cams)
+        await a.start()
+        await b.start()
+        await _until(lambda: cams.per_replica() == {"rep-a": 4, "rep-b": 4}, 8)
+        theirs = {c for c, (r, _) in cams.running.items() if r == "rep-a"}
+        await a.stop(release=False)  # like kill -9: nothing released
+        for cam in theirs:  # what rep-a's process would have done: nothing, it is gone
+            del cams.running[cam]
+        took = await _until(lambda: cams.per_replica() == {"rep-b": 8}, TTL_S + 2)
+        assert took <= TTL_S + b.tick_s + 0.5
+        assert cams.overlaps == []
+        await b.stop()
+
+    asyncio.run(scenario())
+
+
+def test_leases_are_reasserted_within_ttl_after_a_redis_restart(own_redis: RedisServer) -> None:
+    async def scenario() -> None:
+        cams = Cameras()
+        a = _replica(own_redis.url, "rep-a", cams)
+        b = _replica(own_redis.url, "rep-b", cams)
+        await a.start()
+        await b.start()
+        await _until(lambda: cams.per_replica() == {"rep-a": 4, "rep-b": 4}, 8)
+        before = dict(cams.running)
+        own_redis.stop()  # every key is gone: no persistence
+        await _until(lambda: not a.redis_up and not b.redis_up, 2)
+        own_redis.start()
+        probe = LeaseManager(connect(own_redis.url), "probe", ttl_s=5)
+
+        async def all_held() -> bool:
+            holders = await probe.holders(CAMERAS)
+            return all(holders.values())
+
+        t0 = time.monotonic()
+        while not await all_held():
+            assert time.monotonic() - t0 < TTL_S + 1, "leases not re-asserted within TTL + 1 s"
+            await asyncio.sleep(0.05)
+        # The cameras never stopped: the same owners at the same epochs, no overlap.
+        assert cams.running == before
+        assert cams.overlaps == []
+        assert a.redis_up and b.redis_up
+        await a.stop()
+        await b.stop()
+
+    asyncio.run(scenario())
+
+
+def test_without_redis_a_replica_keeps_only_valid_leases_then_takes_cameras_back(
+    own_redis: RedisServer,
+) -> None:
+    async def scenario() -> None:
+        cams = Cameras()
+        metrics = FleetMetrics("rep-a")
+        a = _replica(own_redis.url, "rep-a", cams, metrics=metrics)
+        await a.start()
+        await _until(lambda: len(cams.running) == 8, 3)
+        own_redis.stop()
+        t0 = time.monotonic()
+        await _until(lambda: not cams.running, TTL_S)
+        # stopped at the local deadline (TTL - margin after the last renewal), not later
+        assert time.monotonic() - t0 <= TTL_S - MARGIN_S + 0.2
+        assert {why for _, _, why in cams.lost} == {"expired"}
+        assert not a.may_measure("cam0") and a.owned() == {}
+        assert not metrics.redis_up and metrics.owned == 0
+        assert metrics.events["lost"] == 8
+        await asyncio.sleep(0.5)
+        assert not cams.running, "a replica without Redis must acquire nothing"
+        own_redis.start()
+        await _until(lambda: len(cams.running) == 8, TTL_S)
+        assert metrics.redis_up and cams.overlaps == []
+        await a.stop()
+
+    asyncio.run(scenario())
