@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import secrets
 import socket
+from typing import Any
 
 import redis.asyncio as aioredis
 from redis.exceptions import ConnectionError as RedisConnectionError
@@ -42,3 +43,14 @@ def default_replica_id() -> str:
     host = socket.gethostname() or "mohe"
     clean = "".join(c if c.isalnum() or c in "-_." else "-" for c in host)[:96]
     return f"{clean}-{os.getpid():x}{secrets.token_hex(3)}"
+
+
+def stream_entries(reply: Any) -> list[tuple[str, dict[str, str]]]:
+    """``(entry id, fields)`` of every entry in an XREAD reply (the RESP2 list that
+    :func:`app.fleet.client.connect` gets; a mapping of stream → entries also reads)."""
+    out: list[tuple[str, dict[str, str]]] = []
+    streams = reply.items() if isinstance(reply, dict) else (reply or [])
+    for item in streams:
+        for entry_id, fields in item[1]:
+            out.append((str(entry_id), {str(k): str(v) for k, v in dict(fields).items()}))
+    return out

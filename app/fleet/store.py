@@ -23,11 +23,11 @@ import tempfile
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import redis.asyncio as aioredis
 
-from app.fleet.client import DEFAULT_PREFIX, REDIS_DOWN
+from app.fleet.client import DEFAULT_PREFIX, REDIS_DOWN, stream_entries
 
 log = logging.getLogger("mohe.fleet")
 
@@ -241,17 +241,6 @@ class ProfileStore:
         if not Path(folder).is_dir():
             raise FileNotFoundError(f"no such folder: {folder}")
         return await self.bulk(self.read_dir(folder, reader), "replace" if replace else "merge")
-
-
-def stream_entries(reply: Any) -> list[tuple[str, dict[str, str]]]:
-    """``(entry id, fields)`` of every entry in an XREAD reply (the RESP2 list that
-    :func:`app.fleet.client.connect` gets; a mapping of stream → entries also reads)."""
-    out: list[tuple[str, dict[str, str]]] = []
-    streams = reply.items() if isinstance(reply, dict) else (reply or [])
-    for item in streams:
-        for entry_id, fields in item[1]:
-            out.append((str(entry_id), {str(k): str(v) for k, v in dict(fields).items()}))
-    return out
 
 
 OnChange = Callable[[Change], Awaitable[None] | None]

@@ -9,6 +9,7 @@ from collections import Counter
 from collections.abc import Callable
 
 from conftest import RedisServer
+from prometheus_client import CollectorRegistry, generate_latest
 
 from app.fleet.client import connect
 from app.fleet.leases import LeaseManager
@@ -193,3 +194,26 @@ def test_without_redis_a_replica_keeps_only_valid_leases_then_takes_cameras_back
         await a.stop()
 
     asyncio.run(scenario())
+
+
+def test_lease_metrics_are_exported_in_the_registry_given(redis_url: str) -> None:
+    async def scenario() -> str:
+        cams = Cameras()
+        registry = CollectorRegistry()
+        a = _replica(redis_url, "rep-a", cams, metrics=FleetMetrics("rep-a", registry))
+        await a.start()
+        await _until(lambda: len(cams.running) == 8, 3)
+        await asyncio.sleep(a.tick_s * 1.5)
+        await a.stop()
+        return generate_latest(registry).decode()
+
+    text = asyncio.run(scenario())
+    assert 'mohe_lease_events_total{event="acquired"} 8.0' in text
+    assert 'mohe_lease_events_total{event="released"} 8.0' in text
+    assert 'mohe_owned_cameras{replica="rep-a"} 0.0' in text  # after release_all
+    assert "mohe_redis_up 1.0" in text
+    renewed = [
+        ln for ln in text.splitlines()
+        if ln.startswith('mohe_lease_events_total{event="renewed"}')
+    ]
+    assert renewed and float(renewed[0].split()[-1]) >= 1
