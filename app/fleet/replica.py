@@ -213,6 +213,18 @@ class Replica:
             self.metrics.lease_event("released", len(giving))
             await self.client.publish(self.wake_channel, self.id)
 
+        # A lease Redis still names us for, that we gave up here (it ran past its deadline
+        # while Redis was away): free it, so the camera is not stuck until it lapses.
+        stale = [
+            Lease(cam, self.id, who[1], self.manager.ttl_s, self.manager.margin_s, 0.0)
+            for cam, who in holders.items()
+            if who and who[0] == self.id and cam not in self.leases
+        ]
+        if stale:
+            await self.manager.release_many(stale)
+            for lease in stale:
+                holder_ids[lease.camera] = None
+
         for cam in cams:
             if assignment[cam] != self.id or cam in self.leases or holder_ids.get(cam):
                 continue

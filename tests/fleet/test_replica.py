@@ -217,3 +217,29 @@ def test_lease_metrics_are_exported_in_the_registry_given(redis_url: str) -> Non
         if ln.startswith('mohe_lease_events_total{event="renewed"}')
     ]
     assert renewed and float(renewed[0].split()[-1]) >= 1
+
+
+def test_a_paused_replica_stops_its_cameras_then_retakes_them_at_a_new_epoch(
+    redis_url: str,
+) -> None:
+    class Clock:
+        t = 100.0
+
+        def __call__(self) -> float:
+            return self.t
+
+    async def scenario() -> None:
+        cams = Cameras()
+        clock = Clock()
+        a = _replica(redis_url, "rep-a", cams, clock=clock)
+        await a.step()  # rounds driven by hand: no loop, no watchdog
+        assert len(cams.running) == 8 and set(a.owned().values()) == {1}
+        clock.t += TTL_S - MARGIN_S  # the process was paused until its leases' deadline
+        assert not a.may_measure("cam0")
+        await a.step()
+        assert {why for _, _, why in cams.lost} == {"expired"}
+        # Redis still named rep-a at epoch 1; the round freed those and took new leases.
+        assert len(cams.running) == 8 and set(a.owned().values()) == {2}
+        assert cams.overlaps == []
+
+    asyncio.run(scenario())
