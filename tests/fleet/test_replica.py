@@ -243,3 +243,44 @@ def test_a_paused_replica_stops_its_cameras_then_retakes_them_at_a_new_epoch(
         assert cams.overlaps == []
 
     asyncio.run(scenario())
+
+
+def test_a_rolling_restart_of_three_replicas_keeps_every_camera_owned(redis_url: str) -> None:
+    async def scenario() -> None:
+        cams = Cameras()
+        down_at: dict[str, float] = {}
+        gaps: list[float] = []
+
+        def tracked(rid: str) -> Replica:
+            replica = _replica(redis_url, rid, cams)
+            acquire, lose = replica.on_acquire, replica.on_lose
+
+            def on_acquire(cam: str, epoch: int) -> None:
+                acquire(cam, epoch)
+                if cam in down_at:
+                    gaps.append(time.monotonic() - down_at.pop(cam))
+
+            def on_lose(cam: str, epoch: int, why: LoseReason) -> None:
+                lose(cam, epoch, why)
+                down_at[cam] = time.monotonic()
+
+            replica.on_acquire, replica.on_lose = on_acquire, on_lose
+            return replica
+
+        fleet = [tracked(f"rep-{i}") for i in range(3)]
+        for replica in fleet:
+            await replica.start()
+        await _until(lambda: sorted(cams.per_replica().values()) == [2, 3, 3], 10)
+        for i in range(3):  # SIGTERM one, start its successor under a new id, wait for balance
+            await fleet[i].stop()
+            fleet[i] = tracked(f"rep-{i}-new")
+            await fleet[i].start()
+            await _until(lambda: len(cams.running) == len(CAMERAS), 2)
+            await _until(lambda: sorted(cams.per_replica().values()) == [2, 3, 3], 10)
+        assert set(cams.per_replica()) == {"rep-0-new", "rep-1-new", "rep-2-new"}
+        assert cams.overlaps == []
+        assert gaps and max(gaps) < 1.5, f"a camera went unmeasured for {max(gaps):.2f} s"
+        for replica in fleet:
+            await replica.stop()
+
+    asyncio.run(scenario())
