@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import os
 import secrets
 import socket
@@ -19,6 +20,14 @@ REDIS_DOWN: tuple[type[BaseException], ...] = (
     TimeoutError,
     OSError,
 )
+
+def reraise_if_cancelled() -> None:
+    """Call in an ``except REDIS_DOWN`` of a retry loop: a cancellation that the client
+    reported as a timeout (its socket timeout and the cancel raced) still ends the loop."""
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError
+
 
 #: Every key the fleet writes starts with this (``mohe:lease:cam1``, ``mohe:profiles``...).
 DEFAULT_PREFIX = "mohe"

@@ -15,7 +15,7 @@ from typing import Any
 import orjson
 import redis.asyncio as aioredis
 
-from app.fleet.client import DEFAULT_PREFIX, REDIS_DOWN, stream_entries
+from app.fleet.client import DEFAULT_PREFIX, REDIS_DOWN, reraise_if_cancelled, stream_entries
 
 
 def events_key(prefix: str = DEFAULT_PREFIX) -> str:
@@ -113,6 +113,7 @@ class EventReader:
                     {self.key: self.last}, block=self.block_ms, count=500
                 )
             except REDIS_DOWN:
+                reraise_if_cancelled()
                 await asyncio.sleep(self.retry_s)
                 continue
             for entry_id, fields in stream_entries(reply):

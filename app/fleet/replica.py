@@ -32,7 +32,7 @@ from typing import Literal
 
 import redis.asyncio as aioredis
 
-from app.fleet.client import DEFAULT_PREFIX, REDIS_DOWN
+from app.fleet.client import DEFAULT_PREFIX, REDIS_DOWN, reraise_if_cancelled
 from app.fleet.leases import Clock, Lease, LeaseManager
 from app.fleet.membership import Membership, View
 from app.fleet.metrics import FleetMetrics
@@ -173,6 +173,7 @@ class Replica:
                 await self._round()
                 self.metrics.set_redis_up(True)
             except REDIS_DOWN as exc:
+                reraise_if_cancelled()
                 if self.metrics.redis_up:
                     log.warning("fleet: Redis unreachable (%s); keeping only valid leases", exc)
                 self.metrics.set_redis_up(False)
@@ -289,6 +290,7 @@ class Replica:
                     if msg is not None and msg.get("data") != self.id:
                         self._wake.set()
             except REDIS_DOWN:
+                reraise_if_cancelled()
                 await asyncio.sleep(0.5)
             finally:
                 with contextlib.suppress(Exception):

@@ -27,7 +27,7 @@ from typing import Literal
 
 import redis.asyncio as aioredis
 
-from app.fleet.client import DEFAULT_PREFIX, REDIS_DOWN, stream_entries
+from app.fleet.client import DEFAULT_PREFIX, REDIS_DOWN, reraise_if_cancelled, stream_entries
 
 log = logging.getLogger("mohe.fleet")
 
@@ -259,11 +259,14 @@ class ProfileWatcher:
         self.block_ms = block_ms
         self.revision: int | None = None
         self._task: asyncio.Task[None] | None = None
+        self._stopping = False
 
     def start(self) -> None:
+        self._stopping = False
         self._task = asyncio.create_task(self.run())
 
     async def stop(self) -> None:
+        self._stopping = True
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -282,7 +285,7 @@ class ProfileWatcher:
         client = self.store.client
         last: str | None = None
         away = False
-        while True:
+        while not self._stopping:
             try:
                 if last is None:
                     tail = await client.xrevrange(self.store.stream_key, count=1)
@@ -311,5 +314,8 @@ class ProfileWatcher:
                         self.revision = rev
                         await self._emit(change)
             except REDIS_DOWN:
+                reraise_if_cancelled()
+                if self._stopping:
+                    return
                 last, away = None, True
                 await asyncio.sleep(0.5)

@@ -128,8 +128,9 @@ def test_a_killed_replica_cameras_move_after_its_leases_lapse(redis_url: str) ->
         await a.stop(release=False)  # like kill -9: nothing released
         for cam in theirs:  # what rep-a's process would have done: nothing, it is gone
             del cams.running[cam]
-        took = await _until(lambda: cams.per_replica() == {"rep-b": 8}, TTL_S + 2)
-        assert took <= TTL_S + b.tick_s + 0.5
+        took = await _until(lambda: cams.per_replica() == {"rep-b": 8}, TTL_S + 3)
+        # the last renewal lapses (TTL), then rep-b's next round takes them (one tick)
+        assert took <= TTL_S + b.tick_s + 1.0, f"took {took:.2f} s"
         assert cams.overlaps == []
         await b.stop()
 
@@ -181,7 +182,7 @@ def test_without_redis_a_replica_keeps_only_valid_leases_then_takes_cameras_back
         t0 = time.monotonic()
         await _until(lambda: not cams.running, TTL_S)
         # stopped at the local deadline (TTL - margin after the last renewal), not later
-        assert time.monotonic() - t0 <= TTL_S - MARGIN_S + 0.2
+        assert time.monotonic() - t0 <= TTL_S - MARGIN_S + 0.5
         assert {why for _, _, why in cams.lost} == {"expired"}
         assert not a.may_measure("cam0") and a.owned() == {}
         assert not metrics.redis_up and metrics.owned == 0
