@@ -23,6 +23,9 @@ from app.fleet.tickets import TicketBook
 
 #: A holder stops this long before its lease would lapse unrenewed.
 LEASE_MARGIN_S = 2.0
+#: Cameras the fleet moves from a live holder per round (a round is (TTL - 2 s) / 3): with
+#: TTL 10, a replica joining 3 others with 500 cameras has its 125 in about 85 s.
+MOVES_PER_ROUND = 4
 
 
 @dataclass
@@ -62,7 +65,7 @@ class FleetNode:
         replica = Replica(
             client, rid, cameras, on_acquire, on_lose,
             ttl_s=ttl, margin_s=LEASE_MARGIN_S,
-            rules=Rules(cap=settings.max_cameras, hold_off_s=2 * ttl, max_moves=2),
+            rules=Rules(cap=settings.max_cameras, hold_off_s=2 * ttl, max_moves=MOVES_PER_ROUND),
             metrics=metrics,
         )
         return cls(
