@@ -8,7 +8,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 
-from conftest import RedisServer
+from fleet_redis import RedisServer
 from prometheus_client import CollectorRegistry, generate_latest
 
 from app.fleet.client import connect

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import RedisServer
+from fleet_redis import RedisServer
 
 from app.fleet.client import connect
 from app.fleet.store import Change, ProfileStore, ProfileWatcher
