@@ -1,6 +1,7 @@
 """The import graph of `app/`: layers import only downward, and no module takes part in a circle.
 
-From the bottom: ``core`` imports nothing of ours; ``geometry`` (pure numpy) and
+From the bottom: ``core`` imports nothing of ours; the wire ``schemas`` and the Redis-backed
+``fleet`` state on it; ``geometry`` (pure numpy) and
 ``detection`` (runs models); ``camera`` (the profile) and ``tracking``; ``pipeline`` and the
 build tools in ``models``; ``calibration``, ``evaluation``, ``events`` and ``sources``; the
 routes in ``api``; the uvicorn glue in ``server`` that serves them; ``cli`` on top.
@@ -20,7 +21,7 @@ APP = REPO / "app"
 
 #: Each top-level part of ``app`` and its floor; a module may import only lower floors.
 FLOORS: dict[str, int] = {
-    "core": 0, "schemas": 1,
+    "core": 0, "schemas": 1, "fleet": 1,
     "geometry": 2, "detection": 2,
     "camera": 3, "tracking": 3,
     "pipeline": 4, "models": 4,
