@@ -103,16 +103,15 @@ def draw_result(
         _draw_tiles(canvas, result.tiles_px, thick, font)
     if roi is not None and len(roi) >= 3:
         cv2.polylines(canvas, [np.round(roi).astype(np.int32)], True, (255, 160, 0), thick)
-    det, h = result.detections, result.heights
-    n = len(det)
-    if n == 0:
+    objects = result.objects
+    if len(objects) == 0:
         return canvas
-    labels = det.labels
-    boxes = np.round(det.xyxy).astype(np.int32)
-    feet = np.round(np.nan_to_num(h.foot_px)).astype(np.int32)
-    heads = np.round(np.nan_to_num(h.head_px)).astype(np.int32)
+    labels = objects.labels
+    boxes = np.round(objects.xyxy).astype(np.int32)
+    feet = np.round(np.nan_to_num(objects.foot_px)).astype(np.int32)
+    heads = np.round(np.nan_to_num(objects.head_px)).astype(np.int32)
     plausible = result.plausible
-    measured = np.isfinite(h.height_m)
+    measured = np.isfinite(objects.height_m)
 
     faint = np.flatnonzero(~plausible)
     if faint.size:
@@ -126,14 +125,14 @@ def draw_result(
 
     shown = np.flatnonzero(plausible)
     texts = [
-        f"{labels[i]} {h.height_m[i]:.2f} m" if measured[i] else labels[i]
+        f"{labels[i]} {objects.height_m[i]:.2f} m" if measured[i] else labels[i]
         for i in shown.tolist()
     ]
     sizes = [cv2.getTextSize(t, _FONT, font, 1) for t in texts]
     label_wh = np.array([[tw + 4, th + base + 2] for (tw, th), base in sizes], np.float64)
-    slots = label_slots(det.xyxy[shown].astype(np.float64), label_wh.reshape(-1, 2))
+    slots = label_slots(objects.xyxy[shown].astype(np.float64), label_wh.reshape(-1, 2))
     # Measured objects first, each group most confident first.
-    order = np.lexsort((-det.confidence[shown], ~measured[shown]))
+    order = np.lexsort((-objects.confidence[shown], ~measured[shown]))
     chosen = place_labels(slots, order.astype(np.int64), (width_px, height_px))
 
     for i in shown.tolist():
@@ -151,9 +150,9 @@ def draw_result(
         base = sizes[k][1]
         cv2.putText(canvas, texts[k], (lx1 + 2, ly2 - base - 1), _FONT, font, (0, 0, 0), 1,
                     cv2.LINE_AA)
-    if result.keypoints_used is not None:  # last: a label above the box must not hide them
+    if objects.keypoints_used is not None:  # last: a label above the box must not hide them
         radius = max(2, round(3 * scale))
-        for i in np.flatnonzero(result.keypoints_used & plausible).tolist():
+        for i in np.flatnonzero(objects.keypoints_used & plausible).tolist():
             for point in (feet[i], heads[i]):
                 cv2.circle(canvas, tuple(point.tolist()), radius, _KEYPOINT, -1, cv2.LINE_AA)
     return canvas

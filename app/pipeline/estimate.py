@@ -14,6 +14,8 @@ import numpy.typing as npt
 from app.core.errors import InferenceFailed, InvalidOption, MoheError
 from app.detection.letterbox import fit_size
 from app.detection.types import Detections
+from app.geometry.henet import HeightEstimates
+from app.pipeline.objects import Objects
 
 if TYPE_CHECKING:
     from app.camera.profile import CameraProfile
@@ -25,7 +27,6 @@ if TYPE_CHECKING:
         PreparedFrame,
     )
     from app.geometry.camera import CameraGeometry
-    from app.geometry.henet import HeightEstimates
     from app.pipeline.options import EstimateOptions
     from app.pipeline.plausibility import PlausibilityRules
 
@@ -65,39 +66,66 @@ class DetectorLike(Protocol):
 
 @dataclass(frozen=True)
 class FrameResult:
-    """Heights of one frame; ``detections`` and ``heights`` are index-aligned (N boxes).
+    """Heights of one frame: its N ``objects`` (:class:`app.pipeline.objects.Objects`, one
+    column per per-object field).
 
     geometry: the camera geometry the heights were measured with, scaled to this frame's
-    ``width`` × ``height`` (so its ROI is the one ``heights.in_roi`` was decided with).
+    ``width`` × ``height`` (so its ROI is the one ``objects.in_roi`` was decided with).
     image_bgr: the decoded frame (H, W, 3) uint8 when the pipeline decoded it, for drawing.
-    height_raw_m: (N,) the geometry's heights before the plausibility check (the value an
-    ``implausible_height`` object would have had); None where nothing was checked.
+    The properties below the fields are read-only views of ``objects``.
     """
 
     camera: str
     width: int
     height: int
-    detections: Detections
-    heights: HeightEstimates
+    objects: Objects
     method: str
     geometry: CameraGeometry
     timings_ms: dict[str, float] = field(default_factory=dict)
-    track_id: npt.NDArray[np.int64] | None = None
-    track_height_m: npt.NDArray[np.float64] | None = None
     image_bgr: npt.NDArray[np.uint8] | None = field(default=None, repr=False)
-    height_raw_m: npt.NDArray[np.float64] | None = None
     #: (T, 4) int64 frame px of the high-resolution inputs the detector ran (tiles, guided
     #: regions), None for one whole-frame input; drawn by ``annotate=tiles``.
     tiles_px: npt.NDArray[np.int64] | None = None
-    #: (N,) True where the foot and head came from the person's keypoints
-    #: (:mod:`app.pipeline.keypoints`); None when no pose was asked for (people=box).
-    keypoints_used: npt.NDArray[np.bool_] | None = None
-    #: (N,) the class the detector gave each box, where ``detections.class_id`` is the
-    #: size-aware label (:mod:`app.pipeline.labels`); None when no box was relabelled.
-    detector_class_id: npt.NDArray[np.int64] | None = None
-    #: (N,) posterior probability of each box's label among its top classes (the
-    #: detector's score share where no height weighs in); None without top classes.
-    label_confidence: npt.NDArray[np.float64] | None = None
+
+    @property
+    def detections(self) -> Detections:
+        """The objects' boxes, scores and (size-aware) classes."""
+        return self.objects.detections
+
+    @property
+    def heights(self) -> HeightEstimates:
+        """The objects' measurements (foot, head, ROI, distance, height, σ, reason)."""
+        return self.objects.heights(self.method)
+
+    @property
+    def track_id(self) -> npt.NDArray[np.int64] | None:
+        """(N,) track ids, -1 for none; None when the frame was not tracked."""
+        return self.objects.track_id
+
+    @property
+    def track_height_m(self) -> npt.NDArray[np.float64] | None:
+        """(N,) each object's track height, m; None when the frame was not tracked."""
+        return self.objects.track_height_m
+
+    @property
+    def height_raw_m(self) -> npt.NDArray[np.float64] | None:
+        """(N,) heights before the plausibility check; None where nothing was checked."""
+        return self.objects.height_raw_m
+
+    @property
+    def keypoints_used(self) -> npt.NDArray[np.bool_] | None:
+        """(N,) foot and head from the person's keypoints; None without people=keypoints."""
+        return self.objects.keypoints_used
+
+    @property
+    def detector_class_id(self) -> npt.NDArray[np.int64] | None:
+        """(N,) the detector's own classes; None where no box was relabelled."""
+        return self.objects.detector_class_id
+
+    @property
+    def label_confidence(self) -> npt.NDArray[np.float64] | None:
+        """(N,) each label's posterior share; None without top classes."""
+        return self.objects.label_confidence
 
     @property
     def plausible(self) -> npt.NDArray[np.bool_]:
@@ -106,22 +134,24 @@ class FrameResult:
         count."""
         from app.pipeline.plausibility import REASONS
 
-        return np.array([r not in REASONS for r in self.heights.reason], dtype=np.bool_)
+        return np.array([r not in REASONS for r in self.objects.reason.tolist()],
+                        dtype=np.bool_)
 
     @property
     def detector_detections(self) -> Detections:
         """The boxes with the classes the detector gave them, before any size-aware
         relabelling: what a calibration of this very camera may trust (the sizes that
         relabel a box come from the geometry being fitted)."""
-        if self.detector_class_id is None:
-            return self.detections
-        return replace(self.detections, class_id=self.detector_class_id)
+        objects = self.objects
+        if objects.detector_class_id is None:
+            return objects.detections
+        return replace(objects, class_id=objects.detector_class_id).detections
 
     @property
     def counts(self) -> dict[str, int]:
         """Measured objects (a finite, plausible height) by class name."""
-        measured = np.flatnonzero(np.isfinite(self.heights.height_m))
-        labels = self.detections.labels
+        measured = np.flatnonzero(np.isfinite(self.objects.height_m))
+        labels = self.objects.labels
         out: dict[str, int] = {}
         for i in measured.tolist():
             out[labels[i]] = out.get(labels[i], 0) + 1
@@ -206,70 +236,46 @@ def measure(
     sigma = options.sigma_px if options.sigma_px is not None else profile.sigma_px
     heights = estimate_heights(kept.xyxy, geometry, method=options.method, sigma_px=sigma)
     rules = rules_for(profile, options.classes)
-    kept, heights, detector_ids, label_conf = _size_labels(kept, heights, rules, class_ids,
-                                                           conf)
-    raw = None
+    objects = _size_labels(Objects.from_parts(kept, heights), rules, class_ids, conf)
     if not options.include_implausible:
-        raw = heights.height_m
-        heights = screen(kept, heights, rules)
+        objects = screen(replace(objects, height_raw_m=objects.height_m), rules)
     timings["geometry"] = (time.perf_counter() - start) * 1000.0
     return FrameResult(
         camera=profile.id,
         width=width,
         height=height,
-        detections=kept,
-        heights=heights,
+        objects=objects,
         method=heights.method,
         geometry=geometry,
         timings_ms=timings,
-        height_raw_m=raw,
-        detector_class_id=detector_ids,
-        label_confidence=label_conf,
     )
 
 
 def _size_labels(
-    kept: Detections, heights: HeightEstimates, rules: PlausibilityRules,
-    class_ids: npt.NDArray[np.int64] | None, conf: float,
-) -> tuple[Detections, HeightEstimates, npt.NDArray[np.int64] | None,
-           npt.NDArray[np.float64] | None]:
-    """The boxes relabelled to the class their size and scores agree on, without those
+    objects: Objects, rules: PlausibilityRules, class_ids: npt.NDArray[np.int64] | None,
+    conf: float,
+) -> Objects:
+    """The objects relabelled to the class their size and scores agree on, without those
     whose label is then not a wanted class; with the detector's own class ids (None where
     none changed) and each label's confidence (None without top classes). A runner-up
     class needs the score ``conf``, a class the request names MIN_ALTERNATIVE_SCORE."""
     from app.pipeline.labels import MIN_ALTERNATIVE_SCORE, size_labels
 
-    if kept.top_class_id is None or kept.top_score is None:
-        return kept, heights, None, None
-    least = np.full(len(kept.class_names), conf)
+    if objects.top_class_id is None or objects.top_score is None:
+        return objects
+    least = np.full(len(objects.class_names), conf)
     if class_ids is not None:
         least[class_ids] = min(conf, MIN_ALTERNATIVE_SCORE)
-    labels = size_labels(kept.top_class_id, kept.top_score, heights.height_m,
-                         heights.height_sigma_m, kept.class_names, rules, class_ids, least)
-    relabelled = replace(kept, class_id=labels.class_id)
-    wanted = (np.ones(len(kept), np.bool_) if class_ids is None
+    labels = size_labels(objects.top_class_id, objects.top_score, objects.height_m,
+                         objects.height_sigma_m, objects.class_names, rules, class_ids, least)
+    wanted = (np.ones(len(objects), np.bool_) if class_ids is None
               else np.isin(labels.class_id, class_ids))
     changed = bool((labels.class_id != labels.detector_class_id)[wanted].any())
-    if wanted.all():
-        return (relabelled, heights, labels.detector_class_id if changed else None,
-                labels.label_confidence)
-    return (relabelled[wanted], take_heights(heights, wanted),
-            labels.detector_class_id[wanted] if changed else None,
-            labels.label_confidence[wanted])
-
-
-def take_heights(heights: HeightEstimates, index: npt.NDArray[np.bool_]) -> HeightEstimates:
-    """The estimates of the boxes a (N,) mask selects."""
-    return replace(
-        heights,
-        foot_px=heights.foot_px[index], head_px=heights.head_px[index],
-        in_roi=heights.in_roi[index], distance_m=heights.distance_m[index],
-        ground_xz_m=heights.ground_xz_m[index], height_m=heights.height_m[index],
-        height_sigma_m=heights.height_sigma_m[index],
-        height_sigma_pixel_m=heights.height_sigma_pixel_m[index],
-        height_sigma_calibration_m=heights.height_sigma_calibration_m[index],
-        reason=tuple(r for r, k in zip(heights.reason, index.tolist(), strict=True) if k),
+    relabelled = replace(
+        objects, class_id=labels.class_id, label_confidence=labels.label_confidence,
+        detector_class_id=labels.detector_class_id if changed else None,
     )
+    return relabelled if wanted.all() else relabelled[wanted]
 
 
 @dataclass(frozen=True)

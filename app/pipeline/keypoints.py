@@ -84,12 +84,11 @@ def foot_head_from_keypoints(
 def people_to_pose(result: FrameResult) -> npt.NDArray[np.int64]:
     """(P,) rows of ``result`` that pose runs on: the plausible, measured people (so its
     cost stays bounded by the people in view, not by the boxes)."""
-    if not len(result.detections):
+    objects = result.objects
+    if not len(objects):
         return np.zeros(0, np.int64)
-    labels = np.array(result.detections.labels, dtype=object)
-    return np.flatnonzero(
-        (labels == "person") & result.plausible & np.isfinite(result.heights.height_m)
-    )
+    labels = np.array(objects.labels, dtype=object)
+    return np.flatnonzero((labels == "person") & result.plausible & np.isfinite(objects.height_m))
 
 
 def apply_keypoints(
@@ -110,44 +109,23 @@ def apply_keypoints(
     from app.pipeline.plausibility import rules_for, screen
 
     start = time.perf_counter()
-    det, h = result.detections, result.heights
-    foot, head, ok = foot_head_from_keypoints(det.xyxy[rows], keypoints)
+    objects = result.objects
+    foot, head, ok = foot_head_from_keypoints(objects.xyxy[rows], keypoints)
     used_rows = rows[ok]
-    keypoints_used = np.zeros(len(det), np.bool_)
+    keypoints_used = np.zeros(len(objects), np.bool_)
     keypoints_used[used_rows] = True
     if used_rows.size:
         geometry = frame_geometry(profile, result.width, result.height)
         sigma = options.sigma_px if options.sigma_px is not None else profile.sigma_px
         new = estimate_heights_from_points(foot[ok], head[ok], geometry,
                                            method=options.method, sigma_px=sigma)
-        reason = np.array(h.reason, dtype=object)
-        reason[used_rows] = np.array(new.reason, dtype=object)
-
-        def splice(old: npt.NDArray[np.generic], values: npt.NDArray[np.generic]) -> F64:
-            out = np.array(old, copy=True)
-            out[used_rows] = values
-            return out
-
-        merged = dataclasses.replace(
-            h,
-            foot_px=splice(h.foot_px, new.foot_px), head_px=splice(h.head_px, new.head_px),
-            in_roi=splice(h.in_roi, new.in_roi).astype(np.bool_),
-            distance_m=splice(h.distance_m, new.distance_m),
-            ground_xz_m=splice(h.ground_xz_m, new.ground_xz_m),
-            height_m=splice(h.height_m, new.height_m),
-            height_sigma_m=splice(h.height_sigma_m, new.height_sigma_m),
-            height_sigma_pixel_m=splice(h.height_sigma_pixel_m, new.height_sigma_pixel_m),
-            height_sigma_calibration_m=splice(h.height_sigma_calibration_m,
-                                              new.height_sigma_calibration_m),
-            reason=tuple(reason.tolist()),
-        )
-        if options.include_implausible:
-            result = dataclasses.replace(result, heights=merged)
-        else:
+        objects = objects.splice(used_rows, objects[used_rows].measured_as(new))
+        if not options.include_implausible:
             rules = rules_for(profile, options.classes)
-            result = dataclasses.replace(result, heights=screen(det, merged, rules),
-                                         height_raw_m=merged.height_m)
+            objects = screen(dataclasses.replace(objects, height_raw_m=objects.height_m), rules)
     timings = dict(result.timings_ms)
     timings["pose"] = pose_ms + (time.perf_counter() - start) * 1000.0
     timings["total"] = timings.get("total", 0.0) + timings["pose"]
-    return dataclasses.replace(result, timings_ms=timings, keypoints_used=keypoints_used)
+    return dataclasses.replace(
+        result, timings_ms=timings,
+        objects=dataclasses.replace(objects, keypoints_used=keypoints_used))

@@ -40,7 +40,7 @@ bags, suitcases, low chairs from 0.35 m): held by a person they are ``held`` ins
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import TYPE_CHECKING
 
@@ -51,8 +51,7 @@ from app.core.types import F64, Mask
 
 if TYPE_CHECKING:
     from app.camera.profile import CameraProfile
-    from app.detection.types import Detections
-    from app.geometry.henet import HeightEstimates
+    from app.pipeline.objects import Objects
 
 
 IMPLAUSIBLE_HEIGHT = "implausible_height"
@@ -317,25 +316,12 @@ def duplicates(
     return np.asarray(candidate & covers.any(axis=1), np.bool_)
 
 
-def screen(
-    detections: Detections,
-    heights: HeightEstimates,
-    rules: PlausibilityRules = DEFAULT_RULES,
-) -> HeightEstimates:
-    """The heights with implausible ones (see :func:`implausible_reasons`) set to NaN and
-    their reason recorded; everything else, foot and head included, is unchanged."""
+def screen(objects: Objects, rules: PlausibilityRules = DEFAULT_RULES) -> Objects:
+    """The objects with implausible heights (see :func:`implausible_reasons`) set to NaN
+    and their reason recorded; everything else, foot and head included, is unchanged."""
     reasons = implausible_reasons(
-        detections.xyxy, detections.class_id, detections.class_names, heights.height_m, rules,
-        confidence=detections.confidence,
-        height_sigma_m=heights.height_sigma_m,
+        objects.xyxy, objects.class_id, objects.class_names, objects.height_m, rules,
+        confidence=objects.confidence, height_sigma_m=objects.height_sigma_m,
     )
     flagged = reasons != None  # noqa: E711 (element-wise on an object array)
-    if not flagged.any():
-        return heights
-    merged = np.where(flagged, reasons, np.array(heights.reason, dtype=object))
-    return replace(
-        heights,
-        height_m=np.where(flagged, np.nan, heights.height_m),
-        height_sigma_m=np.where(flagged, np.nan, heights.height_sigma_m),
-        reason=tuple(merged.tolist()),
-    )
+    return objects.where(flagged, height_m=np.nan, height_sigma_m=np.nan, reason=reasons)

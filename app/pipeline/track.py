@@ -23,17 +23,15 @@ class FrameTracker(HeightTracker):
         Objects the plausibility check flagged take no part at all (track id -1, no track
         height).
         """
-        h = result.heights
-        valid = h.in_roi & np.isfinite(h.height_m)
+        objects = result.objects
+        valid = objects.in_roi & np.isfinite(objects.height_m)
         plausible = np.flatnonzero(result.plausible)
-        labels = result.detections.labels
-        track_id = np.full(len(valid), -1, np.int64)
-        track_height = np.full(len(valid), np.nan)
+        chosen = objects[plausible]
+        track_id = np.full(len(objects), -1, np.int64)
+        track_height = np.full(len(objects), np.nan)
         track_id[plausible], track_height[plausible] = self.step(
-            result.detections.xyxy[plausible], [labels[i] for i in plausible.tolist()],
-            h.height_m[plausible], valid[plausible],
-            height_sigma_m=h.height_sigma_pixel_m[plausible],
-            distance_m=h.distance_m[plausible],
+            chosen.xyxy, chosen.labels, chosen.height_m, valid[plausible],
+            height_sigma_m=chosen.height_sigma_pixel_m, distance_m=chosen.distance_m,
         )
-        return dataclasses.replace(result, track_id=track_id, track_height_m=track_height)
-
+        tracked = dataclasses.replace(objects, track_id=track_id, track_height_m=track_height)
+        return dataclasses.replace(result, objects=tracked)
