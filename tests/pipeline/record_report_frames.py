@@ -27,8 +27,9 @@ POSE = REPO / "models" / "movenet-lightning" / "movenet-lightning.onnx"
 
 
 def record(camera: str, image_path: str) -> dict[str, Any]:
-    image = cv2.imread(image_path)
-    assert image is not None, image_path
+    read = cv2.imread(image_path)
+    assert read is not None, image_path
+    image = np.asarray(read, np.uint8)
     detector = Detector.from_path(REPO / DEFAULT_MODEL_PATH)
     profile = profile_of(camera)
     # The boxes before any filter: conf 0.2 keeps the faint ones the cases then drop.
@@ -63,5 +64,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    np.set_printoptions(precision=4)
     main()

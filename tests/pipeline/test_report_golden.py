@@ -76,12 +76,13 @@ def _with_a_small_person(frame: dict[str, Any]) -> FrameResult:
     """The frame with one more box: a "person" an eighth of the first person's height at
     the same foot, whose runner-up class is "bottle" (it is labelled a bottle)."""
     det = detections_of(frame)
+    assert det.top_class_id is not None and det.top_score is not None
     names = det.class_names
     first = int(np.flatnonzero(det.class_id == names.index("person"))[0])
     x1, y1, x2, y2 = det.xyxy[first].tolist()
     small = [x2 + 5.0, y2 - (y2 - y1) / 8.0, x2 + 5.0 + (x2 - x1) / 8.0, y2]
     top = [names.index(n) for n in ("person", "bottle", "chair")]
-    top = top + [0] * (det.top_class_id.shape[1] - len(top))  # type: ignore[union-attr]
+    top = top + [0] * (det.top_class_id.shape[1] - len(top))
     scores = [0.5, 0.3, 0.1] + [0.0] * (len(top) - 3)
     grown = Detections(
         np.vstack([det.xyxy, [small]]), np.append(det.confidence, 0.5),
