@@ -6,6 +6,7 @@ import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -87,12 +88,12 @@ class FrameResult:
     #: regions), None for one whole-frame input; drawn by ``annotate=tiles``.
     tiles_px: npt.NDArray[np.int64] | None = None
 
-    @property
+    @cached_property
     def detections(self) -> Detections:
         """The objects' boxes, scores and (size-aware) classes."""
         return self.objects.detections
 
-    @property
+    @cached_property
     def heights(self) -> HeightEstimates:
         """The objects' measurements (foot, head, ROI, distance, height, σ, reason)."""
         return self.objects.heights(self.method)

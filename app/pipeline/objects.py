@@ -90,25 +90,27 @@ class Objects:
 
     def __post_init__(self) -> None:
         xyxy = np.asarray(self.xyxy, np.float32)
-        n = xyxy.shape[0] if xyxy.ndim == 2 or xyxy.size else 0
-        for name, (dtype, trailing) in COLUMNS.items():
+        n = xyxy.shape[0] if xyxy.ndim >= 1 and xyxy.size else 0
+        for name, dtype, trailing, fixed in _SPECS:
             value = getattr(self, name)
             if value is None:
                 continue
-            array = np.asarray(value, dtype)
-            if array.ndim == 1 and array.size == 0 and n == 0 and None not in trailing:
+            array = (value if type(value) is np.ndarray and value.dtype == dtype
+                     else np.asarray(value, dtype))
+            shape = array.shape
+            if fixed and n == 0 and shape == (0,) and trailing:
                 array = array.reshape(0, *trailing)
-            expected = (n, *trailing)
-            if array.ndim != len(expected) or any(
-                want is not None and got != want
-                for got, want in zip(array.shape, expected, strict=True)
-            ):
-                shown = ", ".join("K" if w is None else str(w) for w in expected)
+                shape = array.shape
+            if len(shape) != 1 + len(trailing) or shape[0] != n or (
+                    fixed and shape[1:] != trailing):
+                expected = ", ".join([str(n), *("K" if w is None else str(w) for w in trailing)])
                 raise ValueError(
-                    f"{name} must have shape ({shown}{',' if len(expected) == 1 else ''}) "
-                    f"for {n} objects, got {array.shape}")
-            object.__setattr__(self, name, array)
-        object.__setattr__(self, "class_names", tuple(self.class_names))
+                    f"{name} must have shape ({expected}{',' if not trailing else ''}) "
+                    f"for {n} objects, got {shape}")
+            if array is not value:
+                object.__setattr__(self, name, array)
+        if type(self.class_names) is not tuple:
+            object.__setattr__(self, "class_names", tuple(self.class_names))
         self._check_pairs(n)
 
     def _check_pairs(self, n: int) -> None:
@@ -129,7 +131,8 @@ class Objects:
         known = len(self.class_names)
         for name in ("class_id", "top_class_id", "detector_class_id"):
             ids = getattr(self, name)
-            if known and ids is not None and ids.size and (ids.min() < 0 or ids.max() >= known):
+            # As unsigned, a negative id is larger than any class count: one reduction.
+            if known and ids is not None and ids.size and ids.view(np.uint64).max() >= known:
                 raise ValueError(f"{name} must lie in [0, {known}), "
                                  f"got values {ids.min()}..{ids.max()}")
 
@@ -169,7 +172,7 @@ class Objects:
             name: None if (value := getattr(self, name)) is None else value[rows]
             for name in COLUMNS
         }
-        return dataclasses.replace(self, **selected)
+        return self._derived(selected)
 
     select = __getitem__
 
@@ -194,7 +197,7 @@ class Objects:
                 raise ValueError(f"{name} values must be a scalar or have {len(self)} rows, "
                                  f"got {new.shape}")
             changes[name] = np.where(chosen.reshape(-1, *[1] * (old.ndim - 1)), new, old)
-        return dataclasses.replace(self, **changes)
+        return self._derived(changes)
 
     def splice(self, rows: Index, other: Objects) -> Objects:
         """These objects with the rows ``rows`` selects replaced by ``other``'s rows, in
@@ -216,7 +219,15 @@ class Objects:
             out = np.array(old, copy=True)
             out[index] = new
             changes[name] = out
-        return dataclasses.replace(self, **changes)
+        return self._derived(changes)
+
+    def _derived(self, changes: dict[str, Any]) -> Objects:
+        """A copy with ``changes``, columns this container's own operations made from
+        checked columns (same rows, dtypes and widths): not checked again."""
+        out = object.__new__(Objects)
+        out.__dict__.update(self.__dict__)
+        out.__dict__.update(changes)
+        return out
 
     def _rows(self, index: Index) -> npt.NDArray[np.bool_] | npt.NDArray[np.int64]:
         if isinstance(index, slice):
@@ -262,6 +273,9 @@ class Objects:
 COLUMNS: dict[str, tuple[np.dtype[Any], tuple[int | None, ...]]] = {
     f.name: f.metadata[_COLUMN] for f in dataclasses.fields(Objects) if _COLUMN in f.metadata
 }
+#: (column, dtype, trailing shape, whether every trailing width is fixed) for the checks.
+_SPECS: tuple[tuple[str, np.dtype[Any], tuple[int | None, ...], bool], ...] = tuple(
+    (name, dtype, trailing, None not in trailing) for name, (dtype, trailing) in COLUMNS.items())
 #: The columns every frame has.
 REQUIRED: frozenset[str] = frozenset(
     f.name for f in dataclasses.fields(Objects)

@@ -26,12 +26,14 @@ class FrameTracker(HeightTracker):
         objects = result.objects
         valid = objects.in_roi & np.isfinite(objects.height_m)
         plausible = np.flatnonzero(result.plausible)
-        chosen = objects[plausible]
+        labels = objects.labels
         track_id = np.full(len(objects), -1, np.int64)
         track_height = np.full(len(objects), np.nan)
         track_id[plausible], track_height[plausible] = self.step(
-            chosen.xyxy, chosen.labels, chosen.height_m, valid[plausible],
-            height_sigma_m=chosen.height_sigma_pixel_m, distance_m=chosen.distance_m,
+            objects.xyxy[plausible], [labels[i] for i in plausible.tolist()],
+            objects.height_m[plausible], valid[plausible],
+            height_sigma_m=objects.height_sigma_pixel_m[plausible],
+            distance_m=objects.distance_m[plausible],
         )
         tracked = dataclasses.replace(objects, track_id=track_id, track_height_m=track_height)
         return dataclasses.replace(result, objects=tracked)

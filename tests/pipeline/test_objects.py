@@ -18,7 +18,7 @@ from app.pipeline.objects import (
     Objects,
     object_rows,
 )
-from app.schemas import MeasuredObject
+from app.schemas import MeasuredObject, MeasuredPoint
 
 SIZES = [0, 1, 4]
 
@@ -195,6 +195,8 @@ def test_the_empty_container_has_every_required_column() -> None:
 
 def test_the_json_object_fields_are_the_schema_fields() -> None:
     assert set(OBJECT_KEYS) == set(MeasuredObject.model_fields)
+    # POST /measure's objects are the measurement part of them, named alike.
+    assert set(MeasuredPoint.model_fields) <= set(OBJECT_KEYS)
     assert len(OBJECT_KEYS) == len(set(OBJECT_KEYS))
 
 

@@ -8,6 +8,7 @@ import pytest
 from app.camera.profile import CameraProfile, Ground, Intrinsics, Mount
 from app.detection.types import Detections
 from app.pipeline.estimate import measure
+from app.pipeline.objects import MEASUREMENTS
 from app.pipeline.options import EstimateOptions
 from app.pipeline.track import FrameTracker
 
@@ -38,7 +39,8 @@ def test_update_fills_track_fields_without_touching_the_rest() -> None:
                          width=640, height=480)
         tracked = tracker.update(result)
         assert tracked.track_id is not None and tracked.track_height_m is not None
-        assert tracked.heights is result.heights
+        for name in MEASUREMENTS:  # the very arrays measured, untouched
+            assert getattr(tracked.objects, name) is getattr(result.objects, name), name
         ids.append(int(tracked.track_id[0]))
         assert tracked.track_height_m[0] == pytest.approx(1.5, abs=1e-6)
     assert len(set(ids)) == 1
