@@ -224,7 +224,7 @@ class Objects:
     def _derived(self, changes: dict[str, Any]) -> Objects:
         """A copy with ``changes``, columns this container's own operations made from
         checked columns (same rows, dtypes and widths): not checked again."""
-        out = object.__new__(Objects)
+        out = object.__new__(type(self))
         out.__dict__.update(self.__dict__)
         out.__dict__.update(changes)
         return out
