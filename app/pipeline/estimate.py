@@ -146,7 +146,7 @@ class FrameResult:
         objects = self.objects
         if objects.detector_class_id is None:
             return objects.detections
-        return replace(objects, class_id=objects.detector_class_id).detections
+        return objects.with_columns(class_id=objects.detector_class_id).detections
 
     @property
     def counts(self) -> dict[str, int]:
@@ -239,7 +239,7 @@ def measure(
     rules = rules_for(profile, options.classes)
     objects = _size_labels(Objects.from_parts(kept, heights), rules, class_ids, conf)
     if not options.include_implausible:
-        objects = screen(replace(objects, height_raw_m=objects.height_m), rules)
+        objects = screen(objects.with_columns(height_raw_m=objects.height_m), rules)
     timings["geometry"] = (time.perf_counter() - start) * 1000.0
     return FrameResult(
         camera=profile.id,
@@ -272,8 +272,8 @@ def _size_labels(
     wanted = (np.ones(len(objects), np.bool_) if class_ids is None
               else np.isin(labels.class_id, class_ids))
     changed = bool((labels.class_id != labels.detector_class_id)[wanted].any())
-    relabelled = replace(
-        objects, class_id=labels.class_id, label_confidence=labels.label_confidence,
+    relabelled = objects.with_columns(
+        class_id=labels.class_id, label_confidence=labels.label_confidence,
         detector_class_id=labels.detector_class_id if changed else None,
     )
     return relabelled if wanted.all() else relabelled[wanted]

@@ -122,10 +122,10 @@ def apply_keypoints(
         objects = objects.splice(used_rows, objects[used_rows].measured_as(new))
         if not options.include_implausible:
             rules = rules_for(profile, options.classes)
-            objects = screen(dataclasses.replace(objects, height_raw_m=objects.height_m), rules)
+            objects = screen(objects.with_columns(height_raw_m=objects.height_m), rules)
     timings = dict(result.timings_ms)
     timings["pose"] = pose_ms + (time.perf_counter() - start) * 1000.0
     timings["total"] = timings.get("total", 0.0) + timings["pose"]
     return dataclasses.replace(
         result, timings_ms=timings,
-        objects=dataclasses.replace(objects, keypoints_used=keypoints_used))
+        objects=objects.with_columns(keypoints_used=keypoints_used))

@@ -91,24 +91,12 @@ class Objects:
     def __post_init__(self) -> None:
         xyxy = np.asarray(self.xyxy, np.float32)
         n = xyxy.shape[0] if xyxy.ndim >= 1 and xyxy.size else 0
-        for name, dtype, trailing, fixed in _SPECS:
+        for name, spec in _SPECS.items():
             value = getattr(self, name)
-            if value is None:
-                continue
-            array = (value if type(value) is np.ndarray and value.dtype == dtype
-                     else np.asarray(value, dtype))
-            shape = array.shape
-            if fixed and n == 0 and shape == (0,) and trailing:
-                array = array.reshape(0, *trailing)
-                shape = array.shape
-            if len(shape) != 1 + len(trailing) or shape[0] != n or (
-                    fixed and shape[1:] != trailing):
-                expected = ", ".join([str(n), *("K" if w is None else str(w) for w in trailing)])
-                raise ValueError(
-                    f"{name} must have shape ({expected}{',' if not trailing else ''}) "
-                    f"for {n} objects, got {shape}")
-            if array is not value:
-                object.__setattr__(self, name, array)
+            if value is not None:
+                array = _checked(name, value, n, *spec)
+                if array is not value:
+                    object.__setattr__(self, name, array)
         if type(self.class_names) is not tuple:
             object.__setattr__(self, "class_names", tuple(self.class_names))
         self._check_pairs(n)
@@ -158,7 +146,21 @@ class Objects:
     def measured_as(self, heights: HeightEstimates) -> Objects:
         """These objects with every measurement column (foot, head, ROI, distance, ground,
         height, σ, reason) taken from ``heights``, N rows like these."""
-        return dataclasses.replace(self, **_measurements(heights))
+        return self.with_columns(**_measurements(heights))
+
+    def with_columns(self, **columns: Any) -> Objects:
+        """These objects with the named columns replaced (N rows each; None drops an
+        optional column), checked as on construction."""
+        n = len(self)
+        changes: dict[str, Any] = {}
+        for name, value in columns.items():
+            if name not in _SPECS:
+                raise ValueError(f"{name!r} is not a column of Objects; columns: "
+                                 f"{', '.join(COLUMNS)}")
+            changes[name] = None if value is None else _checked(name, value, n, *_SPECS[name])
+        out = self._derived(changes)
+        out._check_pairs(n)
+        return out
 
     # -- selecting and changing rows -------------------------------------------------------
 
@@ -273,9 +275,9 @@ class Objects:
 COLUMNS: dict[str, tuple[np.dtype[Any], tuple[int | None, ...]]] = {
     f.name: f.metadata[_COLUMN] for f in dataclasses.fields(Objects) if _COLUMN in f.metadata
 }
-#: (column, dtype, trailing shape, whether every trailing width is fixed) for the checks.
-_SPECS: tuple[tuple[str, np.dtype[Any], tuple[int | None, ...], bool], ...] = tuple(
-    (name, dtype, trailing, None not in trailing) for name, (dtype, trailing) in COLUMNS.items())
+#: Column -> (dtype, trailing shape, whether every trailing width is fixed), for the checks.
+_SPECS: dict[str, tuple[np.dtype[Any], tuple[int | None, ...], bool]] = {
+    name: (dtype, trailing, None not in trailing) for name, (dtype, trailing) in COLUMNS.items()}
 #: The columns every frame has.
 REQUIRED: frozenset[str] = frozenset(
     f.name for f in dataclasses.fields(Objects)
@@ -284,6 +286,22 @@ REQUIRED: frozenset[str] = frozenset(
 #: The columns the geometry measures (every field of `HeightEstimates` but the method).
 MEASUREMENTS: tuple[str, ...] = tuple(
     f.name for f in dataclasses.fields(HeightEstimates) if f.name != "method")
+
+
+def _checked(name: str, value: Any, n: int, dtype: np.dtype[Any],
+             trailing: tuple[int | None, ...], fixed: bool) -> npt.NDArray[Any]:
+    """``value`` as the column ``name`` of ``n`` rows; ValueError naming the shapes."""
+    array = (value if type(value) is np.ndarray and value.dtype == dtype
+             else np.asarray(value, dtype))
+    shape = array.shape
+    if fixed and n == 0 and shape == (0,) and trailing:
+        array = array.reshape(0, *trailing)
+        shape = array.shape
+    if len(shape) != 1 + len(trailing) or shape[0] != n or (fixed and shape[1:] != trailing):
+        expected = ", ".join([str(n), *("K" if w is None else str(w) for w in trailing)])
+        raise ValueError(f"{name} must have shape ({expected}{',' if not trailing else ''}) "
+                         f"for {n} objects, got {shape}")
+    return array
 
 
 def _measurements(heights: HeightEstimates) -> dict[str, Any]:
@@ -360,6 +378,8 @@ OBJECT_FIELDS: tuple[tuple[str, Callable[[Objects], Sequence[Any] | None]], ...]
     ("measured_from", lambda o: None if o.keypoints_used is None
      else ["keypoints" if used else "box" for used in o.keypoints_used.tolist()]),
 )
+#: The fields written only for some objects of a frame (their values hold ABSENT).
+SPARSE_FIELDS: frozenset[str] = frozenset({"detector_label"})
 #: The JSON object's field names.
 OBJECT_KEYS: tuple[str, ...] = tuple(key for key, _ in OBJECT_FIELDS)
 
@@ -369,5 +389,12 @@ def object_rows(objects: Objects) -> list[dict[str, Any]]:
     columns = [(key, values) for key, encode in OBJECT_FIELDS
                if (values := encode(objects)) is not None]
     keys = [key for key, _ in columns]
-    return [{k: v for k, v in zip(keys, row, strict=True) if v is not ABSENT}
-            for row in zip(*(values for _, values in columns), strict=True)]
+    # Every column has one value per row: zip without the length check.
+    rows = [dict(zip(keys, row))  # noqa: B905
+            for row in zip(*(values for _, values in columns))]  # noqa: B905
+    for key, _ in columns:
+        if key in SPARSE_FIELDS:
+            for row in rows:
+                if row[key] is ABSENT:
+                    del row[key]
+    return rows

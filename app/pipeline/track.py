@@ -35,5 +35,5 @@ class FrameTracker(HeightTracker):
             height_sigma_m=objects.height_sigma_pixel_m[plausible],
             distance_m=objects.distance_m[plausible],
         )
-        tracked = dataclasses.replace(objects, track_id=track_id, track_height_m=track_height)
+        tracked = objects.with_columns(track_id=track_id, track_height_m=track_height)
         return dataclasses.replace(result, objects=tracked)

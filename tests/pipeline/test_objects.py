@@ -211,3 +211,20 @@ def test_each_row_is_a_valid_json_object(n: int, optional: bool) -> None:
         MeasuredObject.model_validate(row)
         if not optional:
             assert not {"detector_label", "label_confidence", "measured_from"} & set(row)
+
+
+@pytest.mark.parametrize("n", SIZES)
+def test_with_columns_checks_what_it_replaces(n: int) -> None:
+    objects = _objects(n, optional=False)
+    tracked = objects.with_columns(track_id=np.arange(n), track_height_m=np.ones(n))
+    assert tracked.track_id is not None and tracked.track_id.dtype == np.int64
+    assert objects.track_id is None, "the original keeps its columns"
+    with pytest.raises(ValueError, match=rf"keypoints_used must have shape \({n},\) for {n} "
+                       rf"objects, got \({n + 1},\)"):
+        objects.with_columns(keypoints_used=np.ones(n + 1, np.bool_))
+    with pytest.raises(ValueError, match="track_id and track_height_m come together"):
+        objects.with_columns(track_id=np.arange(n))
+    with pytest.raises(ValueError, match="height_m is required"):
+        objects.with_columns(height_m=None)
+    with pytest.raises(ValueError, match="'heights' is not a column"):
+        objects.with_columns(heights=np.zeros(n))
