@@ -7,7 +7,11 @@ The stages change the container as a whole:
 
 * ``objects[index]`` (a boolean mask or row indices) keeps those rows, in every column;
 * ``objects.where(mask, height_m=np.nan, ...)`` sets some columns at the masked rows;
-* ``objects.splice(rows, other)`` replaces those rows with ``other``'s, in every column.
+* ``objects.splice(rows, other)`` replaces those rows with ``other``'s, in every column;
+* ``objects.with_columns(track_id=..., ...)`` replaces whole columns.
+
+Construction checks every column's dtype and shape (N, ...) and says which column has
+which shape where one is wrong.
 
 A column either has a value for every row or, for the optional ones, is None for the frame
 (no top classes, nothing relabelled, no pose asked for, not tracked). `OBJECT_FIELDS` is
