@@ -8,16 +8,18 @@ grabbed frame to BGR: done only for frames that will be measured).
 What is opened is what a `SourcePolicy` allows (`SourcePolicy.open_target`), with the
 decoder options of `DECODER_OPTIONS`; once the service's egress proxy runs (`egress`),
 every HTTP(S) connection of a decoder goes through it, and each open holds a lease for
-where its source may go. OpenCV's and FFmpeg's own logging is off (a source
-retrying every few seconds would write their lines each time); the worker logs one line
-per state change instead. Setting ``OPENCV_LOG_LEVEL`` or ``OPENCV_FFMPEG_LOGLEVEL`` turns
-theirs back on.
+where its source may go. An RTSP source's redirects are checked first, and the decoder
+talks to its host through a loopback relay (`app.sources.rtsp`). OpenCV's and FFmpeg's own
+logging is off (a source retrying every few seconds would write their lines each time);
+the worker logs one line per state change instead. Setting ``OPENCV_LOG_LEVEL`` or
+``OPENCV_FFMPEG_LOGLEVEL`` turns theirs back on.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from typing import Any, Literal, Protocol
 from urllib.parse import urlsplit
 
@@ -26,12 +28,13 @@ import numpy as np
 import numpy.typing as npt
 
 from app.core.urls import source_kind
-from app.sources import egress
+from app.sources import egress, rtsp
 from app.sources.policy import (
     CANNOT_OPEN,
     DECODER_OPTIONS,
     UNRESTRICTED,
     SourcePolicy,
+    SourceRefused,
     SourceUnavailable,
 )
 
@@ -166,11 +169,12 @@ class PyAVCapture:
 
 
 class _Leased:
-    """A capture that gives its egress lease back when released."""
+    """A capture that gives back what its open holds (an egress lease, an RTSP relay) when
+    released."""
 
-    def __init__(self, capture: Capture, lease: egress.Lease) -> None:
+    def __init__(self, capture: Capture, held: list[Callable[[], None]]) -> None:
         self._capture = capture
-        self._lease = lease
+        self._held = held
         self.native_fps = capture.native_fps
         self.frame_count = capture.frame_count
         self.frame_size = capture.frame_size
@@ -185,7 +189,12 @@ class _Leased:
         try:
             self._capture.release()
         finally:
-            self._lease.release()
+            _give_back(self._held)
+
+
+def _give_back(held: list[Callable[[], None]]) -> None:
+    for release in held:
+        release()
 
 
 def open_capture(
@@ -196,23 +205,44 @@ def open_capture(
     allows (the service passes its own; the default opens any file or host).
 
     timeout_s bounds both opening and each read. Raises SourceUnavailable: `CANNOT_OPEN`
-    whatever the reason a source cannot be opened, or what the policy refuses.
+    whatever the reason a source cannot be opened (under a policy with
+    ``steady_failures``, a network source's no sooner than ``timeout_s`` after the call),
+    or what the policy refuses.
     """
     if backend not in BACKENDS:
         raise ValueError(f"source backend must be one of {', '.join(BACKENDS)}, got "
                          f"{backend!r}")
+    started = time.monotonic()
+    try:
+        return _open(url, backend, timeout_s, policy)
+    except SourceRefused:
+        raise
+    except Exception:
+        if policy.steady_failures and "://" in url:
+            # As long for a closed port as for a silent host or a refused redirect.
+            time.sleep(max(0.0, started + timeout_s - time.monotonic()))
+        raise
+
+
+def _open(url: str, backend: Backend, timeout_s: float, policy: SourcePolicy) -> Capture:
     network = "://" in url and source_kind(url) == "http"
     proxy = egress.shared() if policy.egress and network else egress.running()
-    lease = None
+    held: list[Callable[[], None]] = []
     if proxy is not None and network:
         origin = (urlsplit(url).hostname or "").lower()
-        lease = proxy.lease(lambda where: policy.follows(origin, where))
+        held.append(proxy.lease(lambda where: policy.follows(origin, where)).release)
     try:
         target = policy.open_target(url, timeout_s=timeout_s)
+        if "://" in url and source_kind(url) == "rtsp" and not policy.any_redirect:
+            # FFmpeg follows an RTSP redirect anywhere: check them first, then relay its
+            # connection to the checked host only.
+            relay = rtsp.RtspRelay(rtsp.preflight(policy, target, timeout_s=timeout_s),
+                                   timeout_s=timeout_s)
+            held.append(relay.close)
+            target = relay.url
         kind = OpenCVCapture if backend == "opencv" else PyAVCapture
         capture: Capture = kind(target, timeout_s=timeout_s, proxy=proxy)
     except BaseException:
-        if lease is not None:
-            lease.release()
+        _give_back(held)
         raise
-    return _Leased(capture, lease) if lease is not None else capture
+    return _Leased(capture, held) if held else capture

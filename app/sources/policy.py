@@ -12,8 +12,12 @@ any local video or image (``/home/…/x.mp4``) and makes the service GET any hos
 * a network source's host must be on MOHE_SOURCE_HOSTS when that is set;
 * an HTTP redirect, and every URI of an HLS playlist, must stay on the source's own host or
   on MOHE_SOURCE_HOSTS; the decoder itself follows no redirect (`DECODER_OPTIONS`);
+* an RTSP redirect likewise, checked by our own requests before the decoder opens, and
+  the decoder's own RTSP connection relayed to the checked host only (`app.sources.rtsp`);
 * every failure to open says the same `CANNOT_OPEN`, whatever the path or the reason, so
-  the answer tells nothing about the host's files.
+  the answer tells nothing about the host's files; the service's policy also reports a
+  failed network open no sooner than the open timeout (`steady_failures`), so that how
+  long a failure takes does not tell a closed port from an open one.
 """
 
 from __future__ import annotations
@@ -113,7 +117,9 @@ class SourcePolicy:
     names their own URL); detailed: name a missing file in the error (the CLI's user asks
     about their own files; the service says `CANNOT_OPEN` whatever the reason); egress:
     send every HTTP(S) connection of the decoders through the egress proxy, which holds
-    them to `follows` (the service)."""
+    them to `follows` (the service); steady_failures: a network source that cannot be
+    opened is reported no sooner than the open timeout after the open began (the
+    service)."""
 
     home: Path = Path()
     dirs: tuple[Path, ...] | None = None
@@ -121,12 +127,14 @@ class SourcePolicy:
     any_redirect: bool = False
     detailed: bool = False
     egress: bool = False
+    steady_failures: bool = False
 
     @classmethod
     def from_settings(cls, settings: Settings) -> SourcePolicy:
         """The service's policy: MOHE_SOURCE_DIRS (or its defaults), MOHE_SOURCE_HOSTS."""
         hosts = tuple(HostRule.parse(h) for h in settings.source_hosts) or None
-        return cls(settings.home, tuple(settings.source_folders), hosts, egress=True)
+        return cls(settings.home, tuple(settings.source_folders), hosts, egress=True,
+                   steady_failures=True)
 
     # -- the checks -------------------------------------------------------------------
 
@@ -186,18 +194,22 @@ class SourcePolicy:
     def _listed(self, host: str, port: int) -> bool:
         return self.hosts is not None and any(r.matches(host, port) for r in self.hosts)
 
-    def follows(self, origin: str, url: str) -> bool:
+    def follows(self, origin: str, url: str, *,
+                schemes: tuple[str, ...] = ("http", "https")) -> bool:
         """May a source on host ``origin`` be sent on to ``url`` (a redirect, a playlist
-        entry)? Only http(s), and only to the same host or an allowed one."""
+        entry)? Only one of ``schemes``, and only to the same host, or, when MOHE_SOURCE_HOSTS
+        is set, only to a host and port it allows."""
         try:
-            if urlsplit(url).scheme.lower() not in ("http", "https"):
+            if urlsplit(url).scheme.lower() not in schemes:
                 return False
             if self.any_redirect:
                 return True
             host, port = _host_port(url)
         except (SourceRefused, ValueError):
             return False
-        return host == origin or self._listed(host, port)
+        if self.hosts is not None:  # the list names ports too: the same host is not enough
+            return self._listed(host, port)
+        return host == origin
 
 
 #: The service runs with this policy unless told otherwise; the CLI opens its user's own.

@@ -1,0 +1,317 @@
+"""RTSP sources held to the `SourcePolicy`: their redirects checked before the decoder
+opens, and the decoder's own connection relayed so that it cannot be sent anywhere else.
+
+FFmpeg's RTSP client follows a 3xx answer to any host and port, and has no option to stop
+it. So a restricted open of an ``rtsp://`` or ``rtsps://`` source goes in two steps:
+
+* `preflight`: our own OPTIONS and DESCRIBE on a plain socket (TLS for rtsps), each with
+  the open timeout, following at most `MAX_HOPS` redirects (301, 302, 303, 305, 307) whose
+  ``Location`` the policy allows (`SourcePolicy.follows`: the source's own host or
+  MOHE_SOURCE_HOSTS). Anything else, a refused redirect included, is `CANNOT_OPEN`.
+* `RtspRelay`: the decoder opens ``rtsp://127.0.0.1:PORT/…`` (the checked URL's path,
+  query and credentials), and the relay connects each of its connections to the checked
+  host and port only, passing the RTSP messages through unchanged (a digest answer stays
+  valid) but cutting the connection at any redirect (a 3xx answer, a REDIRECT request) or a
+  transport other than RTP interleaved in the one TCP connection (``Transport:`` without
+  ``interleaved=``: a UDP transport would send packets where the server names). A server
+  that answers the check plainly and redirects only the decoder's own request therefore
+  makes the open fail; the decoder never connects anywhere else.
+
+The relay speaks plain RTSP to the decoder on loopback and TLS to an rtsps server, without
+verifying its certificate (as FFmpeg does by default: cameras mostly have self-signed ones).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import re
+import select
+import socket
+import ssl
+import threading
+from urllib.parse import urljoin, urlsplit, urlunsplit
+
+from app.core.urls import mask_url
+from app.sources.policy import CANNOT_OPEN, SourcePolicy, SourceUnavailable
+
+log = logging.getLogger("mohe.sources")
+
+#: Redirects `preflight` follows (each one checked), at most this many in a row.
+MAX_HOPS = 4
+_REDIRECTS = (301, 302, 303, 305, 307)
+_MAX_HEAD = 16 * 1024
+_MAX_BODY = 256 * 1024
+_DEFAULT_PORTS = {"rtsp": 554, "rtsps": 322}
+_STATUS = re.compile(rb"RTSP/1\.\d (\d{3})")
+_IDLE_S = 60.0
+
+
+def _endpoint(url: str) -> tuple[str, int, bool]:
+    """(host, port, TLS) of an rtsp(s) URL."""
+    parts = urlsplit(url)
+    scheme = parts.scheme.lower()
+    if scheme not in _DEFAULT_PORTS or not parts.hostname:
+        raise SourceUnavailable(CANNOT_OPEN)
+    try:
+        port = parts.port or _DEFAULT_PORTS[scheme]
+    except ValueError:
+        raise SourceUnavailable(CANNOT_OPEN) from None
+    return parts.hostname, port, scheme == "rtsps"
+
+
+def _connect(host: str, port: int, tls: bool, timeout_s: float) -> socket.socket:
+    sock = socket.create_connection((host, port), timeout=timeout_s)
+    if not tls:
+        return sock
+    context = ssl.create_default_context()
+    context.check_hostname = False
+    context.verify_mode = ssl.CERT_NONE
+    try:
+        return context.wrap_socket(sock, server_hostname=host)
+    except BaseException:
+        sock.close()
+        raise
+
+
+def _request_uri(url: str) -> str:
+    """The URL without its credentials, as an RTSP request line names it."""
+    parts = urlsplit(url)
+    netloc = parts.netloc.rpartition("@")[2]
+    return urlunsplit(parts._replace(netloc=netloc, fragment=""))
+
+
+def _read_message(sock: socket.socket) -> tuple[int, dict[str, str]]:
+    """Read one RTSP answer (head and body); its status and headers (names lower case)."""
+    data = b""
+    while b"\r\n\r\n" not in data:
+        chunk = sock.recv(4096)
+        if not chunk or len(data) > _MAX_HEAD:
+            raise SourceUnavailable(CANNOT_OPEN)
+        data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    matched = _STATUS.match(lines[0].encode("latin-1"))
+    if matched is None:  # not an RTSP server
+        raise SourceUnavailable(CANNOT_OPEN)
+    headers = {}
+    for line in lines[1:]:
+        name, _, value = line.partition(":")
+        headers[name.strip().lower()] = value.strip()
+    try:
+        length = min(int(headers.get("content-length", "0")), _MAX_BODY)
+    except ValueError:
+        length = 0
+    while len(body) < length:
+        chunk = sock.recv(min(65536, length - len(body)))
+        if not chunk:
+            break
+        body += chunk
+    return int(matched.group(1)), headers
+
+
+def _ask(url: str, timeout_s: float) -> tuple[int, str | None]:
+    """OPTIONS then (unless it redirects) DESCRIBE on ``url``: the last status and its
+    ``Location``. A 401 is an answer too: the decoder authenticates itself."""
+    host, port, tls = _endpoint(url)
+    uri = _request_uri(url)
+    try:
+        with _connect(host, port, tls, timeout_s) as sock:
+            status, headers = 0, dict[str, str]()
+            for cseq, (method, extra) in enumerate(
+                    [("OPTIONS", ""), ("DESCRIBE", "Accept: application/sdp\r\n")], start=1):
+                sock.sendall(f"{method} {uri} RTSP/1.0\r\nCSeq: {cseq}\r\nUser-Agent: mohe\r\n"
+                             f"{extra}\r\n".encode("latin-1"))
+                status, headers = _read_message(sock)
+                if status in _REDIRECTS:
+                    break
+            return status, headers.get("location")
+    except (OSError, ValueError, UnicodeError):
+        raise SourceUnavailable(CANNOT_OPEN) from None
+
+
+def _with_userinfo(url: str, userinfo: str, origin: str) -> str:
+    """A redirect on the source's own host keeps the source's credentials."""
+    parts = urlsplit(url)
+    if not userinfo or "@" in parts.netloc or (parts.hostname or "").lower() != origin:
+        return url
+    return urlunsplit(parts._replace(netloc=f"{userinfo}@{parts.netloc}"))
+
+
+def preflight(policy: SourcePolicy, url: str, *, timeout_s: float) -> str:
+    """The URL the decoder is to open for ``url``: ``url`` itself, or where its checked
+    redirects end. SourceUnavailable (`CANNOT_OPEN`) when it does not answer as an RTSP
+    server, or redirects where the policy does not allow, or more than `MAX_HOPS` times."""
+    origin = (urlsplit(url).hostname or "").lower()
+    userinfo = urlsplit(url).netloc.rpartition("@")[0]
+    for _ in range(MAX_HOPS + 1):
+        status, location = _ask(url, timeout_s)
+        if status not in _REDIRECTS:
+            return url
+        if not location:
+            raise SourceUnavailable(CANNOT_OPEN)
+        try:
+            target = urljoin(url, location)
+        except ValueError:
+            raise SourceUnavailable(CANNOT_OPEN) from None
+        if not policy.follows(origin, target, schemes=("rtsp", "rtsps")):
+            log.info("an RTSP source redirects to %s, not allowed", mask_url(target))
+            raise SourceUnavailable(CANNOT_OPEN)
+        url = _with_userinfo(target, userinfo, origin)
+    raise SourceUnavailable(CANNOT_OPEN)
+
+
+class RtspRelay:
+    """A listener on 127.0.0.1 (``url``) that connects the decoder to ``target``'s host and
+    port only, and cuts a connection whose server redirects or names another transport.
+    `close` ends the listener and every connection."""
+
+    def __init__(self, target: str, *, timeout_s: float) -> None:
+        self.host, self.port, self.tls = _endpoint(target)
+        self.timeout_s = timeout_s
+        #: Connections cut for a redirect or another transport.
+        self.refused = 0
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        parts = urlsplit(target)
+        userinfo = parts.netloc.rpartition("@")[0]
+        local = f"127.0.0.1:{self._listener.getsockname()[1]}"
+        self.url = urlunsplit(("rtsp", f"{userinfo}@{local}" if userinfo else local,
+                               parts.path, parts.query, ""))
+        self._sockets: set[socket.socket] = set()
+        self._lock = threading.Lock()
+        self._closed = False
+        threading.Thread(target=self._accept, name="mohe-rtsp-relay", daemon=True).start()
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            sockets = list(self._sockets)
+        with contextlib.suppress(OSError):  # wakes the accepting thread, which then ends
+            self._listener.shutdown(socket.SHUT_RDWR)
+        self._listener.close()
+        for sock in sockets:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+            sock.close()
+
+    def _track(self, sock: socket.socket) -> bool:
+        with self._lock:
+            if self._closed:
+                return False
+            self._sockets.add(sock)
+            return True
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self._listener.accept()
+            except OSError:
+                return
+            if not self._track(client):
+                client.close()
+                return
+            threading.Thread(target=self._serve, args=(client,), daemon=True,
+                             name="mohe-rtsp-relay-connection").start()
+
+    def _serve(self, client: socket.socket) -> None:
+        upstream: socket.socket | None = None
+        try:
+            upstream = _connect(self.host, self.port, self.tls, self.timeout_s)
+            if not self._track(upstream):
+                return
+            client.settimeout(_IDLE_S)
+            upstream.settimeout(_IDLE_S)
+            if not _splice(client, upstream):
+                self.refused += 1
+                log.info("an RTSP source redirected the decoder or named another transport; "
+                         "its connection was cut")
+        except OSError:
+            pass
+        finally:
+            for sock in (client, upstream):
+                if sock is not None:
+                    with self._lock:
+                        self._sockets.discard(sock)
+                    sock.close()
+
+
+def _splice(client: socket.socket, upstream: socket.socket) -> bool:
+    """Copy the decoder's bytes to the server as they are, and the server's messages back
+    while `_ServerStream` lets them through; False when it cut them."""
+    stream = _ServerStream()
+    while True:
+        ready, _, _ = select.select([client, upstream], [], [], _IDLE_S)
+        if not ready:
+            return True
+        for sock in ready:
+            data = sock.recv(262144)
+            if sock is upstream and isinstance(sock, ssl.SSLSocket):
+                while sock.pending():
+                    data += sock.recv(sock.pending())
+            if not data:
+                return True
+            if sock is client:
+                upstream.sendall(data)
+                continue
+            allowed = stream.feed(data)
+            if allowed is None:
+                return False
+            if allowed:
+                client.sendall(allowed)
+
+
+class _ServerStream:
+    """Splits the server's bytes into interleaved packets (``$``, channel, length) and RTSP
+    messages, and passes on only what keeps the decoder on this connection."""
+
+    def __init__(self) -> None:
+        self._buffer = b""
+
+    def feed(self, data: bytes) -> bytes | None:
+        """The bytes complete and allowed so far; None: a redirect or another transport."""
+        self._buffer += data
+        out = []
+        while self._buffer:
+            if self._buffer[:1] == b"$":
+                if len(self._buffer) < 4:
+                    break
+                end = 4 + int.from_bytes(self._buffer[2:4], "big")
+            else:
+                head_end = self._buffer.find(b"\r\n\r\n")
+                if head_end < 0:
+                    if len(self._buffer) > _MAX_HEAD:
+                        return None
+                    break
+                head = self._buffer[:head_end].decode("latin-1")
+                if not _allowed(head):
+                    return None
+                end = head_end + 4 + _content_length(head)
+            if len(self._buffer) < end:
+                break
+            out.append(self._buffer[:end])
+            self._buffer = self._buffer[end:]
+        return b"".join(out)
+
+
+def _content_length(head: str) -> int:
+    for line in head.split("\r\n")[1:]:
+        name, _, value = line.partition(":")
+        if name.strip().lower() == "content-length":
+            with contextlib.suppress(ValueError):
+                return max(0, int(value.strip()))
+    return 0
+
+
+def _allowed(head: str) -> bool:
+    """A server message that neither redirects the decoder nor sets up another transport."""
+    first, *lines = head.split("\r\n")
+    words = first.split(" ")
+    if words[0].upper() == "REDIRECT":
+        return False
+    if words[0].upper().startswith("RTSP/") and len(words) > 1 and words[1][:1] == "3":
+        return False
+    for line in lines:
+        name, _, value = line.partition(":")
+        if name.strip().lower() == "transport" and "interleaved=" not in value.lower():
+            return False
+    return True

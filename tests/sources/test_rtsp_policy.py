@@ -1,0 +1,183 @@
+"""RTSP sources stay on the hosts the policy allows: a redirect to another host is refused
+before the decoder opens, a server that redirects only the decoder's own request gets no
+connection anywhere else, and every failure looks alike (the same text, no sooner than the
+open timeout). Real RTSP cameras on two loopback addresses (tests/rtsphost.py), real
+decoders, the real service on uvicorn."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import numpy.typing as npt
+import pytest
+from fastapi import FastAPI
+from rtsphost import RtspHost, redirect
+from scenes import scene_profile
+from support import free_port, live_server
+from webhost import WebHost
+
+from app.camera.profile import SourceOptions
+from app.camera.store import save_profile
+from app.sources.capture import BACKENDS, Backend, Capture, open_capture
+from app.sources.policy import CANNOT_OPEN, HostRule, SourcePolicy, SourceUnavailable
+
+OTHER_HOST = "127.0.0.2"  # a second loopback address: "another host" for the redirects
+
+
+@pytest.fixture(scope="module")
+def picture() -> npt.NDArray[np.uint8]:
+    image = np.full((240, 320, 3), 40, np.uint8)
+    cv2.rectangle(image, (60, 40), (220, 200), (0, 180, 255), -1)
+    return image
+
+
+@pytest.fixture(scope="module")
+def jpegs(picture: npt.NDArray[np.uint8]) -> list[bytes]:
+    return [cv2.imencode(".jpg", picture)[1].tobytes()]
+
+
+def _frames(capture: Capture, n: int = 3) -> npt.NDArray[np.uint8]:
+    try:
+        for _ in range(n):
+            assert capture.grab() is not None
+        return capture.retrieve()
+    finally:
+        capture.release()
+
+
+def _same_picture(frame: npt.NDArray[np.uint8], picture: npt.NDArray[np.uint8]) -> bool:
+    return frame.shape == picture.shape and float(
+        np.abs(frame.astype(np.int16) - picture).mean()) < 3.0
+
+
+def test_the_service_refuses_an_rtsp_redirect_to_another_host(
+    calibrations: Path, app_for: Callable[..., FastAPI], jpegs: list[bytes]
+) -> None:
+    with RtspHost(OTHER_HOST, jpegs=jpegs) as other, \
+            RtspHost(answer=redirect(other.url("/live"))) as cam:
+        profile = scene_profile().model_copy(update={
+            "id": "door", "source": SourceOptions(url=cam.url("/live"), fps=2).model_dump()})
+        save_profile(profile, calibrations / "door.json")
+        with live_server(app_for(source_timeout_s=1.0)) as url, \
+                httpx.Client(base_url=url, timeout=30) as http:
+            deadline = time.monotonic() + 30
+            while True:
+                source = http.get("/cameras/door").json()["source"]
+                if source["state"] == "error":
+                    break
+                assert time.monotonic() < deadline, source
+                time.sleep(0.1)
+            assert source["reason"] == CANNOT_OPEN
+            assert cam.connections >= 1
+        assert other.connections == 0
+
+
+@pytest.mark.parametrize("status", [301, 302, 303, 305, 307])
+def test_a_redirect_to_another_host_is_refused_before_the_decoder_opens(
+    status: int, jpegs: list[bytes]
+) -> None:
+    with RtspHost(OTHER_HOST, jpegs=jpegs) as other, RtspHost(
+            answer=lambda n, method, uri: (status, {"Location": other.url("/live")})) as cam:
+        with pytest.raises(SourceUnavailable) as failed:
+            open_capture(cam.url("/live"), policy=SourcePolicy(), timeout_s=2)
+        assert str(failed.value) == CANNOT_OPEN
+        assert cam.connections == 1  # the check's own; the decoder never opened
+    assert other.connections == 0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_server_that_redirects_only_the_decoder_sends_it_nowhere(
+    backend: Backend, jpegs: list[bytes]
+) -> None:
+    """The check's connection gets the camera's own answers; every later one (the
+    decoder's) a redirect to another host, which the relay cuts."""
+    with RtspHost(OTHER_HOST, jpegs=jpegs) as other, \
+            RtspHost(jpegs=jpegs, answer=redirect(other.url("/live"), after=1)) as cam:
+        with pytest.raises(SourceUnavailable) as failed:
+            open_capture(cam.url("/live"), policy=SourcePolicy(), timeout_s=2,
+                         backend=backend)
+        assert str(failed.value) == CANNOT_OPEN
+        assert cam.connections >= 2  # the decoder did connect, through the relay
+    assert other.connections == 0
+
+
+def test_a_udp_transport_is_cut(jpegs: list[bytes]) -> None:
+    """A SETUP answered with a UDP transport would send packets where the server says."""
+    udp = ("RTP/AVP;unicast;client_port=5000-5001;server_port=6000-6001;"
+           f"source={OTHER_HOST}")
+    with RtspHost(jpegs=jpegs, answer=lambda n, method, uri: (
+            (200, {"Transport": udp, "Session": "1"}) if method == "SETUP" else None)) as cam:
+        with pytest.raises(SourceUnavailable, match=CANNOT_OPEN):
+            open_capture(cam.url("/live"), policy=SourcePolicy(), timeout_s=2)
+        methods = [m for m, _ in cam.requests]
+        assert "SETUP" in methods and "PLAY" not in methods
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_redirect_on_the_same_host_is_followed(
+    backend: Backend, jpegs: list[bytes], picture: npt.NDArray[np.uint8]
+) -> None:
+    with RtspHost(jpegs=jpegs) as moved, \
+            RtspHost(answer=redirect(moved.url("/moved"))) as cam:
+        capture = open_capture(cam.url("/live", "ops:pw"), policy=SourcePolicy(),
+                               timeout_s=3, backend=backend)
+        assert _same_picture(_frames(capture), picture)
+        assert cam.connections == 1  # only the check: the decoder went to the final URL
+        assert [m for m, _ in moved.requests].count("DESCRIBE") == 2  # the check, the decoder
+    deadline = time.monotonic() + 5
+    while any(t.name.startswith("mohe-rtsp-relay") for t in threading.enumerate()):
+        assert time.monotonic() < deadline, "the relay outlived its capture"
+        time.sleep(0.05)
+
+
+def test_source_hosts_allow_a_redirect_to_a_listed_host(
+    jpegs: list[bytes], picture: npt.NDArray[np.uint8]
+) -> None:
+    with RtspHost(OTHER_HOST, jpegs=jpegs) as other, \
+            RtspHost(answer=redirect(other.url("/live"))) as cam:
+        listed = SourcePolicy(hosts=(HostRule.parse("127.0.0.1"), HostRule.parse(OTHER_HOST)))
+        assert _same_picture(_frames(open_capture(cam.url("/live"), policy=listed,
+                                                  timeout_s=3)), picture)
+        assert other.connections == 2  # the check and the decoder
+        port_only = SourcePolicy(hosts=(HostRule.parse(f"127.0.0.1:{cam.port}"),
+                                        HostRule.parse(f"{OTHER_HOST}:{other.port + 1}")))
+        with pytest.raises(SourceUnavailable, match=CANNOT_OPEN):
+            open_capture(cam.url("/live"), policy=port_only, timeout_s=3)
+        assert other.connections == 2
+
+
+def test_a_redirect_to_another_port_of_a_listed_host_is_refused() -> None:
+    """MOHE_SOURCE_HOSTS=host:port holds redirects to that port, even on the same host."""
+    with RtspHost() as trap, RtspHost(answer=redirect(trap.url("/x"))) as cam:
+        policy = SourcePolicy(hosts=(HostRule.parse(f"127.0.0.1:{cam.port}"),))
+        with pytest.raises(SourceUnavailable, match=CANNOT_OPEN):
+            open_capture(cam.url("/live"), policy=policy, timeout_s=2)
+    assert trap.connections == 0
+
+
+def test_every_failed_open_looks_alike(jpegs: list[bytes]) -> None:
+    """A closed port, a port that speaks another protocol, and a refused redirect: the
+    same text, and none reported sooner than the open timeout."""
+    timeout_s = 1.5
+    policy = SourcePolicy(steady_failures=True)
+    with RtspHost(OTHER_HOST, jpegs=jpegs) as other, \
+            RtspHost(answer=redirect(other.url("/live"))) as cam, WebHost() as web:
+        urls = [f"rtsp://127.0.0.1:{free_port()}/live", f"rtsp://127.0.0.1:{web.port}/live",
+                cam.url("/live"), f"http://127.0.0.1:{free_port()}/x.mjpg"]
+        answers, took = set(), []
+        for url in urls:
+            started = time.monotonic()
+            with pytest.raises(SourceUnavailable) as failed:
+                open_capture(url, policy=policy, timeout_s=timeout_s)
+            took.append(time.monotonic() - started)
+            answers.add(str(failed.value))
+    assert answers == {CANNOT_OPEN}
+    assert min(took) >= timeout_s
+    assert max(took) - min(took) < 0.5, took
+    assert other.connections == 0
