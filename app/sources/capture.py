@@ -18,6 +18,7 @@ the worker logs one line per state change instead. Setting ``OPENCV_LOG_LEVEL`` 
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Callable, Iterator
 from typing import Any, Literal, Protocol
@@ -199,15 +200,15 @@ def _give_back(held: list[Callable[[], None]]) -> None:
 
 def open_capture(
     url: str, *, backend: Backend = "opencv", timeout_s: float = 5.0,
-    policy: SourcePolicy = UNRESTRICTED,
+    policy: SourcePolicy = UNRESTRICTED, stop: threading.Event | None = None,
 ) -> Capture:
     """Open ``url`` (rtsp://, http(s)://, a file path) with ``backend``, as ``policy``
     allows (the service passes its own; the default opens any file or host).
 
     timeout_s bounds both opening and each read. Raises SourceUnavailable: `CANNOT_OPEN`
     whatever the reason a source cannot be opened (under a policy with
-    ``steady_failures``, a network source's no sooner than ``timeout_s`` after the call),
-    or what the policy refuses.
+    ``steady_failures``, a network source's no sooner than ``timeout_s`` after the call,
+    or once ``stop`` is set), or what the policy refuses.
     """
     if backend not in BACKENDS:
         raise ValueError(f"source backend must be one of {', '.join(BACKENDS)}, got "
@@ -220,7 +221,7 @@ def open_capture(
     except Exception:
         if policy.steady_failures and "://" in url:
             # As long for a closed port as for a silent host or a refused redirect.
-            time.sleep(max(0.0, started + timeout_s - time.monotonic()))
+            (stop or threading.Event()).wait(max(0.0, started + timeout_s - time.monotonic()))
         raise
 
 

@@ -24,17 +24,18 @@ from __future__ import annotations
 
 import base64
 import http.client
+import logging
 import re
 import ssl
 import stat
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 from urllib.parse import unquote, urljoin, urlsplit, urlunsplit
 
 from app.core.errors import MoheError
-from app.core.urls import file_path, source_kind
+from app.core.urls import file_path, mask_url, source_kind
 
 if TYPE_CHECKING:
     from app.core.config import Settings
@@ -48,6 +49,7 @@ DECODER_OPTIONS = {
     "max_redirects": "0",
     "protocol_whitelist": "file,http,https,httpproxy,tcp,tls,rtsp,rtsps,rtp,srtp,udp,crypto",
 }
+log = logging.getLogger("mohe.sources")
 _MAX_REDIRECTS = 5
 _MAX_PLAYLISTS = 16
 _PLAYLIST_BYTES = 1024 * 1024
@@ -244,8 +246,7 @@ class _HttpCheck:
                 return url, body
             target = urljoin(url, location)
             if not self.policy.follows(self.origin, target):
-                raise SourceUnavailable("the source redirects to a host that is not allowed "
-                                        "(MOHE_SOURCE_HOSTS)")
+                _refused("an HTTP source redirects", target)
             url = self._with_userinfo(target)
         raise SourceUnavailable(CANNOT_OPEN)
 
@@ -287,12 +288,18 @@ class _HttpCheck:
         for uri, nested in _playlist_uris(body.decode("utf-8", "replace")):
             target = urljoin(base, uri)
             if not self.policy.follows(self.origin, target):
-                raise SourceUnavailable("the HLS playlist names a host or scheme that is not "
-                                        "allowed (MOHE_SOURCE_HOSTS)")
+                _refused("an HLS playlist names", target)
             if nested and depth < 2 and self.fetched < _MAX_PLAYLISTS:
                 final, child = self._follow(target)
                 if child.startswith(_HLS_MAGIC):
                     self._check_playlist(final, child, depth + 1)
+
+
+def _refused(what: str, target: str) -> NoReturn:
+    """Refuse a redirect or playlist entry: the log names it for the operator, the answer is
+    `CANNOT_OPEN` (it must not tell a scan which step failed)."""
+    log.info("%s %s, not allowed (MOHE_SOURCE_HOSTS)", what, mask_url(target))
+    raise SourceUnavailable(CANNOT_OPEN)
 
 
 def _playlist_uris(text: str) -> Iterable[tuple[str, bool]]:

@@ -301,7 +301,8 @@ class SourceWorker:
         """
         try:
             capture = open_capture(self._url, backend=self._backend,
-                                   timeout_s=self._timeout_s, policy=self._policy)
+                                   timeout_s=self._timeout_s, policy=self._policy,
+                                   stop=self._stop)
         except SourceUnavailable as exc:
             return False, str(exc).removeprefix("source.url: ")
         except Exception as exc:  # a decoder library error must not end the worker

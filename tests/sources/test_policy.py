@@ -152,7 +152,7 @@ def test_a_redirect_to_another_host_is_not_followed(jpegs: list[bytes]) -> None:
                             "/here": redirect("/stream.mjpg"),
                             "/stream.mjpg": mjpeg(jpegs)}) as cam:
         policy = SourcePolicy()
-        with pytest.raises(SourceUnavailable, match="redirects to a host that is not allowed"):
+        with pytest.raises(SourceUnavailable, match=CANNOT_OPEN):
             open_capture(cam.url("/away"), policy=policy, timeout_s=3)
         assert other.hits == []
         capture = open_capture(cam.url("/here"), policy=policy, timeout_s=3)  # the same host
@@ -197,7 +197,7 @@ def test_an_hls_playlist_naming_another_host_is_refused(layout: str) -> None:
             "file": {"/live.m3u8": playlist(media.format("file:///etc/passwd"))},
         }[layout]
         with WebHost(routes=routes) as cam, \
-                pytest.raises(SourceUnavailable, match="HLS playlist names a host"):
+                pytest.raises(SourceUnavailable, match=CANNOT_OPEN):
             open_capture(cam.url("/live.m3u8"), policy=SourcePolicy(), timeout_s=3)
         assert other.hits == []
 
@@ -261,7 +261,7 @@ def test_https_sources_go_through_the_egress_proxy(
         finally:
             capture.release()
         assert egress.shared().forwarded > before  # the decoder's tunnel went through it
-        with pytest.raises(SourceUnavailable, match="redirects to a host that is not allowed"):
+        with pytest.raises(SourceUnavailable, match=CANNOT_OPEN):
             open_capture(cam.url("/away"), policy=policy, backend=backend, timeout_s=3)
     assert other.hits == []
 

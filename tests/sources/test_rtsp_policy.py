@@ -26,6 +26,7 @@ from app.camera.profile import SourceOptions
 from app.camera.store import save_profile
 from app.sources.capture import BACKENDS, Backend, Capture, open_capture
 from app.sources.policy import CANNOT_OPEN, HostRule, SourcePolicy, SourceUnavailable
+from app.sources.worker import SourceWorker
 
 OTHER_HOST = "127.0.0.2"  # a second loopback address: "another host" for the redirects
 
@@ -181,3 +182,14 @@ def test_every_failed_open_looks_alike(jpegs: list[bytes]) -> None:
     assert min(took) >= timeout_s
     assert max(took) - min(took) < 0.5, took
     assert other.connections == 0
+
+
+def test_a_worker_waiting_out_a_failed_open_stops_at_once() -> None:
+    """The wait that makes failures look alike does not hold up removing the camera."""
+    worker = SourceWorker("door", f"rtsp://127.0.0.1:{free_port()}/live", timeout_s=5.0,
+                          policy=SourcePolicy(steady_failures=True)).start()
+    time.sleep(0.5)  # the port refused at once; the open is waiting out its timeout
+    assert worker.status.state == "connecting"
+    started = time.monotonic()
+    assert worker.stop()
+    assert time.monotonic() - started < 1.0
