@@ -1,16 +1,18 @@
 """A real RTSP camera for the source tests, on a loopback address of its own: it answers
 OPTIONS, DESCRIBE, SETUP and PLAY, then streams JPEG frames as RTP (RFC 2435) interleaved
-in the RTSP connection; a test can make it answer any request otherwise (a redirect, a
-UDP transport), and it records every connection and request it gets."""
+in the RTSP connection (over TLS for rtsps); a test can make it answer any request
+otherwise (a redirect, a UDP transport), and it records every connection and request."""
 
 from __future__ import annotations
 
 import contextlib
 import select
 import socket
+import ssl
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 #: Answers one request instead of the camera: (status, headers), or None for the camera's
 #: own answer. Called with the connection's number (0 for the first), the method and URI.
@@ -67,7 +69,8 @@ class RtspHost:
     (baseline 4:2:0, sides multiples of 8) at ``fps``; ``answer`` overrides its answers."""
 
     def __init__(self, address: str = "127.0.0.1", *, jpegs: list[bytes] | None = None,
-                 answer: Answer | None = None, fps: float = 10.0) -> None:
+                 answer: Answer | None = None, fps: float = 10.0,
+                 tls: Path | None = None) -> None:
         self.address = address
         self.jpegs = jpegs or []
         self.answer = answer
@@ -77,12 +80,17 @@ class RtspHost:
         self._lock = threading.Lock()
         self._listener = socket.create_server((address, 0))
         self.port = self._listener.getsockname()[1]
+        self._tls: ssl.SSLContext | None = None
+        if tls is not None:
+            self._tls = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+            self._tls.load_cert_chain(tls)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._accept, daemon=True, name="rtsp-host")
 
     def url(self, path: str, userinfo: str = "") -> str:
         at = f"{userinfo}@" if userinfo else ""
-        return f"rtsp://{at}{self.address}:{self.port}{path}"
+        scheme = "rtsps" if self._tls else "rtsp"
+        return f"{scheme}://{at}{self.address}:{self.port}{path}"
 
     def __enter__(self) -> RtspHost:
         self._thread.start()
@@ -106,7 +114,12 @@ class RtspHost:
                 self.connections += 1
             threading.Thread(target=self._serve, args=(client, number), daemon=True).start()
 
-    def _serve(self, client: socket.socket, number: int) -> None:
+    def _serve(self, plain: socket.socket, number: int) -> None:
+        try:
+            client = self._tls.wrap_socket(plain, server_side=True) if self._tls else plain
+        except OSError:
+            plain.close()
+            return
         buffer = b""
         playing_since: float | None = None
         sent = 0
@@ -115,7 +128,7 @@ class RtspHost:
             while not self._stop.is_set():
                 wait = 0.5 if playing_since is None else 0.0
                 ready, _, _ = select.select([client], [], [], wait)
-                if ready:
+                if ready or (isinstance(client, ssl.SSLSocket) and client.pending()):
                     try:
                         data = client.recv(65536)
                     except OSError:

@@ -6,6 +6,8 @@ decoders, the real service on uvicorn."""
 
 from __future__ import annotations
 
+import shutil
+import subprocess
 import threading
 import time
 from collections.abc import Callable
@@ -135,6 +137,32 @@ def test_a_redirect_on_the_same_host_is_followed(
     while any(t.name.startswith("mohe-rtsp-relay") for t in threading.enumerate()):
         assert time.monotonic() < deadline, "the relay outlived its capture"
         time.sleep(0.05)
+
+
+@pytest.fixture
+def tls(tmp_path: Path) -> Path:
+    """A self-signed certificate and its key (an rtsps camera's, which nothing verifies)."""
+    if shutil.which("openssl") is None:
+        pytest.skip("needs the openssl command")
+    both = tmp_path / "server.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+                    "-keyout", str(both), "-out", str(tmp_path / "cert.pem"),
+                    "-subj", "/CN=camera"], check=True, capture_output=True)
+    both.write_bytes((tmp_path / "cert.pem").read_bytes() + both.read_bytes())
+    return both
+
+
+def test_an_rtsps_camera_plays_through_the_relay_and_its_redirects_are_checked(
+    tls: Path, jpegs: list[bytes], picture: npt.NDArray[np.uint8]
+) -> None:
+    with RtspHost(jpegs=jpegs, tls=tls) as cam, RtspHost(OTHER_HOST, tls=tls) as other, \
+            RtspHost(answer=redirect(other.url("/live")), tls=tls) as bounce:
+        capture = open_capture(cam.url("/live"), policy=SourcePolicy(), timeout_s=3)
+        assert _same_picture(_frames(capture), picture)
+        assert cam.connections == 2  # the check and the decoder, both over TLS
+        with pytest.raises(SourceUnavailable, match=CANNOT_OPEN):
+            open_capture(bounce.url("/live"), policy=SourcePolicy(), timeout_s=3)
+    assert other.connections == 0
 
 
 def test_source_hosts_allow_a_redirect_to_a_listed_host(
