@@ -12,8 +12,9 @@ it. So a restricted open of an ``rtsp://`` or ``rtsps://`` source goes in two st
   query and credentials), and the relay connects each of its connections to the checked
   host and port only, passing the RTSP messages through unchanged (a digest answer stays
   valid) but cutting the connection at any redirect (a 3xx answer, a REDIRECT request) or a
-  transport other than RTP interleaved in the one TCP connection (``Transport:`` without
-  ``interleaved=``: a UDP transport would send packets where the server names). A server
+  transport other than RTP interleaved in the one TCP connection (a ``Transport:`` without
+  ``/TCP`` and ``interleaved=``: a UDP transport would send packets where the server
+  names). A server
   that answers the check plainly and redirects only the decoder's own request therefore
   makes the open fail; the decoder never connects anywhere else.
 
@@ -312,6 +313,8 @@ def _allowed(head: str) -> bool:
         return False
     for line in lines:
         name, _, value = line.partition(":")
-        if name.strip().lower() == "transport" and "interleaved=" not in value.lower():
+        spec = value.lower()
+        if name.strip().lower() == "transport" and not (
+                "/tcp" in spec and "interleaved=" in spec):
             return False
     return True
