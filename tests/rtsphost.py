@@ -6,6 +6,8 @@ otherwise (a redirect, a UDP transport), and it records every connection and req
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import re
 import select
 import socket
 import ssl
@@ -70,7 +72,7 @@ class RtspHost:
 
     def __init__(self, address: str = "127.0.0.1", *, jpegs: list[bytes] | None = None,
                  answer: Answer | None = None, fps: float = 10.0,
-                 tls: Path | None = None) -> None:
+                 tls: Path | None = None, digest: tuple[str, str] | None = None) -> None:
         self.address = address
         self.jpegs = jpegs or []
         self.answer = answer
@@ -80,6 +82,7 @@ class RtspHost:
         self._lock = threading.Lock()
         self._listener = socket.create_server((address, 0))
         self.port = self._listener.getsockname()[1]
+        self.digest = digest
         self._tls: ssl.SSLContext | None = None
         if tls is not None:
             self._tls = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
@@ -157,6 +160,27 @@ class RtspHost:
                         return
                     time.sleep(0.01)
 
+    def _authorized(self, method: str, headers: dict[str, str]) -> bool:
+        """No credentials asked, or a valid Digest answer (RFC 2617, as the client names
+        its URI)."""
+        if self.digest is None:
+            return True
+        given = headers.get("authorization", "")
+        if not given.startswith("Digest "):
+            return False
+        fields = {k: v.strip('"') for k, v in re.findall(r'(\w+)=("[^"]*"|[^,\s]+)', given)}
+        user, password = self.digest
+
+        def md5(text: str) -> str:
+            return hashlib.md5(text.encode(), usedforsecurity=False).hexdigest()
+
+        ha1, ha2 = md5(f"{user}:cam:{password}"), md5(f"{method}:{fields.get('uri', '')}")
+        if fields.get("qop") == "auth":
+            expected = md5(f"{ha1}:n0nce:{fields.get('nc')}:{fields.get('cnonce')}:auth:{ha2}")
+        else:
+            expected = md5(f"{ha1}:n0nce:{ha2}")
+        return fields.get("username") == user and fields.get("response") == expected
+
     def _reply(self, number: int, head: str) -> tuple[bytes, bool]:
         lines = head.split("\r\n")
         method, uri, _ = ([*lines[0].split(" "), "", ""])[:3]
@@ -166,7 +190,10 @@ class RtspHost:
             self.requests.append((method, uri))
         status, extra, body, play = 200, dict[str, str](), b"", False
         custom = self.answer(number, method, uri) if self.answer else None
-        if custom is not None:
+        if method != "OPTIONS" and not self._authorized(method, headers):
+            status, extra = 401, {"WWW-Authenticate":
+                                  'Digest realm="cam", nonce="n0nce", qop="auth"'}
+        elif custom is not None:
             status, extra = custom
         elif method == "OPTIONS":
             extra = {"Public": "OPTIONS, DESCRIBE, SETUP, PLAY, TEARDOWN, GET_PARAMETER"}

@@ -5,7 +5,8 @@ FFmpeg's RTSP client follows a 3xx answer to any host and port, and has no optio
 it. So a restricted open of an ``rtsp://`` or ``rtsps://`` source goes in two steps:
 
 * `preflight`: our own OPTIONS and DESCRIBE on a plain socket (TLS for rtsps), each with
-  the open timeout, following at most `MAX_HOPS` redirects (301, 302, 303, 305, 307) whose
+  the open timeout, the DESCRIBE authenticated (Digest or Basic) with the URL's credentials
+  when the server asks, following at most `MAX_HOPS` redirects (301, 302, 303, 305, 307) whose
   ``Location`` the policy allows (`SourcePolicy.follows`: the source's own host or
   MOHE_SOURCE_HOSTS). Anything else, a refused redirect included, is `CANNOT_OPEN`.
 * `RtspRelay`: the decoder opens ``rtsp://127.0.0.1:PORT/…`` (the checked URL's path,
@@ -24,14 +25,17 @@ verifying its certificate (as FFmpeg does by default: cameras mostly have self-s
 
 from __future__ import annotations
 
+import base64
 import contextlib
+import hashlib
 import logging
 import re
+import secrets
 import select
 import socket
 import ssl
 import threading
-from urllib.parse import urljoin, urlsplit, urlunsplit
+from urllib.parse import unquote, urljoin, urlsplit, urlunsplit
 
 from app.core.urls import mask_url
 from app.sources.policy import CANNOT_OPEN, SourcePolicy, SourceUnavailable
@@ -46,6 +50,7 @@ _MAX_BODY = 256 * 1024
 _DEFAULT_PORTS = {"rtsp": 554, "rtsps": 322}
 _STATUS = re.compile(rb"RTSP/1\.\d (\d{3})")
 _IDLE_S = 60.0
+_CHALLENGE = re.compile(r'(\w+)=("[^"]*"|[^,\s]+)')
 
 
 def _endpoint(url: str) -> tuple[str, int, bool]:
@@ -98,7 +103,10 @@ def _read_message(sock: socket.socket) -> tuple[int, dict[str, str]]:
     headers = {}
     for line in lines[1:]:
         name, _, value = line.partition(":")
-        headers[name.strip().lower()] = value.strip()
+        key = name.strip().lower()
+        if key == "www-authenticate" and value.strip().lower().startswith("digest"):
+            key = "digest"  # a server may offer Basic and Digest: keep Digest
+        headers[key] = value.strip()
     try:
         length = min(int(headers.get("content-length", "0")), _MAX_BODY)
     except ValueError:
@@ -111,21 +119,60 @@ def _read_message(sock: socket.socket) -> tuple[int, dict[str, str]]:
     return int(matched.group(1)), headers
 
 
+def _authorization(url: str, method: str, uri: str, headers: dict[str, str]) -> str | None:
+    """The answer to a 401's challenge (Digest, else Basic) with the URL's credentials."""
+    parts = urlsplit(url)
+    if parts.username is None:
+        return None
+    user, password = unquote(parts.username), unquote(parts.password or "")
+    challenge = headers.get("digest")
+    if challenge is None:
+        pair = base64.b64encode(f"{user}:{password}".encode()).decode()
+        return f"Basic {pair}"
+    fields = dict(_CHALLENGE.findall(challenge[len("digest"):]))
+    fields = {k.lower(): v.strip('"') for k, v in fields.items()}
+    realm, nonce = fields.get("realm", ""), fields.get("nonce", "")
+
+    def md5(text: str) -> str:
+        return hashlib.md5(text.encode(), usedforsecurity=False).hexdigest()
+
+    ha1, ha2 = md5(f"{user}:{realm}:{password}"), md5(f"{method}:{uri}")
+    answer = f'Digest username="{user}", realm="{realm}", nonce="{nonce}", uri="{uri}"'
+    if "auth" in [q.strip() for q in fields.get("qop", "").split(",")]:
+        cnonce = secrets.token_hex(8)
+        response = md5(f"{ha1}:{nonce}:00000001:{cnonce}:auth:{ha2}")
+        answer += f', qop=auth, nc=00000001, cnonce="{cnonce}"'
+    else:
+        response = md5(f"{ha1}:{nonce}:{ha2}")
+    if "opaque" in fields:
+        answer += f', opaque="{fields["opaque"]}"'
+    return f'{answer}, response="{response}"'
+
+
 def _ask(url: str, timeout_s: float) -> tuple[int, str | None]:
-    """OPTIONS then (unless it redirects) DESCRIBE on ``url``: the last status and its
-    ``Location``. A 401 is an answer too: the decoder authenticates itself."""
+    """OPTIONS then (unless it redirects) DESCRIBE on ``url``, answering one 401 with the
+    URL's credentials: the last status and its ``Location`` (a camera may redirect only an
+    authenticated request). Any other answer is the decoder's to deal with."""
     host, port, tls = _endpoint(url)
     uri = _request_uri(url)
+    describe = "Accept: application/sdp\r\n"
     try:
         with _connect(host, port, tls, timeout_s) as sock:
             status, headers = 0, dict[str, str]()
-            for cseq, (method, extra) in enumerate(
-                    [("OPTIONS", ""), ("DESCRIBE", "Accept: application/sdp\r\n")], start=1):
+            steps = [("OPTIONS", ""), ("DESCRIBE", describe)]
+            for cseq in range(1, 4):
+                if not steps:
+                    break
+                method, extra = steps.pop(0)
                 sock.sendall(f"{method} {uri} RTSP/1.0\r\nCSeq: {cseq}\r\nUser-Agent: mohe\r\n"
                              f"{extra}\r\n".encode("latin-1"))
                 status, headers = _read_message(sock)
                 if status in _REDIRECTS:
                     break
+                if status == 401 and method == "DESCRIBE" and "Authorization" not in extra:
+                    answer = _authorization(url, method, uri, headers)
+                    if answer is not None:
+                        steps.append((method, f"{describe}Authorization: {answer}\r\n"))
             return status, headers.get("location")
     except (OSError, ValueError, UnicodeError):
         raise SourceUnavailable(CANNOT_OPEN) from None

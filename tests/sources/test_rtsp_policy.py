@@ -19,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 from fastapi import FastAPI
-from rtsphost import RtspHost, redirect
+from rtsphost import Answer, RtspHost, redirect
 from scenes import scene_profile
 from support import free_port, live_server
 from webhost import WebHost
@@ -137,6 +137,30 @@ def test_a_redirect_on_the_same_host_is_followed(
     while any(t.name.startswith("mohe-rtsp-relay") for t in threading.enumerate()):
         assert time.monotonic() < deadline, "the relay outlived its capture"
         time.sleep(0.05)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_camera_that_redirects_only_an_authenticated_request_is_followed(
+    backend: Backend, jpegs: list[bytes], picture: npt.NDArray[np.uint8]
+) -> None:
+    """Digest authentication passes through the relay unchanged, and the check answers the
+    challenge itself to see where an authenticated request is sent."""
+    def after_login(location: str) -> Answer:
+        return lambda n, method, uri: (302, {"Location": location}) if (
+            method == "DESCRIBE") else None
+
+    with RtspHost(jpegs=jpegs, digest=("ops", "p@ss")) as moved, RtspHost(
+            digest=("ops", "p@ss"), answer=after_login(moved.url("/moved"))) as cam:
+        capture = open_capture(cam.url("/live", "ops:p%40ss"), policy=SourcePolicy(),
+                               timeout_s=3, backend=backend)
+        assert _same_picture(_frames(capture), picture)
+        assert cam.connections == 1
+        assert "PLAY" in [m for m, _ in moved.requests]
+    with RtspHost(OTHER_HOST, jpegs=jpegs) as other, RtspHost(
+            digest=("ops", "pw"), answer=after_login(other.url("/live"))) as cam, \
+            pytest.raises(SourceUnavailable, match=CANNOT_OPEN):
+        open_capture(cam.url("/live", "ops:pw"), policy=SourcePolicy(), timeout_s=3)
+    assert other.connections == 0
 
 
 @pytest.fixture
