@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.core.names import MeasuredFrom, MethodChoice
+from app.core.choices import MeasuredFrom, MethodChoice
 
 
 class FrameSize(BaseModel):

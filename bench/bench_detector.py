@@ -22,8 +22,8 @@ import numpy as np
 import numpy.typing as npt
 import onnxruntime as ort
 
+from app.core.choices import INPUT_MODES
 from app.core.config import Settings
-from app.core.names import INPUT_MODES
 from app.detection.detector import Detector
 
 REPO = Path(__file__).resolve().parents[1]

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core.names import INPUT_MODES
+from app.core.choices import INPUT_MODES
 
 MODES = INPUT_MODES
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti"

@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.camera.store import load_profile
-from app.core.names import MethodChoice
+from app.core.choices import MethodChoice
 from app.geometry.camera import CameraGeometry
 from app.geometry.henet import estimate_heights
 from bench._common import print_table, write_json

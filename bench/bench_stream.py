@@ -24,7 +24,7 @@ from typing import Any
 import orjson
 from websockets.asyncio.client import connect
 
-from app.core.names import INPUT_MODES
+from app.core.choices import INPUT_MODES
 from bench._common import percentiles_ms, print_table, serve, write_json
 from bench._frames import bench_profile, encode_jpeg, render_frame
 

@@ -18,11 +18,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import __version__
+from app.api.access_log import AccessLogMiddleware, printable
+from app.api.changes import reload, unwatch_sighup, watch_sighup
 from app.api.guard import GuardMiddleware, error_json
 from app.api.latest_frames import LatestFrames
-from app.api.live import Live, build_live, reload, watch_sighup
-from app.api.live import close as close_live
-from app.api.observe import ObserveMiddleware, printable
 from app.api.routes import (
     calibration,
     cameras,
@@ -35,6 +34,7 @@ from app.api.routes import (
     stream,
     web,
 )
+from app.api.runtime import Runtime, build_runtime, close_runtime
 from app.api.tickets import TicketBook
 from app.calibration.session import CalibrationSessions
 from app.core.config import Settings, get_settings
@@ -73,7 +73,7 @@ def _report_warm_up(url: str, future: asyncio.Future[None]) -> None:
 
 
 async def _start_sources(
-    warming: asyncio.Future[None], live: Live, service: MeasureService
+    warming: asyncio.Future[None], runtime: Runtime, service: MeasureService
 ) -> None:
     """Pulled sources start once the detectors are warm (a failed warm-up starts none). A
     SIGHUP that came while the service started is applied now: the folder is read again."""
@@ -84,9 +84,9 @@ async def _start_sources(
     try:
         if take_hangup():
             log.info("SIGHUP received while starting: reading the calibrations folder again")
-            await reload(live, service)
+            await reload(runtime, service)
         else:
-            await live.supervisor.sync()
+            await runtime.supervisor.sync()
     except Exception:
         log.exception("starting the pulled sources failed")
 
@@ -177,22 +177,23 @@ def create_app(
         app.state.calibrations = CalibrationSessions()
         service.add_listener(app.state.calibrations.on_result)
         holder["service"] = service
-        app.state.live = live = build_live(service, settings)
-        live.hub.bind(asyncio.get_running_loop())
+        app.state.runtime = runtime = build_runtime(service, settings)
+        runtime.hub.bind(asyncio.get_running_loop())
         # /healthz answers at once; /readyz says 503 until every session has run once.
         warming = asyncio.get_running_loop().run_in_executor(service.executor, service.warm_up)
         url = f"http://{settings.host}:{settings.port}"
         warming.add_done_callback(functools.partial(_report_warm_up, url))
         TRIMMER.enabled = settings.malloc_trim and TRIMMER.supported
         trimming = asyncio.create_task(TRIMMER.run())  # RSS back to the OS after peaks
-        sources = asyncio.create_task(_start_sources(warming, live, service))
-        watch_sighup(live, service)  # from here on SIGHUP reloads (app.core.hangup before)
+        sources = asyncio.create_task(_start_sources(warming, runtime, service))
+        watch_sighup(runtime, service)  # from here on SIGHUP reloads (app.core.hangup before)
         try:
             yield
         finally:
             trimming.cancel()
             sources.cancel()
-            await close_live(live)
+            unwatch_sighup()
+            await close_runtime(runtime)
             if holding_hangups():
                 hold_hangups()  # a SIGHUP while shutting down must not cut the shutdown short
             service.close()
@@ -217,7 +218,7 @@ def create_app(
         service = holder.get("service")
         return service.metrics if service is not None else None
 
-    app.add_middleware(ObserveMiddleware, metrics=current_metrics)
+    app.add_middleware(AccessLogMiddleware, metrics=current_metrics)
     # Outermost: HEAD as GET, WebSocket admission and limits before anything else runs.
     tickets = TicketBook()  # the guard redeems browser sockets' single-use tickets
     app.add_middleware(

@@ -37,7 +37,7 @@ from starlette.datastructures import Headers
 from starlette.requests import HTTPConnection
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.api.observe import printable
+from app.api.access_log import printable
 from app.api.tickets import TicketBook, check_websocket_auth
 from app.core.config import Settings
 from app.core.errors import MoheError, error_body

@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator, model_validator
 
 from app.camera.compile import compile_profile, ground_pose
-from app.core.names import InputMode
+from app.core.choices import InputMode
 from app.core.types import F64
 from app.geometry.camera import CameraGeometry, DistortionModel, apply_homography, undistort_points
 from app.geometry.fitting import check_marker_layout

@@ -11,7 +11,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from app.core.names import INPUT_MODES, METHODS, PEOPLE
+from app.core.choices import INPUT_MODES, METHODS, PEOPLE
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from app.core.names import INPUT_MODES, PEOPLE
+from app.core.choices import INPUT_MODES, PEOPLE
 from app.tracking.defaults import DEFAULT_HISTORY, DEFAULT_PITCH_SIGMA_DEG, TRACK_ESTIMATORS
 
 if TYPE_CHECKING:

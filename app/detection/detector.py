@@ -45,8 +45,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from app.core.choices import INPUT_MODES
 from app.core.digest import sha256_file
-from app.core.names import INPUT_MODES
 from app.core.types import F32, I64, U8
 from app.detection.coco import COCO80
 from app.detection.decoders import LAYOUTS, Candidates, decode, detect_layout

@@ -33,7 +33,7 @@ from typing import cast
 import numpy as np
 import numpy.typing as npt
 
-from app.core.names import METHODS, MethodChoice
+from app.core.choices import METHODS, MethodChoice
 from app.core.types import F64, Mask
 from app.geometry.camera import CameraGeometry, Method, apply_homography
 from app.geometry.uncertainty import calibration_height_sigma

@@ -8,8 +8,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from app.core.choices import InputMode, MethodChoice, PeopleChoice
 from app.core.errors import InvalidOption, validation_detail
-from app.core.names import InputMode, MethodChoice, PeopleChoice
 
 
 class EstimateOptions(BaseModel):

@@ -17,7 +17,7 @@ from app.core.errors import InvalidOption
 
 if TYPE_CHECKING:
     from app.camera.profile import CameraProfile
-    from app.core.names import MethodChoice
+    from app.core.choices import MethodChoice
 
 
 

@@ -73,7 +73,7 @@ from app.pipeline.estimate import (
 )
 from app.pipeline.keypoints import apply_keypoints, people_to_pose
 from app.pipeline.options import EstimateOptions
-from app.pipeline.report import result_to_dict
+from app.pipeline.result_json import result_to_dict
 from app.pipeline.schedule import FrameScheduler, Origin
 
 if TYPE_CHECKING:

@@ -42,8 +42,8 @@ from websockets.datastructures import Headers
 from websockets.http11 import Response
 from websockets.protocol import State
 
+from app.api.access_log import printable
 from app.api.guard import error_json
-from app.api.observe import printable
 from app.core.config import Settings
 
 _CODES = {

@@ -296,7 +296,7 @@ def test_a_reload_with_nothing_changed_changes_nothing(
             time.sleep(0.1)
         assert http.post("/estimate?camera=scene", content=frame).status_code == 200
         before = dict(_service(app).cameras)
-        workers = {w.camera_id: w for w in app.state.live.supervisor.manager.workers()}
+        workers = {w.camera_id: w for w in app.state.runtime.supervisor.manager.workers()}
         counted = http.get("/cameras/gate").json()["frames_processed"]
         first = http.post("/cameras/reload").json()
         second = http.post("/cameras/reload").json()
@@ -305,7 +305,7 @@ def test_a_reload_with_nothing_changed_changes_nothing(
         after = _service(app).cameras
         assert all(after[c] is before[c] for c in before)
         # the source was not restarted and its counters go on
-        assert {w.camera_id: w for w in app.state.live.supervisor.manager.workers()} == workers
+        assert {w.camera_id: w for w in app.state.runtime.supervisor.manager.workers()} == workers
         assert http.get("/cameras/gate").json()["frames_processed"] >= counted
         assert http.get("/cameras/scene").json()["frames_processed"] == 1
         # a PUT of one camera leaves the others as they were

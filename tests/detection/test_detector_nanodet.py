@@ -8,7 +8,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from app.core.names import INPUT_MODES
+from app.core.choices import INPUT_MODES
 from app.detection.boxes import box_iou
 from app.detection.detector import Detector
 

@@ -13,7 +13,7 @@ from app.pipeline.estimate import estimate_frame, measure
 from app.pipeline.labels import size_labels
 from app.pipeline.options import EstimateOptions
 from app.pipeline.plausibility import IMPLAUSIBLE_HEIGHT, PlausibilityRules
-from app.pipeline.report import result_to_dict
+from app.pipeline.result_json import result_to_dict
 from app.schemas import EstimateResponse
 
 PERSON, BOTTLE, CHAIR, CAR, TRUCK = (COCO80.index(n) for n in

@@ -19,7 +19,7 @@ from app.pipeline.plausibility import (
     PlausibilityRules,
     implausible_reasons,
 )
-from app.pipeline.report import result_to_dict
+from app.pipeline.result_json import result_to_dict
 from app.pipeline.track import FrameTracker
 
 NAMES = ("person", "car", "truck", "traffic light", "forklift")

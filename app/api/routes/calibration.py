@@ -21,8 +21,9 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Depends, Path, Request
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.api.changes import change
 from app.api.deps import Authorized, Service, error_docs
-from app.api.live import change, live_of
+from app.api.runtime import runtime_of
 from app.calibration.auto import AutoOptions
 from app.calibration.session import CalibrationEnded, CalibrationSession, CalibrationSessions
 from app.calibration.walk import PRIORS
@@ -127,7 +128,7 @@ async def commit(
     # one at a time: the camera measures with the new fit at once, its source follows.
     try:
         keep = service.settings.profile_history
-        done = (await change(live_of(request), service,
+        done = (await change(runtime_of(request), service,
                              lambda: session.commit(path, keep=keep))).result
     except CalibrationEnded:
         sessions.end(entry.id, session)

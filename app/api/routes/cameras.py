@@ -10,8 +10,8 @@ from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
 from app.api.deps import Authorized, Service
-from app.api.live import live_of
 from app.api.routes.estimate import ERRORS
+from app.api.runtime import runtime_of
 from app.core.errors import MoheError
 from app.pipeline.service import CameraEntry
 from app.schemas import CameraList, CameraSummary, EstimateResponse
@@ -63,7 +63,7 @@ def summarise(entry: CameraEntry, source: dict[str, Any] | None = None) -> Camer
 
 @router.get("", response_model=CameraList, summary="Every camera with its status")
 async def list_cameras(request: Request, service: Service) -> CameraList:
-    sources = live_of(request).supervisor
+    sources = runtime_of(request).supervisor
     return CameraList(
         default_camera=service.default_camera,
         cameras=[summarise(e, sources.status(e.id)) for e in service.cameras.values()],
@@ -75,7 +75,7 @@ async def list_cameras(request: Request, service: Service) -> CameraList:
     summary="One camera's profile summary, status, frames processed, recent fps, source",
 )
 async def get_camera(camera_id: str, request: Request, service: Service) -> CameraSummary:
-    return summarise(service.lookup(camera_id), live_of(request).supervisor.status(camera_id))
+    return summarise(service.lookup(camera_id), runtime_of(request).supervisor.status(camera_id))
 
 
 @router.get(

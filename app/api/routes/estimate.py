@@ -8,8 +8,8 @@ import orjson
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 
-from app.api.body import image_bytes
 from app.api.deps import Authorized, Service, error_docs
+from app.api.uploads import image_bytes
 from app.pipeline.admit import result_header
 from app.pipeline.options import EstimateQuery
 from app.schemas import EstimateResponse

@@ -15,9 +15,9 @@ from starlette.websockets import WebSocketDisconnect, WebSocketState
 from app.api.deps import Authorized, Service, service_of
 from app.api.headers import content_disposition
 from app.api.latest_frames import LatestFrames
-from app.api.live import live_of
 from app.api.routes.cameras import NoResultYet
 from app.api.routes.estimate import ERRORS
+from app.api.runtime import runtime_of
 from app.api.tickets import accepted_subprotocol
 from app.core.errors import MoheError
 from app.events.hub import Subscription
@@ -42,7 +42,7 @@ async def tracks(
     format: Annotated[Literal["json", "csv"], Query(description="json or csv")] = "json",
 ) -> Response:
     entry = service.lookup(camera_id)
-    rows = live_of(request).recorder.tracks(entry.id)
+    rows = runtime_of(request).recorder.tracks(entry.id)
     if format == "csv":
         return Response(tracks_csv(rows), media_type="text/csv", headers={
             "Content-Disposition": content_disposition(f"{entry.id}-tracks.csv")})
@@ -87,7 +87,7 @@ async def events(websocket: WebSocket, camera: str | None = None) -> None:
     except MoheError as exc:
         await websocket.close(code=4000 + exc.status, reason=exc.detail[:120])
         return
-    hub = live_of(websocket).hub
+    hub = runtime_of(websocket).hub
     sub = hub.subscribe(camera)
     await websocket.send_text(orjson.dumps(
         {"type": "subscribed", "camera": camera, "queue_size": hub.queue_size}

@@ -15,8 +15,9 @@ import numpy as np
 from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field
 
+from app.api.changes import change
 from app.api.deps import Authorized, Service
-from app.api.live import change, live_of
+from app.api.runtime import runtime_of
 from app.calibration.ground_grid import ground_grid, ground_to_image, horizon
 from app.camera.edit import ProfileChangeError, apply_change
 from app.camera.profile import CameraProfile
@@ -155,7 +156,7 @@ async def replace_profile(
             ) from exc
         return profile
 
-    return (await change(live_of(request), service, write)).result
+    return (await change(runtime_of(request), service, write)).result
 
 
 def changed(profile: CameraProfile, **change: Any) -> CameraProfile:

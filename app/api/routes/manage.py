@@ -4,7 +4,7 @@ The calibrations folder stays the one source of truth: PUT validates a profile a
 it there atomically (the previous file kept as ``<id>.json.bak``, the older ones as
 ``.bak.1`` … up to MOHE_PROFILE_HISTORY versions), DELETE removes the file (kept as ``.bak``
 too), and both then reload the folder, which is also what ``POST /cameras/reload`` and
-SIGHUP do; one change runs at a time (`app.api.live.change`). A profile that does not
+SIGHUP do; one change runs at a time (`app.api.changes.change`). A profile that does not
 validate, or whose detector session cannot be loaded, is refused with 422 naming the field
 (409 over MOHE_MAX_SESSIONS), before anything is written, so the running camera keeps its
 profile. Validation and session loading run off the event loop.
@@ -20,11 +20,12 @@ from fastapi import APIRouter, Path, Request
 from fastapi.responses import Response
 from pydantic import BaseModel
 
-from app.api.body import read_limited
+from app.api.changes import change, reload
 from app.api.deps import Authorized, Service
-from app.api.live import change, live_of, reload
 from app.api.routes.cameras import summarise
 from app.api.routes.estimate import ERRORS
+from app.api.runtime import runtime_of
+from app.api.uploads import read_limited
 from app.camera.edit import ProfileChangeError, apply_change
 from app.camera.profile import CameraProfile
 from app.camera.store import MAX_PROFILE_BYTES, keep_version, save_profile
@@ -86,7 +87,7 @@ def parse_profile(body: bytes, camera_id: str) -> CameraProfile:
 async def put_camera(camera_id: CameraId, request: Request, service: Service) -> Response:
     raw = await read_limited(request, MAX_PROFILE_BYTES)
     profile = await asyncio.to_thread(parse_profile, raw, camera_id)
-    live_of(request).supervisor.check(profile)
+    runtime_of(request).supervisor.check(profile)
     spec = detector_spec(profile, service.settings.model)
     settings = service.settings
     path = settings.calibrations / f"{camera_id}.json"
@@ -98,10 +99,10 @@ async def put_camera(camera_id: CameraId, request: Request, service: Service) ->
         save_profile(profile, path, backup=True, keep=settings.profile_history)
         return existed
 
-    live = live_of(request)
-    done = await change(live, service, write)
+    runtime = runtime_of(request)
+    done = await change(runtime, service, write)
     entry = done.cameras[camera_id]  # as this PUT left it, whatever came after
-    body = summarise(entry, live.supervisor.status(camera_id)).model_dump(mode="json")
+    body = summarise(entry, runtime.supervisor.status(camera_id)).model_dump(mode="json")
     return Response(orjson.dumps(body), status_code=200 if done.result else 201,
                     media_type="application/json")
 
@@ -121,7 +122,7 @@ async def delete_camera(camera_id: CameraId, request: Request, service: Service)
             raise UnknownCamera(f"unknown camera {camera_id!r}")
         keep_version(path, keep=settings.profile_history, move=True)
 
-    await change(live_of(request), service, write)
+    await change(runtime_of(request), service, write)
     return Response(status_code=204)
 
 
@@ -130,7 +131,7 @@ async def delete_camera(camera_id: CameraId, request: Request, service: Service)
     summary="Read the calibrations folder again (as SIGHUP does)",
 )
 async def reload_cameras(request: Request, service: Service) -> dict[str, Any]:
-    report = await reload(live_of(request), service)
+    report = await reload(runtime_of(request), service)
     return {"cameras": list(report.cameras), "errors": report.errors,
             "added": list(report.added), "changed": list(report.changed),
             "removed": list(report.removed)}

@@ -18,7 +18,7 @@ from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from app.api.deps import service_of
-from app.api.live import live_of
+from app.api.runtime import runtime_of
 from app.api.tickets import accepted_subprotocol
 from app.core.errors import MoheError, validation_detail
 from app.pipeline.options import EstimateOptions, StreamMessage
@@ -230,7 +230,7 @@ async def stream(websocket: WebSocket, camera: str | None = None) -> None:
     limit = int(service.settings.stream_max_message_mb * 1024 * 1024)
     service.metrics.active_streams.inc()
     removed = asyncio.Event()
-    unwatch = live_of(websocket).on_removed(entry.id, removed.set)
+    unwatch = runtime_of(websocket).on_removed(entry.id, removed.set)
     worker = asyncio.create_task(_process_or_close(websocket, box, session, service, entry))
     closer = asyncio.create_task(_close_when_removed(websocket, removed, box, entry.id))
     try:

@@ -50,7 +50,7 @@ def _route_template(scope: Scope) -> str:
     return f"{mount}/{{path}}" if mount else str(scope["path"])
 
 
-class ObserveMiddleware:
+class AccessLogMiddleware:
     """Echo X-Request-ID, count requests by route template and status, log one line each."""
 
     def __init__(self, app: ASGIApp, metrics: Callable[[], Metrics | None]) -> None:
