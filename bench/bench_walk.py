@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from app.calibration.chessboard import CalibrationError
+from app.calibration.errors import CalibrationError
 from app.calibration.lens import centred_k
 from app.calibration.walk import radial_undistort
 from app.geometry.henet import estimate_heights_from_points

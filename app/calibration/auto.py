@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from app.calibration.chessboard import CalibrationError
+from app.calibration.errors import CalibrationError
 from app.calibration.walk import MIN_OBSERVATIONS, PRIORS, HeightPrior, WalkFit, fit_walk
 from app.core.types import F64, U8
 from app.detection.types import Detections

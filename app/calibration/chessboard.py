@@ -10,16 +10,13 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from app.calibration.errors import CalibrationError
 from app.calibration.progress import progress_bar
 from app.core.types import F64, U8
 
 VIDEO_SUFFIXES = frozenset({".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm"})
 MIN_VIEWS = 10
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
-
-
-class CalibrationError(ValueError):
-    """A calibration input that cannot give a trustworthy result; the message says why."""
 
 
 @dataclass(frozen=True, eq=False)

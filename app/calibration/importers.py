@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import yaml
 
-from app.calibration.chessboard import CalibrationError
+from app.calibration.errors import CalibrationError
 from app.core.types import F64
 from app.geometry.camera import DistortionModel
 

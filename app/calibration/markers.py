@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.calibration.chessboard import CalibrationError
+from app.calibration.errors import CalibrationError
 from app.core.types import F64
 from app.geometry.camera import DistortionModel, apply_homography, undistort_points
 from app.geometry.fitting import MarkerFit, ground_to_world_homography

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from app.calibration.chessboard import CalibrationError
+from app.calibration.errors import CalibrationError
 from app.core.types import F64
 
 POINT_COLUMNS = ("head_u", "head_v", "foot_u", "foot_v")

@@ -37,7 +37,7 @@ from app.calibration.auto import (
     fit_collected,
     profile_camera,
 )
-from app.calibration.chessboard import CalibrationError
+from app.calibration.errors import CalibrationError
 from app.calibration.walk import WalkFit, verdict
 from app.camera.edit import ProfileChangeError, apply_change
 from app.camera.store import DEFAULT_HISTORY, load_profile

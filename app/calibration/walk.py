@@ -47,7 +47,7 @@ import numpy.typing as npt
 from scipy.optimize import OptimizeResult, least_squares
 from scipy.sparse import lil_matrix
 
-from app.calibration.chessboard import CalibrationError
+from app.calibration.errors import CalibrationError
 from app.core.types import F64, I64, Mask
 from app.geometry.camera import DistortionModel, undistort_points
 from app.geometry.pose import GroundPose

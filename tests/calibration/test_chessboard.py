@@ -9,12 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from app.calibration.chessboard import (
-    CalibrationError,
-    calibrate_chessboard,
-    count_frames,
-    iter_frames,
-)
+from app.calibration.chessboard import calibrate_chessboard, count_frames, iter_frames
+from app.calibration.errors import CalibrationError
 from app.calibration.progress import progress_bar
 
 SIZE = (800, 600)

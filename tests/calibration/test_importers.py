@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
-from app.calibration.chessboard import CalibrationError
+from app.calibration.errors import CalibrationError
 from app.calibration.importers import read_intrinsics, read_opencv_storage, read_ros_camera_info
 
 K = np.array([[1184.14502, 0.0, 638.458469], [0.0, 1184.0444, 352.082609], [0.0, 0.0, 1.0]])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.calibration.chessboard import CalibrationError
+from app.calibration.errors import CalibrationError
 from app.calibration.lens import centred_k
 from app.calibration.walk import HeightPrior, fit_walk, predict_head_px
 from app.geometry.henet import estimate_heights_from_points
