@@ -38,7 +38,8 @@ from app.calibration.auto import (
     profile_camera,
 )
 from app.calibration.errors import CalibrationError
-from app.calibration.walk import WalkFit, verdict
+from app.calibration.verdict import judge_walk, verdict_sentence
+from app.calibration.walk import WalkFit
 from app.camera.edit import ProfileChangeError, apply_change
 from app.camera.store import DEFAULT_HISTORY, load_profile
 from app.core.errors import MoheError
@@ -218,13 +219,13 @@ class CalibrationSession:
         except CalibrationError as exc:
             body["fit_error"] = str(exc)
             return body
-        word, sentence = verdict(fit, self.profile.image_size)
+        judged = judge_walk(fit, self.profile.image_size)
         body["fit"] = {
             "height_m": round(fit.height_m, 4), "pitch_deg": round(fit.pitch_deg, 3),
             "roll_deg": round(fit.roll_deg, 3),
             "sigma": {k: round(v, 5) for k, v in fit.sigma.items()},
             "rms_px": round(fit.rms_px, 3), "inliers": int(fit.inlier.sum()),
-            "verdict": word, "summary": sentence,
+            "verdict": judged.grade, "summary": verdict_sentence(judged),
         }
         return body
 

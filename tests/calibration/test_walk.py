@@ -117,30 +117,6 @@ def test_a_fit_on_its_bounds_is_refused() -> None:
         fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=0.03, focal_px=1100.0)
 
 
-def test_a_fitted_lens_no_fixed_camera_carries_is_called_doubtful() -> None:
-    # A 1920-wide frame through a 450 px lens without distortion (a 130° field of view): the
-    # fit recovers it, but a fitted lens that wide (or one narrower than 15°) is more often
-    # the fit trading focal length for distance than a real lens, so the verdict says so.
-    from app.calibration.walk import verdict
-
-    rng = np.random.default_rng(11)
-    wide = camera(h=4.0, pitch=30.0, roll=0.5, f=450.0)
-    walk = visible_walk(rng, wide, 30, 1.70, noise_px=1.0)
-    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0)
-    assert fit.focal_px == pytest.approx(450.0, rel=0.05)
-    word, sentence = verdict(fit, SIZE, walk.foot_px)
-    assert word == "doubtful" and "--hfov-deg" in sentence and "130° lens" in sentence
-    # The same lens given: the fit is the user's, nothing to doubt.
-    given = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0,
-                     focal_px=450.0)
-    assert verdict(given, SIZE, walk.foot_px)[0] != "doubtful"
-    # An ordinary 1500 px lens fitted: not doubtful.
-    usual = camera(h=6.0, pitch=25.0, f=1500.0)
-    walk = visible_walk(np.random.default_rng(5), usual, 30, 1.70, noise_px=1.0)
-    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0)
-    assert verdict(fit, SIZE, walk.foot_px)[0] != "doubtful"
-
-
 def others_error(fit_cam: Camera | object, cam: Camera, rng: np.random.Generator,
                  heights: tuple[float, ...] = (1.55, 1.68, 1.80, 1.92)) -> float:
     """Largest relative error of other people's mean heights measured with a fit."""
@@ -180,12 +156,14 @@ def test_nearly_level_camera_is_calibrated_with_the_lens_prior(pitch: float, f: 
     fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0)
     assert fit.focal_fitted and np.isfinite(fit.sigma["focal_px"])
     assert others_error(fit, cam, rng) < 0.01
-    from app.calibration.walk import fitted_hfov_deg, verdict
+    from app.calibration.verdict import judge_walk, verdict_sentence
+    from app.calibration.walk import fitted_hfov_deg
 
-    word, sentence = verdict(fit, SIZE)
-    assert word != "doubtful" or fitted_hfov_deg(fit, SIZE) < 15  # a 12° telephoto is doubted
+    judged = judge_walk(fit, SIZE)
+    # a 12° telephoto is doubted
+    assert judged.grade != "doubtful" or fitted_hfov_deg(fit, SIZE) < 15
     if pitch < 2:
-        assert fit.focal_from_prior and "lens prior" in sentence
+        assert fit.focal_from_prior and "lens prior" in verdict_sentence(judged)
 
 
 def test_a_short_walk_with_one_rough_mark_is_not_refused() -> None:

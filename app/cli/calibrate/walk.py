@@ -172,8 +172,9 @@ def _fit_and_write(
     from app.calibration.auto import calibration_record, fit_collected
     from app.calibration.lines import find_straight_edges
     from app.calibration.overlay import Observations
-    from app.calibration.walk import PRIORS, fit_walk, format_walk_report
+    from app.calibration.walk import PRIORS, fit_walk
     from app.camera.profile import Distortion, Intrinsics
+    from app.cli.calibrate.report import format_walk_report
     _, size, section = _camera_inputs(args, frame_size)
     K: F64 | None = None
     distortion: tuple[DistortionModel, list[float]] | None = None
