@@ -1,4 +1,4 @@
-"""Real time on two cores (issue 13): every input mode through /estimate against the bare session.
+"""Real time on two cores: every input mode through /estimate against the bare session.
 
     python -m bench.bench_realtime               # 2 rounds of 3 s per level
     python -m bench.bench_realtime --quick       # 1 round of 2 s, guided and tiles only
@@ -7,7 +7,7 @@ One server per model (the fp32 NanoDet-m and its INT8 copy) is up for the whole 
 each (model, input mode) and round, in this order and seconds apart, so a burst of load
 from the machine's other users hits the ratios' two halves alike:
 
-- the bare fp32 416x416 ``session.run`` (the issue's yardstick), median ms;
+- the bare fp32 416x416 ``session.run`` (the yardstick), median ms;
 - the bare session-bound floor of the mode: the very tensors ``Detector.prepare`` builds
   for the benchmark frame in that mode, run back to back on a plain session of the model
   (ms per frame; its inverse is the session-bound rate);

@@ -14,7 +14,7 @@ same run and with the same thread settings:
   ``timings_ms.inference``, the server's RSS idle and at its peak under load.
 
 Service overhead = (end-to-end p50 - bare session.run) / end-to-end p50 at one client;
-throughput share = service frames/s at 4 clients / bare session frames/s. Targets (issue 6):
+throughput share = service frames/s at 4 clients / bare session frames/s. Targets:
 overhead <= 10 %, share >= 90 %. The machine is shared: compare within one run only.
 """
 

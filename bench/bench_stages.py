@@ -8,7 +8,7 @@ request at a time); printed per model: the client's p50 latency, the server's ow
 ``timings_ms.total`` and each stage's median (decode, preprocess, inference, postprocess,
 geometry), what is left of the total after the stages (the hops between threads), what is
 left of the client's latency after the total (HTTP both ways, JSON), and the share of the
-client's latency that is not ``inference``: the overhead issue 13 asks to keep at 10 %.
+client's latency that is not ``inference``: the overhead, whose target is at most 10 %.
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         f"medians of {requests} requests, ms",
         ["model", "client p50", "total", *STAGES, "hops", "http", "ovh %"], rows,
     )
-    print("  ovh % = (client p50 - inference) / inference; issue 13's target is <= 10 %")
+    print("  ovh % = (client p50 - inference) / inference; the target is <= 10 %")
     path = write_json("bench_stages", {"requests": requests, "results": results})
     print(f"\nwrote {path}")
     return 0

@@ -7,7 +7,7 @@ A producer sends ``{"seq": n}`` and then frame n (the same 1280x720 JPEG) every 
 an absolute schedule; a receiver matches each result to its send time by ``seq``. The server
 runs as a subprocess (``python -m app serve``); its RSS is sampled once a second.
 
-Targets (issue 6): latency p95 <= 2x one frame's processing time (the median of the
+Targets: latency p95 <= 2x one frame's processing time (the median of the
 results' ``timings_ms.total``): latest-frame-wins means a frame waits for at most the one in
 progress, never a queue; RSS growth < 20 MB between the end of the first tenth of the run
 (allocator and caches warmed) and the end.

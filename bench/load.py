@@ -1,4 +1,4 @@
-"""Load on a real server over loopback (issue 7 §3): concurrency, then memory over many requests.
+"""Load on a real server over loopback: concurrency, then memory over many requests.
 
     python -m bench.load            # 8 clients for 60 s, then 10,000 requests (~5 min)
     python -m bench.load --quick    # 8 clients for 10 s, then 1,000 requests

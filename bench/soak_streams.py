@@ -1,4 +1,4 @@
-"""Soak: concurrent WS /stream clients, one of them a slow consumer (issue 7 §3).
+"""Soak: concurrent WS /stream clients, one of them a slow consumer.
 
     python -m bench.soak_streams            # 3 streams for 2 minutes
     python -m bench.soak_streams --quick    # 3 streams for 20 s

@@ -68,7 +68,7 @@ class Walk:
 
 
 def random_camera(rng: np.random.Generator, image_size: tuple[int, int] = IMAGE_SIZE) -> Camera:
-    """Height 2–10 m, pitch 5–40° down, roll ±5°, focal 600–2500 px (the issue's ranges)."""
+    """Height 2–10 m, pitch 5–40° down, roll ±5°, focal 600–2500 px (fixed cameras' ranges)."""
     h, pitch, roll = rng.uniform(2, 10), rng.uniform(5, 40), rng.uniform(-5, 5)
     K = centred_k(float(rng.uniform(600, 2500)), image_size)
     return Camera(image_size, K, GroundPose.from_mount(h, pitch, roll), h, pitch, roll)

@@ -47,7 +47,8 @@ def random_scene(
     roll_deg: float | None = None,
     distortion: bool = True,
 ) -> Scene:
-    """A random camera (issue §4 ranges) and up to ``n_objects`` visible upright objects."""
+    """A random camera (height, pitch, roll and focal length in the ranges fixed cameras
+    have) and up to ``n_objects`` visible upright objects."""
     while True:
         w, h = 1280, 720
         f = rng.uniform(500, 2000)

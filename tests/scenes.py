@@ -10,7 +10,7 @@ from skimage import data as skdata
 
 from app.camera.profile import CameraProfile
 
-#: The person box NanoDet finds in the astronaut photo (issue 3), used as the cut-out.
+#: The person box NanoDet finds in the astronaut photo, used as the cut-out.
 ASTRONAUT_BOX = (14, 14, 364, 507)
 
 

@@ -32,7 +32,7 @@ if TYPE_CHECKING:
     from app.evaluation.runner import FrameScore, KittiFrame
     from app.pipeline.service import MeasureService
 
-# The paper's formula is the default, as the targets are stated for it.
+# The paper's formula is the default: the accuracy targets are stated for it.
 DEFAULT_METHOD = "mohe"
 TRACKING_GROUNDS = ("flat", "mean-plane", "labels")
 

@@ -73,7 +73,7 @@ class Settings(BaseSettings):
     environment: Literal["development", "production"] = "development"
     sigma_px: float = Field(1.0, gt=0)
     stream_max_message_mb: float = Field(20.0, gt=0)
-    # Issue 16 limits: what one client may cost (README "Limits and security").
+    # Limits: what one client may cost (README "Limits and security").
     max_streams: int = Field(16, ge=1, description="open /stream connections, all clients")
     max_streams_per_client: int = Field(4, ge=1, description="open /stream per client address")
     stream_idle_timeout_s: float = Field(60.0, gt=0, description="close a silent stream")

@@ -71,7 +71,7 @@ class Metrics:
         )
         self.limit_refusals = Counter(
             "mohe_limit_refusals",
-            "Connections, requests, messages or frames refused or closed by a limit (issue 16)",
+            "Connections, requests, messages or frames refused or closed by a limit",
             ["limit"], registry=r,
         )
         self.model_info = Info("mohe_model", "Detector models loaded", ["model"], registry=r)

@@ -6,8 +6,8 @@ person has the row of the top of the head (the vertex, hair included) and of the
 sole, marked by hand on a 4-5x magnified crop (``LABELS``; about ±1 px). Each method's
 person height in pixels, foot row minus head row, is compared with the labelled one. For a
 camera measuring that person the height error in per cent is, to first order, the same
-(HE-Net scales the pixel span at the foot's depth), so this is the comparison item 3 of
-issue 12 asks for on people in stride, without needing the camera.
+(HE-Net scales the pixel span at the foot's depth), so this measures the height of people
+in stride without needing the camera.
 
 The images are OpenCV's sample data (``opencv_samples``): ``vtest.avi``, a fixed
 surveillance camera over a campus crossing with people walking in every direction (frames

@@ -1,4 +1,4 @@
-"""Faults at startup and at run time (issue 7 §3): a corrupt profile disables only its
+"""Faults at startup and at run time: a corrupt profile disables only its
 camera, MOHE_STRICT and a missing model refuse to start, a detector failure costs one
 request (503, counted) and the next one is served."""
 

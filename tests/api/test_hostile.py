@@ -1,4 +1,4 @@
-"""Hostile inputs to /estimate and /stream (issue 7 §1), against a real uvicorn on loopback.
+"""Hostile inputs to /estimate and /stream, against a real uvicorn on loopback.
 
 Every case must get the right 4xx status (or WebSocket close code) with a JSON error body,
 and afterwards the service must still answer /healthz and serve the next valid request.
@@ -321,7 +321,7 @@ WS_CLOSES: dict[str, tuple[list[str | bytes], int, str]] = {
     "classes not strings": (['{"classes": [1, 2]}'], 1007, "classes"),
     "classes a number": (['{"classes": 5}'], 1007, "classes"),
     "sigma_px a string": (['{"sigma_px": "wide"}'], 1007, ""),
-    # Strict types: a number is a JSON number, not a string or a boolean (issue 16).
+    # Strict types: a number is a JSON number, not a string or a boolean.
     "conf a numeric string": (['{"conf": "0.5"}'], 1007, "conf"),
     "conf a boolean": (['{"conf": true}'], 1007, "conf"),
     "sigma_px a boolean": (['{"sigma_px": true}'], 1007, "sigma_px"),

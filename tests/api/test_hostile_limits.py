@@ -1,4 +1,4 @@
-"""Hostile clients that try to kill, stall or fool the server (issue 16), against a real
+"""Hostile clients that try to kill, stall or fool the server, against a real
 uvicorn on loopback configured as `mohe serve` configures it.
 
 Each test takes a class of attack, not one input: any frame whose detector work exceeds the

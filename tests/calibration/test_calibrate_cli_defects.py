@@ -1,4 +1,4 @@
-"""Regressions for the calibration CLI defects found trying mohe as a new user (issue 10)."""
+"""The calibration CLI as a new user meets it: the inputs they give are taken, mistakes named."""
 
 from __future__ import annotations
 

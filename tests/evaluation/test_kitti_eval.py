@@ -96,7 +96,7 @@ def test_tracking_ids_and_whole_track_heights_on_0001() -> None:
     stable = [np.unique(scores.track_id[clean & (scores.gt_track_id == g)]).size == 1
               for g in np.unique(scores.gt_track_id[clean])]
     assert np.mean(stable) >= 0.8
-    # With a ground that fits the road, the σ-weighted track height meets the issue's
+    # With a ground that fits the road, the σ-weighted track height meets its
     # target (per-track MAE ≤ 70% of per-frame) even causally, as /stream returns it.
     per_frame = class_statistics(scores, types=("Car",))[-1]
     causal = class_statistics(scores, track=True, types=("Car",))[-1]
