@@ -75,10 +75,3 @@ def _distinct(chains: list[F64]) -> list[F64]:
             continue
         kept.append(chain)
     return kept
-
-
-def edge_straightness_px(chain: F64) -> float:
-    """RMS distance, px, of a chain's points from the best line through them."""
-    centred = chain - chain.mean(axis=0)
-    normal = np.linalg.svd(centred, full_matrices=False)[2][-1]
-    return float(np.sqrt(np.mean((centred @ normal) ** 2)))

@@ -173,28 +173,6 @@ def _components(n: int, a: I64, b: I64) -> I64:
         label = new
 
 
-def merge_tile_boxes(
-    xyxy: F32,
-    score: F32,
-    class_id: I64,
-    cut: Mask,
-    *,
-    iou: float = 0.45,
-    contain: float = 0.5,
-    max_det: int = 300,
-    prefer: Mask | None = None,
-) -> tuple[F32, F32, I64]:
-    """Merge boxes from all tiles (frame px, (N, 4)); ``cut`` (N,) marks fragments.
-
-    prefer: (N,) boxes that outrank the others of their kind (whole or fragment) whatever
-    the scores: those found at native resolution, whose edges are the more precise.
-    Returns xyxy (K, 4), score (K,), class_id (K,), best score first, K ≤ max_det.
-    """
-    boxes, out_score, out_cls, _ = merge_tile_boxes_indexed(
-        xyxy, score, class_id, cut, iou=iou, contain=contain, max_det=max_det, prefer=prefer)
-    return boxes, out_score, out_cls
-
-
 def merge_tile_boxes_indexed(
     xyxy: F32,
     score: F32,
@@ -206,9 +184,14 @@ def merge_tile_boxes_indexed(
     max_det: int = 300,
     prefer: Mask | None = None,
 ) -> tuple[F32, F32, I64, I64]:
-    """:func:`merge_tile_boxes`, plus (K,) int64 the input box each output comes from (for
-    a union of fragments, its most confident fragment), so per-box data such as the
-    detector's other class scores can follow the merge."""
+    """Merge boxes from all tiles (frame px, (N, 4)); ``cut`` (N,) marks fragments.
+
+    prefer: (N,) boxes that outrank the others of their kind (whole or fragment) whatever
+    the scores: those found at native resolution, whose edges are the more precise.
+    Returns xyxy (K, 4), score (K,), class_id (K,), best score first, K ≤ max_det, and
+    (K,) int64 the input box each output comes from (for a union of fragments, its most
+    confident fragment), so per-box data such as the detector's other class scores can
+    follow the merge."""
     # Whole boxes outrank fragments whatever their scores (scores are ≤ 1).
     rank = score + (~cut).astype(np.float32) * 4.0
     if prefer is not None:

@@ -193,12 +193,6 @@ def stale_reason(fp32_path: Path, out_path: Path, digest: str | None = None) -> 
     return None
 
 
-def is_current(fp32_path: Path, out_path: Path) -> bool:
-    """The INT8 model exists, matches its sidecar and was made from this very fp32 file under
-    today's calibration recipe (the cheap check: no calibration frame is rendered)."""
-    return stale_reason(fp32_path, out_path) is None
-
-
 def ensure_int8_model(fp32_path: Path, log: Log, *, verify_inputs: bool = False) -> Path | None:
     """Make sure ``int8_path(fp32_path)`` is the INT8 model of ``fp32_path``; returns it, or
     None (with a line saying why) when the ``onnx`` package needed to make it is missing.

@@ -12,7 +12,7 @@ import pytest
 from support import REPO
 
 from app.calibration.lens import centred_k
-from app.calibration.lines import edge_straightness_px, find_straight_edges
+from app.calibration.lines import find_straight_edges
 from app.calibration.observations import PointTable, write_points_csv
 from app.calibration.walk import fit_walk, radial_distort
 from app.camera.store import load_profile
@@ -24,6 +24,13 @@ from bench.walk_scenes import Camera, visible_walk
 SIZE = (1920, 1080)
 CENTRE = (0.5 * (SIZE[0] - 1), 0.5 * (SIZE[1] - 1))
 RADIUS = 0.5 * float(np.hypot(*SIZE))
+
+
+def edge_straightness_px(chain: np.ndarray) -> float:
+    """RMS distance, px, of a chain's points from the best line through them."""
+    centred = chain - chain.mean(axis=0)
+    normal = np.linalg.svd(centred, full_matrices=False)[2][-1]
+    return float(np.sqrt(np.mean((centred @ normal) ** 2)))
 
 
 def barrel_frame(kappa: float) -> np.ndarray:

@@ -11,7 +11,7 @@ from onnx_graphs import constant_model
 from scenes import render_person, scene_profile
 
 from app.detection.detector import Detector
-from app.detection.tiling import TileGrid, inside_any_tile, merge_tile_boxes
+from app.detection.tiling import TileGrid, inside_any_tile, merge_tile_boxes_indexed
 from app.pipeline.estimate import camera_regions
 
 
@@ -61,7 +61,7 @@ def test_whole_frame_box_inside_a_tile_is_found_and_native_boxes_win_the_merge()
     # Inside (8 px from the interior edges), across the bottom edge, inside again.
     assert inside_any_tile(boxes, grid, 8.0).tolist() == [True, False, True]
     # Two looks at one object, neither cut: the preferred (native) one wins its lower score.
-    kept, score, _ = merge_tile_boxes(
+    kept, score, _, _ = merge_tile_boxes_indexed(
         boxes[[0, 2]], np.array([0.5, 0.9], np.float32), np.zeros(2, np.int64),
         np.zeros(2, bool), prefer=np.array([True, False]),
     )

@@ -10,7 +10,7 @@ import pytest
 from app.detection.tiling import (
     TileGrid,
     held_by_a_crossing_box,
-    merge_tile_boxes,
+    merge_tile_boxes_indexed,
     tile_grid,
     tile_side_px,
     touches_interior_edge,
@@ -49,7 +49,7 @@ def test_interior_edges() -> None:
 
 def _merge(boxes: list[list[float]], cls: list[int], cut: list[bool],
            score: list[float] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    xyxy, _score, class_id = merge_tile_boxes(
+    xyxy, _score, class_id, _ = merge_tile_boxes_indexed(
         np.array(boxes, np.float32).reshape(-1, 4),
         np.array(score or [0.9] * len(boxes), np.float32),
         np.array(cls, np.int64),
@@ -106,8 +106,6 @@ def test_a_tile_box_held_by_a_box_crossing_its_tile_edge_is_a_fragment() -> None
 def test_merged_boxes_say_which_input_box_they_come_from() -> None:
     """A union of fragments comes from its most confident fragment, a whole box from
     itself: the box's other class scores follow it through the merge."""
-    from app.detection.tiling import merge_tile_boxes_indexed
-
     boxes = np.array([[200, 80, 416, 200], [312, 82, 600, 198], [700, 90, 760, 200]],
                      np.float32)
     xyxy, score, cls, source = merge_tile_boxes_indexed(

@@ -20,7 +20,6 @@ from app.models.quantize import (
     calibration_tensors,
     ensure_int8_model,
     int8_path,
-    is_current,
     stale_reason,
     tensors_sha256,
 )
@@ -77,13 +76,13 @@ def test_a_changed_fp32_model_makes_the_int8_one_stale(
     made: tuple[Path, Path], tmp_path: Path
 ) -> None:
     fp32, int8 = made
-    assert is_current(fp32, int8)
+    assert stale_reason(fp32, int8) is None
     lines: list[str] = []
     assert ensure_int8_model(fp32, lines.append) == int8
     assert lines == [f"model {int8} is up to date (made from {fp32.name})"]
     other = tmp_path / fp32.name
     other.write_bytes(fp32.read_bytes() + b"\0")
-    assert not is_current(other, int8)
+    assert stale_reason(other, int8) is not None
 
 
 def test_without_onnx_the_int8_model_is_skipped_with_a_reason(
@@ -121,11 +120,10 @@ def test_the_sidecar_pins_the_calibration_and_a_changed_one_is_stale(
     sidecar_path(folder / int8.name).write_text(json.dumps(side))
     copy_fp32, copy_int8 = folder / fp32.name, folder / int8.name
     assert stale_reason(copy_fp32, copy_int8) == "made under another calibration recipe"
-    assert not is_current(copy_fp32, copy_int8)
     side["calibration"]["recipe"] = CALIBRATION_RECIPE
     side["calibration"]["tensors_sha256"] = "0" * 64
     sidecar_path(copy_int8).write_text(json.dumps(side))
-    assert is_current(copy_fp32, copy_int8)  # the cheap check renders nothing
+    assert stale_reason(copy_fp32, copy_int8) is None  # the cheap check renders nothing
     assert stale_reason(copy_fp32, copy_int8, rendered) == (
         "its calibration tensors differ from the ones rendered now")
 
