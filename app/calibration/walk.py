@@ -47,7 +47,7 @@ import numpy.typing as npt
 from scipy.optimize import OptimizeResult, least_squares
 from scipy.sparse import lil_matrix
 
-from app.calibration.chessboard import CalibrationError
+from app.calibration.errors import CalibrationError
 from app.core.types import F64, I64, Mask
 from app.geometry.camera import DistortionModel, undistort_points
 from app.geometry.pose import GroundPose
@@ -991,84 +991,6 @@ def reference_sigma_m(fit: WalkFit, image_size: tuple[int, int], foot_px: F64,
     return float(distance[0]), total
 
 
-#: Horizontal fields of view, degrees, of the lenses fixed cameras carry (telephoto
-#: surveillance to fisheye-free wide angle). A fitted focal length outside them is more
-#: likely a fit that traded the focal length for the distance than a real lens.
-LENS_HFOV_DEG = (15.0, 120.0)
-
-
 def fitted_hfov_deg(fit: WalkFit, image_size: tuple[int, int]) -> float:
     """The horizontal field of view, degrees, of the fit's focal length."""
     return float(np.degrees(2.0 * np.arctan(0.5 * image_size[0] / fit.focal_px)))
-
-
-def verdict(fit: WalkFit, image_size: tuple[int, int], foot_px: F64 | None = None
-            ) -> tuple[str, str]:
-    """(word, sentence): how well the fit is determined, from the calibration σ of a 1.70 m
-    person at the median and the 90th-percentile distance of the inlier feet (undistorted,
-    N × 2; default the fit's own): ``well determined`` (≤ 1 % far away), ``usable``
-    (≤ 3 %) or ``weak``; ``doubtful`` when the focal length was fitted to a field of view
-    outside ``LENS_HFOV_DEG``. The sentence names the rows and depths the walk covered
-    (people measured outside them are extrapolated) and a focal length that comes from the
-    lens prior rather than the walk (a nearly level camera: heights barely depend on it).
-
-    Why ``doubtful``: on a real surveillance clip (OpenCV's vtest.avi, whose ground is a
-    grass bank below a road, not one plane) the fit chose a 6° lens with people 130-190 m
-    away at 1.8 px RMS, and the σ alone called it well determined."""
-    feet_all = fit.foot_undistorted_px if foot_px is None else foot_px
-    inl = fit.inlier & np.isfinite(fit.distance_m)
-    order = np.argsort(fit.distance_m[inl])
-    feet = feet_all[inl][order]
-    near, sig_near = reference_sigma_m(fit, image_size, feet[len(feet) // 2])
-    far, sig_far = reference_sigma_m(fit, image_size, feet[int(0.9 * (len(feet) - 1))])
-    rel = sig_far / 1.70
-    word = "well determined" if rel <= 0.01 else "usable" if rel <= 0.03 else "weak"
-    advice = ("" if word == "well determined" else
-              "; walk more of the scene, near and far and across, for a better one")
-    hfov = fitted_hfov_deg(fit, image_size)
-    if fit.focal_fitted and not fit.focal_from_prior and not (
-            LENS_HFOV_DEG[0] <= hfov <= LENS_HFOV_DEG[1]):
-        word = "doubtful"
-        advice = (f"; but the fitted focal length is a {hfov:.0f}° lens (fixed cameras carry "
-                  f"{LENS_HFOV_DEG[0]:.0f}-{LENS_HFOV_DEG[1]:.0f}°): give the lens with "
-                  "--hfov-deg, --focal-mm or --intrinsics, or check that the ground is one "
-                  "plane")
-    c = fit.coverage
-    covered = (f"; covered feet in rows {c['foot_v_px'][0]:.0f}-{c['foot_v_px'][1]:.0f}, "
-               f"columns {c['foot_u_px'][0]:.0f}-{c['foot_u_px'][1]:.0f}, at "
-               f"{c['depth_m'][0]:.1f}-{c['depth_m'][1]:.1f} m (people elsewhere are "
-               "extrapolated)") if c else ""
-    lens = ("; the focal length is the lens prior's (a nearly level camera: heights barely "
-            "depend on it, distances do)") if fit.focal_fitted and fit.focal_from_prior else ""
-    return word, (f"{word}: a 1.70 m person reads ± {100 * sig_near:.1f} cm from the "
-                  f"calibration at {near:.1f} m and ± {100 * sig_far:.1f} cm at {far:.1f} m"
-                  f"{advice}{lens}{covered}")
-
-
-def format_walk_report(fit: WalkFit, image_size: tuple[int, int],
-                       foot_px: F64 | None = None) -> str:
-    """Parameters ± 1σ, RMS residual, noise, inliers and a one-line verdict, for the CLI.
-
-    foot_px: (N, 2) undistorted feet for the verdict's distances (default the fit's own).
-    """
-    s = fit.sigma
-    lines = [
-        f"camera height {fit.height_m:.3f} ± {s['height_m']:.3f} m",
-        f"pitch         {fit.pitch_deg:.2f} ± {s['pitch_deg']:.2f}° (down)",
-        f"roll          {fit.roll_deg:.2f} ± {s['roll_deg']:.2f}°",
-        (f"focal length  {fit.focal_px:.1f} ± {s['focal_px']:.1f} px (fitted"
-         f"{', mostly from the lens prior' if fit.focal_from_prior else ''})"
-         if fit.focal_fitted else f"focal length  {fit.focal_px:.1f} px (given)"),
-    ]
-    if fit.k1 is not None:
-        lines.append(f"lens k1       {fit.k1:+.3f} ± {fit.k1_sigma or 0.0:.3f} (fitted)")
-    lines += [
-        f"RMS residual  {fit.rms_px:.2f} px on the head over inliers (marking noise ≈ "
-        f"{fit.sigma_px:.2f} px per coordinate, posture ≈ {100 * fit.posture_sigma_m:.1f} cm)",
-        f"inliers       {int(fit.inlier.sum())}/{len(fit.inlier)}",
-    ]
-    if fit.model_sigma_rel > 0:
-        lines.append(f"model floor   ± {100 * fit.model_sigma_rel:.1f} % of a height (two "
-                     "halves of the walk disagree by more than their noise)")
-    lines.append(f"verdict       {verdict(fit, image_size, foot_px)[1]}")
-    return "\n".join(lines)

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from app.core.names import INPUT_MODES, PEOPLE
+from app.core.choices import INPUT_MODES, PEOPLE
 from app.tracking.defaults import DEFAULT_HISTORY, DEFAULT_PITCH_SIGMA_DEG, TRACK_ESTIMATORS
 
 if TYPE_CHECKING:
@@ -32,7 +32,7 @@ if TYPE_CHECKING:
     from app.evaluation.runner import FrameScore, KittiFrame
     from app.pipeline.service import MeasureService
 
-# The paper's formula is the default, as the targets are stated for it.
+# The paper's formula is the default: the accuracy targets are stated for it.
 DEFAULT_METHOD = "mohe"
 TRACKING_GROUNDS = ("flat", "mean-plane", "labels")
 
