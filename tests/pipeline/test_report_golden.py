@@ -20,7 +20,7 @@ from app.detection.types import Detections
 from app.pipeline.estimate import FrameResult, measure
 from app.pipeline.keypoints import apply_keypoints, people_to_pose
 from app.pipeline.options import EstimateOptions
-from app.pipeline.report import result_to_dict
+from app.pipeline.result_json import result_to_dict
 from app.pipeline.track import FrameTracker
 
 FIXTURE = Path(__file__).parent / "fixtures" / "report_frames.json"
