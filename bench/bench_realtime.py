@@ -48,6 +48,7 @@ from app.detection.detector import Detector
 from app.models.quantize import int8_path
 from app.pipeline.estimate import prepare_frame
 from app.pipeline.options import EstimateOptions
+from app.pipeline.plan import plan_image
 from bench._common import MODEL, print_table, serve, write_json
 from bench._frames import bench_profile, encode_jpeg, render_frame
 from bench.bench_service import Level, load
@@ -91,7 +92,8 @@ def mode_tensors(
 ) -> list[npt.NDArray[np.float32]]:
     """Copies of the inputs the service builds for ``frame`` of the bench camera in ``mode``."""
     detector = Detector.from_path(model)
-    job = prepare_frame(frame, bench_profile(), detector, EstimateOptions(input_mode=mode))
+    options = EstimateOptions(input_mode=mode)
+    job = prepare_frame(frame, plan_image(frame, bench_profile(), detector, options), detector)
     return [item.tensor.copy() for item in job.prepared.inputs]
 
 

@@ -119,8 +119,10 @@ class StandInDetector:
         return self.finish(job, self.infer(job))
 
     def prepare(self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
-                conf: float | None = None, regions: npt.ArrayLike | None = None) -> PreparedFrame:
-        return self.inner.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions)
+                conf: float | None = None, regions: npt.ArrayLike | None = None,
+                plan: InputPlan | None = None) -> PreparedFrame:
+        return self.inner.prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions,
+                                  plan=plan)
 
     def infer(self, job: PreparedFrame, *, shared: bool = False) -> InferenceOutputs:
         """The session run, where the knobs act (as a slow or failing session would)."""

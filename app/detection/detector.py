@@ -110,6 +110,9 @@ class InputPlan:
     height_px: int
     width_px: int
     shapes: tuple[tuple[int, int], ...] = ()
+    #: Where ``prepare`` cuts a frame of the planned size (tiles and guided modes), so a
+    #: frame prepared with its plan is laid out once; None: laid out by ``prepare``.
+    layout: InputLayout | None = field(default=None, compare=False, repr=False)
 
     @property
     def pixels(self) -> int:
@@ -125,6 +128,23 @@ class InputPlan:
             sizes = ", ".join(f"{w}×{h}" for h, w in self.shapes)
             return f"{len(self.shapes)} inputs: {sizes}"
         return f"{self.batch} input(s) of {self.width_px}×{self.height_px}"
+
+
+@dataclass(frozen=True, eq=False)
+class InputLayout:
+    """The cut of one frame size: for ``tiles`` its grid and whether the whole-frame pass
+    joins it; for ``guided`` the (R, 4) frame px rectangles the regions run as, at
+    ``scale`` (model px per frame px; ``side_px`` frame px per model-size tile), and the
+    (Z, 4) zoom regions."""
+
+    width: int
+    height: int
+    grid: TileGrid | None = None
+    whole_pass: bool = False
+    scale: float = 1.0
+    side_px: int = 0
+    rects: I64 | None = None
+    zoom: I64 | None = None
 
 
 @dataclass(frozen=True)
@@ -373,9 +393,13 @@ class Detector:
         conf: float | None = None,
         regions: npt.ArrayLike | None = None,
         zoom_regions: npt.ArrayLike | None = None,
+        plan: InputPlan | None = None,
     ) -> PreparedFrame:
         """Resize, pad and normalise the frame into the model inputs of its mode.
 
+        plan: the frame's ``plan`` (its mode and layout; ``input_mode``, ``regions`` and
+        ``zoom_regions`` are then not looked at), so the frame is laid out once. A plan of
+        ``fixed`` mode serves a frame of any size (a reduced decode).
         The inputs live in buffers taken from the detector's pool; ``infer`` gives them back,
         so the next frame of the same shapes reuses them instead of allocating.
         """
@@ -383,10 +407,19 @@ class Detector:
             raise ValueError(
                 f"image_bgr must be (H, W, 3) uint8, got {image_bgr.shape} {image_bgr.dtype}"
             )
-        mode = _check_mode(input_mode or self.input_mode, self.info)
+        height, width = image_bgr.shape[:2]
+        mode = plan.mode if plan is not None else _check_mode(input_mode or self.input_mode,
+                                                              self.info)
         threshold = self.conf if conf is None else conf
         t0 = time.perf_counter()
-        height, width = image_bgr.shape[:2]
+        layout = None
+        if mode in ("tiles", "guided"):
+            layout = plan.layout if plan is not None else None
+            if layout is None:
+                layout = self._layout(mode, width, height, regions, zoom_regions)
+            elif (layout.width, layout.height) != (width, height):
+                raise ValueError(f"the plan is for a {layout.width}x{layout.height} frame, "
+                                 f"not this {width}x{height} one")
         grid: TileGrid | None = None
         job = PreparedFrame(mode, width, height, threshold)
         if mode == "fixed":
@@ -396,10 +429,11 @@ class Detector:
         elif mode == "native":
             self._own_size_input(image_bgr, job)
         elif mode == "tiles":
-            grid = self._tile_inputs(image_bgr, job)
+            assert layout is not None
+            grid = self._tile_inputs(image_bgr, job, layout)
         else:
-            grid = self._guided_inputs(image_bgr, _regions_array(regions, width, height), job,
-                                       self._zoom_rects(zoom_regions, width, height))
+            assert layout is not None
+            grid = self._guided_inputs(image_bgr, layout, job)
         job.grid = grid
         job.preprocess_ms = (time.perf_counter() - t0) * 1e3
         return job
@@ -444,9 +478,21 @@ class Detector:
         rects = _regions_array(zoom_regions, width, height)
         return rects if self.info.dynamic_hw else rects[:0]
 
+    def _layout(
+        self, mode: str, width: int, height: int, regions: npt.ArrayLike | None,
+        zoom_regions: npt.ArrayLike | None,
+    ) -> InputLayout:
+        """How a width x height frame is cut in ``tiles`` or ``guided`` mode."""
+        if mode == "tiles":
+            grid, whole_pass = self._tile_plan(width, height)
+            return InputLayout(width, height, grid=grid, whole_pass=whole_pass)
+        scale, side_px, rects = self._band_layout(width, height,
+                                                  _regions_array(regions, width, height))
+        return InputLayout(width, height, scale=scale, side_px=side_px, rects=rects,
+                           zoom=self._zoom_rects(zoom_regions, width, height))
+
     def _guided_inputs(
-        self, image: U8, regions: I64, job: PreparedFrame,
-        zoom: I64 | None = None,
+        self, image: U8, layout: InputLayout, job: PreparedFrame
     ) -> TileGrid | None:
         """The regions (first, for the merge) and the whole frame shrunk to the model size.
 
@@ -456,10 +502,12 @@ class Detector:
         (416 x 256 for 16:9, not a letterboxed 416 x 416). A fixed-size model runs
         model-size tiles over the regions and the whole frame, one batch. The regions run
         at native resolution unless that would cost more than tiles mode (``_band_layout``).
-        ``zoom`` (Z, 4) regions (dynamic-size models) run after them at GUIDED_ZOOM.
+        The layout's zoom regions (dynamic-size models) run after them at GUIDED_ZOOM.
         """
         height, width = image.shape[:2]
-        scale, side_px, rects = self._band_layout(width, height, regions)
+        scale, side_px = layout.scale, layout.side_px
+        rects = layout.rects if layout.rects is not None else np.zeros((0, 4), np.int64)
+        zoom = layout.zoom
         if self.info.dynamic_hw:
             for x0, y0, x1, y1 in rects.tolist():
                 self._own_size_input(image[y0:y1, x0:x1], job, scale=scale, origin_px=(x0, y0))
@@ -591,19 +639,21 @@ class Detector:
             return InputPlan(mode, 1, *self._own_size_hw(height, width, 1.0))
         if mode == "guided" and regions is None and zoom_regions is None:
             return InputPlan(mode, self.tile_batch(width, height), *self._fixed_hw)
-        if mode == "guided":
-            scale, _, rects = self._band_layout(width, height,
-                                                _regions_array(regions, width, height))
-            if not self.info.dynamic_hw:
-                return InputPlan(mode, len(rects) + 1, *self._fixed_hw)
-            shapes = [self._own_size_hw(y1 - y0, x1 - x0, scale)
-                      for x0, y0, x1, y1 in rects.tolist()]
-            shapes += [self._own_size_hw(y1 - y0, x1 - x0, GUIDED_ZOOM) for x0, y0, x1, y1
-                       in self._zoom_rects(zoom_regions, width, height).tolist()]
-            whole = self._own_size_hw(height, width, self._whole_scale(width, height))
-            shapes.append(whole)
-            return InputPlan(mode, len(shapes), *whole, shapes=tuple(shapes))
-        return InputPlan(mode, self.tile_batch(width, height), *self._fixed_hw)
+        layout = self._layout(mode, width, height, regions, zoom_regions)
+        if mode == "tiles":
+            assert layout.grid is not None
+            return InputPlan(mode, len(layout.grid) + layout.whole_pass, *self._fixed_hw,
+                             layout=layout)
+        assert layout.rects is not None and layout.zoom is not None
+        if not self.info.dynamic_hw:
+            return InputPlan(mode, len(layout.rects) + 1, *self._fixed_hw, layout=layout)
+        shapes = [self._own_size_hw(y1 - y0, x1 - x0, layout.scale)
+                  for x0, y0, x1, y1 in layout.rects.tolist()]
+        shapes += [self._own_size_hw(y1 - y0, x1 - x0, GUIDED_ZOOM)
+                   for x0, y0, x1, y1 in layout.zoom.tolist()]
+        whole = self._own_size_hw(height, width, self._whole_scale(width, height))
+        shapes.append(whole)
+        return InputPlan(mode, len(shapes), *whole, shapes=tuple(shapes), layout=layout)
 
     def tile_batch(self, width: int, height: int) -> int:
         """How many model inputs ``tiles`` mode runs for a width x height frame."""
@@ -615,11 +665,11 @@ class Detector:
         grid = tile_grid(width, height, tile_side_px(width, height, min(self._fixed_hw)))
         return grid, bool(grid.interior[:, 1].any())
 
-    def _tile_inputs(self, image: U8, job: PreparedFrame) -> TileGrid:
+    def _tile_inputs(self, image: U8, job: PreparedFrame, layout: InputLayout) -> TileGrid:
         """Tiles (plus the whole-frame pass when there is more than one row) into one batch."""
-        height, width = image.shape[:2]
         model_px = min(self._fixed_hw)
-        grid, whole_pass = self._tile_plan(width, height)
+        grid, whole_pass = layout.grid, layout.whole_pass
+        assert grid is not None
         canvas, tensor = job.take(self._pool, len(grid) + whole_pass, *self._fixed_hw)
         placements = []
         for k, (x0, y0, x1, y1) in enumerate(grid.xyxy_px.tolist()):

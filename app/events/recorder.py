@@ -34,11 +34,6 @@ if TYPE_CHECKING:
     from app.camera.profile import CameraProfile
     from app.pipeline.service import CameraEntry, Measured, TrackerLike
 
-#: The stream whose frame this thread is finishing: the service updates a stream's tracker
-#: and then tells its listeners, on one thread, so the listener can name the stream.
-_current = threading.local()
-
-
 @dataclass
 class CameraHistory:
     """One camera's recent tracks, open track logs and measured-frame count."""
@@ -63,7 +58,6 @@ class RecordedTracker:
     def update(self, result: FrameResult) -> FrameResult:
         tracked = self.inner.update(result)
         self._recorder.track(self.camera, self.stream, tracked, max_missed=self.max_missed)
-        _current.tagged = (id(tracked), self.stream)
         return tracked
 
 
@@ -109,11 +103,10 @@ class EventRecorder:
         return RecordedTracker(tracker, self, camera, stream)
 
     def listener(self, entry: CameraEntry, measured: Measured) -> None:
-        """The `MeasureService` listener: a frame summary per measured frame."""
+        """The `MeasureService` listener: a frame summary per measured frame, named by the
+        stream the service says it belongs to (``estimate`` for a lone frame)."""
         result = measured.result
-        tagged = getattr(_current, "tagged", None)
-        stream = tagged[1] if tagged is not None and tagged[0] == id(result) else "estimate"
-        _current.tagged = None
+        stream = measured.stream or "estimate"
         now = time.time()
         with self._lock:
             history = self._camera(entry.id)

@@ -1,7 +1,7 @@
 """Admission: what a frame will cost, refused from its header before any pixel is decoded.
 
 Every check here reads only the encoded header (format, stored size, EXIF orientation) and
-the camera's profile and detector plan, so it costs microseconds whatever the frame claims.
+the frame's plan (`app.pipeline.plan`), so it costs microseconds whatever the frame claims.
 Order: smallest side, decoded pixels, orientation, aspect ratio, detector work.
 
 Orientation: a camera profile describes the sensor's pixel grid (K, distortion, ground and
@@ -14,19 +14,13 @@ paper's walker 1.37 m instead of 1.84 m.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import orjson
 
-from app.core.errors import ImageError, InvalidOption, PayloadTooLarge
-from app.pipeline.decode import ORIENTATIONS, ImageHeader, check_frame_size, read_header
-from app.pipeline.estimate import camera_regions, camera_zoom_regions, input_mode_of
-
-if TYPE_CHECKING:
-    from app.camera.profile import CameraProfile
-    from app.detection.detector import InputPlan
-    from app.pipeline.estimate import DetectorLike
-    from app.pipeline.options import EstimateOptions
+from app.core.errors import ImageError, PayloadTooLarge
+from app.pipeline.decode import ORIENTATIONS, ImageHeader, check_frame_size
+from app.pipeline.plan import DetectorLike, FrameOptions, FramePlan, plan_frame
 
 
 @dataclass(frozen=True)
@@ -40,12 +34,13 @@ class FrameLimits:
 
 def admit(
     header: ImageHeader,
-    profile: CameraProfile,
+    options: FrameOptions,
     detector: DetectorLike,
-    options: EstimateOptions,
     limits: FrameLimits,
-) -> InputPlan:
-    """The detector input this frame will get, or the error that refuses it.
+    *,
+    reducible: bool = False,
+) -> FramePlan:
+    """The frame's plan (`plan_frame`), or the error that refuses it.
 
     Raises ImageError 400 (zero size), 422 (image_too_small, exif_orientation),
     PayloadTooLarge 413 (too_many_pixels, over_work_budget), InvalidOption 422 (aspect
@@ -62,42 +57,20 @@ def admit(
             "run the service with MOHE_EXIF_ORIENTATION=sensor to measure them as stored",
             code="exif_orientation", status=422,
         )
-    if (width, height) != tuple(profile.image_size):
-        try:
-            profile.geometry().scaled_to(width, height)
-        except ValueError as exc:
-            raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
-    try:
-        # The mode the pipeline runs (request, else profile, else the service default) and,
-        # for guided, the camera's band: the budget is checked against what will run.
-        mode = input_mode_of(profile, options)
-        regions = camera_regions(profile, detector, width, height) if mode == "guided" else None
-        zoom = (camera_zoom_regions(profile, detector, options, width, height)
-                if mode == "guided" else None)
-        plan = (detector.plan(width, height, mode, regions) if zoom is None
-                else detector.plan(width, height, mode, regions, zoom))
-    except ValueError as exc:
-        raise InvalidOption(str(exc)) from exc
-    if plan.pixels > limits.max_work_px:
+    # The mode that will run and, for guided, the camera's band: the budget is checked
+    # against what will run.
+    plan = plan_frame(options, detector, width, height,
+                      reducible=reducible and fmt == "jpeg")
+    work = plan.input
+    if work.pixels > limits.max_work_px:
         raise PayloadTooLarge(
-            f"a {width}×{height} frame in {plan.mode} mode is {plan.describe()} = "
-            f"{plan.pixels / 1e6:.1f} M detector input pixels; the limit is "
+            f"a {width}×{height} frame in {work.mode} mode is {work.describe()} = "
+            f"{work.pixels / 1e6:.1f} M detector input pixels; the limit is "
             f"{limits.max_work_px / 1e6:.1f} M (MOHE_MAX_WORK_MPX): send a smaller frame or "
             "use input_mode=tiles or fixed",
             code="over_work_budget",
         )
     return plan
-
-
-def admit_bytes(
-    data: bytes,
-    profile: CameraProfile,
-    detector: DetectorLike,
-    options: EstimateOptions,
-    limits: FrameLimits,
-) -> InputPlan:
-    """`admit` on the header of encoded bytes (400 when they are not an image)."""
-    return admit(read_header(data), profile, detector, options, limits)
 
 
 def cap_objects(body: dict[str, Any], max_objects: int) -> int:

@@ -3,65 +3,32 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
 from app.core.errors import InferenceFailed, InvalidOption, MoheError
-from app.detection.letterbox import fit_size
 from app.detection.types import Detections
+from app.pipeline.plan import DetectorLike as DetectorLike  # what the stages need of a detector
+from app.pipeline.plan import (
+    FrameOptions,
+    FramePlan,
+    fit_geometry,
+    frame_options,
+    plan_image,
+)
 
 if TYPE_CHECKING:
     from app.camera.profile import CameraProfile
-    from app.detection.detector import (
-        DetectorOutput,
-        InferenceOutputs,
-        InputPlan,
-        ModelInfo,
-        PreparedFrame,
-    )
+    from app.detection.detector import InferenceOutputs, PreparedFrame
     from app.geometry.camera import CameraGeometry
     from app.geometry.henet import HeightEstimates
     from app.pipeline.options import EstimateOptions
     from app.pipeline.plausibility import PlausibilityRules
-
-#: The input mode when neither the request nor the camera's profile names one.
-DEFAULT_INPUT_MODE = "guided"
-
-class DetectorLike(Protocol):
-    """What the pipeline needs of a detector (app.detection.detector.Detector is one)."""
-
-    @property
-    def class_names(self) -> tuple[str, ...]: ...
-
-    @property
-    def info(self) -> ModelInfo: ...
-
-    def detect(
-        self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
-        conf: float | None = None, regions: npt.ArrayLike | None = None,
-        zoom_regions: npt.ArrayLike | None = None,
-    ) -> DetectorOutput: ...
-
-    def prepare(
-        self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
-        conf: float | None = None, regions: npt.ArrayLike | None = None,
-        zoom_regions: npt.ArrayLike | None = None,
-    ) -> PreparedFrame: ...
-
-    def infer(self, job: PreparedFrame, *, shared: bool = False) -> InferenceOutputs: ...
-
-    def finish(self, job: PreparedFrame, outputs: InferenceOutputs) -> DetectorOutput: ...
-
-    def plan(
-        self, width: int, height: int, input_mode: str | None = None,
-        regions: npt.ArrayLike | None = None, zoom_regions: npt.ArrayLike | None = None,
-    ) -> InputPlan: ...
-
 
 @dataclass(frozen=True)
 class FrameResult:
@@ -128,50 +95,6 @@ class FrameResult:
         return out
 
 
-def resolve_classes(
-    wanted: Sequence[str] | None, class_names: Sequence[str]
-) -> npt.NDArray[np.int64] | None:
-    """Class ids for the wanted names (None = every class); InvalidOption names unknown ones."""
-    if wanted is None:
-        return None
-    index = {name: i for i, name in enumerate(class_names)}
-    unknown = [name for name in wanted if name not in index]
-    if unknown:
-        raise InvalidOption(
-            f"unknown class {', '.join(map(repr, unknown))}; the model knows "
-            f"{len(class_names)} classes, e.g. {', '.join(class_names[:5])}"
-        )
-    return np.array([index[name] for name in wanted], dtype=np.int64)
-
-
-def check_options(
-    options: EstimateOptions, profile: CameraProfile, class_names: Sequence[str]
-) -> npt.NDArray[np.int64] | None:
-    """Refuse options this camera cannot serve (InvalidOption, 422), before any work.
-
-    Returns the class ids to keep (None = every class), from the options or the profile.
-    """
-    if options.method == "vertical" and profile.geometry().pose is None:
-        raise InvalidOption(
-            f"method 'vertical': allowed auto, mohe; camera {profile.id!r} has a "
-            f"{profile.ground.kind} ground (no rigid pose, which vertical needs)"
-        )
-    wanted = options.classes if options.classes is not None else profile.classes
-    return resolve_classes(wanted, class_names)
-
-
-def frame_geometry(profile: CameraProfile, width: int, height: int) -> CameraGeometry:
-    """The camera's geometry for a ``width`` × ``height`` frame (scaled from the profile's
-    image size); InvalidOption when the aspect ratio differs."""
-    geometry = profile.geometry()
-    if (width, height) != tuple(profile.image_size):
-        try:
-            geometry = geometry.scaled_to(width, height)
-        except ValueError as exc:
-            raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
-    return geometry
-
-
 def measure(
     detections: Detections,
     profile: CameraProfile,
@@ -188,13 +111,26 @@ def measure(
     Heights outside their class's plausible range come back NaN with their reason
     (:mod:`app.pipeline.plausibility`) unless ``options.include_implausible``.
     """
+    settled = frame_options(profile, options, detections.class_names)
+    return measure_detections(detections, settled, fit_geometry(profile, width, height),
+                              timings_ms=timings_ms)
+
+
+def measure_detections(
+    detections: Detections,
+    options: FrameOptions,
+    geometry: CameraGeometry,
+    *,
+    timings_ms: dict[str, float] | None = None,
+) -> FrameResult:
+    """`measure` with the options settled and the camera's geometry at the frame's size
+    (``geometry.image_size``): what a planned frame's last stage runs."""
     from app.geometry.henet import estimate_heights
-    from app.pipeline.plausibility import rules_for, screen
+    from app.pipeline.plausibility import screen
 
     timings = dict(timings_ms or {})
     start = time.perf_counter()
-    class_ids = check_options(options, profile, detections.class_names)
-    conf = profile.confidence if options.conf is None else options.conf
+    class_ids, conf = options.class_ids, options.conf
     keep = detections.confidence >= conf
     top = detections.top_class_id
     if class_ids is not None:
@@ -202,10 +138,9 @@ def measure(
         keep &= (np.isin(detections.class_id, class_ids) if top is None
                  else np.isin(top, class_ids).any(axis=1))
     kept = detections[keep]
-    geometry = frame_geometry(profile, width, height)
-    sigma = options.sigma_px if options.sigma_px is not None else profile.sigma_px
-    heights = estimate_heights(kept.xyxy, geometry, method=options.method, sigma_px=sigma)
-    rules = rules_for(profile, options.classes)
+    heights = estimate_heights(kept.xyxy, geometry, method=options.method,
+                               sigma_px=options.sigma_px)
+    rules = options.rules
     kept, heights, detector_ids, label_conf = _size_labels(kept, heights, rules, class_ids,
                                                            conf)
     raw = None
@@ -213,10 +148,11 @@ def measure(
         raw = heights.height_m
         heights = screen(kept, heights, rules)
     timings["geometry"] = (time.perf_counter() - start) * 1000.0
+    width, height = geometry.image_size
     return FrameResult(
-        camera=profile.id,
-        width=width,
-        height=height,
+        camera=options.profile.id,
+        width=int(width),
+        height=int(height),
         detections=kept,
         heights=heights,
         method=heights.method,
@@ -280,62 +216,28 @@ class FrameJob:
 
     image_bgr: npt.NDArray[np.uint8]
     prepared: PreparedFrame
-    profile: CameraProfile
-    options: EstimateOptions
+    plan: FramePlan
     decode_ms: float = 0.0
 
 
 def prepare_frame(
     image_bgr: npt.NDArray[np.uint8],
-    profile: CameraProfile,
+    plan: FramePlan,
     detector: DetectorLike,
-    options: EstimateOptions,
     *,
     decode_ms: float = 0.0,
     reduced: tuple[float, int, int] | None = None,
 ) -> FrameJob:
-    """Stage 1: the frame (H, W, 3) uint8 BGR as model inputs for its input mode.
+    """Stage 1: the frame (H, W, 3) uint8 BGR as the model inputs its ``plan`` lays out.
 
     reduced: (scale, width, height) when ``image_bgr`` is a width x height frame decoded at
-    ``scale`` (``reduced_decode_size``); the detections then come out in the full frame's px.
+    ``scale`` (``plan.reduce_to``); the detections then come out in the full frame's px.
     """
-    conf = profile.confidence if options.conf is None else options.conf
-    input_mode, regions = _input_plan(image_bgr, profile, detector, options)
-    zoom = None
-    if input_mode == "guided":
-        height, width = image_bgr.shape[:2]
-        zoom = camera_zoom_regions(profile, detector, options, width, height)
     with _detector_errors():
-        if zoom is None:  # as every detector takes it
-            prepared = detector.prepare(image_bgr, input_mode=input_mode, conf=conf,
-                                        regions=regions)
-        else:
-            prepared = detector.prepare(image_bgr, input_mode=input_mode, conf=conf,
-                                        regions=regions, zoom_regions=zoom)
+        prepared = detector.prepare(image_bgr, conf=plan.options.conf, plan=plan.input)
         if reduced is not None:
             prepared.from_reduced(*reduced)
-    return FrameJob(image_bgr, prepared, profile, options, decode_ms)
-
-
-def input_mode_of(profile: CameraProfile, options: EstimateOptions) -> str:
-    """The input mode a frame of this camera runs: the request's, else the profile's, else
-    the default."""
-    settings = profile.detector
-    return options.input_mode or (settings.input_mode if settings else None) or DEFAULT_INPUT_MODE
-
-
-def reduced_decode_size(
-    profile: CameraProfile, detector: DetectorLike, options: EstimateOptions,
-    width: int, height: int,
-) -> tuple[int, int] | None:
-    """The (width, height) px a width x height frame need be decoded at when its input mode
-    never looks at full resolution (``fixed``: the whole frame letterboxed into the model
-    size), else None. The caller decodes a JPEG at the smallest DCT scale covering it."""
-    if input_mode_of(profile, options) != "fixed":
-        return None
-    plan = detector.plan(width, height, "fixed")
-    size = fit_size(width, height, plan.width_px, plan.height_px)
-    return None if size[0] >= width or size[1] >= height else size
+    return FrameJob(image_bgr, prepared, plan, decode_ms)
 
 
 def infer_frame(job: FrameJob, detector: DetectorLike, *, shared: bool = False) -> InferenceOutputs:
@@ -349,11 +251,19 @@ def finish_frame(job: FrameJob, detector: DetectorLike, outputs: InferenceOutput
     """Stage 3: the detections, filtered and measured."""
     with _detector_errors():
         output = detector.finish(job.prepared, outputs)
-    result = measure(
-        output.detections, job.profile, job.options, width=job.prepared.width,
-        height=job.prepared.height, timings_ms={"decode": job.decode_ms, **output.timings_ms},
+    result = measure_detections(
+        output.detections, job.plan.options, job.plan.geometry,
+        timings_ms={"decode": job.decode_ms, **output.timings_ms},
     )
     return replace(result, image_bgr=job.image_bgr, tiles_px=output.tiles_px)
+
+
+def run_frame(
+    image_bgr: npt.NDArray[np.uint8], plan: FramePlan, detector: DetectorLike,
+) -> FrameResult:
+    """The three stages of a planned frame in a row on this thread."""
+    job = prepare_frame(image_bgr, plan, detector)
+    return finish_frame(job, detector, infer_frame(job, detector))
 
 
 def estimate_frame(
@@ -361,15 +271,10 @@ def estimate_frame(
     profile: CameraProfile,
     detector: DetectorLike,
     options: EstimateOptions,
-    *,
-    decode_ms: float = 0.0,
-    reduced: tuple[float, int, int] | None = None,
 ) -> FrameResult:
-    """Detect objects in a BGR frame (H, W, 3) uint8 and measure their heights: the three
-    stages in a row on this thread. ``reduced``: as for ``prepare_frame``."""
-    job = prepare_frame(image_bgr, profile, detector, options, decode_ms=decode_ms,
-                        reduced=reduced)
-    return finish_frame(job, detector, infer_frame(job, detector))
+    """Detect objects in a BGR frame (H, W, 3) uint8 and measure their heights: the frame
+    planned (`plan_image`) and its three stages in a row on this thread."""
+    return run_frame(image_bgr, plan_image(image_bgr, profile, detector, options), detector)
 
 
 @contextmanager
@@ -386,66 +291,3 @@ def _detector_errors() -> Iterator[None]:
     except Exception as exc:
         detail = f"detector failed on this frame: {type(exc).__name__}: {exc}"
         raise InferenceFailed(detail) from exc
-
-
-def _input_plan(
-    image_bgr: npt.NDArray[np.uint8],
-    profile: CameraProfile,
-    detector: DetectorLike,
-    options: EstimateOptions,
-) -> tuple[str, npt.NDArray[np.int64] | None]:
-    """The input mode of this frame (request, else profile, else the default) and, for
-    ``guided``, the regions the camera's geometry calls for."""
-    mode = input_mode_of(profile, options)
-    if mode != "guided":
-        return mode, None
-    height, width = image_bgr.shape[:2]
-    return mode, camera_regions(profile, detector, width, height)
-
-
-def camera_regions(
-    profile: CameraProfile, detector: DetectorLike, width: int, height: int
-) -> npt.NDArray[np.int64]:
-    """(R, 4) int64 frame px: the regions ``guided`` runs at native resolution for a
-    width x height frame of this camera (its band; cached per camera and size). Raises
-    InvalidOption for a frame whose aspect ratio is not the camera's."""
-    from app.pipeline.guided import MIN_OBJECT_HEIGHT_M, guided_regions, tallest_object_m
-
-    settings = profile.detector
-    min_height = (settings.min_object_height_m if settings else None) or MIN_OBJECT_HEIGHT_M
-    try:
-        return guided_regions(profile.geometry(), width, height, detector.info.input_size,
-                              min_height, dynamic=detector.info.dynamic_hw,
-                              max_height_m=tallest_object_m(profile))
-    except ValueError as exc:  # a frame whose aspect ratio is not the camera's
-        raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
-
-
-def camera_zoom_regions(
-    profile: CameraProfile, detector: DetectorLike, options: EstimateOptions,
-    width: int, height: int,
-) -> npt.NDArray[np.int64] | None:
-    """(Z, 4) int64 frame px ``guided`` runs upscaled (``GUIDED_ZOOM``) for a request: where
-    the smallest class it names (the request's classes, else the profile's) is under the
-    detector's reliable size at native resolution, nearest rows first within
-    ``ZOOM_BUDGET_PX``. None when no named class is smaller than the height the band is
-    planned for (a camera of people and vehicles pays nothing extra) or the model has a
-    fixed input size."""
-    from app.detection.detector import GUIDED_ZOOM
-    from app.pipeline.guided import MIN_OBJECT_HEIGHT_M, typical_height_m, zoom_regions
-    from app.pipeline.plausibility import rules_for
-
-    named = options.classes if options.classes is not None else profile.classes
-    if not named or not detector.info.dynamic_hw:
-        return None
-    rules = rules_for(profile, named)
-    typical = [typical_height_m(*bounds) for name in named
-               if (bounds := rules.ranges_m.get(name)) is not None]
-    settings = profile.detector
-    planned = (settings.min_object_height_m if settings else None) or MIN_OBJECT_HEIGHT_M
-    if not typical or min(typical) >= planned:
-        return None
-    try:
-        return zoom_regions(profile.geometry(), width, height, min(typical), zoom=GUIDED_ZOOM)
-    except ValueError as exc:  # a frame whose aspect ratio is not the camera's
-        raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc

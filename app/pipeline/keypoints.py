@@ -30,9 +30,8 @@ import numpy.typing as npt
 from app.core.types import F64, Mask
 
 if TYPE_CHECKING:
-    from app.camera.profile import CameraProfile
     from app.pipeline.estimate import FrameResult
-    from app.pipeline.options import EstimateOptions
+    from app.pipeline.plan import FrameOptions
 
 
 NOSE, EYES, EARS, ANKLES = 0, (1, 2), (3, 4), (15, 16)
@@ -94,20 +93,19 @@ def people_to_pose(result: FrameResult) -> npt.NDArray[np.int64]:
 
 def apply_keypoints(
     result: FrameResult,
-    profile: CameraProfile,
-    options: EstimateOptions,
+    options: FrameOptions,
     rows: npt.NDArray[np.int64],
     keypoints: npt.ArrayLike,
     *,
     pose_ms: float = 0.0,
 ) -> FrameResult:
     """Re-measure the people at ``rows`` (P,) of ``result`` from their keypoints (P, 17, 3)
-    x px, y px, score; the new heights go through the plausibility check again (unless
+    x px, y px, score, with the frame's settled ``options`` and the geometry ``result`` was
+    measured with; the new heights go through the plausibility check again (unless
     ``options.include_implausible``). Sets ``keypoints_used`` (N,) and ``timings_ms["pose"]``:
     ``pose_ms`` (the crops and session runs) plus this step, ms."""
     from app.geometry.henet import estimate_heights_from_points
-    from app.pipeline.estimate import frame_geometry
-    from app.pipeline.plausibility import rules_for, screen
+    from app.pipeline.plausibility import screen
 
     start = time.perf_counter()
     det, h = result.detections, result.heights
@@ -116,10 +114,8 @@ def apply_keypoints(
     keypoints_used = np.zeros(len(det), np.bool_)
     keypoints_used[used_rows] = True
     if used_rows.size:
-        geometry = frame_geometry(profile, result.width, result.height)
-        sigma = options.sigma_px if options.sigma_px is not None else profile.sigma_px
-        new = estimate_heights_from_points(foot[ok], head[ok], geometry,
-                                           method=options.method, sigma_px=sigma)
+        new = estimate_heights_from_points(foot[ok], head[ok], result.geometry,
+                                           method=options.method, sigma_px=options.sigma_px)
         reason = np.array(h.reason, dtype=object)
         reason[used_rows] = np.array(new.reason, dtype=object)
 
@@ -144,8 +140,7 @@ def apply_keypoints(
         if options.include_implausible:
             result = dataclasses.replace(result, heights=merged)
         else:
-            rules = rules_for(profile, options.classes)
-            result = dataclasses.replace(result, heights=screen(det, merged, rules),
+            result = dataclasses.replace(result, heights=screen(det, merged, options.rules),
                                          height_raw_m=merged.height_m)
     timings = dict(result.timings_ms)
     timings["pose"] = pose_ms + (time.perf_counter() - start) * 1000.0

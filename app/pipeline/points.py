@@ -41,13 +41,10 @@ def measure_points(
     a frame size that does not fit the camera.
     """
     from app.geometry.henet import estimate_heights_from_points
+    from app.pipeline.plan import fit_geometry
 
-    geometry = profile.geometry()
-    if frame_size is not None and tuple(frame_size) != tuple(profile.image_size):
-        try:
-            geometry = geometry.scaled_to(*frame_size)
-        except ValueError as exc:
-            raise InvalidOption(f"frame size does not fit camera {profile.id!r}: {exc}") from exc
+    geometry = (profile.geometry() if frame_size is None
+                else fit_geometry(profile, int(frame_size[0]), int(frame_size[1])))
     try:
         est = estimate_heights_from_points(foot_px, head_px, geometry, method=method,
                                            sigma_px=sigma_px)

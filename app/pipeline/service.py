@@ -28,8 +28,8 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import AsyncIterator, Callable
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import AsyncIterator, Callable, Generator
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
@@ -60,19 +60,24 @@ from app.detection.types import Detections
 from app.pipeline.admit import FrameLimits, admit, cap_objects
 from app.pipeline.decode import ImageHeader, decode_image, read_header
 from app.pipeline.estimate import (
-    DetectorLike,
     FrameJob,
     FrameResult,
-    check_options,
-    estimate_frame,
     finish_frame,
     infer_frame,
     measure,
     prepare_frame,
-    reduced_decode_size,
+    run_frame,
 )
 from app.pipeline.keypoints import apply_keypoints, people_to_pose
 from app.pipeline.options import EstimateOptions
+from app.pipeline.plan import (
+    DetectorLike,
+    FrameOptions,
+    FramePlan,
+    frame_options,
+    plan_frame,
+    plan_image,
+)
 from app.pipeline.report import result_to_dict
 from app.pipeline.schedule import FrameScheduler, Origin
 
@@ -283,6 +288,9 @@ class Measured:
     result: FrameResult
     body: dict[str, Any]
     jpeg: bytes | None = None
+    #: The stream the frame belongs to (a /stream connection, a pulled source), None for a
+    #: lone frame.
+    stream: str | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -294,6 +302,16 @@ class PoseJob:
     rows: npt.NDArray[np.int64]
     crops: PoseCrops
     prepare_ms: float
+
+
+#: One hop of a frame's stages: where it runs (None: a worker thread) and the work.
+_Hop = tuple[Executor | None, Callable[[], Any]]
+
+
+def _check_bgr(bgr: npt.NDArray[np.uint8]) -> None:
+    if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
+        raise ImageError(f"a frame must be BGR (H, W, 3) uint8, got {bgr.dtype} "
+                         f"{tuple(bgr.shape)}")
 
 
 #: Told of every measured frame of a registered camera, on the thread that measured it:
@@ -652,7 +670,9 @@ class MeasureService:
                 continue
             width, height = entry.profile.image_size
             blank = np.zeros((height, width, 3), np.uint8)
-            self._detect(blank, entry, EstimateOptions(), 0.0)
+            detector = self.detector_for(entry)
+            run_frame(blank, plan_image(blank, entry.profile, detector, EstimateOptions()),
+                      detector)
         self.ready = True
 
     # -- frames ---------------------------------------------------------------------------
@@ -661,11 +681,18 @@ class MeasureService:
         """Call ``listener(entry, measured)`` after every frame of a registered camera."""
         self._listeners.append(listener)
 
-    def check(self, entry: CameraEntry, options: EstimateOptions) -> None:
-        """Refuse options this camera cannot serve (422) before the body is read."""
+    def check(self, entry: CameraEntry, options: EstimateOptions | FrameOptions) -> FrameOptions:
+        """The options settled for this camera (`frame_options`): refused (422) when the
+        camera cannot serve them, before the body is read. Options already settled for the
+        camera's current profile are returned as they are."""
         assert entry.profile is not None
-        check_options(options, entry.profile, self.detector_for(entry).class_names)
-        if options.people == "keypoints" and self._pose is None:
+        class_names = self.detector_for(entry).class_names
+        if isinstance(options, FrameOptions):
+            if options.serves(entry.profile, class_names):
+                return options
+            options = options.request
+        settled = frame_options(entry.profile, options, class_names)
+        if settled.people == "keypoints" and self._pose is None:
             model = pose_model_path(self.settings)
             if not model.is_file():
                 raise InvalidOption(  # the fix first: a /stream close keeps 120 characters
@@ -673,33 +700,86 @@ class MeasureService:
                     f"run `mohe models fetch` (or `make model`); allowed now: box (looked for "
                     f"{model})"
                 )
+        return settled
+
+    def admit(
+        self, header: ImageHeader, entry: CameraEntry,
+        options: EstimateOptions | FrameOptions, *, reducible: bool = False,
+    ) -> FramePlan:
+        """The frame's plan, or its refusal from the header alone (`app.pipeline.admit`): an
+        option the camera cannot serve, too small, too many pixels, an EXIF rotation,
+        another aspect ratio, more detector work than MOHE_MAX_WORK_MPX. Budget refusals
+        count in mohe_limit_refusals_total. ``reducible``: a JPEG may be decoded at the
+        size its fixed-mode input needs."""
+        settled = self.check(entry, options)
+        try:
+            return admit(header, settled, self.detector_for(entry), self.limits,
+                         reducible=reducible)
+        except PayloadTooLarge as exc:
+            self.metrics.limit_refusals.labels(exc.code).inc()
+            raise
+
+    def admit_frame(
+        self, bgr: npt.NDArray[np.uint8], entry: CameraEntry,
+        options: EstimateOptions | FrameOptions,
+    ) -> FramePlan:
+        """`admit` for a frame already decoded (a pulled source's): the same limits as an
+        upload of that size, from its shape alone. (`run`, the CLI's and eval's path,
+        measures the arrays its operator gives it as they are.)"""
+        _check_bgr(bgr)
+        return self.admit(ImageHeader("frame", int(bgr.shape[1]), int(bgr.shape[0])), entry,
+                          options)
+
+    def plan(
+        self, image: bytes | npt.NDArray[np.uint8], entry: CameraEntry,
+        options: EstimateOptions | FrameOptions, *, annotate: bool = False,
+        limit_arrays: bool = True,
+    ) -> FramePlan:
+        """The plan of one frame, decided once, before any pixel is decoded: encoded bytes
+        are admitted from their header (a JPEG decoded down to its fixed-mode input size
+        when nothing of this request looks at full-resolution pixels: no annotated frame,
+        people from boxes); a decoded frame from its shape, within the upload limits
+        unless ``limit_arrays`` is False."""
+        if isinstance(image, np.ndarray):
+            if limit_arrays:
+                return self.admit_frame(image, entry, options)
+            _check_bgr(image)
+            height, width = image.shape[:2]
+            return plan_frame(self.check(entry, options), self.detector_for(entry),
+                              int(width), int(height))
+        settled = self.check(entry, options)
+        return self.admit(read_header(image), entry, settled,
+                          reducible=not annotate and settled.people == "box")
 
     def run(
         self,
         image: bytes | npt.NDArray[np.uint8],
         camera: Camera = None,
-        options: EstimateOptions | None = None,
+        options: EstimateOptions | FrameOptions | None = None,
         *,
         tracker: TrackerLike | None = None,
         annotate: bool = False,
+        stream: str | None = None,
     ) -> Measured:
-        """Measure one frame here and now: encoded bytes (size checked from the header) or
-        a BGR array (H, W, 3) uint8. Registered cameras count it and tell the listeners."""
+        """Measure one frame here and now, on this thread: encoded bytes (size checked from
+        the header) or a BGR array (H, W, 3) uint8, through the stages of `run_async`.
+        Registered cameras count it and tell the listeners (``stream``: the name of the
+        stream it belongs to, if any)."""
         entry = self.resolve(camera)
-        options = options or EstimateOptions()
-        self.check(entry, options)
-        reduce_to = None
-        if not isinstance(image, np.ndarray):
-            _, reduce_to = self._admit_bytes(image, entry, options, annotate=annotate)
-        start = time.perf_counter()
-        bgr, decode_ms, reduced = self._decode(image, reduce_to)
-        result = self._detect(bgr, entry, options, decode_ms, reduced)
-        if options.people == "keypoints":
-            pose_job = self._pose_prepare(result)
-            keypoints, infer_ms = self._pose_infer(pose_job, entry)
-            result = self._pose_finish(pose_job, keypoints, entry, options,
-                                       pose_job.prepare_ms + infer_ms)
-        return self._finish(entry, result, start, tracker=tracker, annotate=annotate)
+        plan = self.plan(image, entry, options or EstimateOptions(), annotate=annotate,
+                         limit_arrays=False)
+        stages = self._stages(image, entry, plan, tracker=tracker, annotate=annotate,
+                              stream=stream)
+        value: Any = None
+        try:
+            while True:
+                _, hop = stages.send(value)
+                value = hop()
+        except StopIteration as done:
+            measured: Measured = done.value
+            return measured
+        finally:
+            stages.close()
 
     def measure_boxes(
         self,
@@ -725,95 +805,87 @@ class MeasureService:
         self,
         data: bytes | npt.NDArray[np.uint8],
         entry: CameraEntry,
-        options: EstimateOptions,
+        options: EstimateOptions | FrameOptions,
         *,
         tracker: TrackerLike | None = None,
         annotate: bool = False,
         tiles: bool = False,
         origin: Origin = "client",
+        stream: str | None = None,
+        plan: FramePlan | None = None,
     ) -> Measured:
         """The service's path for encoded bytes (or a decoded BGR frame, from a pulled
-        source): admitted from the header (`admit`), then in three hops: decoding and the
-        detector's pre-processing on a worker thread, the session runs alone on the
-        inference executor, post-processing, HE-Net and drawing on a worker thread again.
-        Under load the executor so runs sessions back to back while other frames are
-        prepared and finished. With people=keypoints, MoveNet follows in the same three
-        hops (crops on a worker thread, its session runs on the inference executor, the
-        people re-measured on a worker thread). Each hop runs to completion even when the caller is
-        cancelled (a client gone), so the slot and the pixel budget are held as long as the
-        frame's pixels exist. ``tiles`` draws the detector's high-resolution inputs when
-        annotating. ``origin`` says who waits for the frame: a ``client`` (a request, a
-        stream) is admitted before the ``source`` frames waiting (`FrameScheduler`)."""
-        self.check(entry, options)
-        reduce_to = None
-        if isinstance(data, np.ndarray):
-            self.admit_frame(data, entry, options)  # a pulled source's decoded frame
-            pixels = int(data.shape[0] * data.shape[1])
-        else:
-            header, reduce_to = self._admit_bytes(data, entry, options, annotate=annotate)
-            pixels = header.width * header.height
-            if pixels >= PEAK_FRAME_PX or len(data) >= 1 << 20:
-                note_peak()  # trimmed (at the next tick) once this frame is freed
-        assert entry.profile is not None
-        profile, detector = entry.profile, self.detector_for(entry)
+        source): planned and admitted from the header (`plan`), then in three hops:
+        decoding and the detector's pre-processing on a worker thread, the session runs
+        alone on the inference executor, post-processing, HE-Net and drawing on a worker
+        thread again. Under load the executor so runs sessions back to back while other
+        frames are prepared and finished. With people=keypoints, MoveNet follows in the
+        same three hops (crops on a worker thread, its session runs on the inference
+        executor, the people re-measured on a worker thread). Each hop runs to completion
+        even when the caller is cancelled (a client gone), so the slot and the pixel budget
+        are held as long as the frame's pixels exist. ``tiles`` draws the detector's
+        high-resolution inputs when annotating. ``origin`` says who waits for the frame: a
+        ``client`` (a request, a stream) is admitted before the ``source`` frames waiting
+        (`FrameScheduler`). ``stream``: the name of the stream the frame belongs to, told
+        to the listeners. ``plan``: the frame's plan when it was already admitted
+        (`admit_frame`, for the same camera entry), not made again."""
+        if plan is None or plan.profile is not entry.profile:
+            plan = self.plan(data, entry, options, annotate=annotate)
+        pixels = plan.width * plan.height
+        if not isinstance(data, np.ndarray) and (pixels >= PEAK_FRAME_PX or len(data) >= 1 << 20):
+            note_peak()  # trimmed (at the next tick) once this frame is freed
+        stages = self._stages(data, entry, plan, tracker=tracker, annotate=annotate,
+                              tiles=tiles, stream=stream)
+        async with self.admission.slot(origin), self.pixels.hold(pixels), \
+                self._admitted_frame():
+            value: Any = None
+            try:
+                while True:
+                    executor, hop = stages.send(value)
+                    value = await run_to_completion(executor, hop)
+            except StopIteration as done:
+                measured: Measured = done.value
+                return measured
+            finally:
+                stages.close()
+
+    def _stages(
+        self, image: bytes | npt.NDArray[np.uint8], entry: CameraEntry, plan: FramePlan, *,
+        tracker: TrackerLike | None, annotate: bool, tiles: bool = False,
+        stream: str | None = None,
+    ) -> Generator[_Hop, Any, Measured]:
+        """The one sequence of a planned frame's stages, as hops: each yields (executor,
+        work) and is sent the work's result; None is a worker thread (`run_async`), the
+        inference executor the session runs. `run` does each hop on its own thread."""
+        detector = self.detector_for(entry)
+        start = time.perf_counter()
 
         def prepare() -> FrameJob:
-            bgr, decode_ms, reduced = self._decode(data, reduce_to)
-            return prepare_frame(bgr, profile, detector, options, decode_ms=decode_ms,
-                                 reduced=reduced)
+            bgr, decode_ms, reduced = self._decode(image, plan.reduce_to)
+            return prepare_frame(bgr, plan, detector, decode_ms=decode_ms, reduced=reduced)
 
         def detected(outputs: InferenceOutputs) -> tuple[FrameResult, PoseJob | None]:
             result = finish_frame(job, detector, outputs)
-            return result, self._pose_prepare(result) if options.people == "keypoints" else None
+            return result, self._pose_prepare(result) if plan.options.people == "keypoints" \
+                else None
 
-        def finish(result: FrameResult) -> Measured:
-            return self._finish(entry, result, start, tracker=tracker, annotate=annotate,
-                                tiles=tiles)
-
-        async with self.admission.slot(origin), self.pixels.hold(pixels), \
-                self._admitted_frame():
-            start = time.perf_counter()
-            job = await run_to_completion(None, prepare)
-            try:
-                outputs = await run_to_completion(
-                    self.executor, functools.partial(self._infer, job, detector)
-                )
-            except InferenceFailed:
-                self.metrics.failures.labels(entry.id).inc()
-                raise
-            result, pose_job = await run_to_completion(None, functools.partial(detected, outputs))
-            if pose_job is not None:
-                # No people, no session run: the executor is not queued for nothing.
-                keypoints, infer_ms = (await run_to_completion(
-                    self.executor, functools.partial(self._pose_infer, pose_job, entry)
-                ) if pose_job.rows.size else (np.zeros((0, 17, 3)), 0.0))
-                result = await run_to_completion(None, functools.partial(
-                    self._pose_finish, pose_job, keypoints, entry, options,
-                    pose_job.prepare_ms + infer_ms,
-                ))
-            return await run_to_completion(None, functools.partial(finish, result))
-
-    def admit(self, header: ImageHeader, entry: CameraEntry, options: EstimateOptions) -> None:
-        """Refuse a frame from its header alone (`app.pipeline.admit`): too small, too many
-        pixels, an EXIF rotation, another aspect ratio, more detector work than
-        MOHE_MAX_WORK_MPX. Budget refusals count in mohe_limit_refusals_total."""
-        assert entry.profile is not None
-        try:
-            admit(header, entry.profile, self.detector_for(entry), options, self.limits)
-        except PayloadTooLarge as exc:
-            self.metrics.limit_refusals.labels(exc.code).inc()
-            raise
-
-    def admit_frame(
-        self, bgr: npt.NDArray[np.uint8], entry: CameraEntry, options: EstimateOptions
-    ) -> None:
-        """`admit` for a frame already decoded (a pulled source's): the same limits as an
-        upload of that size, from its shape alone. (`run`, the CLI's and eval's path,
-        measures the arrays its operator gives it as they are.)"""
-        if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
-            raise ImageError(f"a frame must be BGR (H, W, 3) uint8, got {bgr.dtype} "
-                             f"{tuple(bgr.shape)}")
-        self.admit(ImageHeader("frame", int(bgr.shape[1]), int(bgr.shape[0])), entry, options)
+        job: FrameJob = yield None, prepare
+        outputs = yield self.executor, functools.partial(self._infer, job, detector, entry)
+        result, pose_job = yield None, functools.partial(detected, outputs)
+        if pose_job is not None:
+            # No people, no session run: the executor is not queued for nothing.
+            keypoints, infer_ms = ((yield self.executor, functools.partial(
+                self._pose_infer, pose_job, entry)) if pose_job.rows.size
+                else (np.zeros((0, 17, 3)), 0.0))
+            result = yield None, functools.partial(
+                apply_keypoints, pose_job.result, plan.options, pose_job.rows, keypoints,
+                pose_ms=pose_job.prepare_ms + infer_ms,
+            )
+        measured: Measured = yield None, functools.partial(
+            self._finish, entry, result, start, tracker=tracker, annotate=annotate,
+            tiles=tiles, stream=stream,
+        )
+        return measured
 
     def _decode(
         self, image: bytes | npt.NDArray[np.uint8], reduce_to: tuple[int, int] | None = None
@@ -827,34 +899,6 @@ class MeasureService:
         frame = decode_image(image, max_pixels=self.settings.max_pixels, reduce_to=reduce_to)
         return frame.bgr, (time.perf_counter() - start) * 1000.0, frame.reduced
 
-    def _admit_bytes(
-        self, data: bytes, entry: CameraEntry, options: EstimateOptions, *, annotate: bool,
-    ) -> tuple[ImageHeader, tuple[int, int] | None]:
-        """Encoded bytes admitted from their header (``admit``), and what a JPEG may be
-        decoded down to: a size only when nothing of this request looks at full-resolution
-        pixels (fixed mode, no annotated frame, people from boxes), else None."""
-        header = read_header(data)
-        self.admit(header, entry, options)
-        if header.format != "jpeg" or annotate or options.people != "box":
-            return header, None
-        assert entry.profile is not None
-        return header, reduced_decode_size(entry.profile, self.detector_for(entry), options,
-                                           header.width, header.height)
-
-    def _detect(
-        self, bgr: npt.NDArray[np.uint8], entry: CameraEntry, options: EstimateOptions,
-        decode_ms: float, reduced: tuple[float, int, int] | None = None,
-    ) -> FrameResult:
-        assert entry.profile is not None
-        try:
-            return estimate_frame(
-                bgr, entry.profile, self.detector_for(entry), options, decode_ms=decode_ms,
-                reduced=reduced,
-            )
-        except InferenceFailed:
-            self.metrics.failures.labels(entry.id).inc()
-            raise
-
     @contextlib.asynccontextmanager
     async def _admitted_frame(self) -> AsyncIterator[None]:
         """Counts a frame from its admission to its answer (what ``_infer`` looks at)."""
@@ -866,7 +910,15 @@ class MeasureService:
             with self._lanes:
                 self._admitted -= 1
 
-    def _infer(self, job: FrameJob, detector: DetectorLike) -> InferenceOutputs:
+    def _infer(self, job: FrameJob, detector: DetectorLike, entry: CameraEntry) -> InferenceOutputs:
+        """`_run_session`, a failure counted in mohe_inference_failures_total."""
+        try:
+            return self._run_session(job, detector)
+        except InferenceFailed:
+            self.metrics.failures.labels(entry.id).inc()
+            raise
+
+    def _run_session(self, job: FrameJob, detector: DetectorLike) -> InferenceOutputs:
         """Stage 2 (the inference executor): the detector's session runs.
 
         A frame alone in the service runs on the session with every thread (the lowest
@@ -918,18 +970,10 @@ class MeasureService:
             ) from exc
         return keypoints, (time.perf_counter() - start) * 1000.0
 
-    def _pose_finish(
-        self, job: PoseJob, keypoints: F64, entry: CameraEntry, options: EstimateOptions,
-        pose_ms: float,
-    ) -> FrameResult:
-        """Pose stage 3 (a worker thread): the people re-measured from their keypoints."""
-        assert entry.profile is not None
-        return apply_keypoints(job.result, entry.profile, options, job.rows, keypoints,
-                               pose_ms=pose_ms)
-
     def _finish(
         self, entry: CameraEntry, result: FrameResult, start: float, *,
         tracker: TrackerLike | None, annotate: bool, tiles: bool = False,
+        stream: str | None = None,
     ) -> Measured:
         if tracker is not None:
             result = tracker.update(result)
@@ -942,7 +986,7 @@ class MeasureService:
         body = result_to_dict(result, model=entry.model_name or "")
         if cap_objects(body, self.settings.max_objects):
             self.metrics.limit_refusals.labels("objects").inc()
-        measured = Measured(result, body, jpeg)
+        measured = Measured(result, body, jpeg, stream)
         if self.cameras.get(entry.id) is entry:
             self._count(entry, measured)
         return measured

@@ -132,12 +132,12 @@ class SourceSupervisor:
             if current is None or current.profile is None:
                 return
             try:
-                service.admit_frame(frame.bgr, current, options)
+                plan = service.admit_frame(frame.bgr, current, options)
             except MoheError as exc:
                 height, width = frame.bgr.shape[:2]
                 raise FrameRefused(f"frame {width}x{height} refused: {exc.detail}") from None
             await service.run_async(frame.bgr, current, options, tracker=tracker,
-                                    origin="source")
+                                    origin="source", stream=SOURCE_STREAM, plan=plan)
 
         return measure
 

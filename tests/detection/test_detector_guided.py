@@ -12,7 +12,7 @@ from scenes import render_person, scene_profile
 
 from app.detection.detector import Detector
 from app.detection.tiling import TileGrid, inside_any_tile, merge_tile_boxes
-from app.pipeline.estimate import camera_regions
+from app.pipeline.plan import camera_regions
 
 
 @pytest.fixture(scope="module")

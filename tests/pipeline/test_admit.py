@@ -16,8 +16,8 @@ from app.core.errors import ImageError, InvalidOption, PayloadTooLarge
 from app.detection.detector import Detector
 from app.pipeline.admit import FrameLimits, admit, cap_objects, result_header
 from app.pipeline.decode import ImageHeader, decode_image, read_header
-from app.pipeline.estimate import camera_regions, input_mode_of
 from app.pipeline.options import EstimateOptions
+from app.pipeline.plan import FramePlan, camera_regions, frame_options
 
 FRAME = cv2.GaussianBlur(
     np.random.default_rng(5).integers(0, 255, (90, 160, 3), dtype=np.uint8), (5, 5), 0
@@ -74,9 +74,10 @@ def test_a_jpeg_of_endless_segments_is_refused() -> None:
         read_header(jpeg[:2] + padding + jpeg[2:])
 
 
-def _admit(data: bytes, detector: Detector, **options: object) -> object:
-    return admit(read_header(data), scene_profile(), detector, EstimateOptions(**options),
-                 LIMITS)  # type: ignore[arg-type]
+def _admit(data: bytes, detector: Detector, **options: object) -> FramePlan:
+    settled = frame_options(scene_profile(), EstimateOptions(**options),  # type: ignore[arg-type]
+                            detector.class_names)
+    return admit(read_header(data), settled, detector, LIMITS)
 
 
 def test_checks_run_cheapest_first(detector: Detector) -> None:
@@ -95,8 +96,8 @@ def test_checks_run_cheapest_first(detector: Detector) -> None:
     with pytest.raises(PayloadTooLarge) as work:
         _admit(png_claiming(1920, 1080), detector, input_mode="native")
     assert work.value.code == "over_work_budget"
-    plan = _admit(png_claiming(1920, 1080), detector, input_mode="tiles")
-    assert plan.pixels <= LIMITS.max_work_px  # type: ignore[attr-defined]
+    plan = _admit(png_claiming(1920, 1080), detector, input_mode="tiles").input
+    assert plan.pixels <= LIMITS.max_work_px
 
 
 def test_the_budget_plans_the_mode_that_runs(detector: Detector) -> None:
@@ -104,25 +105,27 @@ def test_the_budget_plans_the_mode_that_runs(detector: Detector) -> None:
     # service's default (guided), and the work budget is checked against that: the band
     # the camera calls for and the whole-frame pass, exactly the inputs prepare() builds.
     profile, options = scene_profile(), EstimateOptions()
-    assert detector.input_mode != input_mode_of(profile, options) == "guided"
-    plan = _admit(png_claiming(1920, 1080), detector)
-    assert plan.mode == "guided"  # type: ignore[attr-defined]
+    settled = frame_options(profile, options, detector.class_names)
+    assert detector.input_mode != settled.input_mode == "guided"
+    plan = _admit(png_claiming(1920, 1080), detector).input
+    assert plan.mode == "guided"
     frame = cv2.resize(FRAME, (1920, 1080))
     regions = camera_regions(profile, detector, 1920, 1080)
     assert len(regions) == 1  # the scene camera has a band of far ground
     job = detector.prepare(frame, input_mode="guided", regions=regions)
     ran = tuple(item.tensor.shape[2:] for item in job.inputs)
     job.release(detector._pool)
-    assert plan.shapes == ran and len(ran) == 2  # type: ignore[attr-defined]
-    assert plan.pixels == sum(h * w for h, w in ran)  # type: ignore[attr-defined]
-    assert plan.pixels <= detector.plan(1920, 1080, "tiles").pixels  # type: ignore[attr-defined]
-    assert _admit(png_claiming(1920, 1080), detector, input_mode="fixed").mode == "fixed"  # type: ignore[attr-defined]
+    assert plan.shapes == ran and len(ran) == 2
+    assert plan.pixels == sum(h * w for h, w in ran)
+    assert plan.pixels <= detector.plan(1920, 1080, "tiles").pixels
+    assert _admit(png_claiming(1920, 1080), detector, input_mode="fixed").mode == "fixed"
 
 
 def test_sensor_policy_admits_tagged_frames(detector: Detector) -> None:
     sensor = FrameLimits(50_000_000, 2_000_000, exif_orientation="sensor")
     header = read_header(jpeg_with_orientation(encode(FRAME), 6))
-    assert admit(header, scene_profile(), detector, EstimateOptions(), sensor).batch >= 1
+    settled = frame_options(scene_profile(), EstimateOptions(), detector.class_names)
+    assert admit(header, settled, detector, sensor).input.batch >= 1
 
 
 def _body(n: int) -> dict[str, object]:

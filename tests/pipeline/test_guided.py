@@ -15,15 +15,10 @@ from app.camera.profile import CameraProfile
 from app.detection.detector import Detector
 from app.geometry.band import SAMPLE_STEP_PX
 from app.geometry.henet import estimate_heights_from_points
-from app.pipeline.estimate import (
-    camera_regions,
-    estimate_frame,
-    finish_frame,
-    infer_frame,
-    prepare_frame,
-)
+from app.pipeline.estimate import estimate_frame, finish_frame, infer_frame, prepare_frame
 from app.pipeline.guided import guided_regions, reliable_frame_px, tallest_object_m
 from app.pipeline.options import EstimateOptions
+from app.pipeline.plan import camera_regions, plan_image
 from app.pipeline.plausibility import DUPLICATE
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -31,7 +26,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def _input_px(detector: Detector, frame: np.ndarray, profile: CameraProfile, mode: str) -> int:
     """Model-input pixels one frame costs in ``mode`` (the session time scales with them)."""
-    job = prepare_frame(frame, profile, detector, EstimateOptions(input_mode=mode))
+    options = EstimateOptions(input_mode=mode)
+    job = prepare_frame(frame, plan_image(frame, profile, detector, options), detector)
     return sum(int(np.prod(i.tensor.shape)) // 3 for i in job.prepared.inputs)
 
 
@@ -107,8 +103,8 @@ def test_frames_prepared_before_either_runs_keep_their_own_inputs(detector: Dete
     near = render_person(profile, distance_m=5.0, height_m=1.75, lateral_m=-1.5)
     far = render_person(profile, distance_m=12.0, height_m=1.75, lateral_m=2.0)
     options = EstimateOptions()
-    job_near = prepare_frame(near, profile, detector, options)
-    job_far = prepare_frame(far, profile, detector, options)
+    job_near = prepare_frame(near, plan_image(near, profile, detector, options), detector)
+    job_far = prepare_frame(far, plan_image(far, profile, detector, options), detector)
     got_far = finish_frame(job_far, detector, infer_frame(job_far, detector))
     got_near = finish_frame(job_near, detector, infer_frame(job_near, detector))
     for got, frame in ((got_near, near), (got_far, far)):

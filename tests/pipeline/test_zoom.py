@@ -7,16 +7,17 @@ import numpy as np
 from scenes import scene_profile
 
 from app.detection.detector import GUIDED_ZOOM, Detector
-from app.pipeline.estimate import camera_regions, camera_zoom_regions, prepare_frame
+from app.pipeline.estimate import prepare_frame
 from app.pipeline.guided import ZOOM_BUDGET_PX
 from app.pipeline.options import EstimateOptions
+from app.pipeline.plan import camera_regions, camera_zoom_regions, plan_image
 
 W, H = 1280, 720
 
 
 def _zoom(detector: Detector, classes: list[str] | None) -> np.ndarray | None:
     profile = scene_profile().model_copy(update={"classes": None})
-    return camera_zoom_regions(profile, detector, EstimateOptions(classes=classes), W, H)
+    return camera_zoom_regions(profile, detector, classes, W, H)
 
 
 def test_people_and_vehicles_pay_nothing_extra(detector: Detector) -> None:
@@ -45,8 +46,8 @@ def test_the_zoom_rows_run_upscaled_and_what_ran_is_reported(detector: Detector)
     profile = scene_profile().model_copy(update={"classes": None})
     frame = np.full((H, W, 3), 120, np.uint8)
     options = EstimateOptions(classes=["sports ball"])
-    job = prepare_frame(frame, profile, detector, options)
-    zoom = camera_zoom_regions(profile, detector, options, W, H)
+    job = prepare_frame(frame, plan_image(frame, profile, detector, options), detector)
+    zoom = camera_zoom_regions(profile, detector, options.classes, W, H)
     assert zoom is not None
     x0, y0, x1, y1 = zoom[0].tolist()
     shapes = [i.tensor.shape[2:] for i in job.prepared.inputs]
@@ -55,5 +56,6 @@ def test_the_zoom_rows_run_upscaled_and_what_ran_is_reported(detector: Detector)
             -(-round((x1 - x0) * GUIDED_ZOOM) // stride) * stride) in shapes
     assert job.prepared.grid is not None
     assert zoom[0].tolist() in job.prepared.grid.xyxy_px.tolist()
-    people = prepare_frame(frame, profile, detector, EstimateOptions(classes=["person"]))
+    people = prepare_frame(
+        frame, plan_image(frame, profile, detector, EstimateOptions(classes=["person"])), detector)
     assert len(people.prepared.inputs) == len(job.prepared.inputs) - 1

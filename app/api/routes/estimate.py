@@ -72,9 +72,8 @@ async def estimate(
     request: Request, service: Service, query: Annotated[EstimateQuery, Query()]
 ) -> Response:
     entry = service.camera(query.camera)
-    options = query.options()
     # Options this camera cannot serve are refused before the body is read.
-    service.check(entry, options)
+    options = service.check(entry, query.options())
     data = await image_bytes(request, service.settings.max_upload_bytes)
     wants_jpeg = bool(query.annotate) or "image/jpeg" in request.headers.get("accept", "")
     measured = await service.run_async(

@@ -168,6 +168,8 @@ async def _process(
     entry: CameraEntry,
 ) -> None:
     tracker = service.new_tracker(entry)
+    # The name the event recorder gave this stream's tracker (None: no events recorded).
+    name = getattr(tracker, "stream", None)
     while (item := await box.take()) is not None:
         seq, data = item
         now = current_entry(service, entry)
@@ -175,7 +177,8 @@ async def _process(
             return  # removed: the stream is being closed with 4404
         entry = now
         try:
-            measured = await service.run_async(data, entry, session.options, tracker=tracker)
+            measured = await service.run_async(data, entry, session.options, tracker=tracker,
+                                               stream=name)
             message = {"seq": seq, **measured.body, "dropped": box.dropped}
         except MoheError as exc:
             message = {"seq": seq, "error": exc.to_dict(), "dropped": box.dropped}
