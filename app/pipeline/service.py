@@ -8,11 +8,13 @@ Everything that measures goes through `MeasureService`: the HTTP routes, ``/stre
 * the detector sessions: one per distinct (model, input size), shared by the cameras, with
   a second, fewer-threads session of the same model for runs while other frames are
   admitted (``shared_threads``; a lone frame keeps every thread);
-* the frame path: bytes or a BGR array → decode → detect → measure → FrameResult, with
-  ``run`` (synchronous, for the CLI and eval) and ``run_async`` (the service's path: frames
-  refused from their header when they would cost too much, then admitted up to
-  ``inference_workers + 1`` at once and MOHE_MAX_PIXELS decoded pixels, decoding on a
-  worker thread, the detector on the inference executor);
+* the frame path: bytes or a BGR array → plan (`app.pipeline.plan`, once, from the header
+  or the array's shape) → decode → detect → measure → FrameResult, one sequence of stages
+  (``_stages``) driven by ``run`` (synchronous, on the caller's thread, for the CLI and
+  eval) and ``run_async`` (the service's path: frames refused from their header when they
+  would cost too much, then admitted up to ``inference_workers + 1`` at once and
+  MOHE_MAX_PIXELS decoded pixels, decoding on a worker thread, the detector on the
+  inference executor);
 * the pose session (people=keypoints): MoveNet, loaded once on first use and shared, run
   on the plausible person boxes only, its session runs on the inference executor too;
 * listeners: callables told of every measured frame of a registered camera.
@@ -856,7 +858,7 @@ class MeasureService:
     ) -> Generator[_Hop, Any, Measured]:
         """The one sequence of a planned frame's stages, as hops: each yields (executor,
         work) and is sent the work's result; None is a worker thread (`run_async`), the
-        inference executor the session runs. `run` does each hop on its own thread."""
+        inference executor the session runs. `run` does every hop on the caller's thread."""
         detector = self.detector_for(entry)
         start = time.perf_counter()
 

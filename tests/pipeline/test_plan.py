@@ -112,7 +112,7 @@ def test_the_stream_a_frame_belongs_to_reaches_the_events(service: MeasureServic
     recorder = EventRecorder(hub)
     service.add_listener(recorder.listener)
     seen: list[dict[str, Any]] = []
-    hub.publish = seen.append  # type: ignore[method-assign]
+    hub.add_sink(seen.append)  # no loop bound: events fan out on the publishing thread
     tracker = recorder.wrap(service.new_tracker(service.lookup("scene")), "scene", "door-1")
     frame = render_person(scene_profile(), distance_m=6.0, height_m=1.8)
     service.run(frame, "scene", tracker=tracker, stream="door-1")
