@@ -20,6 +20,7 @@ from app.detection.types import Detections
 from app.pipeline.estimate import FrameResult, measure
 from app.pipeline.keypoints import apply_keypoints, people_to_pose
 from app.pipeline.options import EstimateOptions
+from app.pipeline.plan import frame_options
 from app.pipeline.result_json import result_to_dict
 from app.pipeline.track import FrameTracker
 
@@ -62,8 +63,9 @@ def _keypoints(frame: dict[str, Any], **options: Any) -> FrameResult:
     rows = people_to_pose(result)
     recorded = np.array(frame["keypoints"], np.float64).reshape(-1, 17, 3)
     assert rows.tolist() == frame["pose_rows"], "the people posed are those recorded"
-    return apply_keypoints(result, profile_of(frame["camera"]), EstimateOptions(**options),
-                           rows, recorded)
+    settled = frame_options(profile_of(frame["camera"]), EstimateOptions(**options),
+                            result.detections.class_names)
+    return apply_keypoints(result, settled, rows, recorded)
 
 
 def _tracked(frame: dict[str, Any], **options: Any) -> FrameResult:
