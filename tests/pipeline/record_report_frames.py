@@ -22,6 +22,7 @@ from app.detection.pose import PoseEstimator
 from app.pipeline.estimate import infer_frame, prepare_frame
 from app.pipeline.keypoints import people_to_pose
 from app.pipeline.options import EstimateOptions
+from app.pipeline.plan import plan_image
 
 POSE = REPO / "models" / "movenet-lightning" / "movenet-lightning.onnx"
 
@@ -33,7 +34,8 @@ def record(camera: str, image_path: str) -> dict[str, Any]:
     detector = Detector.from_path(REPO / DEFAULT_MODEL_PATH)
     profile = profile_of(camera)
     # The boxes before any filter: conf 0.2 keeps the faint ones the cases then drop.
-    job = prepare_frame(image, profile, detector, EstimateOptions(conf=0.2))
+    job = prepare_frame(image, plan_image(image, profile, detector, EstimateOptions(conf=0.2)),
+                        detector)
     det = detector.finish(job.prepared, infer_frame(job, detector)).detections
     assert det.top_class_id is not None and det.top_score is not None
     frame: dict[str, Any] = {
