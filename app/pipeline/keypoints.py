@@ -117,7 +117,14 @@ def apply_keypoints(
                                            method=options.method, sigma_px=options.sigma_px)
         objects = objects.splice(used_rows, objects[used_rows].measured_as(new))
         if not options.include_implausible:
-            objects = screen(objects.with_columns(height_raw_m=objects.height_m), options.rules)
+            # The re-measured people's raw heights are new; every other object keeps its own
+            # (an object the first screen flagged has no height_m left to take it from).
+            raw = objects.height_m.copy()
+            if objects.height_raw_m is not None:
+                others = np.ones(len(objects), dtype=np.bool_)
+                others[used_rows] = False
+                raw[others] = objects.height_raw_m[others]
+            objects = screen(objects.with_columns(height_raw_m=raw), options.rules)
     timings = dict(result.timings_ms)
     timings["pose"] = pose_ms + (time.perf_counter() - start) * 1000.0
     timings["total"] = timings.get("total", 0.0) + timings["pose"]

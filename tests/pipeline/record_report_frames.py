@@ -9,6 +9,7 @@ JSON is meant to change:
 from __future__ import annotations
 
 import json
+import os
 from typing import Any
 
 import cv2
@@ -39,7 +40,8 @@ def record(camera: str, image_path: str) -> dict[str, Any]:
     det = detector.finish(job.prepared, infer_frame(job, detector)).detections
     assert det.top_class_id is not None and det.top_score is not None
     frame: dict[str, Any] = {
-        "camera": camera, "image": image_path, "size": [image.shape[1], image.shape[0]],
+        "camera": camera, "image": os.path.relpath(image_path, REPO),
+        "size": [image.shape[1], image.shape[0]],
         "class_names": list(det.class_names),
         "detections": {
             "xyxy": det.xyxy.tolist(), "confidence": det.confidence.tolist(),

@@ -145,3 +145,16 @@ def test_the_recorded_frames_hold_what_each_case_tells_apart() -> None:
     for frame in frames:
         assert json.loads(frame["bodies"]["empty"])["objects"] == []
     assert json.loads(frames[1]["bodies"]["plain"])["method"] == "vertical"
+
+
+def test_people_from_keypoints_leave_the_other_objects_raw_heights_alone() -> None:
+    """Re-measuring the people must not wipe what the first screen kept of everything else:
+    a flagged object's raw height is the same with and without people=keypoints."""
+    kitti = _frames()[1]
+    plain = json.loads(body_text(_measured(kitti)))["objects"]
+    posed = json.loads(body_text(_keypoints(kitti)))["objects"]
+    flagged = [(a, b) for a, b in zip(plain, posed, strict=True)
+               if a["reason"] is not None and b["measured_from"] == "box"]
+    assert flagged, "the KITTI frame holds flagged objects besides its person"
+    for before, after in flagged:
+        assert after["height_raw_m"] == before["height_raw_m"] is not None, before["label"]
