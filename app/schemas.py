@@ -120,6 +120,8 @@ class CameraSummary(BaseModel):
     frames_dropped: int = 0
     fps_recent: float = Field(0.0, description="frames per second over the last 10 s")
     source: SourceStatus | None = Field(None, description="the pulled source, if any")
+    owner: str | None = Field(None, description="fleet mode: the replica pulling the camera's "
+                              "source (null: none, or a single process)")
 
 
 class CameraList(BaseModel):

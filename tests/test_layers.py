@@ -24,7 +24,7 @@ FLOORS: dict[str, int] = {
     "geometry": 2, "detection": 2,
     "camera": 3, "tracking": 3,
     "pipeline": 4, "models": 4,
-    "calibration": 5, "evaluation": 5, "events": 5, "sources": 5,
+    "calibration": 5, "evaluation": 5, "events": 5, "sources": 5, "fleet": 5,
     "api": 6, "web": 6,
     "server": 7, "client": 7,
     "cli": 8,

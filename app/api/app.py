@@ -18,6 +18,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import __version__
+from app.api.fleet import FleetWiring, ReplicaHeader, fleet_settings
 from app.api.guard import GuardMiddleware, error_json
 from app.api.latest_frames import LatestFrames
 from app.api.live import Live, build_live, reload, watch_sighup
@@ -164,7 +165,7 @@ def create_app(
     """The service. ``loader`` builds a detector per model file (tests pass stand-ins);
     ``service`` is one already built by `build_service` (`mohe serve` builds it before
     uvicorn starts, so a startup failure is one clear line and an exit code)."""
-    settings = settings or get_settings()
+    settings = fleet_settings(settings or get_settings())  # unchanged without MOHE_REDIS_URL
     holder: dict[str, MeasureService] = {}
     prepared = service
 
@@ -185,6 +186,10 @@ def create_app(
         warming.add_done_callback(functools.partial(_report_warm_up, url))
         TRIMMER.enabled = settings.malloc_trim and TRIMMER.supported
         trimming = asyncio.create_task(TRIMMER.run())  # RSS back to the OS after peaks
+        fleet = None
+        if settings.redis_url:  # fleet mode: profiles in Redis, sources by lease
+            app.state.fleet = fleet = FleetWiring.build(settings, service, live)
+            fleet.start(warming)
         sources = asyncio.create_task(_start_sources(warming, live, service))
         watch_sighup(live, service)  # from here on SIGHUP reloads (app.core.hangup before)
         try:
@@ -192,6 +197,8 @@ def create_app(
         finally:
             trimming.cancel()
             sources.cancel()
+            if fleet is not None:
+                await fleet.stop()  # SIGTERM: the leases go at once, others take over
             await close_live(live)
             if holding_hangups():
                 hold_hangups()  # a SIGHUP while shutting down must not cut the shutdown short
@@ -223,6 +230,8 @@ def create_app(
     app.add_middleware(
         GuardMiddleware, settings=settings, metrics=current_metrics, tickets=tickets
     )
+    if settings.redis_url and settings.replica_id:
+        app.add_middleware(ReplicaHeader, replica_id=settings.replica_id)  # every answer
 
     @app.exception_handler(MoheError)
     async def mohe_error(request: Request, exc: MoheError) -> JSONResponse:
@@ -262,4 +271,5 @@ def create_app(
     app.mount("/ui", web.UiFiles(directory=web.STATIC), name="ui")
     app.state.tickets = tickets
     app.state.frames = LatestFrames()
+    app.state.fleet = None
     return app

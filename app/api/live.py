@@ -16,7 +16,7 @@ import logging
 import signal
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
 
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from starlette.requests import HTTPConnection
@@ -36,6 +36,20 @@ log = logging.getLogger("mohe")
 T = TypeVar("T")
 
 
+class SharedProfiles(Protocol):
+    """A store the calibrations folder mirrors (the fleet's Redis): every change checks it
+    can reach it first, and publishes what the change wrote to the folder after."""
+
+    async def begin(self) -> object:
+        """Before a change: raise (503) when the store cannot be written; a snapshot."""
+        ...
+
+    async def commit(self, snapshot: object) -> None:
+        """After the change wrote the folder: publish it; on failure restore the folder to
+        ``snapshot`` and raise (503)."""
+        ...
+
+
 @dataclass
 class Live:
     """The service's event hub, history recorder, source supervisor and MQTT bridge."""
@@ -47,6 +61,8 @@ class Live:
     reloading: asyncio.Lock = field(default_factory=asyncio.Lock)
     #: Told when their camera is removed (open /stream connections), by camera id.
     watchers: dict[str, set[Callable[[], None]]] = field(default_factory=dict)
+    #: The store the folder mirrors in a fleet (None: the folder is the store).
+    shared: SharedProfiles | None = None
 
     def on_removed(self, camera_id: str, callback: Callable[[], None]) -> Callable[[], None]:
         """Call ``callback()`` (on the event loop) once ``camera_id`` is removed; returns
@@ -160,7 +176,11 @@ def _retrieve(task: asyncio.Future[Any]) -> None:
 
 async def _change(live: Live, service: MeasureService, write: Callable[[], T]) -> Changed[T]:
     async with live.reloading:
+        shared = live.shared
+        snapshot = await shared.begin() if shared is not None else None
         result = await asyncio.to_thread(write)
+        if shared is not None:
+            await shared.commit(snapshot)
         report = await asyncio.to_thread(service.reload)
         cameras = service.cameras  # replaced, never changed in place, by a reload
         await live.supervisor.sync()

@@ -41,6 +41,9 @@ def run(args: argparse.Namespace) -> int:
         level=settings.log_level.upper(),
         format="%(asctime)s %(levelname)s %(name)s %(message)s",
     )
+    from app.api.fleet import fleet_settings
+
+    settings = fleet_settings(settings)  # a fleet replica reads a mirror of the Redis store
     try:
         service = build_service(settings)
     except Exception as exc:  # every startup failure: one line and a non-zero exit

@@ -9,10 +9,15 @@ that a client's frame is admitted first (``origin="source"``). A source frame is
 as an upload of its size would be (MOHE_MAX_PIXELS, MOHE_MAX_WORK_MPX, the camera's aspect
 ratio): a refused one stops its source in ``error`` with the reason, before any detector
 work. At most MOHE_MAX_SOURCES sources run; the cameras beyond wait in ``error``.
+
+In a fleet, ``may_pull`` says which cameras this replica holds: only those sources run, and
+each frame is measured only while it still holds the camera, so a replica whose hold has
+lapsed (a pause, a lost lease) never measures one more frame.
 """
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import logging
 from collections.abc import Callable
@@ -61,6 +66,13 @@ class SourceSupervisor:
         self.recorder = recorder
         #: Plain trackers: the recorder wraps each as the camera's ``source`` stream.
         self.tracker_factory = tracker_factory
+        #: Whether this process may pull (and measure) a camera now; None: every camera.
+        self.may_pull: Callable[[str], bool] | None = None
+        self._syncing = asyncio.Lock()
+
+    def pulls(self, camera_id: str) -> bool:
+        """Whether this process may pull ``camera_id`` now."""
+        return self.may_pull is None or self.may_pull(camera_id)
 
     def wanted(self) -> dict[str, SourceConfig]:
         """The source each loaded camera's profile names, as it names it: the manager's
@@ -80,8 +92,13 @@ class SourceSupervisor:
             self.manager.policy.check(profile.source.url)
 
     async def sync(self) -> None:
-        """Start, restart and stop sources to match the cameras (on the event loop)."""
-        wanted = self.wanted()
+        """Start, restart and stop sources to match the cameras (on the event loop), one
+        sync at a time."""
+        async with self._syncing:
+            await self._sync()
+
+    async def _sync(self) -> None:
+        wanted = {c: config for c, config in self.wanted().items() if self.pulls(c)}
         for camera_id in [c for c in list(self.service.cameras) if c not in wanted]:
             if camera_id in self.manager:
                 await self.manager.stop(camera_id)
@@ -129,7 +146,7 @@ class SourceSupervisor:
 
         async def measure(frame: SourceFrame) -> None:
             current = service.cameras.get(camera_id)
-            if current is None or current.profile is None:
+            if current is None or current.profile is None or not self.pulls(camera_id):
                 return
             try:
                 service.admit_frame(frame.bgr, current, options)

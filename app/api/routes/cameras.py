@@ -10,6 +10,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
 from app.api.deps import Authorized, Service
+from app.api.fleet import fleet_of
 from app.api.live import live_of
 from app.api.routes.estimate import ERRORS
 from app.core.errors import MoheError
@@ -35,9 +36,11 @@ def redact_paths(text: str | None, path: Path | None) -> str | None:
     return text
 
 
-def summarise(entry: CameraEntry, source: dict[str, Any] | None = None) -> CameraSummary:
+def summarise(
+    entry: CameraEntry, source: dict[str, Any] | None = None, owner: str | None = None
+) -> CameraSummary:
     """A camera's profile summary, status and counters; ``source`` its pulled source's
-    status (URL masked), when it has one."""
+    status (URL masked), when it has one; ``owner`` the replica pulling it (fleet mode)."""
     profile = entry.profile
     base: dict[str, Any] = {
         "id": entry.id,
@@ -48,6 +51,7 @@ def summarise(entry: CameraEntry, source: dict[str, Any] | None = None) -> Camer
         "fps_recent": entry.fps_recent(),
         "model": entry.model_name,
         "source": source,
+        "owner": owner,
     }
     if profile is not None:
         base.update(
@@ -64,9 +68,15 @@ def summarise(entry: CameraEntry, source: dict[str, Any] | None = None) -> Camer
 @router.get("", response_model=CameraList, summary="Every camera with its status")
 async def list_cameras(request: Request, service: Service) -> CameraList:
     sources = live_of(request).supervisor
+    cameras = service.cameras
+    fleet = fleet_of(request)
+    if fleet is not None:  # the owner's view, from any replica
+        owners, shown = await fleet.owners(list(cameras))
+        return CameraList(default_camera=service.default_camera, cameras=[
+            summarise(e, shown.get(e.id), owners.get(e.id)) for e in cameras.values()])
     return CameraList(
         default_camera=service.default_camera,
-        cameras=[summarise(e, sources.status(e.id)) for e in service.cameras.values()],
+        cameras=[summarise(e, sources.status(e.id)) for e in cameras.values()],
     )
 
 
@@ -75,7 +85,12 @@ async def list_cameras(request: Request, service: Service) -> CameraList:
     summary="One camera's profile summary, status, frames processed, recent fps, source",
 )
 async def get_camera(camera_id: str, request: Request, service: Service) -> CameraSummary:
-    return summarise(service.lookup(camera_id), live_of(request).supervisor.status(camera_id))
+    entry = service.lookup(camera_id)
+    fleet = fleet_of(request)
+    if fleet is not None:
+        owners, shown = await fleet.owners([camera_id])
+        return summarise(entry, shown.get(camera_id), owners.get(camera_id))
+    return summarise(entry, live_of(request).supervisor.status(camera_id))
 
 
 @router.get(
