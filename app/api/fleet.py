@@ -11,6 +11,10 @@
   each frame is measured only while the lease is valid (:meth:`Replica.may_measure`).
 - **Status**: the owner writes each camera's source status to Redis; ``GET /cameras`` on any
   replica shows the lease holder as ``owner`` and the status it last wrote.
+- **Events**: each replica adds its own events (stamped ``owner`` and the lease ``epoch``)
+  to one capped Redis stream, and every replica's ``/events`` reads that stream, so it
+  carries every camera. A new owner emits ``handover``. MQTT gets only this replica's
+  own events, so each is published once.
 - Every response carries ``X-Mohe-Replica``; ``/readyz`` is 503 while Redis is unreachable.
 """
 
@@ -21,6 +25,8 @@ import contextlib
 import logging
 import shutil
 import tempfile
+import time
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +38,10 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app.api.live import Live, change
 from app.core.config import Settings
 from app.core.errors import MoheError
+from app.events.hub import Event, EventHub
+from app.events.tracks import TRACK_COLUMNS
 from app.fleet.client import REDIS_DOWN, default_replica_id
+from app.fleet.events import EventReader
 from app.fleet.node import FleetNode
 from app.fleet.replica import LoseReason
 from app.fleet.store import Change, ProfileStore, ProfileWatcher
@@ -44,6 +53,8 @@ log = logging.getLogger("mohe.fleet")
 _SEEDS: dict[Path, Path] = {}
 #: How long a change waits for Redis before answering 503.
 REDIS_WAIT_S = 2.0
+#: Own events held for the stream while Redis is away (the oldest go first).
+FORWARD_BACKLOG = 2000
 
 
 class StoreUnavailable(MoheError):
@@ -180,6 +191,13 @@ class FleetWiring:
     synced: asyncio.Event = field(default_factory=asyncio.Event)
     _dirty: asyncio.Event = field(default_factory=asyncio.Event)
     _resync: asyncio.Event = field(default_factory=asyncio.Event)
+    #: Every replica's events, read from the stream (what ``/events`` serves here).
+    events_hub: EventHub = field(default_factory=EventHub)
+    _outbox: deque[tuple[Event, int | None]] = field(
+        default_factory=lambda: deque(maxlen=FORWARD_BACKLOG))
+    _outbox_ready: asyncio.Event = field(default_factory=asyncio.Event)
+    _ended: deque[tuple[str, dict[str, Any]]] = field(
+        default_factory=lambda: deque(maxlen=FORWARD_BACKLOG))
     _tasks: list[asyncio.Task[None]] = field(default_factory=list)
 
     @classmethod
@@ -197,6 +215,8 @@ class FleetWiring:
             # The source starts beside the round, so a slow open never delays a renewal.
             log.info("fleet: camera %s is ours (epoch %d)", camera, epoch)
             resync.set()
+            live.hub.publish({"type": "handover", "camera": camera, "epoch": epoch,
+                              "owner": node.replica_id, "time": time.time()})
 
         async def on_lose(camera: str, epoch: int, why: LoseReason) -> None:
             log.info("fleet: camera %s given up (epoch %d, %s)", camera, epoch, why)
@@ -208,8 +228,10 @@ class FleetWiring:
         )
         supervisor.may_pull = node.replica.may_measure
         profiles = FleetProfiles(node.profiles, settings.calibrations)
-        wiring = cls(node, profiles, live, service, seed_folder(settings), _resync=resync)
+        wiring = cls(node, profiles, live, service, seed_folder(settings), _resync=resync,
+                     events_hub=EventHub(settings.events_queue))
         live.shared = profiles
+        live.hub.add_sink(wiring._forward_soon)
         return wiring
 
     @property
@@ -217,8 +239,59 @@ class FleetWiring:
         return self.node.replica_id
 
     def start(self, warming: asyncio.Future[None]) -> None:
-        """After the warm-up: seed an empty store, follow it, read it, then take leases."""
+        """After the warm-up: seed an empty store, follow it, read it, then take leases.
+        The events flow from now on."""
+        self.events_hub.bind(asyncio.get_running_loop())
+        self._tasks.append(asyncio.create_task(self._forward()))
+        self._tasks.append(asyncio.create_task(self._read_events()))
         self._tasks.append(asyncio.create_task(self._run(warming)))
+
+    def _forward_soon(self, event: Event) -> None:
+        """A sink of the local hub (on the loop): this replica's event, for the stream."""
+        camera = event.get("camera")
+        epoch = self.node.replica.epoch_of(camera) if isinstance(camera, str) else None
+        self._outbox.append((event, epoch))
+        self._outbox_ready.set()
+        if event.get("type") == "track" and event.get("event") == "ended" and \
+                isinstance(camera, str):
+            track = {k: event[k] for k in TRACK_COLUMNS if k in event}
+            self._ended.append((camera, {**track, "owner": self.replica_id, "epoch": epoch}))
+
+    async def tracks(self, camera: str, local: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """The camera's open tracks here, then its ended ones from Redis (every owner's,
+        latest ended first); this replica's own where Redis cannot be read."""
+        try:
+            async with asyncio.timeout(REDIS_WAIT_S):
+                ended = await self.node.history.list(camera)
+        except REDIS_DOWN:
+            return local
+        return [r for r in local if not r.get("ended")] + ended
+
+    async def _forward(self) -> None:
+        while True:
+            await self._outbox_ready.wait()
+            self._outbox_ready.clear()
+            while self._ended:
+                camera, track = self._ended[0]
+                try:
+                    await self.node.history.add(camera, track)
+                except REDIS_DOWN:
+                    await asyncio.sleep(0.5)
+                    break
+                self._ended.popleft()
+            while self._outbox:
+                batch = [self._outbox.popleft() for _ in range(min(500, len(self._outbox)))]
+                try:
+                    await self.node.events.publish_many(batch)
+                except REDIS_DOWN:
+                    self._outbox.extendleft(reversed(batch))  # kept, the oldest dropped
+                    await asyncio.sleep(0.5)
+                except Exception:
+                    log.exception("fleet: publishing events failed")
+
+    async def _read_events(self) -> None:
+        async for event in EventReader(self.node.client, block_ms=1000):
+            self.events_hub.publish(event.data)
 
     async def _run(self, warming: asyncio.Future[None]) -> None:
         with contextlib.suppress(Exception):
@@ -321,6 +394,7 @@ class FleetWiring:
         self._tasks.clear()
         if self.watcher is not None:
             await self.watcher.stop()
+        self.events_hub.close()
         await self.node.stop()
         if self.profiles.folder in _SEEDS:  # the private mirror, never the seed folder
             shutil.rmtree(self.profiles.folder, ignore_errors=True)

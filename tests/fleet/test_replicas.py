@@ -18,11 +18,13 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import orjson
 import pytest
 from fleet_redis import RedisServer
 from scenes import encode, scene_profile
 from support import REPO, free_port
 from videos import walking_person_frames, write_video
+from websockets.sync.client import ClientConnection, connect
 
 from app.camera.profile import SourceOptions
 from app.camera.store import profile_json
@@ -218,6 +220,49 @@ def test_every_camera_is_pulled_by_exactly_one_replica(fleet: Fleet) -> None:
     assert 'mohe_owned_cameras{replica="r1"}' in metrics and "mohe_redis_up 1.0" in metrics
 
 
+def _events(fleet: Fleet, rid: str) -> ClientConnection:
+    ws = connect(fleet.url(rid).replace("http://", "ws://") + "/events", open_timeout=10)
+    assert orjson.loads(ws.recv(timeout=10))["type"] == "subscribed"
+    return ws
+
+
+def _collect(ws: ClientConnection, until_s: float) -> list[dict[str, Any]]:
+    got = []
+    while (left := until_s - time.monotonic()) > 0:
+        try:
+            got.append(orjson.loads(ws.recv(timeout=left)))
+        except TimeoutError:
+            break
+    return got
+
+
+def _epochs_in_order(events: list[dict[str, Any]]) -> None:
+    """No frame of an older epoch after the first frame of a newer one, per camera."""
+    newest: dict[str, int] = {}
+    for event in events:
+        if event.get("type") == "frame" and event.get("stream") == "source":
+            camera, epoch = event["camera"], event["epoch"]
+            assert epoch >= newest.get(camera, 0), f"{camera}: epoch {epoch} after a newer one"
+            newest[camera] = epoch
+
+
+def test_events_on_every_replica_carry_every_cameras_frames(fleet: Fleet) -> None:
+    owners = until(lambda: all_measured(fleet, "r1", CAMERAS), 30, "every camera measured")
+    sockets = {rid: _events(fleet, rid) for rid in IDS}
+    try:
+        deadline = time.monotonic() + 6
+        seen = {rid: _collect(ws, deadline) for rid, ws in sockets.items()}
+    finally:
+        for ws in sockets.values():
+            ws.close()
+    for rid, events in seen.items():
+        frames = [e for e in events if e.get("type") == "frame" and e.get("stream") == "source"]
+        assert {e["camera"] for e in frames} == set(CAMERAS), rid
+        for event in frames:  # stamped by the owner, with its lease's epoch
+            assert event["owner"] == owners[event["camera"]] and event["epoch"] >= 1
+        _epochs_in_order(events)
+
+
 def test_a_put_on_one_replica_is_served_by_another_and_a_delete_stops_it_everywhere(
     fleet: Fleet,
 ) -> None:
@@ -279,6 +324,7 @@ def test_kill_9_moves_only_the_dead_replicas_cameras_within_the_ttl(fleet: Fleet
     victim = max(("r2", "r3"), key=lambda rid: counts[rid])  # r1 answers the polls
     moved = [c for c, o in owners.items() if o == victim]
     assert moved, f"{victim} owns nothing: {owners}"
+    events = _events(fleet, "r1")
     fleet.procs[victim].send_signal(signal.SIGKILL)
     fleet.procs[victim].wait(timeout=10)
     killed = time.monotonic()
@@ -298,3 +344,10 @@ def test_kill_9_moves_only_the_dead_replicas_cameras_within_the_ttl(fleet: Fleet
     survivors = [rid for rid in IDS if rid != victim]
     pulled = {rid: running(fleet, rid) for rid in survivors}
     assert not pulled[survivors[0]] & pulled[survivors[1]]
+    seen = _collect(events, time.monotonic() + 1.5)
+    events.close()
+    handovers = {e["camera"]: e for e in seen if e.get("type") == "handover"}
+    assert set(handovers) >= set(moved), seen[-5:]
+    for camera in moved:
+        assert handovers[camera]["owner"] == now[camera]
+    _epochs_in_order(seen)

@@ -13,6 +13,7 @@ from fastapi.responses import Response
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from app.api.deps import Authorized, Service, service_of
+from app.api.fleet import fleet_of
 from app.api.headers import content_disposition
 from app.api.latest_frames import LatestFrames
 from app.api.live import live_of
@@ -43,6 +44,9 @@ async def tracks(
 ) -> Response:
     entry = service.lookup(camera_id)
     rows = live_of(request).recorder.tracks(entry.id)
+    fleet = fleet_of(request)
+    if fleet is not None:  # ended tracks from every owner the camera had (Redis)
+        rows = await fleet.tracks(entry.id, rows)
     if format == "csv":
         return Response(tracks_csv(rows), media_type="text/csv", headers={
             "Content-Disposition": content_disposition(f"{entry.id}-tracks.csv")})
@@ -87,7 +91,8 @@ async def events(websocket: WebSocket, camera: str | None = None) -> None:
     except MoheError as exc:
         await websocket.close(code=4000 + exc.status, reason=exc.detail[:120])
         return
-    hub = live_of(websocket).hub
+    fleet = fleet_of(websocket)  # in a fleet: every replica's events, from Redis
+    hub = fleet.events_hub if fleet is not None else live_of(websocket).hub
     sub = hub.subscribe(camera)
     await websocket.send_text(orjson.dumps(
         {"type": "subscribed", "camera": camera, "queue_size": hub.queue_size}
