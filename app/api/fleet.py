@@ -386,16 +386,23 @@ class FleetWiring:
 
     async def stop(self) -> None:
         """SIGTERM: release every lease at once (the sources stop), then end the tasks."""
+        log.info("fleet: stopping; releasing %d camera lease(s)", len(self.node.replica.leases))
         for task in self._tasks:
             task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+        if self._tasks:
+            await asyncio.wait(self._tasks, timeout=2.0)
         self._tasks.clear()
+        log.info("fleet: tasks ended")
         if self.watcher is not None:
-            await self.watcher.stop()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(2.0):
+                    await self.watcher.stop()
         self.events_hub.close()
-        await self.node.stop()
+        log.info("fleet: watcher ended")
+        with contextlib.suppress(TimeoutError):  # the leases go first, within 2 s
+            async with asyncio.timeout(5.0):
+                await self.node.stop()
+        log.info("fleet: leases released")
         if self.profiles.folder in _SEEDS:  # the private mirror, never the seed folder
             shutil.rmtree(self.profiles.folder, ignore_errors=True)
 

@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -221,7 +222,8 @@ def test_every_camera_is_pulled_by_exactly_one_replica(fleet: Fleet) -> None:
 
 
 def _events(fleet: Fleet, rid: str) -> ClientConnection:
-    ws = connect(fleet.url(rid).replace("http://", "ws://") + "/events", open_timeout=10)
+    ws = connect(fleet.url(rid).replace("http://", "ws://") + "/events", open_timeout=10,
+                 max_queue=None)
     assert orjson.loads(ws.recv(timeout=10))["type"] == "subscribed"
     return ws
 
@@ -251,7 +253,9 @@ def test_events_on_every_replica_carry_every_cameras_frames(fleet: Fleet) -> Non
     sockets = {rid: _events(fleet, rid) for rid in IDS}
     try:
         deadline = time.monotonic() + 6
-        seen = {rid: _collect(ws, deadline) for rid, ws in sockets.items()}
+        with ThreadPoolExecutor(len(IDS)) as pool:  # all three read at once
+            futures = {rid: pool.submit(_collect, ws, deadline) for rid, ws in sockets.items()}
+            seen = {rid: future.result() for rid, future in futures.items()}
     finally:
         for ws in sockets.values():
             ws.close()
@@ -351,3 +355,26 @@ def test_kill_9_moves_only_the_dead_replicas_cameras_within_the_ttl(fleet: Fleet
     for camera in moved:
         assert handovers[camera]["owner"] == now[camera]
     _epochs_in_order(seen)
+
+
+def test_sigterm_hands_the_cameras_over_at_once(fleet: Fleet) -> None:
+    owners = until(lambda: all_measured(fleet, "r1", CAMERAS), 30, "every camera measured")
+    leaving = next((rid for rid in fleet.alive() if rid != "r1" and rid in owners.values()),
+                   None)
+    if leaving is None:
+        pytest.skip(f"only r1 owns cameras now: {owners}")
+    moved = [c for c, o in owners.items() if o == leaving]
+    fleet.procs[leaving].terminate()
+    stopped = time.monotonic()
+
+    def taken_over() -> dict[str, str] | None:
+        now = all_measured(fleet, "r1", CAMERAS)
+        return now if now and leaving not in now.values() else None
+
+    # released at once: no TTL to wait for, only the source opening and one frame at 1 fps
+    now = until(taken_over, TTL_S + 2, "cameras taken over after SIGTERM")
+    print(f"handover after SIGTERM of {leaving} ({len(moved)} cameras): "
+          f"{time.monotonic() - stopped:.2f} s")
+    # it ended by itself (uvicorn re-raises the SIGTERM it handled: -15)
+    assert fleet.procs[leaving].wait(timeout=20) in (0, -signal.SIGTERM)
+    assert all(now[c] != leaving for c in moved)
