@@ -7,7 +7,7 @@
 
 Order: bench_henet, bench_detector, bench_service, bench_stream, bench_eval_modes,
 bench_realtime (which reads bench_eval_modes' recall and MAE), bench_stages, bench_walk,
-load, soak_streams, abuse; a script not present is skipped with a note, one that fails is
+load, soak_streams, abuse, bench_fleet; a script not present is skipped with a note, one that fails is
 reported and the rest still run (exit status 1 if any failed). Each prints its own tables
 and writes bench/results/<name>.json. Scripts run one at a time so they never compete for
 the cores.
@@ -37,7 +37,7 @@ from typing import TextIO
 
 SCRIPTS = ("bench_henet", "bench_detector", "bench_service", "bench_stream",
            "bench_eval_modes", "bench_realtime", "bench_stages", "bench_walk", "load",
-           "soak_streams", "abuse")
+           "soak_streams", "abuse", "bench_fleet")
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "benchmarks.md"
 QUICK_DOC = REPO / "bench" / "results" / "benchmarks-quick.md"

@@ -20,7 +20,7 @@ import kubernetes_validate
 import pytest
 import yaml
 
-from app.calibration.store import load_profile
+from app.camera.store import load_profile
 
 REPO = Path(__file__).resolve().parents[1]
 K8S = REPO / "deploy" / "k8s"

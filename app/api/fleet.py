@@ -355,7 +355,8 @@ class FleetWiring:
                 pass
             except Exception:
                 log.exception("fleet: writing the source status failed")
-            await asyncio.sleep(max(0.5, replica.tick_s / 2))
+            # three writes per status lifetime (the lease TTL): one may be late or lost
+            await asyncio.sleep(max(0.5, self.node.status.ttl_ms / 3000))
 
     async def owners(
         self, cameras: Sequence[str]
