@@ -57,7 +57,7 @@ class Fleet:
     def __init__(self, folder: Path) -> None:
         self.folder = folder
         self.nginx_exe = _nginx()
-        self.redis = RedisServer(folder)
+        self.redis = RedisServer(folder, appendonly=True)  # survives a restart
         self.seed = folder / "calibrations"
         (self.seed / "media").mkdir(parents=True)
         self.clip = write_video(self.seed / "media" / "walk.mp4", walking_person_frames(6), 5)
@@ -320,6 +320,32 @@ def test_estimate_through_nginx_reaches_every_replica(fleet: Fleet) -> None:
             if seen == set(IDS):
                 break
     assert seen == set(IDS)
+
+
+def test_without_redis_replicas_measure_refuse_changes_and_recover(fleet: Fleet) -> None:
+    until(lambda: all_measured(fleet, "r1", CAMERAS), 30, "every camera measured")
+    fleet.redis.stop()
+    try:
+        r = httpx.put(f"{fleet.url('r1')}/cameras/porch", content=_profile_text("porch", None),
+                      headers={"Content-Type": "application/json"}, timeout=30)
+        assert r.status_code == 503 and r.json()["error"] == "store_unavailable", r.text
+        frame = encode(walking_person_frames(1)[0])
+        r = httpx.post(f"{fleet.url('r2')}/estimate?camera=cam1", content=frame,
+                       headers={"Content-Type": "image/jpeg"}, timeout=30)
+        assert r.status_code == 200 and r.json()["objects"]  # the profiles it has
+        until(lambda: httpx.get(f"{fleet.url('r3')}/readyz").status_code == 503, 5,
+              "/readyz says Redis is away")
+        assert httpx.get(f"{fleet.url('r1')}/cameras/porch").status_code == 404
+    finally:
+        fleet.redis.start()
+    back = time.monotonic()
+    until(lambda: all_measured(fleet, "r1", CAMERAS), TTL_S + 7, "every camera owned again")
+    print(f"every camera measured again {time.monotonic() - back:.2f} s after Redis returned")
+    for rid in IDS:
+        until(lambda rid=rid: httpx.get(f"{fleet.url(rid)}/readyz").status_code == 200, 5,
+              f"{rid} ready again")
+    pulled = {rid: running(fleet, rid) for rid in IDS}
+    assert sum(len(p) for p in pulled.values()) == len(set().union(*pulled.values()))
 
 
 def test_kill_9_moves_only_the_dead_replicas_cameras_within_the_ttl(fleet: Fleet) -> None:
