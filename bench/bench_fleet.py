@@ -60,8 +60,11 @@ def run(kills: int) -> dict[str, Any]:
         window = 10.0
         before = {rid: _measured(fleet, rid) for rid in t.IDS}
         ops0 = int(client.info("stats")["total_commands_processed"])
+        calls0 = _calls(client)
         time.sleep(window)
         ops1 = int(client.info("stats")["total_commands_processed"])
+        calls1 = _calls(client)
+        by_command = sorted(((calls1[c] - calls0.get(c, 0)) / window, c) for c in calls1)[::-1]
         after = {rid: _measured(fleet, rid) for rid in t.IDS}
         # every replica's /cameras shows every camera (owner's status): count once, from r1
         measured_fps = (after["r1"] - before["r1"]) / window
@@ -104,7 +107,14 @@ def run(kills: int) -> dict[str, Any]:
         "redis_bytes_per_camera": int(statistics.mean(per_camera)),
         "redis_bytes_per_event": int(per_event),
         "handover_s": [round(h, 2) for h in handovers],
+        "redis_calls_per_s": {c: round(n, 1) for n, c in by_command[:8]},
     }
+
+
+def _calls(client: redis.Redis) -> dict[str, int]:
+    """Calls so far per Redis command (INFO commandstats)."""
+    stats = client.info("commandstats")
+    return {k.removeprefix("cmdstat_"): int(v["calls"]) for k, v in stats.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -128,9 +138,13 @@ def main(argv: list[str] | None = None) -> int:
         ["Redis memory / camera", f"{got['redis_bytes_per_camera'] / 1024:.1f} KiB"],
         ["Redis memory / event in the stream", f"{got['redis_bytes_per_event']} B"],
     ])
+    print("Redis calls / s, all replicas: " + ", ".join(
+        f"{c} {n:g}" for c, n in got["redis_calls_per_s"].items()))
     ops = got["redis_ops_per_camera_s"] * 1000
     mem = (got["redis_bytes_per_camera"] * 1000 + got["redis_bytes_per_event"] * 10_000)
-    print(f"1,000 cameras: about {ops:,.0f} Redis commands/s at these rates and "
+    print(f"1,000 cameras: at most {ops:,.0f} Redis commands/s (an upper bound: the lease "
+          f"rounds - heartbeat, renewal, holders - cost per replica and round, every "
+          f"(TTL - 2) / 3 s, not per camera; events and status scale with cameras) and "
           f"{mem / 2**20:.0f} MiB (cameras plus the events stream capped at 10,000).")
     write_json("bench_fleet", got)
     return 0
