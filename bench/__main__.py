@@ -7,9 +7,9 @@
 
 Order: bench_henet, bench_detector, bench_service, bench_stream, bench_eval_modes,
 bench_realtime (which reads bench_eval_modes' recall and MAE), bench_stages, bench_walk,
-load, soak_streams, abuse, bench_fleet; a script not present is skipped with a note, one that fails is
-reported and the rest still run (exit status 1 if any failed). Each prints its own tables
-and writes bench/results/<name>.json. Scripts run one at a time so they never compete for
+load, soak_streams, abuse, bench_fleet; a script not present is skipped with a note, one
+that fails is reported and the rest still run (exit status 1 if any failed). Each prints its
+own tables and writes bench/results/<name>.json. Scripts run one at a time so they never compete for
 the cores.
 
 Everything the scripts print is also written, per script, into ``docs/benchmarks.md`` (full
