@@ -60,7 +60,11 @@ def _retrieve(task: asyncio.Future[Any]) -> None:
 
 async def _change(runtime: Runtime, service: MeasureService, write: Callable[[], T]) -> Changed[T]:
     async with runtime.reloading:
+        shared = runtime.shared
+        snapshot = await shared.begin() if shared is not None else None
         result = await asyncio.to_thread(write)
+        if shared is not None:
+            await shared.commit(snapshot)
         report = await asyncio.to_thread(service.reload)
         cameras = service.cameras  # replaced, never changed in place, by a reload
         await runtime.supervisor.sync()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from starlette.requests import HTTPConnection
@@ -26,6 +27,20 @@ from app.sources.supervisor import SourceSupervisor
 from app.sources.worker import Backoff
 
 
+class SharedProfiles(Protocol):
+    """A store the calibrations folder mirrors (the fleet's Redis): every change checks it
+    can reach it first, and publishes what the change wrote to the folder after."""
+
+    async def begin(self) -> object:
+        """Before a change: raise (503) when the store cannot be written; a snapshot."""
+        ...
+
+    async def commit(self, snapshot: object) -> None:
+        """After the change wrote the folder: publish it; on failure restore the folder to
+        ``snapshot`` and raise (503)."""
+        ...
+
+
 @dataclass
 class Runtime:
     """The service's event hub, history recorder, source supervisor and MQTT bridge."""
@@ -37,6 +52,8 @@ class Runtime:
     reloading: asyncio.Lock = field(default_factory=asyncio.Lock)
     #: Told when their camera is removed (open /stream connections), by camera id.
     watchers: dict[str, set[Callable[[], None]]] = field(default_factory=dict)
+    #: The store the folder mirrors in a fleet (None: the folder is the store).
+    shared: SharedProfiles | None = None
 
     def on_removed(self, camera_id: str, callback: Callable[[], None]) -> Callable[[], None]:
         """Call ``callback()`` (on the event loop) once ``camera_id`` is removed; returns
