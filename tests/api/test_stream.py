@@ -31,9 +31,10 @@ def slow_url(app_for: Callable[..., FastAPI], detector: Detector) -> Iterator[st
         yield url
 
 
-@pytest.fixture
-def url(app_for: Callable[..., FastAPI]) -> Iterator[str]:
-    with live_server(app_for(stream_max_message_mb=0.5)) as base:
+@pytest.fixture(scope="module")
+def url(module_app_for: Callable[..., FastAPI]) -> Iterator[str]:
+    """One server for the tests that only stream to it (each on a connection of its own)."""
+    with live_server(module_app_for(stream_max_message_mb=0.5)) as base:
         yield base
 
 
@@ -45,6 +46,14 @@ def _ws(base: str, query: str = "camera=scene") -> ClientConnection:
 def _recv(ws: ClientConnection, timeout: float = 30.0) -> dict[str, Any]:
     message: dict[str, Any] = json.loads(ws.recv(timeout=timeout))
     return message
+
+
+def _until(test: Callable[[], bool], what: str, timeout_s: float = 30.0) -> None:
+    """Wait for ``test()`` (a condition the server reaches, not a length of time)."""
+    deadline = time.monotonic() + timeout_s
+    while not test():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.005)
 
 
 def test_each_frame_gets_heights(url: str, frame_jpeg: bytes) -> None:
@@ -137,8 +146,15 @@ def test_unknown_camera_is_refused(url: str) -> None:
     assert "nope" in info.value.rcvd.reason
 
 
+def _streams(http: httpx.Client) -> str:
+    return next(line for line in http.get("/metrics").text.splitlines()
+                if line.startswith("mohe_active_streams "))
+
+
 def test_active_streams_gauge(url: str, frame_jpeg: bytes) -> None:
     with httpx.Client(base_url=url) as http:
+        # The server is shared: the streams of the tests before have all ended.
+        _until(lambda: _streams(http) == "mohe_active_streams 0.0", "streams left open")
         with _ws(url) as ws:
             ws.send(frame_jpeg)
             _recv(ws)
@@ -149,47 +165,40 @@ def test_active_streams_gauge(url: str, frame_jpeg: bytes) -> None:
             time.sleep(0.05)
 
 
-def _fresh_results(base: str, frame_jpeg: bytes, *, ack: bool) -> list[tuple[int, int]]:
-    """A producer at ~25 fps whose reader takes one result every 0.5 s for 4 s: the pairs
-    (seq of the result, newest seq sent when it was read)."""
-    seen: list[tuple[int, int]] = []
+def _slow_reader(base: str, frame: bytes, runs: Callable[[], int], *, ack: bool,
+                 sent: int = 10) -> list[int]:
+    """A reader that reads one result while the producer sends ``sent`` frames, each after
+    the server has taken the one before (when it takes any), then reads (and acks) once
+    more: the seqs of its two results."""
     with _ws(base) as ws:
-        # Fixed input mode: the server keeps up with the producer, the reader does not.
         ws.send(json.dumps({"input_mode": "fixed", "wait_for_ack": ack}))
-        sent = 0
-        last_read = time.monotonic()
-        deadline = last_read + 4.0
-        while time.monotonic() < deadline:
-            sent += 1
-            ws.send(frame_jpeg)
-            time.sleep(0.04)
-            if time.monotonic() - last_read >= 0.5:
-                result = _recv(ws)
-                seen.append((result["seq"], sent))
-                if ack:
-                    ws.send(json.dumps({"ack": result["seq"]}))
-                last_read = time.monotonic()
-    return seen
+        before = runs()
+        for n in range(1, sent + 1):
+            ws.send(frame)
+            if not ack or n == 1:  # with acks the server waits, and takes no other frame
+                _until(lambda n=n: runs() == before + n, f"frame {n} was never processed")
+        first = _recv(ws)
+        if ack:
+            # The ack follows every frame on the socket: the server has the newest already.
+            ws.send(json.dumps({"ack": first["seq"]}))
+        second = _recv(ws)
+    return [first["seq"], second["seq"]]
 
 
 def test_wait_for_ack_keeps_a_slow_readers_results_fresh(
     app_for: Callable[..., FastAPI], detector: Detector, frame_jpeg: bytes
 ) -> None:
-    fast = StandInDetector(detector)
-    # A small frame of the camera (same aspect): the server outpaces the 2 reads a second
-    # even on a loaded machine, so without acks its results pile up in the socket.
+    counted = StandInDetector(detector)
     small = encode(cv2.resize(cv2.imdecode(np.frombuffer(frame_jpeg, np.uint8), 1), (320, 180)))
-    with live_server(app_for(loader=lambda path, settings: fast)) as base:
-        queued = _fresh_results(base, small, ack=False)
-        acked = _fresh_results(base, small, ack=True)
-    lag_queued = queued[-1][1] - queued[-1][0]
-    lag_acked = acked[-1][1] - acked[-1][0]
-    # With acks each result read is of the newest frame at the previous read: about one
-    # read interval behind (0.5 s at 25 fps = 12.5 frames), plus one frame's processing.
-    # Without acks results wait in socket buffers and fall ever further behind.
-    per_read = 0.5 / 0.04
-    assert lag_acked <= per_read + 4
-    assert lag_queued > 2.5 * per_read
+    with live_server(app_for(loader=lambda path, settings: counted)) as base:
+        queued = _slow_reader(base, small, lambda: counted.runs, ack=False)
+        acked = _slow_reader(base, small, lambda: counted.runs, ack=True)
+    # Without acks every result waits in the socket: the reader's next result is the one
+    # after the first, nine frames behind the newest.
+    assert queued == [1, 2]
+    # With acks the frames sent meanwhile replace each other: the result after the ack is
+    # of the newest frame.
+    assert acked == [1, 10]
 
 
 def test_vertical_on_a_homography_camera_closes_1007_naming_the_ground(url: str) -> None:

@@ -4,6 +4,7 @@ it is missing, skipped with the reason only where it cannot be installed)."""
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import socket
@@ -45,6 +46,32 @@ def _mosquitto_binary() -> str:
     return found
 
 
+def _wait_listening(proc: subprocess.Popen[str], port: int) -> None:
+    """Until the broker accepts connections on ``port`` (or exits, saying why)."""
+    deadline = time.monotonic() + 20
+    while True:
+        assert proc.poll() is None, f"mosquitto exited: {proc.stderr.read() if proc.stderr else ''}"
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        assert time.monotonic() < deadline, "mosquitto did not listen"
+        time.sleep(0.02)
+
+
+class Refusals(logging.Handler):
+    """The bridges' "refused the connection" warnings, as they are logged."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.urls: list[str] = []
+        self.seen = threading.Event()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if "refused the connection" in record.getMessage():
+            self.urls.append(str(record.args[0]) if record.args else "")
+            self.seen.set()
+
+
 @pytest.fixture(scope="module")
 def broker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """A Mosquitto on a free loopback port; yields its mqtt:// URL."""
@@ -55,14 +82,7 @@ def broker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     config.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
     proc = subprocess.Popen([binary, "-c", str(config)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 20
-    while True:
-        assert proc.poll() is None, f"mosquitto exited: {proc.stderr.read() if proc.stderr else ''}"
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                break
-        assert time.monotonic() < deadline, "mosquitto did not listen"
-        time.sleep(0.05)
+    _wait_listening(proc, port)
     try:
         yield f"mqtt://127.0.0.1:{port}"
     finally:
@@ -175,20 +195,30 @@ def test_credentials_in_the_url_reach_the_broker(tmp_path: Path) -> None:
     config.write_text(f"{user}listener {port} 127.0.0.1\nallow_anonymous false\n"
                       f"password_file {users}\npersistence false\n")
     proc = subprocess.Popen([binary, "-c", str(config)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                            stderr=subprocess.DEVNULL, text=True)
+    refusals = Refusals()
+    logger = logging.getLogger("mohe.events")
+    level = logger.level
+    logger.setLevel(logging.WARNING)
+    logger.addHandler(refusals)
     try:
-        time.sleep(0.5)
+        _wait_listening(proc, port)
         good = MqttBridge(f"mqtt://mohe:s3cret%20pw@127.0.0.1:{port}")
         bad = MqttBridge(f"mqtt://mohe:wrong@127.0.0.1:{port}")
         deadline = time.monotonic() + 10
         while not good.connected:
             assert time.monotonic() < deadline, "the right password was refused"
-            time.sleep(0.05)
-        time.sleep(0.5)
+            time.sleep(0.02)
+        # The broker's answer to the wrong password, not a pause, decides.
+        assert refusals.seen.wait(10), "the wrong password got no answer"
         assert not bad.connected
+        # (paho retries: the same bridge may be refused more than once by now)
+        assert set(refusals.urls) == {f"mqtt://mohe:***@127.0.0.1:{port}"}
         assert "s3cret" not in good.url and good.url == f"mqtt://mohe:***@127.0.0.1:{port}"
         good.close()
         bad.close()
     finally:
+        logger.removeHandler(refusals)
+        logger.setLevel(level)
         proc.terminate()
         proc.wait(timeout=10)
