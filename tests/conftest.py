@@ -1,8 +1,18 @@
-"""Fixtures shared by the service tests: the real detector and apps built on it."""
+"""Fixtures shared by the service tests: the real detector and apps built on it.
+
+Cost: an app costs about a CPU second to start (its warm-up runs the detector once per
+camera), so tests that only read from an app share one per module (`module_app_for`);
+tests that edit cameras or count frames get their own (`app_for`, `client`). Every
+profiles folder a test may edit is its own tmp folder. ``pytest --cpu-durations=N`` lists
+the N tests that took the most CPU seconds (this process plus the children it waited for),
+which a loaded machine does not inflate the way it inflates ``--durations``.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+import os
+import time
+from collections.abc import Callable, Generator, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +44,11 @@ def nanodet_path() -> Path:
 
 @pytest.fixture(scope="session")
 def detector(nanodet_path: Path) -> Detector:
-    """The embedded NanoDet-m: one ONNX Runtime session shared by every test."""
-    return Detector.from_path(nanodet_path)
+    """The embedded NanoDet-m: one ONNX Runtime session shared by every test, on one
+    intra-op thread. Its detections are bit-identical to the default's; on this 2-core
+    machine, where the tests' own servers, clients and frame threads run beside it, one
+    thread spends about a third less CPU per frame and is no slower."""
+    return Detector.from_path(nanodet_path, intra_op_threads=1)
 
 
 @pytest.fixture(scope="session")
@@ -44,11 +57,9 @@ def astronaut() -> npt.NDArray[np.uint8]:
     return astronaut_bgr()
 
 
-@pytest.fixture
-def calibrations(tmp_path: Path) -> Path:
-    """A profiles folder: the synthetic scene camera and the shipped paper camera 00."""
-    folder = tmp_path / "calibrations"
-    folder.mkdir()
+def _write_calibrations(folder: Path) -> Path:
+    """The synthetic scene camera and the shipped paper camera 00, in ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
     save_profile(scene_profile(), folder / "scene.json")
     (folder / "mohe-paper-00.json").write_bytes(
         (REPO / "calibrations" / "mohe-paper-00.json").read_bytes()
@@ -56,10 +67,7 @@ def calibrations(tmp_path: Path) -> Path:
     return folder
 
 
-@pytest.fixture
-def app_for(calibrations: Path, detector: Detector) -> Callable[..., FastAPI]:
-    """Build an app on the test calibrations sharing the one real detector session."""
-
+def _builder(calibrations: Path, detector: Detector) -> Callable[..., FastAPI]:
     def build(loader: Loader | None = None, **overrides: Any) -> FastAPI:
         return create_app(
             make_settings(calibrations, **overrides),
@@ -67,6 +75,31 @@ def app_for(calibrations: Path, detector: Detector) -> Callable[..., FastAPI]:
         )
 
     return build
+
+
+@pytest.fixture
+def calibrations(tmp_path: Path) -> Path:
+    """A profiles folder of this test's own: the scene camera and the paper camera 00."""
+    return _write_calibrations(tmp_path / "calibrations")
+
+
+@pytest.fixture
+def app_for(calibrations: Path, detector: Detector) -> Callable[..., FastAPI]:
+    """Build an app on this test's calibrations sharing the one real detector session."""
+    return _builder(calibrations, detector)
+
+
+@pytest.fixture(scope="module")
+def module_calibrations(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same profiles, one folder per test module: for apps its tests only read from."""
+    return _write_calibrations(tmp_path_factory.mktemp("calibrations"))
+
+
+@pytest.fixture(scope="module")
+def module_app_for(module_calibrations: Path, detector: Detector) -> Callable[..., FastAPI]:
+    """`app_for` on the module's folder, for an app (or server) the module's tests share:
+    they must not edit its cameras, nor count on counters starting at zero."""
+    return _builder(module_calibrations, detector)
 
 
 @pytest.fixture
@@ -87,3 +120,57 @@ def frame_jpeg() -> bytes:
     """A JPEG of the scene camera with a 1.75 m person 7 m ahead."""
     data: bytes = encode(render_person(scene_profile(), distance_m=7.0, height_m=1.75))
     return data
+
+
+# -- CPU seconds per test (``--cpu-durations=N``) --------------------------------------------
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--cpu-durations", type=int, default=None, metavar="N",
+        help="list the N tests that used the most CPU seconds (0: all), with the total",
+    )
+
+
+def _cpu_s() -> float:
+    times = os.times()
+    return times.user + times.system + times.children_user + times.children_system
+
+
+_CPU: dict[str, float] = {}
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Generator[
+        None, object, object]:
+    if item.config.getoption("cpu_durations") is None:
+        return (yield)
+    start = _cpu_s()
+    try:
+        return (yield)
+    finally:
+        _CPU[item.nodeid] = _cpu_s() - start
+
+
+def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
+    count = config.getoption("cpu_durations")
+    if count is None or not _CPU:
+        return
+    ranked = sorted(_CPU.items(), key=lambda kv: -kv[1])
+    shown = ranked if count == 0 else ranked[:count]
+    terminalreporter.write_sep("=", f"most CPU seconds ({len(shown)} of {len(ranked)} tests)")
+    for nodeid, seconds in shown:
+        terminalreporter.write_line(f"{seconds:8.2f}s cpu  {nodeid}")
+    total = sum(_CPU.values())
+    wall = time.monotonic() - config.stash.get(_STARTED, time.monotonic())
+    terminalreporter.write_line(
+        f"{total:8.1f}s cpu in tests (setup, call, teardown), {_cpu_s():.1f}s cpu in all, "
+        f"{wall:.1f}s wall; load average {os.getloadavg()[0]:.1f}"
+    )
+
+
+_STARTED = pytest.StashKey[float]()
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.stash[_STARTED] = time.monotonic()

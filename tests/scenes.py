@@ -3,6 +3,8 @@ astronaut cut out and stood upright at a known distance with a known height."""
 
 from __future__ import annotations
 
+from functools import cache
+
 import cv2
 import numpy as np
 import numpy.typing as npt
@@ -14,20 +16,32 @@ from app.camera.profile import CameraProfile
 ASTRONAUT_BOX = (14, 14, 364, 507)
 
 
-def astronaut_bgr() -> npt.NDArray[np.uint8]:
-    """The 512×512 astronaut photo (public-domain NASA image bundled with scikit-image)."""
+@cache
+def _astronaut() -> npt.NDArray[np.uint8]:
     rgb: npt.NDArray[np.uint8] = skdata.astronaut()  # type: ignore[no-untyped-call]
-    return np.ascontiguousarray(rgb[:, :, ::-1])
+    bgr = np.ascontiguousarray(rgb[:, :, ::-1])
+    bgr.setflags(write=False)
+    return bgr
 
 
+def astronaut_bgr() -> npt.NDArray[np.uint8]:
+    """The 512×512 astronaut photo (public-domain NASA image bundled with scikit-image), a
+    copy the caller may change."""
+    return _astronaut().copy()
+
+
+@cache
 def _ground_texture(size_px: int, metres: float) -> tuple[npt.NDArray[np.uint8], float]:
-    """A grey checkerboard with noise: ``size_px`` square covering ``metres`` of ground."""
+    """A grey checkerboard with noise: ``size_px`` square covering ``metres`` of ground
+    (made once per size: every frame of every test draws the same one, read-only)."""
     rng = np.random.default_rng(7)
     cells = 40
     board = (np.indices((cells, cells)).sum(axis=0) % 2).astype(np.uint8) * 60 + 80
     tex = cv2.resize(board, (size_px, size_px), interpolation=cv2.INTER_NEAREST)
     tex = np.clip(tex + rng.normal(0, 12, tex.shape), 0, 255).astype(np.uint8)
-    return cv2.cvtColor(tex, cv2.COLOR_GRAY2BGR), size_px / metres
+    bgr = cv2.cvtColor(tex, cv2.COLOR_GRAY2BGR)
+    bgr.setflags(write=False)
+    return bgr, size_px / metres
 
 
 def render_person(
@@ -65,7 +79,7 @@ def render_people(
     frame[mask > 0] = ground[mask > 0]
     # Each billboard: a vertical plane facing the camera, spanning the cut-out's aspect.
     x1, y1, x2, y2 = ASTRONAUT_BOX
-    cut = astronaut_bgr()[y1:y2, x1:x2]
+    cut = _astronaut()[y1:y2, x1:x2]
     for distance_m, height_m, lateral_m in sorted(people, key=lambda p: -p[0]):
         half_w = 0.5 * height_m * cut.shape[1] / cut.shape[0]
         foot = geo.pose.ground_to_camera(np.array([[lateral_m, distance_m]]))[0]
