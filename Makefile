@@ -12,7 +12,7 @@ LOCK_FLAGS := --quiet --generate-hashes --python-version 3.11 \
 	--python-platform x86_64-manylinux_2_28 --custom-compile-command 'make lock' $(LOCK_ARGS)
 BUILD_DEPS := printf 'setuptools>=77\nwheel\n'
 
-.PHONY: venv model run test bench lint lock clean screenshots
+.PHONY: venv model run test test-fast bench lint lock clean screenshots
 
 # The venv: every package at the version and hash in the lock, then mohe itself (no deps).
 $(STAMP): $(LOCK) pyproject.toml
@@ -37,8 +37,12 @@ $(DEMO): | $(STAMP)
 run: $(STAMP) $(MODEL) $(DEMO)
 	MOHE_DEFAULT_CAMERA=$${MOHE_DEFAULT_CAMERA:-mohe-paper-00} $(BIN)/mohe serve
 
+# Every test (CI runs this); `make test-fast` leaves out the ones marked slow, for development.
 test: $(STAMP) $(MODEL)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+
+test-fast: $(STAMP) $(MODEL)
+	$(BIN)/python -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
 # The README's pictures of the web UI, taken by the browser tests (headless Chromium).
 screenshots: $(STAMP) $(MODEL)

@@ -220,6 +220,7 @@ def dev_only_modules() -> set[str]:
     return modules
 
 
+@pytest.mark.slow
 @pytest.mark.model
 def test_model_stage_runs_without_dev_packages(nanodet_path: Path, tmp_path: Path) -> None:
     """The image's model stage (`mohe models fetch` in a venv from requirements.lock) imports

@@ -164,6 +164,7 @@ def test_commit_merges_the_fit_into_the_current_profile(
             camera["source"])
 
 
+@pytest.mark.slow
 def test_commit_refuses_when_the_ground_changed_meanwhile(
     folder: Path, detector: Detector, frames: list[bytes]
 ) -> None:
@@ -182,6 +183,7 @@ def test_commit_refuses_when_the_ground_changed_meanwhile(
         assert client.post(url, json=START).status_code == 201  # a new one starts
 
 
+@pytest.mark.slow
 def test_a_session_ends_with_its_camera_deleted_or_resized(
     folder: Path, detector: Detector, frames: list[bytes]
 ) -> None:

@@ -23,6 +23,7 @@ pytestmark = [
 ]
 
 
+@pytest.mark.slow
 def test_settled_car_heights_from_the_tracking_sequence_as_a_video(
     calibrations: Path, app_for: Callable[..., FastAPI]
 ) -> None:

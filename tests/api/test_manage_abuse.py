@@ -345,6 +345,7 @@ def test_an_open_stream_follows_its_camera_and_closes_when_it_is_removed(
     assert info.value.rcvd is not None and info.value.rcvd.code == 4404
 
 
+@pytest.mark.slow
 def test_a_calibration_commit_racing_puts_and_deletes_never_fails(
     tmp_path: Path, detector: Detector
 ) -> None:

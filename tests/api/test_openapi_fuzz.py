@@ -83,6 +83,7 @@ def _fuzz(operation: Operation, mode: GenerationMode) -> set[int]:
     return seen
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", [GenerationMode.POSITIVE, GenerationMode.NEGATIVE],
                          ids=lambda m: m.value)
 def test_no_server_errors(app: FastAPI, mode: GenerationMode) -> None:

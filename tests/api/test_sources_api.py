@@ -94,6 +94,7 @@ def test_looping_video_file_is_measured_within_seconds(
     assert _source_threads() == 0
 
 
+@pytest.mark.slow
 def test_mjpeg_camera_killed_and_restarted_comes_back_without_leaks(
     calibrations: Path, app_for: Callable[..., FastAPI]
 ) -> None:

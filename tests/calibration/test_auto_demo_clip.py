@@ -26,7 +26,7 @@ from bench.demo_video import write_demo
 
 MODEL = REPO / "models" / "nanodet-m" / "nanodet-m.onnx"
 DEMO = REPO / "calibrations" / "demo-walk.json"
-pytestmark = [pytest.mark.model,
+pytestmark = [pytest.mark.model, pytest.mark.slow,
               pytest.mark.skipif(not MODEL.is_file(), reason="no embedded model (make model)")]
 
 

@@ -148,6 +148,7 @@ def test_check_draws_a_profile_and_measures_given_points(
     assert drawn.shape == frame.shape and np.abs(drawn.astype(int) - frame).sum() > 0
 
 
+@pytest.mark.slow
 @pytest.mark.model
 @pytest.mark.skipif(not MODEL.is_file(), reason="no embedded model (make model)")
 def test_auto_calibrates_from_rendered_frames_of_a_known_person(
@@ -177,6 +178,7 @@ def test_auto_calibrates_from_rendered_frames_of_a_known_person(
     assert len(read_points_csv(tmp_path / "used.csv")) >= 10
 
 
+@pytest.mark.slow
 @pytest.mark.kitti
 @pytest.mark.model
 @pytest.mark.skipif(not (KITTI / "tracking").is_dir() or not MODEL.is_file(),

@@ -108,6 +108,7 @@ def test_bad_options_are_one_line_errors(images: list[Path], calibrations: Path,
     assert all(w in lines[0] for w in words) and "errors.pydantic.dev" not in lines[0]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not (REPO / "models/movenet-lightning/movenet-lightning.onnx").is_file(),
                     reason="no MoveNet model (mohe models fetch)")
 def test_people_keypoints_flag(images: list[Path], calibrations: Path,

@@ -38,6 +38,7 @@ def _person(body: dict[str, Any]) -> dict[str, Any]:
     return person
 
 
+@pytest.mark.slow
 def test_every_frame_is_measured_with_one_track(walk: Path, calibrations: Path,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
     assert _estimate(calibrations, str(walk), "--json") == 0
@@ -57,6 +58,7 @@ def test_fps_and_max_frames(walk: Path, calibrations: Path,
     assert [b["time_s"] for b in lines] == pytest.approx([0.0, 0.2], abs=1e-3)
 
 
+@pytest.mark.slow
 def test_tracks_csv_has_the_settled_height(walk: Path, calibrations: Path, tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "tracks.csv"

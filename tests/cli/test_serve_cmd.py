@@ -56,6 +56,7 @@ def _catches_sighup(pid: int) -> bool:
     return False
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
 def test_sighup_while_starting_neither_kills_nor_is_lost(calibrations: Path) -> None:
     port = free_port()

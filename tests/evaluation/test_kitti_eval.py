@@ -65,6 +65,7 @@ def test_cli_writes_csv_with_every_object_and_plot(tmp_path: Path) -> None:
     assert plot.read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.slow
 @pytest.mark.model
 def test_detector_tiles_recall_and_error_on_cars_and_pedestrians() -> None:
     from app.evaluation.runner import detector_options

@@ -52,6 +52,7 @@ def _best_person(detector: Detector, frame: np.ndarray) -> tuple[np.ndarray, flo
     return det.xyxy[best], float(det.confidence[best])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("distance_m", [6.0, 25.0])
 def test_int8_finds_the_person_fp32_finds(
     made: tuple[Path, Path], detector: Detector, distance_m: float

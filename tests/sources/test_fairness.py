@@ -110,6 +110,7 @@ def test_a_source_frame_over_a_limit_is_refused_counted_and_its_source_stops_in_
 
 # --- MOHE_MAX_SOURCES --------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_a_source_beyond_max_sources_waits_in_error_and_starts_when_one_is_deleted(
     calibrations: Path, app_for: Callable[..., FastAPI], walk: Path
 ) -> None:
@@ -157,6 +158,7 @@ def test_max_sources_must_not_be_negative(calibrations: Path) -> None:
 
 # --- behind ------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_a_source_that_cannot_keep_its_fps_is_behind_and_one_that_can_is_live(
     calibrations: Path, app_for: Callable[..., FastAPI], detector: Detector, walk: Path
 ) -> None:

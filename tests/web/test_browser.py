@@ -160,6 +160,7 @@ def test_an_roi_clicked_on_the_calibration_page_is_saved_in_the_profile(
     assert keyed.errors == []
 
 
+@pytest.mark.slow
 def test_camera_page_live_view_follows_a_stream_client(
     keyed: Watched, server: str
 ) -> None:
