@@ -104,7 +104,16 @@ def module_app_for(module_calibrations: Path, detector: Detector) -> Callable[..
 
 @pytest.fixture
 def client(app_for: Callable[..., FastAPI]) -> Iterator[TestClient]:
+    """An in-process client of an app of this test's own."""
     with serving(app_for()) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def module_client(module_app_for: Callable[..., FastAPI]) -> Iterator[TestClient]:
+    """An in-process client of one app for the module (see `module_app_for`); a module whose
+    tests only read overrides ``client`` with it."""
+    with serving(module_app_for()) as c:
         yield c
 
 

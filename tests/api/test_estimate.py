@@ -27,6 +27,12 @@ TRUE_DISTANCE_M = 7.0
 
 
 @pytest.fixture(scope="module")
+def client(module_client: TestClient) -> TestClient:
+    """The tests here only measure frames: one app serves them all."""
+    return module_client
+
+
+@pytest.fixture(scope="module")
 def person_jpeg() -> bytes:
     frame = render_person(scene_profile(), distance_m=TRUE_DISTANCE_M, height_m=TRUE_HEIGHT_M)
     return encode(frame)

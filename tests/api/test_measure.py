@@ -14,6 +14,12 @@ from app.camera.store import save_profile
 from app.cli import main
 
 
+@pytest.fixture(scope="module")
+def client(module_client: TestClient) -> TestClient:
+    """The tests here only measure clicked points: one app serves them all."""
+    return module_client
+
+
 def _pair(distance_m: float, height_m: float, lateral_m: float = 0.0) -> dict[str, list[float]]:
     """Exact pixels of a person on the scene camera's ground (1.5 m up, pitch 4°)."""
     g = scene_profile().geometry()
