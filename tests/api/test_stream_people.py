@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +16,11 @@ from websockets.sync.client import ClientConnection, connect
 POSE_MODEL = REPO / "models" / "movenet-lightning" / "movenet-lightning.onnx"
 
 
+@pytest.fixture(scope="module")
+def url(module_app_for: Callable[..., FastAPI]) -> Iterator[str]:
+    """One server for the tests that only stream to it (each on a connection of its own)."""
+    with live_server(module_app_for()) as base:
+        yield base
 
 
 def _ws(base: str) -> ClientConnection:
