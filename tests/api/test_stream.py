@@ -176,7 +176,10 @@ def _slow_reader(base: str, frame: bytes, runs: Callable[[], int], *, ack: bool,
         for n in range(1, sent + 1):
             ws.send(frame)
             if not ack or n == 1:  # with acks the server waits, and takes no other frame
-                _until(lambda n=n: runs() == before + n, f"frame {n} was never processed")
+                def taken(count: int = before + n) -> bool:
+                    return runs() == count
+
+                _until(taken, f"frame {n} was never processed")
         first = _recv(ws)
         if ack:
             # The ack follows every frame on the socket: the server has the newest already.

@@ -68,7 +68,8 @@ class Refusals(logging.Handler):
 
     def emit(self, record: logging.LogRecord) -> None:
         if "refused the connection" in record.getMessage():
-            self.urls.append(str(record.args[0]) if record.args else "")
+            args = record.args if isinstance(record.args, tuple) else ()
+            self.urls.append(str(args[0]) if args else "")
             self.seen.set()
 
 
