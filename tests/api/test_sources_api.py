@@ -99,6 +99,7 @@ def test_mjpeg_camera_killed_and_restarted_comes_back_without_leaks(
     calibrations: Path, app_for: Callable[..., FastAPI]
 ) -> None:
     process = psutil.Process()
+    children_before = set(process.children(recursive=True))  # other tests' servers
     camera = MjpegServer([encode(f) for f in walking_person_frames(4)], fps=15).start()
     _with_source(calibrations, "gate", camera.url, fps=4)
     try:
@@ -122,7 +123,7 @@ def test_mjpeg_camera_killed_and_restarted_comes_back_without_leaks(
     finally:
         camera.kill()
     assert _source_threads() == 0
-    assert process.children(recursive=True) == []
+    assert set(process.children(recursive=True)) == children_before
 
 
 def test_source_password_is_never_shown_or_logged(

@@ -169,6 +169,7 @@ def _own_threads() -> int:
 def test_mjpeg_camera_killed_and_restarted_comes_back_live_without_leaks() -> None:
     jpegs = [encode(f) for f in walking_person_frames(4)]
     process = psutil.Process()
+    children_before = set(process.children(recursive=True))  # other tests' servers
     server = MjpegServer(jpegs, fps=20).start()
     threads_before = _own_threads()
     native_before = process.num_threads()
@@ -195,7 +196,8 @@ def test_mjpeg_camera_killed_and_restarted_comes_back_live_without_leaks() -> No
     assert _source_threads() == 0
     # No thread of the decoder survives either (FFmpeg's own threads are OS threads).
     assert process.num_threads() <= native_before < native_live
-    assert process.children(recursive=True) == []  # decoding is in process: no ffmpeg child
+    # decoding is in process: no ffmpeg child
+    assert set(process.children(recursive=True)) == children_before
 
 
 def test_open_capture_refuses_a_missing_file() -> None:
