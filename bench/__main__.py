@@ -88,7 +88,8 @@ def section(name: str, output: str, seconds: float, code: int) -> str:
     module = sys.modules.get(f"bench.{name}")
     summary = ((module.__doc__ or "").strip().splitlines() or [""])[0] if module else ""
     status = "" if code == 0 else f", exit {code}"
-    body = output.rstrip() or "(no output)"
+    # Paths inside the checkout are shown relative to it: the page is read on any machine.
+    body = output.replace(f"{REPO}/", "").rstrip() or "(no output)"
     return (f"<!-- bench: {name} -->\n## {name}\n\n{summary}\n\n"
             f"`python -m bench.{name}` ({seconds:.0f} s{status}):\n\n```\n{body}\n```\n"
             "<!-- /bench -->\n")
