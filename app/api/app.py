@@ -179,6 +179,7 @@ def create_app(
         service.add_listener(app.state.calibrations.on_result)
         holder["service"] = service
         app.state.runtime = runtime = build_runtime(service, settings)
+        runtime.forgetters.append(app.state.frames.forget)  # a removed camera's kept frame
         runtime.hub.bind(asyncio.get_running_loop())
         # /healthz answers at once; /readyz says 503 until every session has run once.
         warming = asyncio.get_running_loop().run_in_executor(service.executor, service.warm_up)

@@ -70,6 +70,8 @@ async def _change(runtime: Runtime, service: MeasureService, write: Callable[[],
         await runtime.supervisor.sync()
     for camera_id in report.removed:
         runtime.recorder.forget(camera_id)
+        for forget in runtime.forgetters:
+            forget(camera_id)
         for callback in list(runtime.watchers.get(camera_id, ())):
             try:
                 callback()

@@ -52,6 +52,8 @@ class Runtime:
     reloading: asyncio.Lock = field(default_factory=asyncio.Lock)
     #: Told when their camera is removed (open /stream connections), by camera id.
     watchers: dict[str, set[Callable[[], None]]] = field(default_factory=dict)
+    #: Called with a camera's id once it is removed: what else keeps state per camera.
+    forgetters: list[Callable[[str], None]] = field(default_factory=list)
     #: The store the folder mirrors in a fleet (None: the folder is the store).
     shared: SharedProfiles | None = None
 

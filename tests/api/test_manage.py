@@ -63,6 +63,18 @@ def test_a_camera_added_by_put_is_measurable_at_once(
     assert json.loads((calibrations / "dock-2.json.bak").read_text())["confidence"] == 0.3
 
 
+def test_a_deleted_camera_leaves_no_frame_behind(http: httpx.Client, frame: bytes) -> None:
+    """The web UI's kept frame goes with its camera: a camera added again under the same id
+    shows no picture from its earlier life, and the deleted camera's pixels are freed."""
+    assert http.put("/cameras/dock-3", json=_profile()).status_code == 201
+    assert http.post("/estimate?camera=dock-3", content=frame).status_code == 200
+    assert http.get("/cameras/dock-3/frame.jpg").status_code == 200
+    assert http.delete("/cameras/dock-3").status_code == 204
+    assert http.put("/cameras/dock-3", json=_profile()).status_code == 201
+    again = http.get("/cameras/dock-3/frame.jpg")
+    assert again.status_code == 404, "the re-added camera still shows the deleted one's frame"
+
+
 def test_a_bad_profile_is_refused_and_the_old_one_keeps_running(
     http: httpx.Client, calibrations: Path, frame: bytes
 ) -> None:
