@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import json
 import logging
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import cv2
 import httpx
@@ -18,12 +16,10 @@ import psutil
 import pytest
 from fastapi import FastAPI
 from mjpeg import MjpegServer
-from scenes import encode, scene_profile
+from pulled import source_threads, until, with_source
+from scenes import encode
 from support import live_server
 from videos import walking_person_frames, write_video
-
-from app.camera.profile import SourceOptions
-from app.camera.store import save_profile
 
 
 @pytest.fixture(scope="module")
@@ -36,36 +32,14 @@ def walk(tmp_path_factory: pytest.TempPathFactory) -> Path:
 LIVE = ("live", "behind")
 
 
-def _with_source(calibrations: Path, camera: str, url: str, **options: Any) -> None:
-    profile = scene_profile().model_copy(
-        update={"id": camera, "source": SourceOptions(url=url, **options).model_dump()}
-    )
-    save_profile(profile, calibrations / f"{camera}.json")
-
-
-def _until(http: httpx.Client, camera: str, test: Callable[[dict[str, Any]], bool],
-           timeout_s: float = 60.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        body: dict[str, Any] = http.get(f"/cameras/{camera}").json()
-        if body.get("source") and test(body["source"]):
-            return body
-        assert time.monotonic() < deadline, f"source never got there: {body.get('source')}"
-        time.sleep(0.1)
-
-
-def _source_threads() -> int:
-    return sum(t.name.startswith("mohe-source") for t in threading.enumerate())
-
-
 def test_looping_video_file_is_measured_within_seconds(
     calibrations: Path, app_for: Callable[..., FastAPI], walk: Path
 ) -> None:
-    _with_source(calibrations, "lobby", str(walk), loop=True, fps=5)
+    with_source(calibrations, "lobby", str(walk), loop=True, fps=5)
     with live_server(app_for(source_dirs=[walk.parent])) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
         started = time.monotonic()
-        body = _until(http, "lobby", lambda s: s["frames_measured"] >= 6)
+        body = until(http, "lobby", lambda s: s["frames_measured"] >= 6)
         assert time.monotonic() - started < 30
         source = body["source"]
         # live, or behind when a loaded machine measures fewer than 5 frames/s
@@ -91,7 +65,7 @@ def test_looping_video_file_is_measured_within_seconds(
         assert 'mohe_source_frames_total{camera="lobby",outcome="measured"}' in metrics
         # a push-only camera has no source block
         assert http.get("/cameras/scene").json()["source"] is None
-    assert _source_threads() == 0
+    assert source_threads() == 0
 
 
 @pytest.mark.slow
@@ -101,28 +75,28 @@ def test_mjpeg_camera_killed_and_restarted_comes_back_without_leaks(
     process = psutil.Process()
     children_before = set(process.children(recursive=True))  # other tests' servers
     camera = MjpegServer([encode(f) for f in walking_person_frames(4)], fps=15).start()
-    _with_source(calibrations, "gate", camera.url, fps=4)
+    with_source(calibrations, "gate", camera.url, fps=4)
     try:
         with live_server(app_for(source_retry_max_s=0.5, source_timeout_s=2)) as url, \
                 httpx.Client(base_url=url, timeout=30) as http:
-            _until(http, "gate", lambda s: s["state"] in LIVE and s["frames_measured"] > 2)
+            until(http, "gate", lambda s: s["state"] in LIVE and s["frames_measured"] > 2)
             threads, rss = process.num_threads(), process.memory_info().rss
             for _ in range(3):
                 camera.kill()
-                body = _until(http, "gate", lambda s: s["state"] == "reconnecting")
+                body = until(http, "gate", lambda s: s["state"] == "reconnecting")
                 assert body["source"]["reason"]
                 camera.start()
                 measured = body["source"]["frames_measured"]
-                _until(http, "gate", lambda s, m=measured: s["state"] in LIVE
+                until(http, "gate", lambda s, m=measured: s["state"] in LIVE
                        and s["frames_measured"] > m)
-            assert _until(http, "gate", lambda s: True)["source"]["reconnects"] >= 3
-            assert _source_threads() == 1
+            assert until(http, "gate", lambda s: True)["source"]["reconnects"] >= 3
+            assert source_threads() == 1
             # the same threads as before the cycles (give or take the test camera's own)
             assert process.num_threads() <= threads + 2
             assert process.memory_info().rss - rss < 64 * 1024 * 1024
     finally:
         camera.kill()
-    assert _source_threads() == 0
+    assert source_threads() == 0
     assert set(process.children(recursive=True)) == children_before
 
 
@@ -133,11 +107,11 @@ def test_source_password_is_never_shown_or_logged(
         port = camera.port  # closed again: the source stays unreachable
     secret_url = (f"http://admin:hunter2@127.0.0.1:{port}/stream.mjpg;password=hunter3?psw="
                   "hunter4&api_key=hunter5&access_token=hunter6&apikey=hunter7&secret=hunter8")
-    _with_source(calibrations, "yard", secret_url)
+    with_source(calibrations, "yard", secret_url)
     caplog.set_level(logging.INFO)
     with live_server(app_for(source_retry_max_s=0.2)) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
-        body = _until(http, "yard", lambda s: s["state"] == "error" and s["reconnects"] >= 2)
+        body = until(http, "yard", lambda s: s["state"] == "error" and s["reconnects"] >= 2)
         assert body["source"]["url"] == (
             f"http://admin:***@127.0.0.1:{port}/stream.mjpg;password=***?psw=***&api_key=***"
             "&access_token=***&apikey=***&secret=***")
@@ -199,14 +173,14 @@ def test_relative_sources_are_shown_as_declared_and_unopenable_ones_say_only_tha
     (home / "var").mkdir(parents=True)
     (home / "var" / "walk.mp4").write_bytes(walk.read_bytes())
     (home / "var" / "folder.mp4").mkdir()
-    _with_source(calibrations, "lobby", "var/walk.mp4", loop=True, fps=5)
-    _with_source(calibrations, "gone", "var/missing.mp4")
-    _with_source(calibrations, "dir", "var/folder.mp4")
+    with_source(calibrations, "lobby", "var/walk.mp4", loop=True, fps=5)
+    with_source(calibrations, "gone", "var/missing.mp4")
+    with_source(calibrations, "dir", "var/folder.mp4")
     with live_server(app_for(home=home)) as url, httpx.Client(base_url=url, timeout=30) as http:
-        body = _until(http, "lobby", lambda s: s["frames_measured"] >= 2)
+        body = until(http, "lobby", lambda s: s["frames_measured"] >= 2)
         assert body["source"]["url"] == "var/walk.mp4"
         for camera in ("gone", "dir"):
-            failed = _until(http, camera, lambda s: s["state"] == "error")["source"]
+            failed = until(http, camera, lambda s: s["state"] == "error")["source"]
             assert failed["reason"] == "cannot open the source"
         listing = http.get("/cameras").text
     assert str(home) not in listing and str(tmp_path) not in listing

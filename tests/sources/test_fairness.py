@@ -6,7 +6,6 @@ frame is admitted before the source frames queued ahead of it."""
 from __future__ import annotations
 
 import asyncio
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -18,12 +17,12 @@ import numpy as np
 import pytest
 from fastapi import FastAPI
 from mjpeg import MjpegServer
+from pulled import source_threads, until, with_source
 from scenes import encode, render_person, scene_profile
 from support import StandInDetector, live_server, make_settings
 from videos import walking_person_frames, write_video
 
 from app.camera.profile import SourceOptions
-from app.camera.store import save_profile
 from app.detection.detector import Detector
 from app.pipeline.options import EstimateOptions
 from app.pipeline.schedule import FrameScheduler, Origin
@@ -43,28 +42,6 @@ def _profile_with_source(camera: str, url: str, **options: Any) -> dict[str, Any
     return profile.model_dump(mode="json")
 
 
-def _with_source(calibrations: Path, camera: str, url: str, **options: Any) -> None:
-    profile = scene_profile().model_copy(
-        update={"id": camera, "source": SourceOptions(url=url, **options).model_dump()}
-    )
-    save_profile(profile, calibrations / f"{camera}.json")
-
-
-def _until(http: httpx.Client, camera: str, test: Callable[[dict[str, Any]], bool],
-           timeout_s: float = 60.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        body: dict[str, Any] = http.get(f"/cameras/{camera}").json()
-        if body.get("source") and test(body["source"]):
-            return body
-        assert time.monotonic() < deadline, f"source never got there: {body.get('source')}"
-        time.sleep(0.1)
-
-
-def _source_threads() -> int:
-    return sum(t.name.startswith("mohe-source") for t in threading.enumerate())
-
-
 # --- admission of source frames ----------------------------------------------------------------
 
 @pytest.mark.parametrize(("size", "limits", "reason"), [
@@ -79,11 +56,11 @@ def test_a_source_frame_over_a_limit_is_refused_counted_and_its_source_stops_in_
     frame = cv2.resize(render_person(scene_profile(), distance_m=7.0, height_m=1.75), size)
     stand_in = StandInDetector(detector)
     with MjpegServer([encode(frame)], fps=10) as camera:
-        _with_source(calibrations, "gate", camera.url, fps=5)
+        with_source(calibrations, "gate", camera.url, fps=5)
         app = app_for(loader=lambda spec, settings: stand_in, **limits)
         with live_server(app) as url, httpx.Client(base_url=url, timeout=30) as http:
             runs_before = stand_in.runs  # the warm-up's
-            body = _until(http, "gate", lambda s: s["state"] == "error")
+            body = until(http, "gate", lambda s: s["state"] == "error")
             source = body["source"]
             width, height = size
             assert source["reason"].startswith(f"frame {width}x{height} refused: ")
@@ -96,9 +73,9 @@ def test_a_source_frame_over_a_limit_is_refused_counted_and_its_source_stops_in_
             assert 'mohe_source_state{camera="gate",state="error"} 1.0' in metrics
             # the reader is gone, the rest of the service serves on
             deadline = time.monotonic() + 10
-            while _source_threads() and time.monotonic() < deadline:
+            while source_threads() and time.monotonic() < deadline:
                 time.sleep(0.05)
-            assert _source_threads() == 0
+            assert source_threads() == 0
             time.sleep(0.5)
             assert http.get("/cameras/gate").json()["source"]["frames_refused"] == 1
             r = http.post("/estimate?camera=scene", content=frame_jpeg,
@@ -114,41 +91,41 @@ def test_a_source_frame_over_a_limit_is_refused_counted_and_its_source_stops_in_
 def test_a_source_beyond_max_sources_waits_in_error_and_starts_when_one_is_deleted(
     calibrations: Path, app_for: Callable[..., FastAPI], walk: Path
 ) -> None:
-    _with_source(calibrations, "lobby", str(walk), loop=True, fps=2)
+    with_source(calibrations, "lobby", str(walk), loop=True, fps=2)
     with live_server(app_for(max_sources=1, source_dirs=[walk.parent])) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
-        _until(http, "lobby", lambda s: s["state"] in ("live", "behind"))
+        until(http, "lobby", lambda s: s["state"] in ("live", "behind"))
         r = http.put("/cameras/yard", json=_profile_with_source("yard", str(walk), loop=True,
                                                                  fps=2))
         assert r.status_code in (200, 201)
-        source = _until(http, "yard", lambda s: s["state"] == "error")["source"]
+        source = until(http, "yard", lambda s: s["state"] == "error")["source"]
         assert "MOHE_MAX_SOURCES" in source["reason"] and "1 pulled sources" in source["reason"]
-        assert _source_threads() == 1
+        assert source_threads() == 1
         time.sleep(1.0)
         yard = http.get("/cameras/yard").json()
         assert yard["source"]["frames_read"] == 0 and yard["frames_processed"] == 0
         assert http.get("/cameras/lobby").json()["source"]["state"] in ("live", "behind")
         # room again: the waiting source starts
         assert http.delete("/cameras/lobby").status_code in (200, 204)
-        _until(http, "yard", lambda s: s["state"] in ("live", "behind")
+        until(http, "yard", lambda s: s["state"] in ("live", "behind")
                and s["frames_measured"] > 0)
-        assert _source_threads() == 1
+        assert source_threads() == 1
         assert http.delete("/cameras/yard").status_code in (200, 204)
         deadline = time.monotonic() + 15
-        while _source_threads() and time.monotonic() < deadline:
+        while source_threads() and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert _source_threads() == 0
+        assert source_threads() == 0
 
 
 def test_max_sources_zero_starts_no_source(
     calibrations: Path, app_for: Callable[..., FastAPI], walk: Path
 ) -> None:
-    _with_source(calibrations, "lobby", str(walk), loop=True, fps=2)
+    with_source(calibrations, "lobby", str(walk), loop=True, fps=2)
     with live_server(app_for(max_sources=0, source_dirs=[walk.parent])) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
-        source = _until(http, "lobby", lambda s: s["state"] == "error")["source"]
+        source = until(http, "lobby", lambda s: s["state"] == "error")["source"]
         assert "MOHE_MAX_SOURCES" in source["reason"]
-        assert _source_threads() == 0
+        assert source_threads() == 0
 
 
 def test_max_sources_must_not_be_negative(calibrations: Path) -> None:
@@ -163,17 +140,17 @@ def test_a_source_that_cannot_keep_its_fps_is_behind_and_one_that_can_is_live(
     calibrations: Path, app_for: Callable[..., FastAPI], detector: Detector, walk: Path
 ) -> None:
     slow = StandInDetector(detector, delay_s=0.25)  # at most 4 frames/s, whatever the CPU
-    _with_source(calibrations, "fast", str(walk), loop=True, fps=25)
-    _with_source(calibrations, "calm", str(walk), loop=True, fps=0.25)
+    with_source(calibrations, "fast", str(walk), loop=True, fps=25)
+    with_source(calibrations, "calm", str(walk), loop=True, fps=0.25)
     app = app_for(loader=lambda spec, settings: slow, source_dirs=[walk.parent])
     with live_server(app) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
-        fast = _until(http, "fast", lambda s: s["state"] == "behind")["source"]
+        fast = until(http, "fast", lambda s: s["state"] == "behind")["source"]
         assert fast["fps_achieved"] is not None and fast["fps_achieved"] < 10
         # the newest frame is measured, none queued: far more frames read than measured
         assert fast["frames_skipped"] > fast["frames_measured"]
         # 4 s between frames: on time even on a loaded machine, never behind
-        calm = _until(http, "calm", lambda s: s["frames_measured"] >= 4)["source"]
+        calm = until(http, "calm", lambda s: s["frames_measured"] >= 4)["source"]
         assert calm["state"] == "live"
         metrics = http.get("/metrics").text
         assert 'mohe_source_state{camera="fast",state="behind"} 1.0' in metrics
