@@ -980,7 +980,7 @@ def reference_sigma_m(fit: WalkFit, image_size: tuple[int, int], foot_px: F64,
     ``foot_px`` (2,): the fit's covariance and its model-error floor."""
     foot = np.asarray(foot_px, dtype=np.float64).reshape(1, 2)
     head = predict_head_px(foot, np.array([height_m]), fit.K, fit.pose)
-    sigma = calibration_height_sigma(foot, head, image_size, fit.K,
+    sigma = calibration_height_sigma(foot, head, fit.K,
                                      (fit.height_m, fit.pitch_deg, fit.roll_deg), fit.covariance)
     from app.geometry.henet import estimate_heights_from_points
 

@@ -246,7 +246,7 @@ def _calibration_sigma(foot_u: F64, head_u: F64, geometry: CameraGeometry, heigh
     out = np.zeros(len(foot_u))
     if ok.any():
         out[ok] = calibration_height_sigma(
-            foot_u[ok], head_u[ok], geometry.image_size, geometry.K,
+            foot_u[ok], head_u[ok], geometry.K,
             (pose.height_m, pose.pitch_deg, pose.roll_deg), cov,
         )
     return out

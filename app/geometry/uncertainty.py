@@ -48,7 +48,6 @@ def _vertical_heights(
 def calibration_height_sigma(
     foot_px: npt.ArrayLike,
     head_px: npt.ArrayLike,
-    image_size: tuple[int, int],
     K: F64,
     mount: tuple[float, float, float],
     covariance: npt.ArrayLike,

@@ -78,10 +78,10 @@ def test_calibration_sigma_grows_with_distance() -> None:
     foot = np.array([[960.0, 1000.0], [960.0, 500.0]])
     head = predict_head_px(foot, np.array([1.7, 1.7]), cam.K, cam.pose)
     cov = np.diag([0.02, 0.2, 0.1]) ** 2
-    sigma = calibration_height_sigma(foot, head, SIZE, cam.K, (4.0, 18.0, 2.0), cov)
+    sigma = calibration_height_sigma(foot, head, cam.K, (4.0, 18.0, 2.0), cov)
     assert 0 < sigma[0] < sigma[1]
     # A height error from the camera height alone is exactly proportional to it.
-    only_h = calibration_height_sigma(foot, head, SIZE, cam.K, (4.0, 18.0, 2.0),
+    only_h = calibration_height_sigma(foot, head, cam.K, (4.0, 18.0, 2.0),
                                       np.diag([0.04**2, 0.0, 0.0]))
     np.testing.assert_allclose(only_h, 1.7 * 0.04 / 4.0, rtol=1e-6)
 
