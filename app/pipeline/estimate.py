@@ -195,16 +195,13 @@ def _size_labels(
     """The objects relabelled to the class their size and scores agree on, without those
     whose label is then not a wanted class; with the detector's own class ids (None where
     none changed) and each label's confidence (None without top classes). A runner-up
-    class needs the score ``conf``, a class the request names MIN_ALTERNATIVE_SCORE."""
-    from app.pipeline.labels import MIN_ALTERNATIVE_SCORE, size_labels
+    class needs the score ``conf`` a detection needs."""
+    from app.pipeline.labels import size_labels
 
     if objects.top_class_id is None or objects.top_score is None:
         return objects
-    least = np.full(len(objects.class_names), conf)
-    if class_ids is not None:
-        least[class_ids] = min(conf, MIN_ALTERNATIVE_SCORE)
     labels = size_labels(objects.top_class_id, objects.top_score, objects.height_m,
-                         objects.height_sigma_m, objects.class_names, rules, class_ids, least)
+                         objects.height_sigma_m, objects.class_names, rules, class_ids, conf)
     wanted = (np.ones(len(objects), np.bool_) if class_ids is None
               else np.isin(labels.class_id, class_ids))
     changed = bool((labels.class_id != labels.detector_class_id)[wanted].any())

@@ -242,7 +242,8 @@ def implausible_reasons(
     reasons = np.full(boxes.shape[0], None, dtype=object)
     reasons[outside] = IMPLAUSIBLE_HEIGHT
     reasons[small & ~never] = BOX_TOO_SMALL
-    held = held_by_a_person(boxes, ids, class_names) & ~small
+    # Only a person of plausible height holds things: a 0.2 m "person" is a cup.
+    held = held_by_a_person(boxes, ids, class_names, holders=~outside & ~small) & ~small
     reasons[held] = HELD
     outside |= held
     if confidence is not None:
@@ -257,7 +258,8 @@ def implausible_reasons(
 
 
 def held_by_a_person(
-    box_xyxy: F64, class_id: npt.NDArray[np.int64], class_names: Sequence[str]
+    box_xyxy: F64, class_id: npt.NDArray[np.int64], class_names: Sequence[str],
+    holders: Mask | None = None,
 ) -> Mask:
     """(N,) True for a box of a HOLDABLE class that a person's box of the same frame holds:
     at least HELD_TOUCH of its area inside that box and its foot (bottom edge) more than
@@ -265,7 +267,8 @@ def held_by_a_person(
     ground where the person stands (a bottle at a walker's feet, wholly inside the walker's
     box, stays measurable; one in the hand does not).
 
-    box_xyxy (N, 4) px, class_id (N,) into ``class_names``.
+    box_xyxy (N, 4) px, class_id (N,) into ``class_names``; holders: (N,) the boxes that
+    may hold (None: every person's).
     """
     from app.detection.boxes import box_area, box_intersection
 
@@ -274,6 +277,8 @@ def held_by_a_person(
     safe = np.where(known, class_id, 0)
     holdable = known & holdable_class[safe]
     person = known & holder_class[safe]
+    if holders is not None:
+        person &= holders
     if not (holdable.any() and person.any()):
         return np.zeros(box_xyxy.shape[0], np.bool_)
     held_boxes, people = box_xyxy[holdable], box_xyxy[person]

@@ -81,3 +81,38 @@ def test_eval_scene_prints_a_table_per_class(
     out = capsys.readouterr().out
     assert "camera carpark" in out and "camera mohe-paper-01" in out
     assert "sports ball" in out and "MAE cm" in out and "held measured" in out
+
+
+@pytest.mark.parametrize("camera", ["carpark", "mohe-paper-01"])
+def test_size_labels_turn_no_junk_into_measured_objects(
+    samples: Path, detector: Detector, camera: str
+) -> None:
+    """The same boxes measured with the detector's labels alone (no runner-up classes)
+    and with the size-aware labels: every object the runner-ups add is a real object
+    standing there (a ball, or a cup the size of a ball), measured within 10 % of its
+    height; nothing is measured where no object stands."""
+    from app.detection.types import Detections
+    from app.pipeline.estimate import measure
+
+    options = EstimateOptions(classes=list(so.SCENE_CLASSES))
+    added = 0
+    for profile, frame, truths in so.render_scenes(samples, REPO):
+        if profile.id != camera:
+            continue
+        found = estimate_frame(frame, profile, detector, options).detector_detections
+        alone = Detections(found.xyxy, found.confidence, found.class_id, found.class_names)
+        width, height = frame.shape[1], frame.shape[0]
+        own, size = (measure(boxes, profile, options, width=width, height=height)
+                     for boxes in (alone, found))
+        own_boxes = own.detections.xyxy[np.isfinite(own.heights.height_m)].astype(float)
+        truth_boxes = np.array([t.box for t in truths], np.float64)
+        for i in np.flatnonzero(np.isfinite(size.heights.height_m)).tolist():
+            box = size.detections.xyxy[i : i + 1].astype(float)
+            if len(own_boxes) and box_iou(box, own_boxes).max() > 0.99:
+                continue
+            added += 1
+            over = box_iou(box, truth_boxes)[0]
+            k = int(np.argmax(over))
+            assert over[k] >= so.MATCH_IOU and not truths[k].held
+            assert size.heights.height_m[i] == pytest.approx(truths[k].height_m, rel=0.1)
+    assert added <= 4

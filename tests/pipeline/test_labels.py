@@ -16,8 +16,9 @@ from app.pipeline.plausibility import IMPLAUSIBLE_HEIGHT, PlausibilityRules
 from app.pipeline.result_json import result_to_dict
 from app.schemas import EstimateResponse
 
-PERSON, BOTTLE, CHAIR, CAR, TRUCK = (COCO80.index(n) for n in
-                                     ("person", "bottle", "chair", "car", "truck"))
+PERSON, BOTTLE, CHAIR, CAR, TRUCK, SPORTS_BALL, BIRD = (COCO80.index(n) for n in
+                                     ("person", "bottle", "chair", "car", "truck",
+                                      "sports ball", "bird"))
 F, CY, Z, CAM_H = 1000.0, 360.0, 8.0, 1.5  # the level scene camera, 8 m ahead
 
 
@@ -42,7 +43,7 @@ def _labels(ids: list[int], scores: list[float], height_m: float,
 
 def test_a_small_person_whose_runner_up_is_a_bottle_is_a_bottle() -> None:
     label, p = _labels([PERSON, BOTTLE, CHAIR], [0.5, 0.3, 0.1], 0.21)
-    assert label == "bottle" and p > 0.9
+    assert label == "bottle" and p > 0.75
     # A 1.75 m "person" whose runner-up is "bottle" stays a person.
     assert _labels([PERSON, BOTTLE, CHAIR], [0.5, 0.3, 0.1], 1.75)[0] == "person"
 
@@ -70,7 +71,7 @@ def test_the_profile_s_ranges_shape_the_likelihood() -> None:
 def test_named_small_objects_are_measured_with_their_labels_in_the_json() -> None:
     profile = scene_profile(0.0).model_copy(update={"classes": None})
     det = _detections([
-        (_box(300, 0.21), [PERSON, BOTTLE, CHAIR], [0.5, 0.2, 0.05]),   # a bottle
+        (_box(300, 0.21), [PERSON, BOTTLE, CHAIR], [0.5, 0.3, 0.05]),   # a bottle
         (_box(500, 1.75, 60), [PERSON, BOTTLE, CHAIR], [0.7, 0.02, 0.01]),  # a walker
         (_box(700, 0.3), [PERSON, CHAIR, BOTTLE], [0.4, 0.05, 0.02]),   # a cone
         (_box(900, 1.6, 150), [CAR, TRUCK, PERSON], [0.6, 0.2, 0.1]),   # a car
@@ -86,12 +87,17 @@ def test_named_small_objects_are_measured_with_their_labels_in_the_json() -> Non
     assert cone["label"] == "person" and cone["reason"] == IMPLAUSIBLE_HEIGHT
     assert car["label"] == "car" and car["height_m"] == pytest.approx(1.6, abs=0.02)
     assert body["counts"] == {"bottle": 1, "person": 1, "car": 1}
-    # Not named, a runner-up needs the detector's own threshold: the 0.2 bottle stays an
-    # implausible person.
+    # Not named, the bottle is still a bottle: a runner-up needs the same evidence.
     plain = result_to_dict(measure(det, profile, EstimateOptions(), width=1280, height=720),
                            model="m")
-    assert plain["objects"][0]["label"] == "person"
-    assert plain["objects"][0]["reason"] == IMPLAUSIBLE_HEIGHT
+    assert plain["objects"][0]["label"] == "bottle"
+    # A faint runner-up (0.2, below c0) is no bottle, named or not.
+    faint = _detections([(_box(300, 0.21), [PERSON, BOTTLE, CHAIR], [0.5, 0.2, 0.05])])
+    for options in (named, EstimateOptions()):
+        body = result_to_dict(measure(faint, profile, options, width=1280, height=720),
+                              model="m")
+        assert body["objects"][0]["label"] == "person"
+        assert body["objects"][0]["reason"] == IMPLAUSIBLE_HEIGHT
     # Asked for bottles only, the walker, cone and car are not reported at all.
     only = measure(det, profile, EstimateOptions(classes=["bottle"]), width=1280, height=720)
     assert only.detections.labels == ["bottle"]
@@ -113,3 +119,19 @@ def test_knee_high_person_like_figures_stay_rejected_when_small_classes_are_name
         measured = np.flatnonzero(np.isfinite(result.heights.height_m))
         assert [result.detections.labels[i] for i in measured] == ["person"]
         assert result.heights.height_m[measured[0]] == pytest.approx(1.75, rel=0.05)
+
+
+def test_a_relabel_needs_the_evidence_a_detection_needs() -> None:
+    """A runner-up becomes the label only with its own score at the detector's threshold
+    c0, at least half the detector's top score, and a posterior above "none of these"."""
+    # A cup called "person" 0.29 with "sports ball" 0.21 second, asked for balls: the
+    # 0.21 is below c0 = 0.25, so it stays an implausible person.
+    assert _labels([PERSON, SPORTS_BALL, BIRD], [0.29, 0.21, 0.18], 0.21,
+                   allowed=np.array([PERSON, SPORTS_BALL]), min_score=0.25)[0] == "person"
+    # A confident person (0.8) measured 0.21 m is a person whose foot is hidden, not a
+    # bottle at 0.3.
+    assert _labels([PERSON, BOTTLE, CHAIR], [0.8, 0.3, 0.1], 0.21)[0] == "person"
+    # At the very edge of the bottle range a 0.26 bottle is less likely than junk.
+    assert _labels([PERSON, BOTTLE, CHAIR], [0.5, 0.26, 0.1], 0.58)[0] == "person"
+    # Strong, plausible evidence still relabels.
+    assert _labels([PERSON, BOTTLE, CHAIR], [0.4, 0.3, 0.1], 0.21)[0] == "bottle"

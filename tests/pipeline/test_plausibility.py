@@ -173,6 +173,16 @@ def test_objects_a_person_holds_are_held_not_heights() -> None:
     assert HELD in REASONS
 
 
+def test_only_a_person_of_plausible_height_holds_things() -> None:
+    """A 0.2 m "person" is a cup the detector misnamed: the ball box over it is on the
+    ground, not in a hand, and is measured."""
+    cup_called_person = [300.0, 300.0, 330.0, 330.0]
+    ball_over_it = [302.0, 300.0, 328.0, 318.0]
+    reasons = _ground_reasons([cup_called_person, ball_over_it], ["person", "sports ball"],
+                              [0.2, 0.15])
+    assert reasons == [IMPLAUSIBLE_HEIGHT, None]
+
+
 def test_a_class_the_request_names_is_never_unmeasurable() -> None:
     """A traffic light's box never stands on the ground, so by default it has no height;
     a camera asked for traffic lights measures them, without a range check."""
