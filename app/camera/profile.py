@@ -239,14 +239,16 @@ class DetectorOptions(BaseModel):
 
 class Plausibility(BaseModel):
     """Per-camera plausibility (app.pipeline.plausibility): height ranges in metres by class
-    name over the defaults (null: never plausible), and the least box height in pixels
-    (None: the default)."""
+    name over the defaults (null: never plausible), the least box height in pixels
+    (None: the default), and ground_sigma_m, the σ in metres of the ground's height off the
+    camera's plane 10 m ahead (None: 0, the ground is the plane)."""
 
     model_config = _STRICT
 
     heights_m: Annotated[dict[Name, tuple[Finite, Finite] | None],
                          Field(max_length=MAX_CLASSES)] = Field(default_factory=dict)
     min_box_height_px: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    ground_sigma_m: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)] | None = None
 
     @field_validator("heights_m")
     @classmethod

@@ -157,7 +157,7 @@ def measure_detections(
     """`measure` with the options settled and the camera's geometry at the frame's size
     (``geometry.image_size``): what a planned frame's last stage runs."""
     from app.geometry.henet import estimate_heights
-    from app.pipeline.plausibility import screen
+    from app.pipeline.plausibility import screen, with_ground_sigma
 
     timings = dict(timings_ms or {})
     start = time.perf_counter()
@@ -172,6 +172,7 @@ def measure_detections(
     heights = estimate_heights(kept.xyxy, geometry, method=options.method,
                                sigma_px=options.sigma_px)
     rules = options.rules
+    heights = with_ground_sigma(heights, geometry, rules)
     objects = _size_labels(Objects.from_parts(kept, heights), rules, class_ids, conf)
     if not options.include_implausible:
         objects = screen(objects.with_columns(height_raw_m=objects.height_m), rules)

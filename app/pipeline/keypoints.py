@@ -104,7 +104,7 @@ def apply_keypoints(
     ``options.include_implausible``). Sets ``keypoints_used`` (N,) and ``timings_ms["pose"]``:
     ``pose_ms`` (the crops and session runs) plus this step, ms."""
     from app.geometry.henet import estimate_heights_from_points
-    from app.pipeline.plausibility import screen
+    from app.pipeline.plausibility import screen, with_ground_sigma
 
     start = time.perf_counter()
     objects = result.objects
@@ -115,6 +115,7 @@ def apply_keypoints(
     if used_rows.size:
         new = estimate_heights_from_points(foot[ok], head[ok], result.geometry,
                                            method=options.method, sigma_px=options.sigma_px)
+        new = with_ground_sigma(new, result.geometry, options.rules)
         objects = objects.splice(used_rows, objects[used_rows].measured_as(new))
         if not options.include_implausible:
             # The re-measured people's raw heights are new; every other object keeps its own

@@ -16,12 +16,13 @@ Three checks, vectorised over the N boxes of a frame:
   KITTI object split it raised false measured objects from 3.2 to 3.9 per frame). On a
   camera whose ground is off, true objects then read implausible: the range exposes the
   calibration instead of hiding it (KITTI tracking 0001 with the mean plane: cars 30 %
-  short on the left, see the README). A class whose range is None never stands on the
-  ground with the
-  bottom of its box (a traffic light, a kite, a tie): the foot point is not a ground
-  contact, so no height from it is plausible, unless the request names that class
-  (:meth:`PlausibilityRules.measuring`: then it is measured unchecked). A class absent
-  from the table (a custom model's own class) is not checked;
+  short on the left, see the README). Where the profile says the ground is not the plane
+  (``ground_sigma_m``), that σ is in the slack: it is part of the height's own σ. A class
+  whose range is None never stands on the ground with the bottom of its box (a traffic
+  light, a kite, a tie): the foot point is not a ground contact, so no height from it is
+  plausible, unless the request names that class (:meth:`PlausibilityRules.measuring`:
+  then it is measured unchecked). A class absent from the table (a custom model's own
+  class) is not checked;
 * **duplicates** — a box lying at least ``PART_OVERLAP`` inside, or overlapping at IoU
   ``DUPLICATE_IOU`` or more, a more confident box of the same class group (``CLASS_GROUPS``)
   that passed the first two checks is ``duplicate``: a detector run on tiles or at low c0
@@ -51,6 +52,8 @@ from app.core.types import F64, Mask
 
 if TYPE_CHECKING:
     from app.camera.profile import CameraProfile
+    from app.geometry.camera import CameraGeometry
+    from app.geometry.henet import HeightEstimates
     from app.pipeline.objects import Objects
 
 
@@ -121,10 +124,14 @@ class PlausibilityRules:
 
     ranges_m: class name -> (low, high) metres, or None for "never plausible"; names absent
         are not checked. min_box_height_px: boxes shorter than this are too small to measure.
+    ground_sigma_m: σ of the ground's height off the camera's plane 10 m ahead, m (0: the
+        ground is the plane); it adds to each height's σ (:func:`with_ground_sigma`), so a
+        person on a street rising away reads tall with a σ that says why, not implausible.
     """
 
     ranges_m: Mapping[str, Range] = field(default_factory=lambda: dict(DEFAULT_HEIGHT_RANGES_M))
     min_box_height_px: float = DEFAULT_MIN_BOX_HEIGHT_PX
+    ground_sigma_m: float = 0.0
     #: bounds_for by class-name list: a model's 80 names are looked up once, not per frame.
     _bounds: dict[tuple[str, ...], tuple[F64, F64]] = field(
         default_factory=dict, init=False, repr=False, compare=False)
@@ -134,6 +141,10 @@ class PlausibilityRules:
             raise ValueError(
                 f"min_box_height_px must be a finite number >= 0, got {self.min_box_height_px}"
             )
+        if not (np.isfinite(self.ground_sigma_m) and self.ground_sigma_m >= 0.0):
+            raise ValueError(
+                f"ground_sigma_m must be a finite number >= 0, got {self.ground_sigma_m}"
+            )
         for name, bounds in self.ranges_m.items():
             if bounds is not None and not (0.0 <= bounds[0] < bounds[1] < np.inf):
                 raise ValueError(
@@ -142,14 +153,17 @@ class PlausibilityRules:
                 )
 
     def with_overrides(
-        self, ranges_m: Mapping[str, Range] | None = None, min_box_height_px: float | None = None
+        self, ranges_m: Mapping[str, Range] | None = None, min_box_height_px: float | None = None,
+        ground_sigma_m: float | None = None,
     ) -> PlausibilityRules:
-        """These rules with some classes' ranges (or the box size) replaced."""
+        """These rules with some classes' ranges (or the box size, or the ground's σ)
+        replaced."""
         return PlausibilityRules(
             ranges_m={**self.ranges_m, **(ranges_m or {})},
             min_box_height_px=(
                 self.min_box_height_px if min_box_height_px is None else min_box_height_px
             ),
+            ground_sigma_m=self.ground_sigma_m if ground_sigma_m is None else ground_sigma_m,
         )
 
     def bounds_for(self, class_names: Sequence[str]) -> tuple[F64, F64]:
@@ -184,7 +198,7 @@ class PlausibilityRules:
             return self
         return PlausibilityRules(
             ranges_m={k: v for k, v in self.ranges_m.items() if k not in never},
-            min_box_height_px=self.min_box_height_px,
+            min_box_height_px=self.min_box_height_px, ground_sigma_m=self.ground_sigma_m,
         )
 
 
@@ -198,8 +212,27 @@ def rules_for(
     the ``named`` classes (None: the profile's classes, if any)."""
     options = profile.plausibility
     rules = (DEFAULT_RULES if options is None
-             else DEFAULT_RULES.with_overrides(options.heights_m, options.min_box_height_px))
+             else DEFAULT_RULES.with_overrides(options.heights_m, options.min_box_height_px,
+                                               options.ground_sigma_m))
     return rules.measuring(profile.classes if named is None else named)
+
+
+def with_ground_sigma(
+    heights: HeightEstimates, geometry: CameraGeometry, rules: PlausibilityRules
+) -> HeightEstimates:
+    """The heights with the σ of the ground's unknown offset off the plane
+    (:func:`app.geometry.off_plane.off_plane_height_sigma`, ``rules.ground_sigma_m``) added
+    in squares to ``height_sigma_m``; unchanged where the ground is the plane."""
+    if rules.ground_sigma_m == 0.0 or len(heights.height_m) == 0:
+        return heights
+    from dataclasses import replace
+
+    from app.geometry.off_plane import off_plane_height_sigma
+
+    ground = off_plane_height_sigma(heights.height_m, heights.distance_m, geometry,
+                                    rules.ground_sigma_m)
+    return replace(heights, height_sigma_m=np.hypot(heights.height_sigma_m,
+                                                     np.nan_to_num(ground)))
 
 
 def implausible_reasons(

@@ -204,3 +204,55 @@ def test_a_named_class_is_measured_end_to_end() -> None:
     named = measure(det, profile, EstimateOptions(classes=["traffic light"]),
                     width=1280, height=720)
     assert named.heights.height_m[0] == pytest.approx(0.8, abs=0.02)
+
+
+def _on_a_rising_street(grade: float, distances_m: list[float],
+                        heights_m: list[float]) -> Detections:
+    """Boxes of objects standing on a street that rises ``grade`` (m per m) away from the
+    level scene camera (1.5 m over the plane at its feet, f = 1000 px, cy = 360)."""
+    boxes = []
+    for k, (z, h) in enumerate(zip(distances_m, heights_m, strict=True)):
+        drop = 1.5 - grade * z  # the camera's height over the street there
+        foot, head = 360 + 1000 * drop / z, 360 + 1000 * (drop - h) / z
+        boxes.append([100 + 150 * k, head, 140 + 150 * k, foot])
+    n = len(boxes)
+    return Detections(np.array(boxes, np.float32), np.full(n, 0.8, np.float32),
+                      np.zeros(n, np.int64), ("person",))
+
+
+def test_people_on_a_street_rising_away_come_back_with_a_sigma_that_says_so() -> None:
+    """A street rising 3 % away from the camera: people 8-16 m ahead stand 0.24-0.48 m
+    above the camera's plane and read 2.1-2.6 m tall. With the profile saying the ground
+    may lie 0.3 m off the plane 10 m ahead they are measured, each within 2σ of 1.75 m,
+    the σ growing with distance; a knee-high figure stays implausible."""
+    distances = [8.0, 12.0, 16.0]
+    det = _on_a_rising_street(0.03, [*distances, 8.0], [1.75, 1.75, 1.75, 0.3])
+    flat = scene_profile(0.0)
+    plain = measure(det, flat, EstimateOptions(), width=1280, height=720)
+    assert plain.heights.reason[2] == IMPLAUSIBLE_HEIGHT  # 2.57 m: no person that tall
+
+    from app.camera.profile import Plausibility
+
+    uneven = flat.model_copy(update={"plausibility": Plausibility(ground_sigma_m=0.3)})
+    result = measure(det, uneven, EstimateOptions(), width=1280, height=720)
+    h, sigma = result.heights.height_m, result.heights.height_sigma_m
+    assert list(result.heights.reason[:3]) == [None, None, None]
+    assert np.all(np.abs(h[:3] - 1.75) <= 2 * sigma[:3])
+    assert np.all(np.diff(sigma[:3]) > 0) and np.all(h[:3] > 1.9)
+    assert result.heights.reason[3] == IMPLAUSIBLE_HEIGHT
+    # A flat street with the same setting: the σ is there, the heights are right.
+    level = measure(_on_a_rising_street(0.0, distances, [1.75] * 3), uneven, EstimateOptions(),
+                    width=1280, height=720)
+    np.testing.assert_allclose(level.heights.height_m, 1.75, rtol=0.01)
+    assert np.all(level.heights.height_sigma_m > 0.05)
+
+
+def test_ground_sigma_must_be_a_finite_non_negative_number() -> None:
+    from pydantic import ValidationError
+
+    from app.camera.profile import Plausibility
+
+    with pytest.raises(ValidationError, match="ground_sigma_m"):
+        Plausibility(ground_sigma_m=-0.1)
+    with pytest.raises(ValueError, match="ground_sigma_m"):
+        PlausibilityRules(ground_sigma_m=float("nan"))
