@@ -128,6 +128,18 @@ def _common(p: argparse.ArgumentParser) -> None:
                         "the labelled boxes (green) to DIR/<frame>.jpg (--boxes detector)")
     p.add_argument("--plot", type=Path, default=None,
                    help="PNG: estimated vs true height, error vs distance")
+    p.add_argument("--ground-sigma", type=_non_negative, default=0.0, metavar="M",
+                   help="the road's σ off each frame's plane 10 m ahead, in every height's σ "
+                        "and the plausibility check (default 0)")
+
+
+def _non_negative(text: str) -> float:
+    import math
+
+    value = float(text)
+    if not (math.isfinite(value) and value >= 0.0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
 
 
 def _run_object(args: argparse.Namespace) -> int:
@@ -320,7 +332,7 @@ def _evaluate(
         )
     results = list(score_frames(frames, planes, options, service=service,
                                 use_detector=args.boxes == "detector", tracker=tracker,
-                                input_mode=args.mode))
+                                input_mode=args.mode, ground_sigma_m=args.ground_sigma))
     scores = ObjectScores.concat([r.scores for r in results])
     ms = np.array([r.pipeline_ms for r in results])
     print(title)

@@ -107,10 +107,18 @@ def tracking_frames(root: str | Path, sequence: str) -> list[KittiFrame]:
 
 
 def frame_profile(
-    frame: KittiFrame, plane_cam0: F64, *, input_mode: str | None = None
+    frame: KittiFrame, plane_cam0: F64, *, input_mode: str | None = None,
+    ground_sigma_m: float = 0.0,
 ) -> CameraProfile:
-    """The camera profile of one frame: K from P2, ``plane_cam0`` moved to camera 2."""
-    from app.camera.profile import CameraProfile, DetectorOptions, Ground, Intrinsics
+    """The camera profile of one frame: K from P2, ``plane_cam0`` moved to camera 2;
+    ``ground_sigma_m``: the road's σ off that plane 10 m ahead (0: none)."""
+    from app.camera.profile import (
+        CameraProfile,
+        DetectorOptions,
+        Ground,
+        Intrinsics,
+        Plausibility,
+    )
 
     width, height = png_size(frame.image_path)
     plane = plane_in_cam2(plane_cam0, frame.calib.cam2_offset_m)
@@ -120,6 +128,7 @@ def frame_profile(
         intrinsics=Intrinsics(K=frame.calib.intrinsics.tolist()),
         ground=Ground(plane=plane.tolist()),
         detector=DetectorOptions(input_mode=input_mode) if input_mode else None,
+        plausibility=Plausibility(ground_sigma_m=ground_sigma_m) if ground_sigma_m else None,
     )
 
 
@@ -148,18 +157,21 @@ def score_frames(
     use_detector: bool = True,
     tracker: FrameTracker | None = None,
     input_mode: str | None = None,
+    ground_sigma_m: float = 0.0,
 ) -> Iterator[FrameScore]:
     """Measure and score each frame in order through ``service`` (the code /estimate runs):
     the detector's boxes, or with ``use_detector`` False the labelled boxes.
 
     planes_cam0: one (4,) road plane per frame in camera-0 coordinates. ``tracker``, when
     given, sees every frame's result (feed one sequence to one tracker), after
-    ``options.people`` = keypoints re-measured the detected people, as in the service.
+    ``options.people`` = keypoints re-measured the detected people, as in the service;
+    ``ground_sigma_m``: the road's σ off each frame's plane (see :func:`frame_profile`).
     """
     import cv2
 
     for frame, plane in zip(frames, planes_cam0, strict=True):
-        profile = frame_profile(frame, plane, input_mode=input_mode)
+        profile = frame_profile(frame, plane, input_mode=input_mode,
+                                ground_sigma_m=ground_sigma_m)
         width, height = profile.image_size
         if not use_detector:
             start = time.perf_counter()

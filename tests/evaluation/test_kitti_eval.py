@@ -130,3 +130,22 @@ def test_cli_draws_each_frames_false_objects(
     assert drawn is not None and drawn.shape == frame.shape
     b, g, r = (drawn[..., k].astype(int) for k in range(3))
     assert ((r > 200) & (g < 60) & (b < 60)).sum() > 100 * count  # the red boxes are there
+
+
+def test_a_road_sigma_widens_every_height_s_sigma_and_is_checked(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    frames = object_frames(KITTI / "object")[:2]
+    planes = [f.plane_cam0 if f.plane_cam0 is not None else flat_plane(1.65) for f in frames]
+
+    def sigmas(ground_sigma_m: float) -> np.ndarray:
+        scored = score_frames(frames, planes, MOHE, service=SERVICE, use_detector=False,
+                              ground_sigma_m=ground_sigma_m)
+        return np.concatenate([r.scores.height_sigma_m for r in scored])
+
+    plain, road = sigmas(0.0), sigmas(0.2)
+    ok = np.isfinite(plain) & np.isfinite(road)
+    assert ok.any() and np.all(road[ok] > plain[ok])
+    with pytest.raises(SystemExit):
+        main(["eval", "kitti", str(KITTI / "object"), "--ground-sigma", "-1"])
+    assert "--ground-sigma: must be a finite number >= 0" in capsys.readouterr().err
