@@ -51,7 +51,7 @@ _LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
 @dataclass(frozen=True)
 class SizeLabels:
     """Per box (N,): the chosen class id, the detector's own, and the chosen class's
-    posterior probability among the box's K classes and "none of these"."""
+    posterior share among the box's K classes ("none of these" only gates a relabel)."""
 
     class_id: I64
     detector_class_id: I64
@@ -136,11 +136,12 @@ def size_labels(
     choice = np.argmax(np.where(candidate, log_post, -np.inf), axis=1)
     choice = np.where(candidate.any(axis=1), choice, 0)
     rows = np.arange(n)
-    finite = np.where(np.isfinite(log_post) & ~repeat, log_post, -np.inf)
-    peak = np.maximum(finite.max(axis=1), log_none)[:, None]
+    finite = np.where(np.isfinite(log_post), log_post, -np.inf)
+    peak = finite.max(axis=1, keepdims=True)
+    peak = np.where(np.isfinite(peak), peak, 0.0)
     weights = np.where(np.isfinite(finite), np.exp(finite - peak), 0.0)
-    total_w = weights.sum(axis=1) + np.exp(log_none - peak[:, 0])
-    share = weights[rows, choice] / total_w
+    total_w = weights.sum(axis=1)
+    share = np.where(total_w > 0, weights[rows, choice] / np.maximum(total_w, 1e-300), 0.0)
     by_score = scores[rows, choice] / np.maximum(scores.sum(axis=1), 1e-12)
-    confidence = np.where(measured, share, by_score)
+    confidence = np.where(measured & (total_w > 0), share, by_score)
     return SizeLabels(ids[rows, choice], own, np.clip(confidence, 0.0, 1.0))

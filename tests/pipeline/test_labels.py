@@ -43,7 +43,7 @@ def _labels(ids: list[int], scores: list[float], height_m: float,
 
 def test_a_small_person_whose_runner_up_is_a_bottle_is_a_bottle() -> None:
     label, p = _labels([PERSON, BOTTLE, CHAIR], [0.5, 0.3, 0.1], 0.21)
-    assert label == "bottle" and p > 0.75
+    assert label == "bottle" and p > 0.9
     # A 1.75 m "person" whose runner-up is "bottle" stays a person.
     assert _labels([PERSON, BOTTLE, CHAIR], [0.5, 0.3, 0.1], 1.75)[0] == "person"
 
