@@ -303,8 +303,8 @@ def scene_objects(samples: Path, *, mirror: bool = False) -> list[Placed]:
 @dataclass(frozen=True)
 class ClassScore:
     """One class over the rendered scenes: objects placed, measured (matched with the right
-    label and a height), absolute errors (cm), false objects of that label, and held
-    objects that were measured."""
+    label and a height), signed errors (measured − true, cm), false objects of that label,
+    and held objects that were measured."""
 
     label: str
     objects: int
@@ -319,6 +319,10 @@ class ClassScore:
 
     @property
     def mae_cm(self) -> float:
+        return float(np.mean(np.abs(self.errors_cm))) if self.errors_cm else float("nan")
+
+    @property
+    def bias_cm(self) -> float:
         return float(np.mean(self.errors_cm)) if self.errors_cm else float("nan")
 
 
@@ -349,7 +353,7 @@ def score_frame(
         if ok.any():
             k = int(np.flatnonzero(ok)[np.argmax(iou[row][ok])])
             taken[k] = True
-            found[k] = abs(float(heights_m[i]) - truths[k].height_m) * 100.0
+            found[k] = (float(heights_m[i]) - truths[k].height_m) * 100.0
         else:
             false[labels[i]] = false.get(labels[i], 0) + 1
     out: dict[str, ClassScore] = {}
@@ -374,14 +378,16 @@ def merge_scores(parts: Sequence[dict[str, ClassScore]]) -> dict[str, ClassScore
 
 
 def format_scores(scores: dict[str, ClassScore], title: str) -> str:
-    """A table per class: objects, measured, recall, MAE cm, false objects, held measured."""
+    """A table per class: objects, measured, recall, MAE and bias cm, false objects, held
+    measured."""
     lines = [title, f"{'class':<12} {'objects':>7} {'measured':>8} {'recall':>7} "
-                    f"{'MAE cm':>7} {'false':>6} {'held measured':>13}"]
+                    f"{'MAE cm':>7} {'bias cm':>7} {'false':>6} {'held measured':>13}"]
     for s in scores.values():
         recall = "-" if not s.objects else f"{100 * s.recall:.0f}%"
         mae = "-" if not s.errors_cm else f"{s.mae_cm:.1f}"
+        bias = "-" if not s.errors_cm else f"{s.bias_cm:+.1f}"
         lines.append(f"{s.label:<12} {s.objects:>7} {s.measured:>8} {recall:>7} {mae:>7} "
-                     f"{s.false_objects:>6} {s.held_measured:>13}")
+                     f"{bias:>7} {s.false_objects:>6} {s.held_measured:>13}")
     return "\n".join(lines)
 
 
