@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -102,3 +103,38 @@ def test_estimate_points_cli_takes_a_profile_path(
     assert {"height_sigma_m", "distance_m", "ground_xz_m", "reason"} <= set(rows[0])
     assert main(["estimate", "--points", str(csv), "--camera", str(tmp_path / "no.json")]) == 2
     assert "no such profile file" in capsys.readouterr().err
+
+
+#: Pairs covering every kind of answer: measured, outside the ROI, foot above the horizon,
+#: a head below the foot, and a far pair with a large σ.
+_GOLDEN_POINTS = [
+    _pair(6.0, 1.8), _pair(12.0, 1.6, -2.0), _pair(30.0, 1.75, 4.0),
+    {"foot_px": [640.0, 100.0], "head_px": [640.0, 50.0]},
+    {"foot_px": [5.0, 715.0], "head_px": [5.0, 600.0]},
+    {"foot_px": [640.0, 500.0], "head_px": [640.0, 560.0]},
+]
+_GOLDEN = Path(__file__).parent / "fixtures" / "measure_response.json"
+
+
+@pytest.mark.parametrize(
+    ("name", "body"),
+    [
+        ("auto", {"points": _GOLDEN_POINTS}),
+        ("sigma", {"points": _GOLDEN_POINTS, "sigma_px": 2.5, "method": "mohe"}),
+        ("half_frame", {"points": _GOLDEN_POINTS[:3], "frame": {"width": 640, "height": 360}}),
+    ],
+)
+def test_measure_response_is_unchanged_field_for_field(
+    client: TestClient, name: str, body: dict[str, object]
+) -> None:
+    """The recorded answers, every field, value and key order (MOHE_WRITE_GOLDEN=1 records
+    them anew)."""
+    response = client.post("/measure?camera=scene", json=body)
+    assert response.status_code == 200, response.text
+    assert response.headers["content-type"] == "application/json"
+    got = response.json()
+    recorded = json.loads(_GOLDEN.read_text()) if _GOLDEN.is_file() else {}
+    if os.environ.get("MOHE_WRITE_GOLDEN") == "1":
+        recorded[name] = got
+        _GOLDEN.write_text(json.dumps(recorded, indent=1) + "\n")
+    assert json.dumps(got) == json.dumps(recorded[name])
