@@ -15,6 +15,29 @@ class FrameSize(BaseModel):
     height: int = Field(description="frame height in pixels")
 
 
+# The measurement's fields, alike in an /estimate object and a POST /measure object.
+FootPx = Annotated[list[float | None], Field(
+    description="undistorted foot point (bottom middle) [u, v], px")]
+HeadPx = Annotated[list[float | None], Field(
+    description="undistorted head point (top middle) [u, v], px")]
+InRoi = Annotated[bool, Field(description="whether the foot lies inside the camera's ROI")]
+DistanceM = Annotated[float | None, Field(
+    description="depth of the foot along the optical axis, m")]
+GroundXzM = Annotated[list[float] | None, Field(
+    description="foot on the ground [x right, z fwd], m")]
+HeightM = Annotated[float | None, Field(
+    description="object height, m; null when not measurable")]
+HeightSigmaM = Annotated[float | None, Field(
+    description="1-σ height uncertainty, m: pixel noise and calibration added in squares")]
+HeightSigmaPixelM = Annotated[float | None, Field(
+    description="the part of height_sigma_m from sigma_px of image noise, m")]
+HeightSigmaCalibrationM = Annotated[float | None, Field(
+    description="the part from the camera's fitted calibration covariance, m "
+    "(0 for a profile without one)")]
+Reason = Annotated[str | None, Field(
+    description="why height_m is null (outside_roi, implausible_height, box_too_small, …)")]
+
+
 class MeasuredObject(BaseModel):
     label: str = Field(description="class name, e.g. 'person': the class the box's size and "
                        "the detector's scores agree on")
@@ -27,26 +50,20 @@ class MeasuredObject(BaseModel):
         None, ge=0, le=1, description="posterior probability of label among the detector's "
         "top classes for the box, weighed by how likely each class is at the measured height")
     box: list[float] = Field(description="[x1, y1, x2, y2] in pixels of the frame sent")
-    foot_px: list[float] = Field(description="undistorted foot point (bottom middle) [u, v], px")
-    head_px: list[float] = Field(description="undistorted head point (top middle) [u, v], px")
-    in_roi: bool = Field(description="whether the foot lies inside the camera's ROI")
-    distance_m: float | None = Field(description="depth of the foot along the optical axis, m")
-    ground_xz_m: list[float] | None = Field(description="foot on the ground [x right, z fwd], m")
-    height_m: float | None = Field(description="object height, m; null when not measurable")
+    foot_px: FootPx
+    head_px: HeadPx
+    in_roi: InRoi
+    distance_m: DistanceM
+    ground_xz_m: GroundXzM
+    height_m: HeightM
     height_raw_m: float | None = Field(
         None, description="the geometry's height before the plausibility check, m (kept for "
         "objects with reason implausible_height or box_too_small)"
     )
-    height_sigma_m: float | None = Field(
-        description="1-σ height uncertainty, m: pixel noise and calibration added in squares")
-    height_sigma_pixel_m: float | None = Field(
-        None, description="the part of height_sigma_m from sigma_px of image noise, m")
-    height_sigma_calibration_m: float | None = Field(
-        None, description="the part from the camera's fitted calibration covariance, m "
-        "(0 for a profile without one)")
-    reason: str | None = Field(
-        description="why height_m is null (outside_roi, implausible_height, box_too_small, …)"
-    )
+    height_sigma_m: HeightSigmaM
+    height_sigma_pixel_m: HeightSigmaPixelM = None
+    height_sigma_calibration_m: HeightSigmaCalibrationM = None
+    reason: Reason
     track_id: int | None = Field(None, description="stable track id (streams only)")
     track_height_m: float | None = Field(None, description="robust height over the track, m")
     measured_from: MeasuredFrom = Field(
@@ -187,23 +204,24 @@ class MeasureRequest(BaseModel):
 
 
 class MeasuredPoint(BaseModel):
-    """One pair measured: as an /estimate object's measurement fields."""
+    """One pair measured: the measurement fields of an /estimate object."""
 
-    foot_px: list[float | None]
-    head_px: list[float | None]
-    in_roi: bool
-    distance_m: float | None
-    ground_xz_m: list[float] | None
-    height_m: float | None
-    height_sigma_m: float | None
-    height_sigma_pixel_m: float | None
-    height_sigma_calibration_m: float | None
-    reason: str | None
+    foot_px: FootPx
+    head_px: HeadPx
+    in_roi: InRoi
+    distance_m: DistanceM
+    ground_xz_m: GroundXzM
+    height_m: HeightM
+    height_sigma_m: HeightSigmaM
+    height_sigma_pixel_m: HeightSigmaPixelM
+    height_sigma_calibration_m: HeightSigmaCalibrationM
+    reason: Reason
 
 
 class MeasureResponse(BaseModel):
     """POST /measure: the camera, the method used and one result per pair, in order."""
 
-    camera: str
-    method: str
-    objects: list[MeasuredPoint]
+    camera: str = Field(description="the camera whose profile measured the pairs")
+    method: Literal["mohe", "vertical"] = Field(
+        description="the height method used: the request's, or the camera's with auto")
+    objects: list[MeasuredPoint] = Field(description="one result per pair, in order")

@@ -48,6 +48,7 @@ def run_points(args: argparse.Namespace) -> int:
     from app.core.config import Settings
     from app.core.errors import MoheError, validation_detail
     from app.pipeline.points import measure_points
+    from app.pipeline.result_json import points_to_dict
 
     if args.images:
         print("mohe: give either images or --points, not both", file=sys.stderr)
@@ -61,8 +62,8 @@ def run_points(args: argparse.Namespace) -> int:
         profile = camera_profile(args.camera, args.calibrations or settings.calibrations,
                                  settings.default_camera)
         table = read_points_csv(args.points)
-        method, objects = measure_points(profile, table.head_px, table.foot_px,
-                                         method=args.method or "auto")
+        body = points_to_dict(profile.id or "adhoc", measure_points(
+            profile, table.head_px, table.foot_px, method=args.method or "auto"))
     except ValidationError as exc:
         print(f"mohe: {validation_detail(exc)}", file=sys.stderr)
         return 2
@@ -72,7 +73,8 @@ def run_points(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:
         print(f"mohe: {exc}", file=sys.stderr)
         return 2
-    for row, obj in enumerate(objects, start=2):
+    method = body["method"]
+    for row, obj in enumerate(body["objects"], start=2):
         if args.json:
             print(json.dumps({"row": row, **obj}))
             continue

@@ -330,11 +330,25 @@ def _rounded(values: npt.ArrayLike, digits: int) -> list[Any]:
     return out
 
 
-def _measured_only(o: Objects, values: F64) -> list[float | None]:
+#: What the measurement fields are read from: a frame's objects, or the heights of given
+#: head/foot points (POST /measure, ``mohe estimate --points``).
+Measured = Objects | HeightEstimates
+
+
+def _finite_rows(values: npt.ArrayLike, digits: int) -> list[Any]:
+    """(N, K) values rounded, one list per row; non-finite values are None."""
+    array = np.round(np.asarray(values, np.float64), digits)
+    out: list[Any] = array.tolist()
+    if not np.isfinite(array).all():
+        out = [[v if math.isfinite(v) else None for v in row] for row in out]
+    return out
+
+
+def _measured_only(o: Measured, values: F64) -> list[float | None]:
     return _finite_or_none(np.where(np.isfinite(o.height_m), values, np.nan), 4)
 
 
-def _ground(o: Objects) -> list[Any]:
+def _ground(o: Measured) -> list[Any]:
     ground = np.round(o.ground_xz_m, 4)
     ok = np.all(np.isfinite(ground), axis=1).tolist()
     return [row if good else None for row, good in zip(ground.tolist(), ok, strict=True)]
@@ -354,6 +368,20 @@ def _detector_labels(o: Objects) -> list[Any] | None:
             for own, now in zip(o.detector_class_id.tolist(), o.class_id.tolist(), strict=True)]
 
 
+#: The measurement's fields, written alike for a frame's objects and for given points:
+#: (field, its values for the N rows).
+_MEASUREMENT: dict[str, Callable[[Measured], Sequence[Any]]] = {
+    "foot_px": lambda o: _finite_rows(o.foot_px, 2),
+    "head_px": lambda o: _finite_rows(o.head_px, 2),
+    "in_roi": lambda o: o.in_roi.tolist(),
+    "distance_m": lambda o: _finite_or_none(o.distance_m, 4),
+    "ground_xz_m": _ground,
+    "height_m": lambda o: _finite_or_none(o.height_m, 4),
+    "height_sigma_m": lambda o: _measured_only(o, o.height_sigma_m),
+    "height_sigma_pixel_m": lambda o: _measured_only(o, o.height_sigma_pixel_m),
+    "height_sigma_calibration_m": lambda o: _measured_only(o, o.height_sigma_calibration_m),
+    "reason": lambda o: list(o.reason),
+}
 #: The JSON object of each row, in the order its fields are written: (field, its values
 #: for the N rows, or None where the frame leaves the field out of every object).
 OBJECT_FIELDS: tuple[tuple[str, Callable[[Objects], Sequence[Any] | None]], ...] = (
@@ -361,18 +389,12 @@ OBJECT_FIELDS: tuple[tuple[str, Callable[[Objects], Sequence[Any] | None]], ...]
     ("class_id", lambda o: o.class_id.tolist()),
     ("confidence", lambda o: _rounded(o.confidence, 4)),
     ("box", lambda o: _rounded(o.xyxy, 2)),
-    ("foot_px", lambda o: _rounded(o.foot_px, 2)),
-    ("head_px", lambda o: _rounded(o.head_px, 2)),
-    ("in_roi", lambda o: o.in_roi.tolist()),
-    ("distance_m", lambda o: _finite_or_none(o.distance_m, 4)),
-    ("ground_xz_m", _ground),
-    ("height_m", lambda o: _finite_or_none(o.height_m, 4)),
+    *((key, _MEASUREMENT[key]) for key in (
+        "foot_px", "head_px", "in_roi", "distance_m", "ground_xz_m", "height_m")),
     ("height_raw_m", lambda o: _finite_or_none(
         o.height_m if o.height_raw_m is None else o.height_raw_m, 4)),
-    ("height_sigma_m", lambda o: _measured_only(o, o.height_sigma_m)),
-    ("height_sigma_pixel_m", lambda o: _measured_only(o, o.height_sigma_pixel_m)),
-    ("height_sigma_calibration_m", lambda o: _measured_only(o, o.height_sigma_calibration_m)),
-    ("reason", lambda o: o.reason.tolist()),
+    *((key, _MEASUREMENT[key]) for key in (
+        "height_sigma_m", "height_sigma_pixel_m", "height_sigma_calibration_m", "reason")),
     ("track_id", _track_ids),
     ("track_height_m", lambda o: [None] * len(o) if o.track_height_m is None
      else _finite_or_none(o.track_height_m, 4)),
@@ -382,6 +404,8 @@ OBJECT_FIELDS: tuple[tuple[str, Callable[[Objects], Sequence[Any] | None]], ...]
     ("measured_from", lambda o: None if o.keypoints_used is None
      else ["keypoints" if used else "box" for used in o.keypoints_used.tolist()]),
 )
+#: The fields of POST /measure's objects: the measurement part of `OBJECT_FIELDS`.
+MEASUREMENT_KEYS: tuple[str, ...] = tuple(_MEASUREMENT)
 #: The fields written only for some objects of a frame (their values hold ABSENT).
 SPARSE_FIELDS: frozenset[str] = frozenset({"detector_label"})
 #: The JSON object's field names.
@@ -402,3 +426,11 @@ def object_rows(objects: Objects) -> list[dict[str, Any]]:
                 if row[key] is ABSENT:
                     del row[key]
     return rows
+
+
+def measurement_rows(measured: Measured) -> list[dict[str, Any]]:
+    """One JSON object per row with the measurement's fields only (`MEASUREMENT_KEYS`),
+    written as in `object_rows`."""
+    columns = [values(measured) for values in _MEASUREMENT.values()]
+    return [dict(zip(MEASUREMENT_KEYS, row, strict=True))
+            for row in zip(*columns, strict=True)]

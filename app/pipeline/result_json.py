@@ -1,11 +1,14 @@
-"""FrameResult to the JSON shape of /estimate, /stream and `mohe estimate --json`."""
+"""The JSON bodies of the measurements: a FrameResult as /estimate, /stream and
+`mohe estimate --json` write it, and given points' heights as POST /measure and
+`mohe estimate --points --json` write them."""
 
 from __future__ import annotations
 
 from typing import Any
 
+from app.geometry.henet import HeightEstimates
 from app.pipeline.estimate import FrameResult
-from app.pipeline.objects import object_rows
+from app.pipeline.objects import measurement_rows, object_rows
 
 
 def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
@@ -29,3 +32,10 @@ def result_to_dict(result: FrameResult, *, model: str) -> dict[str, Any]:
         "model": model,
         "method": result.method,
     }
+
+
+def points_to_dict(camera: str, heights: HeightEstimates) -> dict[str, Any]:
+    """POST /measure's body (`app.schemas.MeasureResponse`): the camera, the method used
+    and one object per head/foot pair, in order, with the measurement fields of an
+    /estimate object, written alike."""
+    return {"camera": camera, "method": heights.method, "objects": measurement_rows(heights)}

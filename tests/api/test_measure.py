@@ -13,6 +13,8 @@ from scenes import scene_profile
 
 from app.camera.store import save_profile
 from app.cli import main
+from app.pipeline.objects import MEASUREMENT_KEYS
+from app.schemas import MeasureResponse
 
 
 @pytest.fixture(scope="module")
@@ -138,3 +140,16 @@ def test_measure_response_is_unchanged_field_for_field(
         recorded[name] = got
         _GOLDEN.write_text(json.dumps(recorded, indent=1) + "\n")
     assert json.dumps(got) == json.dumps(recorded[name])
+    assert MeasureResponse.model_validate(got).model_dump(mode="json") == got
+
+
+def test_the_openapi_document_describes_every_measure_field(client: TestClient) -> None:
+    schemas = client.get("/openapi.json").json()["components"]["schemas"]
+    answer = client.get("/openapi.json").json()["paths"]["/measure"]["post"]["responses"]
+    assert answer["200"]["content"]["application/json"]["schema"]["$ref"].endswith(
+        "/MeasureResponse")
+    for name in ("MeasureResponse", "MeasuredPoint"):
+        fields = schemas[name]["properties"]
+        undescribed = [key for key, value in fields.items() if not value.get("description")]
+        assert not undescribed, f"{name}: {undescribed}"
+    assert set(schemas["MeasuredPoint"]["properties"]) == set(MEASUREMENT_KEYS)

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
-from fastapi import APIRouter, Query
+import orjson
+from fastapi import APIRouter, Query, Response
 
 from app.api.deps import Authorized, Service, error_docs
 from app.pipeline.points import measure_points
+from app.pipeline.result_json import points_to_dict
 from app.schemas import MeasureRequest, MeasureResponse
 
 router = APIRouter(dependencies=[Authorized])
@@ -30,12 +32,13 @@ async def measure(
     camera: Annotated[
         str | None, Query(max_length=128, description="camera id; default MOHE_DEFAULT_CAMERA")
     ] = None,
-) -> dict[str, Any]:
+) -> Response:
     entry = service.camera(camera)
     assert entry.profile is not None
     size = (body.frame.width, body.frame.height) if body.frame is not None else None
-    method, objects = measure_points(
+    heights = measure_points(
         entry.profile, [p.head_px for p in body.points], [p.foot_px for p in body.points],
         method=body.method, sigma_px=body.sigma_px, frame_size=size,
     )
-    return {"camera": entry.id, "method": method, "objects": objects}
+    return Response(orjson.dumps(points_to_dict(entry.id, heights)),
+                    media_type="application/json")
