@@ -145,12 +145,14 @@ def _local(args: argparse.Namespace) -> int:
     broken: dict[str, str] = {}
     held: list[logging.LogRecord] = []
     try:
-        options = EstimateOptions.parse(_options(args))
+        request = EstimateOptions.parse(_options(args))
         # Other profiles of the folder may be broken: their errors are not this run's.
         with _held_logs(held):
             broken = service.load().errors
         entry = service.resolve(args.camera)  # the camera in use: its own error, if any
-        service.check(entry, options)  # an option this camera cannot serve: one line, exit 2
+        # Settled once for every image and frame; an option this camera cannot serve is
+        # one line, exit 2.
+        options = service.check(entry, request)
     except (MoheError, FileNotFoundError, ValueError) as exc:
         print(f"mohe: {getattr(exc, 'detail', exc)}", file=sys.stderr)
         return 2

@@ -22,7 +22,7 @@ import numpy.typing as npt
 from app.core.errors import MoheError
 from app.core.urls import mask_url, source_kind
 from app.events.tracks import TrackLog, TrackRecord, tracks_csv
-from app.pipeline.options import EstimateOptions
+from app.pipeline.plan import FrameOptions
 from app.pipeline.service import CameraEntry, MeasureService, TrackerLike
 from app.sources.capture import SourceUnavailable, open_capture
 from app.sources.manager import pull
@@ -44,12 +44,13 @@ class VideoJob:
     """What to measure a video with, and what to write.
 
     fps: most frames per second measured (None: every frame); max_frames: stop after this
-    many measured frames; tracks_csv: where to write one row per track.
+    many measured frames; tracks_csv: where to write one row per track. ``options``: the
+    camera's settled options (`MeasureService.check`), every frame measured with them.
     """
 
     service: MeasureService
     entry: CameraEntry
-    options: EstimateOptions
+    options: FrameOptions
     fps: float | None = None
     max_frames: int | None = None
     as_json: bool = False

@@ -148,7 +148,7 @@ def frame_options(
         input_mode=(options.input_mode or (detector.input_mode if detector else None)
                     or DEFAULT_INPUT_MODE),
         include_implausible=options.include_implausible,
-        rules=rules_for(profile, options.classes),
+        rules=rules_for(profile, classes),
     )
 
 

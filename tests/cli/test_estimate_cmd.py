@@ -7,6 +7,7 @@ import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cv2
 import pytest
@@ -178,3 +179,27 @@ def test_only_the_camera_in_use_reports_its_profile_errors(
     lines = broken.stderr.strip().splitlines()
     assert len(lines) == 1 and "broken" in lines[0] and "image_size" in lines[0], broken.stderr
     assert "junk" not in broken.stderr
+
+
+def test_the_options_are_settled_once_for_every_image(
+    images: list[Path], calibrations: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The camera's options are settled (request, else profile, else default) once per run,
+    and every image is measured with that one settlement."""
+    import app.pipeline.plan as plan
+
+    settled: list[plan.FrameOptions] = []
+
+    class Counted(plan.FrameOptions):
+        def __init__(self, **fields: Any) -> None:
+            super().__init__(**fields)
+            settled.append(self)
+
+    monkeypatch.setattr(plan, "FrameOptions", Counted)
+    code = main(["estimate", *map(str, images * 2), "--camera", "scene", "--calibrations",
+                 str(calibrations), "--model", str(REPO / "models/nanodet-m/nanodet-m.onnx"),
+                 "--conf", "0.3", "--json"])
+    assert code == 0
+    assert len(capsys.readouterr().out.strip().splitlines()) == 4
+    assert len(settled) == 1 and settled[0].conf == 0.3
