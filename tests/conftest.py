@@ -30,8 +30,8 @@ from app.core.config import Settings
 from app.core.paths import DEFAULT_MODEL_PATH
 from app.detection.detector import Detector
 from app.models.provision import ensure_default_model
+from app.pipeline.detector_sessions import DetectorSpec
 from app.pipeline.estimate import DetectorLike
-from app.pipeline.service import DetectorSpec
 
 Loader = Callable[[DetectorSpec, Settings], DetectorLike]
 

@@ -43,7 +43,8 @@ from app.core.errors import MoheError, error_body, validation_detail
 from app.core.hangup import hold_hangups, holding_hangups, take_hangup
 from app.core.memory import TRIMMER
 from app.core.metrics import Metrics
-from app.pipeline.service import DetectorLoader, MeasureService, load_detector
+from app.pipeline.detector_sessions import DetectorLoader, load_detector
+from app.pipeline.service import MeasureService
 
 log = logging.getLogger("mohe")
 

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 from app.api.runtime import Runtime
-from app.pipeline.service import CameraEntry, LoadReport, MeasureService
+from app.pipeline.camera_registry import CameraEntry, LoadReport
+from app.pipeline.service import MeasureService
 
 log = logging.getLogger("mohe")
 

@@ -15,8 +15,9 @@ import cv2
 import numpy as np
 
 from app.pipeline.annotate import draw_result, encode_jpeg, full_size
+from app.pipeline.camera_registry import CameraEntry
 from app.pipeline.estimate import FrameResult
-from app.pipeline.service import CameraEntry, Measured
+from app.pipeline.frame_service import Measured
 
 
 @dataclass

@@ -46,8 +46,9 @@ from app.core.errors import MoheError
 
 if TYPE_CHECKING:
     from app.camera.profile import CameraProfile
+    from app.pipeline.camera_registry import CameraEntry
     from app.pipeline.estimate import FrameResult
-    from app.pipeline.service import CameraEntry, Measured
+    from app.pipeline.frame_service import Measured
 
 # Coverage is counted in a grid of this many cells a side over the image.
 _COVERAGE_CELLS = 4

@@ -19,7 +19,7 @@ def camera_profile(camera: str | None, folder: Path, default: str | None) -> Cam
     """The profile for ``--camera``: a ``*.json`` file path, else an id in ``folder``
     (default: ``default``, or the folder's only profile), without loading any detector.
     ValueError says what to give."""
-    from app.pipeline.service import load_entry
+    from app.pipeline.camera_registry import load_entry
 
     if camera is not None and camera.endswith(".json"):
         path = Path(camera)

@@ -157,7 +157,7 @@ def _run_people(args: argparse.Namespace) -> int:
     from app.detection.pose import PoseEstimator
     from app.evaluation import opencv_samples
     from app.evaluation.people_pixels import evaluate_people, summary
-    from app.pipeline.service import pose_model_path
+    from app.pipeline.detector_sessions import pose_model_path
 
     settings = Settings()
     try:

@@ -22,8 +22,10 @@ import numpy.typing as npt
 from app.core.errors import MoheError
 from app.core.urls import mask_url, source_kind
 from app.events.tracks import TrackLog, TrackRecord, tracks_csv
+from app.pipeline.camera_registry import CameraEntry
+from app.pipeline.frame_service import TrackerLike
 from app.pipeline.plan import FrameOptions
-from app.pipeline.service import CameraEntry, MeasureService, TrackerLike
+from app.pipeline.service import MeasureService
 from app.sources.capture import SourceUnavailable, open_capture
 from app.sources.manager import pull
 from app.sources.worker import SourceFrame, SourceWorker

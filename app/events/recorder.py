@@ -32,7 +32,8 @@ from app.tracking.defaults import DEFAULT_MAX_MISSED
 
 if TYPE_CHECKING:
     from app.camera.profile import CameraProfile
-    from app.pipeline.service import CameraEntry, Measured, TrackerLike
+    from app.pipeline.camera_registry import CameraEntry
+    from app.pipeline.frame_service import Measured, TrackerLike
 
 @dataclass
 class CameraHistory:

@@ -27,8 +27,9 @@ from app.camera.profile import CameraProfile
 from app.core.errors import MoheError
 from app.core.urls import mask_url
 from app.pipeline.decode import ImageHeader
+from app.pipeline.frame_service import TrackerLike
 from app.pipeline.options import EstimateOptions
-from app.pipeline.service import MeasureService, TrackerLike
+from app.pipeline.service import MeasureService
 from app.sources.manager import FrameRefused, Measure, SourceConfig, SourceManager
 from app.sources.worker import SourceFrame
 

@@ -18,7 +18,7 @@ from fastapi.testclient import TestClient
 from scenes import ASTRONAUT_BOX, astronaut_bgr, encode, render_person, scene_profile
 from support import StandInDetector, live_server, serving
 
-import app.pipeline.service as service_module
+import app.pipeline.frame_service as service_module
 from app.core.config import Settings
 from app.detection.detector import Detector
 

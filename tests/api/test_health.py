@@ -13,7 +13,7 @@ from support import StandInDetector
 
 from app.core.config import Settings
 from app.detection.detector import Detector
-from app.pipeline.service import DetectorSpec
+from app.pipeline.detector_sessions import DetectorSpec
 
 
 def test_healthz(client: TestClient) -> None:

@@ -30,8 +30,9 @@ from app.camera.store import profile_json
 from app.core.config import Settings
 from app.core.paths import DEFAULT_MODEL_PATH
 from app.detection.detector import Detector
+from app.pipeline.detector_sessions import DetectorSpec, load_detector
 from app.pipeline.estimate import DetectorLike
-from app.pipeline.service import DetectorSpec, MeasureService, load_detector
+from app.pipeline.service import MeasureService
 
 KEY = "abuse-key-0123"
 AUTH = {"X-API-Key": KEY}

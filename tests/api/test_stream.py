@@ -19,7 +19,7 @@ from websockets.sync.client import ClientConnection, connect
 
 from app.core.config import Settings
 from app.detection.detector import Detector
-from app.pipeline.service import DetectorSpec
+from app.pipeline.detector_sessions import DetectorSpec
 
 
 @pytest.fixture

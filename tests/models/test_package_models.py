@@ -68,7 +68,7 @@ def test_converted_centernet_finds_the_astronaut(astronaut: np.ndarray) -> None:
 
 def test_a_profile_names_its_model(tmp_path: Path) -> None:
     from app.camera.profile import CameraProfile
-    from app.pipeline.service import detector_spec
+    from app.pipeline.detector_sessions import detector_spec
 
     profile = json.loads((REPO / "calibrations" / "kitti.json").read_text())
     named = CameraProfile.model_validate({**profile, "detector": {"model": "centernet"}})

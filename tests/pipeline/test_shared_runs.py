@@ -14,8 +14,9 @@ from scenes import encode, render_person, scene_profile
 from support import make_settings
 
 from app.detection.detector import Detector
+from app.pipeline.detector_sessions import load_detector, shared_threads
 from app.pipeline.options import EstimateOptions
-from app.pipeline.service import MeasureService, load_detector, shared_threads
+from app.pipeline.service import MeasureService
 
 
 @pytest.fixture(scope="module")

@@ -28,7 +28,8 @@ from app.calibration.auto import AutoOptions
 from app.calibration.session import CalibrationEnded, CalibrationSession, CalibrationSessions
 from app.calibration.walk import PRIORS
 from app.core.errors import InvalidOption, UnknownCamera
-from app.pipeline.service import CameraEntry, MeasureService
+from app.pipeline.camera_registry import CameraEntry
+from app.pipeline.service import MeasureService
 
 router = APIRouter(dependencies=[Authorized])
 

@@ -14,7 +14,7 @@ from app.api.fleet import fleet_of
 from app.api.routes.estimate import ERRORS
 from app.api.runtime import runtime_of
 from app.core.errors import MoheError
-from app.pipeline.service import CameraEntry
+from app.pipeline.camera_registry import CameraEntry
 from app.schemas import CameraList, CameraSummary, EstimateResponse
 
 router = APIRouter(prefix="/cameras", tags=["cameras"], dependencies=[Authorized])

@@ -25,7 +25,8 @@ from app.camera.store import save_profile
 from app.core.errors import MoheError
 from app.geometry.camera import distort_points
 from app.geometry.fitting import fit_markers
-from app.pipeline.service import CameraEntry, MeasureService
+from app.pipeline.camera_registry import CameraEntry
+from app.pipeline.service import MeasureService
 
 router = APIRouter(prefix="/cameras", tags=["calibration"], dependencies=[Authorized])
 

@@ -30,7 +30,7 @@ from app.camera.edit import ProfileChangeError, apply_change
 from app.camera.profile import CameraProfile
 from app.camera.store import MAX_PROFILE_BYTES, keep_version, save_profile
 from app.core.errors import MoheError, UnknownCamera
-from app.pipeline.service import detector_spec
+from app.pipeline.detector_sessions import detector_spec
 from app.schemas import CameraSummary
 
 router = APIRouter(prefix="/cameras", tags=["cameras"], dependencies=[Authorized])

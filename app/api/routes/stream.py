@@ -21,8 +21,9 @@ from app.api.deps import service_of
 from app.api.runtime import runtime_of
 from app.api.tickets import accepted_subprotocol
 from app.core.errors import MoheError, validation_detail
+from app.pipeline.camera_registry import CameraEntry
 from app.pipeline.options import EstimateOptions, StreamMessage
-from app.pipeline.service import CameraEntry, MeasureService
+from app.pipeline.service import MeasureService
 
 router = APIRouter()
 log = logging.getLogger("mohe")

@@ -278,7 +278,7 @@ def _auto(args: argparse.Namespace) -> int:
     from app.calibration.walk import PRIORS
     from app.core.config import Settings
     from app.detection.types import Detections
-    from app.pipeline.service import DetectorSpec, detector_spec, load_detector
+    from app.pipeline.detector_sessions import DetectorSpec, detector_spec, load_detector
 
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
     unknown = [c for c in classes if c not in PRIORS]
