@@ -128,6 +128,7 @@ def build_runtime(service: MeasureService, settings: Settings) -> Runtime:
         hub.add_sink(mqtt)
     supervisor = SourceSupervisor(service, manager, recorder, plain_trackers)
     runtime = Runtime(hub, recorder, supervisor, mqtt)
+    runtime.forgetters.append(service.metrics.forget)  # a removed camera's series
     service.metrics.registry.register(RuntimeCollector(runtime))
     return runtime
 

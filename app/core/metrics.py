@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
 
 _LATENCY_BUCKETS_S = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0)
@@ -75,3 +77,17 @@ class Metrics:
             ["limit"], registry=r,
         )
         self.model_info = Info("mohe_model", "Detector models loaded", ["model"], registry=r)
+
+    def forget(self, camera: str) -> None:
+        """Drop every series of a removed camera: /metrics lists it no more, and the
+        process holds nothing of it (a camera id is a label value chosen by a client)."""
+        for metric in (self.frames, self.dropped, self.frame_seconds, self.failures,
+                       self.camera_up):
+            with contextlib.suppress(KeyError):
+                metric.remove(camera)
+        for per_class in (self.objects, self.object_height):
+            labels = {sample.labels["label"] for family in per_class.collect()
+                      for sample in family.samples if sample.labels.get("camera") == camera}
+            for label in labels:
+                with contextlib.suppress(KeyError):
+                    per_class.remove(camera, label)
