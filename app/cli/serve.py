@@ -18,14 +18,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import uvicorn
     from pydantic import ValidationError
 
-    from app.api.app import build_service, create_app
     from app.core.config import Settings
     from app.core.errors import validation_detail
     from app.core.memory import limit_arenas
-    from app.server.protocols import raise_file_limit, uvicorn_config
 
     flags: dict[str, Any] = {
         name: value for name in ("host", "port", "calibrations", "model")
@@ -37,6 +34,16 @@ def run(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         print(f"mohe: invalid settings: {validation_detail(exc)}", file=sys.stderr)
         return 2
+    if settings.malloc_trim:
+        # Fewer glibc arenas keep less freed memory per decode thread; capped before any
+        # thread starts (the model runtime's), since an arena once made is kept for ever.
+        limit_arenas(2)
+
+    import uvicorn
+
+    from app.api.app import build_service, create_app
+    from app.server.protocols import raise_file_limit, uvicorn_config
+
     logging.basicConfig(
         level=settings.log_level.upper(),
         format="%(asctime)s %(levelname)s %(name)s %(message)s",
@@ -52,8 +59,6 @@ def run(args: argparse.Namespace) -> int:
     try:
         app = create_app(settings, service=service)
         raise_file_limit()  # every connection is a file: the soft limit is often 1024
-        if settings.malloc_trim:
-            limit_arenas(2)  # fewer glibc arenas keep less freed memory per decode thread
         server = uvicorn.Server(uvicorn_config(app, settings))
         server.run()
     except KeyboardInterrupt:

@@ -5,7 +5,8 @@ per-thread arenas, and often buffers held only by reference cycles (exception tr
 without a collection and ``malloc_trim`` the RSS stays at the peak. Code that did large work
 calls `note_peak`; the process's `TRIMMER` (run by the app's lifespan) collects and trims at
 most once per tick, only after such a note, so ordinary traffic never pays for a collection.
-Outside glibc (musl, macOS) every function here is a no-op.
+Memory pools of their own (a model runtime's arena) register with `Trimmer.on_trim` and are
+emptied before each trim. Outside glibc (musl, macOS) trimming is a no-op.
 """
 
 from __future__ import annotations
@@ -14,6 +15,12 @@ import asyncio
 import ctypes
 import ctypes.util
 import gc
+import logging
+import threading
+import weakref
+from collections.abc import Callable
+
+log = logging.getLogger("mohe")
 
 #: mallopt parameter numbers from glibc's malloc.h.
 _M_ARENA_MAX = -8
@@ -61,6 +68,29 @@ class Trimmer:
         self.interval_s = interval_s
         self.trims = 0
         self._dirty = False
+        self._pools: list[weakref.WeakMethod[Callable[[], object]]] = []
+        self._pools_lock = threading.Lock()
+
+    def on_trim(self, give_back: Callable[[], object]) -> None:
+        """Call ``give_back`` (a bound method, held weakly: its object may go) before each
+        trim: a pool of its own that kept the peak's memory hands it to the C heap."""
+        with self._pools_lock:
+            self._pools = [ref for ref in self._pools if ref() is not None]
+            self._pools.append(weakref.WeakMethod(give_back))
+
+    def give_back_pools(self) -> None:
+        """Empty every registered pool now (the ones whose objects are gone are dropped)."""
+        with self._pools_lock:
+            self._pools = [ref for ref in self._pools if ref() is not None]
+            pools = list(self._pools)
+        for ref in pools:
+            give_back = ref()
+            if give_back is None:
+                continue
+            try:
+                give_back()
+            except Exception:  # a pool that cannot shrink must not stop the trim
+                log.warning("giving memory back after a peak failed", exc_info=True)
 
     def note_peak(self) -> None:
         """Something large was freed (or is about to be): trim at the next tick."""
@@ -72,6 +102,7 @@ class Trimmer:
             return False
         self._dirty = False
         self.trims += 1
+        self.give_back_pools()
         # Buffers of a closed connection or a failed frame often sit in reference cycles
         # (an exception's traceback and its frames): measured, a 19 MB message flood kept
         # +170 MB through malloc_trim alone and went back below its start after a collection.

@@ -47,6 +47,7 @@ import numpy.typing as npt
 
 from app.core.choices import INPUT_MODES
 from app.core.digest import sha256_file
+from app.core.memory import TRIMMER
 from app.core.types import F32, I64, U8
 from app.detection.coco import COCO80
 from app.detection.decoders import LAYOUTS, Candidates, decode, detect_layout
@@ -232,6 +233,31 @@ class Detector:
         self.shrink = shrink
         self._norm = _NANODET_NORM if info.layout == "nanodet" else _YOLO_NORM
         self._pool = BufferPool()
+        #: Sessions whose next run hands their arena's unused memory back (after a peak).
+        self._shrink_next: set[int] = set()
+        TRIMMER.on_trim(self.give_back_memory)
+
+    def give_back_memory(self) -> None:
+        """After a peak (larger or more frames at once than usual): empty the buffer pool,
+        and hand back what each session's memory arena grew by for the peak (the arena
+        keeps its largest run's memory otherwise; measured, 1280x720 frames on two
+        sessions kept ~110 MB after the frames stopped). A model with a dynamic input
+        size shrinks at once, by a run on the smallest input; a fixed-size one at its next
+        frame's run."""
+        self._pool.clear()
+        for session in (self._session, self._shared_session):
+            if session is None:
+                continue
+            if not self.info.dynamic_hw:
+                self._shrink_next.add(id(session))
+                continue
+            side = self.info.stride
+            batch = 1 if self.info.dynamic_batch else int(session.get_inputs()[0].shape[0])
+            tiny = np.zeros((batch, 3, side, side), np.float32)
+            try:
+                session.run(None, {self._input_name: tiny}, _shrink_options())
+            except Exception:  # a model that refuses so small an input: at its next frame
+                self._shrink_next.add(id(session))
 
     @classmethod
     def from_path(
@@ -708,10 +734,14 @@ class Detector:
     def _run(self, tensor: F32, session: Any = None) -> list[F32]:
         """One session.run for the whole batch, or one per image for a fixed batch of 1."""
         session = self._session if session is None else session
+        options = None
+        if id(session) in self._shrink_next:
+            self._shrink_next.discard(id(session))
+            options = _shrink_options()
         if tensor.shape[0] == 1 or self.info.dynamic_batch:
-            outs: list[F32] = session.run(None, {self._input_name: tensor})
+            outs: list[F32] = session.run(None, {self._input_name: tensor}, options)
             return outs
-        runs = [session.run(None, {self._input_name: tensor[k : k + 1]})
+        runs = [session.run(None, {self._input_name: tensor[k : k + 1]}, options)
                 for k in range(tensor.shape[0])]
         return [np.concatenate(parts) for parts in zip(*runs, strict=True)]
 
@@ -784,6 +814,15 @@ class _Input:
 _Pair = tuple[U8, F32]
 
 
+def _shrink_options() -> Any:
+    """Run options under which a session run ends by freeing its arena's unused regions."""
+    import onnxruntime as ort
+
+    options = ort.RunOptions()
+    options.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+    return options
+
+
 class BufferPool:
     """Preallocated (B, H, W, 3) uint8 canvases and (B, 3, H, W) float32 tensors by shape.
 
@@ -797,6 +836,11 @@ class BufferPool:
         self._lock = threading.Lock()
         self._shapes = shapes
         self._per_shape = per_shape
+
+    def clear(self) -> None:
+        """Drop every pooled buffer (after a peak: the next frames allocate their own)."""
+        with self._lock:
+            self._free.clear()
 
     def take(self, batch: int, height: int, width: int) -> _Pair:
         """A free pair of this shape, or a new one."""
