@@ -32,4 +32,6 @@ USER mohe
 EXPOSE 8000
 HEALTHCHECK --interval=15s --timeout=3s --start-period=20s --retries=3 \
   CMD python -c "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status == 200 else 1)"
-CMD ["mohe", "serve"]
+# SIGHUP ignored from the container's first instruction (it stays ignored across exec) until
+# the service catches it to reload: a hangup before Python runs cannot end it.
+CMD ["sh", "-c", "trap '' HUP; exec mohe serve"]

@@ -34,8 +34,10 @@ $(DEMO): | $(STAMP)
 	$(BIN)/python -m bench.demo_video $@
 
 # The embedded default: the shipped profiles, the paper's scene-00 camera when none is named.
+# SIGHUP ignored from the start (an ignored signal stays ignored across exec) until the
+# service catches it to reload: a hangup before Python runs cannot end it.
 run: $(STAMP) $(MODEL) $(DEMO)
-	MOHE_DEFAULT_CAMERA=$${MOHE_DEFAULT_CAMERA:-mohe-paper-00} $(BIN)/mohe serve
+	trap '' HUP; MOHE_DEFAULT_CAMERA=$${MOHE_DEFAULT_CAMERA:-mohe-paper-00} exec $(BIN)/mohe serve
 
 # Every test (CI runs this); `make test-fast` leaves out the ones marked slow, for development.
 test: $(STAMP) $(MODEL)

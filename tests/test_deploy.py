@@ -114,8 +114,48 @@ def test_image_serves_with_the_cli_and_fetches_the_model_like_make(
     runs = " ".join(args for word, args in steps if word == "RUN")
     assert "mohe models fetch" in runs
     assert "mohe models fetch" in (REPO / "Makefile").read_text()
-    cmd = [args for word, args in runtime_stage if word == "CMD"][-1]
-    assert shlex.split(cmd.strip("[]").replace(",", " ")) == ["mohe", "serve"]
+    assert image_command(runtime_stage)[-1].endswith("exec mohe serve")
+
+
+def image_command(runtime_stage: list[tuple[str, str]]) -> list[str]:
+    """The runtime stage's CMD, in exec form (a JSON list), as the container runs it."""
+    cmd: list[str] = json.loads([args for word, args in runtime_stage if word == "CMD"][-1])
+    return cmd
+
+
+def make_run_recipe() -> str:
+    """The shell line `make run` runs."""
+    text = (REPO / "Makefile").read_text()
+    recipe = re.search(r"^run:.*\n((?:\t.*\n)+)", text, re.MULTILINE)
+    assert recipe, "no run target in the Makefile"
+    return recipe.group(1).strip()
+
+
+def test_launchers_ignore_sighup_before_python_runs(
+    runtime_stage: list[tuple[str, str]],
+) -> None:
+    """An ignored signal stays ignored across exec: the image and `make run` start the
+    service with SIGHUP ignored, so a hangup before its handler is installed (while Python
+    starts) cannot end it; the service then catches it to reload."""
+    shell, flag, script = image_command(runtime_stage)
+    assert (shell, flag) == ("sh", "-c")
+    for line in (script, make_run_recipe()):
+        first, _, rest = line.partition(";")
+        assert shlex.split(first) == ["trap", "", "HUP"], line
+        words = shlex.split(rest)
+        assert "exec" in words and words[-2:] == [words[-2], "serve"], line
+        assert words[-2].endswith("mohe"), line
+    # Nothing that starts the image overrides its command (which would lose the trap).
+    k8s = list(yaml.safe_load_all((REPO / "deploy/k8s/deployment.yaml").read_text()))
+    containers = [c for doc in k8s if doc and doc.get("kind") == "Deployment"
+                  for c in doc["spec"]["template"]["spec"]["containers"]]
+    fleet = yaml.safe_load((REPO / "deploy/fleet/docker-compose.yml").read_text())
+    single = yaml.safe_load((REPO / "docker-compose.yml").read_text())
+    services = [v for k, v in {**fleet["services"], **single["services"]}.items()
+                if str(v.get("image", "")).startswith("mohe")]
+    assert containers and len(services) >= 4
+    for spec in [*containers, *services]:
+        assert "command" not in spec and "args" not in spec and "entrypoint" not in spec
 
 
 def test_compose_mounts_the_calibrations_read_only(compose: dict[str, Any]) -> None:

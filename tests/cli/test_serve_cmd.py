@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -107,3 +108,85 @@ def test_sighup_while_starting_neither_kills_nor_is_lost(calibrations: Path) -> 
     # The hangups were not lost: the calibrations folder was read again.
     assert "cameras reloaded" in log, log
     assert sent > 2
+
+
+def _signal_bits(pid: int) -> tuple[bool, bool]:
+    """(SIGHUP ignored, SIGHUP caught) by the process now."""
+    bit, ignored, caught = 1 << (signal.SIGHUP - 1), False, False
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigIgn:"):
+            ignored = bool(int(line.split()[1], 16) & bit)
+        elif line.startswith("SigCgt:"):
+            caught = bool(int(line.split()[1], 16) & bit)
+    return ignored, caught
+
+
+def _image_command() -> list[str]:
+    """The container image's CMD (exec form), as the container starts it."""
+    cmd = [line for line in (REPO / "Dockerfile").read_text().splitlines()
+           if line.startswith("CMD ")][-1]
+    argv: list[str] = json.loads(cmd.removeprefix("CMD "))
+    return argv
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+def test_sighup_before_python_runs_does_not_end_the_service_the_image_starts(
+    calibrations: Path,
+) -> None:
+    """The image's own command (and `make run`, which starts the service the same way,
+    tests/test_deploy.py) ignores SIGHUP from its first instruction: hangups sent before
+    the interpreter has even started are ignored, and once the service runs it still
+    catches one to reload, though it inherited the signal ignored."""
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")}
+    env.update({"MOHE_PORT": str(port), "MOHE_CALIBRATIONS": str(calibrations),
+                "MOHE_DEFAULT_CAMERA": "scene", "PYTHONUNBUFFERED": "1",
+                "PYTHONPATH": str(REPO),
+                "PATH": f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"})
+    proc = subprocess.Popen(
+        _image_command(), cwd=REPO, env=env, stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_DFL),
+    )
+    url = f"http://127.0.0.1:{port}"
+    lines: list[str] = []
+    assert proc.stderr is not None
+    reader = threading.Thread(target=lambda: lines.extend(proc.stderr or ()), daemon=True)
+    reader.start()
+    before_python = sent = 0
+    try:
+        deadline = time.monotonic() + 90
+        while True:  # the moment the launcher ignores it, before Python can catch it
+            ignored, caught = _signal_bits(proc.pid)
+            assert not caught, "Python started with SIGHUP not ignored by the launcher"
+            assert proc.poll() is None and time.monotonic() < deadline
+            if ignored:
+                break
+        while not _signal_bits(proc.pid)[1]:  # a hangup a millisecond until Python catches it
+            proc.send_signal(signal.SIGHUP)
+            before_python += 1
+            assert proc.poll() is None, "killed by a SIGHUP before Python ran"
+            assert time.monotonic() < deadline
+            time.sleep(0.001)
+        ready = False
+        while not ready:
+            assert proc.poll() is None, f"killed by a SIGHUP ({sent} sent while starting)"
+            assert time.monotonic() < deadline, "never became ready"
+            proc.send_signal(signal.SIGHUP)
+            sent += 1
+            time.sleep(0.05)
+            with contextlib.suppress(httpx.TransportError):
+                ready = httpx.get(f"{url}/readyz", timeout=2).status_code == 200
+        reloads = "".join(lines).count("cameras reloaded")
+        proc.send_signal(signal.SIGHUP)  # once running: a reload, not an exit
+        while "".join(lines).count("cameras reloaded") == reloads:
+            assert proc.poll() is None and time.monotonic() < deadline, "".join(lines)
+            time.sleep(0.05)
+        assert httpx.get(f"{url}/cameras/scene").status_code == 200
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+        reader.join(timeout=10)
+    assert proc.returncode in (0, -signal.SIGTERM), "".join(lines)
+    assert before_python >= 1
