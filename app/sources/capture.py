@@ -34,6 +34,7 @@ from app.sources.policy import (
     CANNOT_OPEN,
     DECODER_OPTIONS,
     UNRESTRICTED,
+    Pins,
     SourcePolicy,
     SourceRefused,
     SourceUnavailable,
@@ -229,16 +230,20 @@ def _open(url: str, backend: Backend, timeout_s: float, policy: SourcePolicy) ->
     network = "://" in url and source_kind(url) == "http"
     proxy = egress.shared() if policy.egress and network else egress.running()
     held: list[Callable[[], None]] = []
+    pins = Pins(policy)  # every connection of this open: at the address its check saw
     if proxy is not None and network:
         origin = (urlsplit(url).hostname or "").lower()
-        held.append(proxy.lease(lambda where: policy.follows(origin, where)).release)
+        lease = proxy.lease(lambda where: policy.follows(origin, where), pins.address)
+        held.append(lease.release)
     try:
-        target = policy.open_target(url, timeout_s=timeout_s)
+        target = policy.open_target(url, timeout_s=timeout_s, pins=pins)
         if "://" in url and source_kind(url) == "rtsp" and not policy.any_redirect:
             # FFmpeg follows an RTSP redirect anywhere: check them first, then relay its
-            # connection to the checked host only.
-            relay = rtsp.RtspRelay(rtsp.preflight(policy, target, timeout_s=timeout_s),
-                                   timeout_s=timeout_s)
+            # connection to the checked host (at its checked address) only.
+            final = rtsp.preflight(policy, target, timeout_s=timeout_s, pins=pins)
+            host, port = rtsp.endpoint(final)
+            relay = rtsp.RtspRelay(final, timeout_s=timeout_s,
+                                   address=pins.address(host, port))
             held.append(relay.close)
             target = relay.url
         kind = OpenCVCapture if backend == "opencv" else PyAVCapture

@@ -9,7 +9,9 @@ nested open) at `EgressProxy`, a forward proxy on 127.0.0.1 that connects only w
 source being opened or read may go (`SourcePolicy.follows`: its own host, or
 MOHE_SOURCE_HOSTS) and answers 403 otherwise, before any connection is made.
 
-Each open holds a `Lease` for its source's host while it is open. The proxy is one per
+Each open holds a `Lease` for its source's host while it is open; the lease also says at
+which address each host is reached (the one the open checked, `app.sources.policy.Pins`),
+so that a name re-pointed after the check (DNS rebinding) is never followed. The proxy is one per
 process, started by the first open that needs it, with one thread to accept and one per
 open connection (a connection's thread ends with it).
 """
@@ -31,6 +33,8 @@ log = logging.getLogger("mohe.sources")
 
 #: Decides whether a connection to ``scheme://host:port/`` may be made.
 Allows = Callable[[str], bool]
+#: The address to connect to for (host, port); raises when there is none allowed.
+Address = Callable[[str, int], str]
 _MAX_HEAD = 16 * 1024
 _IO_TIMEOUT_S = 30.0
 _HOP_HEADERS = ("proxy-connection", "connection", "proxy-authorization", "keep-alive")
@@ -40,9 +44,10 @@ class Lease:
     """One open source's permission: the proxy lets through what ``allows`` accepts until
     `release`."""
 
-    def __init__(self, proxy: EgressProxy, allows: Allows) -> None:
+    def __init__(self, proxy: EgressProxy, allows: Allows, address: Address | None) -> None:
         self.proxy = proxy
         self.allows = allows
+        self.address = address
 
     def release(self) -> None:
         self.proxy._drop(self)
@@ -63,8 +68,10 @@ class EgressProxy:
         self._thread = threading.Thread(target=self._accept, name="mohe-egress", daemon=True)
         self._thread.start()
 
-    def lease(self, allows: Allows) -> Lease:
-        lease = Lease(self, allows)
+    def lease(self, allows: Allows, address: Address | None = None) -> Lease:
+        """Let through what ``allows`` accepts, to the address ``address`` gives (None:
+        the host name as the system resolves it), until the lease is released."""
+        lease = Lease(self, allows, address)
         with self._lock:
             self._leases.append(lease)
         return lease
@@ -74,9 +81,12 @@ class EgressProxy:
             self._leases.remove(lease)
 
     def allows(self, url: str) -> bool:
+        return self._lease_for(url) is not None
+
+    def _lease_for(self, url: str) -> Lease | None:
         with self._lock:
             leases = list(self._leases)
-        return any(lease.allows(url) for lease in leases)
+        return next((lease for lease in leases if lease.allows(url)), None)
 
     def _accept(self) -> None:
         while True:
@@ -99,14 +109,21 @@ class EgressProxy:
                 client.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
                 return
             url, host, port, forward = request
-            if not self.allows(url):
+            lease = self._lease_for(url)
+            address = None
+            if lease is not None:
+                try:
+                    address = lease.address(host, port) if lease.address else host
+                except Exception:  # resolves to no allowed address
+                    address = None
+            if address is None:
                 self.refused += 1
                 log.debug("egress refused: %s", mask_url(url))
                 client.sendall(b"HTTP/1.1 403 Forbidden\r\nContent-Length: 0\r\n"
                                b"Connection: close\r\n\r\n")
                 return
             try:
-                upstream = socket.create_connection((host, port), timeout=_IO_TIMEOUT_S)
+                upstream = socket.create_connection((address, port), timeout=_IO_TIMEOUT_S)
             except OSError:
                 client.sendall(b"HTTP/1.1 502 Bad Gateway\r\nContent-Length: 0\r\n"
                                b"Connection: close\r\n\r\n")

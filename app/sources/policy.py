@@ -14,6 +14,12 @@ any local video or image (``/home/…/x.mp4``) and makes the service GET any hos
   on MOHE_SOURCE_HOSTS; the decoder itself follows no redirect (`DECODER_OPTIONS`);
 * an RTSP redirect likewise, checked by our own requests before the decoder opens, and
   the decoder's own RTSP connection relayed to the checked host only (`app.sources.rtsp`);
+* every connection of one open goes to the address its host name resolved to when it was
+  checked (`Pins`: each name resolved once per open, by the policy's ``resolve``), so a
+  name re-pointed between the check and the connection (DNS rebinding) is never followed;
+  with MOHE_SOURCE_HOSTS set, a listed name must resolve to an ordinary address: a
+  loopback, link-local (cloud metadata), unspecified, multicast or reserved one only when
+  the list names that address itself;
 * every failure to open says the same `CANNOT_OPEN`, whatever the path or the reason, so
   the answer tells nothing about the host's files; the service's policy also reports a
   failed network open no sooner than the open timeout (`steady_failures`), so that how
@@ -24,12 +30,15 @@ from __future__ import annotations
 
 import base64
 import http.client
+import ipaddress
 import logging
 import re
+import socket
 import ssl
 import stat
-from collections.abc import Iterable
-from dataclasses import dataclass
+import threading
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 from urllib.parse import unquote, urljoin, urlsplit, urlunsplit
@@ -111,6 +120,35 @@ def _host_port(url: str) -> tuple[str, int]:
     return parts.hostname.lower(), port or _DEFAULT_PORTS.get(parts.scheme.lower(), 0)
 
 
+#: Resolves a host name for a TCP port: its addresses (IPv4 or IPv6 text), best first.
+Resolver = Callable[[str, int], list[str]]
+
+
+def system_resolver(host: str, port: int) -> list[str]:
+    """The system's answer (getaddrinfo), each address once, in its order."""
+    infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    return list(dict.fromkeys(str(info[4][0]) for info in infos))
+
+
+def _literal(host: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address | None:
+    try:
+        return ipaddress.ip_address(host.strip("[]"))
+    except ValueError:
+        return None
+
+
+def special_address(address: str) -> bool:
+    """A loopback, link-local (cloud metadata among them), unspecified, multicast or
+    reserved address: none a camera on the network has."""
+    ip = _literal(address)
+    if ip is None:
+        return True
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        ip = ip.ipv4_mapped
+    return bool(ip.is_loopback or ip.is_link_local or ip.is_unspecified or ip.is_multicast
+                or ip.is_reserved)
+
+
 @dataclass(frozen=True)
 class SourcePolicy:
     """home: where relative file sources are taken from; dirs: folders file sources may lie
@@ -121,7 +159,7 @@ class SourcePolicy:
     send every HTTP(S) connection of the decoders through the egress proxy, which holds
     them to `follows` (the service); steady_failures: a network source that cannot be
     opened is reported no sooner than the open timeout after the open began (the
-    service)."""
+    service); resolve: how host names are resolved (the system's resolver)."""
 
     home: Path = Path()
     dirs: tuple[Path, ...] | None = None
@@ -130,6 +168,7 @@ class SourcePolicy:
     detailed: bool = False
     egress: bool = False
     steady_failures: bool = False
+    resolve: Resolver = field(default=system_resolver, compare=False, repr=False)
 
     @classmethod
     def from_settings(cls, settings: Settings) -> SourcePolicy:
@@ -170,10 +209,36 @@ class SourcePolicy:
             raise SourceRefused(f"source.url: a file source must lie {_FOLDERS_HINT}")
         return resolved
 
-    def open_target(self, url: str, *, timeout_s: float) -> str:
+    def pin(self, host: str, port: int) -> str:
+        """The address connections to ``host``:``port`` go to: ``host`` itself when it is
+        an address, else the first address it resolves to that the policy allows.
+        SourceUnavailable (`CANNOT_OPEN`) when it does not resolve or resolves to no
+        allowed address."""
+        if _literal(host) is not None:
+            return host.strip("[]")
+        try:
+            addresses = self.resolve(host, port)
+        except (OSError, UnicodeError, ValueError):
+            raise SourceUnavailable(CANNOT_OPEN) from None
+        for address in addresses:
+            if self._address_allowed(address, port):
+                return address
+        log.info("source host %s resolves to %s, not allowed (MOHE_SOURCE_HOSTS)", host,
+                 ", ".join(addresses) or "nothing")
+        raise SourceUnavailable(CANNOT_OPEN)
+
+    def _address_allowed(self, address: str, port: int) -> bool:
+        if _literal(address) is None:
+            return False
+        if self.hosts is None or not special_address(address):
+            return True
+        return self._listed(address.lower(), port)
+
+    def open_target(self, url: str, *, timeout_s: float, pins: Pins | None = None) -> str:
         """What the decoder opens for ``url``: a checked, resolved file path, or the URL at
-        the end of its checked redirects. SourceUnavailable (`CANNOT_OPEN`) when it cannot
-        be opened, SourceRefused when the policy forbids it."""
+        the end of its checked redirects (each host connected to at its address in
+        ``pins``, those of this open). SourceUnavailable (`CANNOT_OPEN`) when it cannot be
+        opened, SourceRefused when the policy forbids it."""
         self.check(url)
         if source_kind(url) == "file":
             path = self.file_target(url)
@@ -190,7 +255,7 @@ class SourcePolicy:
                 raise SourceUnavailable(CANNOT_OPEN)
             return str(path)
         if source_kind(url) == "http":
-            return _HttpCheck(self, url, timeout_s).run()
+            return _HttpCheck(self, url, timeout_s, pins or Pins(self)).run()
         return url
 
     def _listed(self, host: str, port: int) -> bool:
@@ -218,11 +283,38 @@ class SourcePolicy:
 UNRESTRICTED = SourcePolicy(any_redirect=True, detailed=True)
 
 
+class Pins:
+    """Where the connections of one open go: each host name resolved once and checked
+    (`SourcePolicy.pin`), then every connection to it (the check's requests, the decoder's
+    through the egress proxy or the RTSP relay) made to that address. Thread-safe."""
+
+    def __init__(self, policy: SourcePolicy) -> None:
+        self._policy = policy
+        self._addresses: dict[tuple[str, int], str] = {}
+        self._lock = threading.Lock()
+
+    def address(self, host: str, port: int) -> str:
+        """The address of ``host``:``port`` for this open (SourceUnavailable as `pin`)."""
+        key = (host.lower(), port)
+        with self._lock:
+            known = self._addresses.get(key)
+        if known is not None:
+            return known
+        address = self._policy.pin(host, port)
+        with self._lock:
+            return self._addresses.setdefault(key, address)
+
+    def connect(self, host: str, port: int, timeout_s: float) -> socket.socket:
+        """A TCP connection to ``host``:``port`` at its pinned address."""
+        return socket.create_connection((self.address(host, port), port), timeout=timeout_s)
+
+
 class _HttpCheck:
     """Follows an HTTP source's redirects and reads its HLS playlists, checking each URL."""
 
-    def __init__(self, policy: SourcePolicy, url: str, timeout_s: float) -> None:
+    def __init__(self, policy: SourcePolicy, url: str, timeout_s: float, pins: Pins) -> None:
         self.policy = policy
+        self.pins = pins
         self.origin = _host_port(url)[0]
         self.url = url
         self.timeout_s = timeout_s
@@ -274,6 +366,10 @@ class _HttpCheck:
             pair = f"{unquote(parts.username)}:{unquote(parts.password or '')}"
             headers["Authorization"] = "Basic " + base64.b64encode(pair.encode()).decode()
         try:
+            # To the address the name was checked at; the Host header (and TLS) name it.
+            host, port = _host_port(url)
+            connection._create_connection = (  # type: ignore[attr-defined]
+                lambda _address, timeout, *_: self.pins.connect(host, port, timeout))
             connection.request("GET", target, headers=headers)
             response = connection.getresponse()
             head = response.read(len(_HLS_MAGIC))

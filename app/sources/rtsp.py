@@ -38,7 +38,7 @@ import threading
 from urllib.parse import unquote, urljoin, urlsplit, urlunsplit
 
 from app.core.urls import mask_url
-from app.sources.policy import CANNOT_OPEN, SourcePolicy, SourceUnavailable
+from app.sources.policy import CANNOT_OPEN, Pins, SourcePolicy, SourceUnavailable
 
 log = logging.getLogger("mohe.sources")
 
@@ -66,8 +66,17 @@ def _endpoint(url: str) -> tuple[str, int, bool]:
     return parts.hostname, port, scheme == "rtsps"
 
 
-def _connect(host: str, port: int, tls: bool, timeout_s: float) -> socket.socket:
-    sock = socket.create_connection((host, port), timeout=timeout_s)
+def endpoint(url: str) -> tuple[str, int]:
+    """(host, port) of an rtsp(s) URL (SourceUnavailable when it names none)."""
+    host, port, _ = _endpoint(url)
+    return host, port
+
+
+def _connect(host: str, port: int, tls: bool, timeout_s: float,
+             address: str | None = None) -> socket.socket:
+    """A connection to ``host`` (at ``address`` when given: the one its name was checked
+    at), TLS for rtsps."""
+    sock = socket.create_connection((address or host, port), timeout=timeout_s)
     if not tls:
         return sock
     context = ssl.create_default_context()
@@ -149,7 +158,7 @@ def _authorization(url: str, method: str, uri: str, headers: dict[str, str]) -> 
     return f'{answer}, response="{response}"'
 
 
-def _ask(url: str, timeout_s: float) -> tuple[int, str | None]:
+def _ask(url: str, timeout_s: float, pins: Pins) -> tuple[int, str | None]:
     """OPTIONS then (unless it redirects) DESCRIBE on ``url``, answering one 401 with the
     URL's credentials: the last status and its ``Location`` (a camera may redirect only an
     authenticated request). Any other answer is the decoder's to deal with."""
@@ -157,7 +166,7 @@ def _ask(url: str, timeout_s: float) -> tuple[int, str | None]:
     uri = _request_uri(url)
     describe = "Accept: application/sdp\r\n"
     try:
-        with _connect(host, port, tls, timeout_s) as sock:
+        with _connect(host, port, tls, timeout_s, pins.address(host, port)) as sock:
             status, headers = 0, dict[str, str]()
             steps = [("OPTIONS", ""), ("DESCRIBE", describe)]
             for cseq in range(1, 4):
@@ -186,14 +195,17 @@ def _with_userinfo(url: str, userinfo: str, origin: str) -> str:
     return urlunsplit(parts._replace(netloc=f"{userinfo}@{parts.netloc}"))
 
 
-def preflight(policy: SourcePolicy, url: str, *, timeout_s: float) -> str:
+def preflight(policy: SourcePolicy, url: str, *, timeout_s: float,
+              pins: Pins | None = None) -> str:
     """The URL the decoder is to open for ``url``: ``url`` itself, or where its checked
-    redirects end. SourceUnavailable (`CANNOT_OPEN`) when it does not answer as an RTSP
-    server, or redirects where the policy does not allow, or more than `MAX_HOPS` times."""
+    redirects end (each host reached at its address in ``pins``, those of this open).
+    SourceUnavailable (`CANNOT_OPEN`) when it does not answer as an RTSP server, or
+    redirects where the policy does not allow, or more than `MAX_HOPS` times."""
+    pins = pins or Pins(policy)
     origin = (urlsplit(url).hostname or "").lower()
     userinfo = urlsplit(url).netloc.rpartition("@")[0]
     for _ in range(MAX_HOPS + 1):
-        status, location = _ask(url, timeout_s)
+        status, location = _ask(url, timeout_s, pins)
         if status not in _REDIRECTS:
             return url
         if not location:
@@ -214,8 +226,10 @@ class RtspRelay:
     port only, and cuts a connection whose server redirects or names another transport.
     `close` ends the listener and every connection."""
 
-    def __init__(self, target: str, *, timeout_s: float) -> None:
+    def __init__(self, target: str, *, timeout_s: float, address: str | None = None) -> None:
         self.host, self.port, self.tls = _endpoint(target)
+        #: Where the decoder's connections go: the address the host was checked at.
+        self.address = address
         self.timeout_s = timeout_s
         #: Connections cut for a redirect or another transport.
         self.refused = 0
@@ -264,7 +278,7 @@ class RtspRelay:
     def _serve(self, client: socket.socket) -> None:
         upstream: socket.socket | None = None
         try:
-            upstream = _connect(self.host, self.port, self.tls, self.timeout_s)
+            upstream = _connect(self.host, self.port, self.tls, self.timeout_s, self.address)
             if not self._track(upstream):
                 return
             client.settimeout(_IDLE_S)
