@@ -1,7 +1,8 @@
 """A real RTSP camera for the source tests, on a loopback address of its own: it answers
 OPTIONS, DESCRIBE, SETUP and PLAY, then streams JPEG frames as RTP (RFC 2435) interleaved
 in the RTSP connection (over TLS for rtsps); a test can make it answer any request
-otherwise (a redirect, a UDP transport), and it records every connection and request."""
+otherwise (a redirect, a UDP transport) or refuse requests naming another host (``strict``),
+and it records every connection and request."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from pathlib import Path
 #: Answers one request instead of the camera: (status, headers), or None for the camera's
 #: own answer. Called with the connection's number (0 for the first), the method and URI.
 Answer = Callable[[int, str, str], "tuple[int, dict[str, str]] | None"]
-_REASONS = {200: "OK", 301: "Moved Permanently", 302: "Found", 303: "See Other",
+_REASONS = {200: "OK", 400: "Bad Request", 301: "Moved Permanently", 302: "Found", 303: "See Other",
             305: "Use Proxy", 307: "Temporary Redirect", 404: "Not Found"}
 
 
@@ -72,7 +73,8 @@ class RtspHost:
 
     def __init__(self, address: str = "127.0.0.1", *, jpegs: list[bytes] | None = None,
                  answer: Answer | None = None, fps: float = 10.0,
-                 tls: Path | None = None, digest: tuple[str, str] | None = None) -> None:
+                 tls: Path | None = None, digest: tuple[str, str] | None = None,
+                 strict: bool = False) -> None:
         self.address = address
         self.jpegs = jpegs or []
         self.answer = answer
@@ -83,6 +85,8 @@ class RtspHost:
         self._listener = socket.create_server((address, 0))
         self.port = self._listener.getsockname()[1]
         self.digest = digest
+        #: Answer 400 to a request whose URL names another host or port than its own.
+        self.strict = strict
         self._tls: ssl.SSLContext | None = None
         if tls is not None:
             self._tls = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
@@ -190,7 +194,9 @@ class RtspHost:
             self.requests.append((method, uri))
         status, extra, body, play = 200, dict[str, str](), b"", False
         custom = self.answer(number, method, uri) if self.answer else None
-        if method != "OPTIONS" and not self._authorized(method, headers):
+        if self.strict and uri != "*" and not uri.startswith(self.url("")):
+            status = 400
+        elif method != "OPTIONS" and not self._authorized(method, headers):
             status, extra = 401, {"WWW-Authenticate":
                                   'Digest realm="cam", nonce="n0nce", qop="auth"'}
         elif custom is not None:

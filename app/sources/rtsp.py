@@ -11,8 +11,11 @@ it. So a restricted open of an ``rtsp://`` or ``rtsps://`` source goes in two st
   MOHE_SOURCE_HOSTS). Anything else, a refused redirect included, is `CANNOT_OPEN`.
 * `RtspRelay`: the decoder opens ``rtsp://127.0.0.1:PORT/…`` (the checked URL's path,
   query and credentials), and the relay connects each of its connections to the checked
-  host and port only, passing the RTSP messages through unchanged (a digest answer stays
-  valid) but cutting the connection at any redirect (a 3xx answer, a REDIRECT request) or a
+  host and port only. It rewrites the URLs the messages name (`_Urls`), so that the camera
+  sees its own URL (a camera may refuse a request naming another host) and the decoder
+  the relay's (``Content-Base``, ``Content-Location``, ``RTP-Info``, the SDP's controls),
+  a digest answer re-computed for the camera's URL; it cuts the connection at any
+  redirect (a 3xx answer, a REDIRECT request) or a
   transport other than RTP interleaved in the one TCP connection (a ``Transport:`` without
   ``/TCP`` and ``interleaved=``: a UDP transport would send packets where the server
   names). A server
@@ -128,6 +131,22 @@ def _read_message(sock: socket.socket) -> tuple[int, dict[str, str]]:
     return int(matched.group(1)), headers
 
 
+def _md5(text: str) -> str:
+    return hashlib.md5(text.encode(), usedforsecurity=False).hexdigest()
+
+
+def _digest_response(user: str, password: str, method: str, uri: str,
+                     fields: dict[str, str]) -> str:
+    """RFC 2617's ``response`` (MD5, with or without qop=auth) for ``fields`` (realm,
+    nonce, and nc, cnonce with qop)."""
+    ha1 = _md5(f"{user}:{fields.get('realm', '')}:{password}")
+    ha2 = _md5(f"{method}:{uri}")
+    nonce = fields.get("nonce", "")
+    if fields.get("qop", "").strip('"') == "auth":
+        return _md5(f"{ha1}:{nonce}:{fields.get('nc', '')}:{fields.get('cnonce', '')}:auth:{ha2}")
+    return _md5(f"{ha1}:{nonce}:{ha2}")
+
+
 def _authorization(url: str, method: str, uri: str, headers: dict[str, str]) -> str | None:
     """The answer to a 401's challenge (Digest, else Basic) with the URL's credentials."""
     parts = urlsplit(url)
@@ -141,18 +160,14 @@ def _authorization(url: str, method: str, uri: str, headers: dict[str, str]) -> 
     fields = dict(_CHALLENGE.findall(challenge[len("digest"):]))
     fields = {k.lower(): v.strip('"') for k, v in fields.items()}
     realm, nonce = fields.get("realm", ""), fields.get("nonce", "")
-
-    def md5(text: str) -> str:
-        return hashlib.md5(text.encode(), usedforsecurity=False).hexdigest()
-
-    ha1, ha2 = md5(f"{user}:{realm}:{password}"), md5(f"{method}:{uri}")
     answer = f'Digest username="{user}", realm="{realm}", nonce="{nonce}", uri="{uri}"'
     if "auth" in [q.strip() for q in fields.get("qop", "").split(",")]:
         cnonce = secrets.token_hex(8)
-        response = md5(f"{ha1}:{nonce}:00000001:{cnonce}:auth:{ha2}")
+        response = _digest_response(user, password, method, uri, {
+            "realm": realm, "nonce": nonce, "qop": "auth", "nc": "00000001", "cnonce": cnonce})
         answer += f', qop=auth, nc=00000001, cnonce="{cnonce}"'
     else:
-        response = md5(f"{ha1}:{nonce}:{ha2}")
+        response = _digest_response(user, password, method, uri, fields | {"qop": ""})
     if "opaque" in fields:
         answer += f', opaque="{fields["opaque"]}"'
     return f'{answer}, response="{response}"'
@@ -239,6 +254,7 @@ class RtspRelay:
         local = f"127.0.0.1:{self._listener.getsockname()[1]}"
         self.url = urlunsplit(("rtsp", f"{userinfo}@{local}" if userinfo else local,
                                parts.path, parts.query, ""))
+        self._urls = _Urls(target, local, address)
         self._sockets: set[socket.socket] = set()
         self._lock = threading.Lock()
         self._closed = False
@@ -283,7 +299,7 @@ class RtspRelay:
                 return
             client.settimeout(_IDLE_S)
             upstream.settimeout(_IDLE_S)
-            if not _splice(client, upstream):
+            if not _splice(client, upstream, self._urls):
                 self.refused += 1
                 log.info("an RTSP source redirected the decoder or named another transport; "
                          "its connection was cut")
@@ -297,10 +313,12 @@ class RtspRelay:
                     sock.close()
 
 
-def _splice(client: socket.socket, upstream: socket.socket) -> bool:
-    """Copy the decoder's bytes to the server as they are, and the server's messages back
-    while `_ServerStream` lets them through; False when it cut them."""
-    stream = _ServerStream()
+def _splice(client: socket.socket, upstream: socket.socket, urls: _Urls) -> bool:
+    """Copy the decoder's messages to the server naming the camera's URL, and the server's
+    back naming the relay's while `_ServerStream` lets them through; False when it cut
+    them."""
+    stream = _ServerStream(urls)
+    requests = _ClientStream(urls)
     while True:
         ready, _, _ = select.select([client, upstream], [], [], _IDLE_S)
         if not ready:
@@ -313,7 +331,11 @@ def _splice(client: socket.socket, upstream: socket.socket) -> bool:
             if not data:
                 return True
             if sock is client:
-                upstream.sendall(data)
+                forward = requests.feed(data)
+                if forward is None:
+                    return False
+                if forward:
+                    upstream.sendall(forward)
                 continue
             allowed = stream.feed(data)
             if allowed is None:
@@ -322,37 +344,171 @@ def _splice(client: socket.socket, upstream: socket.socket) -> bool:
                 client.sendall(allowed)
 
 
+_URL = re.compile(r"(rtsps?)://([^/\s;,\"'<>]+)", re.IGNORECASE)
+
+
+class _Urls:
+    """The camera's URL and the relay's: what the decoder sends names the relay
+    (``rtsp://127.0.0.1:PORT/…``) and goes out naming the camera (its own scheme, host and
+    port, as its URL gives them), what the camera sends back naming itself (its host, or
+    the address it was reached at) comes in naming the relay."""
+
+    def __init__(self, camera: str, relay: str, address: str | None) -> None:
+        parts = urlsplit(camera)
+        self.camera = f"{parts.scheme.lower()}://{parts.netloc.rpartition('@')[2]}"
+        host, port, _ = _endpoint(camera)
+        self._camera_names = {host.lower(), (address or host).lower()}
+        self._camera_port = port
+        self.relay = f"rtsp://{relay}"
+        self._relay = _split_netloc(relay)
+        user = parts.username
+        self.credentials = None if user is None else (unquote(user),
+                                                      unquote(parts.password or ""))
+
+    def to_camera(self, text: str) -> str:
+        return _URL.sub(lambda m: self.camera if _split_netloc(m[2]) == self._relay
+                        else m[0], text)
+
+    def to_decoder(self, text: str) -> str:
+        def swap(m: re.Match[str]) -> str:
+            host, port = _split_netloc(m[2], _DEFAULT_PORTS.get(m[1].lower(), 0))
+            camera = host in self._camera_names and port == self._camera_port
+            return self.relay if camera else m[0]
+
+        return _URL.sub(swap, text)
+
+
+def _split_netloc(netloc: str, default_port: int = 0) -> tuple[str, int]:
+    """(host lower case, port) of a URL's netloc (its userinfo ignored)."""
+    hostport = netloc.rpartition("@")[2]
+    if hostport.startswith("["):
+        host, _, rest = hostport[1:].partition("]")
+        port = rest.removeprefix(":")
+    else:
+        host, _, port = hostport.partition(":")
+    return host.lower(), int(port) if port.isdigit() else default_port
+
+
+def _messages(buffer: bytes) -> tuple[list[tuple[bool, bytes]], bytes] | None:
+    """The complete interleaved packets (False, bytes) and RTSP messages (True, head and
+    body) at the start of ``buffer``, and what is left; None for a head too long."""
+    out: list[tuple[bool, bytes]] = []
+    while buffer:
+        if buffer[:1] == b"$":
+            if len(buffer) < 4:
+                break
+            end, message = 4 + int.from_bytes(buffer[2:4], "big"), False
+        else:
+            head_end = buffer.find(b"\r\n\r\n")
+            if head_end < 0:
+                if len(buffer) > _MAX_HEAD:
+                    return None
+                break
+            head = buffer[:head_end].decode("latin-1")
+            end, message = head_end + 4 + _content_length(head), True
+        if len(buffer) < end:
+            break
+        out.append((message, buffer[:end]))
+        buffer = buffer[end:]
+    return out, buffer
+
+
+def _with_body(head: str, body: bytes) -> bytes:
+    """The message with ``body`` and a Content-Length that says its length."""
+    first, *lines = head.split("\r\n")
+    kept = [line for line in lines
+            if line.partition(":")[0].strip().lower() != "content-length"]
+    if body:
+        kept.append(f"Content-Length: {len(body)}")
+    return "\r\n".join([first, *kept]).encode("latin-1") + b"\r\n\r\n" + body
+
+
+class _ClientStream:
+    """The decoder's requests, naming the camera's URL instead of the relay's; a Digest
+    answer re-computed for the URL the camera sees (with the source's credentials)."""
+
+    def __init__(self, urls: _Urls) -> None:
+        self._urls = urls
+        self._buffer = b""
+
+    def feed(self, data: bytes) -> bytes | None:
+        """The bytes complete so far, rewritten; None: a head too long to be RTSP."""
+        split = _messages(self._buffer + data)
+        if split is None:
+            return None
+        messages, self._buffer = split
+        return b"".join(self._request(raw) if message else raw for message, raw in messages)
+
+    def _request(self, raw: bytes) -> bytes:
+        head, _, body = raw.partition(b"\r\n\r\n")
+        first, *lines = head.decode("latin-1").split("\r\n")
+        method = first.split(" ", 1)[0]
+        out = [self._urls.to_camera(first)]
+        for line in lines:
+            name, _, value = line.partition(":")
+            if name.strip().lower() == "authorization":
+                out.append(f"{name}: {self._answer(method, value.strip())}")
+            else:
+                out.append(self._urls.to_camera(line))
+        return "\r\n".join(out).encode("latin-1") + b"\r\n\r\n" + body
+
+    def _answer(self, method: str, value: str) -> str:
+        """A Digest answer for the camera's URL; anything else as it is."""
+        credentials = self._urls.credentials
+        if credentials is None or not value.lower().startswith("digest"):
+            return value
+        fields = {k.lower(): v.strip('"') for k, v in _CHALLENGE.findall(value[6:])}
+        if fields.get("algorithm", "MD5").upper() != "MD5" or "uri" not in fields:
+            return value
+        uri = self._urls.to_camera(fields["uri"])
+        if uri == fields["uri"]:
+            return value
+        response = _digest_response(*credentials, method, uri, fields)
+        value = re.sub(r'(\buri=)("[^"]*"|[^,\s]+)', lambda m: f'{m[1]}"{uri}"', value)
+        return re.sub(r'(\bresponse=)("[^"]*"|[^,\s]+)', lambda m: f'{m[1]}"{response}"',
+                      value)
+
+
 class _ServerStream:
     """Splits the server's bytes into interleaved packets (``$``, channel, length) and RTSP
-    messages, and passes on only what keeps the decoder on this connection."""
+    messages, and passes on only what keeps the decoder on this connection, naming the
+    relay's URL where the camera names its own."""
 
-    def __init__(self) -> None:
+    def __init__(self, urls: _Urls | None = None) -> None:
         self._buffer = b""
+        self._urls = urls
 
     def feed(self, data: bytes) -> bytes | None:
         """The bytes complete and allowed so far; None: a redirect or another transport."""
         self._buffer += data
+        head_end = self._buffer.find(b"\r\n\r\n")
+        if self._buffer[:1] != b"$" and head_end >= 0 and not _allowed(
+                self._buffer[:head_end].decode("latin-1")):
+            return None  # refused on its head, before its body arrives
+        split = _messages(self._buffer)
+        if split is None:
+            return None
+        messages, self._buffer = split
         out = []
-        while self._buffer:
-            if self._buffer[:1] == b"$":
-                if len(self._buffer) < 4:
-                    break
-                end = 4 + int.from_bytes(self._buffer[2:4], "big")
-            else:
-                head_end = self._buffer.find(b"\r\n\r\n")
-                if head_end < 0:
-                    if len(self._buffer) > _MAX_HEAD:
-                        return None
-                    break
-                head = self._buffer[:head_end].decode("latin-1")
-                if not _allowed(head):
+        for message, raw in messages:
+            if message:
+                head, _, body = raw.partition(b"\r\n\r\n")
+                if not _allowed(head.decode("latin-1")):
                     return None
-                end = head_end + 4 + _content_length(head)
-            if len(self._buffer) < end:
-                break
-            out.append(self._buffer[:end])
-            self._buffer = self._buffer[end:]
+                raw = self._answer(head.decode("latin-1"), body)
+            out.append(raw)
         return b"".join(out)
+
+    def _answer(self, head: str, body: bytes) -> bytes:
+        if self._urls is None:
+            return head.encode("latin-1") + b"\r\n\r\n" + body
+        head = self._urls.to_decoder(head)
+        sdp = any(line.partition(":")[0].strip().lower() == "content-type"
+                  and "application/sdp" in line.lower() for line in head.split("\r\n"))
+        if sdp:
+            body = self._urls.to_decoder(body.decode("latin-1")).encode("latin-1")
+            return _with_body(head, body)
+        return head.encode("latin-1") + b"\r\n\r\n" + body
 
 
 def _content_length(head: str) -> int:

@@ -28,6 +28,7 @@ from app.camera.profile import SourceOptions
 from app.camera.store import save_profile
 from app.sources.capture import BACKENDS, Backend, Capture, open_capture
 from app.sources.policy import CANNOT_OPEN, HostRule, SourcePolicy, SourceUnavailable
+from app.sources.rtsp import _ClientStream, _ServerStream, _Urls
 from app.sources.worker import SourceWorker
 
 OTHER_HOST = "127.0.0.2"  # a second loopback address: "another host" for the redirects
@@ -245,3 +246,45 @@ def test_a_worker_waiting_out_a_failed_open_stops_at_once() -> None:
     started = time.monotonic()
     assert worker.stop()
     assert time.monotonic() - started < 1.0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("digest", [None, ("ops", "p@ss")], ids=["open", "digest"])
+def test_a_camera_that_refuses_urls_naming_another_host_plays_through_the_relay(
+    backend: Backend, digest: tuple[str, str] | None, jpegs: list[bytes],
+    picture: npt.NDArray[np.uint8],
+) -> None:
+    """The decoder names the relay's loopback URL; the camera sees its own in every request
+    (and a digest answer computed for it)."""
+    with RtspHost(jpegs=jpegs, strict=True, digest=digest) as cam:
+        url = cam.url("/live", "ops:p%40ss" if digest else "")
+        capture = open_capture(url, policy=SourcePolicy(), timeout_s=3, backend=backend)
+        assert _same_picture(_frames(capture), picture)
+        uris = [uri for _, uri in cam.requests]
+        assert all(uri == "*" or uri.startswith(cam.url("")) for uri in uris), uris
+        assert "PLAY" in [method for method, _ in cam.requests]
+
+
+def test_the_relay_names_the_camera_to_the_camera_and_itself_to_the_decoder() -> None:
+    urls = _Urls("rtsp://ops:pw@Cam.Example:8554/live", "127.0.0.1:40000", "10.0.0.7")
+    sdp = (b"v=0\r\nm=video 0 RTP/AVP 26\r\n"
+           b"a=control:rtsp://10.0.0.7:8554/live/track0\r\n"
+           b"a=x-other:rtsp://elsewhere:8554/live\r\n")
+    answer = ("RTSP/1.0 200 OK\r\nCSeq: 2\r\nContent-Base: rtsp://cam.example:8554/live/\r\n"
+              "RTP-Info: url=rtsp://CAM.example:8554/live/track0;seq=1\r\n"
+              f"Content-Type: application/sdp\r\nContent-Length: {len(sdp)}\r\n\r\n")
+    packet = b"$\x00\x00\x04abcd"
+    out = _ServerStream(urls).feed(packet + answer.encode() + sdp)
+    assert out is not None and out.startswith(packet)
+    head, _, body = out[len(packet):].partition(b"\r\n\r\n")
+    assert b"Content-Base: rtsp://127.0.0.1:40000/live/" in head
+    assert b"RTP-Info: url=rtsp://127.0.0.1:40000/live/track0;seq=1" in head
+    assert b"a=control:rtsp://127.0.0.1:40000/live/track0" in body
+    assert b"a=x-other:rtsp://elsewhere:8554/live" in body  # another host: as it was
+    assert f"Content-Length: {len(body)}".encode() in head
+    requests = _ClientStream(urls)
+    sent = requests.feed(b"SETUP rtsp://127.0.0.1:40000/live/track0 RTSP/1.0\r\nCSeq: 3\r\n")
+    assert sent == b""  # not complete yet
+    sent = requests.feed(b"Transport: RTP/AVP/TCP;interleaved=0-1\r\n\r\n" + packet)
+    assert sent == (b"SETUP rtsp://Cam.Example:8554/live/track0 RTSP/1.0\r\nCSeq: 3\r\n"
+                    b"Transport: RTP/AVP/TCP;interleaved=0-1\r\n\r\n" + packet)
