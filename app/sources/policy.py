@@ -214,18 +214,23 @@ class SourcePolicy:
         an address, else the first address it resolves to that the policy allows.
         SourceUnavailable (`CANNOT_OPEN`) when it does not resolve or resolves to no
         allowed address."""
+        return self.addresses(host, port)[0]
+
+    def addresses(self, host: str, port: int) -> list[str]:
+        """Every address of ``host``:``port`` the policy allows, in the resolver's order
+        (at least one; SourceUnavailable as `pin`)."""
         if _literal(host) is not None:
-            return host.strip("[]")
+            return [host.strip("[]")]
         try:
-            addresses = self.resolve(host, port)
+            resolved = self.resolve(host, port)
         except (OSError, UnicodeError, ValueError):
             raise SourceUnavailable(CANNOT_OPEN) from None
-        for address in addresses:
-            if self._address_allowed(address, port):
-                return address
-        log.info("source host %s resolves to %s, not allowed (MOHE_SOURCE_HOSTS)", host,
-                 ", ".join(addresses) or "nothing")
-        raise SourceUnavailable(CANNOT_OPEN)
+        allowed = [a for a in resolved if self._address_allowed(a, port)]
+        if not allowed:
+            log.info("source host %s resolves to %s, not allowed (MOHE_SOURCE_HOSTS)", host,
+                     ", ".join(resolved) or "nothing")
+            raise SourceUnavailable(CANNOT_OPEN)
+        return allowed
 
     def _address_allowed(self, address: str, port: int) -> bool:
         if _literal(address) is None:
@@ -285,28 +290,43 @@ UNRESTRICTED = SourcePolicy(any_redirect=True, detailed=True)
 
 class Pins:
     """Where the connections of one open go: each host name resolved once and checked
-    (`SourcePolicy.pin`), then every connection to it (the check's requests, the decoder's
-    through the egress proxy or the RTSP relay) made to that address. Thread-safe."""
+    (`SourcePolicy.addresses`), then every connection to it (the check's requests, the
+    decoder's through the egress proxy or the RTSP relay) made to one of those addresses:
+    the first that answers the first connection, from then on that one. Thread-safe."""
 
     def __init__(self, policy: SourcePolicy) -> None:
         self._policy = policy
-        self._addresses: dict[tuple[str, int], str] = {}
+        self._addresses: dict[tuple[str, int], list[str]] = {}
         self._lock = threading.Lock()
 
-    def address(self, host: str, port: int) -> str:
-        """The address of ``host``:``port`` for this open (SourceUnavailable as `pin`)."""
+    def _candidates(self, host: str, port: int) -> list[str]:
         key = (host.lower(), port)
         with self._lock:
             known = self._addresses.get(key)
-        if known is not None:
-            return known
-        address = self._policy.pin(host, port)
-        with self._lock:
-            return self._addresses.setdefault(key, address)
+        if known is None:
+            resolved = self._policy.addresses(host, port)
+            with self._lock:
+                known = self._addresses.setdefault(key, resolved)
+        return list(known)
+
+    def address(self, host: str, port: int) -> str:
+        """The address of ``host``:``port`` for this open (SourceUnavailable as `pin`)."""
+        return self._candidates(host, port)[0]
 
     def connect(self, host: str, port: int, timeout_s: float) -> socket.socket:
-        """A TCP connection to ``host``:``port`` at its pinned address."""
-        return socket.create_connection((self.address(host, port), port), timeout=timeout_s)
+        """A TCP connection to ``host``:``port`` at its pinned address (the first of its
+        checked addresses that answers, which stays the pinned one)."""
+        failure: OSError | None = None
+        for address in self._candidates(host, port):
+            try:
+                sock = socket.create_connection((address, port), timeout=timeout_s)
+            except OSError as exc:
+                failure = exc
+                continue
+            with self._lock:
+                self._addresses[(host.lower(), port)] = [address]
+            return sock
+        raise failure if failure is not None else OSError(f"{host} has no address")
 
 
 class _HttpCheck:

@@ -76,10 +76,13 @@ def endpoint(url: str) -> tuple[str, int]:
 
 
 def _connect(host: str, port: int, tls: bool, timeout_s: float,
-             address: str | None = None) -> socket.socket:
-    """A connection to ``host`` (at ``address`` when given: the one its name was checked
-    at), TLS for rtsps."""
-    sock = socket.create_connection((address or host, port), timeout=timeout_s)
+             address: str | None = None, pins: Pins | None = None) -> socket.socket:
+    """A connection to ``host`` (at ``address`` when given, else at its address in
+    ``pins``: where its name was checked), TLS for rtsps."""
+    if pins is not None and address is None:
+        sock = pins.connect(host, port, timeout_s)
+    else:
+        sock = socket.create_connection((address or host, port), timeout=timeout_s)
     if not tls:
         return sock
     context = ssl.create_default_context()
@@ -181,7 +184,7 @@ def _ask(url: str, timeout_s: float, pins: Pins) -> tuple[int, str | None]:
     uri = _request_uri(url)
     describe = "Accept: application/sdp\r\n"
     try:
-        with _connect(host, port, tls, timeout_s, pins.address(host, port)) as sock:
+        with _connect(host, port, tls, timeout_s, pins=pins) as sock:
             status, headers = 0, dict[str, str]()
             steps = [("OPTIONS", ""), ("DESCRIBE", describe)]
             for cseq in range(1, 4):

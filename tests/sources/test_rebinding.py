@@ -113,6 +113,18 @@ def test_an_rtsp_source_re_pointed_after_its_check_is_relayed_to_the_checked_add
 
 
 @pytest.mark.parametrize("scheme", ["http", "rtsp"])
+def test_a_name_with_an_address_that_does_not_answer_is_reached_at_the_next_one(
+    scheme: str, jpeg: bytes
+) -> None:
+    """Of the addresses a name resolves to, the first that answers the check's connection
+    is the one the decoder's connections go to."""
+    with (MjpegServer([jpeg], fps=10) if scheme == "http" else RtspHost(jpegs=[jpeg])) as cam:
+        path = "/stream.mjpg" if scheme == "http" else "/live"
+        policy = SourcePolicy(egress=True, resolve=lambda host, port: ["127.0.0.5", "127.0.0.1"])
+        assert _read(f"{scheme}://cam.test:{cam.port}{path}", policy) == (320, 240)
+
+
+@pytest.mark.parametrize("scheme", ["http", "rtsp"])
 @pytest.mark.parametrize("answer", [TRAP, "169.254.169.254", "::1", "::ffff:127.0.0.2",
                                     "0.0.0.0"])
 def test_a_listed_name_resolving_to_a_special_address_is_refused(
