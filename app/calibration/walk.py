@@ -49,9 +49,10 @@ from scipy.sparse import lil_matrix
 
 from app.calibration.errors import CalibrationError
 from app.core.types import F64, I64, Mask
-from app.geometry.camera import DistortionModel, undistort_points
+from app.geometry.calibrated import Coverage, FittedCalibration
+from app.geometry.camera import CameraGeometry, DistortionModel, undistort_points
 from app.geometry.pose import GroundPose
-from app.geometry.uncertainty import calibration_height_sigma, mount_geometry
+from app.geometry.uncertainty import fitted_height_sigma, mount_geometry
 
 MIN_OBSERVATIONS = 5
 # Outliers are only told from the rest with this many rows, the noise fitted with this many.
@@ -60,6 +61,8 @@ MIN_ROWS_FOR_NOISE = 15
 # A whitened 2-D head residual longer than this many robust standard deviations marks an
 # outlier (gross detector mistakes; the soft-L1 loss handles the rest).
 OUTLIER_SIGMAS = 5.0
+# The halves of the split-half check must part by this many of their σ to show a model error.
+SPLIT_SIGNIFICANCE = 2.0
 # Cauchy loss scale of the robust start and soft-L1 scale of the final fit, in σ.
 LOSS_SCALE = 2.0
 SOFT_L1_SCALE = 2.0
@@ -578,17 +581,10 @@ def fit_walk(
     residual = np.hypot(along, across)
     rms = float(np.sqrt(np.mean(residual[inlier] ** 2)))
     n_cam = problem.n_camera
-    n_pose = 3 + (problem.K_fixed is None)
-    to_units = np.array([1.0, math.degrees(1.0), math.degrees(1.0), 1.0][:n_pose])
-    cov = cov_full[:n_pose, :n_pose] * np.outer(to_units, to_units)
-    cov = 0.5 * (cov + cov.T)
-    names = ("height_m", "pitch_deg", "roll_deg", "focal_px")[:n_pose]
     f = float(K_fit[0, 0])
+    names, cov = _camera_covariance(problem, cov_full[:n_cam, :n_cam], f, kappa)
     k1 = kappa_to_k1(kappa, f, problem.radius_px) if fit_kappa else None
-    k1_sigma = None
-    if fit_kappa:
-        k1_sigma = abs(kappa_to_k1(math.sqrt(max(cov_full[n_cam - 1, n_cam - 1], 0.0)), f,
-                                   problem.radius_px))
+    k1_sigma = math.sqrt(max(cov[-1, -1], 0.0)) if fit_kappa else None
 
     from app.geometry.henet import estimate_heights_from_points
 
@@ -625,6 +621,31 @@ def fit_walk(
         report.say("fitting each half of the rows for the model-error floor")
         fit = _with_split_floor(fit, problem, final, inlier, lower, upper, image_size, report)
     return fit
+
+
+def _camera_covariance(problem: _Problem, cov: F64, f: float, kappa: float
+                       ) -> tuple[tuple[str, ...], F64]:
+    """(names, covariance) of the camera's parameters in the profile's units: m, degrees,
+    px and OpenCV's k1 = κ f² / R² (jointly with f, whose change moves k1 at fixed κ),
+    from the fit's (h, pitch rad, roll rad[, f][, κ]) covariance."""
+    names = ["height_m", "pitch_deg", "roll_deg"]
+    n = cov.shape[0]
+    T = np.zeros((n, n))
+    T[0, 0] = 1.0
+    T[1, 1] = T[2, 2] = math.degrees(1.0)
+    i = 3
+    if problem.K_fixed is None:
+        names.append("focal_px")
+        T[i, i] = 1.0
+        i += 1
+    if problem.fit_kappa:
+        names.append("k1")
+        r2 = problem.radius_px ** 2
+        T[i, i] = f * f / r2
+        if problem.K_fixed is None:
+            T[i, 3] = 2.0 * kappa * f / r2
+    out = T @ cov @ T.T
+    return tuple(names), 0.5 * (out + out.T)
 
 
 def _with_noise(problem: _Problem, marking_px: float, posture_m: float) -> _Problem:
@@ -697,8 +718,14 @@ def _with_split_floor(fit: WalkFit, problem: _Problem, x: F64, inlier: Mask, low
         measured.append(est)
     diff = np.abs(measured[0] - measured[1]) / 1.70
     own = np.array([reference_sigma_m(fit, image_size, p)[1] for p in probe]) / 1.70
-    # Each half has twice the full fit's variance: their difference 4×; beyond that, model.
-    floor = np.sqrt(np.maximum((diff / 2.0) ** 2 - own ** 2, 0.0))
+    # Each half has twice the full fit's variance: their difference 4×, so half of it has
+    # the full fit's σ when only noise parts them. Beyond that, model error; counted only
+    # when the halves part by more than SPLIT_SIGNIFICANCE of that σ (one draw of a
+    # variance: without the test, noise alone would raise the floor in half the walks and
+    # count the fit's own σ twice).
+    excess = (diff / 2.0) ** 2 - own ** 2
+    floor = np.where(diff / 2.0 > SPLIT_SIGNIFICANCE * own, np.sqrt(np.maximum(excess, 0.0)),
+                     0.0)
     return replace(fit, model_sigma_rel=float(np.max(floor)))
 
 
@@ -927,18 +954,55 @@ def _refine(
     dof = max(n_data - len(res.x), 1)
     data = res.fun[:n_data]
     scale = float(data @ data) / dof
-    # Columns scaled to unit norm before the inverse: the parameters' units differ by many
-    # orders (pitch in radians, focal in px), and pinv's cut-off, relative to the largest
-    # eigenvalue, otherwise zeroes a poorly determined focal length's direction.
-    norms = np.linalg.norm(J, axis=0)
-    norms = np.where(norms > 0, norms, 1.0)
-    Js = J / norms
-    cov = np.linalg.pinv(Js.T @ Js) / np.outer(norms, norms) * max(scale, 1.0)
+    cov = _sandwich_covariance(sub, J, np.asarray(res.fun, dtype=np.float64), loss,
+                               SOFT_L1_SCALE if loss == "soft_l1" else LOSS_SCALE,
+                               n_data / dof)
     x = np.asarray(res.x, dtype=np.float64)
     full = x0.copy()
     full[:n_cam] = x[:n_cam]
     full[n_cam:][keep_tracks] = x[n_cam:]
     return full, cov, scale
+
+
+def _sandwich_covariance(problem: _Problem, J_loss: F64, r: F64, loss: str, c: float,
+                         small_sample: float) -> F64:
+    """The robust (sandwich) covariance A⁻¹ B A⁻¹ of a fit with a soft-L1 or Cauchy loss.
+
+    J_loss: scipy's Jacobian at the solution, scaled per residual for the loss (its JᵀJ is
+    the cost's Gauss-Newton Hessian); r: the whitened residuals. With z = (r / c)², ψ the
+    loss's influence and ψ' its slope: A = Σ ψ'(r) ∇r ∇rᵀ (the cost's curvature) and, for
+    the observations, B = Σ ψ(r)² ∇r ∇rᵀ (the spread their actual residuals give the
+    gradient, scaled by N / (N − P)): the noise's real size enters through the residuals,
+    not through a variance factor, and rows the loss discounts count as much as it lets
+    them. Priors (track heights, lens) count as information: B gets their A terms.
+    """
+    z = (r / c) ** 2
+    if loss == "soft_l1":
+        rho1, slope = (1.0 + z) ** -0.5, (1.0 + z) ** -1.5
+    else:  # cauchy
+        rho1, slope = 1.0 / (1.0 + z), (1.0 - z) / (1.0 + z) ** 2
+    eps = np.finfo(float).eps
+    # scipy scales each row by sqrt(max(ψ', eps)); undone, the plain Jacobian.
+    J = J_loss / np.sqrt(np.maximum(slope, eps))[:, None]
+    slope = np.maximum(slope, 0.0)
+    psi = r * rho1
+    n_data = 2 * len(problem.head)
+    n_lines = sum(len(p) for p in problem.line_points) if problem.fit_kappa else 0
+    data = np.zeros(len(r), dtype=bool)
+    data[:n_data] = True
+    if n_lines:
+        data[len(r) - n_lines:] = True
+    A = J.T @ (slope[:, None] * J)
+    B = (J[data].T @ ((psi[data] ** 2)[:, None] * J[data])) * small_sample
+    B += J[~data].T @ (slope[~data][:, None] * J[~data])
+    # Columns scaled to unit norm before the inverse: the parameters' units differ by many
+    # orders (pitch in radians, focal in px), and pinv's cut-off, relative to the largest
+    # eigenvalue, otherwise zeroes a poorly determined focal length's direction.
+    norms = np.sqrt(np.diag(A))
+    norms = np.where(norms > 0, norms, 1.0)
+    A_inv = np.linalg.pinv(A / np.outer(norms, norms))
+    cov = A_inv @ (B / np.outer(norms, norms)) @ A_inv / np.outer(norms, norms)
+    return np.asarray(0.5 * (cov + cov.T), dtype=np.float64)
 
 
 def _subset(problem: _Problem, rows: Mask) -> tuple[_Problem, I64]:
@@ -974,21 +1038,41 @@ def _check_bounds(x: F64, lower: F64, upper: F64, problem: _Problem) -> None:
         )
 
 
+def fit_calibration(fit: WalkFit) -> FittedCalibration:
+    """The fit's parameters, joint covariance, model floor and covered region, as a profile
+    stores them and HE-Net's uncertainty reads them."""
+    c = fit.coverage
+    coverage = None if len(c) < 3 else Coverage(
+        (c["foot_u_px"][0], c["foot_u_px"][1]), (c["foot_v_px"][0], c["foot_v_px"][1]),
+        (c["depth_m"][0], c["depth_m"][1]))
+    return FittedCalibration(fit.parameters, fit.covariance, fit.model_sigma_rel, coverage)
+
+
+def fit_geometry(fit: WalkFit, image_size: tuple[int, int]) -> CameraGeometry:
+    """The camera the fit describes, as a profile written from it compiles: K, the fitted
+    lens (plumb_bob k1) and mount, with its calibration (`fit_calibration`)."""
+    lens = np.array([fit.k1 or 0.0, 0.0, 0.0, 0.0, 0.0])
+    return replace(mount_geometry(image_size, fit.K, fit.pose),
+                   distortion_model="plumb_bob" if fit.k1 else "none",
+                   distortion=lens if fit.k1 else np.zeros(0),
+                   calibration=fit_calibration(fit))
+
+
 def reference_sigma_m(fit: WalkFit, image_size: tuple[int, int], foot_px: F64,
                       height_m: float = 1.70) -> tuple[float, float]:
     """(distance m, calibration σ m) of a ``height_m`` person standing on the undistorted
-    ``foot_px`` (2,): the fit's covariance and its model-error floor."""
+    ``foot_px`` (2,): the fit's joint covariance (mount, focal length and k1) and its
+    model-error term, as HE-Net gives it for a camera with this calibration."""
     foot = np.asarray(foot_px, dtype=np.float64).reshape(1, 2)
     head = predict_head_px(foot, np.array([height_m]), fit.K, fit.pose)
-    sigma = calibration_height_sigma(foot, head, fit.K,
-                                     (fit.height_m, fit.pitch_deg, fit.roll_deg), fit.covariance)
     from app.geometry.henet import estimate_heights_from_points
 
     distance = estimate_heights_from_points(
         foot, head, mount_geometry(image_size, fit.K, fit.pose), method="vertical",
         sigma_px=0.0).distance_m
-    total = math.hypot(float(sigma[0]), fit.model_sigma_rel * height_m)
-    return float(distance[0]), total
+    sigma = fitted_height_sigma(foot, head, np.array([height_m]), distance,
+                                fit_geometry(fit, image_size))
+    return float(distance[0]), float(sigma[0])
 
 
 def fitted_hfov_deg(fit: WalkFit, image_size: tuple[int, int]) -> float:

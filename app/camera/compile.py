@@ -12,6 +12,7 @@ from typing import Protocol
 import numpy as np
 
 from app.core.types import F64
+from app.geometry.calibrated import FittedCalibration
 from app.geometry.camera import CameraGeometry, DistortionModel
 from app.geometry.fitting import fit_markers
 from app.geometry.pose import GroundPose
@@ -61,6 +62,10 @@ class _Matrix(Protocol):
     def matrix(self) -> F64: ...
 
 
+class _Fitted(Protocol):
+    def fitted(self) -> FittedCalibration: ...
+
+
 class _Lens(Protocol):
     @property
     def model(self) -> DistortionModel: ...
@@ -82,7 +87,7 @@ class ProfileSpec(Protocol):
     @property
     def sigma_px(self) -> float: ...
     @property
-    def calibration(self) -> _Matrix | None: ...
+    def calibration(self) -> _Fitted | None: ...
 
 
 def ground_pose(ground: GroundSpec) -> GroundPose | None:
@@ -132,6 +137,5 @@ def compile_profile(profile: ProfileSpec) -> CameraGeometry:
         roi=None if profile.roi is None else np.array(profile.roi, dtype=np.float64),
         sigma_px=profile.sigma_px,
         survey_homography=survey,
-        calibration_covariance=(None if profile.calibration is None
-                                else profile.calibration.matrix()),
+        calibration=None if profile.calibration is None else profile.calibration.fitted(),
     )

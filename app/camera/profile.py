@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator,
 from app.camera.compile import compile_profile, ground_pose
 from app.core.choices import InputMode
 from app.core.types import F64
+from app.geometry.calibrated import Coverage, FittedCalibration
 from app.geometry.camera import CameraGeometry, DistortionModel, apply_homography, undistort_points
 from app.geometry.fitting import check_marker_layout
 from app.geometry.polygon import polygon_self_intersects
@@ -266,8 +267,9 @@ class Calibration(BaseModel):
     """How a fitted ground (and focal length) was obtained and how well it is known.
 
     method: ``walk`` / ``auto`` (people walking) or ``markers``. parameters: the fitted
-    mount parameters in the order of ``covariance``: height_m, pitch_deg, roll_deg and,
-    when the focal length was fitted too, focal_px. covariance: (P, P) in m, degrees and px.
+    parameters in the order of ``covariance``: height_m, pitch_deg, roll_deg and, when they
+    were fitted too, focal_px and k1 (the plumb_bob lens's first coefficient).
+    covariance: (P, P) in m, degrees, px and k1's unit, jointly.
     rms_px: RMS residual of the fit; observations / inliers: rows given and kept.
     posture_sigma_m: the walkers' fitted height scatter; model_sigma_rel: the model-error
     floor (a share of a height) two halves of the walk showed; coverage: the feet's image
@@ -290,11 +292,11 @@ class Calibration(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> Self:
-        allowed = (["height_m", "pitch_deg", "roll_deg"],
-                   ["height_m", "pitch_deg", "roll_deg", "focal_px"])
+        mount = ["height_m", "pitch_deg", "roll_deg"]
+        allowed = [mount, [*mount, "focal_px"], [*mount, "k1"], [*mount, "focal_px", "k1"]]
         if self.parameters not in allowed:
             raise ValueError(
-                f"parameters must be {allowed[0]} or {allowed[1]}, got {self.parameters}")
+                f"parameters must be one of {allowed}, got {self.parameters}")
         p = len(self.parameters)
         C = np.array(self.covariance, dtype=np.float64)
         if C.shape != (p, p):
@@ -309,6 +311,15 @@ class Calibration(BaseModel):
     def matrix(self) -> F64:
         """(P, P) covariance."""
         return np.array(self.covariance, dtype=np.float64)
+
+    def fitted(self) -> FittedCalibration:
+        """The calibration as HE-Net's uncertainty takes it (app.geometry.calibrated)."""
+        c = self.coverage
+        coverage = None if c is None or len(c) < 3 else Coverage(
+            (c["foot_u_px"][0], c["foot_u_px"][1]), (c["foot_v_px"][0], c["foot_v_px"][1]),
+            (c["depth_m"][0], c["depth_m"][1]))
+        return FittedCalibration(tuple(self.parameters), self.matrix(),
+                                 self.model_sigma_rel or 0.0, coverage)
 
 
 class SourceOptions(BaseModel):
@@ -393,6 +404,9 @@ class CameraProfile(BaseModel):
         if "focal_px" in c.parameters and (K[0, 1] != 0 or K[0, 0] != K[1, 1]):
             raise ValueError("calibration: focal_px is fitted for square pixels (fx = fy, "
                              f"no skew), got K {K.tolist()}")
+        if "k1" in c.parameters and self.distortion.model != "plumb_bob":
+            raise ValueError("calibration: a fitted k1 is the plumb_bob lens's first "
+                             f"coefficient, got distortion model {self.distortion.model!r}")
         return self
 
     def _camera_summary(self) -> str:

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from app.core.types import F64
+from app.geometry.calibrated import FittedCalibration
 from app.geometry.polygon import PolygonEdges
 from app.geometry.pose import GroundPose
 
@@ -91,8 +92,8 @@ class CameraGeometry:
     survey_homography: (3, 3) undistorted pixels -> the surveyed ground frame (a markers
         profile's own x, z, as measured on site), or None: ground positions are then
         reported relative to the camera.
-    calibration_covariance: (P, P) covariance of the fitted mount (height m, pitch and roll
-        degrees[, focal px]; see app.geometry.uncertainty), or None when not fitted.
+    calibration: the fitted calibration's parameters, covariance, model floor and covered
+        region (app.geometry.calibrated, app.geometry.uncertainty), or None when not fitted.
     Derived: K_inv; ray_to_ground (3, 3) = ±H·K; roi_edges, the ROI ready for tests.
     """
 
@@ -106,7 +107,7 @@ class CameraGeometry:
     roi: F64 | None = None
     sigma_px: float = 1.0
     survey_homography: F64 | None = None
-    calibration_covariance: F64 | None = None
+    calibration: FittedCalibration | None = None
     K_inv: F64 = field(init=False, repr=False)
     ray_to_ground: F64 = field(init=False, repr=False)
     roi_edges: PolygonEdges | None = field(init=False, repr=False)
@@ -166,11 +167,7 @@ class CameraGeometry:
                 f"profile's {w0}x{h0}"
             )
         S = _affine_scale(sx, sy)
-        covariance = self.calibration_covariance
-        if covariance is not None and covariance.shape[0] == 4:
-            # The focal length in pixels scales with the frame; the angles and height do not.
-            scale = np.array([1.0, 1.0, 1.0, sx])
-            covariance = covariance * np.outer(scale, scale)
+        calibration = None if self.calibration is None else self.calibration.scaled(sx, sy)
         roi = None
         if self.roi is not None:
             roi = np.column_stack([self.roi, np.ones(len(self.roi))]) @ S[:2].T
@@ -188,5 +185,10 @@ class CameraGeometry:
                 None if self.survey_homography is None
                 else self.survey_homography @ np.linalg.inv(S)
             ),
-            calibration_covariance=covariance,
+            calibration=calibration,
         )
+
+    @property
+    def calibration_covariance(self) -> F64 | None:
+        """(P, P) covariance of the fitted calibration's parameters, or None."""
+        return None if self.calibration is None else self.calibration.covariance

@@ -36,7 +36,7 @@ import numpy.typing as npt
 from app.core.choices import METHODS, MethodChoice
 from app.core.types import F64, Mask
 from app.geometry.camera import CameraGeometry, Method, apply_homography
-from app.geometry.uncertainty import calibration_height_sigma
+from app.geometry.uncertainty import fitted_height_sigma
 from app.geometry.vertical import vertical_heights
 
 # Why a height is null, in order of precedence (the first that applies is reported).
@@ -73,7 +73,8 @@ class HeightEstimates:
     method: "mohe" or "vertical", the method actually used.
     height_sigma_pixel_m: (N,) the part from sigma_px of image noise on foot and head.
     height_sigma_calibration_m: (N,) the part from the camera's fitted covariance
-        (`CameraGeometry.calibration_covariance`); 0 for a camera without one.
+        (`CameraGeometry.calibration`: its covariance, model floor and covered region,
+        `app.geometry.uncertainty`); 0 for a camera without one.
     """
 
     foot_px: F64
@@ -188,7 +189,7 @@ def _estimate(
         mapped = apply_homography(geometry.survey_homography, foot_u)
         with np.errstate(divide="ignore", invalid="ignore"):
             ground = mapped[:, :2] / mapped[:, 2:]
-    sigma_calibration = _calibration_sigma(foot_u, head_u, geometry, height)
+    sigma_calibration = fitted_height_sigma(foot_u, head_u, height, distance, geometry)
     pixel_sigma = height_sigma
     height_sigma = np.hypot(pixel_sigma, sigma_calibration)
     roi = geometry.roi_edges
@@ -234,22 +235,6 @@ def _estimate(
         height_sigma_pixel_m=pixel_sigma,
         height_sigma_calibration_m=sigma_calibration,
     )
-
-
-def _calibration_sigma(foot_u: F64, head_u: F64, geometry: CameraGeometry, height: F64) -> F64:
-    """(N,) the height σ from the camera's fitted covariance (zeros without one)."""
-    cov = geometry.calibration_covariance
-    pose = geometry.pose
-    if cov is None or pose is None or len(foot_u) == 0:
-        return np.zeros(len(foot_u))
-    ok = np.isfinite(height) & np.isfinite(foot_u).all(axis=1) & np.isfinite(head_u).all(axis=1)
-    out = np.zeros(len(foot_u))
-    if ok.any():
-        out[ok] = calibration_height_sigma(
-            foot_u[ok], head_u[ok], geometry.K,
-            (pose.height_m, pose.pitch_deg, pose.roll_deg), cov,
-        )
-    return out
 
 
 def _resolve_method(geometry: CameraGeometry, method: MethodChoice) -> Method:

@@ -53,10 +53,12 @@ def test_focal_length_is_fitted_when_not_given() -> None:
     cam = camera(h=6.0, pitch=25.0, f=1500.0)
     walk = visible_walk(rng, cam, 30, 1.70, noise_px=1.0)
     fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.70, sigma_px=1.0)
-    assert fit.focal_fitted and fit.parameters[-1] == "focal_px"
+    # The focal length and the lens's k1 are fitted with the mount, one joint covariance.
+    assert fit.focal_fitted
+    assert fit.parameters == ("height_m", "pitch_deg", "roll_deg", "focal_px", "k1")
     assert fit.focal_px == pytest.approx(1500.0, rel=0.03)
     assert fit.height_m == pytest.approx(6.0, rel=0.02)
-    assert fit.covariance.shape == (4, 4)
+    assert fit.covariance.shape == (5, 5)
 
 
 def test_person_prior_with_tracks_gives_the_scale_within_the_prior() -> None:

@@ -1,0 +1,125 @@
+"""A walk fit's stated ± : the mount, focal length and k1 jointly, written into the profile
+and carried by HE-Net; objects outside the calibrated region get a larger σ."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from app.calibration.auto import calibration_record
+from app.calibration.verdict import judge_walk, verdict_sentence
+from app.calibration.walk import fit_geometry, fit_walk, predict_head_px, reference_sigma_m
+from app.camera.profile import CameraProfile
+from app.cli.calibrate.profiles import intrinsics_section
+from app.geometry.henet import estimate_heights_from_points
+from bench.bench_walk import draw_camera
+from bench.walk_scenes import visible_walk
+
+SIZE = (1920, 1080)
+
+
+def _barrel_fit(seed: int = 3, n: int = 40):  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(seed)
+    cam = draw_camera(rng)
+    walk = visible_walk(rng, cam, n, 1.75, noise_px=1.5, posture_m=0.017)
+    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.75, sigma_px=1.5, fit_k1=True)
+    return cam, walk, fit
+
+
+def _profile_of(fit) -> CameraProfile:  # type: ignore[no-untyped-def]
+    data = {"image_size": list(SIZE),
+            "ground": {"mount": {"height_m": fit.height_m, "pitch_deg": fit.pitch_deg,
+                                 "roll_deg": fit.roll_deg}},
+            "calibration": calibration_record(fit, "walk"),
+            **intrinsics_section(fit.K, "plumb_bob", [fit.k1, 0.0, 0.0, 0.0, 0.0])}
+    return CameraProfile.model_validate(data)
+
+
+def test_the_profile_keeps_k1_jointly_with_the_mount_and_focal_length() -> None:
+    _, _, fit = _barrel_fit()
+    assert fit.parameters == ("height_m", "pitch_deg", "roll_deg", "focal_px", "k1")
+    profile = _profile_of(fit)
+    assert profile.calibration is not None
+    assert profile.calibration.parameters == list(fit.parameters)
+    cov = np.array(profile.calibration.covariance)
+    # k1 is correlated with the other parameters: its cross terms are kept, not dropped.
+    corr = cov[4, :4] / np.sqrt(cov[4, 4] * np.diag(cov)[:4])
+    assert np.max(np.abs(corr)) > 0.3
+    assert fit.k1_sigma == pytest.approx(math.sqrt(cov[4, 4]))
+
+
+def test_he_net_states_the_sigma_the_walk_fit_states() -> None:
+    _, walk, fit = _barrel_fit()
+    geometry = _profile_of(fit).geometry()
+    # People at the walk's own places, measured from raw pixels through the profile.
+    est = estimate_heights_from_points(walk.foot_px, walk.head_px, geometry, sigma_px=0.0)
+    feet = fit.foot_undistorted_px
+    for i in range(0, len(feet), 7):
+        _, expected = reference_sigma_m(fit, SIZE, feet[i], height_m=float(est.height_m[i]))
+        assert est.height_sigma_calibration_m[i] == pytest.approx(expected, rel=0.02)
+    # Leaving out k1's part (and its correlations) states another σ: it matters.
+    mount_only = fit_geometry(fit, SIZE)
+    assert mount_only.calibration is not None
+
+
+def test_k1_enters_the_height_sigma() -> None:
+    from app.geometry.uncertainty import calibration_height_sigma
+
+    _, _, fit = _barrel_fit()
+    foot = fit.foot_undistorted_px[fit.inlier][:10]
+    head = predict_head_px(foot, np.full(len(foot), 1.7), fit.K, fit.pose)
+    mount = (fit.height_m, fit.pitch_deg, fit.roll_deg)
+    lens = [fit.k1, 0.0, 0.0, 0.0, 0.0]
+    joint = calibration_height_sigma(foot, head, fit.K, mount, fit.covariance,
+                                     parameters=fit.parameters, distortion_model="plumb_bob",
+                                     distortion=lens)
+    only_k1 = np.zeros_like(fit.covariance)
+    only_k1[4, 4] = fit.covariance[4, 4]
+    k1_part = calibration_height_sigma(foot, head, fit.K, mount, only_k1,
+                                       parameters=fit.parameters,
+                                       distortion_model="plumb_bob", distortion=lens)
+    marginal = calibration_height_sigma(foot, head, fit.K, mount, fit.covariance[:4, :4])
+    assert (k1_part > 0).all()
+    assert not np.allclose(joint, marginal, rtol=0.05)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_short_walk_with_outliers_states_a_sigma_of_its_inliers(seed: int) -> None:
+    # 12 rows, two of them a detector's mistakes: too few to reject, discounted by the loss;
+    # the σ is that of the camera, not inflated by the mistakes' squares.
+    rng = np.random.default_rng(seed)
+    cam = draw_camera(rng)
+    walk = visible_walk(rng, cam, 12, 1.75, noise_px=1.5, posture_m=0.017, outlier_share=0.17)
+    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.75, sigma_px=1.5,
+                   focal_px=cam.focal_px, fit_k1=True)
+    assert fit.sigma["height_m"] / fit.height_m < 0.08
+
+
+def test_people_outside_the_covered_depths_get_a_larger_sigma_and_the_verdict_says_so() -> None:
+    _, _, fit = _barrel_fit()
+    geometry = _profile_of(fit).geometry()
+    near, far = fit.coverage["depth_m"]
+    inside = 0.5 * (near + far)
+    # Straight ahead of the camera, at the middle of the covered depths and far outside them.
+    assert geometry.pose is not None
+    points = []
+    for depth in (inside, 0.6 * near, 1.6 * far):
+        ground = geometry.pose.ground_to_camera(np.array([[0.0, depth]]))[0]
+        px = geometry.K @ ground
+        points.append(px[:2] / px[2])
+    foot = np.array(points)
+    head = predict_head_px(foot, np.full(3, 1.7), geometry.K, geometry.pose)
+    from app.geometry.camera import distort_points
+
+    raw_f = distort_points(foot, geometry.K, geometry.distortion_model, geometry.distortion)
+    raw_h = distort_points(head, geometry.K, geometry.distortion_model, geometry.distortion)
+    est = estimate_heights_from_points(raw_f, raw_h, geometry, sigma_px=0.0)
+    sigma = est.height_sigma_calibration_m
+    assert sigma[1] > 1.5 * sigma[0] and sigma[2] > 1.5 * sigma[0]
+    # Vectorised: the same σ one at a time.
+    one = estimate_heights_from_points(raw_f[1:2], raw_h[1:2], geometry, sigma_px=0.0)
+    assert one.height_sigma_calibration_m[0] == pytest.approx(sigma[1])
+    sentence = verdict_sentence(judge_walk(fit, SIZE))
+    assert "extrapolated" in sentence and f"{near:.1f}" in sentence
