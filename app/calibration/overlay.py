@@ -8,6 +8,9 @@ Drawn on the frame as the camera sees it (distorted pixels):
 * the ROI;
 * ground markers, when the profile has them: the clicked pixel (circle), where the fitted
   ground puts the surveyed point (cross) and a line between the two;
+* the region a walk calibration covered (its feet's image box and depth range, outlined
+  in cyan and labelled with the depths): people measured outside it are extrapolated and
+  get a larger σ;
 * the observations used by a fit: the foot–head segment, green for inliers, red for
   outliers, with the height the fitted camera measures for it; of many, a sample spread
   over the image (one per patch of it, outliers first) is drawn, every foot as a dot, and
@@ -39,6 +42,9 @@ MARKER = (255, 255, 255)
 REPROJECTED = (255, 0, 255)
 INLIER = (60, 255, 60)
 OUTLIER = (40, 40, 255)
+COVERED = (255, 255, 0)
+# The covered region is found on a grid of this many pixels a step, then outlined.
+_COVERAGE_STEP_PX = 4
 # The grid stops where one metre of depth spans fewer rows than this (too thin to read).
 _MIN_ROWS_PER_M = 3.0
 _MAX_FAR_M = 150.0
@@ -195,6 +201,8 @@ def draw_calibration_overlay(
         dense = np.vstack([np.linspace(a, b, 40) for a, b in itertools.pairwise(ring)])
         _polyline(out, distort_points(dense, geometry.K, geometry.distortion_model,
                                       geometry.distortion), ROI, 2)
+    if geometry.calibration is not None and geometry.calibration.coverage is not None:
+        _draw_coverage(out, geometry, scale)
     if markers is not None:
         _draw_markers(out, geometry, markers, scale)
     if observations is not None:
@@ -202,6 +210,53 @@ def draw_calibration_overlay(
     if title:
         _label(out, title, (10, 30 * scale), (255, 255, 255), 0.7 * scale)
     return out
+
+
+def covered_mask(geometry: CameraGeometry, step: int = _COVERAGE_STEP_PX) -> npt.NDArray[np.bool_]:
+    """(H, W) bool: the frame's pixels (distorted, as seen) where a foot stands inside the
+    region the calibration covered (its feet's undistorted box and depth range), found on
+    a grid of ``step`` px; all False without a pose or a recorded coverage."""
+    w, h = geometry.image_size
+    mask = np.zeros((h, w), dtype=bool)
+    cal, pose = geometry.calibration, geometry.pose
+    if cal is None or cal.coverage is None or pose is None:
+        return mask
+    c = cal.coverage
+    us, vs = np.arange(0, w, step, dtype=np.float64), np.arange(0, h, step, dtype=np.float64)
+    grid = np.stack(np.meshgrid(us, vs), axis=-1).reshape(-1, 2)
+    foot = geometry.undistort(grid)
+    rays = foot @ geometry.K_inv[:, :2].T + geometry.K_inv[:, 2]
+    down = rays @ pose.up
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.where(down < 0, pose.height_m / -down, np.nan)
+    inside = ((foot[:, 0] >= c.u_px[0]) & (foot[:, 0] <= c.u_px[1])
+              & (foot[:, 1] >= c.v_px[0]) & (foot[:, 1] <= c.v_px[1])
+              & (depth >= c.depth_m[0]) & (depth <= c.depth_m[1]))
+    small = inside.reshape(len(vs), len(us)).astype(np.uint8)
+    big = cv2.resize(small, (len(us) * step, len(vs) * step), interpolation=cv2.INTER_NEAREST)
+    mask[:, :] = big[:h, :w] > 0
+    return mask
+
+
+def _draw_coverage(image: U8, geometry: CameraGeometry, scale: float) -> None:
+    """Outline the covered region, tint it lightly and label it with its depths."""
+    mask = covered_mask(geometry)
+    if not mask.any():
+        return
+    cal = geometry.calibration
+    assert cal is not None and cal.coverage is not None
+    tint = image.copy()
+    tint[mask] = COVERED
+    cv2.addWeighted(tint, 0.12, image, 0.88, 0.0, dst=image)
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(image, contours, -1, COVERED, max(2, round(2 * scale)), cv2.LINE_AA)
+    near, far = cal.coverage.depth_m
+    rows, cols = np.nonzero(mask)
+    top = int(np.argmin(rows))
+    _label(image, f"calibrated {near:.1f}-{far:.1f} m", (float(cols[top]) + 6,
+                                                          float(rows[top]) + 22 * scale),
+           COVERED, 0.6 * scale)
 
 
 def _draw_horizon(image: U8, geometry: CameraGeometry, scale: float) -> None:

@@ -74,3 +74,32 @@ def test_a_long_fit_reports_its_evaluations_as_it_goes() -> None:
         counted(np.zeros(1))
     assert lines[0].startswith("robust fit from start 1 of 3 (")
     assert lines[-1].startswith("robust fit from start 1 of 3: 3 evaluations (")
+
+
+def test_check_overlay_outlines_the_region_the_walk_covered(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.calibration.overlay import COVERED, covered_mask
+    from app.camera.store import load_profile
+
+    points = _walk_csv(tmp_path / "walk.csv", 60)
+    frame = tmp_path / "frame.png"
+    cv2.imwrite(str(frame), np.full((SIZE[1], SIZE[0], 3), 100, np.uint8))
+    profile_path = tmp_path / "cam.json"
+    assert main(["calibrate", "walk", str(profile_path), str(points), "--height-m", "1.78",
+                 "--focal-px", "1100", "--image-size", "1920x1080", "--quiet"]) == 0
+    overlay = tmp_path / "check.png"
+    assert main(["calibrate", "check", str(profile_path), str(frame), "--overlay",
+                 str(overlay)]) == 0
+    capsys.readouterr()
+    image = cv2.imread(str(overlay))
+    assert _share(image, COVERED) > 0.002  # the outline is drawn
+    profile = load_profile(profile_path)
+    mask = covered_mask(profile.geometry())
+    rows, cols = np.nonzero(mask)
+    cov = profile.calibration.coverage if profile.calibration else None
+    assert cov is not None
+    # The region lies around the feet the walk had: inside their box, not above it.
+    assert rows.min() >= cov["foot_v_px"][0] - 30 and rows.max() <= cov["foot_v_px"][1] + 30
+    assert cols.min() >= cov["foot_u_px"][0] - 30 and cols.max() <= cov["foot_u_px"][1] + 30
+    assert 0.05 < mask.mean() < 0.9
