@@ -43,6 +43,7 @@ def test_overlay_of_920_observations_is_a_sample_not_a_solid_block(
                  str(overlay), "--frame", str(frame), "--quiet"]) == 0
     capsys.readouterr()
     image = cv2.imread(str(overlay))
+    assert image is not None
     # The frame still shows through: a sample of segments, not 920 painted over each other.
     lower = image[SIZE[1] // 3:]
     assert _share(lower, INLIER) < 0.08
@@ -93,6 +94,7 @@ def test_check_overlay_outlines_the_region_the_walk_covered(
                  str(overlay)]) == 0
     capsys.readouterr()
     image = cv2.imread(str(overlay))
+    assert image is not None
     assert _share(image, COVERED) > 0.002  # the outline is drawn
     profile = load_profile(profile_path)
     mask = covered_mask(profile.geometry())
