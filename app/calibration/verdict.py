@@ -49,6 +49,10 @@ class WalkVerdict:
     hfov_deg: float
     focal_from_prior: bool
     coverage: dict[str, list[float]] = field(default_factory=dict)
+    #: Where a person would be extrapolated (outside the covered region): (place, distance
+    #: m, calibration σ m of a 1.70 m person there), at the frame's bottom edge and at
+    #: twice the farthest covered depth straight ahead, where these lie outside it.
+    outside: tuple[tuple[str, float, float], ...] = ()
 
 
 def judge_walk(fit: WalkFit, image_size: tuple[int, int],
@@ -71,7 +75,34 @@ def judge_walk(fit: WalkFit, image_size: tuple[int, int],
             LENS_HFOV_DEG[0] <= hfov <= LENS_HFOV_DEG[1]):
         grade = "doubtful"
     return WalkVerdict(grade, near, sig_near, far, sig_far, hfov,
-                       fit.focal_fitted and fit.focal_from_prior, dict(fit.coverage))
+                       fit.focal_fitted and fit.focal_from_prior, dict(fit.coverage),
+                       _outside(fit, image_size))
+
+
+def _outside(fit: WalkFit, image_size: tuple[int, int]) -> tuple[tuple[str, float, float], ...]:
+    """σ of a reference person at places outside the covered region (`WalkVerdict`)."""
+    c = fit.coverage
+    if len(c) < 3:
+        return ()
+    w, h = image_size
+    places: list[tuple[str, F64]] = []
+    bottom = np.array([0.5 * (w - 1), h - 1.0])
+    if bottom[1] > c["foot_v_px"][1] + 0.02 * h:
+        places.append(("the frame's bottom edge", bottom))
+    far = 2.0 * c["depth_m"][1]
+    ahead = fit.pose.ground_to_camera(np.array([[0.0, far]]))[0]
+    px = fit.K @ ahead
+    if px[2] > 0 and 0 <= px[1] / px[2] < h:
+        places.append((f"{far:.0f} m ahead", px[:2] / px[2]))
+    out = []
+    for name, foot in places:
+        try:
+            d, sigma = reference_sigma_m(fit, image_size, foot, height_m=REFERENCE_HEIGHT_M)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        if np.isfinite(d) and d > 0 and np.isfinite(sigma):
+            out.append((name, d, sigma))
+    return tuple(out)
 
 
 def verdict_sentence(verdict: WalkVerdict) -> str:
@@ -95,7 +126,11 @@ def verdict_sentence(verdict: WalkVerdict) -> str:
     covered = (f"; covered feet in rows {c['foot_v_px'][0]:.0f}-{c['foot_v_px'][1]:.0f}, "
                f"columns {c['foot_u_px'][0]:.0f}-{c['foot_u_px'][1]:.0f}, at "
                f"{c['depth_m'][0]:.1f}-{c['depth_m'][1]:.1f} m (people elsewhere are "
-               "extrapolated)") if c else ""
+               "extrapolated") if c else ""
+    if c and v.outside:
+        covered += ": " + ", ".join(f"± {100 * sigma:.1f} cm at {name} ({d:.1f} m)"
+                                    for name, d, sigma in v.outside)
+    covered += ")" if c else ""
     return (f"{v.grade}: a {REFERENCE_HEIGHT_M:.2f} m person reads ± {100 * v.sigma_near_m:.1f} "
             f"cm from the calibration at {v.near_m:.1f} m and ± {100 * v.sigma_far_m:.1f} cm "
             f"at {v.far_m:.1f} m{advice}{lens}{covered}")

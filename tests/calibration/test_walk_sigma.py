@@ -121,5 +121,10 @@ def test_people_outside_the_covered_depths_get_a_larger_sigma_and_the_verdict_sa
     # Vectorised: the same σ one at a time.
     one = estimate_heights_from_points(raw_f[1:2], raw_h[1:2], geometry, sigma_px=0.0)
     assert one.height_sigma_calibration_m[0] == pytest.approx(sigma[1])
-    sentence = verdict_sentence(judge_walk(fit, SIZE))
+    judged = judge_walk(fit, SIZE)
+    sentence = verdict_sentence(judged)
     assert "extrapolated" in sentence and f"{near:.1f}" in sentence
+    # The verdict names a place outside the region and its larger σ.
+    assert judged.outside and all(s > judged.sigma_far_m for _, _, s in judged.outside)
+    name, d, s = judged.outside[-1]
+    assert f"± {100 * s:.1f} cm at {name} ({d:.1f} m)" in sentence
