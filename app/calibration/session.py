@@ -2,8 +2,10 @@
 
 A session (one per camera) is fed every `FrameResult` the service produces for its camera
 (``/estimate``, ``/stream`` and its pulled source). Its boxes go through the same
-`ObservationCollector` and the same fit (`fit_collected`) as ``mohe calibrate auto``, so
-the same frames give the same answer in both.
+`ObservationCollector` and the same fit (`fit_collected`, with the lens plan of
+`app.calibration.plan`: the focal length fitted when the profile's was itself fitted or
+when asked, k1 when no distortion is given, straight edges of a frame constraining it) as
+``mohe calibrate auto``, so the same frames give the same answer in both.
 
 A session belongs to the camera as it was when it started: its image size, intrinsics and
 distortion (what the observations' pixels mean) and its ground and calibration (what the
@@ -29,20 +31,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from app.calibration.auto import (
-    AutoOptions,
-    Collected,
-    ObservationCollector,
-    calibration_record,
-    fit_collected,
-    profile_camera,
-)
+from app.calibration.auto import AutoOptions, Collected, ObservationCollector, fit_collected
 from app.calibration.errors import CalibrationError
+from app.calibration.plan import fitted_change, frame_lines, profile_lens_plan
 from app.calibration.verdict import judge_walk, verdict_sentence
 from app.calibration.walk import WalkFit
 from app.camera.edit import ProfileChangeError, apply_change
 from app.camera.store import DEFAULT_HISTORY, load_profile
 from app.core.errors import MoheError
+from app.core.types import F64
 
 if TYPE_CHECKING:
     from app.camera.profile import CameraProfile
@@ -107,6 +104,7 @@ class CalibrationSession:
         *,
         height_m: float | None = None,
         options: AutoOptions | None = None,
+        fit_focal: bool = False,
     ) -> None:
         if height_m is not None and not (math.isfinite(height_m) and 0.3 < height_m < 3.0):
             raise ValueError(f"height_m must lie in (0.3, 3.0) metres, got {height_m}")
@@ -115,6 +113,9 @@ class CalibrationSession:
         self.basis = basis(profile)
         self.height_m = height_m
         self.options = options or AutoOptions()
+        # The lens the fit takes and what it fits, by the CLI's rule (app.calibration.plan).
+        self.plan = profile_lens_plan(profile, fit_focal=fit_focal)
+        self._lines: tuple[int, list[F64]] | None = None
         self.started = time.time()
         self._lock = threading.Lock()
         w, h = profile.image_size
@@ -150,7 +151,8 @@ class CalibrationSession:
     def observe(self, result: FrameResult) -> int:
         """Keep the qualifying boxes of one frame; returns how many were kept."""
         with self._lock:
-            return self._collector.add(result.detector_detections, (result.width, result.height))
+            return self._collector.add(result.detector_detections, (result.width, result.height),
+                                       image=result.image_bgr)
 
     def _collected(self) -> Collected:
         with self._lock:
@@ -169,22 +171,31 @@ class CalibrationSession:
             if isinstance(cached, CalibrationError):
                 raise cached
             return cached
-        K, distortion = profile_camera(self.profile)
         w, h = self.profile.image_size
+        lines = self._frame_lines(found, (int(w), int(h)))
         try:
             if found.frames == 0 or found.boxes == 0:
                 raise CalibrationError(
                     f"no observations yet ({found.frames} frames, {found.boxes} "
                     f"{'/'.join(self.options.classes)} boxes): have a person walk through "
                     "the view while frames are sent to this camera")
-            fit = fit_collected(found, self.options, image_size=(int(w), int(h)), K=K,
-                                distortion=distortion, height_m=self.height_m, sigma_px=1.5,
-                                style="api")
+            fit = fit_collected(found, self.options, image_size=(int(w), int(h)),
+                                K=self.plan.K, distortion=self.plan.distortion,
+                                fit_k1=self.plan.fit_k1, lines=lines, height_m=self.height_m,
+                                sigma_px=1.5, style="api")
         except CalibrationError as exc:
             self._fit = (key, exc)
             raise
         self._fit = (key, fit)
         return fit
+
+    def _frame_lines(self, found: Collected, size: tuple[int, int]) -> list[F64]:
+        """The straight edges of the collector's example frame (kept while it is the same)."""
+        example = found.example
+        key = id(example)
+        if self._lines is None or self._lines[0] != key:
+            self._lines = (key, frame_lines(self.plan, example, size))
+        return self._lines[1]
 
     def progress(self) -> dict[str, Any]:
         """What a client polls: counts, how much of the image the feet cover, the fit."""
@@ -225,16 +236,19 @@ class CalibrationSession:
             "roll_deg": round(fit.roll_deg, 3),
             "sigma": {k: round(v, 5) for k, v in fit.sigma.items()},
             "rms_px": round(fit.rms_px, 3), "inliers": int(fit.inlier.sum()),
+            "focal_px": round(fit.focal_px, 2), "focal_fitted": fit.focal_fitted,
+            "k1": None if fit.k1 is None else round(fit.k1, 5),
             "verdict": judged.grade, "summary": verdict_sentence(judged),
         }
         return body
 
     def commit(self, path: Path, keep: int = DEFAULT_HISTORY) -> Committed:
-        """Merge the fitted mount and covariance into the profile file at ``path`` as it is
-        now (atomic, with a backup). Raises CalibrationConflict (409) when no fit can be
-        made yet, or when the file's image size, intrinsics, distortion, ground or
-        calibration are no longer those the session started with. ``keep``: earlier versions
-        of the file kept."""
+        """Merge the fit into the profile file at ``path`` as it is now: the mount, its
+        calibration block and, when fitted, the focal length and lens k1 (``fitted_change``,
+        as ``mohe calibrate`` writes them), atomically, with a backup. Raises
+        CalibrationConflict (409) when no fit can be made yet, or when the file's image
+        size, intrinsics, distortion, ground or calibration are no longer those the session
+        started with. ``keep``: earlier versions of the file kept."""
 
         try:
             current = load_profile(path)
@@ -251,13 +265,8 @@ class CalibrationSession:
             raise CalibrationConflict(f"no calibration can be fitted yet: {exc}") from exc
         data = json.loads(path.read_text(encoding="utf-8"))
         data.setdefault("id", path.stem)
-        fitted = {
-            "ground": {"mount": {"height_m": round(fit.height_m, 6),
-                                 "pitch_deg": round(fit.pitch_deg, 6),
-                                 "roll_deg": round(fit.roll_deg, 6)}},
-            "calibration": calibration_record(fit, "auto"),
-            "sigma_px": round(fit.sigma_px, 3),
-        }
+        w, h = self.profile.image_size
+        fitted = fitted_change(fit, (int(w), int(h)), "auto")
         try:
             edited = apply_change(data, fitted, path=path, keep=keep)
         except ProfileChangeError as exc:

@@ -68,6 +68,9 @@ def test_collect_check_and_commit_a_calibration(
         assert fit["height_m"] == pytest.approx(1.5, rel=0.05)
         assert fit["pitch_deg"] == pytest.approx(8.0, abs=1.0)
         assert fit["sigma"]["height_m"] > 0
+        # The profile gives no lens distortion: k1 is fitted, as `mohe calibrate` fits it.
+        assert fit["k1"] is not None and "k1" in fit["sigma"]
+        assert fit["focal_fitted"] is False  # its K is measured, not an earlier walk's
 
         done = client.post(url + "/commit")
         assert done.status_code == 200, done.text
@@ -82,6 +85,10 @@ def test_collect_check_and_commit_a_calibration(
         # The same calibration block as `calibrate auto` writes: what the walk covered.
         assert written.calibration.coverage is not None
         assert written.calibration.posture_sigma_m is not None
+        # With the lens it fitted: k1 jointly in the covariance and in the distortion.
+        assert written.calibration.parameters[-1] == "k1"
+        assert written.distortion.model == "plumb_bob"
+        assert written.distortion.coefficients[0] == pytest.approx(fit["k1"], abs=1e-4)
         # The service measures with the new calibration at once, with its σ.
         obj = client.post("/estimate?camera=scene", content=frames[4],
                           headers={"Content-Type": "image/jpeg"}).json()["objects"][0]

@@ -62,7 +62,7 @@ def test_walk_fits_focal_and_mount_and_draws_the_overlay(
     assert mount.pitch_deg == pytest.approx(18.0, abs=0.5)
     assert profile.intrinsics.fx == pytest.approx(1100.0, rel=0.03)
     assert profile.calibration is not None and profile.calibration.method == "walk"
-    assert profile.calibration.parameters[-1] == "focal_px"
+    assert profile.calibration.parameters[-2:] == ["focal_px", "k1"]  # jointly
     assert profile.calibration.inliers == 20 and profile.calibration.observations == 25
     image = cv2.imread(str(overlay))
     assert image.shape == (SIZE[1], SIZE[0], 3)
@@ -84,7 +84,9 @@ def test_walk_keeps_the_rest_of_an_existing_profile(tmp_path: Path, walk_csv: Pa
     assert profile.intrinsics.fx == 1100.0  # given, not refitted
     assert profile.ground.mount is not None
     assert profile.ground.mount.height_m == pytest.approx(4.0, rel=0.02)
-    assert profile.calibration is not None and len(profile.calibration.parameters) == 3
+    # f given; the lens k1 fitted (the profile has no distortion), jointly with the mount.
+    assert profile.calibration is not None
+    assert profile.calibration.parameters == ["height_m", "pitch_deg", "roll_deg", "k1"]
     # A mount typed in afterwards is no longer what the walk measured: its σ goes.
     assert main(["calibrate", "mount", str(cam), "--height-m", "4.2", "--pitch-deg", "18"]) == 0
     assert load_profile(cam).calibration is None

@@ -55,7 +55,9 @@ class StartCalibration(BaseModel):
     """height_m: the reference walker's height (else each class's prior); classes: which
     detections to use (person, car); min_confidence: least box confidence; min_aspect:
     least height/width of a person box (upright people only; default: 80 % of each walker's
-    own median height/width, at least 1)."""
+    own median height/width, at least 1); fit_focal: fit the focal length even when the
+    profile's was measured (it is fitted anyway when an earlier walk fitted it; lens k1 is
+    fitted when the profile gives no distortion), as ``mohe calibrate --fit-focal``."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -63,6 +65,7 @@ class StartCalibration(BaseModel):
     classes: Annotated[list[str], Field(min_length=1, max_length=len(PRIORS))] = ["person"]
     min_confidence: Annotated[float, Field(ge=0, le=1)] = 0.5
     min_aspect: Annotated[float, Field(gt=0, le=10)] | None = None
+    fit_focal: bool = False
 
 
 @contextlib.contextmanager
@@ -98,7 +101,7 @@ async def start(
         raise InvalidOption(f"classes: a height prior is known for {', '.join(PRIORS)}; "
                             f"got {unknown}")
     session = CalibrationSession(
-        entry.id, entry.profile, height_m=options.height_m,
+        entry.id, entry.profile, height_m=options.height_m, fit_focal=options.fit_focal,
         options=AutoOptions(classes=tuple(options.classes),
                             min_confidence=options.min_confidence,
                             min_person_aspect=options.min_aspect),

@@ -114,18 +114,21 @@ def _parse_prior(text: str | None, default: HeightPrior) -> HeightPrior:
 
 def _camera_inputs(
     args: argparse.Namespace, frame_size: tuple[int, int] | None
-) -> tuple[dict[str, Any], tuple[int, int], dict[str, Any] | None]:
-    """(profile data so far, image size, known intrinsics section or None = fit f)."""
+) -> tuple[dict[str, Any], tuple[int, int], dict[str, Any] | None, tuple[str, ...]]:
+    """(profile data so far, image size, known intrinsics section or None = fit f, the
+    parameters an earlier walk fitted when the section is the profile's own)."""
     from app.calibration.lens import parse_image_size
     data = existing_or_new(args)
     section: dict[str, Any] | None = None
+    fitted: tuple[str, ...] = ()
     if args.intrinsics is not None:
         section = intrinsics_from_file(args.intrinsics)
     size_hint = data.get("image_size") or (list(frame_size) if frame_size else None)
     if section is None:
         section = intrinsics_from_lens(args, size_hint)
-    if section is None and "intrinsics" in data and not args.fit_focal:
+    if section is None and "intrinsics" in data:
         section = {k: data[k] for k in ("image_size", "intrinsics", "distortion") if k in data}
+        fitted = tuple((data.get("calibration") or {}).get("parameters") or ())
     if section is not None:
         size = (int(section["image_size"][0]), int(section["image_size"][1]))
     elif args.image_size is not None:
@@ -137,7 +140,7 @@ def _camera_inputs(
     if frame_size is not None and frame_size != size:
         raise UsageError(f"the frames are {frame_size[0]}x{frame_size[1]} but the camera's image "
                      f"is {size[0]}x{size[1]}")
-    return data, size, section
+    return data, size, section, fitted
 
 
 def _progress_line(args: argparse.Namespace) -> Callable[[str], None] | None:
@@ -169,48 +172,40 @@ def _fit_and_write(
     """Fit, print the report, write the profile (mount, covariance and intrinsics when
     fitted) and the overlay. ``found`` (with its ``options``): observations ``auto``
     collected, fitted as a calibration session fits them."""
-    from app.calibration.auto import calibration_record, fit_collected
-    from app.calibration.lines import find_straight_edges
+    from app.calibration.auto import fit_collected
     from app.calibration.overlay import Observations
+    from app.calibration.plan import fitted_change, frame_lines, lens_plan
     from app.calibration.walk import PRIORS, fit_walk
     from app.camera.profile import Distortion, Intrinsics
     from app.cli.calibrate.report import format_walk_report
-    _, size, section = _camera_inputs(args, frame_size)
+    _, size, section, fitted = _camera_inputs(args, frame_size)
     K: F64 | None = None
     distortion: tuple[DistortionModel, list[float]] | None = None
     if section is not None:
         K = Intrinsics.model_validate(section["intrinsics"]).matrix()
         lens = Distortion.model_validate(section.get("distortion", {}))
         distortion = (lens.model, list(lens.coefficients))
-    # One radial k1 is fitted unless a calibrated lens (a chessboard's) is given.
-    fit_k1 = args.intrinsics is None and (distortion is None or distortion[0] == "none")
-    lines = find_straight_edges(frame) if frame is not None and fit_k1 else []
+    # The rule a calibration session follows too (app.calibration.plan).
+    plan = lens_plan(K, distortion, fitted, fit_focal=args.fit_focal,
+                     measured=args.intrinsics is not None)
+    lines = frame_lines(plan, frame, size)
     progress = _progress_line(args)
     if found is not None:
         assert options is not None
         prior = None if args.prior is None else _parse_prior(args.prior, PRIORS["person"])
         fit = fit_collected(
-            found, options, image_size=size, K=K, distortion=distortion, fit_k1=fit_k1,
-            lines=lines, height_m=args.height_m, prior=prior, sigma_px=args.sigma_px,
-            style="cli", progress=progress)
+            found, options, image_size=size, K=plan.K, distortion=plan.distortion,
+            fit_k1=plan.fit_k1, lines=lines, height_m=args.height_m, prior=prior,
+            sigma_px=args.sigma_px, style="cli", progress=progress)
     else:
         fit = fit_walk(head_px, foot_px, size, height_m=heights, track=track, prior=priors,
-                       K=K, distortion=distortion, fit_k1=fit_k1, lines=lines,
+                       K=plan.K, distortion=plan.distortion, fit_k1=plan.fit_k1, lines=lines,
                        sigma_px=args.sigma_px, weight=weight, progress=progress)
     if lines:
         print(f"{len(lines)} straight edges in the frame constrain the lens")
     print(format_walk_report(fit, size))
-    change: dict[str, Any] = {"ground": {"mount": {
-        "height_m": round(fit.height_m, 6), "pitch_deg": round(fit.pitch_deg, 6),
-        "roll_deg": round(fit.roll_deg, 6)}}}
-    change["calibration"] = calibration_record(fit, method)
-    change["sigma_px"] = round(fit.sigma_px, 3)
-    if fit.focal_fitted or fit.k1 is not None:
-        coefficients = [] if fit.k1 is None else [fit.k1, 0.0, 0.0, 0.0, 0.0]
-        change.update(intrinsics_section(fit.K, "none" if fit.k1 is None else "plumb_bob",
-                                          coefficients))
-        change["image_size"] = list(size)
-    elif section is not None:
+    change = fitted_change(fit, size, method)
+    if not (fit.focal_fitted or fit.k1 is not None) and section is not None:
         change.update(section)
     observations = Observations(head_px, foot_px, fit.measured_height_m, fit.inlier)
     return write_change(args, change, observations=observations, frame=frame)
