@@ -239,15 +239,12 @@ def covered_mask(geometry: CameraGeometry, step: int = _COVERAGE_STEP_PX) -> npt
 
 
 def _draw_coverage(image: U8, geometry: CameraGeometry, scale: float) -> None:
-    """Outline the covered region, tint it lightly and label it with its depths."""
+    """Outline the covered region (the frame inside it untouched) and label its depths."""
     mask = covered_mask(geometry)
     if not mask.any():
         return
     cal = geometry.calibration
     assert cal is not None and cal.coverage is not None
-    tint = image.copy()
-    tint[mask] = COVERED
-    cv2.addWeighted(tint, 0.12, image, 0.88, 0.0, dst=image)
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
                                    cv2.CHAIN_APPROX_SIMPLE)
     cv2.drawContours(image, contours, -1, COVERED, max(2, round(2 * scale)), cv2.LINE_AA)

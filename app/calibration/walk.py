@@ -80,9 +80,15 @@ HFOV_PRIOR_LOG_MEAN = 0.5 * (math.log(HFOV_PRIOR_DEG[0]) + math.log(HFOV_PRIOR_D
 HFOV_PRIOR_LOG_SIGMA = 0.25 * (math.log(HFOV_PRIOR_DEG[1]) - math.log(HFOV_PRIOR_DEG[0]))
 FOCAL_FROM_PRIOR_REL = 0.10
 # Radial distortion κ = k1 · (R / f)², the share by which the half-diagonal R moves: a weak
-# prior, and bounds short of −4/27, where the lens stops being monotonic at the corner.
-KAPPA_PRIOR_SIGMA = 0.05
+# prior on the lens's k1 (OpenCV's, normalised: CCTV lenses lie within about ±0.4, here
+# ±2σ), and bounds short of −4/27, where the lens stops being monotonic at the corner. On
+# k1, not κ: a wide lens bends its corner by many times what a narrow one with the same k1
+# does, and a prior on κ would pull every wide lens towards none.
+K1_PRIOR_SIGMA = 0.2
 KAPPA_BOUNDS = (-0.145, 0.25)
+# A fit resting on k1's bound is refused only when the observations pull it beyond by more
+# than this many of its σ (a lens that would fold); one merely near the limit is physical.
+BOUND_PULL_SIGMAS = 3.0
 # Posture and gait scatter of a walker's height, m: the start and the fitted range; the
 # marking noise's fitted range, px. Free heights' prior widened when a height is known.
 POSTURE_SIGMA_M = 0.017
@@ -376,13 +382,16 @@ class _Problem:
             parts.append((x[self.n_camera:] - self.prior_mean_m) / self.prior_sigma_m)
         i = 3
         if self.K_fixed is None:
-            hfov = 2.0 * math.atan(0.5 * self.width / float(x[i]))
+            f = float(x[i])
+            hfov = 2.0 * math.atan(0.5 * self.width / f)
             parts.append(np.array([(math.log(math.degrees(hfov)) - HFOV_PRIOR_LOG_MEAN)
                                    / HFOV_PRIOR_LOG_SIGMA]))
             i += 1
+        else:
+            f = float(self.K_fixed[0, 0])
         if self.fit_kappa:
             kappa = float(x[i])
-            parts.append(np.array([kappa / KAPPA_PRIOR_SIGMA]))
+            parts.append(np.array([kappa * (f / self.radius_px) ** 2 / K1_PRIOR_SIGMA]))
             if self.line_points:
                 parts.append(_line_residuals(self, kappa))
         return np.asarray(np.concatenate(parts), dtype=np.float64)
@@ -573,7 +582,7 @@ def fit_walk(
     final, cov_full, scale = _refine(problem, x, inlier, lower, upper,
                                      "soft_l1" if n >= MIN_ROWS_FOR_OUTLIERS else "cauchy",
                                      report)
-    _check_bounds(final, lower, upper, problem)
+    _check_bounds(final, lower, upper, problem, inlier)
 
     h_cam, pitch, roll, K_fit, kappa, all_heights = problem.unpack(final)
     pose = GroundPose.from_mount(h_cam, math.degrees(pitch), math.degrees(roll))
@@ -1019,12 +1028,37 @@ def _subset(problem: _Problem, rows: Mask) -> tuple[_Problem, I64]:
     ), np.asarray(tracks, dtype=np.int64)
 
 
-def _check_bounds(x: F64, lower: F64, upper: F64, problem: _Problem) -> None:
+def _pull_beyond_sigmas(problem: _Problem, x: F64, inlier: Mask, i: int, lower: F64,
+                        upper: F64) -> float:
+    """How far, in its own σ, the observations pull parameter ``i`` beyond the bound it
+    rests on: the Gauss-Newton step along it alone (−gᵢ / Hᵢᵢ over σᵢ = Hᵢᵢ^−½) on the
+    inliers, positive when it points out of the box."""
+    sub, keep = _subset(problem, inlier)
+    xs = np.concatenate([x[:problem.n_camera], x[problem.n_camera:][keep]])
+    step = 1e-6 * (upper[i] - lower[i])
+    up, down = xs.copy(), xs.copy()
+    up[i] += step
+    down[i] -= step
+    r = sub.residuals(xs)
+    d = (sub.residuals(up) - sub.residuals(down)) / (2.0 * step)
+    h = float(d @ d)
+    if h <= 0:
+        return 0.0
+    pull = -float(d @ r) / math.sqrt(h)
+    at_lower = x[i] - lower[i] < upper[i] - x[i]
+    return -pull if at_lower else pull
+
+
+def _check_bounds(x: F64, lower: F64, upper: F64, problem: _Problem, inlier: Mask) -> None:
     names = ["camera height", "pitch", "roll"] + (["focal length"] if problem.K_fixed is None
                                                  else []) + (["k1"] if problem.fit_kappa else [])
     span = upper[: problem.n_camera] - lower[: problem.n_camera]
     at = [name for i, name in enumerate(names)
           if min(x[i] - lower[i], upper[i] - x[i]) < 1e-4 * span[i]]
+    if "k1" in at and _pull_beyond_sigmas(problem, x, inlier, problem.n_camera - 1, lower,
+                                          upper) <= BOUND_PULL_SIGMAS:
+        # A lens near the limit of monotonic that the data do not push past it: physical.
+        at.remove("k1")
     if "k1" in at:
         raise CalibrationError(
             "the fitted lens distortion k1 is not physical (the image would fold before its "

@@ -128,3 +128,33 @@ def test_people_outside_the_covered_depths_get_a_larger_sigma_and_the_verdict_sa
     assert judged.outside and all(s > judged.sigma_far_m for _, _, s in judged.outside)
     name, d, s = judged.outside[-1]
     assert f"± {100 * s:.1f} cm at {name} ({d:.1f} m)" in sentence
+
+
+@pytest.mark.parametrize("seed", [0, 1, 3, 5])
+def test_a_physical_lens_at_the_limit_of_monotonic_is_calibrated_not_refused(seed: int) -> None:
+    # A wide lens whose barrel nearly folds the corner (κ = −0.14, the limit is −4/27): the
+    # fit may end on that bound, which the lens itself nearly reaches; not a refusal.
+    from app.calibration.lens import centred_k
+    from app.geometry.pose import GroundPose
+    from bench.walk_scenes import Camera
+
+    cam = Camera(SIZE, centred_k(800.0, SIZE), GroundPose.from_mount(4.0, 18.0, 1.0),
+                 4.0, 18.0, 1.0, kappa=-0.14)
+    walk = visible_walk(np.random.default_rng(seed), cam, 25, 1.75, noise_px=1.5,
+                        posture_m=0.017)
+    fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.75, sigma_px=1.5)
+    assert fit.height_m == pytest.approx(4.0, rel=0.03)
+
+
+def test_a_lens_that_folds_before_the_corner_is_refused() -> None:
+    from app.calibration.errors import CalibrationError
+    from app.calibration.lens import centred_k
+    from app.geometry.pose import GroundPose
+    from bench.walk_scenes import Camera
+
+    cam = Camera(SIZE, centred_k(800.0, SIZE), GroundPose.from_mount(4.0, 18.0, 1.0),
+                 4.0, 18.0, 1.0, kappa=-0.30)
+    walk = visible_walk(np.random.default_rng(0), cam, 25, 1.75, noise_px=1.5,
+                        posture_m=0.017)
+    with pytest.raises(CalibrationError, match="k1 is not physical"):
+        fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.75, sigma_px=1.5)
