@@ -52,7 +52,11 @@ from app.core.types import F64, I64, Mask
 from app.geometry.calibrated import Coverage, FittedCalibration
 from app.geometry.camera import CameraGeometry, DistortionModel, undistort_points
 from app.geometry.pose import GroundPose
-from app.geometry.uncertainty import fitted_height_sigma, mount_geometry
+from app.geometry.uncertainty import (
+    calibration_height_sigma,
+    fitted_height_sigma,
+    mount_geometry,
+)
 
 MIN_OBSERVATIONS = 5
 # Outliers are only told from the rest with this many rows, the noise fitted with this many.
@@ -698,44 +702,71 @@ def _coverage(foot_u: F64, distance: F64) -> dict[str, list[float]]:
 def _with_split_floor(fit: WalkFit, problem: _Problem, x: F64, inlier: Mask, lower: F64,
                       upper: F64, image_size: tuple[int, int],
                       report: _Progress | None = None) -> WalkFit:
-    """The fit with ``model_sigma_rel``: how much two fits, each to one half of the rows
-    (alternate rows of every track), disagree on a person's height beyond what their own
-    σ explains. A model error (a lens or a ground the model lacks, a posture bias)
-    shows as disagreement; noise alone does not."""
+    """The fit with ``model_sigma_rel``: how much two fits, one to the nearer and one to
+    the farther half of the rows, disagree on a person's height beyond what their own σ
+    explain. A model error (a lens or a ground the model lacks, a posture that changes with
+    distance) parts the near and the far fit; noise alone parts them by about their σ.
+
+    Each half's height of a 1.70 m person at the probes (the median and the 90th-percentile
+    inlier foot) is measured from the same raw pixels through that half's own lens, focal
+    length and mount; d, their difference, has variance σ₁² + σ₂² (each half's covariance)
+    without a model error. Counted only when d exceeds SPLIT_SIGNIFICANCE times that σ (one
+    draw of a variance: without the test, noise alone would raise the floor in half the
+    walks and count the fit's own σ twice); the floor is then √(d² − σ₁² − σ₂²) / 2, the
+    model error each half carries, as a share of the height."""
     idx = np.flatnonzero(inlier)
-    halves = [idx[0::2], idx[1::2]]
+    depth = fit.distance_m[fit.inlier]
+    if len(depth) != len(idx) or not np.isfinite(depth).all():
+        return fit
+    by_depth = idx[np.argsort(depth)]
+    halves = [by_depth[: len(by_depth) // 2], by_depth[len(by_depth) // 2:]]
     inl = fit.inlier & np.isfinite(fit.distance_m)
     order = np.argsort(fit.distance_m[inl])
     feet = fit.foot_undistorted_px[inl][order]
     probe = feet[[len(feet) // 2, int(0.9 * (len(feet) - 1))]]
-    # A 1.70 m person's head on the full fit, measured by each half's camera.
-    head_full = predict_head_px(probe, np.full(2, 1.70), fit.K, fit.pose)
-    measured = []
+    height = np.full(2, _POSTURE_OF_HEIGHT_M)
+    head = predict_head_px(probe, height, fit.K, fit.pose)
+    kappa_full = problem.unpack(x)[4]
+    centre = (problem.cx, problem.cy)
+    raw = [radial_distort(p, centre, problem.radius_px, kappa_full) if kappa_full else p
+           for p in (probe, head)]
+    measured, variance = [], []
     for half in halves:
         mask = np.zeros(len(inlier), dtype=bool)
         mask[half] = True
         try:
-            xh, _, _ = _refine(problem, x, mask, lower, upper, report=report)
+            xh, cov_h, _ = _refine(problem, x, mask, lower, upper, report=report)
         except (ValueError, np.linalg.LinAlgError):
             return fit
-        h, pitch, roll, K, _, _ = problem.unpack(xh)
-        pose = GroundPose.from_mount(h, math.degrees(pitch), math.degrees(roll))
-        from app.geometry.henet import estimate_heights_from_points
-
-        est = estimate_heights_from_points(probe, head_full, mount_geometry(image_size, K, pose),
-                                           method="vertical", sigma_px=0.0).height_m
+        h, pitch, roll, K, kappa, _ = problem.unpack(xh)
+        f = float(K[0, 0])
+        foot_u, head_u = (problem.undistort(p, kappa) for p in raw)
+        mount = (h, math.degrees(pitch), math.degrees(roll))
+        est = _vertical_heights_of(foot_u, head_u, K, mount)
+        names, cov = _camera_covariance(problem, cov_h[:problem.n_camera, :problem.n_camera],
+                                        f, kappa)
+        k1 = kappa_to_k1(kappa, f, problem.radius_px)
+        sigma = calibration_height_sigma(foot_u, head_u, K, mount, cov, parameters=names,
+                                         distortion_model="plumb_bob",
+                                         distortion=[k1, 0.0, 0.0, 0.0, 0.0])
         measured.append(est)
-    diff = np.abs(measured[0] - measured[1]) / 1.70
-    own = np.array([reference_sigma_m(fit, image_size, p)[1] for p in probe]) / 1.70
-    # Each half has twice the full fit's variance: their difference 4×, so half of it has
-    # the full fit's σ when only noise parts them. Beyond that, model error; counted only
-    # when the halves part by more than SPLIT_SIGNIFICANCE of that σ (one draw of a
-    # variance: without the test, noise alone would raise the floor in half the walks and
-    # count the fit's own σ twice).
-    excess = (diff / 2.0) ** 2 - own ** 2
-    floor = np.where(diff / 2.0 > SPLIT_SIGNIFICANCE * own, np.sqrt(np.maximum(excess, 0.0)),
-                     0.0)
-    return replace(fit, model_sigma_rel=float(np.max(floor)))
+        variance.append(sigma ** 2)
+    d = np.abs(measured[0] - measured[1])
+    s2 = variance[0] + variance[1]
+    floor = np.where(d > SPLIT_SIGNIFICANCE * np.sqrt(s2),
+                     np.sqrt(np.maximum(d * d - s2, 0.0)) / 2.0 / height, 0.0)
+    floor = floor[np.isfinite(floor)]
+    return replace(fit, model_sigma_rel=float(np.max(floor)) if floor.size else 0.0)
+
+
+def _vertical_heights_of(foot_px: F64, head_px: F64, K: F64,
+                         mount: tuple[float, float, float]) -> F64:
+    """(N,) heights of undistorted foot/head pixels for a mount (h m, pitch, roll deg)."""
+    from app.geometry.henet import estimate_heights_from_points
+
+    pose = GroundPose.from_mount(*mount)
+    return estimate_heights_from_points(foot_px, head_px, mount_geometry((1, 1), K, pose),
+                                        method="vertical", sigma_px=0.0).height_m
 
 
 def _known_heights(height_m: npt.ArrayLike | float | None, n: int) -> F64:

@@ -158,3 +158,32 @@ def test_a_lens_that_folds_before_the_corner_is_refused() -> None:
                         posture_m=0.017)
     with pytest.raises(CalibrationError, match="k1 is not physical"):
         fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.75, sigma_px=1.5)
+
+
+def _floors(kappa: float, fit_k1: bool, seeds: range) -> list[float]:
+    from app.calibration.lens import centred_k
+    from app.geometry.pose import GroundPose
+    from bench.walk_scenes import Camera
+
+    out = []
+    for seed in seeds:
+        cam = Camera(SIZE, centred_k(1100.0, SIZE), GroundPose.from_mount(4.0, 18.0, 1.0),
+                     4.0, 18.0, 1.0, kappa=kappa)
+        walk = visible_walk(np.random.default_rng(seed), cam, 60, 1.75, noise_px=1.5,
+                            posture_m=0.017)
+        fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.75, sigma_px=1.5,
+                       focal_px=1100.0, fit_k1=fit_k1)
+        out.append(fit.model_sigma_rel)
+    return out
+
+
+def test_the_split_floor_stays_zero_on_a_walk_the_model_describes() -> None:
+    # Noise alone parts two halves by about their own σ: no floor, so σ is not counted twice.
+    floors = _floors(0.0, True, range(0, 6))
+    assert sum(f > 0 for f in floors) <= 1
+
+
+def test_the_split_floor_sees_a_lens_the_model_lacks() -> None:
+    # A barrel lens fitted without k1: the near and the far half disagree.
+    floors = _floors(-0.08, False, range(0, 4))
+    assert all(f > 0.01 for f in floors)
