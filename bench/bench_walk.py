@@ -9,8 +9,9 @@ with the focal length given, with it fitted, and with no height known but the pe
 prior (3 tracks of 1.62–1.78 m). Five other people (1.50–1.95 m, 15 views each, the same
 noise and gait) are then measured with the fitted camera (method vertical, through the
 fitted lens); each one's height is the mean of their per-frame heights (the anchor's
-protocol), and its σ the calibration's σ at their median place (the fit's covariance
-and model floor) with the per-frame scatter over √15.
+protocol), and its σ the calibration's σ at their median place (the fit's joint
+covariance of mount, focal length and k1, its model floor and coverage term, as HE-Net
+states it) with the per-frame scatter over √15.
 
     python -m bench.bench_walk [--trials 200] [--quick] [--baseline old_walk.py]
 

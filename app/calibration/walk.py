@@ -583,10 +583,9 @@ def fit_walk(
         problem = _with_noise(problem, marking, posture)
     report.say(f"refining on {int(inlier.sum())} inliers of {n}")
     # A walk too short to tell its outliers keeps the Cauchy loss that discounts them.
-    final, cov_full, scale = _refine(problem, x, inlier, lower, upper,
-                                     "soft_l1" if n >= MIN_ROWS_FOR_OUTLIERS else "cauchy",
-                                     report)
-    _check_bounds(final, lower, upper, problem, inlier)
+    loss = "soft_l1" if n >= MIN_ROWS_FOR_OUTLIERS else "cauchy"
+    final, cov_full, scale = _refine(problem, x, inlier, lower, upper, loss, report)
+    _check_bounds(final, lower, upper, problem, inlier, loss)
 
     h_cam, pitch, roll, K_fit, kappa, all_heights = problem.unpack(final)
     pose = GroundPose.from_mount(h_cam, math.degrees(pitch), math.degrees(roll))
@@ -1060,10 +1059,11 @@ def _subset(problem: _Problem, rows: Mask) -> tuple[_Problem, I64]:
 
 
 def _pull_beyond_sigmas(problem: _Problem, x: F64, inlier: Mask, i: int, lower: F64,
-                        upper: F64) -> float:
-    """How far, in its own σ, the observations pull parameter ``i`` beyond the bound it
-    rests on: the Gauss-Newton step along it alone (−gᵢ / Hᵢᵢ over σᵢ = Hᵢᵢ^−½) on the
-    inliers, positive when it points out of the box."""
+                        upper: F64, loss: str) -> float:
+    """How hard, in standard deviations, the observations pull parameter ``i`` beyond the
+    bound it rests on: the robust score test z = Σ ψ(rⱼ) ∂rⱼ/∂xᵢ / √(Σ ψ(rⱼ)² (∂rⱼ/∂xᵢ)²)
+    over the inliers' residuals, ψ the fit's loss's influence (so rows the loss discounts
+    pull as little as they weigh); positive when the pull points out of the box."""
     sub, keep = _subset(problem, inlier)
     xs = np.concatenate([x[:problem.n_camera], x[problem.n_camera:][keep]])
     step = 1e-6 * (upper[i] - lower[i])
@@ -1072,22 +1072,27 @@ def _pull_beyond_sigmas(problem: _Problem, x: F64, inlier: Mask, i: int, lower: 
     down[i] -= step
     r = sub.residuals(xs)
     d = (sub.residuals(up) - sub.residuals(down)) / (2.0 * step)
-    h = float(d @ d)
-    if h <= 0:
+    c = SOFT_L1_SCALE if loss == "soft_l1" else LOSS_SCALE
+    z = (r / c) ** 2
+    psi = r * ((1.0 + z) ** -0.5 if loss == "soft_l1" else 1.0 / (1.0 + z))
+    spread = float(np.sqrt(np.sum((psi * d) ** 2)))
+    if spread <= 0:
         return 0.0
-    pull = -float(d @ r) / math.sqrt(h)
+    # The cost falls along −Σ ψ ∂r: that direction, against the bound's side.
+    descent = -float(psi @ d) / spread
     at_lower = x[i] - lower[i] < upper[i] - x[i]
-    return -pull if at_lower else pull
+    return -descent if at_lower else descent
 
 
-def _check_bounds(x: F64, lower: F64, upper: F64, problem: _Problem, inlier: Mask) -> None:
+def _check_bounds(x: F64, lower: F64, upper: F64, problem: _Problem, inlier: Mask,
+                  loss: str) -> None:
     names = ["camera height", "pitch", "roll"] + (["focal length"] if problem.K_fixed is None
                                                  else []) + (["k1"] if problem.fit_kappa else [])
     span = upper[: problem.n_camera] - lower[: problem.n_camera]
     at = [name for i, name in enumerate(names)
           if min(x[i] - lower[i], upper[i] - x[i]) < 1e-4 * span[i]]
     if "k1" in at and _pull_beyond_sigmas(problem, x, inlier, problem.n_camera - 1, lower,
-                                          upper) <= BOUND_PULL_SIGMAS:
+                                          upper, loss) <= BOUND_PULL_SIGMAS:
         # A lens near the limit of monotonic that the data do not push past it: physical.
         at.remove("k1")
     if "k1" in at:

@@ -30,7 +30,7 @@ def format_walk_report(fit: WalkFit, image_size: tuple[int, int],
         f"inliers       {int(fit.inlier.sum())}/{len(fit.inlier)}",
     ]
     if fit.model_sigma_rel > 0:
-        lines.append(f"model floor   ± {100 * fit.model_sigma_rel:.1f} % of a height (two "
-                     "halves of the walk disagree by more than their noise)")
+        lines.append(f"model floor   ± {100 * fit.model_sigma_rel:.1f} % of a height (the near "
+                     "and far halves of the walk disagree by more than their noise)")
     lines.append(f"verdict       {verdict_sentence(judge_walk(fit, image_size, foot_px))}")
     return "\n".join(lines)
