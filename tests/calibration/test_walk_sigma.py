@@ -187,3 +187,14 @@ def test_the_split_floor_sees_a_lens_the_model_lacks() -> None:
     # A barrel lens fitted without k1: the near and the far half disagree.
     floors = _floors(-0.08, False, range(0, 4))
     assert all(f > 0.01 for f in floors)
+
+
+def test_the_extrapolated_sigma_follows_a_resized_frame() -> None:
+    _, walk, fit = _barrel_fit()
+    geometry = _profile_of(fit).geometry()
+    half = geometry.scaled_to(960, 540)
+    full = estimate_heights_from_points(walk.foot_px, walk.head_px, geometry, sigma_px=0.0)
+    small = estimate_heights_from_points((walk.foot_px + 0.5) / 2 - 0.5,
+                                         (walk.head_px + 0.5) / 2 - 0.5, half, sigma_px=0.0)
+    np.testing.assert_allclose(small.height_sigma_calibration_m,
+                               full.height_sigma_calibration_m, rtol=2e-3)
