@@ -49,9 +49,14 @@ from scipy.sparse import lil_matrix
 
 from app.calibration.errors import CalibrationError
 from app.core.types import F64, I64, Mask
-from app.geometry.camera import DistortionModel, undistort_points
+from app.geometry.calibrated import Coverage, FittedCalibration
+from app.geometry.camera import CameraGeometry, DistortionModel, undistort_points
 from app.geometry.pose import GroundPose
-from app.geometry.uncertainty import calibration_height_sigma, mount_geometry
+from app.geometry.uncertainty import (
+    calibration_height_sigma,
+    fitted_height_sigma,
+    mount_geometry,
+)
 
 MIN_OBSERVATIONS = 5
 # Outliers are only told from the rest with this many rows, the noise fitted with this many.
@@ -60,6 +65,8 @@ MIN_ROWS_FOR_NOISE = 15
 # A whitened 2-D head residual longer than this many robust standard deviations marks an
 # outlier (gross detector mistakes; the soft-L1 loss handles the rest).
 OUTLIER_SIGMAS = 5.0
+# The halves of the split-half check must part by this many of their σ to show a model error.
+SPLIT_SIGNIFICANCE = 2.0
 # Cauchy loss scale of the robust start and soft-L1 scale of the final fit, in σ.
 LOSS_SCALE = 2.0
 SOFT_L1_SCALE = 2.0
@@ -77,9 +84,15 @@ HFOV_PRIOR_LOG_MEAN = 0.5 * (math.log(HFOV_PRIOR_DEG[0]) + math.log(HFOV_PRIOR_D
 HFOV_PRIOR_LOG_SIGMA = 0.25 * (math.log(HFOV_PRIOR_DEG[1]) - math.log(HFOV_PRIOR_DEG[0]))
 FOCAL_FROM_PRIOR_REL = 0.10
 # Radial distortion κ = k1 · (R / f)², the share by which the half-diagonal R moves: a weak
-# prior, and bounds short of −4/27, where the lens stops being monotonic at the corner.
-KAPPA_PRIOR_SIGMA = 0.05
+# prior on the lens's k1 (OpenCV's, normalised: CCTV lenses lie within about ±0.4, here
+# ±2σ), and bounds short of −4/27, where the lens stops being monotonic at the corner. On
+# k1, not κ: a wide lens bends its corner by many times what a narrow one with the same k1
+# does, and a prior on κ would pull every wide lens towards none.
+K1_PRIOR_SIGMA = 0.2
 KAPPA_BOUNDS = (-0.145, 0.25)
+# A fit resting on k1's bound is refused only when the observations pull it beyond by more
+# than this many of its σ (a lens that would fold); one merely near the limit is physical.
+BOUND_PULL_SIGMAS = 3.0
 # Posture and gait scatter of a walker's height, m: the start and the fitted range; the
 # marking noise's fitted range, px. Free heights' prior widened when a height is known.
 POSTURE_SIGMA_M = 0.017
@@ -373,13 +386,16 @@ class _Problem:
             parts.append((x[self.n_camera:] - self.prior_mean_m) / self.prior_sigma_m)
         i = 3
         if self.K_fixed is None:
-            hfov = 2.0 * math.atan(0.5 * self.width / float(x[i]))
+            f = float(x[i])
+            hfov = 2.0 * math.atan(0.5 * self.width / f)
             parts.append(np.array([(math.log(math.degrees(hfov)) - HFOV_PRIOR_LOG_MEAN)
                                    / HFOV_PRIOR_LOG_SIGMA]))
             i += 1
+        else:
+            f = float(self.K_fixed[0, 0])
         if self.fit_kappa:
             kappa = float(x[i])
-            parts.append(np.array([kappa / KAPPA_PRIOR_SIGMA]))
+            parts.append(np.array([kappa * (f / self.radius_px) ** 2 / K1_PRIOR_SIGMA]))
             if self.line_points:
                 parts.append(_line_residuals(self, kappa))
         return np.asarray(np.concatenate(parts), dtype=np.float64)
@@ -567,10 +583,9 @@ def fit_walk(
         problem = _with_noise(problem, marking, posture)
     report.say(f"refining on {int(inlier.sum())} inliers of {n}")
     # A walk too short to tell its outliers keeps the Cauchy loss that discounts them.
-    final, cov_full, scale = _refine(problem, x, inlier, lower, upper,
-                                     "soft_l1" if n >= MIN_ROWS_FOR_OUTLIERS else "cauchy",
-                                     report)
-    _check_bounds(final, lower, upper, problem)
+    loss = "soft_l1" if n >= MIN_ROWS_FOR_OUTLIERS else "cauchy"
+    final, cov_full, scale = _refine(problem, x, inlier, lower, upper, loss, report)
+    _check_bounds(final, lower, upper, problem, inlier, loss)
 
     h_cam, pitch, roll, K_fit, kappa, all_heights = problem.unpack(final)
     pose = GroundPose.from_mount(h_cam, math.degrees(pitch), math.degrees(roll))
@@ -578,17 +593,10 @@ def fit_walk(
     residual = np.hypot(along, across)
     rms = float(np.sqrt(np.mean(residual[inlier] ** 2)))
     n_cam = problem.n_camera
-    n_pose = 3 + (problem.K_fixed is None)
-    to_units = np.array([1.0, math.degrees(1.0), math.degrees(1.0), 1.0][:n_pose])
-    cov = cov_full[:n_pose, :n_pose] * np.outer(to_units, to_units)
-    cov = 0.5 * (cov + cov.T)
-    names = ("height_m", "pitch_deg", "roll_deg", "focal_px")[:n_pose]
     f = float(K_fit[0, 0])
+    names, cov = _camera_covariance(problem, cov_full[:n_cam, :n_cam], f, kappa)
     k1 = kappa_to_k1(kappa, f, problem.radius_px) if fit_kappa else None
-    k1_sigma = None
-    if fit_kappa:
-        k1_sigma = abs(kappa_to_k1(math.sqrt(max(cov_full[n_cam - 1, n_cam - 1], 0.0)), f,
-                                   problem.radius_px))
+    k1_sigma = math.sqrt(max(cov[-1, -1], 0.0)) if fit_kappa else None
 
     from app.geometry.henet import estimate_heights_from_points
 
@@ -625,6 +633,31 @@ def fit_walk(
         report.say("fitting each half of the rows for the model-error floor")
         fit = _with_split_floor(fit, problem, final, inlier, lower, upper, image_size, report)
     return fit
+
+
+def _camera_covariance(problem: _Problem, cov: F64, f: float, kappa: float
+                       ) -> tuple[tuple[str, ...], F64]:
+    """(names, covariance) of the camera's parameters in the profile's units: m, degrees,
+    px and OpenCV's k1 = κ f² / R² (jointly with f, whose change moves k1 at fixed κ),
+    from the fit's (h, pitch rad, roll rad[, f][, κ]) covariance."""
+    names = ["height_m", "pitch_deg", "roll_deg"]
+    n = cov.shape[0]
+    T = np.zeros((n, n))
+    T[0, 0] = 1.0
+    T[1, 1] = T[2, 2] = math.degrees(1.0)
+    i = 3
+    if problem.K_fixed is None:
+        names.append("focal_px")
+        T[i, i] = 1.0
+        i += 1
+    if problem.fit_kappa:
+        names.append("k1")
+        r2 = problem.radius_px ** 2
+        T[i, i] = f * f / r2
+        if problem.K_fixed is None:
+            T[i, 3] = 2.0 * kappa * f / r2
+    out = T @ cov @ T.T
+    return tuple(names), 0.5 * (out + out.T)
 
 
 def _with_noise(problem: _Problem, marking_px: float, posture_m: float) -> _Problem:
@@ -668,38 +701,71 @@ def _coverage(foot_u: F64, distance: F64) -> dict[str, list[float]]:
 def _with_split_floor(fit: WalkFit, problem: _Problem, x: F64, inlier: Mask, lower: F64,
                       upper: F64, image_size: tuple[int, int],
                       report: _Progress | None = None) -> WalkFit:
-    """The fit with ``model_sigma_rel``: how much two fits, each to one half of the rows
-    (alternate rows of every track), disagree on a person's height beyond what their own
-    σ explains. A model error (a lens or a ground the model lacks, a posture bias)
-    shows as disagreement; noise alone does not."""
+    """The fit with ``model_sigma_rel``: how much two fits, one to the nearer and one to
+    the farther half of the rows, disagree on a person's height beyond what their own σ
+    explain. A model error (a lens or a ground the model lacks, a posture that changes with
+    distance) parts the near and the far fit; noise alone parts them by about their σ.
+
+    Each half's height of a 1.70 m person at the probes (the median and the 90th-percentile
+    inlier foot) is measured from the same raw pixels through that half's own lens, focal
+    length and mount; d, their difference, has variance σ₁² + σ₂² (each half's covariance)
+    without a model error. Counted only when d exceeds SPLIT_SIGNIFICANCE times that σ (one
+    draw of a variance: without the test, noise alone would raise the floor in half the
+    walks and count the fit's own σ twice); the floor is then √(d² − σ₁² − σ₂²) / 2, the
+    model error each half carries, as a share of the height."""
     idx = np.flatnonzero(inlier)
-    halves = [idx[0::2], idx[1::2]]
+    depth = fit.distance_m[fit.inlier]
+    if len(depth) != len(idx) or not np.isfinite(depth).all():
+        return fit
+    by_depth = idx[np.argsort(depth)]
+    halves = [by_depth[: len(by_depth) // 2], by_depth[len(by_depth) // 2:]]
     inl = fit.inlier & np.isfinite(fit.distance_m)
     order = np.argsort(fit.distance_m[inl])
     feet = fit.foot_undistorted_px[inl][order]
     probe = feet[[len(feet) // 2, int(0.9 * (len(feet) - 1))]]
-    # A 1.70 m person's head on the full fit, measured by each half's camera.
-    head_full = predict_head_px(probe, np.full(2, 1.70), fit.K, fit.pose)
-    measured = []
+    height = np.full(2, _POSTURE_OF_HEIGHT_M)
+    head = predict_head_px(probe, height, fit.K, fit.pose)
+    kappa_full = problem.unpack(x)[4]
+    centre = (problem.cx, problem.cy)
+    raw = [radial_distort(p, centre, problem.radius_px, kappa_full) if kappa_full else p
+           for p in (probe, head)]
+    measured, variance = [], []
     for half in halves:
         mask = np.zeros(len(inlier), dtype=bool)
         mask[half] = True
         try:
-            xh, _, _ = _refine(problem, x, mask, lower, upper, report=report)
+            xh, cov_h, _ = _refine(problem, x, mask, lower, upper, report=report)
         except (ValueError, np.linalg.LinAlgError):
             return fit
-        h, pitch, roll, K, _, _ = problem.unpack(xh)
-        pose = GroundPose.from_mount(h, math.degrees(pitch), math.degrees(roll))
-        from app.geometry.henet import estimate_heights_from_points
-
-        est = estimate_heights_from_points(probe, head_full, mount_geometry(image_size, K, pose),
-                                           method="vertical", sigma_px=0.0).height_m
+        h, pitch, roll, K, kappa, _ = problem.unpack(xh)
+        f = float(K[0, 0])
+        foot_u, head_u = (problem.undistort(p, kappa) for p in raw)
+        mount = (h, math.degrees(pitch), math.degrees(roll))
+        est = _vertical_heights_of(foot_u, head_u, K, mount)
+        names, cov = _camera_covariance(problem, cov_h[:problem.n_camera, :problem.n_camera],
+                                        f, kappa)
+        k1 = kappa_to_k1(kappa, f, problem.radius_px)
+        sigma = calibration_height_sigma(foot_u, head_u, K, mount, cov, parameters=names,
+                                         distortion_model="plumb_bob",
+                                         distortion=[k1, 0.0, 0.0, 0.0, 0.0])
         measured.append(est)
-    diff = np.abs(measured[0] - measured[1]) / 1.70
-    own = np.array([reference_sigma_m(fit, image_size, p)[1] for p in probe]) / 1.70
-    # Each half has twice the full fit's variance: their difference 4×; beyond that, model.
-    floor = np.sqrt(np.maximum((diff / 2.0) ** 2 - own ** 2, 0.0))
-    return replace(fit, model_sigma_rel=float(np.max(floor)))
+        variance.append(sigma ** 2)
+    d = np.abs(measured[0] - measured[1])
+    s2 = variance[0] + variance[1]
+    floor = np.where(d > SPLIT_SIGNIFICANCE * np.sqrt(s2),
+                     np.sqrt(np.maximum(d * d - s2, 0.0)) / 2.0 / height, 0.0)
+    floor = floor[np.isfinite(floor)]
+    return replace(fit, model_sigma_rel=float(np.max(floor)) if floor.size else 0.0)
+
+
+def _vertical_heights_of(foot_px: F64, head_px: F64, K: F64,
+                         mount: tuple[float, float, float]) -> F64:
+    """(N,) heights of undistorted foot/head pixels for a mount (h m, pitch, roll deg)."""
+    from app.geometry.henet import estimate_heights_from_points
+
+    pose = GroundPose.from_mount(*mount)
+    return estimate_heights_from_points(foot_px, head_px, mount_geometry((1, 1), K, pose),
+                                        method="vertical", sigma_px=0.0).height_m
 
 
 def _known_heights(height_m: npt.ArrayLike | float | None, n: int) -> F64:
@@ -927,18 +993,55 @@ def _refine(
     dof = max(n_data - len(res.x), 1)
     data = res.fun[:n_data]
     scale = float(data @ data) / dof
-    # Columns scaled to unit norm before the inverse: the parameters' units differ by many
-    # orders (pitch in radians, focal in px), and pinv's cut-off, relative to the largest
-    # eigenvalue, otherwise zeroes a poorly determined focal length's direction.
-    norms = np.linalg.norm(J, axis=0)
-    norms = np.where(norms > 0, norms, 1.0)
-    Js = J / norms
-    cov = np.linalg.pinv(Js.T @ Js) / np.outer(norms, norms) * max(scale, 1.0)
+    cov = _sandwich_covariance(sub, J, np.asarray(res.fun, dtype=np.float64), loss,
+                               SOFT_L1_SCALE if loss == "soft_l1" else LOSS_SCALE,
+                               n_data / dof)
     x = np.asarray(res.x, dtype=np.float64)
     full = x0.copy()
     full[:n_cam] = x[:n_cam]
     full[n_cam:][keep_tracks] = x[n_cam:]
     return full, cov, scale
+
+
+def _sandwich_covariance(problem: _Problem, J_loss: F64, r: F64, loss: str, c: float,
+                         small_sample: float) -> F64:
+    """The robust (sandwich) covariance A⁻¹ B A⁻¹ of a fit with a soft-L1 or Cauchy loss.
+
+    J_loss: scipy's Jacobian at the solution, scaled per residual for the loss (its JᵀJ is
+    the cost's Gauss-Newton Hessian); r: the whitened residuals. With z = (r / c)², ψ the
+    loss's influence and ψ' its slope: A = Σ ψ'(r) ∇r ∇rᵀ (the cost's curvature) and, for
+    the observations, B = Σ ψ(r)² ∇r ∇rᵀ (the spread their actual residuals give the
+    gradient, scaled by N / (N − P)): the noise's real size enters through the residuals,
+    not through a variance factor, and rows the loss discounts count as much as it lets
+    them. Priors (track heights, lens) count as information: B gets their A terms.
+    """
+    z = (r / c) ** 2
+    if loss == "soft_l1":
+        rho1, slope = (1.0 + z) ** -0.5, (1.0 + z) ** -1.5
+    else:  # cauchy
+        rho1, slope = 1.0 / (1.0 + z), (1.0 - z) / (1.0 + z) ** 2
+    eps = np.finfo(float).eps
+    # scipy scales each row by sqrt(max(ψ', eps)); undone, the plain Jacobian.
+    J = J_loss / np.sqrt(np.maximum(slope, eps))[:, None]
+    slope = np.maximum(slope, 0.0)
+    psi = r * rho1
+    n_data = 2 * len(problem.head)
+    n_lines = sum(len(p) for p in problem.line_points) if problem.fit_kappa else 0
+    data = np.zeros(len(r), dtype=bool)
+    data[:n_data] = True
+    if n_lines:
+        data[len(r) - n_lines:] = True
+    A = J.T @ (slope[:, None] * J)
+    B = (J[data].T @ ((psi[data] ** 2)[:, None] * J[data])) * small_sample
+    B += J[~data].T @ (slope[~data][:, None] * J[~data])
+    # Columns scaled to unit norm before the inverse: the parameters' units differ by many
+    # orders (pitch in radians, focal in px), and pinv's cut-off, relative to the largest
+    # eigenvalue, otherwise zeroes a poorly determined focal length's direction.
+    norms = np.sqrt(np.diag(A))
+    norms = np.where(norms > 0, norms, 1.0)
+    A_inv = np.linalg.pinv(A / np.outer(norms, norms))
+    cov = A_inv @ (B / np.outer(norms, norms)) @ A_inv / np.outer(norms, norms)
+    return np.asarray(0.5 * (cov + cov.T), dtype=np.float64)
 
 
 def _subset(problem: _Problem, rows: Mask) -> tuple[_Problem, I64]:
@@ -955,12 +1058,43 @@ def _subset(problem: _Problem, rows: Mask) -> tuple[_Problem, I64]:
     ), np.asarray(tracks, dtype=np.int64)
 
 
-def _check_bounds(x: F64, lower: F64, upper: F64, problem: _Problem) -> None:
+def _pull_beyond_sigmas(problem: _Problem, x: F64, inlier: Mask, i: int, lower: F64,
+                        upper: F64, loss: str) -> float:
+    """How hard, in standard deviations, the observations pull parameter ``i`` beyond the
+    bound it rests on: the robust score test z = Σ ψ(rⱼ) ∂rⱼ/∂xᵢ / √(Σ ψ(rⱼ)² (∂rⱼ/∂xᵢ)²)
+    over the inliers' residuals, ψ the fit's loss's influence (so rows the loss discounts
+    pull as little as they weigh); positive when the pull points out of the box."""
+    sub, keep = _subset(problem, inlier)
+    xs = np.concatenate([x[:problem.n_camera], x[problem.n_camera:][keep]])
+    step = 1e-6 * (upper[i] - lower[i])
+    up, down = xs.copy(), xs.copy()
+    up[i] += step
+    down[i] -= step
+    r = sub.residuals(xs)
+    d = (sub.residuals(up) - sub.residuals(down)) / (2.0 * step)
+    c = SOFT_L1_SCALE if loss == "soft_l1" else LOSS_SCALE
+    z = (r / c) ** 2
+    psi = r * ((1.0 + z) ** -0.5 if loss == "soft_l1" else 1.0 / (1.0 + z))
+    spread = float(np.sqrt(np.sum((psi * d) ** 2)))
+    if spread <= 0:
+        return 0.0
+    # The cost falls along −Σ ψ ∂r: that direction, against the bound's side.
+    descent = -float(psi @ d) / spread
+    at_lower = x[i] - lower[i] < upper[i] - x[i]
+    return -descent if at_lower else descent
+
+
+def _check_bounds(x: F64, lower: F64, upper: F64, problem: _Problem, inlier: Mask,
+                  loss: str) -> None:
     names = ["camera height", "pitch", "roll"] + (["focal length"] if problem.K_fixed is None
                                                  else []) + (["k1"] if problem.fit_kappa else [])
     span = upper[: problem.n_camera] - lower[: problem.n_camera]
     at = [name for i, name in enumerate(names)
           if min(x[i] - lower[i], upper[i] - x[i]) < 1e-4 * span[i]]
+    if "k1" in at and _pull_beyond_sigmas(problem, x, inlier, problem.n_camera - 1, lower,
+                                          upper, loss) <= BOUND_PULL_SIGMAS:
+        # A lens near the limit of monotonic that the data do not push past it: physical.
+        at.remove("k1")
     if "k1" in at:
         raise CalibrationError(
             "the fitted lens distortion k1 is not physical (the image would fold before its "
@@ -974,21 +1108,41 @@ def _check_bounds(x: F64, lower: F64, upper: F64, problem: _Problem) -> None:
         )
 
 
+def fit_calibration(fit: WalkFit) -> FittedCalibration:
+    """The fit's parameters, joint covariance, model floor and covered region, as a profile
+    stores them and HE-Net's uncertainty reads them."""
+    c = fit.coverage
+    coverage = None if len(c) < 3 else Coverage(
+        (c["foot_u_px"][0], c["foot_u_px"][1]), (c["foot_v_px"][0], c["foot_v_px"][1]),
+        (c["depth_m"][0], c["depth_m"][1]))
+    return FittedCalibration(fit.parameters, fit.covariance, fit.model_sigma_rel, coverage)
+
+
+def fit_geometry(fit: WalkFit, image_size: tuple[int, int]) -> CameraGeometry:
+    """The camera the fit describes, as a profile written from it compiles: K, the fitted
+    lens (plumb_bob k1) and mount, with its calibration (`fit_calibration`)."""
+    lens = np.array([fit.k1 or 0.0, 0.0, 0.0, 0.0, 0.0])
+    return replace(mount_geometry(image_size, fit.K, fit.pose),
+                   distortion_model="plumb_bob" if fit.k1 else "none",
+                   distortion=lens if fit.k1 else np.zeros(0),
+                   calibration=fit_calibration(fit))
+
+
 def reference_sigma_m(fit: WalkFit, image_size: tuple[int, int], foot_px: F64,
                       height_m: float = 1.70) -> tuple[float, float]:
     """(distance m, calibration σ m) of a ``height_m`` person standing on the undistorted
-    ``foot_px`` (2,): the fit's covariance and its model-error floor."""
+    ``foot_px`` (2,): the fit's joint covariance (mount, focal length and k1) and its
+    model-error term, as HE-Net gives it for a camera with this calibration."""
     foot = np.asarray(foot_px, dtype=np.float64).reshape(1, 2)
     head = predict_head_px(foot, np.array([height_m]), fit.K, fit.pose)
-    sigma = calibration_height_sigma(foot, head, fit.K,
-                                     (fit.height_m, fit.pitch_deg, fit.roll_deg), fit.covariance)
     from app.geometry.henet import estimate_heights_from_points
 
     distance = estimate_heights_from_points(
         foot, head, mount_geometry(image_size, fit.K, fit.pose), method="vertical",
         sigma_px=0.0).distance_m
-    total = math.hypot(float(sigma[0]), fit.model_sigma_rel * height_m)
-    return float(distance[0]), total
+    sigma = fitted_height_sigma(foot, head, np.array([height_m]), distance,
+                                fit_geometry(fit, image_size))
+    return float(distance[0]), float(sigma[0])
 
 
 def fitted_hfov_deg(fit: WalkFit, image_size: tuple[int, int]) -> float:
