@@ -1,7 +1,7 @@
 """`python -m bench` (what `make bench` runs): every bench script here, one after another.
 
-    python -m bench            # full runs; about 8-9 min on two cores, most of it
-                               # bench_stream's 5-minute stream
+    python -m bench            # full runs; about 13 min on two cores, most of it
+                               # bench_stream's 5-minute stream and bench_fleet's 4
     python -m bench --quick    # every script's --quick, about 1.5 min
     python -m bench --only bench_service bench_stream
 
@@ -60,8 +60,9 @@ class _Tee(io.TextIOBase):
         self.terminal.flush()
 
 
-def machine() -> str:
-    """One line naming the CPU, cores, memory, OS and the runtime versions."""
+def machine(load: float | None = None) -> str:
+    """One line naming the CPU, cores, memory, OS and the runtime versions; ``load``: the
+    1-minute load average when the run began (default: now)."""
     cpu = platform.processor() or platform.machine()
     with contextlib.suppress(OSError):
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -76,11 +77,11 @@ def machine() -> str:
     for name in ("onnxruntime", "numpy", "cv2"):
         with contextlib.suppress(ImportError):
             versions.append(f"{name} {importlib.import_module(name).__version__}")
-    load = ""
     with contextlib.suppress(OSError):
-        load = f"; load average {os.getloadavg()[0]:.1f} when the run began"
+        load = os.getloadavg()[0] if load is None else load
+    began = "" if load is None else f"; load average {load:.1f} when the run began"
     return (f"{cpu}, {os.cpu_count()} cores{mem}; {platform.system()} {platform.release()}; "
-            + ", ".join(versions) + load)
+            + ", ".join(versions) + began)
 
 
 def section(name: str, output: str, seconds: float, code: int) -> str:
@@ -95,7 +96,8 @@ def section(name: str, output: str, seconds: float, code: int) -> str:
             "<!-- /bench -->\n")
 
 
-def write_doc(path: Path, sections: dict[str, str], command: str) -> None:
+def write_doc(path: Path, sections: dict[str, str], command: str,
+              load: float | None = None) -> None:
     """(Re)write the benchmark page: new sections replace old ones of the same script."""
     old = dict(_SECTION.findall(path.read_text())) if path.exists() else {}
     merged = {name: f"<!-- bench: {name} -->\n{text}<!-- /bench -->\n"
@@ -105,7 +107,7 @@ def write_doc(path: Path, sections: dict[str, str], command: str) -> None:
     head = ("# Benchmarks\n\n"
             "Written by `make bench` (`python -m bench`); never edited by hand. Each section is "
             "what one script printed in its last run.\n\n"
-            f"- last run: {now}, `{command}`\n- machine: {machine()}\n\n")
+            f"- last run: {now}, `{command}`\n- machine: {machine(load)}\n\n")
     ordered = [merged[n] for n in SCRIPTS if n in merged]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(head + "\n".join(ordered))
@@ -121,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="where to write the tables (default docs/benchmarks.md, or "
                              "bench/results/benchmarks-quick.md with --quick)")
     args = parser.parse_args(argv)
+    load = os.getloadavg()[0]
     wanted = [s for s in SCRIPTS if args.only is None or s in args.only]
     failed: list[str] = []
     timings: list[tuple[str, str]] = []
@@ -152,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     doc = args.doc or (QUICK_DOC if args.quick else DOC)
     command = "python -m bench" + (" --quick" if args.quick else "") + (
         f" --only {' '.join(args.only)}" if args.only else "")
-    write_doc(doc, sections, command)
+    write_doc(doc, sections, command, load)
     print(f"wrote {doc.relative_to(REPO) if doc.is_relative_to(REPO) else doc}")
     if failed:
         print(f"failed: {', '.join(failed)}")

@@ -22,3 +22,9 @@ def test_a_partial_run_replaces_only_its_own_sections(tmp_path: Path) -> None:
 def test_the_page_names_the_machine_it_ran_on() -> None:
     line = machine()
     assert "cores" in line and "Python 3." in line and "onnxruntime" in line
+
+
+def test_the_header_gives_the_load_when_the_run_began_not_when_it_ended(tmp_path: Path) -> None:
+    doc = tmp_path / "benchmarks.md"
+    write_doc(doc, {"load": section("load", "table", 1.0, 0)}, "python -m bench", load=37.25)
+    assert "load average 37.2 when the run began" in doc.read_text()
