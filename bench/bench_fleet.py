@@ -400,7 +400,7 @@ def run(plan: Plan) -> dict[str, Any]:
     client = redis.Redis.from_url(fleet.redis.url, decode_responses=True)
     try:
         rows = sweep(fleet, client, plan)
-        mem = memory(client, Settings().track_history)
+        mem = memory(client, int(Settings.model_fields["track_history"].default))
         handovers = kills(fleet, client, plan)
     finally:
         client.close()
@@ -533,7 +533,7 @@ def report(got: dict[str, Any]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--quick", action="store_true",
-                        help="lease TTL 3 s, 6 s windows, 2 kills (about 1.5 min)")
+                        help="lease TTL 3 s, 6 s windows, 2 kills (about 2 min)")
     args = parser.parse_args(argv)
     if shutil.which("redis-server") is None:
         print("bench_fleet: skipped, redis-server is not installed (apt-get install "
