@@ -40,6 +40,7 @@ from typing import Any
 import httpx
 import numpy as np
 import orjson
+import psutil
 import redis
 
 from app.core.config import Settings
@@ -215,6 +216,15 @@ def calls(client: redis.Redis) -> Counter[str]:
     return Counter({k.removeprefix("cmdstat_"): int(v["calls"]) for k, v in stats.items()})
 
 
+def cpu_seconds(pids: list[int]) -> float:
+    """CPU seconds (user + system) the processes have used so far."""
+    total = 0.0
+    for pid in pids:
+        times = psutil.Process(pid).cpu_times()
+        total += times.user + times.system
+    return total
+
+
 def sweep(fleet: Fleet, client: redis.Redis, plan: Plan) -> list[dict[str, Any]]:
     """Start r1, r2, r3 one after another; once the cameras are balanced over those running,
     count the frames they measure and the Redis commands over ``plan.window_s``."""
@@ -234,9 +244,12 @@ def sweep(fleet: Fleet, client: redis.Redis, plan: Plan) -> list[dict[str, Any]]
         until(balanced, plan.hold_off_s + 60, f"{len(CAMERAS)} cameras over {n} replica(s)")
         time.sleep(2.0)  # the moved cameras' sources open and reach their pace
         # nothing but the replicas talks to Redis in the window (no HTTP: it reads Redis)
+        procs = [fleet.procs[r].pid for r in IDS[:n]]
+        cpu0 = cpu_seconds(procs)
         before, t0 = calls(client), redis_now(client)
         time.sleep(plan.window_s)
         t1, after = redis_now(client), calls(client)
+        cpu = cpu_seconds(procs) - cpu0
         per_command = after - before
         per_command.pop("info", None)
         per_command.pop("time", None)
@@ -247,6 +260,8 @@ def sweep(fleet: Fleet, client: redis.Redis, plan: Plan) -> list[dict[str, Any]]
             "replicas": n, "window_s": round(span, 1),
             "frames_per_s": len(frames) / span,
             "frames_per_s_by_replica": {r: by_owner[r] / span for r in IDS[:n]},
+            "replica_cpu_s_per_s": cpu / span,
+            "frames_per_cpu_s": len(frames) / cpu if cpu > 0 else 0.0,
             "redis_calls_per_s": {c: k / span for c, k in per_command.most_common()},
         })
     return rows
@@ -425,16 +440,19 @@ def report(got: dict[str, Any]) -> dict[str, Any]:
         f"({n_cams * got['camera_fps']} frames/s), lease TTL {plan['ttl_s']:g} s, each "
         f"replica MOHE_THREADS=1; {plan['window_s']:.1f} s windows",
         ["replicas", "cameras each", "frames / s", "per replica", "x 1 replica",
-         "Redis cmds / s"],
+         "replica CPU s / s", "frames / CPU s", "Redis cmds / s"],
         [[r["replicas"], n_cams // r["replicas"], f"{r['frames_per_s']:.1f}",
           " ".join(f"{v:.1f}" for v in r["frames_per_s_by_replica"].values()),
           f"{r['frames_per_s'] / one:.2f}" if one else "-",
+          f"{r['replica_cpu_s_per_s']:.2f}", f"{r['frames_per_cpu_s']:.1f}",
           f"{sum(r['redis_calls_per_s'].values()):.0f}"] for r in rows])
     print(f"  This machine has {cores} cores, shared with whatever else runs on it: a replica "
           "with one detector thread uses one core, so 2 replicas can fill both and a 3rd only "
           "shares them (no gain expected; what it costs is the fleet's overhead). A frame "
           "measured / s is a camera served at 1 fps. On machines with a core per replica the "
-          "1-replica figure is what each adds. Load average (1 min) "
+          "1-replica figure is what each adds. CPU s / s: what the replicas got of the "
+          f"{cores} cores; frames / CPU s: what they measure with it, which the other "
+          "load on the machine changes far less. Load average (1 min) "
           + " -> ".join(f"{x:.1f}" for x in got["load_avg_1m"]) + " from start to end.")
 
     kills = got["kills"]
@@ -490,7 +508,8 @@ def report(got: dict[str, Any]) -> dict[str, Any]:
            ["fleet-wide keys", _mib(sum(mem["fleet_wide"].values())), ""]])
 
     frames = PROJECTED_CAMERAS * PROJECTED_FPS
-    implied = max(1, math.ceil(frames / one)) if one > 0 else 0
+    per_core = rows[0]["frames_per_cpu_s"]  # a replica with a core of its own
+    implied = max(1, math.ceil(frames / per_core)) if per_core > 0 else 0
     layouts = sorted({50, 100, 200, implied} - {0})
     projected = {r: projection(traffic, writes_per_frame=writes,
                                per_camera_bytes=mem["per_camera_at_history_cap"],
@@ -500,8 +519,8 @@ def report(got: dict[str, Any]) -> dict[str, Any]:
     print_table(
         f"Projection to {PROJECTED_CAMERAS:,} cameras measured at {PROJECTED_FPS:g} fps each "
         f"({frames:,.0f} frames / s), lease TTL {plan['ttl_s']:g} s, from the figures above "
-        f"({implied} replicas: what {one:.1f} frames / s per 1-core replica, measured here, "
-        "needs)",
+        f"({implied} replicas: what {per_core:.1f} frames per CPU second, one replica's "
+        "above, needs with a core each)",
         ["replicas", "cameras each", "leases+status cmds/s", "event writes/s",
          "all cmds/s", "XREAD out MiB/s", "Redis memory"],
         [[r, f"{PROJECTED_CAMERAS / r:.0f}", f"{p['lease_status_calls_per_s']:,.0f}",
