@@ -449,10 +449,12 @@ def report(got: dict[str, Any]) -> dict[str, Any]:
     print(f"  This machine has {cores} cores, shared with whatever else runs on it: a replica "
           "with one detector thread uses one core, so 2 replicas can fill both and a 3rd only "
           "shares them (no gain expected; what it costs is the fleet's overhead). A frame "
-          "measured / s is a camera served at 1 fps. On machines with a core per replica the "
-          "1-replica figure is what each adds. CPU s / s: what the replicas got of the "
+          "measured / s is a camera served at 1 fps. With a core per replica, each adds about "
+          "its frames / CPU s. CPU s / s: what the replicas got of the "
           f"{cores} cores; frames / CPU s: what they measure with it, which the other "
-          "load on the machine changes far less. Load average (1 min) "
+          "load on the machine changes far less (the sources decode every frame of their clip, "
+          "measured or not, so fewer cameras per replica measure more per CPU second). "
+          "Load average (1 min) "
           + " -> ".join(f"{x:.1f}" for x in got["load_avg_1m"]) + " from start to end.")
 
     kills = got["kills"]
@@ -508,7 +510,8 @@ def report(got: dict[str, Any]) -> dict[str, Any]:
            ["fleet-wide keys", _mib(sum(mem["fleet_wide"].values())), ""]])
 
     frames = PROJECTED_CAMERAS * PROJECTED_FPS
-    per_core = rows[0]["frames_per_cpu_s"]  # a replica with a core of its own
+    # a replica with a core of its own, at the best rate per CPU second measured here
+    per_core = max(r["frames_per_cpu_s"] for r in rows)
     implied = max(1, math.ceil(frames / per_core)) if per_core > 0 else 0
     layouts = sorted({50, 100, 200, implied} - {0})
     projected = {r: projection(traffic, writes_per_frame=writes,
@@ -519,8 +522,8 @@ def report(got: dict[str, Any]) -> dict[str, Any]:
     print_table(
         f"Projection to {PROJECTED_CAMERAS:,} cameras measured at {PROJECTED_FPS:g} fps each "
         f"({frames:,.0f} frames / s), lease TTL {plan['ttl_s']:g} s, from the figures above "
-        f"({implied} replicas: what {per_core:.1f} frames per CPU second, one replica's "
-        "above, needs with a core each)",
+        f"({implied} replicas: what {per_core:.1f} frames per CPU second, the best above, "
+        "needs with a core each)",
         ["replicas", "cameras each", "leases+status cmds/s", "event writes/s",
          "all cmds/s", "XREAD out MiB/s", "Redis memory"],
         [[r, f"{PROJECTED_CAMERAS / r:.0f}", f"{p['lease_status_calls_per_s']:,.0f}",
