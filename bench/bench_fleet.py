@@ -452,8 +452,8 @@ def report(got: dict[str, Any]) -> dict[str, Any]:
           "measured / s is a camera served at 1 fps. With a core per replica, each adds about "
           "its frames / CPU s. CPU s / s: what the replicas got of the "
           f"{cores} cores; frames / CPU s: what they measure with it, which the other "
-          "load on the machine changes far less (the sources decode every frame of their clip, "
-          "measured or not, so fewer cameras per replica measure more per CPU second). "
+          "load on the machine changes far less (the CPU includes decoding every frame of "
+          "each clip, measured or not). "
           "Load average (1 min) "
           + " -> ".join(f"{x:.1f}" for x in got["load_avg_1m"]) + " from start to end.")
 
