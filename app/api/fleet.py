@@ -14,7 +14,11 @@
 - **Events**: each replica adds its own events (stamped ``owner`` and the lease ``epoch``)
   to one capped Redis stream, and every replica's ``/events`` reads that stream, so it
   carries every camera. A new owner emits ``handover``. MQTT gets only this replica's
-  own events, so each is published once.
+  own events, stamped like the stream's, so each is published once; the MQTT client id
+  is the replica id, with its own status topic and last will.
+- **Tickets**: ``/ws-ticket`` tickets live in Redis, so a browser's socket may reach any
+  replica; each is redeemed once (``GETDEL``). While Redis is away issuing and redeeming
+  answer 503 ``ticket_store_unavailable``.
 - Every response carries ``X-Mohe-Replica``; ``/readyz`` is 503 while Redis is unreachable.
 """
 
@@ -37,6 +41,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api.changes import change
 from app.api.runtime import Runtime
+from app.api.tickets import TicketStoreUnavailable
 from app.core.config import Settings
 from app.core.errors import MoheError
 from app.events.hub import Event, EventHub
@@ -46,6 +51,7 @@ from app.fleet.events import EventReader
 from app.fleet.node import FleetNode
 from app.fleet.replica import LoseReason
 from app.fleet.store import Change, ProfileStore, ProfileWatcher
+from app.fleet.tickets import TicketBook
 from app.pipeline.service import MeasureService
 
 log = logging.getLogger("mohe.fleet")
@@ -178,6 +184,38 @@ class FleetProfiles:
             self._pull_depth -= 1
 
 
+class FleetTickets:
+    """The fleet's Redis tickets (`app.api.tickets.Tickets`): any replica redeems a ticket
+    once; Redis away is a 503 within `REDIS_WAIT_S`, never a hang."""
+
+    def __init__(self, book: TicketBook) -> None:
+        self.book = book
+
+    @property
+    def ttl_s(self) -> float:
+        return self.book.ttl_s
+
+    async def issue(self, route: str) -> str:
+        try:
+            async with asyncio.timeout(REDIS_WAIT_S):
+                return await self.book.issue(route)
+        except REDIS_DOWN as exc:
+            raise TicketStoreUnavailable(self._away(exc, "issued")) from None
+
+    async def redeem(self, token: str, route: str) -> bool:
+        try:
+            async with asyncio.timeout(REDIS_WAIT_S):
+                return await self.book.redeem(token, route)
+        except REDIS_DOWN as exc:
+            raise TicketStoreUnavailable(self._away(exc, "checked")) from None
+
+    @staticmethod
+    def _away(exc: BaseException, done: str) -> str:
+        return (f"the shared ticket store (MOHE_REDIS_URL) is unreachable "
+                f"({type(exc).__name__}), so no WebSocket ticket can be {done} "
+                "now; retry in a moment, or authenticate the socket with the API key header")
+
+
 @dataclass
 class FleetWiring:
     """This replica's node, profile mirror and background tasks."""
@@ -233,11 +271,18 @@ class FleetWiring:
                      events_hub=EventHub(settings.events_queue))
         runtime.shared = profiles
         runtime.hub.add_sink(wiring._forward_soon)
+        if runtime.mqtt is not None:
+            runtime.mqtt.stamp = wiring._stamp
         return wiring
 
     @property
     def replica_id(self) -> str:
         return self.node.replica_id
+
+    @property
+    def tickets(self) -> FleetTickets:
+        """The fleet's WebSocket tickets (`app.api.tickets.tickets_of`)."""
+        return FleetTickets(self.node.tickets)
 
     def start(self, warming: asyncio.Future[None]) -> None:
         """After the warm-up: seed an empty store, follow it, read it, then take leases.
@@ -246,6 +291,16 @@ class FleetWiring:
         self._tasks.append(asyncio.create_task(self._forward()))
         self._tasks.append(asyncio.create_task(self._read_events()))
         self._tasks.append(asyncio.create_task(self._run(warming)))
+
+    def _stamp(self, event: Event) -> Event:
+        """This replica's event as the stream carries it: with ``owner`` and, for a camera
+        held here, the lease ``epoch`` (for MQTT)."""
+        camera = event.get("camera")
+        epoch = self.node.replica.epoch_of(camera) if isinstance(camera, str) else None
+        stamped = {**event, "owner": self.replica_id}
+        if epoch is not None:
+            stamped["epoch"] = epoch
+        return stamped
 
     def _forward_soon(self, event: Event) -> None:
         """A sink of the local hub (on the loop): this replica's event, for the stream."""
@@ -401,12 +456,24 @@ class FleetWiring:
                     await self.watcher.stop()
         self.events_hub.close()
         log.info("fleet: watcher ended")
+        if self.runtime.mqtt is not None:  # the last replica to stop says the service is off
+            self.runtime.mqtt.last_replica = await self._alone()
         with contextlib.suppress(TimeoutError):  # the leases go first, within 2 s
             async with asyncio.timeout(5.0):
                 await self.node.stop()
         log.info("fleet: leases released")
         if self.profiles.folder in _SEEDS:  # the private mirror, never the seed folder
             shutil.rmtree(self.profiles.folder, ignore_errors=True)
+
+
+    async def _alone(self) -> bool:
+        """True when no other replica is live (False when Redis cannot tell)."""
+        try:
+            async with asyncio.timeout(1.0):
+                view = await self.node.replica.membership.view()
+        except REDIS_DOWN:
+            return False
+        return not set(view.ids) - {self.replica_id}
 
 
 def fleet_of(conn: HTTPConnection) -> FleetWiring | None:

@@ -12,7 +12,8 @@
   by default: a no-CORS POST needs no preflight. Clients that are not browsers (curl, the
   Python client) send neither header and pass.
 - WebSockets are refused at the handshake, before ``websocket.accept``, so a refused client
-  never gets a frame read: a missing or wrong API key (401), more than ``MOHE_MAX_STREAMS``
+  never gets a frame read: a missing or wrong API key or ticket (401), a ticket the fleet's
+  Redis cannot check (503 ``ticket_store_unavailable``), more than ``MOHE_MAX_STREAMS``
   open streams (503) or more than ``MOHE_MAX_STREAMS_PER_CLIENT`` from one address (429).
   ``/events`` consumers count apart, up to ``MOHE_MAX_EVENT_CONSUMERS`` (503). The refusal
   is an HTTP response with the service's JSON error body.
@@ -38,7 +39,7 @@ from starlette.requests import HTTPConnection
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api.access_log import printable
-from app.api.tickets import TicketBook, check_websocket_auth
+from app.api.tickets import LocalTickets, TicketBook, Tickets, check_websocket_auth, tickets_of
 from app.core.config import Settings
 from app.core.errors import MoheError, error_body
 from app.core.memory import note_peak
@@ -186,6 +187,10 @@ class GuardMiddleware:
             total_setting="MOHE_MAX_EVENT_CONSUMERS", code="too_many_event_consumers",
         )
 
+    def _tickets(self, conn: HTTPConnection) -> Tickets:
+        """The fleet's shared tickets in fleet mode, else this process's book."""
+        return tickets_of(conn) if "app" in conn.scope else LocalTickets(self.tickets)
+
     def refused(self, limit: str) -> None:
         """Count one refusal by ``limit`` in mohe_limit_refusals_total."""
         metrics = self.metrics()
@@ -250,11 +255,12 @@ class GuardMiddleware:
             reason = cross_site_refusal(Headers(scope=scope), self.settings.cors_origins)
             if reason is not None:
                 raise CrossSiteRequest(reason)
-            check_websocket_auth(HTTPConnection(scope), self.settings.api_key, self.tickets)
+            conn = HTTPConnection(scope)
+            await check_websocket_auth(conn, self.settings.api_key, self._tickets(conn))
             slots.take(client)
         except MoheError as exc:
             limit = {401: "auth", 403: "cross_site"}.get(exc.status)
-            self.refused(limit or exc.code.removeprefix("too_many_"))
+            self.refused(limit or exc.code.removeprefix("too_many_").removesuffix("_unavailable"))
             await self._deny(receive, send, scope, exc)
             return
         closed = False

@@ -1,5 +1,6 @@
 """Single-use WebSocket tickets shared by the fleet: issued on one replica, redeemed once on
-any (``GETDEL``), for the one route they were issued for, before they expire."""
+any (``GETDEL``), for the one route they were issued for (or for any, `ANY_ROUTE`), before
+they expire."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import redis.asyncio as aioredis
 
 from app.fleet.client import DEFAULT_PREFIX
 
+#: The route of a ticket good for every WebSocket route of the service.
+ANY_ROUTE = "*"
 _TOKEN_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789-_")
 
 
@@ -28,7 +31,7 @@ class TicketBook:
         return f"{self.prefix}:ticket:{token}"
 
     async def issue(self, route: str) -> str:
-        """A new ticket for ``route`` (e.g. ``/stream``)."""
+        """A new ticket for ``route`` (e.g. ``/stream``, or `ANY_ROUTE`)."""
         token = secrets.token_urlsafe(24)
         await self.client.set(self._key(token), route, px=max(1, int(self.ttl_s * 1000)))
         return token
@@ -39,4 +42,4 @@ class TicketBook:
         if not token or len(token) > 64 or not set(token) <= _TOKEN_CHARS:
             return False
         issued_for = await self.client.getdel(self._key(token))
-        return issued_for is not None and str(issued_for) == route
+        return issued_for is not None and str(issued_for) in (route, ANY_ROUTE)

@@ -19,7 +19,7 @@ from starlette.types import Scope
 from app import __version__
 from app.api.deps import Authorized, Service, service_of
 from app.api.latest_frames import LatestFrames
-from app.api.tickets import SUBPROTOCOL, TICKET_PREFIX, tickets_of
+from app.api.tickets import ANY_ROUTE, SUBPROTOCOL, TICKET_PREFIX, tickets_of
 from app.core.errors import MoheError
 
 STATIC = Path(__file__).resolve().parents[2] / "web" / "static"
@@ -68,9 +68,10 @@ async def web_config(request: Request) -> dict[str, object]:
 
 @router.post("/ws-ticket", summary="A single-use ticket for a browser WebSocket (30 s)")
 async def ws_ticket(request: Request) -> dict[str, object]:
-    """Open the socket with subprotocols ``["mohe", "mohe.ticket.<ticket>"]``."""
+    """Open the socket with subprotocols ``["mohe", "mohe.ticket.<ticket>"]`` (on any
+    replica of a fleet)."""
     book = tickets_of(request)
-    ticket = book.issue()
+    ticket = await book.issue(ANY_ROUTE)
     return {
         "ticket": ticket,
         "protocols": [SUBPROTOCOL, TICKET_PREFIX + ticket],
