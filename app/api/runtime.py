@@ -124,7 +124,8 @@ def build_runtime(service: MeasureService, settings: Settings) -> Runtime:
     )
     mqtt = None
     if settings.mqtt_url:
-        mqtt = MqttBridge(settings.mqtt_url, prefix=settings.mqtt_topic_prefix)
+        mqtt = MqttBridge(settings.mqtt_url, prefix=settings.mqtt_topic_prefix,
+                          replica_id=settings.replica_id if settings.redis_url else None)
         hub.add_sink(mqtt)
     supervisor = SourceSupervisor(service, manager, recorder, plain_trackers)
     runtime = Runtime(hub, recorder, supervisor, mqtt)
