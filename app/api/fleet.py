@@ -53,6 +53,7 @@ from app.fleet.replica import LoseReason
 from app.fleet.store import Change, ProfileStore, ProfileWatcher
 from app.fleet.tickets import TicketBook
 from app.pipeline.service import MeasureService
+from app.sources.supervisor import SOURCE_STREAM
 
 log = logging.getLogger("mohe.fleet")
 
@@ -238,6 +239,8 @@ class FleetWiring:
     _ended: deque[tuple[str, dict[str, Any]]] = field(
         default_factory=lambda: deque(maxlen=FORWARD_BACKLOG))
     _tasks: list[asyncio.Task[None]] = field(default_factory=list)
+    #: camera → the lease epoch its pulled source last measured a frame under.
+    _measured_epochs: dict[str, int] = field(default_factory=dict)
 
     @classmethod
     def build(cls, settings: Settings, service: MeasureService, runtime: Runtime) -> FleetWiring:
@@ -265,10 +268,21 @@ class FleetWiring:
             settings, cameras, on_acquire, on_lose, registry=service.metrics.registry,
             events_cap=10_000,
         )
-        supervisor.may_pull = node.replica.may_measure
+        measured_epochs: dict[str, int] = {}
+
+        def may_pull(camera: str) -> bool:
+            # asked before each frame: the epoch it is measured under is the one its events
+            # carry, even when they are published after the lease went (its tracks' ends)
+            epoch = node.replica.epoch_of(camera)
+            if epoch is not None:
+                measured_epochs[camera] = epoch
+            return epoch is not None
+
+        supervisor.may_pull = may_pull
         profiles = FleetProfiles(node.profiles, settings.calibrations)
         wiring = cls(node, profiles, runtime, service, seed_folder(settings), _resync=resync,
-                     events_hub=EventHub(settings.events_queue))
+                     events_hub=EventHub(settings.events_queue),
+                     _measured_epochs=measured_epochs)
         runtime.shared = profiles
         runtime.hub.add_sink(wiring._forward_soon)
         if runtime.mqtt is not None:
@@ -292,11 +306,22 @@ class FleetWiring:
         self._tasks.append(asyncio.create_task(self._read_events()))
         self._tasks.append(asyncio.create_task(self._run(warming)))
 
+    def _epoch_of(self, event: Event) -> int | None:
+        """The lease epoch of ``event``'s camera: the one held now, or for the pulled
+        source's events the one its last frame was measured under (a frame finished, or a
+        track ended, just after the lease went)."""
+        camera = event.get("camera")
+        if not isinstance(camera, str):
+            return None
+        epoch = self.node.replica.epoch_of(camera)
+        if epoch is None and event.get("stream") == SOURCE_STREAM:
+            epoch = self._measured_epochs.get(camera)
+        return epoch
+
     def _stamp(self, event: Event) -> Event:
         """This replica's event as the stream carries it: with ``owner`` and, for a camera
         held here, the lease ``epoch`` (for MQTT)."""
-        camera = event.get("camera")
-        epoch = self.node.replica.epoch_of(camera) if isinstance(camera, str) else None
+        epoch = self._epoch_of(event)
         stamped = {**event, "owner": self.replica_id}
         if epoch is not None:
             stamped["epoch"] = epoch
@@ -305,7 +330,7 @@ class FleetWiring:
     def _forward_soon(self, event: Event) -> None:
         """A sink of the local hub (on the loop): this replica's event, for the stream."""
         camera = event.get("camera")
-        epoch = self.node.replica.epoch_of(camera) if isinstance(camera, str) else None
+        epoch = self._epoch_of(event)
         self._outbox.append((event, epoch))
         self._outbox_ready.set()
         if event.get("type") == "track" and event.get("event") == "ended" and \
