@@ -6,199 +6,43 @@ Skips, saying so, when redis-server or nginx is not installed.
 
 from __future__ import annotations
 
-import os
-import re
-import shutil
 import signal
-import subprocess
-import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
-from typing import Any
 
 import httpx
-import orjson
 import pytest
-from fleet_redis import RedisServer
-from scenes import encode, scene_profile
-from support import REPO, free_port
-from videos import walking_person_frames, write_video
-from websockets.sync.client import ClientConnection, connect
-
-from app.camera.profile import SourceOptions
-from app.camera.store import profile_json
+from fleet_cluster import (
+    IDS,
+    Fleet,
+    all_measured,
+    cameras,
+    collect,
+    epochs_in_order,
+    events_socket,
+    nginx_binary,
+    profile_text,
+    running,
+    until,
+)
+from scenes import encode
+from videos import walking_person_frames
 
 TTL_S = 3
 CAMERAS = [f"cam{i}" for i in range(1, 6)]
-IDS = ["r1", "r2", "r3"]
-NGINX_CONF = REPO / "deploy" / "fleet" / "nginx.conf"
-LIVE = ("live", "behind")
-
-
-def _nginx() -> str:
-    exe = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
-    if exe is None:
-        pytest.skip("nginx is not installed (apt-get install nginx)")
-    return exe
-
-
-def _profile_text(camera: str, clip: Path | None) -> str:
-    update: dict[str, Any] = {"id": camera}
-    if clip is not None:
-        update["source"] = SourceOptions(url=str(clip), fps=1, loop=True).model_dump()
-    return profile_json(scene_profile().model_copy(update=update), camera)
-
-
-class Fleet:
-    """Three replicas, their Redis and nginx; a replica may be killed and started again."""
-
-    def __init__(self, folder: Path) -> None:
-        self.folder = folder
-        self.nginx_exe = _nginx()
-        self.redis = RedisServer(folder, appendonly=True)  # survives a restart
-        self.seed = folder / "calibrations"
-        (self.seed / "media").mkdir(parents=True)
-        self.clip = write_video(self.seed / "media" / "walk.mp4", walking_person_frames(6), 5)
-        for camera in CAMERAS:
-            (self.seed / f"{camera}.json").write_text(_profile_text(camera, self.clip))
-        (self.seed / "scene.json").write_text(_profile_text("scene", None))
-        self.ports = {rid: free_port() for rid in IDS}
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
-        self.nginx: subprocess.Popen[bytes] | None = None
-        self.nginx_port = free_port()
-
-    def url(self, rid: str) -> str:
-        return f"http://127.0.0.1:{self.ports[rid]}"
-
-    def start(self, rid: str) -> None:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")}
-        env.update({
-            "MOHE_HOST": "127.0.0.1", "MOHE_PORT": str(self.ports[rid]),
-            "MOHE_CALIBRATIONS": str(self.seed), "MOHE_REDIS_URL": self.redis.url,
-            "MOHE_LEASE_TTL_S": str(TTL_S), "MOHE_REPLICA_ID": rid,
-            "MOHE_DEFAULT_CAMERA": "scene", "MOHE_INFERENCE_WORKERS": "1",
-            "MOHE_LOG_LEVEL": "info", "PYTHONUNBUFFERED": "1",
-        })
-        log = (self.folder / f"{rid}.log").open("ab")
-        self.procs[rid] = subprocess.Popen(
-            [sys.executable, "-m", "app", "serve"], cwd=REPO, env=env,
-            stdout=log, stderr=subprocess.STDOUT,
-        )
-
-    def wait_ready(self, rid: str, timeout_s: float = 120.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            proc = self.procs[rid]
-            assert proc.poll() is None, f"{rid} exited: {self.log(rid)[-3000:]}"
-            try:
-                if httpx.get(f"{self.url(rid)}/readyz", timeout=2).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, f"{rid} never ready: {self.log(rid)[-3000:]}"
-            time.sleep(0.2)
-
-    def log(self, rid: str) -> str:
-        return (self.folder / f"{rid}.log").read_text(errors="replace")
-
-    def start_nginx(self) -> None:
-        text = NGINX_CONF.read_text()
-        for i, rid in enumerate(IDS, start=1):
-            text = text.replace(f"server mohe-{i}:8000", f"server 127.0.0.1:{self.ports[rid]}")
-        text = text.replace("listen 80;", f"listen 127.0.0.1:{self.nginx_port};")
-        text = text.replace("worker_processes auto;", "worker_processes 1;")
-        text = text.replace("access_log /dev/stdout;", "access_log off;")
-        prefix = self.folder / "nginx"
-        (prefix / "logs").mkdir(parents=True)
-        conf = prefix / "nginx.conf"
-        conf.write_text(text)
-        self.nginx = subprocess.Popen(
-            [self.nginx_exe, "-p", str(prefix), "-c", str(conf),
-             "-g", f"daemon off; pid {prefix}/nginx.pid;"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )
-        deadline = time.monotonic() + 10
-        while True:
-            try:
-                httpx.get(f"http://127.0.0.1:{self.nginx_port}/healthz", timeout=2)
-                return
-            except httpx.TransportError:
-                assert time.monotonic() < deadline, "nginx did not listen"
-                time.sleep(0.1)
-
-    def alive(self) -> list[str]:
-        return [rid for rid, p in self.procs.items() if p.poll() is None]
-
-    def stop(self) -> None:
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                proc.terminate()
-        for proc in self.procs.values():
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-        if self.nginx is not None:
-            self.nginx.terminate()
-            self.nginx.wait(timeout=10)
-        self.redis.stop()
 
 
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
-    if shutil.which("redis-server") is None:
-        pytest.skip("redis-server is not installed (apt-get install redis-server)")
-    fleet = Fleet(tmp_path_factory.mktemp("fleet"))
-    fleet.redis.start()
+    nginx_binary()  # skips, saying so, without nginx
+    fleet = Fleet(tmp_path_factory.mktemp("fleet"), ttl_s=TTL_S, cameras=CAMERAS)
     try:
-        for rid in IDS:
-            fleet.start(rid)
-        for rid in IDS:
-            fleet.wait_ready(rid)
+        fleet.start_all()
         fleet.start_nginx()
         yield fleet
     finally:
         fleet.stop()
-
-
-def cameras(fleet: Fleet, rid: str) -> dict[str, dict[str, Any]]:
-    body = httpx.get(f"{fleet.url(rid)}/cameras", timeout=5).json()
-    return {c["id"]: c for c in body["cameras"]}
-
-
-_STATE = re.compile(r'^mohe_source_state\{camera="([^"]+)",state="([a-z]+)"\} 1\.0$', re.M)
-
-
-def running(fleet: Fleet, rid: str) -> set[str]:
-    """The cameras whose source runs in replica ``rid`` (its own metrics)."""
-    text = httpx.get(f"{fleet.url(rid)}/metrics", timeout=5).text
-    return {cam for cam, state in _STATE.findall(text) if state != "stopped"}
-
-
-def until(test: Callable[[], Any], timeout_s: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        got = test()
-        if got:
-            return got
-        assert time.monotonic() < deadline, f"not within {timeout_s} s: {what}"
-        time.sleep(0.1)
-
-
-def all_measured(fleet: Fleet, rid: str, wanted: list[str]) -> dict[str, str] | None:
-    """camera → owner once each of ``wanted`` has an owner whose source measured a frame."""
-    seen = cameras(fleet, rid)
-    out = {}
-    for camera in wanted:
-        entry = seen.get(camera)
-        if entry is None or entry["owner"] is None or not entry["source"]:
-            return None
-        if entry["source"]["state"] not in LIVE or entry["source"]["frames_measured"] < 1:
-            return None
-        out[camera] = entry["owner"]
-    return out
 
 
 def test_every_camera_is_pulled_by_exactly_one_replica(fleet: Fleet) -> None:
@@ -221,40 +65,13 @@ def test_every_camera_is_pulled_by_exactly_one_replica(fleet: Fleet) -> None:
     assert 'mohe_owned_cameras{replica="r1"}' in metrics and "mohe_redis_up 1.0" in metrics
 
 
-def _events(fleet: Fleet, rid: str) -> ClientConnection:
-    ws = connect(fleet.url(rid).replace("http://", "ws://") + "/events", open_timeout=10,
-                 max_queue=None)
-    assert orjson.loads(ws.recv(timeout=10))["type"] == "subscribed"
-    return ws
-
-
-def _collect(ws: ClientConnection, until_s: float) -> list[dict[str, Any]]:
-    got = []
-    while (left := until_s - time.monotonic()) > 0:
-        try:
-            got.append(orjson.loads(ws.recv(timeout=left)))
-        except TimeoutError:
-            break
-    return got
-
-
-def _epochs_in_order(events: list[dict[str, Any]]) -> None:
-    """No frame of an older epoch after the first frame of a newer one, per camera."""
-    newest: dict[str, int] = {}
-    for event in events:
-        if event.get("type") == "frame" and event.get("stream") == "source":
-            camera, epoch = event["camera"], event["epoch"]
-            assert epoch >= newest.get(camera, 0), f"{camera}: epoch {epoch} after a newer one"
-            newest[camera] = epoch
-
-
 def test_events_on_every_replica_carry_every_cameras_frames(fleet: Fleet) -> None:
     owners = until(lambda: all_measured(fleet, "r1", CAMERAS), 30, "every camera measured")
-    sockets = {rid: _events(fleet, rid) for rid in IDS}
+    sockets = {rid: events_socket(fleet, rid) for rid in IDS}
     try:
         deadline = time.monotonic() + 6
         with ThreadPoolExecutor(len(IDS)) as pool:  # all three read at once
-            futures = {rid: pool.submit(_collect, ws, deadline) for rid, ws in sockets.items()}
+            futures = {rid: pool.submit(collect, ws, deadline) for rid, ws in sockets.items()}
             seen = {rid: future.result() for rid, future in futures.items()}
     finally:
         for ws in sockets.values():
@@ -264,13 +81,13 @@ def test_events_on_every_replica_carry_every_cameras_frames(fleet: Fleet) -> Non
         assert {e["camera"] for e in frames} == set(CAMERAS), rid
         for event in frames:  # stamped by the owner, with its lease's epoch
             assert event["owner"] == owners[event["camera"]] and event["epoch"] >= 1
-        _epochs_in_order(events)
+        epochs_in_order(events)
 
 
 def test_a_put_on_one_replica_is_served_by_another_and_a_delete_stops_it_everywhere(
     fleet: Fleet,
 ) -> None:
-    text = _profile_text("porch", fleet.clip)
+    text = profile_text("porch", fleet.clip)
     r = httpx.put(f"{fleet.url('r1')}/cameras/porch", content=text,
                   headers={"Content-Type": "application/json"}, timeout=30)
     assert r.status_code == 201, r.text
@@ -288,7 +105,8 @@ def test_a_put_on_one_replica_is_served_by_another_and_a_delete_stops_it_everywh
     assert httpx.delete(f"{fleet.url('r2')}/cameras/porch", timeout=30).status_code == 204
     deleted_at = time.monotonic()
     for rid in IDS:
-        until(lambda rid=rid: httpx.get(f"{fleet.url(rid)}/cameras/porch").status_code == 404,
+        url = f"{fleet.url(rid)}/cameras/porch"
+        until(lambda: httpx.get(url).status_code == 404,  # noqa: B023 (called at once)
               2.5 - (time.monotonic() - deleted_at) + 0.5, f"the DELETE seen on {rid}")
     until(lambda: all("porch" not in running(fleet, rid) for rid in IDS), 3,
           "the deleted camera's source stopped everywhere")
@@ -296,8 +114,8 @@ def test_a_put_on_one_replica_is_served_by_another_and_a_delete_stops_it_everywh
 
 def test_a_broken_profile_is_refused_everywhere_and_changes_nothing(fleet: Fleet) -> None:
     before = {rid: cameras(fleet, rid)["cam1"]["image_size"] for rid in IDS}
-    broken = _profile_text("cam1", fleet.clip).replace('"fx": 1000.0', '"fx": -5')
-    assert broken != _profile_text("cam1", fleet.clip)
+    broken = profile_text("cam1", fleet.clip).replace('"fx": 1000.0', '"fx": -5')
+    assert broken != profile_text("cam1", fleet.clip)
     for rid in IDS:
         r = httpx.put(f"{fleet.url(rid)}/cameras/cam1", content=broken,
                       headers={"Content-Type": "application/json"}, timeout=30)
@@ -326,7 +144,7 @@ def test_without_redis_replicas_measure_refuse_changes_and_recover(fleet: Fleet)
     until(lambda: all_measured(fleet, "r1", CAMERAS), 30, "every camera measured")
     fleet.redis.stop()
     try:
-        r = httpx.put(f"{fleet.url('r1')}/cameras/porch", content=_profile_text("porch", None),
+        r = httpx.put(f"{fleet.url('r1')}/cameras/porch", content=profile_text("porch", None),
                       headers={"Content-Type": "application/json"}, timeout=30)
         assert r.status_code == 503 and r.json()["error"] == "store_unavailable", r.text
         frame = encode(walking_person_frames(1)[0])
@@ -342,7 +160,8 @@ def test_without_redis_replicas_measure_refuse_changes_and_recover(fleet: Fleet)
     until(lambda: all_measured(fleet, "r1", CAMERAS), TTL_S + 7, "every camera owned again")
     print(f"every camera measured again {time.monotonic() - back:.2f} s after Redis returned")
     for rid in IDS:
-        until(lambda rid=rid: httpx.get(f"{fleet.url(rid)}/readyz").status_code == 200, 5,
+        url = f"{fleet.url(rid)}/readyz"
+        until(lambda: httpx.get(url).status_code == 200, 5,  # noqa: B023 (called at once)
               f"{rid} ready again")
     pulled = {rid: running(fleet, rid) for rid in IDS}
     assert sum(len(p) for p in pulled.values()) == len(set().union(*pulled.values()))
@@ -354,7 +173,7 @@ def test_kill_9_moves_only_the_dead_replicas_cameras_within_the_ttl(fleet: Fleet
     victim = max(("r2", "r3"), key=lambda rid: counts[rid])  # r1 answers the polls
     moved = [c for c, o in owners.items() if o == victim]
     assert moved, f"{victim} owns nothing: {owners}"
-    events = _events(fleet, "r1")
+    events = events_socket(fleet, "r1")
     fleet.procs[victim].send_signal(signal.SIGKILL)
     fleet.procs[victim].wait(timeout=10)
     killed = time.monotonic()
@@ -374,13 +193,13 @@ def test_kill_9_moves_only_the_dead_replicas_cameras_within_the_ttl(fleet: Fleet
     survivors = [rid for rid in IDS if rid != victim]
     pulled = {rid: running(fleet, rid) for rid in survivors}
     assert not pulled[survivors[0]] & pulled[survivors[1]]
-    seen = _collect(events, time.monotonic() + 1.5)
+    seen = collect(events, time.monotonic() + 1.5)
     events.close()
     handovers = {e["camera"]: e for e in seen if e.get("type") == "handover"}
     assert set(handovers) >= set(moved), seen[-5:]
     for camera in moved:
         assert handovers[camera]["owner"] == now[camera]
-    _epochs_in_order(seen)
+    epochs_in_order(seen)
 
 
 def test_sigterm_hands_the_cameras_over_at_once(fleet: Fleet) -> None:
