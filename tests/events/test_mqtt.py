@@ -223,3 +223,31 @@ def test_credentials_in_the_url_reach_the_broker(tmp_path: Path) -> None:
         logger.setLevel(level)
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_fleet_replicas_each_have_a_status_and_the_last_one_takes_the_service_offline(
+    broker: str,
+) -> None:
+    sub = Subscriber(broker)
+    first = MqttBridge(broker, replica_id="r1")
+    second = MqttBridge(broker, replica_id="r2")
+    try:
+        for topic in ("mohe/replicas/r1/status", "mohe/replicas/r2/status"):
+            sub.wait_for(lambda t, p: t == topic and p == b"online")  # noqa: B023 (called at once)
+        sub.wait_for(lambda t, p: t == "mohe/status" and p == b"online")
+        second.stamp = lambda event: {**event, "owner": "r2", "epoch": 7}
+        second({"type": "frame", "camera": "gate", "seq": 1})
+        _, payload = sub.wait_for(lambda t, p: t == "mohe/gate/frame")
+        assert json.loads(payload) == {"type": "frame", "camera": "gate", "seq": 1,
+                                       "owner": "r2", "epoch": 7}
+        first.close()  # one replica leaves: only its own status says so
+        sub.wait_for(lambda t, p: t == "mohe/replicas/r1/status" and p == b"offline")
+        assert [p for t, p, _ in sub.messages if t == "mohe/status"][-1] == b"online"
+        second.last_replica = True  # the last one: the service is offline too
+        second.close()
+        sub.wait_for(lambda t, p: t == "mohe/replicas/r2/status" and p == b"offline")
+        sub.wait_for(lambda t, p: t == "mohe/status" and p == b"offline")
+    finally:
+        first.close()
+        second.close()
+        sub.close()
