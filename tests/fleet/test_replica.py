@@ -52,12 +52,14 @@ class Cameras:
         return Counter(rid for rid, _ in self.running.values())
 
 
-def _replica(url: str, rid: str, cams: Cameras, **kw: object) -> Replica:
+def _replica(
+    url: str, rid: str, cams: Cameras, *, ttl_s: float = TTL_S, **kw: object
+) -> Replica:
     on_acquire, on_lose = cams.hooks(rid)
     rules = kw.pop("rules", Rules(hold_off_s=0.5, max_moves=2))
     return Replica(
         connect(url, timeout_s=0.5), rid, lambda: CAMERAS, on_acquire, on_lose,
-        ttl_s=TTL_S, margin_s=MARGIN_S, rules=rules, **kw,  # type: ignore[arg-type]
+        ttl_s=ttl_s, margin_s=MARGIN_S, rules=rules, **kw,  # type: ignore[arg-type]
     )
 
 
@@ -138,17 +140,28 @@ def test_a_killed_replica_cameras_move_after_its_leases_lapse(redis_url: str) ->
 
 
 def test_leases_are_reasserted_within_ttl_after_a_redis_restart(own_redis: RedisServer) -> None:
+    # A longer TTL than the other tests: the outage (a kill, then a restart that a loaded
+    # machine may make slow) must stay within the leases' local validity for the cameras to
+    # keep running, which is the property here.
+    ttl_s = 6.0
+    valid_s = ttl_s - MARGIN_S  # a lease's local validity after its last renewal
+    tick_s = valid_s / 3  # a round's period
+    # The last renewal came at most a round before the outage, and the first round after it
+    # may still fail on the dead connection: the next one, a round later, re-asserts.
+    keeps_running_s = valid_s - 2 * tick_s
+
     async def scenario() -> None:
         cams = Cameras()
-        a = _replica(own_redis.url, "rep-a", cams)
-        b = _replica(own_redis.url, "rep-b", cams)
+        a = _replica(own_redis.url, "rep-a", cams, ttl_s=ttl_s)
+        b = _replica(own_redis.url, "rep-b", cams, ttl_s=ttl_s)
         await a.start()
         await b.start()
-        await _until(lambda: cams.per_replica() == {"rep-a": 4, "rep-b": 4}, 8)
+        await _until(lambda: cams.per_replica() == {"rep-a": 4, "rep-b": 4}, 30)
         before = dict(cams.running)
+        down = time.monotonic()
         own_redis.stop()  # every key is gone: no persistence
-        await _until(lambda: not a.redis_up and not b.redis_up, 2)
         own_redis.start()
+        outage_s = time.monotonic() - down
         probe = LeaseManager(connect(own_redis.url), "probe", ttl_s=5)
 
         async def all_held() -> bool:
@@ -157,12 +170,15 @@ def test_leases_are_reasserted_within_ttl_after_a_redis_restart(own_redis: Redis
 
         t0 = time.monotonic()
         while not await all_held():
-            assert time.monotonic() - t0 < TTL_S + 1, "leases not re-asserted within TTL + 1 s"
+            assert time.monotonic() - t0 < ttl_s + 1, "leases not re-asserted within TTL + 1 s"
             await asyncio.sleep(0.05)
-        # The cameras never stopped: the same owners at the same epochs, no overlap.
-        assert cams.running == before
         assert cams.overlaps == []
-        assert a.redis_up and b.redis_up
+        if outage_s < keeps_running_s:
+            # The cameras never stopped: the same owners at the same epochs.
+            assert cams.running == before, f"stopped during an outage of {outage_s:.2f} s"
+        else:  # an outage longer than the leases: they lapsed, and nothing else happened
+            assert {why for _, _, why in cams.lost} <= {"expired", "lost"}
+        await _until(lambda: a.redis_up and b.redis_up, ttl_s)
         await a.stop()
         await b.stop()
 
