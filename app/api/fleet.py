@@ -469,6 +469,11 @@ class FleetWiring:
     async def stop(self) -> None:
         """SIGTERM: release every lease at once (the sources stop), then end the tasks."""
         log.info("fleet: stopping; releasing %d camera lease(s)", len(self.node.replica.leases))
+        # First, so that no round acquires again while the rest shuts down, and the other
+        # replicas take the cameras over at once.
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(5.0):
+                await self.node.replica.release_all()
         for task in self._tasks:
             task.cancel()
         if self._tasks:
