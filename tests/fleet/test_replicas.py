@@ -1,5 +1,7 @@
 """A real fleet on loopback: one ``redis-server``, three ``python -m app serve`` replicas
-(lease TTL 3 s) and nginx in front. The cameras pull a looping clip at 1 fps.
+and nginx in front. The cameras pull a looping clip at 1 fps. The lease TTL is 5 s: a
+holder stops 2 s before its lease lapses, and at 3 s a loaded machine that stalls a replica
+for a second lets its leases lapse and be retaken over and over.
 
 Skips, saying so, when redis-server or nginx is not installed.
 """
@@ -24,12 +26,13 @@ from fleet_cluster import (
     nginx_binary,
     profile_text,
     running,
+    settled,
     until,
 )
 from scenes import encode
 from videos import walking_person_frames
 
-TTL_S = 3
+TTL_S = 5
 CAMERAS = [f"cam{i}" for i in range(1, 6)]
 
 
@@ -46,7 +49,7 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
 
 
 def test_every_camera_is_pulled_by_exactly_one_replica(fleet: Fleet) -> None:
-    owners = until(lambda: all_measured(fleet, "r1", CAMERAS), 40, "every camera measured")
+    owners = settled(fleet, "r1", CAMERAS)
     assert set(owners.values()) <= set(IDS)
     for rid in IDS:  # every replica shows the same owners, and the owner's source status
         assert {c: e["owner"] for c, e in cameras(fleet, rid).items() if c in CAMERAS} == owners
@@ -66,7 +69,7 @@ def test_every_camera_is_pulled_by_exactly_one_replica(fleet: Fleet) -> None:
 
 
 def test_events_on_every_replica_carry_every_cameras_frames(fleet: Fleet) -> None:
-    owners = until(lambda: all_measured(fleet, "r1", CAMERAS), 30, "every camera measured")
+    owners = settled(fleet, "r1", CAMERAS)
     sockets = {rid: events_socket(fleet, rid) for rid in IDS}
     try:
         deadline = time.monotonic() + 6
@@ -168,7 +171,7 @@ def test_without_redis_replicas_measure_refuse_changes_and_recover(fleet: Fleet)
 
 
 def test_kill_9_moves_only_the_dead_replicas_cameras_within_the_ttl(fleet: Fleet) -> None:
-    owners = until(lambda: all_measured(fleet, "r1", CAMERAS), 30, "every camera measured")
+    owners = settled(fleet, "r1", CAMERAS)
     counts = {rid: sum(o == rid for o in owners.values()) for rid in IDS}
     victim = max(("r2", "r3"), key=lambda rid: counts[rid])  # r1 answers the polls
     moved = [c for c, o in owners.items() if o == victim]
@@ -203,7 +206,7 @@ def test_kill_9_moves_only_the_dead_replicas_cameras_within_the_ttl(fleet: Fleet
 
 
 def test_sigterm_hands_the_cameras_over_at_once(fleet: Fleet) -> None:
-    owners = until(lambda: all_measured(fleet, "r1", CAMERAS), 30, "every camera measured")
+    owners = settled(fleet, "r1", CAMERAS)
     leaving = next((rid for rid in fleet.alive() if rid != "r1" and rid in owners.values()),
                    None)
     if leaving is None:

@@ -2,7 +2,7 @@
 MQTT status per replica with its last will, each event published once, track history across
 a kill, a rolling restart and a Redis restart.
 
-Three ``python -m app serve`` replicas (lease TTL 4 s), one ``redis-server`` and one
+Three ``python -m app serve`` replicas (lease TTL 5 s), one ``redis-server`` and one
 ``mosquitto`` on loopback; four cameras pull a looping clip at 1 fps. Skips, saying so, when
 redis-server or mosquitto is not installed.
 """
@@ -37,7 +37,7 @@ from videos import walking_person_frames
 from websockets.exceptions import InvalidStatus, WebSocketException
 from websockets.sync.client import connect
 
-TTL_S = 4
+TTL_S = 5
 CAMERAS = [f"cam{i}" for i in range(1, 5)]
 KEY = "fleet-key-" + "k" * 16
 
