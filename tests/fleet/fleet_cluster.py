@@ -209,6 +209,25 @@ def all_measured(fleet: Fleet, rid: str, wanted: list[str]) -> dict[str, str] | 
     return out
 
 
+def settled(
+    fleet: Fleet, rid: str, wanted: list[str], timeout_s: float = 60.0
+) -> dict[str, str]:
+    """camera → owner once every camera of ``wanted`` is measured and the placement has
+    converged: each live replica owns its share, to within one camera (a replica that just
+    joined takes its share after the hold-off). Tests that then watch owners are not
+    disturbed by a rebalance still under way, however slow a loaded machine makes it."""
+
+    def converged() -> dict[str, str] | None:
+        owners = all_measured(fleet, rid, wanted)
+        if owners is None:
+            return None
+        counts = [sum(o == r for o in owners.values()) for r in fleet.alive()]
+        return owners if max(counts) - min(counts) <= 1 else None
+
+    owners: dict[str, str] = until(converged, timeout_s, "every camera measured, balanced")
+    return owners
+
+
 def events_socket(fleet: Fleet, rid: str) -> ClientConnection:
     """``WS /events`` on ``rid``, past its ``subscribed`` greeting."""
     ws = connect(fleet.ws_url(rid, "/events"), open_timeout=10, max_queue=None,
