@@ -45,7 +45,7 @@ import redis
 
 from app.core.config import Settings
 from app.fleet.client import DEFAULT_PREFIX
-from app.fleet.events import events_key
+from app.fleet.events import EVENTS_CAP, events_key
 from bench._common import REPO, print_table, write_json
 
 sys.path[:0] = [str(REPO / "tests"), str(REPO / "tests" / "fleet")]
@@ -53,8 +53,6 @@ sys.path[:0] = [str(REPO / "tests"), str(REPO / "tests" / "fleet")]
 CAMERAS = [f"cam{i}" for i in range(1, 7)]
 IDS = ["r1", "r2", "r3"]
 CAMERA_FPS = 10
-#: The events stream's cap (``XADD MAXLEN ~``) the replicas publish with.
-EVENTS_CAP = 10_000
 #: Cameras in the projection, and the rate each is assumed to be measured at there.
 PROJECTED_CAMERAS = 1000
 PROJECTED_FPS = 1.0

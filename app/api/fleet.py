@@ -47,7 +47,7 @@ from app.core.errors import MoheError
 from app.events.hub import Event, EventHub
 from app.events.tracks import TRACK_COLUMNS
 from app.fleet.client import REDIS_DOWN, default_replica_id
-from app.fleet.events import EventReader
+from app.fleet.events import EVENTS_CAP, EventReader
 from app.fleet.node import FleetNode
 from app.fleet.replica import LoseReason
 from app.fleet.store import Change, ProfileStore, ProfileWatcher
@@ -266,7 +266,7 @@ class FleetWiring:
 
         node = FleetNode.from_settings(
             settings, cameras, on_acquire, on_lose, registry=service.metrics.registry,
-            events_cap=10_000,
+            events_cap=EVENTS_CAP,
         )
         measured_epochs: dict[str, int] = {}
 

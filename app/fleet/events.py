@@ -30,6 +30,10 @@ class FleetEvent:
     data: dict[str, Any]
 
 
+#: The events stream's length cap (``XADD MAXLEN ~``), fleet-wide, unless a replica is given one.
+EVENTS_CAP = 10_000
+
+
 class EventPublisher:
     """Publishes this replica's events, capped at about ``cap`` entries fleet-wide."""
 
@@ -38,7 +42,7 @@ class EventPublisher:
         client: aioredis.Redis,
         owner: str,
         *,
-        cap: int = 10_000,
+        cap: int = EVENTS_CAP,
         prefix: str = DEFAULT_PREFIX,
     ) -> None:
         if cap < 1:

@@ -13,7 +13,7 @@ from prometheus_client import CollectorRegistry
 
 from app.core.config import Settings
 from app.fleet.client import connect, default_replica_id
-from app.fleet.events import EventPublisher
+from app.fleet.events import EVENTS_CAP, EventPublisher
 from app.fleet.history import SourceStatus, TrackHistory
 from app.fleet.metrics import FleetMetrics
 from app.fleet.placement import Rules
@@ -51,7 +51,7 @@ class FleetNode:
         on_lose: OnLose,
         *,
         registry: CollectorRegistry | None = None,
-        events_cap: int = 10_000,
+        events_cap: int = EVENTS_CAP,
         ticket_ttl_s: float = 30.0,
     ) -> FleetNode:
         """The node for ``settings`` (which must have ``redis_url``). ``cameras`` lists the
