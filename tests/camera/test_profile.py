@@ -45,7 +45,14 @@ def with_change(path: str, value: Any) -> dict[str, Any]:
     return data
 
 
-_DELETE = object()
+class _Deleted:
+    """The value that removes a field (its repr names the test the same in every process)."""
+
+    def __repr__(self) -> str:
+        return "<deleted>"
+
+
+_DELETE = _Deleted()
 GOOD_H = [[0.0121961126, 0.000165809204, -8.29530469], [0.00100464148, -0.0667761076, 35.3378267],
           [-0.000464163373, 0.0130278405, -3.94269947]]
 
