@@ -22,7 +22,7 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from scenes import astronaut_bgr, encode, render_person, scene_profile
-from support import REPO, live_server, make_settings, serving
+from support import REPO, live_server, make_settings, one_at_a_time, serving
 
 from app.api.app import create_app
 from app.camera.store import save_profile
@@ -38,8 +38,10 @@ Loader = Callable[[DetectorSpec, Settings], DetectorLike]
 
 @pytest.fixture(scope="session")
 def nanodet_path() -> Path:
-    """The embedded model; provisioned here only when a bare `pytest` runs before `make model`."""
-    return ensure_default_model(REPO / DEFAULT_MODEL_PATH)
+    """The embedded model; provisioned here only when a bare `pytest` runs before `make model`
+    (by one worker, while the others wait for it)."""
+    with one_at_a_time("model"):
+        return ensure_default_model(REPO / DEFAULT_MODEL_PATH)
 
 
 @pytest.fixture(scope="session")
@@ -179,6 +181,20 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
 
 
 _STARTED = pytest.StashKey[float]()
+
+
+# -- parallel workers (``make test``: ``-n N --dist loadgroup``) ------------------------------
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under pytest-xdist's ``loadgroup``, every test module is one group, so its module-scoped
+    apps and servers start once, on one worker; a test marked ``xdist_group("name")`` joins
+    that group instead (tests of several modules that must not run at once)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
 
 
 def pytest_configure(config: pytest.Config) -> None:

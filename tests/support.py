@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import fcntl
 import socket
+import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -33,6 +35,20 @@ REPO = Path(__file__).resolve().parents[1]
 KITTI = REPO.parent / "shared" / "data" / "kitti"
 
 
+@contextmanager
+def one_at_a_time(name: str) -> Iterator[None]:
+    """Hold the machine-wide lock ``name`` (a file in the temp folder): a set-up that writes a
+    shared place (an apt install, the provisioned model in models/) runs in one test process
+    at a time, however many pytest-xdist workers or checkouts run the suite."""
+    path = Path(tempfile.gettempdir()) / f"mohe-tests-{name}.lock"
+    with path.open("a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(held, fcntl.LOCK_UN)
+
+
 def make_settings(calibrations: Path, **overrides: Any) -> Settings:
     """Settings for a test app: no environment involved."""
     values: dict[str, Any] = {
@@ -40,6 +56,16 @@ def make_settings(calibrations: Path, **overrides: Any) -> Settings:
         "default_camera": "scene", **overrides,
     }
     return Settings(_env_file=None, **values)
+
+
+def wait_until(test: Callable[[], object], what: str, timeout_s: float = 30.0) -> None:
+    """Wait for ``test()`` to be true: a state the code under test reaches, not a length of
+    time (``timeout_s`` only bounds a wait that would otherwise hang; ``what`` says what never
+    happened)."""
+    deadline = time.monotonic() + timeout_s
+    while not test():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.01)
 
 
 def wait_ready(client: TestClient | httpx.Client, timeout_s: float = 60.0) -> None:
@@ -66,6 +92,17 @@ def free_port() -> int:
         return port
 
 
+#: The uvicorn server behind each `live_server` base URL, while it runs.
+_SERVERS: dict[str, uvicorn.Server] = {}
+
+
+def connections_from(url: str, address: str) -> int:
+    """The connections the `live_server` at ``url`` holds open from ``address`` (uvicorn's
+    own count: HTTP connections it has accepted and not yet seen close)."""
+    held = list(_SERVERS[url].server_state.connections)
+    return sum(1 for c in held if getattr(c, "client", None) and c.client[0] == address)
+
+
 @contextmanager
 def live_server(app: FastAPI, settings: Settings | None = None, **config: Any) -> Iterator[str]:
     """Run ``app`` under a real uvicorn on a free loopback port, configured as `mohe serve`
@@ -85,8 +122,10 @@ def live_server(app: FastAPI, settings: Settings | None = None, **config: Any) -
             time.sleep(0.05)
         with httpx.Client(base_url=url) as http:
             wait_ready(http)
+        _SERVERS[url] = server
         yield url
     finally:
+        _SERVERS.pop(url, None)
         server.should_exit = True
         thread.join(timeout=10)
 

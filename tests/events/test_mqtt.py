@@ -20,7 +20,7 @@ import pytest
 from fastapi import FastAPI
 from paho.mqtt.enums import CallbackAPIVersion
 from scenes import encode
-from support import free_port, live_server
+from support import free_port, live_server, one_at_a_time
 from videos import walking_person_frames
 from websockets.sync.client import connect
 
@@ -76,7 +76,8 @@ class Refusals(logging.Handler):
 @pytest.fixture(scope="module")
 def broker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """A Mosquitto on a free loopback port; yields its mqtt:// URL."""
-    binary = _mosquitto_binary()
+    with one_at_a_time("apt"):
+        binary = _mosquitto_binary()
     port = free_port()
     folder = tmp_path_factory.mktemp("mosquitto")
     config = folder / "mosquitto.conf"

@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 from browsing import KEY, Watched
 from scenes import scene_profile
-from support import REPO, live_server, make_settings
+from support import REPO, live_server, make_settings, one_at_a_time
 
 from app.api.app import create_app
 from app.camera.store import save_profile
@@ -49,7 +49,8 @@ def _install_chromium() -> str | None:
 
 @pytest.fixture(scope="session")
 def chromium_path() -> str:
-    path = _install_chromium()
+    with one_at_a_time("apt"):  # one apt-get at a time, whatever the number of workers
+        path = _install_chromium()
     if path is None:
         pytest.skip("headless Chromium is not installed and cannot be here "
                     "(needs root and apt-get: `apt-get install chromium`)")
