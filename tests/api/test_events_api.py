@@ -178,7 +178,11 @@ def test_a_silent_events_consumer_outlives_the_stream_idle_timeout(
         # The stream that sends nothing is closed (4408); the consumer, which never sends
         # anything, is kept: the server's pings (answered by the client) show it is there.
         assert _close_code(stream, 5.0) == 4408
-        time.sleep(1.5)  # three stream idle timeouts, seven ping intervals
+        # Two more silent streams, one after the other, closed the same way: the consumer
+        # has outlived three stream idle timeouts (seven ping intervals) by the server's clock.
+        for _ in range(2):
+            with _stream(base) as again:
+                assert _close_code(again, 5.0) == 4408
         frame = encode(render_person(scene_profile(), distance_m=8.0, height_m=1.7))
         assert httpx.post(f"{base}/estimate", content=frame, timeout=60).status_code == 200
         assert _next(events, "frame", timeout_s=10)["camera"] == "scene"
@@ -205,9 +209,21 @@ def test_events_consumers_have_their_own_limit_apart_from_stream_slots(
         stream.send(frame)
         assert "objects" in json.loads(stream.recv(timeout=30))
         consumers[0].close()
-        time.sleep(0.3)
-        with _events(base) as again:  # a consumer's slot is given back when it leaves
+        with _events_once_free(base) as again:  # a consumer's slot is given back when it leaves
             assert json.loads(again.recv(timeout=10))["type"] == "subscribed"
+
+
+def _events_once_free(base: str, timeout_s: float = 10.0) -> ClientConnection:
+    """An /events consumer as soon as the server has a slot for it (a consumer that just
+    left gives its slot back once the server has seen it close)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return _events(base)
+        except InvalidStatus as refused:
+            assert refused.response.status_code == 503
+            assert time.monotonic() < deadline, "the consumer's slot never came back"
+            time.sleep(0.02)
 
 
 def _read_frame(sock: socket.socket) -> tuple[int, bytes]:

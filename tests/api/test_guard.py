@@ -7,7 +7,6 @@ import asyncio
 import json
 import logging
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -24,10 +23,11 @@ from app.detection.detector import Detector
 def test_a_cancelled_caller_keeps_its_slot_until_the_thread_is_done() -> None:
     # A client that leaves mid-decode: its task is cancelled, but the decode thread still
     # holds the frame, so the admission slot must stay taken until that thread returns.
-    finished = threading.Event()
+    started, release, finished = threading.Event(), threading.Event(), threading.Event()
 
     def decode() -> str:
-        time.sleep(0.4)
+        started.set()
+        release.wait(timeout=30)
         finished.set()
         return "pixels"
 
@@ -39,10 +39,12 @@ def test_a_cancelled_caller_keeps_its_slot_until_the_thread_is_done() -> None:
                 await run_to_completion(None, decode)
 
         task = asyncio.create_task(request())
-        await asyncio.sleep(0.1)
+        assert await asyncio.to_thread(started.wait, 30), "the decode thread never started"
         task.cancel()
-        await asyncio.sleep(0.1)
-        held_while_decoding = slot.locked() and not finished.is_set()
+        for _ in range(10):  # the cancellation is delivered; a released slot would show now
+            await asyncio.sleep(0)
+        held_while_decoding = slot.locked() and not task.done() and not finished.is_set()
+        release.set()
         with pytest.raises(asyncio.CancelledError):
             await task
         return held_while_decoding, finished.is_set(), slot.locked()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import select
 import socket
 import threading
 import time
@@ -33,7 +34,7 @@ from hostile import (
     read_reply,
 )
 from scenes import encode, render_person, scene_profile
-from support import live_server, make_settings
+from support import connections_from, live_server, make_settings, wait_until
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
@@ -83,8 +84,9 @@ class WorkLog:
 
 @pytest.fixture(scope="module")
 def counted_detector(nanodet_path: Path) -> tuple[Detector, WorkLog]:
-    """A detector of its own (its session runs are recorded), not the shared one."""
-    detector = Detector.from_path(nanodet_path)
+    """A detector of its own (its session runs are recorded), not the shared one; on one
+    intra-op thread like the shared one."""
+    detector = Detector.from_path(nanodet_path, intra_op_threads=1)
     return detector, WorkLog(detector)
 
 
@@ -360,7 +362,8 @@ def test_connections_per_address_are_limited_and_released(
     per_client = LIMITS["max_connections_per_client"]
     idle = [raw_connect(server, source="127.0.0.9") for _ in range(per_client)]
     try:
-        time.sleep(0.2)
+        wait_until(lambda: connections_from(server, "127.0.0.9") == per_client,
+                   "the server never took the idle connections", timeout_s=10)
         with raw_connect(server, source="127.0.0.9") as extra:
             status, body = json_reply(extra)
         assert status == 429 and "MOHE_MAX_CONNECTIONS_PER_CLIENT" in body["detail"]
@@ -368,7 +371,8 @@ def test_connections_per_address_are_limited_and_released(
     finally:
         for sock in idle:
             sock.close()
-    time.sleep(0.2)
+    wait_until(lambda: connections_from(server, "127.0.0.9") == 0,
+               "the closed connections were never released", timeout_s=10)
     with raw_connect(server, source="127.0.0.9") as again:  # released on close
         again.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
         assert read_reply(again)[0] == 200
@@ -382,17 +386,10 @@ def test_connections_over_the_limit_are_refused_and_released(
     idle = [raw_connect(server, source=f"127.0.1.{k + 1}")
             for k in range(LIMITS["max_connections"] + 1)]
     try:
-        time.sleep(0.5)
-        answered = []
-        for sock in idle:
-            sock.setblocking(False)
-            try:
-                if sock.recv(1, socket.MSG_PEEK):
-                    answered.append(sock)
-            except BlockingIOError:
-                continue
+        # The first answer any of them gets: the refusal, sent on accepting the one too many
+        # (the others are answered only by their header timeout, later).
+        answered, _, _ = select.select(idle, [], [], 10)
         assert answered, "no connection was refused"
-        answered[0].setblocking(True)
         status, body = json_reply(answered[0])
         assert status == 503 and "MOHE_MAX_CONNECTIONS" in body["detail"]
     finally:
@@ -413,6 +410,19 @@ def _ws(server: str, source: str = "127.0.0.1") -> ClientConnection:
                    open_timeout=10)
 
 
+def _ws_once_free(server: str, timeout_s: float = 10.0) -> ClientConnection:
+    """A /stream connection as soon as the server has a slot for it: the slots of sockets
+    just closed come back once the server has seen them close."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return _ws(server)
+        except InvalidStatus as refused:
+            assert refused.response.status_code in (429, 503)
+            assert time.monotonic() < deadline, "the closed streams' slots never came back"
+            time.sleep(0.02)
+
+
 def test_streams_per_client_and_overall_are_limited_at_the_handshake(
     server: str, http: httpx.Client, valid_jpeg: bytes
 ) -> None:
@@ -430,8 +440,7 @@ def test_streams_per_client_and_overall_are_limited_at_the_handshake(
             held.enter_context(_ws(server, "127.0.0.3"))
         assert info.value.response.status_code == 503
         assert "MOHE_MAX_STREAMS" in json.loads(info.value.response.body)["detail"]
-    time.sleep(0.3)
-    with _ws(server) as ws:  # slots are given back on close
+    with _ws_once_free(server) as ws:  # slots are given back on close
         ws.send(valid_jpeg)
         assert "objects" in json.loads(ws.recv(timeout=30))
     assert refusals(http, "streams_per_client") >= 1 and refusals(http, "streams") >= 1
@@ -532,10 +541,12 @@ def test_healthz_stays_fast_while_streams_flood_text(
                 pass
 
     threads = [threading.Thread(target=flood, args=(f"127.0.0.{k}",)) for k in (5, 6)]
+    flooded = refusals(http, "stream_text_size")
     for t in threads:
         t.start()
     try:
-        time.sleep(0.5)
+        wait_until(lambda: refusals(http, "stream_text_size") >= flooded + 2,
+                   "the flood never reached the server", timeout_s=20)
         latencies = []
         for _ in range(20):
             start = time.perf_counter()
@@ -563,9 +574,10 @@ def test_websocket_log_lines_carry_no_query_string(server: str) -> None:
     logger.setLevel(logging.INFO)  # another live server may have set it to warning
     try:
         url = server.replace("http://", "ws://") + "/stream?camera=scene&token=SECRET%0Aforged"
+        # uvicorn logs the handshake's line before it sends the answer that `connect` waits
+        # for: the line is in by the time the socket is open.
         with connect(url, open_timeout=10) as ws:
             ws.close()
-        time.sleep(0.2)
     finally:
         logger.removeHandler(handler)
         logger.setLevel(level)

@@ -6,7 +6,6 @@ frame is admitted before the source frames queued ahead of it."""
 from __future__ import annotations
 
 import asyncio
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -19,7 +18,7 @@ from fastapi import FastAPI
 from mjpeg import MjpegServer
 from pulled import source_threads, until, with_source
 from scenes import encode, render_person, scene_profile
-from support import StandInDetector, live_server, make_settings
+from support import StandInDetector, live_server, make_settings, wait_until
 from videos import walking_person_frames, write_video
 
 from app.camera.profile import SourceOptions
@@ -71,12 +70,9 @@ def test_a_source_frame_over_a_limit_is_refused_counted_and_its_source_stops_in_
             metrics = http.get("/metrics").text
             assert 'mohe_source_frames_total{camera="gate",outcome="refused"} 1.0' in metrics
             assert 'mohe_source_state{camera="gate",state="error"} 1.0' in metrics
-            # the reader is gone, the rest of the service serves on
-            deadline = time.monotonic() + 10
-            while source_threads() and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert source_threads() == 0
-            time.sleep(0.5)
+            # the reader is gone (so no frame can be refused after it), the rest of the
+            # service serves on
+            wait_until(lambda: source_threads() == 0, "the source reader never stopped", 10)
             assert http.get("/cameras/gate").json()["source"]["frames_refused"] == 1
             r = http.post("/estimate?camera=scene", content=frame_jpeg,
                           headers={"Content-Type": "image/jpeg"})
@@ -101,7 +97,10 @@ def test_a_source_beyond_max_sources_waits_in_error_and_starts_when_one_is_delet
         source = until(http, "yard", lambda s: s["state"] == "error")["source"]
         assert "MOHE_MAX_SOURCES" in source["reason"] and "1 pulled sources" in source["reason"]
         assert source_threads() == 1
-        time.sleep(1.0)
+        # two more frames of the running source (a second of its clock at 2 fps): the waiting
+        # one has read nothing meanwhile
+        read = http.get("/cameras/lobby").json()["source"]["frames_read"]
+        until(http, "lobby", lambda s: s["frames_read"] >= read + 2)
         yard = http.get("/cameras/yard").json()
         assert yard["source"]["frames_read"] == 0 and yard["frames_processed"] == 0
         assert http.get("/cameras/lobby").json()["source"]["state"] in ("live", "behind")
@@ -111,10 +110,7 @@ def test_a_source_beyond_max_sources_waits_in_error_and_starts_when_one_is_delet
                and s["frames_measured"] > 0)
         assert source_threads() == 1
         assert http.delete("/cameras/yard").status_code in (200, 204)
-        deadline = time.monotonic() + 15
-        while source_threads() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert source_threads() == 0
+        wait_until(lambda: source_threads() == 0, "the source reader never stopped", 15)
 
 
 def test_max_sources_zero_starts_no_source(
