@@ -35,6 +35,13 @@ from app.pipeline.service import DetectorSpec
 
 Loader = Callable[[DetectorSpec, Settings], DetectorLike]
 
+# Every ONNX Runtime session the tests start (in-process services and CLIs, and the `mohe`
+# processes they spawn, which inherit this) runs a frame on one intra-op thread unless the
+# caller chooses: the detections are the same, and beside the suite's other threads and
+# pytest-xdist's other worker a second spinning thread only burns CPU (about a quarter more
+# per frame here).
+os.environ.setdefault("MOHE_THREADS", "1")
+
 
 @pytest.fixture(scope="session")
 def nanodet_path() -> Path:
