@@ -32,6 +32,17 @@ class Watched:
         return [u for u in self.requests + self.sockets
                 if urlsplit(u).scheme not in ("data", "blob") and urlsplit(u).netloc != own]
 
+    def wait_polls(self, path: str, count: int = 2, timeout_ms: float = 15_000) -> list[int]:
+        """The statuses of the page's next ``count`` answers from ``path`` (its polls),
+        however long they take to come."""
+        statuses = []
+        for _ in range(count):
+            with self.page.expect_response(lambda r: urlsplit(r.url).path == path,
+                                           timeout=timeout_ms) as answer:
+                pass
+            statuses.append(int(answer.value.status))
+        return statuses
+
     def screenshot(self, name: str, *, docs: bool = True) -> Path:
         """Save a PNG in test-output/screenshots (and, for a README picture (``docs``),
         its JPEG in docs/screenshots when asked)."""

@@ -78,7 +78,7 @@ def test_fleet_page_asks_for_the_key_once_and_shows_every_camera(
             "([sel, text]) => document.querySelector(sel).innerText.includes(text)",
             arg=[f'.card[data-camera="{camera}"] .status', expected], timeout=5000,
         )
-    page.wait_for_timeout(1500)  # a few polls: every one of them must be authorised
+    assert watched.wait_polls("/cameras") == [200, 200]  # polls go on, every one authorised
     assert page.evaluate("sessionStorage.getItem('mohe.apiKey')") == KEY
     page.reload()
     page.locator('.card[data-camera="scene"]').wait_for()

@@ -152,7 +152,7 @@ def test_camera_page_says_no_frame_yet(keyed: Watched, server: str) -> None:
     page = keyed.page
     page.goto("/ui/camera.html?id=lost-file")
     page.locator("#status").wait_for()
-    page.wait_for_timeout(1500)  # a couple of polls
+    assert keyed.wait_polls("/cameras/lost-file") == [200, 200]  # a couple of polls
     empty = page.locator("#live-empty")
     assert empty.is_visible() and "no frame yet" in empty.inner_text()
     # No <img> without a picture (the broken-image icon) is on view.
@@ -202,7 +202,7 @@ def test_a_wrong_api_key_is_called_a_wrong_key(watched: Watched, server: str) ->
     page.locator("#key-dialog input").fill(KEY)
     page.locator("#key-dialog button").click()
     page.locator('.card[data-camera="scene"]').wait_for()
-    page.wait_for_timeout(1200)
+    assert watched.wait_polls("/cameras", 1) == [200]  # the next poll is let in too
     assert page.locator("#key-dialog").count() == 0
 
 
