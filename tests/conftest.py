@@ -5,7 +5,15 @@ camera), so tests that only read from an app share one per module (`module_app_f
 tests that edit cameras or count frames get their own (`app_for`, `client`). Every
 profiles folder a test may edit is its own tmp folder. ``pytest --cpu-durations=N`` lists
 the N tests that took the most CPU seconds (this process plus the children it waited for),
-which a loaded machine does not inflate the way it inflates ``--durations``.
+which a loaded machine does not inflate the way it inflates ``--durations`` (without
+pytest-xdist: its workers' numbers stay in the workers).
+
+`make test` runs the suite on pytest-xdist workers, one per core: every test module is one
+``loadgroup`` group (its module-scoped apps start once), session fixtures start once per
+worker, servers bind free loopback ports, and what a test writes goes to its tmp folder
+(screenshots to test-output/, one file per test). Set-ups that write a shared place take
+`support.one_at_a_time`; tests of several modules that must not overlap share an
+``xdist_group`` mark.
 """
 
 from __future__ import annotations
