@@ -5,7 +5,15 @@ camera), so tests that only read from an app share one per module (`module_app_f
 tests that edit cameras or count frames get their own (`app_for`, `client`). Every
 profiles folder a test may edit is its own tmp folder. ``pytest --cpu-durations=N`` lists
 the N tests that took the most CPU seconds (this process plus the children it waited for),
-which a loaded machine does not inflate the way it inflates ``--durations``.
+which a loaded machine does not inflate the way it inflates ``--durations`` (without
+pytest-xdist: its workers' numbers stay in the workers).
+
+`make test` runs the suite on pytest-xdist workers, one per core: every test module is one
+``loadgroup`` group (its module-scoped apps start once), session fixtures start once per
+worker, servers bind free loopback ports, and what a test writes goes to its tmp folder
+(screenshots to test-output/, one file per test). Set-ups that write a shared place take
+`support.one_at_a_time`; tests of several modules that must not overlap share an
+``xdist_group`` mark.
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from scenes import astronaut_bgr, encode, render_person, scene_profile
-from support import REPO, live_server, make_settings, serving
+from support import REPO, live_server, make_settings, one_at_a_time, serving
 
 from app.api.app import create_app
 from app.camera.store import save_profile
@@ -35,11 +43,20 @@ from app.pipeline.estimate import DetectorLike
 
 Loader = Callable[[DetectorSpec, Settings], DetectorLike]
 
+# Every ONNX Runtime session the tests start (in-process services and CLIs, and the `mohe`
+# processes they spawn, which inherit this) runs a frame on one intra-op thread unless the
+# caller chooses: the detections are the same, and beside the suite's other threads and
+# pytest-xdist's other worker a second spinning thread only burns CPU (about a quarter more
+# per frame here).
+os.environ.setdefault("MOHE_THREADS", "1")
+
 
 @pytest.fixture(scope="session")
 def nanodet_path() -> Path:
-    """The embedded model; provisioned here only when a bare `pytest` runs before `make model`."""
-    return ensure_default_model(REPO / DEFAULT_MODEL_PATH)
+    """The embedded model; provisioned here only when a bare `pytest` runs before `make model`
+    (by one worker, while the others wait for it)."""
+    with one_at_a_time("model"):
+        return ensure_default_model(REPO / DEFAULT_MODEL_PATH)
 
 
 @pytest.fixture(scope="session")
@@ -179,6 +196,20 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
 
 
 _STARTED = pytest.StashKey[float]()
+
+
+# -- parallel workers (``make test``: ``-n N --dist loadgroup``) ------------------------------
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under pytest-xdist's ``loadgroup``, every test module is one group, so its module-scoped
+    apps and servers start once, on one worker; a test marked ``xdist_group("name")`` joins
+    that group instead (tests of several modules that must not run at once)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
 
 
 def pytest_configure(config: pytest.Config) -> None:
