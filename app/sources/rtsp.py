@@ -306,7 +306,9 @@ class RtspRelay:
                 self.refused += 1
                 log.info("an RTSP source redirected the decoder or named another transport; "
                          "its connection was cut")
-        except OSError:
+        except (OSError, ValueError):
+            # OSError: either side went away; ValueError: the relay was closed meanwhile,
+            # and select() was handed a socket whose descriptor is already gone.
             pass
         finally:
             for sock in (client, upstream):
