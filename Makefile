@@ -40,10 +40,11 @@ run: $(STAMP) $(MODEL) $(DEMO)
 	trap '' HUP; MOHE_DEFAULT_CAMERA=$${MOHE_DEFAULT_CAMERA:-mohe-paper-00} exec $(BIN)/mohe serve
 
 # Every test (CI runs this); `make test-fast` leaves out the ones marked slow, for development.
-# One pytest-xdist worker per core (at most 4; `make test TEST_JOBS=0` runs in this process):
-# each test module stays on one worker (its module-scoped app is started once), and a group
-# marked `xdist_group` runs on one worker, one test after another.
-TEST_JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); echo $$(( n > 4 ? 4 : n )))
+# Two pytest-xdist workers per core, at most 4 (many tests wait on servers they started, so
+# a second worker keeps the core busy meanwhile; `make test TEST_JOBS=0` runs in this
+# process): each test module stays on one worker (its module-scoped app is started once), and
+# a group marked `xdist_group` runs on one worker, one test after another.
+TEST_JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); echo $$(( 2 * n > 4 ? 4 : 2 * n )))
 XDIST     := -p xdist -n $(TEST_JOBS) --dist loadgroup
 test: $(STAMP) $(MODEL)
 	$(BIN)/python -m pytest -q $(XDIST) $(PYTEST_ARGS)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import fcntl
+import os
 import socket
 import tempfile
 import threading
@@ -182,3 +183,12 @@ class StandInDetector:
         regions: npt.ArrayLike | None = None,
     ) -> InputPlan:
         return self.inner.plan(width, height, input_mode, regions)
+
+
+def service_env() -> dict[str, str]:
+    """The environment for a spawned ``mohe``: this runner's, less its ``MOHE_*`` settings,
+    with ONNX Runtime on one thread (the tests check behaviour, not speed, and spinning
+    intra-op threads of several processes would only fight over the cores)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")}
+    env["MOHE_THREADS"] = "1"
+    return env

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 import subprocess
 import sys
@@ -18,7 +17,15 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 from scenes import scene_profile
-from support import REPO, StandInDetector, free_port, live_server, make_settings, serving
+from support import (
+    REPO,
+    StandInDetector,
+    free_port,
+    live_server,
+    make_settings,
+    service_env,
+    serving,
+)
 from websockets.sync.client import connect
 
 from app.api.app import create_app
@@ -84,7 +91,7 @@ def test_strict_mode_refuses_to_start(folder: Path, detector: Detector) -> None:
 
 def _serve(env: dict[str, str], timeout_s: float = 90) -> subprocess.CompletedProcess[str]:
     """`mohe serve` in a child process with ``env`` on top of a clean MOHE_* environment."""
-    base = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")}
+    base = service_env()
     base.update({"MOHE_HOST": "127.0.0.1", "MOHE_PORT": str(free_port()), **env})
     return subprocess.run(
         [sys.executable, "-m", "app", "serve"], cwd=REPO, env=base, capture_output=True,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -18,7 +17,7 @@ import pytest
 from fastapi import FastAPI
 from mjpeg import MjpegServer
 from scenes import encode, render_person, scene_profile
-from support import REPO, free_port, live_server
+from support import REPO, free_port, live_server, service_env
 from videos import walking_person_frames
 
 from app.camera.store import profile_json
@@ -156,7 +155,7 @@ def test_sources_start_and_stop_with_their_camera(http: httpx.Client) -> None:
 
 def test_sighup_reloads_a_running_server(calibrations: Path) -> None:
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")}
+    env = service_env()
     env.update({"MOHE_PORT": str(port), "MOHE_CALIBRATIONS": str(calibrations),
                 "MOHE_DEFAULT_CAMERA": "scene", "PYTHONUNBUFFERED": "1"})
     proc = subprocess.Popen([sys.executable, "-m", "app", "serve"], cwd=REPO, env=env,

@@ -15,12 +15,12 @@ from pathlib import Path
 import httpx
 import pytest
 from scenes import encode, render_person, scene_profile
-from support import REPO, free_port
+from support import REPO, free_port, service_env
 
 
 def test_serve_prints_its_url_once_ready_and_serves(calibrations: Path) -> None:
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")}
+    env = service_env()
     env.update({"MOHE_PORT": str(port), "MOHE_CALIBRATIONS": str(calibrations),
                 "MOHE_DEFAULT_CAMERA": "scene", "PYTHONUNBUFFERED": "1"})
     proc = subprocess.Popen([sys.executable, "-m", "app", "serve"], cwd=REPO, env=env,
@@ -61,7 +61,7 @@ def _catches_sighup(pid: int) -> bool:
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
 def test_sighup_while_starting_neither_kills_nor_is_lost(calibrations: Path) -> None:
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")}
+    env = service_env()
     env.update({"MOHE_PORT": str(port), "MOHE_CALIBRATIONS": str(calibrations),
                 "MOHE_DEFAULT_CAMERA": "scene", "PYTHONUNBUFFERED": "1"})
     # SIGHUP's default action (end the process), whatever this test runner inherited.
@@ -139,7 +139,7 @@ def test_sighup_before_python_runs_does_not_end_the_service_the_image_starts(
     the interpreter has even started are ignored, and once the service runs it still
     catches one to reload, though it inherited the signal ignored."""
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")}
+    env = service_env()
     env.update({"MOHE_PORT": str(port), "MOHE_CALIBRATIONS": str(calibrations),
                 "MOHE_DEFAULT_CAMERA": "scene", "PYTHONUNBUFFERED": "1",
                 "PYTHONPATH": str(REPO),

@@ -8,7 +8,6 @@ Skips, saying so, when redis-server or nginx is not installed. Waits are on cond
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
 import subprocess
@@ -23,7 +22,7 @@ import orjson
 import pytest
 from fleet_redis import RedisServer
 from scenes import scene_profile
-from support import REPO, free_port
+from support import REPO, free_port, service_env
 from videos import walking_person_frames, write_video
 from websockets.sync.client import ClientConnection, connect
 
@@ -90,7 +89,7 @@ class Fleet:
         return httpx.get(f"{self.url(rid)}{path}", headers=self.headers, timeout=10, **kw)
 
     def start(self, rid: str) -> None:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")}
+        env = service_env()
         env.update({
             "MOHE_HOST": "127.0.0.1", "MOHE_PORT": str(self.ports[rid]),
             "MOHE_CALIBRATIONS": str(self.seed), "MOHE_REDIS_URL": self.redis.url,

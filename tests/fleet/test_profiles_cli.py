@@ -3,20 +3,19 @@ broken file imports nothing, ``--replace`` removes what the folder lacks."""
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import redis
 from scenes import scene_profile
-from support import REPO
+from support import REPO, service_env
 
 from app.camera.store import profile_json
 
 
 def _mohe(*args: str, url: str | None) -> subprocess.CompletedProcess[str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")}
+    env = service_env()
     if url is not None:
         env["MOHE_REDIS_URL"] = url
     return subprocess.run([sys.executable, "-m", "app", "profiles", *args], cwd=REPO, env=env,
