@@ -204,12 +204,22 @@ _STARTED = pytest.StashKey[float]()
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Under pytest-xdist's ``loadgroup``, every test module is one group, so its module-scoped
     apps and servers start once, on one worker; a test marked ``xdist_group("name")`` joins
-    that group instead (tests of several modules that must not run at once)."""
+    that group instead (tests of several modules that must not run at once). Groups holding
+    a test marked ``slow`` are handed out first, so that no long group starts last and keeps
+    one worker busy after the others have finished."""
     if "PYTEST_XDIST_WORKER" not in os.environ:
         return
+    group: dict[str, str] = {}
     for item in items:
-        if item.get_closest_marker("xdist_group") is None:
-            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+        marker = item.get_closest_marker("xdist_group")
+        if marker is None:
+            name = item.nodeid.split("::", 1)[0]
+            item.add_marker(pytest.mark.xdist_group(name))
+        else:
+            name = str(marker.args[0] if marker.args else marker.kwargs.get("name", ""))
+        group[item.nodeid] = name
+    slow = {group[item.nodeid] for item in items if item.get_closest_marker("slow") is not None}
+    items.sort(key=lambda item: group[item.nodeid] not in slow)  # stable: order kept within
 
 
 def pytest_configure(config: pytest.Config) -> None:

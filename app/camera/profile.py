@@ -42,6 +42,20 @@ Name = Annotated[str, Field(max_length=MAX_NAME_CHARS)]
 _COEFFICIENT_COUNT: dict[str, int] = {"none": 0, "plumb_bob": 5, "fisheye": 4}
 
 
+#: The most entries a short numeric list of a profile (homography rows, a position, a plane)
+#: is read with; its own check then asks for the exact shape.
+_MAX_SHORT_LIST = 16
+
+
+def _count_first(value: Any, limit: int) -> Any:
+    """Refuse a list longer than ``limit`` before its items are validated one by one, so a
+    huge list costs a length check, not a parse of every item (which holds the interpreter
+    and stalls every other request)."""
+    if isinstance(value, (list, tuple)) and len(value) > limit:
+        raise ValueError(f"List should have at most {limit} items, not {len(value)}")
+    return value
+
+
 def _matrix3(value: list[list[float]], name: str) -> list[list[float]]:
     if len(value) != 3 or any(len(row) != 3 for row in value):
         shape = [len(row) for row in value]
@@ -158,6 +172,16 @@ class Ground(BaseModel):
     pnp_threshold_px: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
     mount: Mount | None = None
     plane: list[Finite] | None = None
+
+    @field_validator("homography", "camera_position", "plane", mode="before")
+    @classmethod
+    def _short_list_first(cls, value: Any) -> Any:
+        return _count_first(value, _MAX_SHORT_LIST)
+
+    @field_validator("markers", mode="before")
+    @classmethod
+    def _markers_count_first(cls, value: Any) -> Any:
+        return _count_first(value, MAX_MARKERS)
 
     @field_validator("homography")
     @classmethod
@@ -374,6 +398,16 @@ class CameraProfile(BaseModel):
     source: SourceOptions | None = None
 
     _geometry: CameraGeometry | None = PrivateAttr(default=None)
+
+    @field_validator("roi", mode="before")
+    @classmethod
+    def _roi_count_first(cls, value: Any) -> Any:
+        return _count_first(value, MAX_ROI_VERTICES)
+
+    @field_validator("classes", mode="before")
+    @classmethod
+    def _classes_count_first(cls, value: Any) -> Any:
+        return _count_first(value, MAX_CLASSES)
 
     @field_validator("roi")
     @classmethod

@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import reprlib
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 from pydantic import ValidationError
 
 from app.core.redact import is_secret_name, mask_text
+
+_SHORT_REPR = reprlib.Repr()
+_SHORT_REPR.maxlevel = 4
+_SHORT_REPR.maxlist = _SHORT_REPR.maxtuple = _SHORT_REPR.maxdict = _SHORT_REPR.maxset = 6
+_SHORT_REPR.maxstring = 2000
+_SHORT_REPR.maxother = 200
 
 #: Where FastAPI says a value came from: not part of the field's name for the user.
 _SOURCES = frozenset({"query", "path", "body", "header"})
@@ -92,6 +99,15 @@ class InferenceFailed(MoheError):
     code = "inference_failed"
 
 
+def _bounded_repr(value: Any) -> str:
+    """``repr`` of a few items of a container and at most 2000 characters of a string: the
+    message shows 60 characters, and the repr of a huge body (then masked) would cost more
+    than refusing it."""
+    if isinstance(value, str):
+        return repr(value[:2000])
+    return _SHORT_REPR.repr(value)
+
+
 def validation_detail(
     errors: ValidationError | Iterable[Mapping[str, Any]], *, allowed: Iterable[str] = ()
 ) -> str:
@@ -109,7 +125,7 @@ def validation_detail(
         message = str(err.get("msg", "invalid")).removeprefix("Value error, ")
         if err.get("type") == "extra_forbidden":
             message = "unknown key" + (f"; allowed: {known}" if known else "")
-        got = mask_text(repr(err.get("input")))
+        got = mask_text(_bounded_repr(err.get("input")))
         got = got if len(got) <= 60 else got[:57] + "..."
         if is_secret_name(where):
             got = "a hidden value"  # a key or password never reaches a log or a terminal
