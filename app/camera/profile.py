@@ -14,7 +14,15 @@ from collections.abc import Mapping
 from typing import Annotated, Any, Literal, Self
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from app.camera.compile import compile_profile, ground_pose
 from app.core.choices import InputMode
@@ -42,15 +50,17 @@ Name = Annotated[str, Field(max_length=MAX_NAME_CHARS)]
 _COEFFICIENT_COUNT: dict[str, int] = {"none": 0, "plumb_bob": 5, "fisheye": 4}
 
 
-#: The most entries a short numeric list of a profile (homography rows, a position, a plane)
-#: is read with; its own check then asks for the exact shape.
-_MAX_SHORT_LIST = 16
+#: The most entries each list of a profile is read with. A short numeric list (homography
+#: rows, a position, a plane) gets 16; its own check then asks for the exact shape.
+_LIST_CAPS = {"roi": MAX_ROI_VERTICES, "classes": MAX_CLASSES, "markers": MAX_MARKERS,
+              "homography": 16, "camera_position": 16, "plane": 16}
 
 
-def _count_first(value: Any, limit: int) -> Any:
-    """Refuse a list longer than ``limit`` before its items are validated one by one, so a
+def _count_first(value: Any, info: ValidationInfo) -> Any:
+    """Refuse a list longer than its cap before its items are validated one by one, so a
     huge list costs a length check, not a parse of every item (which holds the interpreter
     and stalls every other request)."""
+    limit = _LIST_CAPS[str(info.field_name)]
     if isinstance(value, (list, tuple)) and len(value) > limit:
         raise ValueError(f"List should have at most {limit} items, not {len(value)}")
     return value
@@ -173,15 +183,8 @@ class Ground(BaseModel):
     mount: Mount | None = None
     plane: list[Finite] | None = None
 
-    @field_validator("homography", "camera_position", "plane", mode="before")
-    @classmethod
-    def _short_list_first(cls, value: Any) -> Any:
-        return _count_first(value, _MAX_SHORT_LIST)
-
-    @field_validator("markers", mode="before")
-    @classmethod
-    def _markers_count_first(cls, value: Any) -> Any:
-        return _count_first(value, MAX_MARKERS)
+    _count_first = field_validator(
+        "homography", "camera_position", "plane", "markers", mode="before")(_count_first)
 
     @field_validator("homography")
     @classmethod
@@ -399,15 +402,7 @@ class CameraProfile(BaseModel):
 
     _geometry: CameraGeometry | None = PrivateAttr(default=None)
 
-    @field_validator("roi", mode="before")
-    @classmethod
-    def _roi_count_first(cls, value: Any) -> Any:
-        return _count_first(value, MAX_ROI_VERTICES)
-
-    @field_validator("classes", mode="before")
-    @classmethod
-    def _classes_count_first(cls, value: Any) -> Any:
-        return _count_first(value, MAX_CLASSES)
+    _count_first = field_validator("roi", "classes", mode="before")(_count_first)
 
     @field_validator("roi")
     @classmethod
