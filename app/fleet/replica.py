@@ -26,6 +26,7 @@ import asyncio
 import contextlib
 import inspect
 import logging
+import secrets
 import time
 from collections.abc import Awaitable, Callable, Iterable
 from typing import Literal
@@ -97,6 +98,15 @@ class Replica:
         self._lock = asyncio.Lock()
         self._tasks: list[asyncio.Task[None]] = []
         self._stopping = False
+        self._clock = clock
+        self._ttl_s = ttl_s
+        #: The fleet's generation key: written once into an empty Redis. A replica that
+        #: finds it gone or changed knows Redis lost its keys (a restart without
+        #: persistence), so the leases its peers still hold are not in Redis yet.
+        self.generation_key = f"{prefix}:fleet:generation"
+        self._generation: str | None = None
+        self._acquire_after = 0.0
+        self._token = secrets.token_hex(8)
 
     # -- what the service asks ------------------------------------------------------------
 
@@ -179,7 +189,21 @@ class Replica:
                 self.metrics.set_redis_up(False)
             self.metrics.set_owned(len(self.owned()))
 
+    async def _check_generation(self) -> None:
+        """Notice a Redis that lost its keys: for one TTL after, acquire nothing. Its peers'
+        leases are valid on their own clocks until then and are re-asserted by their next
+        round (well inside a TTL); a lease not re-asserted by then has stopped its holder."""
+        await self.client.set(self.generation_key, self._token, nx=True)
+        now_gen = await self.client.get(self.generation_key)
+        now = now_gen.decode() if isinstance(now_gen, bytes) else str(now_gen)
+        if self._generation is not None and now != self._generation:
+            self._acquire_after = self._clock() + self._ttl_s
+            log.warning("fleet: Redis lost its keys; re-asserting leases and acquiring "
+                        "nothing for %g s", self._ttl_s)
+        self._generation = now
+
     async def _round(self) -> None:
+        await self._check_generation()
         view = await self.membership.heartbeat()
         self.view = view
         cams = sorted(set(await self._camera_list()))
@@ -226,6 +250,8 @@ class Replica:
             for lease in stale:
                 holder_ids[lease.camera] = None
 
+        if self._clock() < self._acquire_after:
+            return
         for cam in cams:
             if assignment[cam] != self.id or cam in self.leases or holder_ids.get(cam):
                 continue

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import REPO
+from support import REPO, one_at_a_time
 
 from app.core.paths import POSE_MODEL
 from app.detection.detector import Detector
@@ -27,10 +27,11 @@ from app.evaluation.people_pixels import (
 
 @pytest.fixture(scope="module")
 def samples() -> Path:
-    try:
-        return opencv_samples.fetch(REPO)
-    except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
-        pytest.skip(f"OpenCV sample data (Debian opencv-doc) not available here: {exc}")
+    with one_at_a_time("opencv-doc"):  # one download however many workers ask
+        try:
+            return opencv_samples.fetch(REPO)
+        except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
+            pytest.skip(f"OpenCV sample data (Debian opencv-doc) not available here: {exc}")
 
 
 @pytest.fixture(scope="module")

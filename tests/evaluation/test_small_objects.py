@@ -3,16 +3,18 @@ on a car-park camera and through mohe-paper-01's own K, D and H."""
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
+from support import one_at_a_time
 
 from app.cli import main
 from app.detection.boxes import box_iou
 from app.detection.detector import Detector
 from app.evaluation import small_objects as so
-from app.evaluation.opencv_samples import find
+from app.evaluation.opencv_samples import fetch
 from app.geometry.henet import estimate_heights
 from app.pipeline.estimate import estimate_frame
 from app.pipeline.options import EstimateOptions
@@ -22,10 +24,11 @@ REPO = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def samples() -> Path:
-    found = find(REPO)
-    if found is None:
-        pytest.skip("OpenCV's sample data (opencv-doc) is not on this machine")
-    return found
+    with one_at_a_time("opencv-doc"):  # one download however many workers ask
+        try:
+            return fetch(REPO)
+        except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
+            pytest.skip(f"OpenCV sample data (Debian opencv-doc) not available here: {exc}")
 
 
 def test_cutouts_are_real_photographs(samples: Path) -> None:

@@ -301,3 +301,31 @@ def test_a_rolling_restart_of_three_replicas_keeps_every_camera_owned(redis_url:
             await replica.stop()
 
     asyncio.run(scenario())
+
+
+def test_a_redis_that_lost_its_keys_never_hands_a_held_camera_to_a_second_replica(
+    redis_url: str,
+) -> None:
+    """Redis comes back empty (a restart without persistence). The replica whose round runs
+    first sees every camera free and itself alone; it must not take the cameras its peer
+    still holds on its own clock before that peer's next round re-asserts them."""
+
+    async def scenario() -> None:
+        cams = Cameras()
+        a = _replica(redis_url, "rep-a", cams, rules=Rules(hold_off_s=0.0))
+        b = _replica(redis_url, "rep-b", cams, rules=Rules(hold_off_s=0.0))
+        for _ in range(4):  # rounds by hand, no background loops: the order is the test's
+            await a.step()
+            await b.step()
+        assert cams.per_replica() == {"rep-a": 4, "rep-b": 4}
+        before = dict(cams.running)
+        await connect(redis_url).flushall()  # every key gone, as after the restart
+        await b.step()  # b first: a's leases are valid on a's clock, unknown to Redis
+        assert cams.overlaps == []
+        await a.step()  # a re-asserts what it holds
+        await b.step()
+        assert cams.overlaps == [] and cams.running == before
+        await a.stop()
+        await b.stop()
+
+    asyncio.run(scenario())
