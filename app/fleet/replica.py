@@ -26,7 +26,6 @@ import asyncio
 import contextlib
 import inspect
 import logging
-import secrets
 import time
 from collections.abc import Awaitable, Callable, Iterable
 from typing import Literal
@@ -106,7 +105,8 @@ class Replica:
         self.generation_key = f"{prefix}:fleet:generation"
         self._generation: str | None = None
         self._acquire_after = 0.0
-        self._token = secrets.token_hex(8)
+        #: The cameras it held at its last good round: after a reset it may take those back.
+        self._held_last: set[str] = set()
 
     # -- what the service asks ------------------------------------------------------------
 
@@ -182,6 +182,7 @@ class Replica:
             try:
                 await self._round()
                 self.metrics.set_redis_up(True)
+                self._held_last = set(self.leases)
             except REDIS_DOWN as exc:
                 reraise_if_cancelled()
                 if self.metrics.redis_up:
@@ -190,17 +191,36 @@ class Replica:
             self.metrics.set_owned(len(self.owned()))
 
     async def _check_generation(self) -> None:
-        """Notice a Redis that lost its keys: for one TTL after, acquire nothing. Its peers'
-        leases are valid on their own clocks until then and are re-asserted by their next
-        round (well inside a TTL); a lease not re-asserted by then has stopped its holder."""
-        await self.client.set(self.generation_key, self._token, nx=True)
-        now_gen = await self.client.get(self.generation_key)
-        now = now_gen.decode() if isinstance(now_gen, bytes) else str(now_gen)
-        if self._generation is not None and now != self._generation:
-            self._acquire_after = self._clock() + self._ttl_s
-            log.warning("fleet: Redis lost its keys; re-asserting leases and acquiring "
-                        "nothing for %g s", self._ttl_s)
-        self._generation = now
+        """Notice a Redis that lost its keys (a restart without persistence).
+
+        The generation key holds, on Redis's clock, when it was written into an empty Redis.
+        A replica that finds it changed since its last round marks it ``:reset``. For one TTL
+        from its writing, a peer may still hold a lease on its own clock that Redis no longer
+        names (its next round re-asserts it), so while a reset generation is younger than a
+        TTL, a replica takes back only the cameras it held at its own last good round. A
+        first start of the fleet (an unmarked generation) waits for nothing."""
+        sec, usec = await self.client.time()
+        now_ms = int(sec) * 1000 + int(usec) // 1000
+        await self.client.set(self.generation_key, str(now_ms), nx=True)
+        raw = await self.client.get(self.generation_key)
+        text = raw.decode() if isinstance(raw, bytes) else str(raw)
+        written, _, mark = text.partition(":")
+        try:
+            written_ms = int(written)
+        except ValueError:
+            written_ms, mark = now_ms, ""
+        reset = mark == "reset"
+        if self._generation is not None and written != self._generation:
+            reset = True
+            if mark != "reset":
+                await self.client.set(self.generation_key, f"{written}:reset", xx=True)
+        left_s = (written_ms + self._ttl_s * 1000 - now_ms) / 1000
+        if reset and left_s > 0 and self._clock() + left_s > self._acquire_after:
+            if self._acquire_after <= self._clock():
+                log.warning("fleet: Redis lost its keys; re-asserting leases, taking back "
+                            "only this replica's cameras for %.1f s", left_s)
+            self._acquire_after = self._clock() + left_s
+        self._generation = written
 
     async def _round(self) -> None:
         await self._check_generation()
@@ -250,11 +270,12 @@ class Replica:
             for lease in stale:
                 holder_ids[lease.camera] = None
 
-        if self._clock() < self._acquire_after:
-            return
+        quiet = self._clock() < self._acquire_after
         for cam in cams:
             if assignment[cam] != self.id or cam in self.leases or holder_ids.get(cam):
                 continue
+            if quiet and cam not in self._held_last:
+                continue  # a peer may still hold it on its own clock
             got = await self.manager.acquire(cam, min_epoch=self._seen_epoch.get(cam, 0))
             if got is None:
                 continue

@@ -322,6 +322,11 @@ def test_a_redis_that_lost_its_keys_never_hands_a_held_camera_to_a_second_replic
         await connect(redis_url).flushall()  # every key gone, as after the restart
         await b.step()  # b first: a's leases are valid on a's clock, unknown to Redis
         assert cams.overlaps == []
+        # A replica started meanwhile takes none of them either: the generation says reset.
+        c = _replica(redis_url, "rep-c", cams, rules=Rules(hold_off_s=0.0))
+        await c.step()
+        assert cams.overlaps == [] and c.owned() == {}
+        await c.stop()
         await a.step()  # a re-asserts what it holds
         await b.step()
         assert cams.overlaps == [] and cams.running == before
