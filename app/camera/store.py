@@ -11,11 +11,11 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from app.camera.profile import CameraProfile
+from app.core.files import write_text_atomic
 
 #: The largest profile file or body read: a profile within the field caps is a few kB.
 MAX_PROFILE_BYTES = 1024 * 1024
@@ -114,17 +114,7 @@ def save_profile(
         mode = p.stat().st_mode & 0o777
     except FileNotFoundError:
         mode = 0o644
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        os.fchmod(fd, mode)
-        with os.fdopen(fd, "w", encoding="utf-8") as out:
-            out.write(text)
-            out.flush()
-            os.fsync(out.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_text_atomic(p, text, mode=mode)
     return kept
 
 

@@ -18,8 +18,6 @@ import asyncio
 import contextlib
 import inspect
 import logging
-import os
-import tempfile
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +25,7 @@ from typing import Literal
 
 import redis.asyncio as aioredis
 
+from app.core.files import write_text_atomic
 from app.fleet.client import DEFAULT_PREFIX, REDIS_DOWN, reraise_if_cancelled, stream_entries
 
 log = logging.getLogger("mohe.fleet")
@@ -115,20 +114,6 @@ def _safe_file_id(profile_id: str) -> str:
     ):
         raise ValueError(f"profile id {profile_id!r} cannot be a file name")
     return profile_id
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
 
 
 #: Reads a profile file and answers its id, raising ValueError to leave it out (the caller
@@ -229,7 +214,7 @@ class ProfileStore:
         written = []
         for pid, text in sorted((await self.all()).items()):
             path = folder / f"{_safe_file_id(pid)}.json"
-            _write_atomic(path, text if text.endswith("\n") else text + "\n")
+            write_text_atomic(path, text if text.endswith("\n") else text + "\n")
             written.append(path)
         return written
 
