@@ -58,6 +58,16 @@ async def _call(fn: Callable[..., object], *args: object) -> None:
         log.exception("fleet callback %s%r failed", getattr(fn, "__name__", fn), args)
 
 
+#: Redis's time (ms) and the generation key, written with that time first if Redis has none:
+#: one round trip.
+_GENERATION = """
+local t = redis.call('TIME')
+local now = tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000)
+redis.call('SET', KEYS[1], tostring(now), 'NX')
+return {now, redis.call('GET', KEYS[1])}
+"""
+
+
 class Replica:
     """One replica's share of the cameras, kept by lease."""
 
@@ -103,6 +113,7 @@ class Replica:
         #: finds it gone or changed knows Redis lost its keys (a restart without
         #: persistence), so the leases its peers still hold are not in Redis yet.
         self.generation_key = f"{prefix}:fleet:generation"
+        self._generation_script = client.register_script(_GENERATION)
         self._generation: str | None = None
         self._acquire_after = 0.0
         #: The cameras it held at its last good round: after a reset it may take those back.
@@ -199,10 +210,8 @@ class Replica:
         names (its next round re-asserts it), so while a reset generation is younger than a
         TTL, a replica takes back only the cameras it held at its own last good round. A
         first start of the fleet (an unmarked generation) waits for nothing."""
-        sec, usec = await self.client.time()
-        now_ms = int(sec) * 1000 + int(usec) // 1000
-        await self.client.set(self.generation_key, str(now_ms), nx=True)
-        raw = await self.client.get(self.generation_key)
+        now, raw = await self._generation_script(keys=[self.generation_key])
+        now_ms = int(now)
         text = raw.decode() if isinstance(raw, bytes) else str(raw)
         written, _, mark = text.partition(":")
         try:
