@@ -33,5 +33,7 @@ EXPOSE 8000
 HEALTHCHECK --interval=15s --timeout=3s --start-period=20s --retries=3 \
   CMD python -c "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status == 200 else 1)"
 # SIGHUP ignored from the container's first instruction (it stays ignored across exec) until
-# the service catches it to reload: a hangup before Python runs cannot end it.
-CMD ["sh", "-c", "trap '' HUP; exec mohe serve"]
+# the service catches it to reload: a hangup before Python runs cannot end it. The launcher is
+# the entry point, so a command given to `docker run` (or a pod's `args`) keeps it too.
+ENTRYPOINT ["sh", "-c", "trap '' HUP; exec \"$@\"", "mohe-launch"]
+CMD ["mohe", "serve"]

@@ -10,6 +10,7 @@ import json
 import os
 import re
 import shlex
+import signal
 import subprocess
 import sys
 import tomllib
@@ -114,13 +115,16 @@ def test_image_serves_with_the_cli_and_fetches_the_model_like_make(
     runs = " ".join(args for word, args in steps if word == "RUN")
     assert "mohe models fetch" in runs
     assert "mohe models fetch" in (REPO / "Makefile").read_text()
-    assert image_command(runtime_stage)[-1].endswith("exec mohe serve")
+    assert image_command(runtime_stage)[-2:] == ["mohe", "serve"]
 
 
 def image_command(runtime_stage: list[tuple[str, str]]) -> list[str]:
-    """The runtime stage's CMD, in exec form (a JSON list), as the container runs it."""
-    cmd: list[str] = json.loads([args for word, args in runtime_stage if word == "CMD"][-1])
-    return cmd
+    """The runtime stage's ENTRYPOINT followed by its CMD (both in exec form, JSON lists),
+    as the container runs them when `docker run` is given no command."""
+    argv: list[str] = []
+    for word in ("ENTRYPOINT", "CMD"):
+        argv += json.loads([args for w, args in runtime_stage if w == word][-1])
+    return argv
 
 
 def make_run_recipe() -> str:
@@ -137,15 +141,17 @@ def test_launchers_ignore_sighup_before_python_runs(
     """An ignored signal stays ignored across exec: the image and `make run` start the
     service with SIGHUP ignored, so a hangup before its handler is installed (while Python
     starts) cannot end it; the service then catches it to reload."""
-    shell, flag, script = image_command(runtime_stage)
-    assert (shell, flag) == ("sh", "-c")
-    for line in (script, make_run_recipe()):
-        first, _, rest = line.partition(";")
-        assert shlex.split(first) == ["trap", "", "HUP"], line
-        words = shlex.split(rest)
-        assert "exec" in words and words[-2:] == [words[-2], "serve"], line
-        assert words[-2].endswith("mohe"), line
-    # Nothing that starts the image overrides its command (which would lose the trap).
+    shell, flag, script, _name, *command = image_command(runtime_stage)
+    assert (shell, flag) == ("sh", "-c") and command == ["mohe", "serve"]
+    first, _, rest = script.partition(";")
+    assert shlex.split(first) == ["trap", "", "HUP"] and shlex.split(rest) == ["exec", "$@"]
+    line = make_run_recipe()
+    first, _, rest = line.partition(";")
+    assert shlex.split(first) == ["trap", "", "HUP"], line
+    words = shlex.split(rest)
+    assert "exec" in words and words[-2].endswith("mohe") and words[-1] == "serve", line
+    # Nothing that starts the image replaces its entry point (which would lose the trap); a
+    # command (compose) or args (Kubernetes) only replaces the CMD and keeps it.
     k8s = list(yaml.safe_load_all((REPO / "deploy/k8s/deployment.yaml").read_text()))
     containers = [c for doc in k8s if doc and doc.get("kind") == "Deployment"
                   for c in doc["spec"]["template"]["spec"]["containers"]]
@@ -155,7 +161,24 @@ def test_launchers_ignore_sighup_before_python_runs(
                 if str(v.get("image", "")).startswith("mohe")]
     assert containers and len(services) >= 4
     for spec in [*containers, *services]:
-        assert "command" not in spec and "args" not in spec and "entrypoint" not in spec
+        assert "entrypoint" not in spec, spec  # compose
+    for spec in containers:
+        assert "command" not in spec, spec  # Kubernetes: command replaces the ENTRYPOINT
+
+
+def test_a_command_given_to_the_image_runs_with_sighup_ignored(
+    runtime_stage: list[tuple[str, str]],
+) -> None:
+    """`docker run IMAGE mohe calibrate ...` (any command in place of the CMD) starts under
+    the image's launcher, so it too begins with SIGHUP ignored, and with its arguments as
+    given (spaces and quotes intact)."""
+    launcher = image_command(runtime_stage)[:4]
+    script = "grep SigIgn /proc/self/status; printf '<%s>' \"$@\""
+    out = subprocess.run([*launcher, "sh", "-c", script, "x", "a b", "it's"],
+                         capture_output=True, text=True, check=True, timeout=10).stdout
+    ignored = int(out.split()[1], 16)
+    assert ignored & (1 << (signal.SIGHUP - 1)), out
+    assert out.rstrip().endswith("<a b><it's>"), out
 
 
 def test_compose_mounts_the_calibrations_read_only(compose: dict[str, Any]) -> None:

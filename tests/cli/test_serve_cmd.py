@@ -122,10 +122,12 @@ def _signal_bits(pid: int) -> tuple[bool, bool]:
 
 
 def _image_command() -> list[str]:
-    """The container image's CMD (exec form), as the container starts it."""
-    cmd = [line for line in (REPO / "Dockerfile").read_text().splitlines()
-           if line.startswith("CMD ")][-1]
-    argv: list[str] = json.loads(cmd.removeprefix("CMD "))
+    """The container image's ENTRYPOINT and CMD (exec form), as the container starts them."""
+    lines = (REPO / "Dockerfile").read_text().splitlines()
+    argv: list[str] = []
+    for word in ("ENTRYPOINT ", "CMD "):
+        argv += json.loads([line for line in lines if line.startswith(word)][-1]
+                           .removeprefix(word))
     return argv
 
 
