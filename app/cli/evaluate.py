@@ -87,13 +87,18 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
     scn = kinds.add_parser(
         "scene", help="small objects on the ground: real photos placed at known distances",
-        description="Balls and cups (real photographs from OpenCV's and scikit-image's sample "
-                    "data) standing on a rendered ground 5-15 m ahead beside a walker, on a "
-                    "car-park camera and through mohe-paper-01's own K, D and H; a table per "
-                    "class: recall, MAE cm, false objects, held objects measured.",
+        description="Balls, cups, chairs and bottles (real photographs from OpenCV's, "
+                    "scikit-image's and GCompris's data) standing on a rendered ground 5-15 m "
+                    "ahead beside a walker, on a car-park camera and through mohe-paper-01's "
+                    "own K, D and H; a table per class: recall, MAE cm, false objects, held "
+                    "objects measured.",
     )
     scn.add_argument("--samples", type=Path, default=None,
-                     help="folder with OpenCV's messi5.jpg (default: find or fetch opencv-doc)")
+                     help="folder with OpenCV's messi5.jpg and gsoc_forg_matches.jpg "
+                          "(default: find or fetch opencv-doc)")
+    scn.add_argument("--photos", type=Path, default=None,
+                     help="folder with GCompris's chair.webp (default: find or fetch "
+                          "gcompris-qt-data)")
     scn.add_argument("--model", default=None,
                      help="detector ONNX path or provisioned name (default: the served model)")
     scn.add_argument("--mode", choices=INPUT_MODES, default="guided",
@@ -208,7 +213,7 @@ def _run_scene(args: argparse.Namespace) -> int:
     from app.core.config import Settings
     from app.core.paths import resolve_model
     from app.detection.detector import Detector
-    from app.evaluation import opencv_samples
+    from app.evaluation import gcompris_photos, opencv_samples
     from app.evaluation.small_objects import (
         SCENE_CLASSES,
         ClassScore,
@@ -223,6 +228,7 @@ def _run_scene(args: argparse.Namespace) -> int:
     settings = Settings()
     try:
         samples = args.samples or opencv_samples.fetch(settings.home)
+        photos = args.photos or gcompris_photos.fetch(settings.home)
     except (RuntimeError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -234,7 +240,8 @@ def _run_scene(args: argparse.Namespace) -> int:
     options = EstimateOptions(classes=list(SCENE_CLASSES), input_mode=args.mode)
     by_camera: dict[str, list[dict[str, ClassScore]]] = {}
     ms: list[float] = []
-    for profile, frame, truths in render_scenes(Path(samples), Path(__file__).parents[2]):
+    scenes = render_scenes(Path(samples), Path(__file__).parents[2], Path(photos))
+    for profile, frame, truths in scenes:
         start = time.perf_counter()
         result = estimate_frame(frame, profile, detector, options)
         ms.append((time.perf_counter() - start) * 1000.0)

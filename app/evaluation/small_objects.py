@@ -8,6 +8,12 @@ The cut-outs are real photographs under free licences, never drawn shapes:
   :mod:`app.evaluation.opencv_samples`), cut out along its circle;
 * ``cup``: scikit-image's ``coffee`` photo (CC0, Rachel Michetti), the cup cut out along a
   hand-traced outline;
+* ``bottle``: the plastic bottle standing on the table of the Kinect frame in OpenCV's
+  surface-matching documentation (``gsoc_forg_matches.jpg``, opencv-doc, Apache-2.0 /
+  BSD-3-Clause), cut out along a hand-traced outline (cap to foot);
+* ``chair``: GCompris's public-domain photo of a white wooden chair (Pierre Gencey, Wikimedia
+  Commons; Debian's ``gcompris-qt-data``, fetched by :mod:`app.evaluation.gcompris_photos`),
+  cut out along a hand-traced outline of its frame, slats, seat and legs;
 * ``person``: scikit-image's astronaut (public-domain NASA photo), the walker
   :func:`app.camera.scene.render_frame` stands in every scene.
 
@@ -40,6 +46,30 @@ _BALL_CIRCLE = (362.5, 312.0, 24.5)
 _CUP_RIM = ((291, 112), (117, 95))  # ellipse centre, half-axes px
 _CUP_BODY = ((178, 125), (405, 125), (372, 290), (300, 318), (226, 296))
 _CUP_HANDLE = ((205, 228), (150, 236), (140, 292), (178, 322), (224, 300))
+#: The bottle in gsoc_forg_matches.jpg (cap, shoulders, body to its foot on the table).
+_BOTTLE_OUTLINE = ((748, 528), (756, 526), (761, 530), (761, 537), (766, 543), (768, 558),
+                   (767, 580), (766, 600), (765, 626), (740, 627), (739, 612), (738, 588),
+                   (738, 562), (739, 547), (744, 539), (748, 537))
+#: The chair in GCompris's chair.webp (240×320): back frame, slats, seat, legs, rails.
+_CHAIR_PARTS = (
+    ((31, 26), (37, 45), (44, 70), (50, 100), (55, 130), (58, 160), (59, 190), (60, 220),
+     (60, 250), (61, 263), (67, 263), (68, 250), (70, 220), (70, 190), (69, 160), (66, 130),
+     (62, 100), (56, 70), (48, 45), (40, 30)),
+    ((32, 24), (110, 38), (111, 46), (46, 38), (40, 30)),
+    ((107, 40), (113, 40), (117, 70), (121, 100), (123, 120), (120, 126), (115, 120),
+     (112, 100), (110, 70)),
+    ((52, 64), (115, 62), (115, 70), (53, 72)),
+    ((58, 80), (117, 76), (117, 83), (58, 88)),
+    ((61, 95), (118, 89), (118, 96), (62, 102)),
+    ((66, 138), (120, 122), (210, 127), (210, 135), (178, 150), (162, 150), (162, 167),
+     (68, 162)),
+    ((162, 147), (180, 148), (178, 200), (175, 250), (174, 288), (168, 289), (167, 250),
+     (165, 200)),
+    ((203, 130), (210, 128), (209, 180), (208, 238), (204, 238), (202, 180)),
+    ((115, 160), (125, 160), (120, 220), (116, 220)),
+    ((178, 150), (210, 133), (210, 150), (180, 168)),
+    ((180, 185), (203, 170), (203, 177), (180, 193)),
+)
 
 #: The walker every scene has (the astronaut, 1.75 m, 8 m ahead).
 WALKER_DISTANCE_M = 8.0
@@ -109,6 +139,29 @@ def cup() -> Cutout:
     for polygon in (_CUP_BODY, _CUP_HANDLE):
         cv2.fillPoly(mask, [np.array(polygon, np.int32)], 255)
     return _tight(bgr, mask > 0, "cup", "coffee (scikit-image data)")
+
+
+def bottle(samples: Path) -> Cutout:
+    """The bottle of OpenCV's gsoc_forg_matches.jpg (``samples``: `opencv_samples.fetch`)."""
+    image = cv2.imread(str(samples / "gsoc_forg_matches.jpg"), cv2.IMREAD_COLOR)
+    if image is None:
+        raise FileNotFoundError(f"{samples / 'gsoc_forg_matches.jpg'}: cannot read the image")
+    mask = np.zeros(image.shape[:2], np.uint8)
+    cv2.fillPoly(mask, [np.array(_BOTTLE_OUTLINE, np.int32)], 255)
+    return _tight(np.asarray(image, np.uint8), mask > 0, "bottle",
+                  "gsoc_forg_matches.jpg (OpenCV documentation, opencv-doc)")
+
+
+def chair(photos: Path) -> Cutout:
+    """The chair of GCompris's chair.webp (``photos``: `gcompris_photos.fetch`'s folder)."""
+    image = cv2.imread(str(photos / "chair.webp"), cv2.IMREAD_COLOR)
+    if image is None:
+        raise FileNotFoundError(f"{photos / 'chair.webp'}: cannot read the image")
+    mask = np.zeros(image.shape[:2], np.uint8)
+    for part in _CHAIR_PARTS:
+        cv2.fillPoly(mask, [np.array(part, np.int32)], 255)
+    return _tight(np.asarray(image, np.uint8), mask > 0, "chair",
+                  "chair.webp (GCompris, gcompris-qt-data)")
 
 
 def carpark_profile() -> CameraProfile:
@@ -277,26 +330,36 @@ def paper_profile(repo: Path) -> CameraProfile:
     return CameraProfile.model_validate({"id": "mohe-paper-01", **data})
 
 
-#: The placements of every scene: balls and cups 5–15 m ahead, left and right.
+#: The placements of every scene: balls and cups 5–15 m ahead, left and right; chairs
+#: and bottles farther out to the side, clear of them and of each other.
 _DISTANCES_M = (5.0, 7.5, 10.0, 12.5, 15.0)
 _LATERALS_M = (-1.5, 1.5, -2.5, 2.5, -1.0)
+_CHAIR_LATERALS_M = (2.4, -3.6, 4.2, -4.8, 3.6)
+_BOTTLE_LATERALS_M = (-2.4, 3.0, -3.2, 3.6, -4.5)
 BALL_HEIGHT_M = 0.22  # a size-5 football
 CUP_HEIGHT_M = 0.2
+CHAIR_HEIGHT_M = 0.4  # the chair of the paper's Table 1
+BOTTLE_HEIGHT_M = 0.203  # the bottles of the paper's Table 1
 #: What `mohe eval scene` asks the pipeline for, as an operator counting such objects would.
-SCENE_CLASSES = ("person", "sports ball", "cup")
+SCENE_CLASSES = ("person", "sports ball", "cup", "chair", "bottle")
 #: IoU at which a measured box is the object of a truth box.
 MATCH_IOU = 0.3
 
 
-def scene_objects(samples: Path, *, mirror: bool = False) -> list[Placed]:
-    """Balls and cups at 5, 7.5, 10, 12.5 and 15 m; ``mirror`` swaps their sides."""
-    ball, mug = sports_ball(samples), cup()
+def scene_objects(samples: Path, photos: Path, *, mirror: bool = False) -> list[Placed]:
+    """Balls, cups, chairs and bottles at 5, 7.5, 10, 12.5 and 15 m (``samples``: OpenCV's
+    sample data, ``photos``: GCompris's); ``mirror`` swaps their sides."""
+    ball, mug, seat, flask = sports_ball(samples), cup(), chair(photos), bottle(samples)
     sign = -1.0 if mirror else 1.0
     return [
         *(Placed(ball, d, sign * x, BALL_HEIGHT_M) for d, x in zip(_DISTANCES_M, _LATERALS_M,
                                                                    strict=True)),
         *(Placed(mug, d, -sign * x, CUP_HEIGHT_M) for d, x in zip(_DISTANCES_M, _LATERALS_M,
                                                                   strict=True)),
+        *(Placed(seat, d, sign * x, CHAIR_HEIGHT_M) for d, x in zip(
+            _DISTANCES_M, _CHAIR_LATERALS_M, strict=True)),
+        *(Placed(flask, d, sign * x, BOTTLE_HEIGHT_M) for d, x in zip(
+            _DISTANCES_M, _BOTTLE_LATERALS_M, strict=True)),
     ]
 
 
@@ -392,7 +455,7 @@ def format_scores(scores: dict[str, ClassScore], title: str) -> str:
 
 
 def render_scenes(
-    samples: Path, repo: Path
+    samples: Path, repo: Path, photos: Path
 ) -> list[tuple[CameraProfile, U8, list[Truth]]]:
     """The frames ``mohe eval scene`` measures: the car-park camera with the objects on
     either side and a ball in the walker's hand, and ``mohe-paper-01`` through its own K, D
@@ -401,12 +464,12 @@ def render_scenes(
     ball = sports_ball(samples)
     frames: list[tuple[CameraProfile, U8, list[Truth]]] = []
     for mirror in (False, True):
-        frame, truths = render_on_mount(carpark, scene_objects(samples, mirror=mirror),
+        frame, truths = render_on_mount(carpark, scene_objects(samples, photos, mirror=mirror),
                                         held=(ball,))
         frames.append((carpark, frame, truths))
     paper = paper_profile(repo)
     for mirror in (False, True):
         frame, truths = render_through_homography(
-            paper, scene_objects(samples, mirror=mirror), walker_lateral_m=-0.6)
+            paper, scene_objects(samples, photos, mirror=mirror), walker_lateral_m=-0.6)
         frames.append((paper, frame, truths))
     return frames

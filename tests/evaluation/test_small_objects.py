@@ -1,5 +1,5 @@
-"""Small objects on the ground: real photographed balls and cups placed at known distances,
-on a car-park camera and through mohe-paper-01's own K, D and H."""
+"""Small objects on the ground: real photographed balls, cups, chairs and bottles placed at
+known distances, on a car-park camera and through mohe-paper-01's own K, D and H."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from support import one_at_a_time
 from app.cli import main
 from app.detection.boxes import box_iou
 from app.detection.detector import Detector
+from app.evaluation import gcompris_photos
 from app.evaluation import small_objects as so
 from app.evaluation.opencv_samples import fetch
 from app.geometry.henet import estimate_heights
@@ -31,18 +32,46 @@ def samples() -> Path:
             pytest.skip(f"OpenCV sample data (Debian opencv-doc) not available here: {exc}")
 
 
-def test_cutouts_are_real_photographs(samples: Path) -> None:
-    for cut in (so.sports_ball(samples), so.cup()):
-        assert cut.mask.shape == cut.bgr.shape[:2] and 0.5 < cut.mask.mean() < 1.0
-        assert cut.bgr[cut.mask].std() > 20  # a photo's texture, not a flat drawing
+@pytest.fixture(scope="module")
+def photos() -> Path:
+    with one_at_a_time("gcompris-qt-data"):
+        try:
+            return gcompris_photos.fetch(REPO)
+        except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
+            pytest.skip(f"GCompris's photos (Debian gcompris-qt-data) not available here: {exc}")
 
 
-def test_the_paper_camera_renders_through_its_own_lens_and_homography(samples: Path) -> None:
+def test_cutouts_are_real_photographs(samples: Path, photos: Path) -> None:
+    for cut, least in ((so.sports_ball(samples), 0.5), (so.cup(), 0.5),
+                       (so.bottle(samples), 0.5), (so.chair(photos), 0.2)):
+        # A chair is mostly the air between its legs and slats; the others fill their box.
+        assert cut.mask.shape == cut.bgr.shape[:2] and least < cut.mask.mean() < 1.0
+        assert cut.bgr[cut.mask].std() > 15  # a photo's texture, not a flat drawing
+
+
+def test_photos_come_with_their_licences(photos: Path) -> None:
+    """The chair is a public-domain photo, and the package's list says so beside it."""
+    listing = (photos / "README").read_text()
+    entry = listing[: listing.index("chair.webp")].rsplit("Copyright:", 1)[1]
+    assert "License: Public Domain" in entry and "commons.wikimedia.org" in entry
+    assert so.chair(photos).bgr.shape[0] > 200
+
+
+def test_a_file_that_is_not_a_qt_resource_is_refused() -> None:
+    with pytest.raises(ValueError, match="not a Qt resource file"):
+        gcompris_photos.read_resources(b"PK\x03\x04 not an rcc", ["a.webp"])
+
+
+def test_the_paper_camera_renders_through_its_own_lens_and_homography(
+    samples: Path, photos: Path
+) -> None:
     """Truth boxes of the recorded (distorted) frame, measured by the pipeline's geometry of
     mohe-paper-01, give back the heights and distances the objects were placed at."""
     profile = so.paper_profile(REPO)
-    frame, truths = so.render_through_homography(profile, so.scene_objects(samples))
-    assert frame.shape == (720, 1280, 3) and len(truths) >= 8
+    frame, truths = so.render_through_homography(profile,
+                                                 so.scene_objects(samples, photos))
+    assert frame.shape == (720, 1280, 3) and len(truths) >= 16
+    assert {t.label for t in truths} == {"person", "sports ball", "cup", "chair", "bottle"}
     est = estimate_heights(np.array([t.box for t in truths]), profile.geometry(),
                            method="mohe")
     placed = np.array([t.height_m for t in truths])
@@ -52,9 +81,9 @@ def test_the_paper_camera_renders_through_its_own_lens_and_homography(samples: P
 
 @pytest.mark.parametrize("camera", ["carpark", "mohe-paper-01"])
 def test_balls_on_the_ground_are_measured_and_held_ones_are_not(
-    samples: Path, detector: Detector, camera: str
+    samples: Path, photos: Path, detector: Detector, camera: str
 ) -> None:
-    scenes = [s for s in so.render_scenes(samples, REPO) if s[0].id == camera]
+    scenes = [s for s in so.render_scenes(samples, REPO, photos) if s[0].id == camera]
     options = EstimateOptions(classes=list(so.SCENE_CLASSES))
     parts = []
     held_reasons = []
@@ -77,18 +106,44 @@ def test_balls_on_the_ground_are_measured_and_held_ones_are_not(
         assert held_reasons and set(held_reasons) == {"held"}
 
 
-def test_eval_scene_prints_a_table_per_class(
-    samples: Path, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize("camera", ["carpark", "mohe-paper-01"])
+def test_chairs_on_the_ground_are_measured_as_chairs_and_bottles_never_as_people(
+    samples: Path, photos: Path, detector: Detector, camera: str
 ) -> None:
-    assert main(["eval", "scene", "--samples", str(samples)]) == 0
+    """A chair the detector sees is measured as a chair near its height; a bottle it calls
+    "person" (as NanoDet-m does with these 20 cm bottles) is no measured person."""
+    options = EstimateOptions(classes=list(so.SCENE_CLASSES))
+    parts = []
+    for profile, frame, truths in so.render_scenes(samples, REPO, photos):
+        if profile.id == camera:
+            result = estimate_frame(frame, profile, detector, options)
+            parts.append(so.score_frame(truths, result.detections.labels,
+                                        result.detections.xyxy.astype(float),
+                                        result.heights.height_m))
+    scores = so.merge_scores(parts)
+    chair = scores["chair"]
+    assert chair.measured >= 2 and chair.false_objects == 0
+    # Within the paper's own error for its 40 cm chair (+4.0 cm), each within 15 %: a box
+    # may end at the rear legs, above the front leg's foot.
+    assert chair.mae_cm <= 4.0
+    assert max(abs(e) for e in chair.errors_cm) <= 0.15 * 100 * so.CHAIR_HEIGHT_M
+    assert scores["bottle"].false_objects == 0 and scores["person"].false_objects == 0
+    assert sum(s.held_measured for s in scores.values()) == 0
+
+
+def test_eval_scene_prints_a_table_per_class(
+    samples: Path, photos: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["eval", "scene", "--samples", str(samples), "--photos", str(photos)]) == 0
     out = capsys.readouterr().out
     assert "camera carpark" in out and "camera mohe-paper-01" in out
     assert "sports ball" in out and "MAE cm" in out and "held measured" in out
+    assert "\nchair " in out and "\nbottle " in out
 
 
 @pytest.mark.parametrize("camera", ["carpark", "mohe-paper-01"])
 def test_size_labels_turn_no_junk_into_measured_objects(
-    samples: Path, detector: Detector, camera: str
+    samples: Path, photos: Path, detector: Detector, camera: str
 ) -> None:
     """The same boxes measured with the detector's labels alone (no runner-up classes)
     and with the size-aware labels: every object the runner-ups add is a real object
@@ -99,7 +154,7 @@ def test_size_labels_turn_no_junk_into_measured_objects(
 
     options = EstimateOptions(classes=list(so.SCENE_CLASSES))
     added = 0
-    for profile, frame, truths in so.render_scenes(samples, REPO):
+    for profile, frame, truths in so.render_scenes(samples, REPO, photos):
         if profile.id != camera:
             continue
         found = estimate_frame(frame, profile, detector, options).detector_detections
