@@ -335,7 +335,8 @@ def duplicates(
     box_xyxy: F64, group: npt.NDArray[np.int64], confidence: F64, candidate: Mask
 ) -> Mask:
     """(N,) True where a ``candidate`` box lies at least PART_OVERLAP inside, or overlaps at
-    IoU >= DUPLICATE_IOU, a more confident candidate box of the same group.
+    IoU >= DUPLICATE_IOU, a more confident candidate box of the same group; of two equally
+    confident ones the earlier box stands (one object found twice is measured once).
 
     box_xyxy (N, 4) px; group, confidence, candidate (N,).
     """
@@ -345,10 +346,13 @@ def duplicates(
     area = box_area(box_xyxy)
     inside = inter / np.maximum(area, 1e-9)[:, None]
     iou = inter / np.maximum(area[:, None] + area[None, :] - inter, 1e-9)
+    order = np.arange(box_xyxy.shape[0])
+    stronger = (confidence[None, :] > confidence[:, None]) | (
+        (confidence[None, :] == confidence[:, None]) & (order[None, :] < order[:, None]))
     covers = (
         ((inside >= PART_OVERLAP) | (iou >= DUPLICATE_IOU))
         & (group[:, None] == group[None, :])
-        & (confidence[None, :] > confidence[:, None])
+        & stronger
         & candidate[None, :]
     )
     return np.asarray(candidate & covers.any(axis=1), np.bool_)
