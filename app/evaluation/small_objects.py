@@ -367,7 +367,7 @@ def scene_objects(samples: Path, photos: Path, *, mirror: bool = False) -> list[
 class ClassScore:
     """One class over the rendered scenes: objects placed, measured (matched with the right
     label and a height), signed errors (measured − true, cm), false objects of that label,
-    and held objects that were measured."""
+    held objects that were measured, and the true heights (cm) of the measured ones."""
 
     label: str
     objects: int
@@ -375,6 +375,7 @@ class ClassScore:
     errors_cm: tuple[float, ...]
     false_objects: int
     held_measured: int
+    true_cm: tuple[float, ...] = ()
 
     @property
     def recall(self) -> float:
@@ -383,6 +384,13 @@ class ClassScore:
     @property
     def mae_cm(self) -> float:
         return float(np.mean(np.abs(self.errors_cm))) if self.errors_cm else float("nan")
+
+    @property
+    def mae_percent(self) -> float:
+        """Mean absolute error as a percentage of each object's true height."""
+        if not self.errors_cm or len(self.true_cm) != len(self.errors_cm):
+            return float("nan")
+        return float(np.mean(np.abs(self.errors_cm) / np.asarray(self.true_cm)) * 100.0)
 
     @property
     def bias_cm(self) -> float:
@@ -424,7 +432,8 @@ def score_frame(
         ks = [k for k, t in enumerate(truths) if t.label == name and not t.held]
         out[name] = ClassScore(name, len(ks), sum(k in found for k in ks),
                                tuple(found[k] for k in ks if k in found),
-                               false.get(name, 0), held.get(name, 0))
+                               false.get(name, 0), held.get(name, 0),
+                               tuple(truths[k].height_m * 100.0 for k in ks if k in found))
     return out
 
 
@@ -436,21 +445,24 @@ def merge_scores(parts: Sequence[dict[str, ClassScore]]) -> dict[str, ClassScore
             o = out.get(name)
             out[name] = s if o is None else ClassScore(
                 name, o.objects + s.objects, o.measured + s.measured, o.errors_cm + s.errors_cm,
-                o.false_objects + s.false_objects, o.held_measured + s.held_measured)
+                o.false_objects + s.false_objects, o.held_measured + s.held_measured,
+                o.true_cm + s.true_cm)
     return out
 
 
 def format_scores(scores: dict[str, ClassScore], title: str) -> str:
-    """A table per class: objects, measured, recall, MAE and bias cm, false objects, held
-    measured."""
+    """A table per class: objects, measured, recall, MAE (cm and % of height), bias cm,
+    false objects, held measured."""
     lines = [title, f"{'class':<12} {'objects':>7} {'measured':>8} {'recall':>7} "
-                    f"{'MAE cm':>7} {'bias cm':>7} {'false':>6} {'held measured':>13}"]
+                    f"{'MAE cm':>7} {'MAE %':>6} {'bias cm':>7} {'false':>6} "
+                    f"{'held measured':>13}"]
     for s in scores.values():
         recall = "-" if not s.objects else f"{100 * s.recall:.0f}%"
         mae = "-" if not s.errors_cm else f"{s.mae_cm:.1f}"
+        pct = "-" if not np.isfinite(s.mae_percent) else f"{s.mae_percent:.1f}"
         bias = "-" if not s.errors_cm else f"{s.bias_cm:+.1f}"
         lines.append(f"{s.label:<12} {s.objects:>7} {s.measured:>8} {recall:>7} {mae:>7} "
-                     f"{bias:>7} {s.false_objects:>6} {s.held_measured:>13}")
+                     f"{pct:>6} {bias:>7} {s.false_objects:>6} {s.held_measured:>13}")
     return "\n".join(lines)
 
 

@@ -57,6 +57,19 @@ def test_photos_come_with_their_licences(photos: Path) -> None:
     assert so.chair(photos).bgr.shape[0] > 200
 
 
+def test_scores_give_each_error_as_a_share_of_its_own_height() -> None:
+    """A 40 cm chair measured 2 cm short and a 20 cm one 2 cm tall: 5 % and 10 %, 7.5 %."""
+    truths = [so.Truth("chair", 0.4, 5.0, (0, 0, 40, 80)),
+              so.Truth("chair", 0.2, 5.0, (100, 0, 120, 40))]
+    boxes = np.array([[0, 0, 40, 80], [100, 0, 120, 40], [300, 0, 320, 40]], float)
+    scores = so.score_frame(truths, ["chair", "chair", "chair"], boxes,
+                            np.array([0.38, 0.22, 0.3]))
+    chair = scores["chair"]
+    assert chair.measured == 2 and chair.false_objects == 1
+    assert chair.mae_cm == pytest.approx(2.0) and chair.mae_percent == pytest.approx(7.5)
+    assert so.merge_scores([scores, scores])["chair"].mae_percent == pytest.approx(7.5)
+
+
 def test_a_file_that_is_not_a_qt_resource_is_refused() -> None:
     with pytest.raises(ValueError, match="not a Qt resource file"):
         gcompris_photos.read_resources(b"PK\x03\x04 not an rcc", ["a.webp"])
@@ -138,7 +151,7 @@ def test_eval_scene_prints_a_table_per_class(
     out = capsys.readouterr().out
     assert "camera carpark" in out and "camera mohe-paper-01" in out
     assert "sports ball" in out and "MAE cm" in out and "held measured" in out
-    assert "\nchair " in out and "\nbottle " in out
+    assert "\nchair " in out and "\nbottle " in out and "MAE %" in out
 
 
 @pytest.mark.parametrize("camera", ["carpark", "mohe-paper-01"])
