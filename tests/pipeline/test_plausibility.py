@@ -65,9 +65,9 @@ def test_duplicates_within_a_class_group_lose_to_the_more_confident() -> None:
 def test_two_equally_confident_boxes_of_one_object_are_measured_once() -> None:
     """A car found by two passes (or called "truck" and "car", one relabelled) at the same
     score is one object: the first box stands, the other is a duplicate."""
-    car = [100, 300, 200, 380]
-    again = [100, 301, 201, 380]
-    reasons = _reasons([car, again, [300, 300, 400, 380]], [1, 1, 1], [1.5, 1.5, 1.5],
+    car = [100.0, 300.0, 200.0, 380.0]
+    again = [100.0, 301.0, 201.0, 380.0]
+    reasons = _reasons([car, again, [300.0, 300.0, 400.0, 380.0]], [1, 1, 1], [1.5, 1.5, 1.5],
                        confidence=[0.38, 0.38, 0.38])
     assert reasons == [None, DUPLICATE, None]
 
