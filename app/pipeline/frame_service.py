@@ -17,7 +17,7 @@ import functools
 import logging
 import time
 from collections.abc import Callable, Generator
-from concurrent.futures import Executor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -27,7 +27,7 @@ import numpy.typing as npt
 from app.camera.profile import CameraProfile
 from app.core.config import Settings
 from app.core.errors import ImageError, InferenceFailed, InvalidOption, PayloadTooLarge
-from app.core.inflight import PixelBudget, run_to_completion
+from app.core.inflight import PixelBudget
 from app.core.memory import PEAK_FRAME_PX, note_peak
 from app.core.metrics import Metrics
 from app.core.paths import POSE_MODEL
@@ -45,6 +45,7 @@ from app.pipeline.estimate import (
     prepare_frame,
     run_frame,
 )
+from app.pipeline.handoff import Hop, drive
 from app.pipeline.keypoints import apply_keypoints, people_to_pose
 from app.pipeline.options import EstimateOptions
 from app.pipeline.plan import (
@@ -104,9 +105,6 @@ class PoseJob:
     prepare_ms: float
 
 
-#: One hop of a frame's stages: where it runs (None: a worker thread) and the work.
-_Hop = tuple[Executor | None, Callable[[], Any]]
-
 #: Told of every measured frame of a registered camera, on the thread that measured it:
 #: keep it quick and thread-safe (hand work to your own queue or loop).
 ResultListener = Callable[[CameraEntry, Measured], None]
@@ -142,6 +140,14 @@ class FrameService:
             settings.max_pixels, settings.max_work_px, settings.exif_orientation
         )
         self._listeners: list[ResultListener] = []
+        #: The threads that decode, prepare and finish frames (`run_async`): one per frame
+        #: admitted at once, so a frame never waits for one.
+        self.workers = ThreadPoolExecutor(max_workers=settings.inference_workers + 1,
+                                          thread_name_prefix="mohe-frame")
+
+    def close(self) -> None:
+        """Stop the frame threads (frames in flight are cancelled)."""
+        self.workers.shutdown(wait=False, cancel_futures=True)
 
     def add_listener(self, listener: ResultListener) -> None:
         """Call ``listener(entry, measured)`` after every frame of a registered camera."""
@@ -298,13 +304,15 @@ class FrameService:
     ) -> Measured:
         """The service's path for encoded bytes (or a decoded BGR frame, from a pulled
         source): planned and admitted from the header (`plan`), then in three hops:
-        decoding and the detector's pre-processing on a worker thread, the session runs
-        alone on the inference executor, post-processing, HE-Net and drawing on a worker
+        decoding and the detector's pre-processing on a frame thread, the session runs
+        alone on the inference executor, post-processing, HE-Net and drawing on a frame
         thread again. Under load the executor so runs sessions back to back while other
         frames are prepared and finished. With people=keypoints, MoveNet follows in the
-        same three hops (crops on a worker thread, its session runs on the inference
-        executor, the people re-measured on a worker thread). Each hop runs to completion
-        even when the caller is cancelled (a client gone), so the slot and the pixel budget
+        same three hops (crops on a frame thread, its session runs on the inference
+        executor, the people re-measured on a frame thread). The threads hand the frame
+        on to each other (`app.pipeline.handoff.drive`): the event loop hands it off once
+        and gets its result once. A cancelled caller (a client gone) stops the frame at
+        its next hop, and only once that hop has ended, so the slot and the pixel budget
         are held as long as the frame's pixels exist. ``tiles`` draws the detector's
         high-resolution inputs when annotating. ``origin`` says who waits for the frame: a
         ``client`` (a request, a stream) is admitted before the ``source`` frames waiting
@@ -320,27 +328,23 @@ class FrameService:
                               tiles=tiles, stream=stream)
         async with self.admission.slot(origin), self.pixels.hold(pixels), \
                 self.lanes.admitted():
-            value: Any = None
             try:
-                while True:
-                    executor, hop = stages.send(value)
-                    value = await run_to_completion(executor, hop)
-            except StopIteration as done:
-                measured: Measured = done.value
-                return measured
+                return await drive(stages)
             finally:
-                stages.close()
+                stages.close()  # a frame refused before its first hop; else a no-op
 
     def _stages(
         self, image: bytes | npt.NDArray[np.uint8], entry: CameraEntry, plan: FramePlan, *,
         tracker: TrackerLike | None, annotate: bool, tiles: bool = False,
         stream: str | None = None,
-    ) -> Generator[_Hop, Any, Measured]:
+    ) -> Generator[Hop, Any, Measured]:
         """The one sequence of a planned frame's stages, as hops: each yields (executor,
-        work) and is sent the work's result; None is a worker thread (`run_async`), the
-        inference executor the session runs. `run` does every hop on the caller's thread."""
+        work) and is sent the work's result; ``workers`` are the frame threads
+        (`run_async`), the inference executor the one the sessions run on. `run` does
+        every hop on the caller's thread."""
         detector = self.registry.detector_for(entry)
         executor = self.lanes.executor
+        workers = self.workers
         start = time.perf_counter()
 
         def prepare() -> FrameJob:
@@ -352,19 +356,19 @@ class FrameService:
             return result, self._pose_prepare(result) if plan.options.people == "keypoints" \
                 else None
 
-        job: FrameJob = yield None, prepare
+        job: FrameJob = yield workers, prepare
         outputs = yield executor, functools.partial(self._infer, job, detector, entry)
-        result, pose_job = yield None, functools.partial(detected, outputs)
+        result, pose_job = yield workers, functools.partial(detected, outputs)
         if pose_job is not None:
             # No people, no session run: the executor is not queued for nothing.
             keypoints, infer_ms = ((yield executor, functools.partial(
                 self._pose_infer, pose_job, entry)) if pose_job.rows.size
                 else (np.zeros((0, 17, 3)), 0.0))
-            result = yield None, functools.partial(
+            result = yield workers, functools.partial(
                 apply_keypoints, pose_job.result, plan.options, pose_job.rows, keypoints,
                 pose_ms=pose_job.prepare_ms + infer_ms,
             )
-        measured: Measured = yield None, functools.partial(
+        measured: Measured = yield workers, functools.partial(
             self._finish, entry, result, start, tracker=tracker, annotate=annotate,
             tiles=tiles, stream=stream,
         )

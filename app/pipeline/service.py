@@ -126,5 +126,7 @@ class MeasureService:
         return self.tracker_factory(entry.profile)
 
     def close(self) -> None:
-        """Stop the inference executor (frames in flight are cancelled)."""
+        """Stop the inference executor and the frame threads (frames in flight are
+        cancelled)."""
         self.lanes.close()
+        self.frames.close()
