@@ -233,6 +233,9 @@ class Detector:
         self.shrink = shrink
         self._norm = _NANODET_NORM if info.layout == "nanodet" else _YOLO_NORM
         self._pool = BufferPool()
+        #: Plans by frame size, mode and regions (`plan`): a camera's frames share one.
+        self._plans: dict[tuple[Any, ...], InputPlan] = {}
+        self._plans_lock = threading.Lock()
         #: Sessions whose next run hands their arena's unused memory back (after a peak).
         self._shrink_next: set[int] = set()
         TRIMMER.on_trim(self.give_back_memory)
@@ -657,8 +660,26 @@ class Detector:
         (the camera's band); the plan is then exactly what runs. Without them it is the
         bound ``guided`` never exceeds: what ``tiles`` runs for the frame. zoom_regions: the
         (Z, 4) rectangles ``prepare`` will run at GUIDED_ZOOM, on top of that.
+        Plans are kept by their arguments (at most ``_PLANS_KEPT``): every frame of a
+        camera is planned once, not laid out anew.
         """
         mode = _check_mode(input_mode or self.input_mode, self.info)
+        key = (width, height, mode, _rects_key(regions), _rects_key(zoom_regions))
+        planned = self._plans.get(key)
+        if planned is None:
+            planned = self._plan(width, height, mode, regions, zoom_regions)
+            _freeze(planned.layout)
+            with self._plans_lock:
+                if len(self._plans) >= _PLANS_KEPT:
+                    self._plans.pop(next(iter(self._plans)))
+                self._plans[key] = planned
+        return planned
+
+    def _plan(
+        self, width: int, height: int, mode: str, regions: npt.ArrayLike | None,
+        zoom_regions: npt.ArrayLike | None,
+    ) -> InputPlan:
+        """`plan`, computed."""
         if mode == "fixed":
             return InputPlan(mode, 1, *self._fixed_hw)
         if mode == "native":
@@ -812,6 +833,28 @@ class _Input:
 
 
 _Pair = tuple[U8, F32]
+#: Plans a detector keeps (`Detector.plan`): frame sizes and regions of many cameras.
+_PLANS_KEPT = 64
+
+
+def _freeze(layout: InputLayout | None) -> None:
+    """Make a kept plan's arrays read-only: every frame of the camera reads them."""
+    if layout is None:
+        return
+    arrays: list[npt.NDArray[Any] | None] = [layout.rects, layout.zoom]
+    if layout.grid is not None:
+        arrays += [layout.grid.xyxy_px, layout.grid.interior]
+    for array in arrays:
+        if array is not None:
+            array.setflags(write=False)
+
+
+def _rects_key(rects: npt.ArrayLike | None) -> tuple[Any, ...] | None:
+    """Rectangles as a hashable key (their shape and values), None for none."""
+    if rects is None:
+        return None
+    array = np.asarray(rects)
+    return (array.shape, str(array.dtype), array.tobytes())
 
 
 def _shrink_options() -> Any:
