@@ -272,11 +272,6 @@ class InferenceLanes:
             with self._lanes:
                 self._admitted -= 1
 
-    @property
-    def alone(self) -> bool:
-        """Whether at most one frame is admitted now (`admitted`)."""
-        return self._admitted <= 1
-
     def run(self, job: FrameJob, detector: DetectorLike) -> InferenceOutputs:
         """A frame's detector session run (on the inference executor).
 

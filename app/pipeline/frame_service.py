@@ -17,7 +17,7 @@ import functools
 import logging
 import time
 from collections.abc import Callable, Generator
-from concurrent.futures import Executor, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -340,18 +340,11 @@ class FrameService:
     ) -> Generator[Hop, Any, Measured]:
         """The one sequence of a planned frame's stages, as hops: each yields (executor,
         work) and is sent the work's result; ``workers`` are the frame threads
-        (`run_async`), the inference executor the one the sessions run on. A frame alone
-        in the service does the work around its session runs on the inference thread
-        too: it then changes threads only to and from the event loop (each change a
-        wake-up, milliseconds on a busy machine); with other frames admitted the
-        inference executor runs nothing but sessions. `run` does every hop on the
-        caller's thread."""
+        (`run_async`), the inference executor the one the sessions run on. `run` does
+        every hop on the caller's thread."""
         detector = self.registry.detector_for(entry)
         executor = self.lanes.executor
-        lanes = self.lanes
-
-        def workers() -> Executor:
-            return executor if lanes.alone else self.workers
+        workers = self.workers
         start = time.perf_counter()
 
         def prepare() -> FrameJob:
@@ -363,19 +356,19 @@ class FrameService:
             return result, self._pose_prepare(result) if plan.options.people == "keypoints" \
                 else None
 
-        job: FrameJob = yield workers(), prepare
+        job: FrameJob = yield workers, prepare
         outputs = yield executor, functools.partial(self._infer, job, detector, entry)
-        result, pose_job = yield workers(), functools.partial(detected, outputs)
+        result, pose_job = yield workers, functools.partial(detected, outputs)
         if pose_job is not None:
             # No people, no session run: the executor is not queued for nothing.
             keypoints, infer_ms = ((yield executor, functools.partial(
                 self._pose_infer, pose_job, entry)) if pose_job.rows.size
                 else (np.zeros((0, 17, 3)), 0.0))
-            result = yield workers(), functools.partial(
+            result = yield workers, functools.partial(
                 apply_keypoints, pose_job.result, plan.options, pose_job.rows, keypoints,
                 pose_ms=pose_job.prepare_ms + infer_ms,
             )
-        measured: Measured = yield workers(), functools.partial(
+        measured: Measured = yield workers, functools.partial(
             self._finish, entry, result, start, tracker=tracker, annotate=annotate,
             tiles=tiles, stream=stream,
         )

@@ -64,33 +64,6 @@ def test_a_frame_wakes_the_event_loop_once(calibrations: Path, detector: Detecto
     assert measured.body["objects"][0]["height_m"] == pytest.approx(1.75, rel=0.05)
 
 
-def test_a_lone_frame_stays_on_one_thread_and_a_busy_service_keeps_sessions_apart(
-    calibrations: Path, detector: Detector,
-) -> None:
-    # Alone in the service, a frame changes threads only to and from the event loop; with
-    # another frame admitted, its decode and post-processing leave the inference executor
-    # to the session runs.
-    service = MeasureService(make_settings(calibrations), loader=lambda spec, s: detector)
-    service.load()
-    seen: list[str] = []
-    service.add_listener(lambda entry, measured: seen.append(threading.current_thread().name))
-    frame = render_person(scene_profile(), distance_m=8.0, height_m=1.75)
-    ok, jpeg = cv2.imencode(".jpg", frame)
-    assert ok
-    entry = service.registry.serving("scene")
-
-    async def frames() -> None:
-        await service.run_async(jpeg.tobytes(), entry, EstimateOptions())
-        async with service.lanes.admitted():  # another frame in the service meanwhile
-            await service.run_async(jpeg.tobytes(), entry, EstimateOptions())
-
-    try:
-        asyncio.run(frames())
-    finally:
-        service.close()
-    assert [name.split("_")[0] for name in seen] == ["mohe-infer", "mohe-frame"]
-
-
 def _stages(log: list[str], a: ThreadPoolExecutor, b: ThreadPoolExecutor,
             gate: threading.Event | None = None) -> Generator[Hop, Any, str]:
     def work(name: str) -> Callable[[], str]:
