@@ -331,7 +331,7 @@ class FrameService:
             try:
                 return await drive(stages)
             finally:
-                stages.close()  # a frame refused before its first hop; else a no-op
+                stages.close()  # no thread runs them once drive returns: a no-op but for a start that failed
 
     def _stages(
         self, image: bytes | npt.NDArray[np.uint8], entry: CameraEntry, plan: FramePlan, *,

@@ -32,7 +32,7 @@ def _count_loop_wakeups(loop: asyncio.AbstractEventLoop) -> list[int]:
         calls[0] += 1
         return original(callback, *args, **kwargs)
 
-    loop.call_soon_threadsafe = counting  # type: ignore[method-assign]
+    loop.call_soon_threadsafe = counting  # type: ignore[method-assign, assignment]
     return calls
 
 
