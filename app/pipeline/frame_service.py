@@ -331,7 +331,7 @@ class FrameService:
             try:
                 return await drive(stages)
             finally:
-                stages.close()  # no thread runs them once drive returns: a no-op but for a start that failed
+                stages.close()  # drive returns once no thread runs them: a no-op then
 
     def _stages(
         self, image: bytes | npt.NDArray[np.uint8], entry: CameraEntry, plan: FramePlan, *,
