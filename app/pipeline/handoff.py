@@ -64,7 +64,11 @@ class _Chain:
                 if executor is not here:
                     executor.submit(self._run, executor, work)
                     return
-                value = work()
+                try:
+                    value = work()
+                except BaseException as exc:  # a hop's own StopIteration too
+                    self._fail(exc)
+                    return
         except StopIteration as end:
             self._settle(end.value, None)
         except BaseException as exc:
@@ -73,6 +77,10 @@ class _Chain:
     def _fail(self, exc: BaseException) -> None:
         with contextlib.suppress(BaseException):
             self.stages.close()
+        if isinstance(exc, StopIteration):  # a future cannot hold one
+            error = RuntimeError(f"a stage raised StopIteration: {exc!r}")
+            error.__cause__ = exc
+            exc = error
         self._settle(None, exc)
 
     def _settle(self, value: Any, exc: BaseException | None, *, cancelled: bool = False) -> None:

@@ -135,3 +135,17 @@ def test_a_failing_hop_ends_the_frame_with_its_error() -> None:
             pytest.raises(RuntimeError, match="the session failed"):
         asyncio.run(drive(stages(a)))
     assert log == ["closed"]
+
+
+def test_a_stage_that_raises_stop_iteration_fails_the_frame_instead_of_ending_it() -> None:
+    def stages(a: ThreadPoolExecutor) -> Generator[Hop, Any, str]:
+        def stray() -> str:
+            raise StopIteration("from inside a stage")
+
+        yield a, lambda: "prepared"
+        yield a, stray  # the same executor: runs on the thread that ran the first hop
+        return "answer"
+
+    with ThreadPoolExecutor(1, "frame") as a, \
+            pytest.raises(RuntimeError, match="a stage raised StopIteration"):
+        asyncio.run(drive(stages(a)))
