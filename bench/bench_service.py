@@ -131,8 +131,9 @@ class Level:
     wall_s: float
 
     def summary(self) -> dict[str, Any]:
+        # What the service adds over the detector's own time, as a share of that time.
         share = [
-            (lat * 1e3 - inf) / (lat * 1e3)
+            (lat * 1e3 - inf) / inf
             for lat, inf in zip(self.latencies_s, self.inference_ms, strict=True)
         ]
         return {
