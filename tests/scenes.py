@@ -103,12 +103,16 @@ def render_people(
     return frame
 
 
-def scene_profile(pitch_deg: float = 4.0) -> CameraProfile:
-    """A 1280×720 camera 1.5 m above flat ground, pitched down by ``pitch_deg``."""
+def scene_profile(pitch_deg: float = 4.0, *, scale: float = 1.0) -> CameraProfile:
+    """A 1280×720 camera 1.5 m above flat ground, pitched down by ``pitch_deg``; ``scale``
+    gives the same view at another size (0.5: 640×360, a quarter of the pixels to decode
+    and detect, where the size is not what a test is about)."""
+    width, height = round(1280 * scale), round(720 * scale)
+    focal = 1000.0 * scale
     return CameraProfile.model_validate({
         "id": "scene",
-        "image_size": [1280, 720],
-        "intrinsics": {"fx": 1000.0, "fy": 1000.0, "cx": 640.0, "cy": 360.0},
+        "image_size": [width, height],
+        "intrinsics": {"fx": focal, "fy": focal, "cx": width / 2, "cy": height / 2},
         "distortion": {"model": "none", "coefficients": []},
         "ground": {"mount": {"height_m": 1.5, "pitch_deg": pitch_deg, "roll_deg": 0.0}},
         "classes": ["person"],

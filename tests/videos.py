@@ -13,6 +13,8 @@ import numpy.typing as npt
 from scenes import render_person, scene_profile
 from support import KITTI
 
+from app.camera.profile import CameraProfile
+
 
 def write_video(path: Path, frames: Sequence[npt.NDArray[np.uint8]], fps: int) -> Path:
     """Write BGR frames (H, W, 3) as H.264 with PyAV's bundled FFmpeg; 4:4:4 chroma, so that
@@ -30,9 +32,12 @@ def write_video(path: Path, frames: Sequence[npt.NDArray[np.uint8]], fps: int) -
     return path
 
 
-def walking_person_frames(count: int = 12) -> list[npt.NDArray[np.uint8]]:
-    """The scene camera with a 1.75 m person walking from 10 m to 7 m ahead."""
-    profile = scene_profile()
+def walking_person_frames(
+    count: int = 12, profile: CameraProfile | None = None
+) -> list[npt.NDArray[np.uint8]]:
+    """The scene camera (or ``profile``'s) with a 1.75 m person walking from 10 m to 7 m
+    ahead."""
+    profile = profile or scene_profile()
     return [render_person(profile, distance_m=d, height_m=1.75)
             for d in np.linspace(10.0, 7.0, count)]
 

@@ -1,6 +1,8 @@
 """A real fleet on loopback for the replica tests: one ``redis-server`` (AOF, so it survives
 a restart), three ``python -m app serve`` replicas with a short lease TTL, and nginx in front
-on demand. The cameras pull a looping clip at 1 fps.
+on demand. The cameras pull a looping clip at 1 fps, of the scene camera at 640×360 (`SCENE`:
+the fleet's ownership and handovers are under test, not the detector, and a quarter of the
+pixels is a quarter of the decoding and well under half the detecting of each frame).
 
 Skips, saying so, when redis-server or nginx is not installed. Waits are on conditions
 (``until``) with generous bounds, except where the timing is the property under test.
@@ -18,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
+import numpy.typing as npt
 import orjson
 import pytest
 from fleet_redis import RedisServer
@@ -33,6 +37,8 @@ IDS = ["r1", "r2", "r3"]
 NGINX_CONF = REPO / "deploy" / "fleet" / "nginx.conf"
 #: Source states of a camera that is being measured.
 LIVE = ("live", "behind")
+#: The fleet's cameras: the scene camera, at half size.
+SCENE = scene_profile(scale=0.5)
 _STATE = re.compile(r'^mohe_source_state\{camera="([^"]+)",state="([a-z]+)"\} 1\.0$', re.M)
 
 
@@ -43,12 +49,17 @@ def nginx_binary() -> str:
     return exe
 
 
+def walker(count: int) -> list[npt.NDArray[np.uint8]]:
+    """``count`` frames of the fleet's camera (`SCENE`) with a person walking toward it."""
+    return walking_person_frames(count, SCENE)
+
+
 def profile_text(camera: str, clip: Path | None) -> str:
-    """The scene camera's profile under ``camera``, pulling ``clip`` at 1 fps if given."""
+    """The fleet's camera profile under ``camera``, pulling ``clip`` at 1 fps if given."""
     update: dict[str, Any] = {"id": camera}
     if clip is not None:
         update["source"] = SourceOptions(url=str(clip), fps=1, loop=True).model_dump()
-    return profile_json(scene_profile().model_copy(update=update), camera)
+    return profile_json(SCENE.model_copy(update=update), camera)
 
 
 class Fleet:
@@ -70,7 +81,7 @@ class Fleet:
         self.redis = RedisServer(folder, appendonly=True)  # survives a restart
         self.seed = folder / "calibrations"
         (self.seed / "media").mkdir(parents=True)
-        self.clip = write_video(self.seed / "media" / "walk.mp4", walking_person_frames(6), 5)
+        self.clip = write_video(self.seed / "media" / "walk.mp4", walker(6), 5)
         for camera in self.camera_ids:
             (self.seed / f"{camera}.json").write_text(profile_text(camera, self.clip))
         (self.seed / "scene.json").write_text(profile_text("scene", None))

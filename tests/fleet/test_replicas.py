@@ -17,6 +17,7 @@ import httpx
 import pytest
 from fleet_cluster import (
     IDS,
+    SCENE,
     Fleet,
     all_measured,
     cameras,
@@ -28,9 +29,9 @@ from fleet_cluster import (
     running,
     settled,
     until,
+    walker,
 )
 from scenes import encode
-from videos import walking_person_frames
 
 TTL_S = 5
 CAMERAS = [f"cam{i}" for i in range(1, 6)]
@@ -98,7 +99,7 @@ def test_a_put_on_one_replica_is_served_by_another_and_a_delete_stops_it_everywh
     until(lambda: httpx.get(f"{fleet.url('r2')}/cameras/porch").status_code == 200, 2.5,
           "the PUT listed on r2")
     assert time.monotonic() - put_at < 2.5
-    frame = encode(walking_person_frames(1)[0])
+    frame = encode(walker(1)[0])
     r = httpx.post(f"{fleet.url('r2')}/estimate?camera=porch", content=frame,
                    headers={"Content-Type": "image/jpeg"}, timeout=30)
     assert r.status_code == 200, r.text
@@ -117,7 +118,7 @@ def test_a_put_on_one_replica_is_served_by_another_and_a_delete_stops_it_everywh
 
 def test_a_broken_profile_is_refused_everywhere_and_changes_nothing(fleet: Fleet) -> None:
     before = {rid: cameras(fleet, rid)["cam1"]["image_size"] for rid in IDS}
-    broken = profile_text("cam1", fleet.clip).replace('"fx": 1000.0', '"fx": -5')
+    broken = profile_text("cam1", fleet.clip).replace(f'"fx": {SCENE.intrinsics.fx}', '"fx": -5')
     assert broken != profile_text("cam1", fleet.clip)
     for rid in IDS:
         r = httpx.put(f"{fleet.url(rid)}/cameras/cam1", content=broken,
@@ -131,7 +132,7 @@ def test_a_broken_profile_is_refused_everywhere_and_changes_nothing(fleet: Fleet
 
 
 def test_estimate_through_nginx_reaches_every_replica(fleet: Fleet) -> None:
-    frame = encode(walking_person_frames(1)[0])
+    frame = encode(walker(1)[0])
     seen = set()
     with httpx.Client(base_url=f"http://127.0.0.1:{fleet.nginx_port}", timeout=30) as http:
         for _ in range(30):
@@ -150,7 +151,7 @@ def test_without_redis_replicas_measure_refuse_changes_and_recover(fleet: Fleet)
         r = httpx.put(f"{fleet.url('r1')}/cameras/porch", content=profile_text("porch", None),
                       headers={"Content-Type": "application/json"}, timeout=30)
         assert r.status_code == 503 and r.json()["error"] == "store_unavailable", r.text
-        frame = encode(walking_person_frames(1)[0])
+        frame = encode(walker(1)[0])
         r = httpx.post(f"{fleet.url('r2')}/estimate?camera=cam1", content=frame,
                        headers={"Content-Type": "image/jpeg"}, timeout=30)
         assert r.status_code == 200 and r.json()["objects"]  # the profiles it has

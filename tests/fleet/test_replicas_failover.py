@@ -29,11 +29,11 @@ from fleet_cluster import (
     events_socket,
     running,
     until,
+    walker,
 )
 from fleet_cluster import settled as settle
 from fleet_mqtt import Broker, Subscriber
 from scenes import encode
-from videos import walking_person_frames
 from websockets.exceptions import InvalidStatus, WebSocketException
 from websockets.sync.client import connect
 
@@ -127,7 +127,7 @@ def _frames_by_key(messages: list[tuple[str, bytes]]) -> Counter[tuple[str, str,
 def _stream_to(fleet: Fleet, rid: str, camera: str) -> None:
     """Six frames of a walking person through ``/stream`` on ``rid``; closing the stream
     ends its tracks."""
-    frames = [encode(f) for f in walking_person_frames(6)]
+    frames = [encode(f) for f in walker(6)]
     with connect(fleet.ws_url(rid, f"/stream?camera={camera}"), max_size=None,
                  open_timeout=10, additional_headers=fleet.headers) as ws:
         for jpeg in frames:
