@@ -44,13 +44,17 @@ run: $(STAMP) $(MODEL) $(DEMO)
 # a second worker keeps the core busy meanwhile; `make test TEST_JOBS=0` runs in this
 # process): each test module stays on one worker (its module-scoped app is started once), and
 # a group marked `xdist_group` runs on one worker, one test after another.
+# Only the plugins the suite uses are loaded: pytest rewrites the asserts of every module of
+# an installed plugin's package it loads by itself (schemathesis', hypothesis', anyio's),
+# about 1.5 CPU s in each worker, where the suite only calls hypothesis and schemathesis.
 TEST_JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); echo $$(( 2 * n > 4 ? 4 : 2 * n )))
-XDIST     := -p xdist -n $(TEST_JOBS) --dist loadgroup
+PLUGINS   := --disable-plugin-autoload -p xdist -p hypothesispytest
+XDIST     := -n $(TEST_JOBS) --dist loadgroup
 test: $(STAMP) $(MODEL)
-	$(BIN)/python -m pytest -q $(XDIST) $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q $(PLUGINS) $(XDIST) $(PYTEST_ARGS)
 
 test-fast: $(STAMP) $(MODEL)
-	$(BIN)/python -m pytest -q -m "not slow" $(XDIST) $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -m "not slow" $(PLUGINS) $(XDIST) $(PYTEST_ARGS)
 
 # The README's pictures of the web UI, taken by the browser tests (headless Chromium).
 screenshots: $(STAMP) $(MODEL)
