@@ -36,9 +36,14 @@ def clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_demo(tmp_path_factory.mktemp("demo") / "demo-walk.mp4")
 
 
+#: The clip's frames the calibrations read: 10 of its 40, 6 m to 12 m and back (each fit keeps
+#: 8 observations of the walker, enough to pin the mount).
+EVERY = 4
+
+
 @pytest.fixture(scope="module")
-def every_other_frame(clip: Path) -> list[npt.NDArray[np.uint8]]:
-    return [image for _, image in iter_frames([clip], 2)]
+def every_fourth_frame(clip: Path) -> list[npt.NDArray[np.uint8]]:
+    return [image for _, image in iter_frames([clip], EVERY)]
 
 
 def _tiles_profile(folder: Path) -> Path:
@@ -55,8 +60,8 @@ def test_auto_calibrates_the_demo_clip_with_the_default_filter(
     tmp_path: Path, clip: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     cam = tmp_path / "dw.json"
-    code = main(["calibrate", "auto", str(cam), str(clip), "--height-m", "1.75",
-                 "--intrinsics", str(DEMO), "--every", "2", "--model", str(MODEL), "--quiet"])
+    code = main(["calibrate", "auto", str(cam), str(clip), "--height-m", "1.75", "--intrinsics",
+                 str(DEMO), "--every", str(EVERY), "--model", str(MODEL), "--quiet"])
     captured = capsys.readouterr()
     assert code == 0, captured.err
     mount = load_profile(cam).ground.mount
@@ -69,7 +74,7 @@ def test_a_refusal_names_the_filter_that_dropped_the_boxes_and_its_option(
     tmp_path: Path, clip: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     code = main(["calibrate", "auto", str(tmp_path / "dw.json"), str(clip), "--height-m",
-                 "1.75", "--intrinsics", str(DEMO), "--min-aspect", "1.8", "--every", "4",
+                 "1.75", "--intrinsics", str(DEMO), "--min-aspect", "1.8", "--every", str(EVERY),
                  "--model", str(MODEL), "--quiet"])
     err = capsys.readouterr().err
     assert code == 2
@@ -81,12 +86,12 @@ def test_a_refusal_names_the_filter_that_dropped_the_boxes_and_its_option(
 
 
 def test_cli_and_calibration_session_give_one_answer_on_one_clip(
-    tmp_path: Path, clip: Path, every_other_frame: list[npt.NDArray[np.uint8]],
+    tmp_path: Path, clip: Path, every_fourth_frame: list[npt.NDArray[np.uint8]],
     detector: Detector, capsys: pytest.CaptureFixture[str],
 ) -> None:
     cli_cam = _tiles_profile(tmp_path)
     assert main(["calibrate", "auto", str(cli_cam), str(clip), "--height-m", "1.75",
-                 "--every", "2", "--model", str(MODEL), "--quiet"]) == 0, (
+                 "--every", str(EVERY), "--model", str(MODEL), "--quiet"]) == 0, (
         capsys.readouterr().err)
     cli = load_profile(cli_cam).ground.mount
     assert cli is not None
@@ -99,7 +104,7 @@ def test_cli_and_calibration_session_give_one_answer_on_one_clip(
     with serving(app) as client:
         url = "/cameras/demo-walk/calibration"
         assert client.post(url, json={"height_m": 1.75}).status_code == 201
-        for image in every_other_frame:
+        for image in every_fourth_frame:
             ok, png = cv2.imencode(".png", image)
             assert ok
             sent = client.post("/estimate?camera=demo-walk", content=png.tobytes(),
@@ -108,7 +113,7 @@ def test_cli_and_calibration_session_give_one_answer_on_one_clip(
         progress = client.get(url).json()
     fit = progress["fit"]
     assert fit is not None, progress["fit_error"]
-    assert progress["frames"] == len(every_other_frame)
+    assert progress["frames"] == len(every_fourth_frame)
     assert fit["height_m"] == pytest.approx(cli.height_m, abs=2e-3)
     assert fit["pitch_deg"] == pytest.approx(cli.pitch_deg, abs=0.02)
     assert fit["roll_deg"] == pytest.approx(cli.roll_deg, abs=0.02)
