@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 from scenes import render_person, scene_profile
 
+from app.core.types import U8
 from app.detection.boxes import box_iou
 from app.detection.detector import Detector
+from app.models import quantize
 from app.models.provision import sidecar_path
 from app.models.quantize import (
     CALIBRATION_RECIPE,
@@ -30,17 +32,63 @@ pytest.importorskip("onnx")
 
 
 @pytest.fixture(scope="module")
-def made(nanodet_path: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """(fp32, int8): a copy of the embedded model and the INT8 model made from it."""
+def frames() -> list[U8]:
+    """The recipe's calibration frames, rendered now."""
+    return calibration_frames()
+
+
+@pytest.fixture(scope="module")
+def rendered(nanodet_path: Path, frames: list[U8]) -> str:
+    """The digest of the calibration tensors the embedded model's detector builds now."""
+    return tensors_sha256(calibration_tensors(nanodet_path, frames))
+
+
+@pytest.fixture(scope="module")
+def made(
+    nanodet_path: Path, rendered: str, tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, Path]:
+    """(fp32, int8): a copy of the embedded model and the INT8 model made from it under
+    today's recipe. Quantising is deterministic (the same inputs give the same file), so
+    the provisioned one (`make model`) is copied when it is current, down to the tensors
+    rendered now; otherwise it is made here (about 13 CPU s)."""
     folder = tmp_path_factory.mktemp("models")
     fp32 = folder / nanodet_path.name
     shutil.copyfile(nanodet_path, fp32)
     shutil.copyfile(sidecar_path(nanodet_path), sidecar_path(fp32))
+    provisioned = int8_path(nanodet_path)
+    if stale_reason(nanodet_path, provisioned, rendered) is None:
+        shutil.copyfile(provisioned, int8_path(fp32))
+        shutil.copyfile(sidecar_path(provisioned), sidecar_path(int8_path(fp32)))
     lines: list[str] = []
     out = ensure_int8_model(fp32, lines.append)
     assert out == int8_path(fp32) and out.is_file()
-    assert lines[-1].startswith("wrote ")
+    assert lines[-1].startswith(("wrote ", "model "))
+    assert stale_reason(fp32, out, rendered) is None
     return fp32, out
+
+
+def test_a_missing_int8_model_is_made_beside_the_fp32_one_with_its_sidecar(
+    nanodet_path: Path, frames: list[U8], rendered: str, tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The making path, calibrated on one frame's tensors (a model for this check only: the
+    recipe's own is the one the other tests check)."""
+    fp32 = tmp_path / nanodet_path.name
+    shutil.copyfile(nanodet_path, fp32)
+    shutil.copyfile(sidecar_path(nanodet_path), sidecar_path(fp32))
+    monkeypatch.setattr(quantize, "calibration_frames", lambda: frames[:1])
+    lines: list[str] = []
+    out = ensure_int8_model(fp32, lines.append)
+    assert out == int8_path(fp32) and out.is_file()
+    assert lines[0].startswith(f"[int8] {out.name}: not made yet; rendering calibration")
+    assert lines[-1] == f"wrote {out} and {sidecar_path(out).name}"
+    meta = json.loads(sidecar_path(out).read_text())
+    assert meta["source"]["file"] == fp32.name and meta["calibration"]["tensors"] == 10
+    assert stale_reason(fp32, out) is None  # what it says it is: this fp32, today's recipe
+    # … but not calibrated on the recipe's tensors, which the full check finds
+    assert stale_reason(fp32, out, rendered) == (
+        "its calibration tensors differ from the ones rendered now")
+    assert Detector.from_path(out).class_names == Detector.from_path(fp32).class_names
 
 
 def _best_person(detector: Detector, frame: np.ndarray) -> tuple[np.ndarray, float]:
@@ -96,18 +144,17 @@ def test_without_onnx_the_int8_model_is_skipped_with_a_reason(
 
 
 def test_the_sidecar_pins_the_calibration_and_a_changed_one_is_stale(
-    made: tuple[Path, Path], tmp_path: Path
+    made: tuple[Path, Path], rendered: str, frames: list[U8], tmp_path: Path
 ) -> None:
     fp32, int8 = made
     calibration = json.loads(sidecar_path(int8).read_text())["calibration"]
     assert calibration["recipe"] == CALIBRATION_RECIPE and calibration["recipe"]["shrink"] == "area"
-    rendered = tensors_sha256(calibration_tensors(fp32, calibration_frames()))
     assert calibration["tensors_sha256"] == rendered  # the same inputs render the same digest
     assert stale_reason(fp32, int8, rendered) is None
     # The service's own shrink gives other calibration tensors: the recipe is what pins them.
     fast = Detector.from_path(fp32)
     assert fast.shrink == "fast"
-    frame = calibration_frames()[0]
+    frame = frames[0]
     pinned = Detector.from_path(fp32, shrink="area").prepare(frame, input_mode="fixed")
     served = fast.prepare(frame, input_mode="fixed")
     assert not np.array_equal(pinned.inputs[0].tensor, served.inputs[0].tensor)
