@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections import Counter
 from collections.abc import Callable, Generator, Iterator
 from pathlib import Path
 from typing import Any
@@ -204,9 +205,12 @@ _STARTED = pytest.StashKey[float]()
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Under pytest-xdist's ``loadgroup``, every test module is one group, so its module-scoped
     apps and servers start once, on one worker; a test marked ``xdist_group("name")`` joins
-    that group instead (tests of several modules that must not run at once). Groups holding
-    a test marked ``slow`` are handed out first, so that no long group starts last and keeps
-    one worker busy after the others have finished."""
+    that group instead (tests of several modules that must not run at once). The groups are
+    handed out in the order of the collection, which this sets: those holding the most tests
+    marked ``slow`` first (a real fleet, whole clips, model builds: tens of seconds on one
+    worker), so that no long group starts last and keeps one worker busy after the others
+    have finished; then the rest, the largest first (`pytest_configure` keeps xdist from
+    reordering them by size alone)."""
     if "PYTEST_XDIST_WORKER" not in os.environ:
         return
     group: dict[str, str] = {}
@@ -218,9 +222,16 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         else:
             name = str(marker.args[0] if marker.args else marker.kwargs.get("name", ""))
         group[item.nodeid] = name
-    slow = {group[item.nodeid] for item in items if item.get_closest_marker("slow") is not None}
-    items.sort(key=lambda item: group[item.nodeid] not in slow)  # stable: order kept within
+    tests = Counter(group.values())
+    slow = Counter(group[item.nodeid] for item in items
+                   if item.get_closest_marker("slow") is not None)
+    # stable: the order within a group is kept
+    items.sort(key=lambda item: (-slow[group[item.nodeid]], -tests[group[item.nodeid]]))
 
 
 def pytest_configure(config: pytest.Config) -> None:
     config.stash[_STARTED] = time.monotonic()
+    # pytest-xdist's controller would hand the groups out by their number of tests, however
+    # long each takes: the collection's order (`pytest_collection_modifyitems`) is kept.
+    if getattr(config.option, "loadscopereorder", None):
+        config.option.loadscopereorder = False

@@ -35,6 +35,9 @@ from scenes import encode
 
 TTL_S = 5
 CAMERAS = [f"cam{i}" for i in range(1, 6)]
+#: The two real fleets (test_replicas, test_replicas_failover) run one after the other, on
+#: one pytest-xdist worker: six replicas at once would only fight over the cores.
+pytestmark = pytest.mark.xdist_group("real-fleet")
 
 
 @pytest.fixture(scope="module")
@@ -144,6 +147,7 @@ def test_estimate_through_nginx_reaches_every_replica(fleet: Fleet) -> None:
     assert seen == set(IDS)
 
 
+@pytest.mark.slow
 def test_without_redis_replicas_measure_refuse_changes_and_recover(fleet: Fleet) -> None:
     until(lambda: all_measured(fleet, "r1", CAMERAS), 30, "every camera measured")
     fleet.redis.stop()
@@ -171,6 +175,7 @@ def test_without_redis_replicas_measure_refuse_changes_and_recover(fleet: Fleet)
     assert sum(len(p) for p in pulled.values()) == len(set().union(*pulled.values()))
 
 
+@pytest.mark.slow
 def test_kill_9_moves_only_the_dead_replicas_cameras_within_the_ttl(fleet: Fleet) -> None:
     owners = settled(fleet, "r1", CAMERAS)
     counts = {rid: sum(o == rid for o in owners.values()) for rid in IDS}
@@ -206,6 +211,7 @@ def test_kill_9_moves_only_the_dead_replicas_cameras_within_the_ttl(fleet: Fleet
     epochs_in_order(seen)
 
 
+@pytest.mark.slow
 def test_sigterm_hands_the_cameras_over_at_once(fleet: Fleet) -> None:
     owners = settled(fleet, "r1", CAMERAS)
     leaving = next((rid for rid in fleet.alive() if rid != "r1" and rid in owners.values()),

@@ -39,6 +39,9 @@ from websockets.sync.client import connect
 
 TTL_S = 5
 CAMERAS = [f"cam{i}" for i in range(1, 5)]
+#: The two real fleets (test_replicas, test_replicas_failover) run one after the other, on
+#: one pytest-xdist worker: six replicas at once would only fight over the cores.
+pytestmark = pytest.mark.xdist_group("real-fleet")
 KEY = "fleet-key-" + "k" * 16
 
 
@@ -141,6 +144,7 @@ def _ended(fleet: Fleet, rid: str, camera: str) -> list[dict[str, Any]]:
     return [t for t in rows if t.get("ended")]
 
 
+@pytest.mark.slow
 def test_kill_9_marks_only_that_replica_offline_events_go_out_once_and_tracks_stay(
     fleet: Fleet, subscriber: Subscriber
 ) -> None:
@@ -315,6 +319,7 @@ def test_a_rolling_restart_keeps_every_camera_measured_without_gaps_or_duplicate
     assert max(across.values()) <= 3.0 + 2 * behind_s, (across, within)
 
 
+@pytest.mark.slow
 def test_a_redis_restart_has_every_camera_owned_again_within_the_ttl(fleet: Fleet) -> None:
     settled(fleet)
     fleet.redis.stop()
