@@ -18,15 +18,19 @@ import httpx
 from fastapi import FastAPI
 from mjpeg import MjpegServer
 from pulled import source_threads, until
-from scenes import scene_profile
+from scenes import encode, render_person, scene_profile
 from support import live_server
 
 from app.camera.profile import SourceOptions
 from app.pipeline.service import CameraEntry
 
+#: The pulled cameras: the scene camera at 640×360 (what they leave behind is under test, not
+#: what they measure; a quarter of the pixels to decode and detect).
+SMALL = scene_profile(scale=0.5)
+
 
 def _body(camera: str, url: str) -> dict[str, Any]:
-    profile = scene_profile().model_copy(
+    profile = SMALL.model_copy(
         update={"id": camera, "source": SourceOptions(url=url, fps=4).model_dump()})
     body: dict[str, Any] = profile.model_dump(mode="json")
     return body
@@ -83,10 +87,11 @@ def _mentions(roots: dict[str, object], ids: set[str]) -> list[str]:
 
 
 def test_deleted_cameras_with_sources_leave_nothing_of_theirs_behind(
-    calibrations: Path, app_for: Callable[..., FastAPI], frame_jpeg: bytes
+    calibrations: Path, app_for: Callable[..., FastAPI]
 ) -> None:
     ids = [f"pull-{k}" for k in range(4)]
-    with MjpegServer([frame_jpeg], fps=10) as camera:
+    frame = encode(render_person(SMALL, distance_m=7.0, height_m=1.75))
+    with MjpegServer([frame], fps=10) as camera:
         app = app_for()
         with live_server(app) as url, httpx.Client(base_url=url, timeout=60) as http:
             for round_ in range(2):  # the same ids again: nothing of the first life stays
