@@ -12,13 +12,15 @@ from typing import Any
 import httpx
 from scenes import scene_profile
 
-from app.camera.profile import SourceOptions
+from app.camera.profile import CameraProfile, SourceOptions
 from app.camera.store import save_profile
 
 
-def with_source(calibrations: Path, camera: str, url: str, **options: Any) -> None:
-    """Write ``camera``: the scene camera pulling ``url`` (SourceOptions ``options``)."""
-    profile = scene_profile().model_copy(
+def with_source(calibrations: Path, camera: str, url: str, *,
+                profile: CameraProfile | None = None, **options: Any) -> None:
+    """Write ``camera``: the scene camera (or ``profile``) pulling ``url`` (SourceOptions
+    ``options``)."""
+    profile = (profile or scene_profile()).model_copy(
         update={"id": camera, "source": SourceOptions(url=url, **options).model_dump()}
     )
     save_profile(profile, calibrations / f"{camera}.json")

@@ -27,15 +27,20 @@ from app.pipeline.options import EstimateOptions
 from app.pipeline.schedule import FrameScheduler, Origin
 from app.pipeline.service import MeasureService
 
+#: The cameras pulling `walk`: the scene camera at 640×360 (how many sources run and how far
+#: one falls behind are under test, not the frame size; a quarter of the pixels to decode).
+SMALL = scene_profile(scale=0.5)
+
 
 @pytest.fixture(scope="module")
 def walk(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """12 frames at 25 fps of a 1.75 m person walking from 10 m to 7 m."""
-    return write_video(tmp_path_factory.mktemp("video") / "walk.mp4", walking_person_frames(), 25)
+    """12 frames at 25 fps of a 1.75 m person walking from 10 m to 7 m, by `SMALL`."""
+    return write_video(tmp_path_factory.mktemp("video") / "walk.mp4",
+                       walking_person_frames(profile=SMALL), 25)
 
 
 def _profile_with_source(camera: str, url: str, **options: Any) -> dict[str, Any]:
-    profile = scene_profile().model_copy(
+    profile = SMALL.model_copy(
         update={"id": camera, "source": SourceOptions(url=url, **options).model_dump()}
     )
     return profile.model_dump(mode="json")
@@ -87,7 +92,7 @@ def test_a_source_frame_over_a_limit_is_refused_counted_and_its_source_stops_in_
 def test_a_source_beyond_max_sources_waits_in_error_and_starts_when_one_is_deleted(
     calibrations: Path, app_for: Callable[..., FastAPI], walk: Path
 ) -> None:
-    with_source(calibrations, "lobby", str(walk), loop=True, fps=2)
+    with_source(calibrations, "lobby", str(walk), profile=SMALL, loop=True, fps=2)
     with live_server(app_for(max_sources=1, source_dirs=[walk.parent])) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
         until(http, "lobby", lambda s: s["state"] in ("live", "behind"))
@@ -116,7 +121,7 @@ def test_a_source_beyond_max_sources_waits_in_error_and_starts_when_one_is_delet
 def test_max_sources_zero_starts_no_source(
     calibrations: Path, app_for: Callable[..., FastAPI], walk: Path
 ) -> None:
-    with_source(calibrations, "lobby", str(walk), loop=True, fps=2)
+    with_source(calibrations, "lobby", str(walk), profile=SMALL, loop=True, fps=2)
     with live_server(app_for(max_sources=0, source_dirs=[walk.parent])) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
         source = until(http, "lobby", lambda s: s["state"] == "error")["source"]
@@ -136,8 +141,8 @@ def test_a_source_that_cannot_keep_its_fps_is_behind_and_one_that_can_is_live(
     calibrations: Path, app_for: Callable[..., FastAPI], detector: Detector, walk: Path
 ) -> None:
     slow = StandInDetector(detector, delay_s=0.25)  # at most 4 frames/s, whatever the CPU
-    with_source(calibrations, "fast", str(walk), loop=True, fps=25)
-    with_source(calibrations, "calm", str(walk), loop=True, fps=0.25)
+    with_source(calibrations, "fast", str(walk), profile=SMALL, loop=True, fps=25)
+    with_source(calibrations, "calm", str(walk), profile=SMALL, loop=True, fps=0.25)
     app = app_for(loader=lambda spec, settings: slow, source_dirs=[walk.parent])
     with live_server(app) as url, \
             httpx.Client(base_url=url, timeout=30) as http:
