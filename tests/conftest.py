@@ -8,10 +8,11 @@ the N tests that took the most CPU seconds (this process plus the children it wa
 which a loaded machine does not inflate the way it inflates ``--durations`` (without
 pytest-xdist: its workers' numbers stay in the workers).
 
-`make test` runs the suite on pytest-xdist workers, one per core: every test module is one
-``loadgroup`` group (its module-scoped apps start once), session fixtures start once per
-worker, servers bind free loopback ports, and what a test writes goes to its tmp folder
-(screenshots to test-output/, one file per test). Set-ups that write a shared place take
+`make test` runs the suite on pytest-xdist workers, two per core (at most 4): every test
+module is one ``loadgroup`` group (its module-scoped apps start once), the groups with the
+most ``slow`` tests are handed out first, session fixtures start once per worker, servers
+bind free loopback ports, and what a test writes goes to its tmp folder (screenshots to
+test-output/, one file per test). Set-ups that write a shared place take
 `support.one_at_a_time`; tests of several modules that must not overlap share an
 ``xdist_group`` mark.
 """
