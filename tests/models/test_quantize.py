@@ -34,13 +34,15 @@ pytest.importorskip("onnx")
 @pytest.fixture(scope="module")
 def frames() -> list[U8]:
     """The recipe's calibration frames, rendered now."""
-    return calibration_frames()
+    rendered: list[U8] = calibration_frames()
+    return rendered
 
 
 @pytest.fixture(scope="module")
 def rendered(nanodet_path: Path, frames: list[U8]) -> str:
     """The digest of the calibration tensors the embedded model's detector builds now."""
-    return tensors_sha256(calibration_tensors(nanodet_path, frames))
+    digest: str = tensors_sha256(calibration_tensors(nanodet_path, frames))
+    return digest
 
 
 @pytest.fixture(scope="module")
