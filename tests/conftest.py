@@ -8,10 +8,11 @@ the N tests that took the most CPU seconds (this process plus the children it wa
 which a loaded machine does not inflate the way it inflates ``--durations`` (without
 pytest-xdist: its workers' numbers stay in the workers).
 
-`make test` runs the suite on pytest-xdist workers, one per core: every test module is one
-``loadgroup`` group (its module-scoped apps start once), session fixtures start once per
-worker, servers bind free loopback ports, and what a test writes goes to its tmp folder
-(screenshots to test-output/, one file per test). Set-ups that write a shared place take
+`make test` runs the suite on pytest-xdist workers, two per core (at most 4): every test
+module is one ``loadgroup`` group (its module-scoped apps start once), the groups with the
+most ``slow`` tests are handed out first, session fixtures start once per worker, servers
+bind free loopback ports, and what a test writes goes to its tmp folder (screenshots to
+test-output/, one file per test). Set-ups that write a shared place take
 `support.one_at_a_time`; tests of several modules that must not overlap share an
 ``xdist_group`` mark.
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections import Counter
 from collections.abc import Callable, Generator, Iterator
 from pathlib import Path
 from typing import Any
@@ -204,9 +206,12 @@ _STARTED = pytest.StashKey[float]()
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Under pytest-xdist's ``loadgroup``, every test module is one group, so its module-scoped
     apps and servers start once, on one worker; a test marked ``xdist_group("name")`` joins
-    that group instead (tests of several modules that must not run at once). Groups holding
-    a test marked ``slow`` are handed out first, so that no long group starts last and keeps
-    one worker busy after the others have finished."""
+    that group instead (tests of several modules that must not run at once). The groups are
+    handed out in the order of the collection, which this sets: those holding the most tests
+    marked ``slow`` first (a real fleet, whole clips, model builds: tens of seconds on one
+    worker), so that no long group starts last and keeps one worker busy after the others
+    have finished; then the rest, the largest first (`pytest_configure` keeps xdist from
+    reordering them by size alone)."""
     if "PYTEST_XDIST_WORKER" not in os.environ:
         return
     group: dict[str, str] = {}
@@ -218,9 +223,16 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         else:
             name = str(marker.args[0] if marker.args else marker.kwargs.get("name", ""))
         group[item.nodeid] = name
-    slow = {group[item.nodeid] for item in items if item.get_closest_marker("slow") is not None}
-    items.sort(key=lambda item: group[item.nodeid] not in slow)  # stable: order kept within
+    tests = Counter(group.values())
+    slow = Counter(group[item.nodeid] for item in items
+                   if item.get_closest_marker("slow") is not None)
+    # stable: the order within a group is kept
+    items.sort(key=lambda item: (-slow[group[item.nodeid]], -tests[group[item.nodeid]]))
 
 
 def pytest_configure(config: pytest.Config) -> None:
     config.stash[_STARTED] = time.monotonic()
+    # pytest-xdist's controller would hand the groups out by their number of tests, however
+    # long each takes: the collection's order (`pytest_collection_modifyitems`) is kept.
+    if getattr(config.option, "loadscopereorder", None):
+        config.option.loadscopereorder = False

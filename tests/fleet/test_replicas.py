@@ -17,6 +17,7 @@ import httpx
 import pytest
 from fleet_cluster import (
     IDS,
+    SCENE,
     Fleet,
     all_measured,
     cameras,
@@ -28,12 +29,15 @@ from fleet_cluster import (
     running,
     settled,
     until,
+    walker,
 )
 from scenes import encode
-from videos import walking_person_frames
 
 TTL_S = 5
 CAMERAS = [f"cam{i}" for i in range(1, 6)]
+#: The two real fleets (test_replicas, test_replicas_failover) run one after the other, on
+#: one pytest-xdist worker: six replicas at once would only fight over the cores.
+pytestmark = pytest.mark.xdist_group("real-fleet")
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +102,7 @@ def test_a_put_on_one_replica_is_served_by_another_and_a_delete_stops_it_everywh
     until(lambda: httpx.get(f"{fleet.url('r2')}/cameras/porch").status_code == 200, 2.5,
           "the PUT listed on r2")
     assert time.monotonic() - put_at < 2.5
-    frame = encode(walking_person_frames(1)[0])
+    frame = encode(walker(1)[0])
     r = httpx.post(f"{fleet.url('r2')}/estimate?camera=porch", content=frame,
                    headers={"Content-Type": "image/jpeg"}, timeout=30)
     assert r.status_code == 200, r.text
@@ -117,7 +121,7 @@ def test_a_put_on_one_replica_is_served_by_another_and_a_delete_stops_it_everywh
 
 def test_a_broken_profile_is_refused_everywhere_and_changes_nothing(fleet: Fleet) -> None:
     before = {rid: cameras(fleet, rid)["cam1"]["image_size"] for rid in IDS}
-    broken = profile_text("cam1", fleet.clip).replace('"fx": 1000.0', '"fx": -5')
+    broken = profile_text("cam1", fleet.clip).replace(f'"fx": {SCENE.intrinsics.fx}', '"fx": -5')
     assert broken != profile_text("cam1", fleet.clip)
     for rid in IDS:
         r = httpx.put(f"{fleet.url(rid)}/cameras/cam1", content=broken,
@@ -131,7 +135,7 @@ def test_a_broken_profile_is_refused_everywhere_and_changes_nothing(fleet: Fleet
 
 
 def test_estimate_through_nginx_reaches_every_replica(fleet: Fleet) -> None:
-    frame = encode(walking_person_frames(1)[0])
+    frame = encode(walker(1)[0])
     seen = set()
     with httpx.Client(base_url=f"http://127.0.0.1:{fleet.nginx_port}", timeout=30) as http:
         for _ in range(30):
@@ -143,6 +147,7 @@ def test_estimate_through_nginx_reaches_every_replica(fleet: Fleet) -> None:
     assert seen == set(IDS)
 
 
+@pytest.mark.slow
 def test_without_redis_replicas_measure_refuse_changes_and_recover(fleet: Fleet) -> None:
     until(lambda: all_measured(fleet, "r1", CAMERAS), 30, "every camera measured")
     fleet.redis.stop()
@@ -150,7 +155,7 @@ def test_without_redis_replicas_measure_refuse_changes_and_recover(fleet: Fleet)
         r = httpx.put(f"{fleet.url('r1')}/cameras/porch", content=profile_text("porch", None),
                       headers={"Content-Type": "application/json"}, timeout=30)
         assert r.status_code == 503 and r.json()["error"] == "store_unavailable", r.text
-        frame = encode(walking_person_frames(1)[0])
+        frame = encode(walker(1)[0])
         r = httpx.post(f"{fleet.url('r2')}/estimate?camera=cam1", content=frame,
                        headers={"Content-Type": "image/jpeg"}, timeout=30)
         assert r.status_code == 200 and r.json()["objects"]  # the profiles it has
@@ -170,6 +175,7 @@ def test_without_redis_replicas_measure_refuse_changes_and_recover(fleet: Fleet)
     assert sum(len(p) for p in pulled.values()) == len(set().union(*pulled.values()))
 
 
+@pytest.mark.slow
 def test_kill_9_moves_only_the_dead_replicas_cameras_within_the_ttl(fleet: Fleet) -> None:
     owners = settled(fleet, "r1", CAMERAS)
     counts = {rid: sum(o == rid for o in owners.values()) for rid in IDS}
@@ -205,6 +211,7 @@ def test_kill_9_moves_only_the_dead_replicas_cameras_within_the_ttl(fleet: Fleet
     epochs_in_order(seen)
 
 
+@pytest.mark.slow
 def test_sigterm_hands_the_cameras_over_at_once(fleet: Fleet) -> None:
     owners = settled(fleet, "r1", CAMERAS)
     leaving = next((rid for rid in fleet.alive() if rid != "r1" and rid in owners.values()),

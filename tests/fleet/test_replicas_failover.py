@@ -29,16 +29,19 @@ from fleet_cluster import (
     events_socket,
     running,
     until,
+    walker,
 )
 from fleet_cluster import settled as settle
 from fleet_mqtt import Broker, Subscriber
 from scenes import encode
-from videos import walking_person_frames
 from websockets.exceptions import InvalidStatus, WebSocketException
 from websockets.sync.client import connect
 
 TTL_S = 5
 CAMERAS = [f"cam{i}" for i in range(1, 5)]
+#: The two real fleets (test_replicas, test_replicas_failover) run one after the other, on
+#: one pytest-xdist worker: six replicas at once would only fight over the cores.
+pytestmark = pytest.mark.xdist_group("real-fleet")
 KEY = "fleet-key-" + "k" * 16
 
 
@@ -127,7 +130,7 @@ def _frames_by_key(messages: list[tuple[str, bytes]]) -> Counter[tuple[str, str,
 def _stream_to(fleet: Fleet, rid: str, camera: str) -> None:
     """Six frames of a walking person through ``/stream`` on ``rid``; closing the stream
     ends its tracks."""
-    frames = [encode(f) for f in walking_person_frames(6)]
+    frames = [encode(f) for f in walker(6)]
     with connect(fleet.ws_url(rid, f"/stream?camera={camera}"), max_size=None,
                  open_timeout=10, additional_headers=fleet.headers) as ws:
         for jpeg in frames:
@@ -141,6 +144,7 @@ def _ended(fleet: Fleet, rid: str, camera: str) -> list[dict[str, Any]]:
     return [t for t in rows if t.get("ended")]
 
 
+@pytest.mark.slow
 def test_kill_9_marks_only_that_replica_offline_events_go_out_once_and_tracks_stay(
     fleet: Fleet, subscriber: Subscriber
 ) -> None:
@@ -315,6 +319,7 @@ def test_a_rolling_restart_keeps_every_camera_measured_without_gaps_or_duplicate
     assert max(across.values()) <= 3.0 + 2 * behind_s, (across, within)
 
 
+@pytest.mark.slow
 def test_a_redis_restart_has_every_camera_owned_again_within_the_ttl(fleet: Fleet) -> None:
     settled(fleet)
     fleet.redis.stop()
