@@ -300,6 +300,37 @@ def radial_distort(px: F64, centre: tuple[float, float], radius_px: float, kappa
     return np.asarray(c + d * (1.0 + kappa * rho2)[:, None], dtype=np.float64)
 
 
+def _square_pixels(K: F64) -> bool:
+    return bool(K[0, 0] == K[1, 1] and K[0, 1] == 0.0)
+
+
+def _isotropic(px: F64, K: F64) -> F64:
+    """(N, 2) pixels -> c + fx · K⁻¹ p: the frame in which OpenCV's radial model on the
+    normalised coordinates of K is a radial model on pixels (c the principal point)."""
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    y = (px[:, 1] - cy) / fy
+    x = (px[:, 0] - cx - s * y) / fx
+    return np.asarray(np.column_stack([cx + fx * x, cy + fx * y]), dtype=np.float64)
+
+
+def _anisotropic(q: F64, K: F64) -> F64:
+    """Inverse of `_isotropic`."""
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    x = (q[:, 0] - cx) / fx
+    y = (q[:, 1] - cy) / fx
+    return np.asarray(np.column_stack([cx + fx * x + s * y, cy + fy * y]), dtype=np.float64)
+
+
+def _lens_radius_px(K: F64 | None, image_size: tuple[int, int]) -> float:
+    """The half diagonal R of the lens model in its isotropic frame: fx times the
+    normalised half diagonal, (0.5 w / fx, 0.5 h / fy) (the pixel half diagonal for square
+    pixels), so that k1 = κ fx² / R² is OpenCV's k1 of K."""
+    w, h = image_size
+    if K is None or _square_pixels(K):
+        return 0.5 * math.hypot(w, h)
+    return float(K[0, 0] * math.hypot(0.5 * w / K[0, 0], 0.5 * h / K[1, 1]))
+
+
 def kappa_to_k1(kappa: float, focal_px: float, radius_px: float) -> float:
     """OpenCV's k1 of the pixel-radius coefficient κ for a focal length and half diagonal."""
     return float(kappa * focal_px * focal_px / (radius_px * radius_px))
@@ -312,7 +343,10 @@ class _Problem:
     head, foot: (N, 2) pixels (raw, or undistorted by a given lens). row_height (N,): the
     known heights, NaN where the row's track height is a parameter (track_index ≥ 0).
     s_along (N,) and s_across: the standard deviation, px, of the head residual along and
-    across the person (marking noise of head and foot plus posture scatter along)."""
+    across the person (marking noise of head and foot plus posture scatter along).
+    The lens κ acts radially about (cx, cy) on radii over ``radius_px`` in the isotropic
+    frame of ``lens_K`` (a given K with fx ≠ fy or skew; None: the pixels themselves), which
+    is OpenCV's k1 = κ fx² / radius_px² on K's normalised coordinates."""
 
     head: F64
     foot: F64
@@ -332,6 +366,7 @@ class _Problem:
     weight: F64
     line_points: tuple[F64, ...] = ()
     line_sigma_px: float = 1.0
+    lens_K: F64 | None = None  # noqa: N815 - the matrix K
 
     @property
     def n_camera(self) -> int:
@@ -360,7 +395,31 @@ class _Problem:
         return np.array([[f, 0.0, self.cx], [0.0, f, self.cy], [0.0, 0.0, 1.0]])
 
     def undistort(self, px: F64, kappa: float) -> F64:
-        return radial_undistort(px, (self.cx, self.cy), self.radius_px, kappa) if kappa else px
+        """Pixels through the lens (N, 2) -> the pinhole camera's, for coefficient κ."""
+        if not kappa:
+            return px
+        return self._from_lens(radial_undistort(self._to_lens(px), (self.cx, self.cy),
+                                                self.radius_px, kappa))
+
+    def distort(self, px: F64, kappa: float) -> F64:
+        """Inverse of `undistort`."""
+        if not kappa:
+            return px
+        return self._from_lens(radial_distort(self._to_lens(px), (self.cx, self.cy),
+                                              self.radius_px, kappa))
+
+    def _to_lens(self, px: F64) -> F64:
+        """Pixels -> the lens's isotropic frame: normalised through ``lens_K`` and scaled
+        by its fx about the principal point, where OpenCV's radial model is the pixel one
+        (identity for square pixels without skew)."""
+        if self.lens_K is None:
+            return px
+        return _isotropic(px, self.lens_K)
+
+    def _from_lens(self, q: F64) -> F64:
+        if self.lens_K is None:
+            return q
+        return _anisotropic(q, self.lens_K)
 
     def head_error(self, x: F64) -> tuple[F64, F64]:
         """(along, across) (N,) pixels: predicted minus observed head, along the person
@@ -370,7 +429,7 @@ class _Problem:
         foot_u = self.undistort(self.foot, kappa)
         predicted = predict_head_px(foot_u, heights, K, pose)
         if kappa:
-            predicted = radial_distort(predicted, (self.cx, self.cy), self.radius_px, kappa)
+            predicted = self.distort(predicted, kappa)
         d = predicted - self.head
         axis = self.head - self.foot
         axis = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-9)
@@ -424,7 +483,7 @@ def _line_residuals(problem: _Problem, kappa: float) -> F64:
     line through them once undistorted with κ."""
     out = []
     for pts in problem.line_points:
-        u = radial_undistort(pts, (problem.cx, problem.cy), problem.radius_px, kappa)
+        u = problem.undistort(pts, kappa)
         centred = u - u.mean(axis=0)
         normal = np.linalg.svd(centred, full_matrices=False)[2][-1]
         # Neighbouring points of one edge share its errors: an edge counts as a few rows.
@@ -546,9 +605,10 @@ def fit_walk(
         head=head[rows], foot=foot[rows], row_height=row_known, track_index=track_index,
         n_tracks=n_tracks, prior_mean_m=prior_mean, prior_sigma_m=prior_sigma,
         K_fixed=K_given, cx=cx, cy=cy, fit_kappa=fit_kappa,
-        radius_px=0.5 * math.hypot(w, h_img), width=w,
+        radius_px=_lens_radius_px(K_given, image_size), width=w,
         s_along=np.zeros(len(rows)), s_across=1.0, weight=weights[rows],
         line_points=tuple(np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in lines),
+        lens_K=None if K_given is None or _square_pixels(K_given) else K_given,
     )
     problem = _with_noise(problem, sigma_px, POSTURE_SIGMA_M)
     lower, upper = _bounds(problem, w)
@@ -562,7 +622,7 @@ def fit_walk(
     if problem.line_points:
         kappa0 = problem.unpack(robust.x)[4]
         straight = tuple(p for p in problem.line_points if _straightness_px(
-            radial_undistort(p, (cx, cy), problem.radius_px, kappa0)) <= LINE_STRAIGHT_PX)
+            problem.undistort(p, kappa0)) <= LINE_STRAIGHT_PX)
         problem = replace(problem, line_points=straight)
     n = len(rows)
     inlier = np.ones(n, dtype=bool)
@@ -726,9 +786,7 @@ def _with_split_floor(fit: WalkFit, problem: _Problem, x: F64, inlier: Mask, low
     height = np.full(2, _POSTURE_OF_HEIGHT_M)
     head = predict_head_px(probe, height, fit.K, fit.pose)
     kappa_full = problem.unpack(x)[4]
-    centre = (problem.cx, problem.cy)
-    raw = [radial_distort(p, centre, problem.radius_px, kappa_full) if kappa_full else p
-           for p in (probe, head)]
+    raw = [problem.distort(p, kappa_full) for p in (probe, head)]
     measured, variance = [], []
     for half in halves:
         mask = np.zeros(len(inlier), dtype=bool)

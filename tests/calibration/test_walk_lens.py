@@ -181,3 +181,38 @@ def test_collected_observations_are_fitted_through_the_full_camera_matrix(
     np.testing.assert_allclose(fit.K, K)
     assert fit.height_m == pytest.approx(3.2, rel=0.03)
     assert fit.pitch_deg == pytest.approx(16.0, abs=0.5)
+
+
+def test_k1_fitted_through_a_camera_matrix_with_unequal_focal_lengths_is_opencvs() -> None:
+    # A D1 camera (720x480, non-square pixels: fy = 1.1 fx), principal point off-centre,
+    # its lens OpenCV's k1 = -0.25 through that K; K given, k1 fitted.
+    from app.calibration.walk import fit_geometry
+    from app.geometry.camera import undistort_points
+    from app.geometry.henet import estimate_heights_from_points
+    from app.geometry.uncertainty import mount_geometry
+
+    size = (720, 480)
+    K = np.array([[560.0, 0.0, 371.0], [0.0, 616.0, 228.0], [0.0, 0.0, 1.0]])
+    lens = np.array([-0.25, 0.0, 0.0, 0.0, 0.0])
+    pose = GroundPose.from_mount(3.5, 20.0, 1.0)
+    cam = Camera(size, K, pose, 3.5, 20.0, 1.0)
+    rng = np.random.default_rng(4)
+    walk = visible_walk(rng, cam, 80, 1.76, noise_px=0.0, min_height_px=15.0)
+    head = distort_points(walk.head_px, K, "plumb_bob", lens) + rng.normal(0, 0.3, (80, 2))
+    foot = distort_points(walk.foot_px, K, "plumb_bob", lens) + rng.normal(0, 0.3, (80, 2))
+    fit = fit_walk(head, foot, size, height_m=1.76, K=K, fit_k1=True)
+    assert fit.k1 is not None and fit.k1_sigma is not None
+    assert abs(fit.k1 - lens[0]) < max(3 * fit.k1_sigma, 0.01)
+    assert fit.height_m == pytest.approx(3.5, rel=0.01)
+    # The profile's lens (plumb_bob through the same K) measures another person right,
+    # in the corner of the image too.
+    geometry = fit_geometry(fit, size)
+    other = visible_walk(np.random.default_rng(9), cam, 40, 1.62, noise_px=0.0,
+                         min_height_px=15.0)
+    raw_head = distort_points(other.head_px, K, "plumb_bob", lens)
+    raw_foot = distort_points(other.foot_px, K, "plumb_bob", lens)
+    heads = undistort_points(raw_head, geometry.K, "plumb_bob", geometry.distortion)
+    feet = undistort_points(raw_foot, geometry.K, "plumb_bob", geometry.distortion)
+    measured = estimate_heights_from_points(feet, heads, mount_geometry(size, fit.K, fit.pose),
+                                            method="vertical", sigma_px=0.0).height_m
+    assert np.max(np.abs(measured / 1.62 - 1.0)) < 0.01
