@@ -232,6 +232,8 @@ class CalibrationSession:
             body["fit_error"] = str(exc)
             return body
         judged = judge_walk(fit, self.profile.image_size)
+        w, _ = self.profile.image_size
+        lens = fitted_lens(fit, int(w))
         body["fit"] = {
             "height_m": round(fit.height_m, 4), "pitch_deg": round(fit.pitch_deg, 3),
             "roll_deg": round(fit.roll_deg, 3),
@@ -239,6 +241,7 @@ class CalibrationSession:
             "rms_px": round(fit.rms_px, 3), "inliers": int(fit.inlier.sum()),
             "focal_px": round(fit.focal_px, 2), "focal_fitted": fit.focal_fitted,
             "k1": None if fit.k1 is None else round(fit.k1, 5),
+            "lens": lens,
             "verdict": judged.grade, "summary": verdict_sentence(judged),
         }
         return body
@@ -274,6 +277,29 @@ class CalibrationSession:
             raise CalibrationConflict(f"the fit makes no valid profile: {exc}") from exc
         profile, backup = edited.profile, edited.backup
         return Committed(profile=profile, path=path, backup=backup, fit=fit)
+
+
+def fitted_lens(fit: WalkFit, image_width: int) -> dict[str, Any]:
+    """The lens a walk fit describes, for a client: focal length (px, fitted or given) and
+    its horizontal field of view (degrees), each with its 1-σ when fitted (else None),
+    whether the field-of-view prior set f, and the radial k1 (OpenCV's) ± σ when fitted."""
+    f = fit.focal_px
+    sigma = fit.sigma
+    f_sigma = sigma.get("focal_px") if fit.focal_fitted else None
+    half = 0.5 * image_width
+    hfov = math.degrees(2.0 * math.atan(half / f))
+    # d(hfov)/df = −w / (f² + w²/4) radians per pixel.
+    hfov_sigma = (None if f_sigma is None
+                  else math.degrees(2.0 * half / (f * f + half * half)) * f_sigma)
+    return {
+        "focal_px": round(f, 2), "focal_fitted": fit.focal_fitted,
+        "focal_sigma_px": None if f_sigma is None else round(f_sigma, 2),
+        "focal_from_prior": bool(fit.focal_fitted and fit.focal_from_prior),
+        "hfov_deg": round(hfov, 3),
+        "hfov_sigma_deg": None if hfov_sigma is None else round(hfov_sigma, 3),
+        "k1": None if fit.k1 is None else round(fit.k1, 5),
+        "k1_sigma": None if fit.k1_sigma is None else round(fit.k1_sigma, 5),
+    }
 
 
 class CalibrationSessions:

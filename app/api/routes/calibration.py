@@ -25,7 +25,12 @@ from app.api.changes import change
 from app.api.deps import Authorized, Service, error_docs
 from app.api.runtime import runtime_of
 from app.calibration.auto import AutoOptions
-from app.calibration.session import CalibrationEnded, CalibrationSession, CalibrationSessions
+from app.calibration.session import (
+    CalibrationEnded,
+    CalibrationSession,
+    CalibrationSessions,
+    fitted_lens,
+)
 from app.calibration.walk import PRIORS
 from app.core.errors import InvalidOption, UnknownCamera
 from app.pipeline.camera_registry import CameraEntry
@@ -146,6 +151,7 @@ async def commit(
         "mount": {"height_m": round(fit.height_m, 4), "pitch_deg": round(fit.pitch_deg, 3),
                   "roll_deg": round(fit.roll_deg, 3)},
         "sigma": {k: round(v, 5) for k, v in fit.sigma.items()},
+        "lens": fitted_lens(fit, int(done.profile.image_size[0])),
         "observations": len(fit.inlier), "inliers": int(fit.inlier.sum()),
     }
 

@@ -256,6 +256,7 @@ function showProgress(status) {
   const row = (k, v) => rows.push(Mohe.el("tr", {}, Mohe.el("th", { text: k }),
     Mohe.el("td", { text: v === null ? "–" : String(v) })));
   for (const [key, value] of Object.entries(status)) {
+    if (key === "lens") continue; // its own table (showLens)
     if (value !== null && typeof value === "object" && !Array.isArray(value)) {
       for (const [sub, v] of Object.entries(value)) if (typeof v !== "object") row(`${key} ${sub}`, v);
     } else if (!Array.isArray(value)) {
@@ -265,17 +266,47 @@ function showProgress(status) {
   document.querySelector("#selfcal-progress tbody").replaceChildren(...rows);
 }
 
+/** "value ± σ unit", or "value unit" without a σ. */
+function withSigma(value, sigma, digits, unit, signed = false) {
+  if (value === null || value === undefined) return "–";
+  const v = signed && value >= 0 ? `+${Mohe.fmt(value, digits)}` : Mohe.fmt(value, digits);
+  return sigma === null || sigma === undefined ? `${v}${unit}` : `${v} ± ${Mohe.fmt(sigma, digits)}${unit}`;
+}
+
+/** The fitted (or given) lens of a fit: focal length, field of view and k1, each ± σ. */
+function showLens(lens) {
+  const body = document.querySelector("#selfcal-lens tbody");
+  if (!lens) { body.replaceChildren(); return; }
+  const source = !lens.focal_fitted ? " (the profile's)"
+    : lens.focal_from_prior ? " (fitted, mostly from the lens prior)" : " (fitted)";
+  const rows = [
+    ["focal length", withSigma(lens.focal_px, lens.focal_sigma_px, 0, " px") + source],
+    ["field of view", `${withSigma(lens.hfov_deg, lens.hfov_sigma_deg, 1, "°")} horizontal`],
+    ["lens k1", lens.k1 === null ? "the profile's lens"
+      : `${withSigma(lens.k1, lens.k1_sigma, 3, "", true)} (fitted)`],
+  ];
+  body.replaceChildren(...rows.map(([k, v]) =>
+    Mohe.el("tr", {}, Mohe.el("th", { text: k }), Mohe.el("td", { text: v }))));
+}
+
 async function pollSelfCalibration() {
   try {
-    showProgress(await Mohe.apiJson(`/cameras/${enc}/calibration`));
+    const status = await Mohe.apiJson(`/cameras/${enc}/calibration`);
+    showProgress(status);
+    showLens(status.fit ? status.fit.lens : null);
     selfcalTimer = setTimeout(pollSelfCalibration, 2000);
   } catch (error) {
     document.getElementById("selfcal").textContent = `Stopped: ${error.message}`;
     selfcalTimer = null;
+    selfcalRunning(false);
   }
 }
 
+const RUNNING_KEY = `mohe.calibrating.${cameraId}`;
+
 function selfcalRunning(running) {
+  if (running) sessionStorage.setItem(RUNNING_KEY, "1");
+  else sessionStorage.removeItem(RUNNING_KEY);
   document.getElementById("selfcal-start").hidden = running;
   document.getElementById("selfcal-commit").hidden = !running;
   document.getElementById("selfcal-cancel").hidden = !running;
@@ -296,9 +327,12 @@ async function probeSelfCalibration() {
   document.getElementById("selfcal-controls").hidden = false;
   document.getElementById("selfcal-start").onclick = async () => {
     const height = document.getElementById("selfcal-height").value;
+    const options = height ? { height_m: Number(height) } : {};
+    if (document.getElementById("selfcal-focal").checked) options.fit_focal = true;
     try {
-      showProgress(await Mohe.sendJson("POST", `/cameras/${enc}/calibration`,
-        height ? { height_m: Number(height) } : {}));
+      const status = await Mohe.sendJson("POST", `/cameras/${enc}/calibration`, options);
+      showProgress(status);
+      showLens(status.fit ? status.fit.lens : null);
       selfcalRunning(true);
       selfcalTimer = setTimeout(pollSelfCalibration, 2000);
     } catch (error) {
@@ -309,6 +343,7 @@ async function probeSelfCalibration() {
     try {
       const done = await Mohe.sendJson("POST", `/cameras/${enc}/calibration/commit`, {});
       showProgress(done);
+      showLens(done.lens);
       selfcalRunning(false);
       message("Self-calibration committed into the profile.");
       await loadGeometry();
@@ -319,7 +354,13 @@ async function probeSelfCalibration() {
   document.getElementById("selfcal-cancel").onclick = async () => {
     await Mohe.api(`/cameras/${enc}/calibration`, { method: "DELETE" }).catch(() => null);
     selfcalRunning(false);
+    showLens(null);
   };
+  // A session this tab started before a reload: follow it again.
+  if (sessionStorage.getItem(RUNNING_KEY)) {
+    selfcalRunning(true);
+    pollSelfCalibration();
+  }
 }
 
 function wire() {
