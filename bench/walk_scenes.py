@@ -85,10 +85,12 @@ def visible_walk(
     outlier_share: float = 0.0,
     max_distance_m: float = 60.0,
     min_height_px: float = 25.0,
+    foot_rows: tuple[float, float] = (1.0 / 3.0, 1.0),
 ) -> Walk:
     """``n`` observations of people standing where the camera sees them whole.
 
-    Feet are drawn over the image's lower two thirds and kept when on the ground ahead
+    Feet are drawn over the image's rows ``foot_rows`` (shares of the height; the lower two
+    thirds by default) and kept when on the ground ahead
     (closer than ``max_distance_m``), the head is inside the frame and the person at least
     ``min_height_px`` tall. A share ``outlier_share`` of the rows is replaced by a detector's
     mistakes: a head 15–80 px off, a box cut to 55–85 % of the person, or a random pair.
@@ -105,7 +107,9 @@ def visible_walk(
         if len(foot) >= n:
             break
         m = 4 * n
-        px = np.column_stack([rng.uniform(0, w - 1, m), rng.uniform(h / 3, h - 1, m)])
+        lo, hi = (h / 3, h - 1) if foot_rows == (1.0 / 3.0, 1.0) else (
+            foot_rows[0] * h, min(foot_rows[1] * h, h - 1))
+        px = np.column_stack([rng.uniform(0, w - 1, m), rng.uniform(lo, hi, m)])
         rays = px @ K_inv[:, :2].T + K_inv[:, 2]
         down = rays @ camera.pose.up
         ahead = down < 0
@@ -140,3 +144,59 @@ def visible_walk(
             foot[i] = [rng.uniform(0, w - 1), rng.uniform(h / 2, h - 1)]
             head[i] = foot[i] - [rng.uniform(-20, 20), rng.uniform(30, 300)]
     return Walk(head, foot, kept_heights, outlier)
+
+
+def scene_edges(
+    rng: np.random.Generator,
+    camera: Camera,
+    *,
+    plumb: int = 4,
+    ground: int = 3,
+    noise_px: float = 0.7,
+    points: int = 40,
+    min_length_share: float = 0.10,
+) -> list[F64]:
+    """Straight edges of the camera's frame as an edge finder gives them: ``plumb`` vertical
+    ones (building corners, poles, door frames: 2–6 m tall on the ground in view) and
+    ``ground`` ones painted on the ground (5–15 m long), each a chain of ``points`` pixels
+    through the lens with ``noise_px`` noise, inside the image and at least
+    ``min_length_share`` of its diagonal long (as `app.calibration.lines` keeps them)."""
+    w, h = camera.image_size
+    K_inv = np.linalg.inv(camera.K)
+    min_length = min_length_share * math.hypot(w, h)
+    t = np.linspace(0.0, 1.0, points)
+    out: list[F64] = []
+    for kind, count in (("plumb", plumb), ("ground", ground)):
+        made = 0
+        for _ in range(500 * max(count, 1)):
+            if made >= count:
+                break
+            foot = np.array([[rng.uniform(0, w - 1), rng.uniform(h / 3, h - 1)]])
+            ray = foot @ K_inv[:, :2].T + K_inv[:, 2]
+            down = float(ray[0] @ camera.pose.up)
+            if down >= 0:
+                continue
+            if kind == "plumb":
+                chain = predict_head_px(np.repeat(foot, points, axis=0),
+                                        rng.uniform(2.0, 6.0) * t, camera.K, camera.pose)
+            else:
+                start = camera.pose.height_m / -down * ray[0]
+                # A direction along the ground: the camera's axes projected onto it.
+                up = camera.pose.up
+                angle = rng.uniform(0, math.pi)
+                a = np.array([1.0, 0.0, 0.0]) - up * up[0]
+                b = np.cross(up, a)
+                along = math.cos(angle) * a / np.linalg.norm(a) + math.sin(angle) * b / (
+                    np.linalg.norm(b))
+                world = start + rng.uniform(5.0, 15.0) * t[:, None] * along
+                if np.any(world[:, 2] <= 0.5):
+                    continue
+                projected = world @ camera.K.T
+                chain = projected[:, :2] / projected[:, 2:3]
+            if not (np.all((chain[:, 0] >= 0) & (chain[:, 0] <= w - 1) & (chain[:, 1] >= 0)
+                           & (chain[:, 1] <= h - 1))
+                    and np.linalg.norm(chain[-1] - chain[0]) >= min_length):
+                continue
+            out.append(camera.distort(chain) + rng.normal(0.0, noise_px, chain.shape))
+            made += 1
+    return out

@@ -103,6 +103,10 @@ FREE_PRIOR_WIDENING = 5.0
 # An edge of the frame is kept for the lens when straight to this RMS, px, under the k1 of
 # the robust fit (curved things in the scene are not).
 LINE_STRAIGHT_PX = 1.5
+# An edge of the frame whose direction, undistorted, is within this angle of the direction
+# to the robust fit's vertical vanishing point is taken as plumb (a building's corner, a
+# pole, a door frame) and constrains pitch, roll (and f) with the walk.
+VERTICAL_EDGE_DEG = 1.0
 # Search bounds: h m, pitch and roll degrees, focal in image widths.
 HEIGHT_BOUNDS_M = (0.2, 200.0)
 PITCH_BOUNDS_DEG = (-45.0, 89.0)
@@ -155,7 +159,9 @@ class WalkFit:
     focal_from_prior: f is mostly the lens prior's; coverage: the image region (foot_u_px,
     foot_v_px) and depth_m range the inliers cover; noise_scale the whitened residuals'
     variance; model_sigma_rel the split-half model-error floor, a share of a height;
-    lines_used: the frame's straight edges that constrained k1.
+    lines_used: the frame's straight edges that constrained k1; plumb_edges_used: those
+    of them taken as plumb (pointing at the vertical vanishing point) that constrained pitch
+    and roll.
     """
 
     height_m: float
@@ -184,6 +190,7 @@ class WalkFit:
     noise_scale: float = 1.0
     model_sigma_rel: float = 0.0
     lines_used: int = 0
+    plumb_edges_used: int = 0
 
     @property
     def sigma(self) -> dict[str, float]:
@@ -367,10 +374,18 @@ class _Problem:
     line_points: tuple[F64, ...] = ()
     line_sigma_px: float = 1.0
     lens_K: F64 | None = None  # noqa: N815 - the matrix K
+    vertical_points: tuple[F64, ...] = ()
 
     @property
     def n_camera(self) -> int:
         return 3 + (self.K_fixed is None) + self.fit_kappa
+
+    @property
+    def n_edge_rows(self) -> int:
+        """Residuals of the frame's edges: each straight edge's points (when κ is fitted)
+        and one direction per plumb edge; they follow every other residual."""
+        lines = sum(len(p) for p in self.line_points) if self.fit_kappa else 0
+        return lines + len(self.vertical_points)
 
     @property
     def free(self) -> Mask:
@@ -457,6 +472,10 @@ class _Problem:
             parts.append(np.array([kappa * (f / self.radius_px) ** 2 / K1_PRIOR_SIGMA]))
             if self.line_points:
                 parts.append(_line_residuals(self, kappa))
+        if self.vertical_points:
+            h, pitch, roll, K, kappa, _ = self.unpack(x)
+            up = GroundPose.from_mount(h, math.degrees(pitch), math.degrees(roll)).up
+            parts.append(_vertical_residuals(self, K @ up, kappa))
         return np.asarray(np.concatenate(parts), dtype=np.float64)
 
     def sparsity(self) -> lil_matrix:
@@ -464,8 +483,7 @@ class _Problem:
         n = len(self.head)
         n_cam = self.n_camera
         n_extra = (self.K_fixed is None) + self.fit_kappa
-        n_lines = sum(len(p) for p in self.line_points) if self.fit_kappa else 0
-        rows = 2 * n + self.n_tracks + n_extra + n_lines
+        rows = 2 * n + self.n_tracks + n_extra + self.n_edge_rows
         s = lil_matrix((rows, n_cam + self.n_tracks), dtype=int)
         s[: 2 * n, :n_cam] = 1
         for i, t in enumerate(self.track_index.tolist()):
@@ -475,6 +493,8 @@ class _Problem:
         for t in range(self.n_tracks):
             s[2 * n + t, n_cam + t] = 1
         s[2 * n + self.n_tracks:, 3:n_cam] = 1
+        if self.vertical_points:
+            s[rows - len(self.vertical_points):, 1:n_cam] = 1
         return s
 
 
@@ -489,6 +509,47 @@ def _line_residuals(problem: _Problem, kappa: float) -> F64:
         # Neighbouring points of one edge share its errors: an edge counts as a few rows.
         out.append(centred @ normal / (problem.line_sigma_px * math.sqrt(len(pts) / 8.0)))
     return np.concatenate(out) if out else np.zeros(0)
+
+
+def _edge_direction(u: F64) -> tuple[F64, F64, float]:
+    """(centroid, unit direction, spread √Σt² of the points along it) of a chain (M, 2)."""
+    centre = u.mean(axis=0)
+    centred = u - centre
+    direction = np.linalg.svd(centred, full_matrices=False)[2][0]
+    return centre, direction, float(np.sqrt(np.sum((centred @ direction) ** 2)))
+
+
+def _vertical_residuals(problem: _Problem, vanishing: F64, kappa: float) -> F64:
+    """One residual per plumb edge: the sine of the angle between its undistorted direction
+    and the direction from its centroid to the vertical vanishing point (homogeneous, (3,)),
+    in units of that angle's σ from ``line_sigma_px`` point noise (an edge counting, as for
+    the lens, as a few rows)."""
+    out = np.zeros(len(problem.vertical_points))
+    for i, pts in enumerate(problem.vertical_points):
+        centre, direction, spread = _edge_direction(problem.undistort(pts, kappa))
+        to_v = vanishing[:2] - centre * vanishing[2]
+        norm = float(np.linalg.norm(to_v))
+        if norm == 0.0:
+            continue
+        sine = (direction[0] * to_v[1] - direction[1] * to_v[0]) / norm
+        out[i] = sine * spread / (problem.line_sigma_px * math.sqrt(len(pts) / 8.0))
+    return out
+
+
+def _plumb_edges(problem: _Problem, x: F64) -> tuple[F64, ...]:
+    """The frame's straight edges that point at the vertical vanishing point of the fit x,
+    within ``VERTICAL_EDGE_DEG``: plumb in the scene."""
+    h, pitch, roll, K, kappa, _ = problem.unpack(x)
+    vanishing = K @ GroundPose.from_mount(h, math.degrees(pitch), math.degrees(roll)).up
+    limit = math.sin(math.radians(VERTICAL_EDGE_DEG))
+    kept = []
+    for pts in problem.line_points:
+        centre, direction, _ = _edge_direction(problem.undistort(pts, kappa))
+        to_v = vanishing[:2] - centre * vanishing[2]
+        norm = float(np.linalg.norm(to_v))
+        if norm > 0 and abs(direction[0] * to_v[1] - direction[1] * to_v[0]) / norm <= limit:
+            kept.append(pts)
+    return tuple(kept)
 
 
 def _straightness_px(chain: F64) -> float:
@@ -532,7 +593,9 @@ def fit_walk(
         a weak prior on the field of view (`HFOV_PRIOR_DEG` as ±2σ).
     fit_k1: fit one radial coefficient with the pose (weak prior, monotonic to the corner).
         Default: when neither K nor focal_px is given. lines: (M_i, 2) pixel chains of edges
-        straight in the scene (`app.calibration.lines`) that also constrain k1.
+        straight in the scene (`app.calibration.lines`) that also constrain k1; those that
+        point at the walk's vertical vanishing point (plumb edges: building corners, poles)
+        constrain pitch and roll too.
     sigma_px: the marking noise of one head or foot coordinate for fewer than
         ``MIN_ROWS_FOR_NOISE`` rows (more rows fit their own); weight: (N,) ≥ 0 per row.
     split_check: add a model-error floor from fits to two halves of the rows.
@@ -624,6 +687,7 @@ def fit_walk(
         straight = tuple(p for p in problem.line_points if _straightness_px(
             problem.undistort(p, kappa0)) <= LINE_STRAIGHT_PX)
         problem = replace(problem, line_points=straight)
+        problem = replace(problem, vertical_points=_plumb_edges(problem, robust.x))
     n = len(rows)
     inlier = np.ones(n, dtype=bool)
     if n >= MIN_ROWS_FOR_OUTLIERS:
@@ -688,6 +752,7 @@ def fit_walk(
         focal_from_prior=focal_sigma_rel > FOCAL_FROM_PRIOR_REL,
         coverage=_coverage(foot_u[inlier], distance[inlier]),
         noise_scale=scale, lines_used=len(problem.line_points) if fit_kappa else 0,
+        plumb_edges_used=len(problem.vertical_points),
     )
     if split_check and int(inlier.sum()) >= 2 * MIN_ROWS_FOR_OUTLIERS:
         report.say("fitting each half of the rows for the model-error floor")
@@ -1084,7 +1149,7 @@ def _sandwich_covariance(problem: _Problem, J_loss: F64, r: F64, loss: str, c: f
     slope = np.maximum(slope, 0.0)
     psi = r * rho1
     n_data = 2 * len(problem.head)
-    n_lines = sum(len(p) for p in problem.line_points) if problem.fit_kappa else 0
+    n_lines = problem.n_edge_rows
     data = np.zeros(len(r), dtype=bool)
     data[:n_data] = True
     if n_lines:

@@ -216,3 +216,31 @@ def test_k1_fitted_through_a_camera_matrix_with_unequal_focal_lengths_is_opencvs
     measured = estimate_heights_from_points(feet, heads, mount_geometry(size, fit.K, fit.pose),
                                             method="vertical", sigma_px=0.0).height_m
     assert np.max(np.abs(measured / 1.62 - 1.0)) < 0.01
+
+
+def test_plumb_edges_of_the_frame_pin_down_the_camera_of_a_short_walk() -> None:
+    # A narrow lens 7 m up: a 14-row walk alone leaves the pitch, so the camera height,
+    # loose; the frame's building corners and poles point at the vertical vanishing point.
+    from bench.walk_scenes import scene_edges
+
+    f = 2200.0
+    cam = Camera(SIZE, centred_k(f, SIZE), GroundPose.from_mount(7.0, 14.0, 2.0), 7.0, 14.0,
+                 2.0, kappa=-0.03)
+    alone_err, edges_err, alone_sigma, edges_sigma = [], [], [], []
+    for seed in range(12):
+        walk = visible_walk(np.random.default_rng(seed), cam, 14, 1.76, noise_px=1.5,
+                            posture_m=0.017)
+        edges = scene_edges(np.random.default_rng(100 + seed), cam, plumb=4, ground=3)
+        alone = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.76, focal_px=f,
+                         fit_k1=True, sigma_px=1.5)
+        framed = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.76, focal_px=f,
+                          fit_k1=True, sigma_px=1.5, lines=edges)
+        # The four plumb edges are taken as such; the lines on the ground are not.
+        assert framed.plumb_edges_used == 4
+        alone_err.append(abs(alone.height_m / 7.0 - 1.0))
+        edges_err.append(abs(framed.height_m / 7.0 - 1.0))
+        alone_sigma.append(alone.sigma["height_m"])
+        edges_sigma.append(framed.sigma["height_m"])
+    assert max(edges_err) < 0.02 < max(alone_err)
+    assert np.mean(edges_err) < 0.8 * np.mean(alone_err)
+    assert np.median(edges_sigma) < 0.75 * np.median(alone_sigma)

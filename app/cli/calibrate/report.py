@@ -24,6 +24,9 @@ def format_walk_report(fit: WalkFit, image_size: tuple[int, int],
     ]
     if fit.k1 is not None:
         lines.append(f"lens k1       {fit.k1:+.3f} ± {fit.k1_sigma or 0.0:.3f} (fitted)")
+    if fit.lines_used or fit.plumb_edges_used:
+        lines.append(f"frame edges   {fit.lines_used} straight (lens k1), {fit.plumb_edges_used} "
+                     "plumb (pitch and roll)")
     lines += [
         f"RMS residual  {fit.rms_px:.2f} px on the head over inliers (marking noise ≈ "
         f"{fit.sigma_px:.2f} px per coordinate, posture ≈ {100 * fit.posture_sigma_m:.1f} cm)",
