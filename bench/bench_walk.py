@@ -6,17 +6,22 @@ to what stays monotonic to the image corner: κ = k1 (R/f)² ≥ −0.12), a wal
 height (1.60–1.90 m) seen 10–30 times with 1–2 px marking noise, a per-frame gait and
 posture scatter of 1.7 cm and 20 % outlier pairs, and fits the camera with ``fit_walk`` —
 with the focal length given, with it fitted, and with no height known but the person
-prior (3 tracks of 1.62–1.78 m). Five other people (1.50–1.95 m, 15 views each, the same
-noise and gait) are then measured with the fitted camera (method vertical, through the
-fitted lens); each one's height is the mean of their per-frame heights (the anchor's
-protocol), and its σ the calibration's σ at their median place (the fit's joint
-covariance of mount, focal length and k1, its model floor and coverage term, as HE-Net
-states it) with the per-frame scatter over √15.
+prior (3 tracks of 1.62–1.78 m). Three more rows: "part view", the walker crossing only
+the far half of the ground in view (feet in the upper half of the lower two thirds),
+focal fitted, for the σ of people outside the covered region; and "+ frame", the same
+walks with a frame of the scene whose straight edges the fit gets (4 plumb edges, 2–6 m
+tall, and 3 lines on the ground, as chains through the lens with 0.7 px noise). Five
+other people (1.50–1.95 m, 15 views each, the same noise and gait) are then measured with
+the fitted camera (method vertical, through the fitted lens); each one's height is the
+mean of their per-frame heights (the anchor's protocol), and its σ the calibration's σ at
+their median place (the fit's joint covariance of mount, focal length and k1, its model
+floor and coverage term, as HE-Net states it) with the per-frame scatter over √15.
 
     python -m bench.bench_walk [--trials 200] [--quick] [--baseline old_walk.py]
 
 Targets: camera height within 2 % in 95 % of trials with a known walker; other people
-within their 1σ 68 % of the time and within 2σ 95 %. ``--baseline`` runs a walk module
+within their 1σ 68 % of the time and within 2σ 95 %, inside the covered region and
+outside it (the second table). ``--baseline`` runs a walk module
 of another version (its ``fit_walk`` with the arguments it takes) on the same scenes.
 Prints tables, writes bench/results/walk.json.
 """
@@ -28,6 +33,7 @@ import importlib.util
 import math
 import sys
 import time
+from dataclasses import is_dataclass, replace
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -37,18 +43,30 @@ import numpy as np
 from app.calibration.errors import CalibrationError
 from app.calibration.lens import centred_k
 from app.calibration.walk import radial_undistort
+from app.geometry.calibrated import EXTRAPOLATION_REL, Coverage
 from app.geometry.henet import estimate_heights_from_points
 from app.geometry.pose import GroundPose
 from app.geometry.uncertainty import mount_geometry
 from bench._common import print_table, write_json
-from bench.walk_scenes import IMAGE_SIZE, Camera, visible_walk
+from bench.walk_scenes import IMAGE_SIZE, Camera, scene_edges, visible_walk
 
 OTHERS = 5
 OTHER_VIEWS = 15
 POSTURE_M = 0.017
 K1_RANGE = (-0.35, 0.0)
 KAPPA_MIN = -0.12
-MODES = ("known focal", "fitted focal", "prior")
+MODES = ("known focal", "fitted focal", "prior", "part view", "known focal + frame",
+         "fitted focal + frame")
+# "part view": the walker crosses only the far half of the ground in view (feet in these
+# shares of the image rows), the focal length fitted; the others walk everywhere, most of
+# them outside the region the calibration covered.
+PART_VIEW_ROWS = (1.0 / 3.0, 2.0 / 3.0)
+# "+ frame": the same walks (and others) as without, and a frame of the scene whose straight
+# edges the fit gets: PLUMB_EDGES vertical ones and GROUND_LINES on the ground (chains of
+# 40 points, EDGE_NOISE_PX noise, through the lens).
+PLUMB_EDGES = 4
+GROUND_LINES = 3
+EDGE_NOISE_PX = 0.7
 
 
 def draw_camera(rng: np.random.Generator) -> Camera:
@@ -70,12 +88,26 @@ def _undistorter(fit: Any, camera: Camera) -> Any:
     return lambda px: radial_undistort(px, (fit.cx, fit.cy), radius, kappa)
 
 
+def _extrapolation(fit: Any, foot: np.ndarray, distance: float) -> float:
+    """e of a person standing on the undistorted ``foot`` (2,) at ``distance`` m: 0 inside
+    the region the fit's observations covered (`app.geometry.calibrated`)."""
+    c = getattr(fit, "coverage", None) or {}
+    if len(c) < 3:
+        return 0.0
+    coverage = Coverage(tuple(c["foot_u_px"]), tuple(c["foot_v_px"]), tuple(c["depth_m"]))
+    return float(coverage.extrapolation(foot.reshape(1, 2), np.array([distance]),
+                                        fit.focal_px)[0])
+
+
 def measure_others(rng: np.random.Generator, camera: Camera, fit: Any,
-                   module: ModuleType) -> tuple[list[float], list[float]]:
-    """(relative errors, z-scores) of OTHERS people's mean heights with the fitted camera."""
+                   module: ModuleType) -> tuple[list[float], list[float], list[float], list[float]]:
+    """(relative errors, z-scores, extrapolation e, z-scores without the extrapolation term)
+    of OTHERS people's mean heights with the fitted camera."""
     geometry = mount_geometry(camera.image_size, fit.K, fit.pose)
     undistort = _undistorter(fit, camera)
-    errors, z = [], []
+    inside_only = replace(fit, coverage={}) if is_dataclass(fit) and not isinstance(
+        fit, type) else fit
+    errors, z, extrapolation, z_plain = [], [], [], []
     for _ in range(OTHERS):
         true_h = float(rng.uniform(1.50, 1.95))
         walk = visible_walk(rng, camera, OTHER_VIEWS, true_h, noise_px=float(rng.uniform(1, 2)),
@@ -86,19 +118,24 @@ def measure_others(rng: np.random.Generator, camera: Camera, fit: Any,
         ok = np.isfinite(est)
         mean = float(np.mean(est[ok]))
         middle = foot[ok][np.argsort(foot[ok, 1])[ok.sum() // 2]]
-        _, sigma_cal = module.reference_sigma_m(fit, camera.image_size, middle, height_m=mean)
-        sigma = math.hypot(sigma_cal, float(np.std(est[ok], ddof=1)) / math.sqrt(ok.sum()))
+        distance, sigma_cal = module.reference_sigma_m(fit, camera.image_size, middle,
+                                                       height_m=mean)
+        _, sigma_plain = module.reference_sigma_m(inside_only, camera.image_size, middle,
+                                                  height_m=mean)
+        scatter = float(np.std(est[ok], ddof=1)) / math.sqrt(ok.sum())
         errors.append(mean / true_h - 1.0)
-        z.append((mean - true_h) / sigma)
-    return errors, z
+        z.append((mean - true_h) / math.hypot(sigma_cal, scatter))
+        z_plain.append((mean - true_h) / math.hypot(sigma_plain, scatter))
+        extrapolation.append(_extrapolation(fit, middle, distance))
+    return errors, z, extrapolation, z_plain
 
 
 def _fit(module: ModuleType, walk: Any, camera: Camera, kwargs: dict[str, Any]) -> Any:
     try:
         return module.fit_walk(walk.head_px, walk.foot_px, camera.image_size, sigma_px=1.5,
                                **kwargs)
-    except TypeError:  # a version without fit_k1
-        kwargs = {k: v for k, v in kwargs.items() if k != "fit_k1"}
+    except TypeError:  # a version without fit_k1 (or lines)
+        kwargs = {k: v for k, v in kwargs.items() if k not in ("fit_k1", "lines")}
         return module.fit_walk(walk.head_px, walk.foot_px, camera.image_size, sigma_px=1.5,
                                **kwargs)
 
@@ -123,25 +160,52 @@ def _trial(rng: np.random.Generator, mode: str, module: ModuleType) -> dict[str,
         kwargs: dict[str, Any] = {"track": track, "focal_px": camera.focal_px, "fit_k1": True}
     else:
         walker = float(rng.uniform(1.60, 1.90))
+        rows = PART_VIEW_ROWS if mode == "part view" else (1.0 / 3.0, 1.0)
         walk = visible_walk(rng, camera, n, walker, noise_px=noise, outlier_share=0.2,
-                            posture_m=POSTURE_M)
+                            posture_m=POSTURE_M, foot_rows=rows)
         kwargs = {"height_m": walker, "fit_k1": True,
-                  "focal_px": camera.focal_px if mode == "known focal" else None}
+                  "focal_px": camera.focal_px if mode.startswith("known focal") else None}
+        if mode.endswith("+ frame"):
+            # Drawn from the camera alone: the walks and the others stay those without.
+            edges = np.random.default_rng(int(camera.height_m * 1e9) % 2**32)
+            kwargs["lines"] = scene_edges(edges, camera, plumb=PLUMB_EDGES,
+                                          ground=GROUND_LINES, noise_px=EDGE_NOISE_PX)
     start = time.perf_counter()
     try:
         fit = _fit(module, walk, camera, kwargs)
     except CalibrationError as exc:
         return {"refused": str(exc)}
     ms = (time.perf_counter() - start) * 1e3
-    errors, z = measure_others(rng, camera, fit, module)
+    errors, z, extrapolation, z_plain = measure_others(rng, camera, fit, module)
     k1 = getattr(fit, "k1", None)
     return {
         "refused": None, "ms": ms, "n": n,
         "height_err": fit.height_m / camera.height_m - 1.0,
         "pitch_err": fit.pitch_deg - camera.pitch_deg,
         "k1_err": (0.0 if k1 is None else k1) - camera.k1,
-        "others": errors, "z": z,
+        "others": errors, "z": z, "e": extrapolation, "z_plain": z_plain,
     }
+
+
+def _coverage_cells(ok: list[dict[str, Any]]) -> list[str]:
+    """Table cells: the others inside and outside the covered region, within 1σ / 2σ."""
+    if not ok or "e" not in ok[0]:
+        return ["-"] * 6
+    e = np.array([v for r in ok for v in r["e"]])
+    z = np.abs([v for r in ok for v in r["z"]])
+    z_plain = np.abs([v for r in ok for v in r["z_plain"]])
+    inside, outside = e <= 0, e > 0
+
+    def within(values: np.ndarray) -> str:
+        if not values.size:
+            return "-"
+        return f"{100 * np.mean(values <= 1):.0f} % / {100 * np.mean(values <= 2):.0f} %"
+
+    spread = (f"{np.median(e[outside]):.2f} / {np.percentile(e[outside], 90):.2f}"
+              if outside.any() else "-")
+    return [f"{int(inside.sum())}", within(z[inside]),
+            f"{int(outside.sum())} ({100 * np.mean(outside):.0f} %)", spread,
+            within(z[outside]), within(z_plain[outside])]
 
 
 def _load(path: Path) -> ModuleType:
@@ -169,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.baseline is not None:
         versions.insert(0, ("baseline", _load(args.baseline)))
     rows = []
+    coverage_rows = []
     payload: dict[str, Any] = {"trials": trials, "seed": args.seed, "modes": {}}
     for name, module in versions:
         for mode in MODES:
@@ -195,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{100 * np.mean(z <= 1):.0f} % / {100 * np.mean(z <= 2):.0f} %",
                 f"{np.median([r['ms'] for r in ok]):.0f}",
             ])
+            coverage_rows.append([name, mode, *_coverage_cells(ok)])
             refusals: dict[str, int] = {}
             for r in results:
                 if r["refused"] is not None:
@@ -206,6 +272,12 @@ def main(argv: list[str] | None = None) -> int:
         "posture 1.7 cm, pitch 10–25° (camera height |Δh| median / p95)",
         ["fit", "heights", "calibrated", "|Δh| %", "≤ 2 %", "|Δpitch| ° med/p90", "|Δk1| med",
          "others |e| % mean/p90", "≤ 2 %", "others in 1σ / 2σ", "ms"], rows)
+    print_table(
+        "others inside / outside the region the calibration covered (e > 0: nearer, farther "
+        "or beside every walker's foot), within their σ; 'no e' leaves out the "
+        f"extrapolation term ({100 * EXTRAPOLATION_REL:.0f} % of a height per unit of e)",
+        ["fit", "heights", "inside", "in 1σ / 2σ", "outside", "e median/p90",
+         "in 1σ / 2σ", "no e: in 1σ / 2σ"], coverage_rows)
     for mode, data in payload["modes"].items():
         for reason, count in data.get("refusals", {}).items():
             print(f"  refused ({mode}): {count} × {reason}")
