@@ -13,7 +13,10 @@ field of view (``HFOV_PRIOR_DEG`` as ±2σ): a nearly level camera, whose head�
 parallel for every focal length, still gets heights (they barely depend on f there), with
 the prior's uncertainty. One radial coefficient k1 (OpenCV's) is fitted with the pose when
 no distortion is given: a weak prior, bounded to a lens that stays monotonic to the image
-corner, and tied to straight edges of the scene when a frame gives them.
+corner, and tied to straight edges of the scene when a frame gives them. Those edges
+that point at the walk's vertical vanishing point (building corners, poles, door frames)
+are taken as plumb and tie pitch and roll (and f) as well: their direction is the
+vertical's, which a short walk through a narrow lens leaves loose.
 
 Heights: rows of known height (a reference walker) fix the scale; every other track has its
 own unknown height, loosely tied to the class prior when a height is known (every person
