@@ -85,10 +85,10 @@ def profile_lens_plan(profile: CameraProfile, *, fit_focal: bool = False) -> Len
     return lens_plan(profile.intrinsics.matrix(), lens, fitted, fit_focal=fit_focal)
 
 
-def frame_lines(plan: LensPlan, frame: U8 | None, image_size: tuple[int, int]) -> list[F64]:
-    """The straight edges of ``frame`` that constrain k1, when k1 is fitted and the frame
-    has the camera's ``image_size`` (w, h); else none."""
-    if not plan.fit_k1 or frame is None or (frame.shape[1], frame.shape[0]) != image_size:
+def frame_lines(frame: U8 | None, image_size: tuple[int, int]) -> list[F64]:
+    """The straight edges of ``frame`` (they constrain a fitted k1, and the plumb ones pitch
+    and roll) when the frame has the camera's ``image_size`` (w, h); else none."""
+    if frame is None or (frame.shape[1], frame.shape[0]) != image_size:
         return []
     from app.calibration.lines import find_straight_edges
 

@@ -195,7 +195,7 @@ class CalibrationSession:
         example = found.example
         key = id(example)
         if self._lines is None or self._lines[0] != key:
-            self._lines = (key, frame_lines(self.plan, example, size))
+            self._lines = (key, frame_lines(example, size))
         return self._lines[1]
 
     def progress(self) -> dict[str, Any]:

@@ -596,7 +596,8 @@ def fit_walk(
         a weak prior on the field of view (`HFOV_PRIOR_DEG` as ±2σ).
     fit_k1: fit one radial coefficient with the pose (weak prior, monotonic to the corner).
         Default: when neither K nor focal_px is given. lines: (M_i, 2) pixel chains of edges
-        straight in the scene (`app.calibration.lines`) that also constrain k1; those that
+        straight in the scene (`app.calibration.lines`, raw pixels like the marks) that also
+        constrain a fitted k1; those that
         point at the walk's vertical vanishing point (plumb edges: building corners, poles)
         constrain pitch and roll too.
     sigma_px: the marking noise of one head or foot coordinate for fewer than
@@ -630,6 +631,8 @@ def fit_walk(
         coefficients = np.asarray(distortion[1], dtype=np.float64)
         head = undistort_points(head, K_given, distortion[0], coefficients)
         foot = undistort_points(foot, K_given, distortion[0], coefficients)
+        lines = [undistort_points(np.asarray(p, dtype=np.float64).reshape(-1, 2), K_given,
+                                  distortion[0], coefficients) for p in lines]
     usable = (np.isfinite(head).all(axis=1) & np.isfinite(foot).all(axis=1)
               & (foot[:, 1] - head[:, 1] > 2.0) & (weights > 0))
     usable &= ~np.isfinite(known) | (known > 0)

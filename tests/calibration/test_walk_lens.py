@@ -244,3 +244,28 @@ def test_plumb_edges_of_the_frame_pin_down_the_camera_of_a_short_walk() -> None:
     assert max(edges_err) < 0.02 < max(alone_err)
     assert np.mean(edges_err) < 0.8 * np.mean(alone_err)
     assert np.median(edges_sigma) < 0.75 * np.median(alone_sigma)
+
+
+def test_plumb_edges_count_through_a_given_lens() -> None:
+    # Chessboard intrinsics with their distortion: the frame's edges are raw pixels, bowed
+    # by that lens; undistorted through it, the plumb ones still tie the pitch.
+    from bench.walk_scenes import scene_edges
+
+    K = np.array([[2100.0, 0.0, 955.0], [0.0, 2098.0, 541.0], [0.0, 0.0, 1.0]])
+    lens = np.array([-0.3, 0.1, 0.0, 0.0, 0.0])
+    cam = Camera(SIZE, K, GroundPose.from_mount(6.0, 13.0, 1.0), 6.0, 13.0, 1.0)
+    walk = visible_walk(np.random.default_rng(3), cam, 14, 1.76, noise_px=0.0,
+                        posture_m=0.017)
+    rng = np.random.default_rng(5)
+    head = distort_points(walk.head_px, K, "plumb_bob", lens) + rng.normal(0, 1.5, (14, 2))
+    foot = distort_points(walk.foot_px, K, "plumb_bob", lens) + rng.normal(0, 1.5, (14, 2))
+    edges = [distort_points(e, K, "plumb_bob", lens)
+             for e in scene_edges(np.random.default_rng(7), cam, plumb=4, ground=2,
+                                  noise_px=0.5)]
+    given = ("plumb_bob", lens.tolist())
+    alone = fit_walk(head, foot, SIZE, height_m=1.76, K=K, distortion=given, sigma_px=1.5)
+    framed = fit_walk(head, foot, SIZE, height_m=1.76, K=K, distortion=given, sigma_px=1.5,
+                      lines=edges)
+    assert framed.plumb_edges_used == 4 and framed.k1 is None
+    assert framed.sigma["pitch_deg"] < 0.7 * alone.sigma["pitch_deg"]
+    assert abs(framed.pitch_deg - 13.0) < 2 * framed.sigma["pitch_deg"] + 0.02

@@ -188,7 +188,7 @@ def _fit_and_write(
     # The rule a calibration session follows too (app.calibration.plan).
     plan = lens_plan(K, distortion, fitted, fit_focal=args.fit_focal,
                      measured=args.intrinsics is not None)
-    lines = frame_lines(plan, frame, size)
+    lines = frame_lines(frame, size)
     progress = _progress_line(args)
     if found is not None:
         assert options is not None
