@@ -10,7 +10,9 @@ prior (3 tracks of 1.62–1.78 m). Three more rows: "part view", the walker cros
 the far half of the ground in view (feet in the upper half of the lower two thirds),
 focal fitted, for the σ of people outside the covered region; and "+ frame", the same
 walks with a frame of the scene whose straight edges the fit gets (4 plumb edges, 2–6 m
-tall, and 3 lines on the ground, as chains through the lens with 0.7 px noise). Five
+tall, and 3 lines on the ground, as chains through the lens with 0.7 px noise), and "+
+passers-by", the same walks with two more people of unknown height (10 views each, same
+noise, gait and outliers) whose tracks shape the geometry, as in ``auto``. Five
 other people (1.50–1.95 m, 15 views each, the same noise and gait) are then measured with
 the fitted camera (method vertical, through the fitted lens); each one's height is the
 mean of their per-frame heights (the anchor's protocol), and its σ the calibration's σ at
@@ -48,7 +50,7 @@ from app.geometry.henet import estimate_heights_from_points
 from app.geometry.pose import GroundPose
 from app.geometry.uncertainty import mount_geometry
 from bench._common import print_table, write_json
-from bench.walk_scenes import IMAGE_SIZE, Camera, scene_edges, visible_walk
+from bench.walk_scenes import IMAGE_SIZE, Camera, Walk, scene_edges, visible_walk
 
 OTHERS = 5
 OTHER_VIEWS = 15
@@ -56,7 +58,7 @@ POSTURE_M = 0.017
 K1_RANGE = (-0.35, 0.0)
 KAPPA_MIN = -0.12
 MODES = ("known focal", "fitted focal", "prior", "part view", "known focal + frame",
-         "fitted focal + frame")
+         "fitted focal + frame", "known focal + passers-by", "fitted focal + passers-by")
 # "part view": the walker crosses only the far half of the ground in view (feet in these
 # shares of the image rows), the focal length fitted; the others walk everywhere, most of
 # them outside the region the calibration covered.
@@ -67,6 +69,11 @@ PART_VIEW_ROWS = (1.0 / 3.0, 2.0 / 3.0)
 PLUMB_EDGES = 4
 GROUND_LINES = 3
 EDGE_NOISE_PX = 0.7
+# "+ passers-by": the same walks, and PASSERS people of unknown height (1.50–1.95 m, as
+# tracks: PASSER_VIEWS rows each, the same noise, gait and outliers) seen during the walk,
+# who shape the geometry as every track does in `mohe calibrate auto`.
+PASSERS = 2
+PASSER_VIEWS = 10
 
 
 def draw_camera(rng: np.random.Generator) -> Camera:
@@ -140,6 +147,26 @@ def _fit(module: ModuleType, walk: Any, camera: Camera, kwargs: dict[str, Any]) 
                                **kwargs)
 
 
+def _with_passers_by(rng: np.random.Generator, camera: Camera, walk: Walk, walker: float,
+                     kwargs: dict[str, Any]) -> Walk:
+    """The walk with PASSERS tracks of unknown height appended; kwargs get the per-row
+    heights (NaN for the passers-by) and track labels."""
+    heads, feet, heights = [walk.head_px], [walk.foot_px], [np.full(len(walk.foot_px), walker)]
+    tracks = [np.zeros(len(walk.foot_px), dtype=np.int64)]
+    for k in range(PASSERS):
+        other = visible_walk(rng, camera, PASSER_VIEWS, float(rng.uniform(1.50, 1.95)),
+                             noise_px=float(rng.uniform(1, 2)), outlier_share=0.2,
+                             posture_m=POSTURE_M)
+        heads.append(other.head_px)
+        feet.append(other.foot_px)
+        heights.append(np.full(PASSER_VIEWS, np.nan))
+        tracks.append(np.full(PASSER_VIEWS, k + 1, dtype=np.int64))
+    kwargs["height_m"] = np.concatenate(heights)
+    kwargs["track"] = np.concatenate(tracks)
+    return Walk(np.concatenate(heads), np.concatenate(feet), walk.height_m,
+                np.zeros(sum(len(f) for f in feet), dtype=bool))
+
+
 def run_trial(rng: np.random.Generator, mode: str, module: ModuleType) -> dict[str, Any]:
     while True:
         try:
@@ -165,11 +192,13 @@ def _trial(rng: np.random.Generator, mode: str, module: ModuleType) -> dict[str,
                             posture_m=POSTURE_M, foot_rows=rows)
         kwargs = {"height_m": walker, "fit_k1": True,
                   "focal_px": camera.focal_px if mode.startswith("known focal") else None}
+        # Drawn from the camera alone: the walks and the others stay those without.
+        extra = np.random.default_rng(int(camera.height_m * 1e9) % 2**32)
         if mode.endswith("+ frame"):
-            # Drawn from the camera alone: the walks and the others stay those without.
-            edges = np.random.default_rng(int(camera.height_m * 1e9) % 2**32)
-            kwargs["lines"] = scene_edges(edges, camera, plumb=PLUMB_EDGES,
+            kwargs["lines"] = scene_edges(extra, camera, plumb=PLUMB_EDGES,
                                           ground=GROUND_LINES, noise_px=EDGE_NOISE_PX)
+        if mode.endswith("+ passers-by"):
+            walk = _with_passers_by(extra, camera, walk, walker, kwargs)
     start = time.perf_counter()
     try:
         fit = _fit(module, walk, camera, kwargs)
