@@ -202,7 +202,8 @@ def _fit_and_write(
                        K=plan.K, distortion=plan.distortion, fit_k1=plan.fit_k1, lines=lines,
                        sigma_px=args.sigma_px, weight=weight, progress=progress)
     if lines:
-        print(f"{len(lines)} straight edges in the frame constrain the lens")
+        print(f"{len(lines)} straight edges in the frame: {fit.lines_used} constrain the lens "
+              f"k1, {fit.plumb_edges_used} plumb ones the pitch and roll")
     print(format_walk_report(fit, size))
     change = fitted_change(fit, size, method)
     if not (fit.focal_fitted or fit.k1 is not None) and section is not None:
