@@ -13,7 +13,10 @@ field of view (``HFOV_PRIOR_DEG`` as ±2σ): a nearly level camera, whose head�
 parallel for every focal length, still gets heights (they barely depend on f there), with
 the prior's uncertainty. One radial coefficient k1 (OpenCV's) is fitted with the pose when
 no distortion is given: a weak prior, bounded to a lens that stays monotonic to the image
-corner, and tied to straight edges of the scene when a frame gives them.
+corner, and tied to straight edges of the scene when a frame gives them. Those edges
+that point at the walk's vertical vanishing point (building corners, poles, door frames)
+are taken as plumb and tie pitch and roll (and f) as well: their direction is the
+vertical's, which a short walk through a narrow lens leaves loose.
 
 Heights: rows of known height (a reference walker) fix the scale; every other track has its
 own unknown height, loosely tied to the class prior when a height is known (every person
@@ -103,6 +106,10 @@ FREE_PRIOR_WIDENING = 5.0
 # An edge of the frame is kept for the lens when straight to this RMS, px, under the k1 of
 # the robust fit (curved things in the scene are not).
 LINE_STRAIGHT_PX = 1.5
+# An edge of the frame whose direction, undistorted, is within this angle of the direction
+# to the robust fit's vertical vanishing point is taken as plumb (a building's corner, a
+# pole, a door frame) and constrains pitch, roll (and f) with the walk.
+VERTICAL_EDGE_DEG = 1.0
 # Search bounds: h m, pitch and roll degrees, focal in image widths.
 HEIGHT_BOUNDS_M = (0.2, 200.0)
 PITCH_BOUNDS_DEG = (-45.0, 89.0)
@@ -155,7 +162,9 @@ class WalkFit:
     focal_from_prior: f is mostly the lens prior's; coverage: the image region (foot_u_px,
     foot_v_px) and depth_m range the inliers cover; noise_scale the whitened residuals'
     variance; model_sigma_rel the split-half model-error floor, a share of a height;
-    lines_used: the frame's straight edges that constrained k1.
+    lines_used: the frame's straight edges that constrained k1; plumb_edges_used: those
+    of them taken as plumb (pointing at the vertical vanishing point) that constrained pitch
+    and roll.
     """
 
     height_m: float
@@ -184,6 +193,7 @@ class WalkFit:
     noise_scale: float = 1.0
     model_sigma_rel: float = 0.0
     lines_used: int = 0
+    plumb_edges_used: int = 0
 
     @property
     def sigma(self) -> dict[str, float]:
@@ -300,6 +310,37 @@ def radial_distort(px: F64, centre: tuple[float, float], radius_px: float, kappa
     return np.asarray(c + d * (1.0 + kappa * rho2)[:, None], dtype=np.float64)
 
 
+def _square_pixels(K: F64) -> bool:
+    return bool(K[0, 0] == K[1, 1] and K[0, 1] == 0.0)
+
+
+def _isotropic(px: F64, K: F64) -> F64:
+    """(N, 2) pixels -> c + fx · K⁻¹ p: the frame in which OpenCV's radial model on the
+    normalised coordinates of K is a radial model on pixels (c the principal point)."""
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    y = (px[:, 1] - cy) / fy
+    x = (px[:, 0] - cx - s * y) / fx
+    return np.asarray(np.column_stack([cx + fx * x, cy + fx * y]), dtype=np.float64)
+
+
+def _anisotropic(q: F64, K: F64) -> F64:
+    """Inverse of `_isotropic`."""
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    x = (q[:, 0] - cx) / fx
+    y = (q[:, 1] - cy) / fx
+    return np.asarray(np.column_stack([cx + fx * x + s * y, cy + fy * y]), dtype=np.float64)
+
+
+def _lens_radius_px(K: F64 | None, image_size: tuple[int, int]) -> float:
+    """The half diagonal R of the lens model in its isotropic frame: fx times the
+    normalised half diagonal, (0.5 w / fx, 0.5 h / fy) (the pixel half diagonal for square
+    pixels), so that k1 = κ fx² / R² is OpenCV's k1 of K."""
+    w, h = image_size
+    if K is None or _square_pixels(K):
+        return 0.5 * math.hypot(w, h)
+    return float(K[0, 0] * math.hypot(0.5 * w / K[0, 0], 0.5 * h / K[1, 1]))
+
+
 def kappa_to_k1(kappa: float, focal_px: float, radius_px: float) -> float:
     """OpenCV's k1 of the pixel-radius coefficient κ for a focal length and half diagonal."""
     return float(kappa * focal_px * focal_px / (radius_px * radius_px))
@@ -312,7 +353,10 @@ class _Problem:
     head, foot: (N, 2) pixels (raw, or undistorted by a given lens). row_height (N,): the
     known heights, NaN where the row's track height is a parameter (track_index ≥ 0).
     s_along (N,) and s_across: the standard deviation, px, of the head residual along and
-    across the person (marking noise of head and foot plus posture scatter along)."""
+    across the person (marking noise of head and foot plus posture scatter along).
+    The lens κ acts radially about (cx, cy) on radii over ``radius_px`` in the isotropic
+    frame of ``lens_K`` (a given K with fx ≠ fy or skew; None: the pixels themselves), which
+    is OpenCV's k1 = κ fx² / radius_px² on K's normalised coordinates."""
 
     head: F64
     foot: F64
@@ -332,10 +376,19 @@ class _Problem:
     weight: F64
     line_points: tuple[F64, ...] = ()
     line_sigma_px: float = 1.0
+    lens_K: F64 | None = None  # noqa: N815 - the matrix K
+    vertical_points: tuple[F64, ...] = ()
 
     @property
     def n_camera(self) -> int:
         return 3 + (self.K_fixed is None) + self.fit_kappa
+
+    @property
+    def n_edge_rows(self) -> int:
+        """Residuals of the frame's edges: each straight edge's points (when κ is fitted)
+        and one direction per plumb edge; they follow every other residual."""
+        lines = sum(len(p) for p in self.line_points) if self.fit_kappa else 0
+        return lines + len(self.vertical_points)
 
     @property
     def free(self) -> Mask:
@@ -360,7 +413,31 @@ class _Problem:
         return np.array([[f, 0.0, self.cx], [0.0, f, self.cy], [0.0, 0.0, 1.0]])
 
     def undistort(self, px: F64, kappa: float) -> F64:
-        return radial_undistort(px, (self.cx, self.cy), self.radius_px, kappa) if kappa else px
+        """Pixels through the lens (N, 2) -> the pinhole camera's, for coefficient κ."""
+        if not kappa:
+            return px
+        return self._from_lens(radial_undistort(self._to_lens(px), (self.cx, self.cy),
+                                                self.radius_px, kappa))
+
+    def distort(self, px: F64, kappa: float) -> F64:
+        """Inverse of `undistort`."""
+        if not kappa:
+            return px
+        return self._from_lens(radial_distort(self._to_lens(px), (self.cx, self.cy),
+                                              self.radius_px, kappa))
+
+    def _to_lens(self, px: F64) -> F64:
+        """Pixels -> the lens's isotropic frame: normalised through ``lens_K`` and scaled
+        by its fx about the principal point, where OpenCV's radial model is the pixel one
+        (identity for square pixels without skew)."""
+        if self.lens_K is None:
+            return px
+        return _isotropic(px, self.lens_K)
+
+    def _from_lens(self, q: F64) -> F64:
+        if self.lens_K is None:
+            return q
+        return _anisotropic(q, self.lens_K)
 
     def head_error(self, x: F64) -> tuple[F64, F64]:
         """(along, across) (N,) pixels: predicted minus observed head, along the person
@@ -370,7 +447,7 @@ class _Problem:
         foot_u = self.undistort(self.foot, kappa)
         predicted = predict_head_px(foot_u, heights, K, pose)
         if kappa:
-            predicted = radial_distort(predicted, (self.cx, self.cy), self.radius_px, kappa)
+            predicted = self.distort(predicted, kappa)
         d = predicted - self.head
         axis = self.head - self.foot
         axis = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-9)
@@ -398,6 +475,10 @@ class _Problem:
             parts.append(np.array([kappa * (f / self.radius_px) ** 2 / K1_PRIOR_SIGMA]))
             if self.line_points:
                 parts.append(_line_residuals(self, kappa))
+        if self.vertical_points:
+            h, pitch, roll, K, kappa, _ = self.unpack(x)
+            up = GroundPose.from_mount(h, math.degrees(pitch), math.degrees(roll)).up
+            parts.append(_vertical_residuals(self, K @ up, kappa))
         return np.asarray(np.concatenate(parts), dtype=np.float64)
 
     def sparsity(self) -> lil_matrix:
@@ -405,8 +486,7 @@ class _Problem:
         n = len(self.head)
         n_cam = self.n_camera
         n_extra = (self.K_fixed is None) + self.fit_kappa
-        n_lines = sum(len(p) for p in self.line_points) if self.fit_kappa else 0
-        rows = 2 * n + self.n_tracks + n_extra + n_lines
+        rows = 2 * n + self.n_tracks + n_extra + self.n_edge_rows
         s = lil_matrix((rows, n_cam + self.n_tracks), dtype=int)
         s[: 2 * n, :n_cam] = 1
         for i, t in enumerate(self.track_index.tolist()):
@@ -416,6 +496,8 @@ class _Problem:
         for t in range(self.n_tracks):
             s[2 * n + t, n_cam + t] = 1
         s[2 * n + self.n_tracks:, 3:n_cam] = 1
+        if self.vertical_points:
+            s[rows - len(self.vertical_points):, 1:n_cam] = 1
         return s
 
 
@@ -424,12 +506,53 @@ def _line_residuals(problem: _Problem, kappa: float) -> F64:
     line through them once undistorted with κ."""
     out = []
     for pts in problem.line_points:
-        u = radial_undistort(pts, (problem.cx, problem.cy), problem.radius_px, kappa)
+        u = problem.undistort(pts, kappa)
         centred = u - u.mean(axis=0)
         normal = np.linalg.svd(centred, full_matrices=False)[2][-1]
         # Neighbouring points of one edge share its errors: an edge counts as a few rows.
         out.append(centred @ normal / (problem.line_sigma_px * math.sqrt(len(pts) / 8.0)))
     return np.concatenate(out) if out else np.zeros(0)
+
+
+def _edge_direction(u: F64) -> tuple[F64, F64, float]:
+    """(centroid, unit direction, spread √Σt² of the points along it) of a chain (M, 2)."""
+    centre = u.mean(axis=0)
+    centred = u - centre
+    direction = np.linalg.svd(centred, full_matrices=False)[2][0]
+    return centre, direction, float(np.sqrt(np.sum((centred @ direction) ** 2)))
+
+
+def _vertical_residuals(problem: _Problem, vanishing: F64, kappa: float) -> F64:
+    """One residual per plumb edge: the sine of the angle between its undistorted direction
+    and the direction from its centroid to the vertical vanishing point (homogeneous, (3,)),
+    in units of that angle's σ from ``line_sigma_px`` point noise (an edge counting, as for
+    the lens, as a few rows)."""
+    out = np.zeros(len(problem.vertical_points))
+    for i, pts in enumerate(problem.vertical_points):
+        centre, direction, spread = _edge_direction(problem.undistort(pts, kappa))
+        to_v = vanishing[:2] - centre * vanishing[2]
+        norm = float(np.linalg.norm(to_v))
+        if norm == 0.0:
+            continue
+        sine = (direction[0] * to_v[1] - direction[1] * to_v[0]) / norm
+        out[i] = sine * spread / (problem.line_sigma_px * math.sqrt(len(pts) / 8.0))
+    return out
+
+
+def _plumb_edges(problem: _Problem, x: F64) -> tuple[F64, ...]:
+    """The frame's straight edges that point at the vertical vanishing point of the fit x,
+    within ``VERTICAL_EDGE_DEG``: plumb in the scene."""
+    h, pitch, roll, K, kappa, _ = problem.unpack(x)
+    vanishing = K @ GroundPose.from_mount(h, math.degrees(pitch), math.degrees(roll)).up
+    limit = math.sin(math.radians(VERTICAL_EDGE_DEG))
+    kept = []
+    for pts in problem.line_points:
+        centre, direction, _ = _edge_direction(problem.undistort(pts, kappa))
+        to_v = vanishing[:2] - centre * vanishing[2]
+        norm = float(np.linalg.norm(to_v))
+        if norm > 0 and abs(direction[0] * to_v[1] - direction[1] * to_v[0]) / norm <= limit:
+            kept.append(pts)
+    return tuple(kept)
 
 
 def _straightness_px(chain: F64) -> float:
@@ -473,7 +596,10 @@ def fit_walk(
         a weak prior on the field of view (`HFOV_PRIOR_DEG` as ±2σ).
     fit_k1: fit one radial coefficient with the pose (weak prior, monotonic to the corner).
         Default: when neither K nor focal_px is given. lines: (M_i, 2) pixel chains of edges
-        straight in the scene (`app.calibration.lines`) that also constrain k1.
+        straight in the scene (`app.calibration.lines`, raw pixels like the marks) that also
+        constrain a fitted k1; those that
+        point at the walk's vertical vanishing point (plumb edges: building corners, poles)
+        constrain pitch and roll too.
     sigma_px: the marking noise of one head or foot coordinate for fewer than
         ``MIN_ROWS_FOR_NOISE`` rows (more rows fit their own); weight: (N,) ≥ 0 per row.
     split_check: add a model-error floor from fits to two halves of the rows.
@@ -505,6 +631,8 @@ def fit_walk(
         coefficients = np.asarray(distortion[1], dtype=np.float64)
         head = undistort_points(head, K_given, distortion[0], coefficients)
         foot = undistort_points(foot, K_given, distortion[0], coefficients)
+        lines = [undistort_points(np.asarray(p, dtype=np.float64).reshape(-1, 2), K_given,
+                                  distortion[0], coefficients) for p in lines]
     usable = (np.isfinite(head).all(axis=1) & np.isfinite(foot).all(axis=1)
               & (foot[:, 1] - head[:, 1] > 2.0) & (weights > 0))
     usable &= ~np.isfinite(known) | (known > 0)
@@ -546,9 +674,10 @@ def fit_walk(
         head=head[rows], foot=foot[rows], row_height=row_known, track_index=track_index,
         n_tracks=n_tracks, prior_mean_m=prior_mean, prior_sigma_m=prior_sigma,
         K_fixed=K_given, cx=cx, cy=cy, fit_kappa=fit_kappa,
-        radius_px=0.5 * math.hypot(w, h_img), width=w,
+        radius_px=_lens_radius_px(K_given, image_size), width=w,
         s_along=np.zeros(len(rows)), s_across=1.0, weight=weights[rows],
         line_points=tuple(np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in lines),
+        lens_K=None if K_given is None or _square_pixels(K_given) else K_given,
     )
     problem = _with_noise(problem, sigma_px, POSTURE_SIGMA_M)
     lower, upper = _bounds(problem, w)
@@ -562,8 +691,9 @@ def fit_walk(
     if problem.line_points:
         kappa0 = problem.unpack(robust.x)[4]
         straight = tuple(p for p in problem.line_points if _straightness_px(
-            radial_undistort(p, (cx, cy), problem.radius_px, kappa0)) <= LINE_STRAIGHT_PX)
+            problem.undistort(p, kappa0)) <= LINE_STRAIGHT_PX)
         problem = replace(problem, line_points=straight)
+        problem = replace(problem, vertical_points=_plumb_edges(problem, robust.x))
     n = len(rows)
     inlier = np.ones(n, dtype=bool)
     if n >= MIN_ROWS_FOR_OUTLIERS:
@@ -628,6 +758,7 @@ def fit_walk(
         focal_from_prior=focal_sigma_rel > FOCAL_FROM_PRIOR_REL,
         coverage=_coverage(foot_u[inlier], distance[inlier]),
         noise_scale=scale, lines_used=len(problem.line_points) if fit_kappa else 0,
+        plumb_edges_used=len(problem.vertical_points),
     )
     if split_check and int(inlier.sum()) >= 2 * MIN_ROWS_FOR_OUTLIERS:
         report.say("fitting each half of the rows for the model-error floor")
@@ -726,9 +857,7 @@ def _with_split_floor(fit: WalkFit, problem: _Problem, x: F64, inlier: Mask, low
     height = np.full(2, _POSTURE_OF_HEIGHT_M)
     head = predict_head_px(probe, height, fit.K, fit.pose)
     kappa_full = problem.unpack(x)[4]
-    centre = (problem.cx, problem.cy)
-    raw = [radial_distort(p, centre, problem.radius_px, kappa_full) if kappa_full else p
-           for p in (probe, head)]
+    raw = [problem.distort(p, kappa_full) for p in (probe, head)]
     measured, variance = [], []
     for half in halves:
         mask = np.zeros(len(inlier), dtype=bool)
@@ -1026,7 +1155,7 @@ def _sandwich_covariance(problem: _Problem, J_loss: F64, r: F64, loss: str, c: f
     slope = np.maximum(slope, 0.0)
     psi = r * rho1
     n_data = 2 * len(problem.head)
-    n_lines = sum(len(p) for p in problem.line_points) if problem.fit_kappa else 0
+    n_lines = problem.n_edge_rows
     data = np.zeros(len(r), dtype=bool)
     data[:n_data] = True
     if n_lines:

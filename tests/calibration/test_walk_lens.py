@@ -181,3 +181,91 @@ def test_collected_observations_are_fitted_through_the_full_camera_matrix(
     np.testing.assert_allclose(fit.K, K)
     assert fit.height_m == pytest.approx(3.2, rel=0.03)
     assert fit.pitch_deg == pytest.approx(16.0, abs=0.5)
+
+
+def test_k1_fitted_through_a_camera_matrix_with_unequal_focal_lengths_is_opencvs() -> None:
+    # A D1 camera (720x480, non-square pixels: fy = 1.1 fx), principal point off-centre,
+    # its lens OpenCV's k1 = -0.25 through that K; K given, k1 fitted.
+    from app.calibration.walk import fit_geometry
+    from app.geometry.camera import undistort_points
+    from app.geometry.henet import estimate_heights_from_points
+    from app.geometry.uncertainty import mount_geometry
+
+    size = (720, 480)
+    K = np.array([[560.0, 0.0, 371.0], [0.0, 616.0, 228.0], [0.0, 0.0, 1.0]])
+    lens = np.array([-0.25, 0.0, 0.0, 0.0, 0.0])
+    pose = GroundPose.from_mount(3.5, 20.0, 1.0)
+    cam = Camera(size, K, pose, 3.5, 20.0, 1.0)
+    rng = np.random.default_rng(4)
+    walk = visible_walk(rng, cam, 80, 1.76, noise_px=0.0, min_height_px=15.0)
+    head = distort_points(walk.head_px, K, "plumb_bob", lens) + rng.normal(0, 0.3, (80, 2))
+    foot = distort_points(walk.foot_px, K, "plumb_bob", lens) + rng.normal(0, 0.3, (80, 2))
+    fit = fit_walk(head, foot, size, height_m=1.76, K=K, fit_k1=True)
+    assert fit.k1 is not None and fit.k1_sigma is not None
+    assert abs(fit.k1 - lens[0]) < max(3 * fit.k1_sigma, 0.01)
+    assert fit.height_m == pytest.approx(3.5, rel=0.01)
+    # The profile's lens (plumb_bob through the same K) measures another person right,
+    # in the corner of the image too.
+    geometry = fit_geometry(fit, size)
+    other = visible_walk(np.random.default_rng(9), cam, 40, 1.62, noise_px=0.0,
+                         min_height_px=15.0)
+    raw_head = distort_points(other.head_px, K, "plumb_bob", lens)
+    raw_foot = distort_points(other.foot_px, K, "plumb_bob", lens)
+    heads = undistort_points(raw_head, geometry.K, "plumb_bob", geometry.distortion)
+    feet = undistort_points(raw_foot, geometry.K, "plumb_bob", geometry.distortion)
+    measured = estimate_heights_from_points(feet, heads, mount_geometry(size, fit.K, fit.pose),
+                                            method="vertical", sigma_px=0.0).height_m
+    assert np.max(np.abs(measured / 1.62 - 1.0)) < 0.01
+
+
+def test_plumb_edges_of_the_frame_pin_down_the_camera_of_a_short_walk() -> None:
+    # A narrow lens 7 m up: a 14-row walk alone leaves the pitch, so the camera height,
+    # loose; the frame's building corners and poles point at the vertical vanishing point.
+    from bench.walk_scenes import scene_edges
+
+    f = 2200.0
+    cam = Camera(SIZE, centred_k(f, SIZE), GroundPose.from_mount(7.0, 14.0, 2.0), 7.0, 14.0,
+                 2.0, kappa=-0.03)
+    alone_err, edges_err, alone_sigma, edges_sigma = [], [], [], []
+    for seed in range(12):
+        walk = visible_walk(np.random.default_rng(seed), cam, 14, 1.76, noise_px=1.5,
+                            posture_m=0.017)
+        edges = scene_edges(np.random.default_rng(100 + seed), cam, plumb=4, ground=3)
+        alone = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.76, focal_px=f,
+                         fit_k1=True, sigma_px=1.5)
+        framed = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.76, focal_px=f,
+                          fit_k1=True, sigma_px=1.5, lines=edges)
+        # The four plumb edges are taken as such; the lines on the ground are not.
+        assert framed.plumb_edges_used == 4
+        alone_err.append(abs(alone.height_m / 7.0 - 1.0))
+        edges_err.append(abs(framed.height_m / 7.0 - 1.0))
+        alone_sigma.append(alone.sigma["height_m"])
+        edges_sigma.append(framed.sigma["height_m"])
+    assert max(edges_err) < 0.02 < max(alone_err)
+    assert np.mean(edges_err) < 0.8 * np.mean(alone_err)
+    assert np.median(edges_sigma) < 0.75 * np.median(alone_sigma)
+
+
+def test_plumb_edges_count_through_a_given_lens() -> None:
+    # Chessboard intrinsics with their distortion: the frame's edges are raw pixels, bowed
+    # by that lens; undistorted through it, the plumb ones still tie the pitch.
+    from bench.walk_scenes import scene_edges
+
+    K = np.array([[2100.0, 0.0, 955.0], [0.0, 2098.0, 541.0], [0.0, 0.0, 1.0]])
+    lens = np.array([-0.3, 0.1, 0.0, 0.0, 0.0])
+    cam = Camera(SIZE, K, GroundPose.from_mount(6.0, 13.0, 1.0), 6.0, 13.0, 1.0)
+    walk = visible_walk(np.random.default_rng(3), cam, 14, 1.76, noise_px=0.0,
+                        posture_m=0.017)
+    rng = np.random.default_rng(5)
+    head = distort_points(walk.head_px, K, "plumb_bob", lens) + rng.normal(0, 1.5, (14, 2))
+    foot = distort_points(walk.foot_px, K, "plumb_bob", lens) + rng.normal(0, 1.5, (14, 2))
+    edges = [distort_points(e, K, "plumb_bob", lens)
+             for e in scene_edges(np.random.default_rng(7), cam, plumb=4, ground=2,
+                                  noise_px=0.5)]
+    given = ("plumb_bob", lens.tolist())
+    alone = fit_walk(head, foot, SIZE, height_m=1.76, K=K, distortion=given, sigma_px=1.5)
+    framed = fit_walk(head, foot, SIZE, height_m=1.76, K=K, distortion=given, sigma_px=1.5,
+                      lines=edges)
+    assert framed.plumb_edges_used == 4 and framed.k1 is None
+    assert framed.sigma["pitch_deg"] < 0.7 * alone.sigma["pitch_deg"]
+    assert abs(framed.pitch_deg - 13.0) < 2 * framed.sigma["pitch_deg"] + 0.02

@@ -188,7 +188,7 @@ def _fit_and_write(
     # The rule a calibration session follows too (app.calibration.plan).
     plan = lens_plan(K, distortion, fitted, fit_focal=args.fit_focal,
                      measured=args.intrinsics is not None)
-    lines = frame_lines(plan, frame, size)
+    lines = frame_lines(frame, size)
     progress = _progress_line(args)
     if found is not None:
         assert options is not None
@@ -202,7 +202,8 @@ def _fit_and_write(
                        K=plan.K, distortion=plan.distortion, fit_k1=plan.fit_k1, lines=lines,
                        sigma_px=args.sigma_px, weight=weight, progress=progress)
     if lines:
-        print(f"{len(lines)} straight edges in the frame constrain the lens")
+        print(f"{len(lines)} straight edges in the frame: {fit.lines_used} constrain the lens "
+              f"k1, {fit.plumb_edges_used} plumb ones the pitch and roll")
     print(format_walk_report(fit, size))
     change = fitted_change(fit, size, method)
     if not (fit.focal_fitted or fit.k1 is not None) and section is not None:
