@@ -3,22 +3,32 @@
     python -m bench.abuse             # 15 s per attack, 5 s recovery each (~5 min)
     python -m bench.abuse --quick     # 5 s per attack
     python -m bench.abuse --only wide_frame keyless_ws
+    python -m bench.abuse --attacker-nice 0   # attackers at the measuring client's priority
 
 The server is `mohe serve` in its own process with its default limits and an API key (so
-the keyless attack means something). Throughout, a prober GETs /healthz every 50 ms and a
-normal client (127.0.0.1, with the key) posts a 640x360 frame of the bench camera to
-/estimate in a loop. Attackers connect from other loopback addresses (127.0.x.y): the
-per-address limits are what stop one client, the overall ones what stop many.
+the keyless attack means something). Three processes more, so that no client's own CPU is
+counted as the server's latency through a shared interpreter lock:
+
+* the measuring process: a prober GETs /healthz every 50 ms and a normal client
+  (127.0.0.1, with the key) posts a 640x360 frame of the bench camera to /estimate in a loop;
+* the attacker process, at ``nice`` 10 by default (``--attacker-nice``): attackers connect
+  from other loopback addresses (127.0.x.y), each address a thread; the per-address limits
+  are what stop one client, the overall ones what stop many. On a real network an
+  attacker's CPU is its own machine's; here it shares the server's cores, and the lower
+  priority keeps its own client-side work (building and parsing its requests) from being
+  counted as the server's slowness. The attacks themselves are unchanged;
+* this one, which starts the others, samples the server's RSS and serves the loopback MJPEG
+  cameras the source attacks pull.
 
 For each attack: /healthz p50/p99 and the normal client's /estimate p50 during the attack,
 its /estimate p50 from the end of the attack (and its clean-up) + 5 s (``after``), the
 attack's outcomes (statuses / close codes), and the server's RSS at the start, the peak
 (attack and recovery) and the end of the recovery. Bars (exit status 1 when one is
-missed): the server is alive; ``after`` p50 at most 2x the idle p50; RSS growth under
-500 MB and back within 100 MB; no frame answered 200 with heights that differ from the
-untagged frame's (EXIF attack); no
-5xx for the camera management attacks (bad_detector, large_roi, session_churn,
-put_delete_race).
+missed): the server is alive; ``during``: the normal client's /estimate p50 and /healthz
+p50 during the attack at most 2x their idle p50 (the ``x idle`` columns); ``after`` p50 at
+most 2x the idle p50; RSS growth under 500 MB and back within 100 MB; no frame answered 200
+with heights that differ from the untagged frame's (EXIF attack); no 5xx for the camera
+management attacks (bad_detector, large_roi, session_churn, put_delete_race).
 
 Pulled sources (``looping_sources``, ``oversize_source``, ``native_source``): cameras PUT
 with a ``source`` pulling a loopback MJPEG camera, DELETEd at the attack's end (the RSS
@@ -35,6 +45,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import multiprocessing
+import os
 import resource
 import socket
 import struct
@@ -44,6 +56,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
 from typing import Any
 
 import cv2
@@ -452,11 +465,12 @@ ATTACKS = [
 MANAGEMENT = ("bad_detector", "large_roi", "session_churn", "put_delete_race")
 
 
-# --- the normal client and the prober --------------------------------------------------------
+# --- the measuring process: the normal client and the prober ----------------------------------
 
 @dataclass
 class Timeline:
-    """(time, latency s or None when it failed) of every probe and every normal request."""
+    """(time, latency s or None when it failed) of every probe and every normal request.
+    Times are ``time.monotonic()``, one clock for every process of the machine."""
 
     health: list[tuple[float, float | None]] = field(default_factory=list)
     estimate: list[tuple[float, float | None]] = field(default_factory=list)
@@ -473,7 +487,7 @@ class Timeline:
 def watch(
     url: str, frame: bytes, timeline: Timeline, stop: threading.Event
 ) -> list[threading.Thread]:
-    """Start the prober and the normal client (both from 127.0.0.1)."""
+    """Start the prober and the normal client (both from 127.0.0.1) as threads."""
 
     def prober() -> None:
         with httpx.Client(base_url=url, timeout=30) as http:
@@ -505,45 +519,114 @@ def watch(
     return threads
 
 
-def run_attack(server: Server, ctx: Context, attack: Attack, seconds: float,
-               recovery_s: float, timeline: Timeline, idle_p50_ms: float) -> dict[str, Any]:
+def measuring_process(conn: Connection, url: str, frame: bytes) -> None:
+    """The measuring process: prober and normal client until told ``stop``; each ``get``
+    is answered with the timeline so far."""
+    timeline = Timeline()
+    stop = threading.Event()
+    threads = watch(url, frame, timeline, stop)
+    while (command := conn.recv()) != "stop":
+        assert command == "get"
+        conn.send((list(timeline.health), list(timeline.estimate)))
+    stop.set()
+    for t in threads:
+        t.join(timeout=60)
+    conn.send((list(timeline.health), list(timeline.estimate)))
+
+
+# --- the attacker process ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Order:
+    """One attack for the attacker process to run."""
+
+    attack: str
+    url: str
+    frames: dict[str, bytes]
+    cameras: dict[str, str]
+    seconds: float
+    first_address: int  # the attack's addresses are 127.0.<first_address>.1, .2, …
+
+
+def attacker_process(conn: Connection, nice: int) -> None:
+    """The attacker process (at ``nice``): runs each `Order` it receives and answers with
+    (outcomes, heights changed, start, end of the window, end of the clean-up)."""
+    if nice:
+        os.nice(nice)
+    _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))  # the attackers hold sockets
+    attacks = {a.name: a for a in ATTACKS}
+    while (order := conn.recv()) is not None:
+        attack = attacks[order.attack]
+        port = int(order.url.rsplit(":", 1)[1])
+        ctx = Context(order.url, "127.0.0.1", port, order.frames, order.cameras)
+        stop = threading.Event()
+        threads = [threading.Thread(target=attack.run, daemon=True,
+                                    args=(ctx, stop, f"127.0.{order.first_address}.{k + 1}"))
+                   for k in range(attack.addresses)]
+        start = time.monotonic()
+        for t in threads:
+            t.start()
+        time.sleep(order.seconds)
+        stop.set()
+        end = time.monotonic()
+        for t in threads:
+            t.join(timeout=30)
+        conn.send((dict(ctx.outcomes), ctx.heights_changed, start, end, time.monotonic()))
+
+
+# --- the run -------------------------------------------------------------------------------------
+
+@dataclass
+class Helpers:
+    """The two helper processes' ends of their pipes."""
+
+    measuring: Connection
+    attacker: Connection
+
+    def timeline(self) -> Timeline:
+        self.measuring.send("get")
+        health, estimate = self.measuring.recv()
+        return Timeline(health, estimate)
+
+
+def _ratio(value: float, idle: float) -> float:
+    return value / idle if idle > 0 else float("nan")
+
+
+def run_attack(server: Server, helpers: Helpers, order: Order, recovery_s: float,
+               idle: dict[str, float]) -> dict[str, Any]:
     """One attack window, then the recovery; its row of the table."""
-    ctx.outcomes.clear()
-    ctx.heights_changed = 0
     rss_before = server.rss.now_mib()
     server.rss.reset_peak()
-    stop = threading.Event()
-    base = ATTACKS.index(attack) + 1
-    threads = [threading.Thread(target=attack.run, args=(ctx, stop, f"127.0.{base}.{k + 1}"),
-                                daemon=True) for k in range(attack.addresses)]
-    start = time.monotonic()
-    for t in threads:
-        t.start()
-    time.sleep(seconds)
-    stop.set()
-    end = time.monotonic()
-    for t in threads:
-        t.join(timeout=30)
+    helpers.attacker.send(order)
+    outcomes, heights_changed, start, end, cleaned = helpers.attacker.recv()
     # Recovery counts from the attack's end or, when it cleans up (DELETEs), from then.
-    after = max(end, time.monotonic()) + 5.0
+    after = max(end, cleaned) + 5.0
     time.sleep(max(0.0, after + recovery_s - time.monotonic()))
     alive = server.process.is_running() and server.process.status() != "zombie"
     rss_after = server.rss.now_mib() if alive else float("nan")
+    timeline = helpers.timeline()
     during_h = percentiles_ms(timeline.window("health", start, end), (50, 99))
     during_e = percentiles_ms(timeline.window("estimate", start, end), (50,))
     after_e = percentiles_ms(timeline.window("estimate", after, after + recovery_s), (50,))
+    estimate_x = _ratio(during_e["p50"], idle["estimate_p50"])
+    healthz_x = _ratio(during_h["p50"], idle["healthz_p50"])
+    counted = Counter(outcomes)
     return {
-        "attack": attack.name, "alive": alive,
+        "attack": order.attack, "alive": alive,
         "healthz_p50_ms": during_h["p50"], "healthz_p99_ms": during_h["p99"],
         "healthz_failed": timeline.failures("health", start, end),
         "estimate_p50_ms": during_e["p50"], "estimate_after_p50_ms": after_e["p50"],
         "estimate_failed": timeline.failures("estimate", start, end),
+        "estimate_x_idle": estimate_x, "healthz_x_idle": healthz_x,
         "rss_before_mib": rss_before, "rss_peak_mib": server.rss.peak_mib,
         "rss_after_mib": rss_after,
-        "outcomes": dict(ctx.outcomes.most_common(4)),
-        "server_errors": sum(n for k, n in ctx.outcomes.items() if k.startswith("5")),
-        "heights_changed": ctx.heights_changed,
-        "recovered": bool(after_e["p50"] <= 2 * idle_p50_ms),
+        "outcomes": dict(counted.most_common(4)),
+        "server_errors": sum(n for k, n in counted.items() if k.startswith("5")),
+        "heights_changed": heights_changed,
+        "during_ok": bool(estimate_x <= 2.0 and healthz_x <= 2.0),
+        "recovered": bool(after_e["p50"] <= 2 * idle["estimate_p50"]),
     }
 
 
@@ -555,78 +638,101 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--recovery", type=float, default=5.0,
                         help="window after attack end + 5 s in which recovery is measured")
     parser.add_argument("--only", nargs="+", choices=[a.name for a in ATTACKS], metavar="NAME")
+    parser.add_argument("--attacker-nice", type=int, default=10, metavar="N",
+                        help="nice value of the attacker process (10; 0: the same priority "
+                        "as the measuring client and the server)")
     args = parser.parse_args(argv)
     seconds = args.seconds or (5.0 if args.quick else 15.0)
     attacks = [a for a in ATTACKS if args.only is None or a.name in args.only]
-    _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))  # the attackers hold sockets
 
     profile = bench_profile()
     valid = encode_jpeg(np.ascontiguousarray(
         cv2.resize(render_frame(profile), FRAME_PX, interpolation=cv2.INTER_AREA)))
     frames = {"valid": valid, "wide": blank_png(240_000, 40), "huge": blank_png(9424, 5301)}
 
-    rows: list[dict[str, Any]] = []
     source_frames = {"normal": encode_jpeg(render_frame(profile)),
                      "huge": encode_jpeg(np.zeros((9000, 16000, 3), np.uint8)),
                      "native": encode_jpeg(np.zeros((4320, 7680, 3), np.uint8))}
     with contextlib.ExitStack() as stack:
         cameras = {name: stack.enter_context(MjpegServer([jpeg], fps=2.0)).url
                    for name, jpeg in source_frames.items()}
-        rows = _run(profile, frames, cameras, attacks, seconds, args.recovery)
-    return _report(rows, seconds)
+        rows = _run(profile, frames, cameras, attacks, seconds, args.recovery,
+                    args.attacker_nice)
+    return _report(rows, seconds, args.attacker_nice)
 
 
 _IDLE: dict[str, Any] = {}
 
 
 def _run(profile: Any, frames: dict[str, bytes], cameras: dict[str, str],
-         attacks: list[Attack], seconds: float, recovery_s: float) -> list[dict[str, Any]]:
-    """Start the server and the normal client, run each attack; the table's rows."""
+         attacks: list[Attack], seconds: float, recovery_s: float,
+         attacker_nice: int) -> list[dict[str, Any]]:
+    """Start the server and the two helper processes, run each attack; the table's rows."""
+    from bench import abuse  # by its package name: the helpers' entry points pickle by it
+
+    spawn = multiprocessing.get_context("spawn")
     rows: list[dict[str, Any]] = []
     with serve(profile, threads=None, workers=None, extra_env={"MOHE_API_KEY": KEY}) as server:
         url = server.url
-        port = int(url.rsplit(":", 1)[1])
-        ctx = Context(url, "127.0.0.1", port, frames, cameras)
-        timeline = Timeline()
-        stop = threading.Event()
-        watchers = watch(url, frames["valid"], timeline, stop)
-        time.sleep(seconds)  # idle baseline
-        now = time.monotonic()
-        idle_h = percentiles_ms(timeline.window("health", now - seconds, now), (50, 99))
-        idle_p50 = percentiles_ms(timeline.window("estimate", now - seconds, now), (50,))["p50"]
-        idle_rss = server.rss.now_mib()
-        for attack in attacks:
-            print(f"  {attack.name} ...", flush=True)
-            rows.append(run_attack(server, ctx, attack, seconds, recovery_s, timeline,
-                                   idle_p50))
-            if not rows[-1]["alive"]:
-                break
-        stop.set()
-        for t in watchers:
-            t.join(timeout=60)
-    _IDLE.update(healthz=idle_h, estimate_p50=idle_p50, rss=idle_rss)
+        measuring, measuring_end = spawn.Pipe()
+        attacker, attacker_end = spawn.Pipe()
+        processes = [
+            spawn.Process(target=abuse.measuring_process, args=(measuring_end, url,
+                                                                frames["valid"])),
+            spawn.Process(target=abuse.attacker_process, args=(attacker_end, attacker_nice)),
+        ]
+        for process in processes:
+            process.start()
+        helpers = Helpers(measuring, attacker)
+        try:
+            time.sleep(seconds)  # idle baseline
+            now = time.monotonic()
+            timeline = helpers.timeline()
+            idle_h = percentiles_ms(timeline.window("health", now - seconds, now), (50, 99))
+            idle = {"healthz_p50": idle_h["p50"], "estimate_p50": percentiles_ms(
+                timeline.window("estimate", now - seconds, now), (50,))["p50"]}
+            idle_rss = server.rss.now_mib()
+            for attack in attacks:
+                print(f"  {attack.name} ...", flush=True)
+                order = Order(attack.name, url, frames, cameras, seconds,
+                              ATTACKS.index(attack) + 1)
+                rows.append(run_attack(server, helpers, order, recovery_s, idle))
+                if not rows[-1]["alive"]:
+                    break
+        finally:
+            attacker.send(None)
+            measuring.send("stop")
+            with contextlib.suppress(EOFError):
+                measuring.recv()
+            for process in processes:
+                process.join(timeout=60)
+                if process.is_alive():
+                    process.kill()
+    _IDLE.update(healthz=idle_h, estimate_p50=idle["estimate_p50"], rss=idle_rss)
     return rows
 
 
-def _report(rows: list[dict[str, Any]], seconds: float) -> int:
+def _report(rows: list[dict[str, Any]], seconds: float, attacker_nice: int) -> int:
     """Print the tables, write the JSON; 1 when a bar is missed."""
     idle_h, idle_p50, idle_rss = _IDLE["healthz"], _IDLE["estimate_p50"], _IDLE["rss"]
     print_table(
         f"Idle: /healthz p50 {idle_h['p50']:.1f} ms, p99 {idle_h['p99']:.1f} ms; /estimate "
-        f"p50 {idle_p50:.1f} ms; RSS {idle_rss:.0f} MiB ({seconds:g} s per attack)",
-        ["attack", "healthz p50", "p99", "estimate p50", "after +5 s", "RSS before", "peak",
-         "after", "ok"],
-        [[r["attack"], r["healthz_p50_ms"], r["healthz_p99_ms"], r["estimate_p50_ms"],
-          r["estimate_after_p50_ms"], r["rss_before_mib"], r["rss_peak_mib"],
-          r["rss_after_mib"], _verdict(r)] for r in rows],
+        f"p50 {idle_p50:.1f} ms; RSS {idle_rss:.0f} MiB ({seconds:g} s per attack; attackers "
+        f"at nice {attacker_nice}, measuring client at the server's priority; during bar: "
+        "both p50 at most 2x idle)",
+        ["attack", "healthz p50", "p99", "x idle", "estimate p50", "x idle", "after +5 s",
+         "RSS before", "peak", "after", "ok"],
+        [[r["attack"], r["healthz_p50_ms"], r["healthz_p99_ms"], r["healthz_x_idle"],
+          r["estimate_p50_ms"], r["estimate_x_idle"], r["estimate_after_p50_ms"],
+          r["rss_before_mib"], r["rss_peak_mib"], r["rss_after_mib"], _verdict(r)]
+         for r in rows],
     )
     print_table("What the attackers got (most common outcomes)", ["attack", "outcomes"],
                 [[r["attack"], ", ".join(f"{k}×{v}" for k, v in r["outcomes"].items())]
                  for r in rows])
-    write_json("abuse", {"seconds_per_attack": seconds, "idle_healthz_ms": idle_h,
-                         "idle_estimate_p50_ms": idle_p50, "idle_rss_mib": idle_rss,
-                         "attacks": rows})
+    write_json("abuse", {"seconds_per_attack": seconds, "attacker_nice": attacker_nice,
+                         "idle_healthz_ms": idle_h, "idle_estimate_p50_ms": idle_p50,
+                         "idle_rss_mib": idle_rss, "attacks": rows})
     failed = [r["attack"] for r in rows if _verdict(r) != "yes"]
     if failed:
         print(f"bars missed: {', '.join(failed)}")
@@ -638,6 +744,8 @@ def _verdict(row: dict[str, Any]) -> str:
     problems = []
     if not row["alive"]:
         problems.append("died")
+    if not row["during_ok"]:
+        problems.append("slow during")
     if not row["recovered"]:
         problems.append("slow after")
     if row["rss_peak_mib"] - row["rss_before_mib"] > 500:
