@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from app.core.paths import INT8_MODEL_PATH
@@ -94,6 +95,20 @@ class Settings(BaseSettings):
     header_timeout_s: float = Field(10.0, gt=0, description="time to send request headers")
     body_timeout_s: float = Field(60.0, gt=0, description="time to send a request body")
     max_header_kb: int = Field(16, ge=1, le=1024, description="request line + headers")
+    refusal_rate: float = Field(
+        10.0, ge=0, le=100_000, description="refused requests (4xx) per second one client "
+        "address may have answered in full, beyond its burst; over it every request of that "
+        "address gets 429 at once until the budget refills (0: no limit)",
+    )
+    refusal_burst: int = Field(50, ge=1, le=1_000_000, description="refused requests in a row")
+    manage_rate: float = Field(
+        2.0, ge=0, le=100_000, description="camera management writes (POST, PUT, PATCH, "
+        "DELETE under /cameras) per second per client address beyond its burst; over it 429 "
+        "(0: no limit)",
+    )
+    manage_burst: int = Field(
+        30, ge=1, le=1_000_000, description="camera management writes in a row, per address"
+    )
     max_work_mpx: float = Field(
         4.0, gt=0, description="detector input megapixels per frame (tiles × tile pixels)"
     )
@@ -168,6 +183,20 @@ class Settings(BaseSettings):
                 raise ValueError(f"MOHE_SOURCE_HOSTS: {host!r} is not host, host:port, "
                                  "[ipv6]:port or *.domain (no scheme, no path)")
         return [h.lower() for h in value]
+
+    @field_validator("refusal_rate", "manage_rate", mode="before")
+    @classmethod
+    def _finite_rate(cls, value: object, info: ValidationInfo) -> object:
+        name = f"MOHE_{(info.field_name or '').upper()}"
+        try:
+            rate = float(value)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be a number of requests per second, got "
+                             f"{str(value)[:40]!r} (0 turns the limit off)") from None
+        if not math.isfinite(rate) or rate < 0:
+            raise ValueError(f"{name} must be a finite number of requests per second, at "
+                             f"least 0 (0 turns the limit off), got {str(value)[:40]!r}")
+        return rate
 
     @field_validator("log_level", mode="before")
     @classmethod

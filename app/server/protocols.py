@@ -11,12 +11,17 @@ box those are text/plain and some limits do not exist. Two thin protocol subclas
 - gives the request line and headers ``MOHE_HEADER_TIMEOUT_S`` to arrive (408), and a body
   ``MOHE_BODY_TIMEOUT_S`` from the end of its headers (408, or a close once answered);
 - refuses a request line over ``MOHE_MAX_HEADER_KB`` with 414, a header block with 431;
-- answers every malformed request with a JSON 400.
+- answers every malformed request with a JSON 400;
+- keeps each address's budgets (`app.server.budget`): an address whose refused requests
+  (any 4xx) outran ``MOHE_REFUSAL_RATE``, or whose camera management writes outran
+  ``MOHE_MANAGE_RATE``, gets 429 (``Retry-After``, ``Connection: close``) from the request
+  line and headers alone, its body never read and no route run.
 
 ``JsonWebSocketProtocol`` turns every non-101 handshake answer (websockets' own 400/414/431,
 uvicorn's 403 and 500) into the JSON error body, and leaves the app's JSON denials alone;
 its ``TextMessageGate`` closes a stream (1009) at the frame header of a text message over
-``MOHE_STREAM_MAX_TEXT_KB``, before the parser buffers its payload.
+``MOHE_STREAM_MAX_TEXT_KB``, before the parser buffers its payload. Both count in the
+address's refusal budget.
 
 ``QuerylessLog`` strips the query string (and escapes control characters) from uvicorn's
 "WebSocket /path" log lines, so nothing a client puts in the URL reaches the log verbatim.
@@ -32,6 +37,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from http import HTTPStatus
 from typing import Any, ClassVar
+from urllib.parse import unquote
 
 import h11
 import uvicorn
@@ -45,6 +51,7 @@ from websockets.protocol import State
 from app.api.access_log import printable
 from app.api.guard import error_json
 from app.core.config import Settings
+from app.server.budget import AddressBudget, retry_after_header
 
 _CODES = {
     400: "bad_request", 403: "forbidden", 404: "not_found", 408: "request_timeout",
@@ -78,6 +85,12 @@ class ServerLimits:
     body_timeout_s: float
     max_header_bytes: int
     refused: Callable[[str], None]
+    #: Refused requests per address (MOHE_REFUSAL_RATE), and management writes
+    #: (MOHE_MANAGE_RATE); off by default here, `from_settings` sets them.
+    refusals: AddressBudget = field(default_factory=lambda: AddressBudget(
+        0, 1, setting="MOHE_REFUSAL_RATE", burst_setting="MOHE_REFUSAL_BURST"))
+    changes: AddressBudget = field(default_factory=lambda: AddressBudget(
+        0, 1, setting="MOHE_MANAGE_RATE", burst_setting="MOHE_MANAGE_BURST"))
     #: Open HTTP connections by client address (WebSockets are counted as streams instead).
     open_by_client: Counter[str] = field(default_factory=Counter)
 
@@ -90,7 +103,32 @@ class ServerLimits:
             body_timeout_s=settings.body_timeout_s,
             max_header_bytes=settings.max_header_kb * 1024,
             refused=refused,
+            refusals=AddressBudget(settings.refusal_rate, settings.refusal_burst,
+                                   setting="MOHE_REFUSAL_RATE",
+                                   burst_setting="MOHE_REFUSAL_BURST"),
+            changes=AddressBudget(settings.manage_rate, settings.manage_burst,
+                                  setting="MOHE_MANAGE_RATE", burst_setting="MOHE_MANAGE_BURST"),
         )
+
+
+#: Methods of a camera management write (under /cameras), counted in MOHE_MANAGE_RATE.
+WRITE_METHODS = frozenset({b"POST", b"PUT", b"PATCH", b"DELETE"})
+#: How long, and how many bytes, a connection answered 429 is read (and dropped) before it
+#: is closed: closing with the client's body unread would reset the connection and lose
+#: the answer on its way.
+LINGER_S = 1.0
+LINGER_BYTES = 256 * 1024
+
+
+def is_management_write(method: bytes, target: bytes) -> bool:
+    """True for POST/PUT/PATCH/DELETE of ``/cameras`` or below (the path as routed)."""
+    if method not in WRITE_METHODS:
+        return False
+    try:
+        path = unquote(target.partition(b"?")[0].decode("ascii"))
+    except UnicodeDecodeError:
+        return False
+    return path == "/cameras" or path.startswith("/cameras/")
 
 
 class GuardedH11Protocol(H11Protocol):
@@ -107,10 +145,81 @@ class GuardedH11Protocol(H11Protocol):
         self._head_bytes = 0  # bytes of the current request's head seen so far
         self._tail = b""  # its last 3 bytes: a CRLFCRLF may straddle two reads
         self._line_end = -1  # where its request line ends, once seen
+        self._linger: int | None = None  # bytes still read and dropped after a 429, if any
+        self._linger_timer: asyncio.TimerHandle | None = None
+        self._watch_conn()
+
+    def _watch_conn(self) -> None:
+        """Look at each request's head as h11 parses it (the budgets) and at each answer's
+        status (a 4xx is a refusal)."""
+        conn = self.conn
+        parse, emit = conn.next_event, conn.send
+
+        def next_event() -> Any:
+            event = parse()
+            if isinstance(event, h11.Request) and self._over_budget(event):
+                return h11.NEED_DATA  # answered: nothing more of this connection is parsed
+            return event
+
+        def send(event: Any) -> bytes | None:
+            if isinstance(event, h11.Response) and 400 <= event.status_code < 500:
+                self._count_refusal()
+            sent: bytes | None = emit(event)
+            return sent
+
+        conn.next_event = next_event  # type: ignore[method-assign]
+        conn.send = send  # type: ignore[method-assign, assignment]
+
+    def _count_refusal(self) -> None:
+        if self._address is not None:
+            self.limits.refusals.spend(self._address)
+
+    def _over_budget(self, event: h11.Request) -> bool:
+        """Refuse (429) a request of an address over one of its budgets; True if refused.
+        A management write spends one of the address's changes."""
+        address = self._address
+        if address is None:
+            return False
+        refusals = self.limits.refusals
+        wait = refusals.retry_after(address)
+        if wait is not None:
+            self._throttle("refusal_rate", wait, f"too many refused requests from {address}: "
+                           f"the most one address may have is {refusals.describe()}")
+            return True
+        if is_management_write(event.method, event.target):
+            changes = self.limits.changes
+            wait = changes.take(address)
+            if wait is not None:
+                self._throttle("manage_rate", wait, f"too many camera changes from "
+                               f"{address}: the most one address may make is "
+                               f"{changes.describe()}")
+                return True
+        return False
+
+    def _throttle(self, limit: str, wait_s: float, detail: str) -> None:
+        """Answer 429 with Retry-After and close, reading (and dropping) what the client
+        still sends for a moment so that the answer is not lost to a reset."""
+        self.limits.refused(limit)
+        self._cancel_timers()
+        transport = self.transport
+        if transport.is_closing():
+            return
+        seconds = retry_after_header(wait_s)
+        transport.write(raw_response(
+            429, "too_many_requests", f"{detail}; retry in {seconds} s",
+            extra=f"retry-after: {seconds}\r\n".encode("ascii"),
+        ))
+        self._linger = LINGER_BYTES
+        if transport.can_write_eof():
+            transport.write_eof()
+        self._linger_timer = self.loop.call_later(LINGER_S, transport.close)
+        transport.resume_reading()
 
     def _refuse(self, status: int, limit: str, detail: str) -> None:
         self.limits.refused(limit)
         self._cancel_timers()
+        if 400 <= status < 500:
+            self._count_refusal()
         if not self.transport.is_closing():
             self.transport.write(raw_response(status, error_code(status), detail))
             self.transport.close()
@@ -135,6 +244,12 @@ class GuardedH11Protocol(H11Protocol):
                          f"{self.limits.max_connections_per_client} connections, the most one "
                          "address may (MOHE_MAX_CONNECTIONS_PER_CLIENT)")
             return
+        wait = self.limits.refusals.retry_after(address)
+        if wait is not None:  # refused at once: not even its request line is read
+            self._throttle("refusal_rate", wait, f"too many refused requests from {address}: "
+                           "the most one address may have is "
+                           f"{self.limits.refusals.describe()}")
+            return
         self._arm_header_timer()
 
     def _forget_address(self) -> None:
@@ -147,6 +262,9 @@ class GuardedH11Protocol(H11Protocol):
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._cancel_timers()
+        if self._linger_timer is not None:
+            self._linger_timer.cancel()
+            self._linger_timer = None
         self._forget_address()
         super().connection_lost(exc)
 
@@ -178,6 +296,11 @@ class GuardedH11Protocol(H11Protocol):
                      f"{self.limits.body_timeout_s:g} s of its headers (MOHE_BODY_TIMEOUT_S)")
 
     def data_received(self, data: bytes) -> None:
+        if self._linger is not None:  # answered 429: dropped, closed once enough came
+            self._linger -= len(data)
+            if self._linger <= 0:
+                self.transport.close()
+            return
         if self.conn.their_state is h11.IDLE:
             self._arm_header_timer()
             if self._head_too_large(data):
@@ -216,7 +339,8 @@ class GuardedH11Protocol(H11Protocol):
     def _track_state(self) -> None:
         """Disarm the header timer once headers are in; time the body until it is."""
         state = self.conn.their_state
-        if self._upgraded or state is h11.IDLE or self.transport.is_closing():
+        if self._upgraded or self._linger is not None or state is h11.IDLE \
+                or self.transport.is_closing():
             return
         if self._header_timer is not None:
             self._header_timer.cancel()
@@ -343,12 +467,16 @@ class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
     #: Set by ``uvicorn_config``: the largest text message, and the refusal counter.
     text_limit_bytes: ClassVar[int | None] = None
     refusal_counters: ClassVar[tuple[Callable[[str], None], ...]] = ()
+    #: The addresses' refusal budget (MOHE_REFUSAL_RATE) its refusals are counted in.
+    refusals: ClassVar[AddressBudget | None] = None
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         plain_send = self.conn.send_response
 
         def send_json(response: Response) -> None:
+            if 400 <= response.status_code < 500:
+                self._count_refusal()
             plain_send(_json_handshake_response(response))
 
         self.conn.send_response = send_json  # type: ignore[method-assign]
@@ -356,6 +484,11 @@ class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
         self._gate = TextMessageGate(limit) if limit else None
         self._request_seen = False
         self._refused = False
+
+    def _count_refusal(self) -> None:
+        budget = self.refusals
+        if budget is not None and self.client:
+            budget.spend(self.client[0])
 
     def data_received(self, data: bytes) -> None:
         if self._refused:
@@ -383,6 +516,7 @@ class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
         limit = self.text_limit_bytes
         for count in self.refusal_counters:
             count("stream_text_size")
+        self._count_refusal()
         if self.conn.state is State.OPEN and not self.close_sent:
             reason = (f"text message of {size} bytes is over the {limit}-byte limit "
                       "(MOHE_STREAM_MAX_TEXT_KB)")
@@ -461,7 +595,7 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: Any) -> uvicor
     http = type("MoheH11Protocol", (GuardedH11Protocol,), {"limits": limits})
     ws = type("MoheWebSocketProtocol", (JsonWebSocketProtocol,), {
         "text_limit_bytes": int(settings.stream_max_text_kb * 1024),
-        "refusal_counters": (refusal_counter(app),),
+        "refusal_counters": (refusal_counter(app),), "refusals": limits.refusals,
     })
     install_log_filter()
     options: dict[str, Any] = {

@@ -69,7 +69,9 @@ def served(
 ) -> Iterator[tuple[httpx.Client, FastAPI]]:
     app = create_app(make_settings(calibrations, api_key=KEY, home=home, max_sessions=3),
                      loader=real_loader(detector))
-    with live_server(app) as url, \
+    # The races here write as fast as their threads can: no per-address write budget
+    # (tests/server/test_budget.py covers it), so every answer is the race's own.
+    with live_server(app, make_settings(calibrations, manage_rate=0)) as url, \
             httpx.Client(base_url=url, headers=AUTH, timeout=60) as client:
         yield client, app
 

@@ -1,0 +1,100 @@
+"""What one client address may spend, counted per address in token buckets.
+
+Two budgets, both enforced by the server's protocol (`app.server.protocols`) from the
+request line and headers alone, so a client over one is answered 429 (``Retry-After``,
+``Connection: close``, the JSON error body naming the setting) before its body is read and
+before any route runs:
+
+- **refusals** (``MOHE_REFUSAL_RATE`` per second, ``MOHE_REFUSAL_BURST``): requests the
+  service refused (any 4xx answer: a wrong key, an oversized or malformed request, a
+  frame over a limit, a refused WebSocket handshake or text message). An address whose
+  refusals outrun its budget gets every request refused at once until a refusal is in its
+  budget again: a closed loop of bad requests costs the service a 429, not a parse.
+- **changes** (``MOHE_MANAGE_RATE`` per second, ``MOHE_MANAGE_BURST``): camera management
+  writes (POST, PUT, PATCH, DELETE under ``/cameras``): each writes files, may load a
+  detector session, and waits its turn with every other write.
+
+A rate of 0 turns a budget off. Loopback and private addresses are counted like any other:
+a service reachable from a building's network has neighbours it cannot vouch for.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+
+class AddressBudget:
+    """Per client address, ``burst`` tokens refilled at ``rate`` per second (0: no limit).
+
+    ``setting``: the environment variable of the rate, named in refusals. At most
+    ``max_addresses`` addresses are remembered: past that, full buckets (which remember
+    nothing) are forgotten first, then the oldest.
+    """
+
+    def __init__(
+        self, rate: float, burst: int, *, setting: str, burst_setting: str,
+        clock: Callable[[], float] = time.monotonic, max_addresses: int = 65_536,
+    ) -> None:
+        self.rate = rate
+        self.burst = max(1, burst)
+        self.setting = setting
+        self.burst_setting = burst_setting
+        self.clock = clock
+        self.max_addresses = max_addresses
+        #: address → (tokens, when they were counted)
+        self._buckets: dict[str, tuple[float, float]] = {}
+
+    @property
+    def enabled(self) -> bool:
+        return self.rate > 0
+
+    def tokens(self, address: str) -> float:
+        """The tokens ``address`` has now (``burst`` for an address not seen)."""
+        bucket = self._buckets.get(address)
+        if bucket is None:
+            return float(self.burst)
+        tokens, stamp = bucket
+        return min(float(self.burst), tokens + (self.clock() - stamp) * self.rate)
+
+    def retry_after(self, address: str) -> float | None:
+        """Seconds until ``address`` has a token again; None when it has one now."""
+        if not self.enabled:
+            return None
+        tokens = self.tokens(address)
+        return None if tokens >= 1.0 else (1.0 - tokens) / self.rate
+
+    def spend(self, address: str, tokens: float = 1.0) -> None:
+        """Take ``tokens`` from ``address`` (never below zero)."""
+        if not self.enabled:
+            return
+        left = max(0.0, self.tokens(address) - tokens)
+        self._buckets.pop(address, None)  # re-inserted last: the dict's order is recency
+        self._buckets[address] = (left, self.clock())
+        if len(self._buckets) > self.max_addresses:
+            self._forget()
+
+    def take(self, address: str) -> float | None:
+        """One token of ``address`` if it has one (None), else the seconds to wait."""
+        wait = self.retry_after(address)
+        if wait is None:
+            self.spend(address)
+        return wait
+
+    def _forget(self) -> None:
+        full = [a for a in self._buckets if self.tokens(a) >= self.burst]
+        for address in full:
+            del self._buckets[address]
+        while len(self._buckets) > self.max_addresses:
+            del self._buckets[next(iter(self._buckets))]
+
+    def describe(self) -> str:
+        """The limit in words, for a refusal: ``10/s, burst 50 (MOHE_…)``."""
+        return (f"{self.rate:g} per second, burst {self.burst} ({self.setting}, "
+                f"{self.burst_setting})")
+
+
+def retry_after_header(seconds: float) -> int:
+    """The whole seconds a ``Retry-After`` header says (at least 1)."""
+    return max(1, math.ceil(seconds))
