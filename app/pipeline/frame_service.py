@@ -4,8 +4,8 @@
 or the array's shape) → decode → detect → measure → FrameResult, one sequence of stages
 (``_stages``) driven by ``run`` (synchronous, on the caller's thread, for the CLI and eval)
 and ``run_async`` (the service's path: frames refused from their header when they would cost
-too much, then admitted up to ``inference_workers + 1`` at once and MOHE_MAX_PIXELS decoded
-pixels, decoding on a worker thread, the detector on the inference executor,
+too much, then admitted up to ``inference_workers + 1`` at once and, for frames over 4K UHD,
+MOHE_MAX_PIXELS decoded pixels, decoding on a worker thread, the detector on the inference executor,
 `InferenceLanes`). With people=keypoints, MoveNet runs on the plausible person boxes only,
 its session on the inference executor too. Listeners are told of every measured frame of a
 registered camera.
@@ -13,6 +13,7 @@ registered camera.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import time
@@ -63,6 +64,12 @@ if TYPE_CHECKING:
     from app.detection.pose import PoseCrops
 
 log = logging.getLogger("mohe")
+
+#: Frames up to this many pixels (3840x2160) are "ordinary": bounded by the admission
+#: slots alone (inference workers + 1 of them), they are admitted beside a large frame being
+#: decoded instead of after it. The decoded pixels in flight are so at most MOHE_MAX_PIXELS
+#: of large frames plus one ordinary frame per other slot.
+ORDINARY_FRAME_PX = 3840 * 2160
 
 
 class TrackerLike(Protocol):
@@ -136,7 +143,9 @@ class FrameService:
         #: sources. Client frames go first; pulled source frames hold at most
         #: max(1, inference workers - 1) of them.
         self.admission = FrameScheduler(settings.inference_workers + 1)
-        #: Decoded pixels in flight, at most MOHE_MAX_PIXELS: one 50 MP frame at a time.
+        #: Decoded pixels of large frames in flight, at most MOHE_MAX_PIXELS: one 50 MP
+        #: frame at a time. Frames of at most ORDINARY_FRAME_PX are bounded by their number
+        #: alone, so they never queue behind a large frame's decode (`run_async`).
         self.pixels = PixelBudget(settings.max_pixels)
         self.limits = FrameLimits(
             settings.max_pixels, settings.max_work_px, settings.exif_orientation
@@ -318,8 +327,11 @@ class FrameService:
             note_peak()  # trimmed (at the next tick) once this frame is freed
         stages = self._stages(data, entry, plan, tracker=tracker, annotate=annotate,
                               tiles=tiles, stream=stream)
-        async with self.admission.slot(origin), self.pixels.hold(pixels), \
-                self.lanes.admitted():
+        # A large frame waits for the pixel budget before it takes an admission slot: while
+        # one decodes, the others wait without holding the slots ordinary frames need.
+        pixel_hold = (self.pixels.hold(pixels) if pixels > ORDINARY_FRAME_PX
+                      else contextlib.nullcontext())
+        async with pixel_hold, self.admission.slot(origin), self.lanes.admitted():
             value: Any = None
             try:
                 while True:

@@ -1,0 +1,83 @@
+"""A large frame (a 50 MP upload on a stream, say) waits for the decoded-pixel budget
+(MOHE_MAX_PIXELS) on its own: while one is in the pipeline and others wait their turn,
+another client's ordinary frame is admitted and measured at once, instead of queueing
+behind every large frame ahead of it."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from pathlib import Path
+from typing import cast
+
+import numpy as np
+import numpy.typing as npt
+from scenes import render_person, scene_profile
+from support import StandInDetector, make_settings
+
+from app.detection.detector import Detector, InputPlan, PreparedFrame
+from app.pipeline.frame_service import ORDINARY_FRAME_PX
+from app.pipeline.options import EstimateOptions
+from app.pipeline.plan import DetectorLike
+from app.pipeline.service import MeasureService
+
+LARGE = (5120, 2880)  # 14.7 MP, the scene camera's 16:9; two do not fit a 20 MP budget
+
+
+class HeldLargeFrames(StandInDetector):
+    """Holds the preparation of every frame wider than 4K until ``release`` is set."""
+
+    def __init__(self, inner: Detector) -> None:
+        super().__init__(inner)
+        self.release = threading.Event()
+        self.held = 0
+
+    def prepare(self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
+                conf: float | None = None, regions: npt.ArrayLike | None = None,
+                plan: InputPlan | None = None) -> PreparedFrame:
+        if image_bgr.shape[1] > 3840:
+            self.held += 1
+            assert self.release.wait(timeout=60), "the large frames were never released"
+        return super().prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions,
+                               plan=plan)
+
+
+def test_an_ordinary_frame_is_measured_while_large_frames_hold_and_wait_for_the_budget(
+    calibrations: Path, detector: Detector, frame_jpeg: bytes
+) -> None:
+    assert LARGE[0] * LARGE[1] > ORDINARY_FRAME_PX
+    held = HeldLargeFrames(detector)
+    service = MeasureService(make_settings(calibrations, max_pixels=20_000_000),
+                             loader=lambda spec, s: cast(DetectorLike, held))
+    service.load()
+    entry = service.lookup("scene")
+    large = np.ascontiguousarray(np.broadcast_to(
+        render_person(scene_profile(), distance_m=7.0, height_m=1.75)[:1, :1], (*LARGE[::-1], 3)
+    ))
+    order: list[str] = []
+
+    async def scenario() -> None:
+        async def run(name: str, frame: bytes | npt.NDArray[np.uint8]) -> None:
+            await service.run_async(frame, entry, EstimateOptions())
+            order.append(name)
+
+        first = asyncio.create_task(run("large-1", large))
+        while held.held == 0:  # the first large frame is in the pipeline, holding its pixels
+            await asyncio.sleep(0.01)
+        others = [asyncio.create_task(run(f"large-{k}", large)) for k in (2, 3)]
+        await asyncio.sleep(0.05)  # both wait for the pixel budget
+        # Another client's ordinary frame: measured while every large frame is held.
+        await asyncio.wait_for(run("ordinary", frame_jpeg), timeout=60)
+        assert held.held == 1
+        held.release.set()
+        await asyncio.gather(first, *others)
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        held.release.set()
+        service.close()
+    assert order[0] == "ordinary"
+    assert sorted(order[1:]) == ["large-1", "large-2", "large-3"]
+    # The large frames waited for the budget without holding the admission slots.
+    assert service.admission.admitted == {"client": 0, "source": 0}
