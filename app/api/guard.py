@@ -2,6 +2,8 @@
 
 ``GuardMiddleware`` (outermost ASGI layer of the app):
 
+- Each request and stream names its client address to the frame admission
+  (`app.pipeline.schedule.CLIENT`), which shares its slots fairly between addresses.
 - HEAD is answered as GET without a body (RFC 9110 §9.3.2), so uptime monitors that probe
   ``/healthz``, ``/readyz`` or ``/cameras`` with HEAD get 200, not 405.
 - Cross-site requests are refused (403 ``cross_site_request``): a POST, PUT, PATCH or DELETE
@@ -44,6 +46,7 @@ from app.core.config import Settings
 from app.core.errors import MoheError, error_body
 from app.core.memory import note_peak
 from app.core.metrics import Metrics
+from app.pipeline.schedule import CLIENT
 
 #: Close code for a stream that sent nothing for too long: 4000 + 408 Request Timeout.
 CLOSE_IDLE = 4408
@@ -198,6 +201,9 @@ class GuardMiddleware:
             metrics.limit_refusals.labels(limit).inc()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] in ("http", "websocket"):
+            # Whose frames these are: the admission shares its slots fairly by address.
+            CLIENT.set(scope["client"][0] if scope.get("client") else None)
         if scope["type"] == "http" and scope["method"] == "HEAD":
             await self._head(scope, receive, send)
         elif scope["type"] == "websocket":

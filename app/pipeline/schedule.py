@@ -20,18 +20,40 @@ bounds keep both kinds going:
   (they report ``behind``) but never stops them. A client thus waits behind at most one
   source frame admitted out of turn, never behind one frame per source.
 
-Waiters of one kind are served in arrival order. Everything here runs on the event loop.
+Waiting clients are served fairly between the addresses they come from (`CLIENT`, set
+by the API for each request and stream): the next client slot goes to the waiting frame
+whose address holds the fewest slots now, then to the address admitted least recently,
+then in arrival order. A client thus waits behind at most one frame per other address,
+however many requests or streams one address keeps waiting. Source frames are served in
+arrival order. Everything here runs on the event loop.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections import deque
+import itertools
+from collections import Counter, deque
 from collections.abc import AsyncIterator
+from contextvars import ContextVar
 from typing import Literal
 
 Origin = Literal["client", "source"]
+
+#: The address of the client a frame is measured for (None: no client address, e.g. the
+#: CLI); the API sets it per request and stream, `FrameScheduler` shares slots by it.
+CLIENT: ContextVar[str | None] = ContextVar("mohe_client_address", default=None)
+
+
+class _Waiter:
+    """A frame waiting for a slot: its future, its client address and its arrival."""
+
+    __slots__ = ("arrival", "future", "key")
+
+    def __init__(self, future: asyncio.Future[None], key: str | None, arrival: int) -> None:
+        self.future = future
+        self.key = key
+        self.arrival = arrival
 
 
 class FrameScheduler:
@@ -55,63 +77,83 @@ class FrameScheduler:
         self.admitted: dict[Origin, int] = {"client": 0, "source": 0}
         #: Admissions in order (``client`` / ``source``), the last 256: what tests look at.
         self.history: deque[Origin] = deque(maxlen=256)
-        self._waiting: dict[Origin, deque[asyncio.Future[None]]] = {
-            "client": deque(), "source": deque(),
-        }
+        self._waiting: dict[Origin, deque[_Waiter]] = {"client": deque(), "source": deque()}
         self._clients_in_row = 0
+        #: Client slots held now, and the last admission, per client address.
+        self._held: Counter[str | None] = Counter()
+        self._last: dict[str | None, int] = {}
+        self._ticks = itertools.count()
 
     def waiting(self, origin: Origin) -> int:
         """Frames of ``origin`` waiting for a slot."""
-        return sum(not f.done() for f in self._waiting[origin])
+        return sum(not w.future.done() for w in self._waiting[origin])
 
     @contextlib.asynccontextmanager
-    async def slot(self, origin: Origin) -> AsyncIterator[None]:
-        """Hold one admission slot for a frame of ``origin`` (waiting for it if need be)."""
-        await self._acquire(origin)
+    async def slot(self, origin: Origin, key: str | None = None) -> AsyncIterator[None]:
+        """Hold one admission slot for a frame of ``origin`` (waiting for it if need be);
+        ``key``: the client address it is shared fairly by (default `CLIENT`'s)."""
+        key = key if key is not None else CLIENT.get()
+        await self._acquire(origin, key)
         try:
             yield
         finally:
-            self._release(origin)
+            self._release(origin, key)
 
     def _free(self, origin: Origin) -> bool:
         if sum(self.admitted.values()) >= self.slots:
             return False
         return origin == "client" or self.admitted["source"] < self.source_slots
 
-    async def _acquire(self, origin: Origin) -> None:
+    async def _acquire(self, origin: Origin, key: str | None) -> None:
         queue = self._waiting[origin]
-        if not any(not f.done() for f in self._waiting["client"]) and not queue \
-                and self._free(origin):
-            self._admit(origin)
+        if not self.waiting("client") and not queue and self._free(origin):
+            self._admit(origin, key)
             return
         future: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        queue.append(future)
+        waiter = _Waiter(future, key, next(self._ticks))
+        queue.append(waiter)
         self._grant()
         try:
             await future
         except asyncio.CancelledError:
             if future.done() and not future.cancelled():
-                self._release(origin)  # granted as the caller went away: pass it on
+                self._release(origin, key)  # granted as the caller went away: pass it on
             else:
                 with contextlib.suppress(ValueError):
-                    queue.remove(future)
+                    queue.remove(waiter)
                 self._grant()
             raise
 
-    def _admit(self, origin: Origin) -> None:
+    def _admit(self, origin: Origin, key: str | None) -> None:
         self.admitted[origin] += 1
         self.history.append(origin)
+        if origin == "client":
+            self._held[key] += 1
+            self._last[key] = next(self._ticks)
 
-    def _release(self, origin: Origin) -> None:
+    def _release(self, origin: Origin, key: str | None) -> None:
         self.admitted[origin] -= 1
+        if origin == "client":
+            self._held[key] -= 1
+            if self._held[key] <= 0:
+                del self._held[key]
+                if not any(w.key == key for w in self._waiting["client"]):
+                    self._last.pop(key, None)  # nothing of it left: nothing to remember
         self._grant()
+
+    def _next_client(self) -> _Waiter:
+        """The waiting client frame whose address holds the fewest slots, then was admitted
+        least recently, then arrived first."""
+        return min(self._waiting["client"], key=lambda w: (
+            self._held[w.key], self._last.get(w.key, -1), w.arrival))
 
     def _next(self) -> Origin | None:
         """Which kind the next free slot goes to, None when no waiter can have one now."""
         clients, sources = self._waiting["client"], self._waiting["source"]
-        for queue in (clients, sources):
-            while queue and queue[0].done():
-                queue.popleft()  # cancelled while waiting
+        for gone in [w for w in clients if w.future.done()]:
+            clients.remove(gone)  # cancelled while waiting
+        while sources and sources[0].future.done():
+            sources.popleft()
         source_ok = bool(sources) and self._free("source")
         if clients and self._free("client"):
             if source_ok and self._clients_in_row >= self.client_burst:
@@ -121,11 +163,14 @@ class FrameScheduler:
 
     def _grant(self) -> None:
         while (origin := self._next()) is not None:
-            future = self._waiting[origin].popleft()
+            queue = self._waiting[origin]
             if origin == "client":
+                waiter = self._next_client()
+                queue.remove(waiter)
                 # Only clients admitted while a source frame waits count towards its turn.
                 self._clients_in_row = self._clients_in_row + 1 if self._waiting["source"] else 0
             else:
+                waiter = queue.popleft()
                 self._clients_in_row = 0
-            self._admit(origin)
-            future.set_result(None)
+            self._admit(origin, waiter.key)
+            waiter.future.set_result(None)

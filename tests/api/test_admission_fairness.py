@@ -1,7 +1,8 @@
-"""A large frame (a 50 MP upload on a stream, say) waits for the decoded-pixel budget
-(MOHE_MAX_PIXELS) on its own: while one is in the pipeline and others wait their turn,
-another client's ordinary frame is admitted and measured at once, instead of queueing
-behind every large frame ahead of it."""
+"""Frames of other clients do not hold up a client's frame: one address's many waiting
+frames are served in turn with the others' (a client waits behind at most one frame per
+other address), and a large frame (a 50 MP upload on a stream, say) waits for the
+decoded-pixel budget (MOHE_MAX_PIXELS) on its own, so another client's ordinary frame is
+admitted and measured at once instead of queueing behind every large frame ahead of it."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from app.detection.detector import Detector, InputPlan, PreparedFrame
 from app.pipeline.frame_service import ORDINARY_FRAME_PX
 from app.pipeline.options import EstimateOptions
 from app.pipeline.plan import DetectorLike
+from app.pipeline.schedule import CLIENT, FrameScheduler
 from app.pipeline.service import MeasureService
 
 LARGE = (5120, 2880)  # 14.7 MP, the scene camera's 16:9; two do not fit a 20 MP budget
@@ -81,3 +83,39 @@ def test_an_ordinary_frame_is_measured_while_large_frames_hold_and_wait_for_the_
     assert sorted(order[1:]) == ["large-1", "large-2", "large-3"]
     # The large frames waited for the budget without holding the admission slots.
     assert service.admission.admitted == {"client": 0, "source": 0}
+
+
+def test_a_client_waits_behind_one_frame_per_other_address_not_behind_a_flood() -> None:
+    """Address A keeps both slots and 6 more frames waiting; B's frame, arriving last, gets
+    the first slot released, and A's frames share the rest in turn with C's."""
+    scheduler = FrameScheduler(2)
+    order: list[str] = []
+
+    async def scenario() -> None:
+        gates: dict[str, asyncio.Event] = {}
+
+        async def frame(address: str, name: str) -> None:
+            CLIENT.set(address)
+            async with scheduler.slot("client"):
+                order.append(name)
+                gate = gates[name] = asyncio.Event()
+                await gate.wait()
+
+        tasks = [asyncio.create_task(frame("10.0.0.1", f"a{k}")) for k in range(8)]
+        while scheduler.waiting("client") < 6:
+            await asyncio.sleep(0)
+        tasks.append(asyncio.create_task(frame("10.0.0.2", "b")))
+        tasks.append(asyncio.create_task(frame("10.0.0.3", "c")))
+        while scheduler.waiting("client") < 8:
+            await asyncio.sleep(0)
+        for released in range(10):  # the oldest admitted frame ends, then the next
+            while len(order) < min(10, released + 2) or order[released] not in gates:
+                await asyncio.sleep(0)
+            gates[order[released]].set()
+        await asyncio.gather(*tasks)
+
+    asyncio.run(scenario())
+    assert order[:2] == ["a0", "a1"]
+    assert set(order[2:4]) == {"b", "c"}  # the first two slots released go to B and C
+    assert order[4:] == [f"a{k}" for k in range(2, 8)]
+    assert scheduler.admitted == {"client": 0, "source": 0}
