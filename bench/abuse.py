@@ -326,6 +326,17 @@ def huge_header(ctx: Context, stop: threading.Event, source: str) -> None:
             ctx.count(type(exc).__name__)
 
 
+def _patient(http: httpx.Client, method: str, url: str, give_up_s: float = 60.0,
+             **kwargs: Any) -> httpx.Response:
+    """The request again after each 429's Retry-After, as a management script should (the
+    source attacks PUT and DELETE their cameras through MOHE_MANAGE_RATE too)."""
+    deadline = time.monotonic() + give_up_s
+    while (response := http.request(method, url, **kwargs)).status_code == 429 \
+            and time.monotonic() < deadline:
+        time.sleep(float(response.headers.get("retry-after", "1")))
+    return response
+
+
 def _pull(ctx: Context, stop: threading.Event, source: str, camera: str, count: int,
           fps: float, input_mode: str | None = None) -> None:
     """PUT ``count`` cameras pulling ``ctx.cameras[camera]`` at ``fps``; DELETE them at the
@@ -340,7 +351,8 @@ def _pull(ctx: Context, stop: threading.Event, source: str, camera: str, count: 
                             source={"url": f"{ctx.cameras[camera]}?k={k}", "fps": fps})
                 if input_mode is not None:
                     body["detector"] = {"input_mode": input_mode}
-                ctx.count(f"PUT {http.put(f'/cameras/{camera_id}', json=body).status_code}")
+                put = _patient(http, "PUT", f"/cameras/{camera_id}", json=body)
+                ctx.count(f"PUT {put.status_code}")
             stop.wait()
             for camera_id in ids:
                 status = http.get(f"/cameras/{camera_id}").json().get("source") or {}
@@ -348,7 +360,7 @@ def _pull(ctx: Context, stop: threading.Event, source: str, camera: str, count: 
         finally:
             for camera_id in reversed(ids):  # the waiting ones first: none starts
                 with contextlib.suppress(httpx.HTTPError):
-                    http.delete(f"/cameras/{camera_id}")
+                    _patient(http, "DELETE", f"/cameras/{camera_id}")
 
 
 def looping_sources(ctx: Context, stop: threading.Event, source: str) -> None:

@@ -44,6 +44,16 @@ from app.geometry.henet import estimate_heights_from_points
 
 #: Foot positions are sampled on a grid this many frame px apart (rows and columns).
 SAMPLE_STEP_PX = 8
+#: Foot samples along a frame's long side at most: a frame over 1920 px long (a 50 MP
+#: upload, say) is sampled with a step grown in proportion, so planning it costs what a
+#: 1920-px frame's plan does (the band of a 9424x5301 frame took 15 s on the finer grid).
+MAX_GRID_SIDE = 1920 // SAMPLE_STEP_PX
+
+
+def grid_step(image_size: tuple[int, int], step_px: int) -> int:
+    """The foot grid's step for a frame of ``image_size``: ``step_px``, or coarser so that
+    the long side has at most MAX_GRID_SIDE samples."""
+    return max(step_px, math.ceil(max(image_size) / MAX_GRID_SIDE))
 #: Objects up to this many times as wide as tall fit the band sideways: a car side-on.
 WIDTH_RATIO = 3.0
 
@@ -69,6 +79,7 @@ def small_object_band(
         raise ValueError(f"min_height_m must be a positive number of metres, got {min_height_m}")
     if not (math.isfinite(reliable_px) and reliable_px > 0):
         raise ValueError(f"reliable_px must be a positive number of pixels, got {reliable_px}")
+    step_px = grid_step(geometry.image_size, step_px)
     feet = _foot_grid(geometry.image_size, step_px)
     small = feet[small_feet(geometry, feet, min_height_m=min_height_m, reliable_px=reliable_px)]
     if len(small) == 0:
@@ -106,6 +117,7 @@ def reach_heads(
     out = np.asarray(regions, dtype=np.int64).reshape(-1, 4).copy()
     if len(out) == 0:
         return out
+    step_px = grid_step(geometry.image_size, step_px)
     feet = _feet_within(_foot_grid(geometry.image_size, step_px), out)
     if len(feet) == 0:
         return out
@@ -144,6 +156,7 @@ def fit_to_roi(
         return out
     if not (math.isfinite(max_height_m) and max_height_m > 0):
         raise ValueError(f"max_height_m must be a positive number of metres, got {max_height_m}")
+    step_px = grid_step(geometry.image_size, step_px)
     feet = _feet_within(_foot_grid(geometry.image_size, step_px), out)
     if len(feet) == 0:
         return np.zeros((0, 4), np.int64)

@@ -13,6 +13,7 @@ registered camera.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import functools
 import logging
@@ -321,7 +322,7 @@ class FrameService:
         to the listeners. ``plan``: the frame's plan when it was already admitted
         (`admit_frame`, for the same camera entry), not made again."""
         if plan is None or plan.profile is not entry.profile:
-            plan = self.plan(data, entry, options, annotate=annotate)
+            plan = await self._plan_async(data, entry, options, annotate=annotate)
         pixels = plan.width * plan.height
         if not isinstance(data, np.ndarray) and (pixels >= PEAK_FRAME_PX or len(data) >= 1 << 20):
             note_peak()  # trimmed (at the next tick) once this frame is freed
@@ -342,6 +343,23 @@ class FrameService:
                 return measured
             finally:
                 stages.close()
+
+    async def _plan_async(
+        self, data: bytes | npt.NDArray[np.uint8], entry: CameraEntry,
+        options: EstimateOptions | FrameOptions, *, annotate: bool,
+    ) -> FramePlan:
+        """`plan`, on a worker thread for a frame not of its camera's own size: a size not
+        planned before costs its guided band (tens of ms, more for larger frames), which
+        must not hold the event loop. Frames of the camera's size plan at once (cached)."""
+        if isinstance(data, np.ndarray):
+            size = (int(data.shape[1]), int(data.shape[0])) if data.ndim >= 2 else None
+        else:
+            header = read_header(data)
+            size = (header.width, header.height)
+        assert entry.profile is not None
+        if size == tuple(entry.profile.image_size):
+            return self.plan(data, entry, options, annotate=annotate)
+        return await asyncio.to_thread(self.plan, data, entry, options, annotate=annotate)
 
     def _stages(
         self, image: bytes | npt.NDArray[np.uint8], entry: CameraEntry, plan: FramePlan, *,

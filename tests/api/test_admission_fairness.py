@@ -8,16 +8,20 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 from pathlib import Path
 from typing import cast
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 from scenes import render_person, scene_profile
 from support import StandInDetector, make_settings
 
 from app.detection.detector import Detector, InputPlan, PreparedFrame
+from app.geometry.band import MAX_GRID_SIDE, SAMPLE_STEP_PX, grid_step
 from app.pipeline.frame_service import ORDINARY_FRAME_PX
+from app.pipeline.guided import guided_regions
 from app.pipeline.options import EstimateOptions
 from app.pipeline.plan import DetectorLike
 from app.pipeline.schedule import CLIENT, FrameScheduler
@@ -119,3 +123,44 @@ def test_a_client_waits_behind_one_frame_per_other_address_not_behind_a_flood() 
     assert set(order[2:4]) == {"b", "c"}  # the first two slots released go to B and C
     assert order[4:] == [f"a{k}" for k in range(2, 8)]
     assert scheduler.admitted == {"client": 0, "source": 0}
+
+
+def test_planning_a_large_frame_of_a_new_size_holds_neither_the_loop_nor_the_cores(
+    calibrations: Path, detector: Detector
+) -> None:
+    """A 9424x5301 PNG (50 MP, 155 KB on the wire) of a size never planned before: its
+    guided band is sampled as coarsely as a 1920-px frame's (it took 15 s on the finer
+    grid), on a worker thread, while the event loop goes on ticking."""
+    service = MeasureService(make_settings(calibrations), loader=lambda spec, s: detector)
+    service.load()
+    entry = service.lookup("scene")
+    ok, png = cv2.imencode(".png", np.zeros((5301, 9424, 3), np.uint8))
+    assert ok
+    gaps: list[float] = []
+
+    async def scenario() -> None:
+        measuring = asyncio.create_task(service.run_async(bytes(png), entry, EstimateOptions()))
+        last = time.perf_counter()
+        while not measuring.done():
+            await asyncio.sleep(0.01)
+            now = time.perf_counter()
+            gaps.append(now - last)
+            last = now
+        await measuring
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        service.close()
+    assert max(gaps) < 2.0, f"the event loop stood still for {max(gaps):.1f} s"
+    assert grid_step((9424, 5301), SAMPLE_STEP_PX) * MAX_GRID_SIDE >= 9424
+
+
+def test_a_large_frames_band_is_the_cameras_band_scaled() -> None:
+    """The coarser grid plans the same band, to a few of its samples, as the camera's size."""
+    geometry = scene_profile().geometry()
+    small = guided_regions(geometry, 1280, 720, 416, 0.3, max_height_m=2.0)
+    large = guided_regions(geometry, 9600, 5400, 416, 0.3, max_height_m=2.0)
+    assert small.shape == large.shape == (1, 4)
+    step = grid_step((9600, 5400), SAMPLE_STEP_PX)
+    assert np.abs(large / 7.5 - small).max() <= 2 * step / 7.5 + 2
