@@ -12,7 +12,9 @@ before any route runs:
   budget again: a closed loop of bad requests costs the service a 429, not a parse.
 - **changes** (``MOHE_MANAGE_RATE`` per second, ``MOHE_MANAGE_BURST``): camera management
   writes (POST, PUT, PATCH, DELETE under ``/cameras``): each writes files, may load a
-  detector session, and waits its turn with every other write.
+  detector session, and waits its turn with every other write. A write counts once when
+  it starts and once more for every ``WRITE_TOKEN_S`` it took until its answer, so a flood
+  of writes that each load a session runs out of its budget as soon as one of cheap ones.
 
 A rate of 0 turns a budget off. Loopback and private addresses are counted like any other:
 a service reachable from a building's network has neighbours it cannot vouch for.
@@ -23,6 +25,9 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+
+#: A camera management write counts one more for every this many seconds it took.
+WRITE_TOKEN_S = 0.1
 
 
 class AddressBudget:

@@ -51,7 +51,7 @@ from websockets.protocol import State
 from app.api.access_log import printable
 from app.api.guard import error_json
 from app.core.config import Settings
-from app.server.budget import AddressBudget, retry_after_header
+from app.server.budget import WRITE_TOKEN_S, AddressBudget, retry_after_header
 
 _CODES = {
     400: "bad_request", 403: "forbidden", 404: "not_found", 408: "request_timeout",
@@ -147,6 +147,7 @@ class GuardedH11Protocol(H11Protocol):
         self._line_end = -1  # where its request line ends, once seen
         self._linger: int | None = None  # bytes still read and dropped after a 429, if any
         self._linger_timer: asyncio.TimerHandle | None = None
+        self._write_started: float | None = None  # when a management write began, if one
         self._watch_conn()
 
     def _watch_conn(self) -> None:
@@ -162,8 +163,10 @@ class GuardedH11Protocol(H11Protocol):
             return event
 
         def send(event: Any) -> bytes | None:
-            if isinstance(event, h11.Response) and 400 <= event.status_code < 500:
-                self._count_refusal()
+            if isinstance(event, h11.Response):
+                if 400 <= event.status_code < 500:
+                    self._count_refusal()
+                self._charge_write()
             sent: bytes | None = emit(event)
             return sent
 
@@ -173,6 +176,15 @@ class GuardedH11Protocol(H11Protocol):
     def _count_refusal(self) -> None:
         if self._address is not None:
             self.limits.refusals.spend(self._address)
+
+    def _charge_write(self) -> None:
+        """A management write being answered: one more of its address's changes for every
+        WRITE_TOKEN_S it took."""
+        started, self._write_started = self._write_started, None
+        if started is not None and self._address is not None:
+            took = self.loop.time() - started
+            if took >= WRITE_TOKEN_S:
+                self.limits.changes.spend(self._address, float(int(took / WRITE_TOKEN_S)))
 
     def _over_budget(self, event: h11.Request) -> bool:
         """Refuse (429) a request of an address over one of its budgets; True if refused.
@@ -192,8 +204,10 @@ class GuardedH11Protocol(H11Protocol):
             if wait is not None:
                 self._throttle("manage_rate", wait, f"too many camera changes from "
                                f"{address}: the most one address may make is "
-                               f"{changes.describe()}")
+                               f"{changes.describe()}, a change counting once more per "
+                               f"{WRITE_TOKEN_S:g} s it takes")
                 return True
+            self._write_started = self.loop.time()
         return False
 
     def _throttle(self, limit: str, wait_s: float, detail: str) -> None:

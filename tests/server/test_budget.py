@@ -5,6 +5,7 @@ other addresses are served; the budget refills; the settings are validated."""
 
 from __future__ import annotations
 
+import json
 import socket
 import time
 from collections.abc import Callable, Iterator
@@ -15,9 +16,13 @@ import httpx
 import pytest
 from fastapi import FastAPI
 from pydantic import ValidationError
+from scenes import scene_profile
 from support import live_server, make_settings
 
+from app.camera.store import profile_json
 from app.core.config import Settings
+from app.detection.detector import Detector
+from app.pipeline.detector_sessions import DetectorSpec
 from app.server.budget import AddressBudget
 
 KEY = "budget-test-key-0123456789"
@@ -166,3 +171,26 @@ def test_management_writes_over_the_budget_get_429_before_the_body_is_read(
         assert admin.get("/cameras").status_code == 200
     with client_from(budgeted, "127.0.0.6", headers={"X-API-Key": KEY}) as other:
         assert other.post("/cameras/reload").status_code == 200
+
+
+def test_a_slow_management_write_costs_more_of_the_budget_than_a_quick_one(
+    calibrations: Path, app_for: Callable[..., FastAPI], detector: Detector,
+) -> None:
+    """A PUT that loads a detector session for 0.35 s counts 1 + 3 of a burst of 5: the
+    address has at most one write left, where three quick writes would have passed."""
+
+    def slow_sessions(spec: DetectorSpec, settings: Settings) -> Detector:
+        if spec.input_size is not None:
+            time.sleep(0.35)
+        return detector
+
+    settings = make_settings(calibrations, api_key=KEY, manage_rate=0.01, manage_burst=5)
+    app = app_for(api_key=KEY, loader=slow_sessions)
+    body = json.loads(profile_json(scene_profile()))
+    body.pop("id", None)
+    body["detector"] = {"input_mode": "fixed", "input_size": 320}
+    with live_server(app, settings) as url, \
+            client_from(url, "127.0.0.7", headers={"X-API-Key": KEY}) as admin:
+        assert admin.put("/cameras/slow", json=body).status_code == 201
+        statuses = [admin.post("/cameras/reload").status_code for _ in range(2)]
+    assert 429 in statuses, statuses
