@@ -472,6 +472,9 @@ def _parse_frame_header(head: bytearray) -> tuple[int, bool, int]:
 
 #: How long a stream refused for an oversized text message may go on sending it, s.
 REFUSED_DRAIN_S = 5.0
+#: How much more of it is read before the connection is cut all the same: enough for a
+#: client that overshot the limit to get its close frame, not a 19 MB copy per flooder.
+REFUSED_DRAIN_BYTES = 1 << 20
 
 
 class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
@@ -498,6 +501,7 @@ class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
         self._gate = TextMessageGate(limit) if limit else None
         self._request_seen = False
         self._refused = False
+        self._drained = 0  # bytes read and dropped since the refusal
 
     def _count_refusal(self) -> None:
         budget = self.refusals
@@ -507,7 +511,8 @@ class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
     def data_received(self, data: bytes) -> None:
         if self._refused:
             assert self._gate is not None
-            if self._gate.drain(data):
+            self._drained += len(data)
+            if self._gate.drain(data) or self._drained > REFUSED_DRAIN_BYTES:
                 self.transport.close()
             return
         # The first call carries the handshake request (uvicorn hands it over at the
@@ -523,8 +528,8 @@ class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
     def _refuse_text(self, size: int) -> None:
         """Close (1009) at once, then read the rest of the refused frame without keeping it:
         closing a socket with unread bytes would reset the connection and lose the close
-        frame on its way to the client. A client still sending after REFUSED_DRAIN_S is cut
-        off anyway."""
+        frame on its way to the client. A client still sending after REFUSED_DRAIN_S, or
+        REFUSED_DRAIN_BYTES more, is cut off anyway."""
         assert self._gate is not None
         self._refused = True
         limit = self.text_limit_bytes

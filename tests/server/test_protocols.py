@@ -97,3 +97,34 @@ def test_an_unhandled_error_is_a_json_500_and_the_connection_stays_usable(
     assert after.status_code == 200 and posted.status_code == 500 and last.status_code == 200
     # One connection carried all five: the server kept it open after each 500.
     assert first.status_code == 200 and len(ports) == 1, ports
+
+
+def test_a_refused_text_message_is_read_on_only_so_far_before_the_connection_is_cut(
+    app_for: Callable[..., FastAPI],
+) -> None:
+    """The server closes at the header of a 19 MB text message and reads on only up to
+    REFUSED_DRAIN_BYTES of it (for its close frame to arrive), not the whole 19 MB."""
+    import socket
+
+    from app.server.protocols import REFUSED_DRAIN_BYTES
+
+    with live_server(app_for()) as url:
+        parsed = httpx.URL(url)
+        with socket.create_connection((parsed.host, parsed.port), timeout=10) as sock:
+            sock.sendall(b"GET /stream?camera=scene HTTP/1.1\r\nHost: mohe\r\n"
+                         b"Upgrade: websocket\r\nConnection: Upgrade\r\n"
+                         b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                         b"Sec-WebSocket-Version: 13\r\n\r\n")
+            answer = b""
+            while b"\r\n\r\n" not in answer:
+                answer += sock.recv(4096)
+            assert answer.startswith(b"HTTP/1.1 101"), answer
+            total = 19 << 20
+            sock.sendall(bytes([0x81, 0x80 | 127]) + total.to_bytes(8, "big") + b"\x00" * 4)
+            sent, chunk = 0, b" " * (64 << 10)
+            try:
+                while sent < total:
+                    sent += sock.send(chunk)
+            except OSError:
+                pass  # cut off: the point
+    assert REFUSED_DRAIN_BYTES < sent < total
