@@ -21,16 +21,25 @@ async def run_to_completion(executor: Executor | None, fn: Callable[[], T]) -> T
     """``fn()`` on ``executor`` (None: the loop's default pool); a cancellation of the caller
     is delivered only once ``fn`` has returned, so resources the caller holds for it (an
     admission slot, a frame buffer) outlive the thread that uses them."""
-    loop = asyncio.get_running_loop()
-    future = loop.run_in_executor(executor, fn)
+    return await outlive_cancellation(asyncio.get_running_loop().run_in_executor(executor, fn))
+
+
+async def outlive_cancellation(
+    future: asyncio.Future[T], on_cancel: Callable[[], None] | None = None
+) -> T:
+    """``future``'s result; a cancellation of the caller calls ``on_cancel`` (to ask the
+    work to stop early) and is delivered only once ``future`` is done, its outcome then
+    retrieved (the caller is gone, nobody else will look at it)."""
     try:
         return await asyncio.shield(future)
     except asyncio.CancelledError:
+        if on_cancel is not None:
+            on_cancel()
         while not future.done():
             with contextlib.suppress(BaseException):
                 await asyncio.shield(future)
         if not future.cancelled():
-            future.exception()  # retrieved: the caller is gone, nobody else will look
+            future.exception()
         raise
 
 

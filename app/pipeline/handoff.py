@@ -18,6 +18,8 @@ from collections.abc import Callable, Generator
 from concurrent.futures import Executor
 from typing import Any, TypeVar
 
+from app.core.inflight import outlive_cancellation
+
 T = TypeVar("T")
 
 #: One hop of a frame's stages: the executor it runs on and the work.
@@ -113,13 +115,4 @@ async def drive(stages: Generator[Hop, Any, T]) -> T:
     done: asyncio.Future[T] = loop.create_future()
     chain = _Chain(stages, loop, done)
     chain.start()
-    try:
-        return await asyncio.shield(done)
-    except asyncio.CancelledError:
-        chain.stop.set()
-        while not done.done():
-            with contextlib.suppress(BaseException):
-                await asyncio.shield(done)
-        if not done.cancelled():
-            done.exception()  # retrieved: the caller is gone, nobody else will look
-        raise
+    return await outlive_cancellation(done, chain.stop.set)
