@@ -192,3 +192,19 @@ def service_env() -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MOHE_")}
     env["MOHE_THREADS"] = "1"
     return env
+
+
+def open_raw_stream(url: str, path: str = "/stream?camera=scene") -> socket.socket:
+    """A plain socket to ``url``'s server, upgraded to a WebSocket at ``path`` by hand (so a
+    test can send frames no client library would); the 101 answer read. Caller closes it."""
+    parsed = httpx.URL(url)
+    sock = socket.create_connection((parsed.host, parsed.port), timeout=10)
+    sock.sendall(f"GET {path} HTTP/1.1\r\nHost: mohe\r\n".encode()
+                 + b"Upgrade: websocket\r\nConnection: Upgrade\r\n"
+                 b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                 b"Sec-WebSocket-Version: 13\r\n\r\n")
+    answer = b""
+    while b"\r\n\r\n" not in answer:
+        answer += sock.recv(4096)
+    assert answer.startswith(b"HTTP/1.1 101"), answer
+    return sock

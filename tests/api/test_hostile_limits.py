@@ -34,7 +34,7 @@ from hostile import (
     read_reply,
 )
 from scenes import encode, render_person, scene_profile
-from support import connections_from, live_server, make_settings, wait_until
+from support import connections_from, live_server, make_settings, open_raw_stream, wait_until
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
@@ -482,16 +482,7 @@ def test_a_huge_text_frame_is_closed_at_its_header(
     # parser would buffer it whole first: two clients sending 19 MB ones to the default
     # server held 500 MiB), 64 KB of it sent: the close comes before the rest.
     before = refusals(http, "stream_text_size")
-    parsed = httpx.URL(server)
-    with socket.create_connection((parsed.host, parsed.port), timeout=10) as sock:
-        sock.sendall(b"GET /stream?camera=scene HTTP/1.1\r\nHost: mohe\r\n"
-                     b"Upgrade: websocket\r\nConnection: Upgrade\r\n"
-                     b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
-                     b"Sec-WebSocket-Version: 13\r\n\r\n")
-        answer = b""
-        while b"\r\n\r\n" not in answer:
-            answer += sock.recv(4096)
-        assert answer.startswith(b"HTTP/1.1 101"), answer
+    with open_raw_stream(server) as sock:
         header = bytes([0x81, 0x80 | 127]) + (1 << 20).to_bytes(8, "big") + b"\x00" * 4
         sock.sendall(header + b" " * (64 << 10))
         start = time.perf_counter()

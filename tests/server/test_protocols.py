@@ -8,7 +8,7 @@ from collections.abc import Callable
 import httpx
 import pytest
 from fastapi import FastAPI
-from support import live_server
+from support import live_server, open_raw_stream
 
 from app.server.protocols import TextMessageGate
 
@@ -104,27 +104,15 @@ def test_a_refused_text_message_is_read_on_only_so_far_before_the_connection_is_
 ) -> None:
     """The server closes at the header of a 19 MB text message and reads on only up to
     REFUSED_DRAIN_BYTES of it (for its close frame to arrive), not the whole 19 MB."""
-    import socket
-
     from app.server.protocols import REFUSED_DRAIN_BYTES
 
-    with live_server(app_for()) as url:
-        parsed = httpx.URL(url)
-        with socket.create_connection((parsed.host, parsed.port), timeout=10) as sock:
-            sock.sendall(b"GET /stream?camera=scene HTTP/1.1\r\nHost: mohe\r\n"
-                         b"Upgrade: websocket\r\nConnection: Upgrade\r\n"
-                         b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
-                         b"Sec-WebSocket-Version: 13\r\n\r\n")
-            answer = b""
-            while b"\r\n\r\n" not in answer:
-                answer += sock.recv(4096)
-            assert answer.startswith(b"HTTP/1.1 101"), answer
-            total = 19 << 20
-            sock.sendall(bytes([0x81, 0x80 | 127]) + total.to_bytes(8, "big") + b"\x00" * 4)
-            sent, chunk = 0, b" " * (64 << 10)
-            try:
-                while sent < total:
-                    sent += sock.send(chunk)
-            except OSError:
-                pass  # cut off: the point
+    with live_server(app_for()) as url, open_raw_stream(url) as sock:
+        total = 19 << 20
+        sock.sendall(bytes([0x81, 0x80 | 127]) + total.to_bytes(8, "big") + b"\x00" * 4)
+        sent, chunk = 0, b" " * (64 << 10)
+        try:
+            while sent < total:
+                sent += sock.send(chunk)
+        except OSError:
+            pass  # cut off: the point
     assert REFUSED_DRAIN_BYTES < sent < total
