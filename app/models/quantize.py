@@ -11,11 +11,25 @@ How it is made:
    detector's own pre-processing in ``tiles`` and ``fixed`` modes (native-resolution tiles
    and the whole frame shrunk), with the shrink pinned to one INTER_AREA resize (the service
    shrinks by exact halvings first; the two differ by a grey level or so per pixel);
-2. ``quant_pre_process`` (ONNX shape inference and graph clean-up), then ``quantize_static``:
-   QDQ format, per-channel int8 weights, uint8 activations, min-max ranges, **Conv nodes
-   only**. Measured on the KITTI dev split: quantising every op kind (Pad, LeakyRelu,
-   Resize, Concat, Sigmoid as well) found nothing at all (scores flattened to "banana");
-   Conv-only kept recall and the height error (see README, "INT8").
+2. ``quant_pre_process`` (ONNX shape inference and graph clean-up; it folds the zero
+   padding in front of each convolution into the convolution), then the ``-inf`` padding in
+   front of the max-pool folded into the pool's own ``pads`` (the same values, one fp32
+   pass over the largest activation fewer, and the pool stays between quantised tensors);
+3. ``quantize_static``: QDQ format, per-channel int8 weights, uint8 activations, min-max
+   ranges, **Conv and Concat nodes**; then each quantise step that only feeds a Concat
+   takes the Concat's output scale (``share_concat_scales``), so a value is rounded once
+   on its way into the next convolution, as with Conv nodes alone. ONNX Runtime then runs
+   each convolution, its LeakyReLU and the ShuffleNet concatenation as QLinearConv,
+   QLinearLeakyRelu and QLinearConcat on uint8 tensors, without the dequantise / fp32 op
+   / quantise round trips between them: about 23 % less session time than Conv nodes
+   alone (one thread, the guided inputs of a 1280x720 frame), and the same boxes on the
+   KITTI dev split (recall, height error and false objects per frame unchanged). The FPN
+   (Add, Resize) and the head (Split, Sigmoid, Reshape, Transpose) stay fp32, so the
+   outputs are fp32. Measured and not taken: Concat without shared scales (two
+   roundings: car MAE 5.1 -> 5.3 %, false objects 2.3 -> 2.7 per frame); LeakyRelu, Add
+   and Resize as well (MAE up to 5.7 %, no faster); QOperator format (as fast, loses a
+   KITTI object); symmetric int8 activations (twice as slow); every op kind, Sigmoid
+   too (finds nothing, scores flattened).
 
 What decides the model is written down: ``CALIBRATION_RECIPE`` (frames, modes, shrink,
 quantisation options) and the SHA-256 of the calibration tensors go into the sidecar. An
@@ -58,8 +72,11 @@ CALIBRATION_MOUNTS = ((1.5, 4.0), (1.65, 0.0))
 #: Detector input modes whose inputs calibrate, and the shrink they are made with.
 CALIBRATION_MODES = ("tiles", "fixed")
 CALIBRATION_SHRINK = "area"
+#: Operator kinds ``quantize_static`` quantises; everything else stays fp32.
+QUANTIZED_OPS = ("Conv", "Concat")
 QUANTIZATION = ("onnxruntime quantize_static: QDQ, per-channel QInt8 weights, QUInt8 "
-                "activations, MinMax calibration, Conv nodes only")
+                "activations, MinMax calibration, Conv and Concat nodes, a Concat's "
+                "own inputs on its output scale, max-pool padding folded into the pool")
 #: Everything that decides the INT8 model besides the fp32 file; kept in the sidecar (JSON
 #: types, so a stored copy compares equal). Change it and existing INT8 models are stale.
 CALIBRATION_RECIPE: dict[str, Any] = {
@@ -150,6 +167,7 @@ def quantize_int8(fp32_path: Path, out_path: Path, tensors: Sequence[F32]) -> No
     with tempfile.TemporaryDirectory(prefix="mohe-int8-") as tmp:
         prepared = Path(tmp) / "prepared.onnx"
         quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
+        fold_pool_padding(prepared)
         partial = Path(tmp) / "int8.onnx"
         # Calibration ranges of constant tensors are empty (scale 0): ONNX Runtime divides by
         # them and handles the result, but numpy would print a warning per tensor.
@@ -161,12 +179,104 @@ def quantize_int8(fp32_path: Path, out_path: Path, tensors: Sequence[F32]) -> No
                 activation_type=QuantType.QUInt8,
                 weight_type=QuantType.QInt8,
                 calibrate_method=CalibrationMethod.MinMax,
-                op_types_to_quantize=["Conv"],
+                op_types_to_quantize=list(QUANTIZED_OPS),
             )
+        share_concat_scales(partial)
         out_path.parent.mkdir(parents=True, exist_ok=True)
         staged = out_path.with_suffix(".onnx.part")
         staged.write_bytes(partial.read_bytes())
         os.replace(staged, out_path)
+
+
+def fold_pool_padding(path: Path) -> int:
+    """Fold each constant ``-inf`` Pad that feeds only a MaxPool into the pool's ``pads``, in
+    the ONNX file at ``path`` (rewritten in place); returns how many were folded.
+
+    MaxPool pads with ``-inf`` itself, so the output is the same; what goes is one fp32 pass
+    over the tensor, and a Pad that would sit between quantised tensors. A Pad over the
+    batch or channel axes, of another value or mode, or read by other nodes stays."""
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(path))
+    graph = model.graph
+    constants = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    producer = {out: node for node in graph.node for out in node.output}
+    readers: dict[str, int] = {}
+    for node in graph.node:
+        for name in node.input:
+            readers[name] = readers.get(name, 0) + 1
+    folded = []
+    for pool in graph.node:
+        pad = producer.get(pool.input[0]) if pool.op_type == "MaxPool" else None
+        if pad is None or pad.op_type != "Pad" or readers[pad.output[0]] != 1:
+            continue
+        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in pool.attribute}
+        if attrs.get("auto_pad", b"NOTSET") != b"NOTSET" or any(attrs.get("pads", ())):
+            continue
+        mode = next((a.s for a in pad.attribute if a.name == "mode"), b"constant")
+        names = [*pad.input, "", ""]
+        if mode != b"constant" or names[1] not in constants or names[2] not in constants:
+            continue
+        pads = constants[names[1]].astype(np.int64).ravel().tolist()
+        value = constants[names[2]].ravel()
+        if len(pads) != 8 or any(pads[i] for i in (0, 1, 4, 5)) or value.size != 1 \
+                or not np.isneginf(value[0]) or min(pads) < 0:
+            continue
+        kept = [a for a in pool.attribute if a.name != "pads"]
+        del pool.attribute[:]
+        pool.attribute.extend([*kept, onnx.helper.make_attribute(
+            "pads", [pads[2], pads[3], pads[6], pads[7]])])
+        pool.input[0] = pad.input[0]
+        folded.append(pad)
+    for pad in folded:
+        graph.node.remove(pad)
+    if folded:
+        onnx.save(model, str(path))
+    return len(folded)
+
+
+def share_concat_scales(path: Path) -> int:
+    """Give each quantise / dequantise pair that only feeds a Concat the scale and zero point
+    of the Concat's output, in the QDQ model at ``path`` (rewritten in place); returns how
+    many inputs now share their Concat's scale.
+
+    Quantising Concat puts a quantise step on each fp32 input (a LeakyReLU's output) with
+    that input's own min-max range, and the Concat's output is quantised again with the
+    range over all inputs: two roundings where Conv-only quantisation had one. On the
+    output's scale (its range covers every input's) the first rounding is the only one,
+    the values are those of quantising after the Concat, and ONNX Runtime's QLinearConcat
+    copies the bytes. An input tensor other nodes read keeps its own scale."""
+    import onnx
+
+    model = onnx.load(str(path))
+    graph = model.graph
+    producer = {out: node for node in graph.node for out in node.output}
+    readers: dict[str, list[Any]] = {}
+    for node in graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    shared = 0
+    for concat in (n for n in graph.node if n.op_type == "Concat"):
+        after = readers.get(concat.output[0], [])
+        if len(after) != 1 or after[0].op_type != "QuantizeLinear" or len(after[0].input) < 3:
+            continue
+        scale, zero_point = after[0].input[1], after[0].input[2]
+        for name in concat.input:
+            dq = producer.get(name)
+            q = producer.get(dq.input[0]) if dq is not None and dq.op_type == \
+                "DequantizeLinear" else None
+            if dq is None or q is None or q.op_type != "QuantizeLinear" \
+                    or len(q.input) < 3 or len(dq.input) < 3:
+                continue
+            if readers.get(q.output[0]) != [dq] or readers.get(dq.output[0]) != [concat]:
+                continue
+            q.input[1] = dq.input[1] = scale
+            q.input[2] = dq.input[2] = zero_point
+            shared += 1
+    if shared:
+        onnx.save(model, str(path))
+    return shared
 
 
 def stale_reason(fp32_path: Path, out_path: Path, digest: str | None = None) -> str | None:
