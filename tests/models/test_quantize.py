@@ -151,3 +151,83 @@ def test_models_info_says_how_the_int8_model_was_made_and_whether_it_is_current(
     assert main(["models", "info", str(folder / int8.name)]) == 0
     out = capsys.readouterr().out
     assert f"STALE: made from another {fp32.name} (run `mohe models fetch`)" in out
+
+
+def _session_ops(model: Path, tmp_path: Path) -> list[str]:
+    """The op kinds ONNX Runtime runs for ``model`` after its graph optimisations."""
+    import onnx
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.optimized_model_filepath = str(tmp_path / "optimised.onnx")
+    ort.InferenceSession(str(model), options, providers=["CPUExecutionProvider"])
+    return [n.op_type for n in onnx.load(options.optimized_model_filepath).graph.node]
+
+
+def test_the_int8_model_runs_convolutions_and_concatenations_in_uint8(
+    made: tuple[Path, Path], tmp_path: Path
+) -> None:
+    ops = _session_ops(made[1], tmp_path)
+    assert ops.count("QLinearConv") == 34 and ops.count("QLinearConcat") == 12
+    assert ops.count("QLinearLeakyRelu") == 28
+    # No fp32 op or dequantise / quantise round trip between the convolutions: only the
+    # input's quantise, the FPN's adds and upsampling and the fp32 head are left.
+    for kind in ("LeakyRelu", "Concat", "Pad"):
+        assert kind not in ops
+    assert ops.count("QuantizeLinear") <= 6
+
+
+def test_each_concat_rounds_its_own_inputs_once_on_its_output_scale(
+    made: tuple[Path, Path]
+) -> None:
+    import onnx
+
+    graph = onnx.load(str(made[1])).graph
+    producer = {out: node for node in graph.node for out in node.output}
+    readers: dict[str, list[str]] = {}
+    for node in graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node.name)
+    shared = 0
+    for concat in (n for n in graph.node if n.op_type == "Concat"):
+        (after,) = (n for n in graph.node if concat.output[0] in n.input)
+        assert after.op_type == "QuantizeLinear"
+        for name in concat.input:
+            dq = producer[name]
+            assert dq.op_type == "DequantizeLinear"
+            if readers[dq.output[0]] == [concat.name]:
+                assert dq.input[1:] == after.input[1:]
+                shared += 1
+    assert shared == 12  # the LeakyReLU branch of every ShuffleNet unit
+
+
+def test_folding_the_pool_padding_keeps_the_pool_s_output(tmp_path: Path) -> None:
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    from app.models.quantize import fold_pool_padding
+
+    def pool_model(value: float) -> onnx.ModelProto:
+        graph = helper.make_graph(
+            [helper.make_node("Pad", ["x", "pads", "value"], ["padded"], mode="constant"),
+             helper.make_node("MaxPool", ["padded"], ["y"], kernel_shape=[3, 3],
+                              strides=[2, 2])],
+            "pool", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2, 9, 8])],
+            [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+            [numpy_helper.from_array(np.array([0, 0, 1, 1, 0, 0, 1, 1], np.int64), "pads"),
+             numpy_helper.from_array(np.array(value, np.float32), "value")])
+        return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+
+    x = np.random.default_rng(0).normal(size=(1, 2, 9, 8)).astype(np.float32) - 3.0
+    for value, folds in ((-np.inf, 1), (0.0, 0)):
+        path = tmp_path / f"pool{value}.onnx"
+        onnx.save(pool_model(value), str(path))
+        before = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
+            None, {"x": x})[0]
+        assert fold_pool_padding(path) == folds
+        kinds = [n.op_type for n in onnx.load(str(path)).graph.node]
+        assert kinds == (["MaxPool"] if folds else ["Pad", "MaxPool"])
+        after = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
+            None, {"x": x})[0]
+        np.testing.assert_array_equal(after, before)  # a zero pad stays: the values are < 0
