@@ -76,7 +76,8 @@ CALIBRATION_SHRINK = "area"
 QUANTIZED_OPS = ("Conv", "Concat")
 QUANTIZATION = ("onnxruntime quantize_static: QDQ, per-channel QInt8 weights, QUInt8 "
                 "activations, MinMax calibration, Conv and Concat nodes, a Concat's "
-                "own inputs on its output scale, max-pool padding folded into the pool")
+                "own inputs on its output scale, max-pool padding folded into the pool, "
+                "initializers no node reads removed")
 #: Everything that decides the INT8 model besides the fp32 file; kept in the sidecar (JSON
 #: types, so a stored copy compares equal). Change it and existing INT8 models are stale.
 CALIBRATION_RECIPE: dict[str, Any] = {
@@ -232,8 +233,20 @@ def fold_pool_padding(path: Path) -> int:
     for pad in folded:
         graph.node.remove(pad)
     if folded:
+        _drop_unread_initializers(graph)  # the pads' own constants
         onnx.save(model, str(path))
     return len(folded)
+
+
+def _drop_unread_initializers(graph: Any) -> int:
+    """Remove the initializers of an ONNX ``graph`` that no node reads and no output names
+    (ONNX Runtime warns of each one whenever it loads the model); returns how many."""
+    read = {name for node in graph.node for name in node.input}
+    read |= {out.name for out in graph.output}
+    unread = [init for init in graph.initializer if init.name not in read]
+    for init in unread:
+        graph.initializer.remove(init)
+    return len(unread)
 
 
 def share_concat_scales(path: Path) -> int:
@@ -274,7 +287,8 @@ def share_concat_scales(path: Path) -> int:
             q.input[1] = dq.input[1] = scale
             q.input[2] = dq.input[2] = zero_point
             shared += 1
-    if shared:
+    # The inputs' own scales are read by no node now.
+    if _drop_unread_initializers(graph) or shared:
         onnx.save(model, str(path))
     return shared
 

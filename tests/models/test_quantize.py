@@ -248,6 +248,9 @@ def test_each_concat_rounds_its_own_inputs_once_on_its_output_scale(
                 assert dq.input[1:] == after.input[1:]
                 shared += 1
     assert shared == 12  # the LeakyReLU branch of every ShuffleNet unit
+    # Nothing is left that no node reads (ONNX Runtime would warn of it at every load).
+    read = {name for node in graph.node for name in node.input} | {o.name for o in graph.output}
+    assert [init.name for init in graph.initializer if init.name not in read] == []
 
 
 def test_folding_the_pool_padding_keeps_the_pool_s_output(tmp_path: Path) -> None:
