@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import os
 import re
@@ -109,6 +110,10 @@ class Settings(BaseSettings):
     manage_burst: int = Field(
         30, ge=1, le=1_000_000, description="camera management writes in a row, per address"
     )
+    trusted_proxies: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="addresses or networks (CIDR) of reverse proxies "
+        "whose X-Forwarded-For names the client the per-address budgets count",
+    )
     max_work_mpx: float = Field(
         4.0, gt=0, description="detector input megapixels per frame (tiles × tile pixels)"
     )
@@ -183,6 +188,20 @@ class Settings(BaseSettings):
                 raise ValueError(f"MOHE_SOURCE_HOSTS: {host!r} is not host, host:port, "
                                  "[ipv6]:port or *.domain (no scheme, no path)")
         return [h.lower() for h in value]
+
+    @field_validator("trusted_proxies", mode="before")
+    @classmethod
+    def _proxy_networks(cls, value: object) -> object:
+        items = [v.strip() for v in value.split(",") if v.strip()] if isinstance(value, str) \
+            else value
+        if isinstance(items, list):
+            for item in items:
+                try:
+                    ipaddress.ip_network(str(item), strict=False)
+                except ValueError:
+                    raise ValueError(f"MOHE_TRUSTED_PROXIES: {str(item)[:60]!r} is not an IP "
+                                     "address or network (e.g. 10.0.0.0/8)") from None
+        return items
 
     @field_validator("refusal_rate", "manage_rate", mode="before")
     @classmethod

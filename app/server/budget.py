@@ -17,14 +17,19 @@ before any route runs:
   of writes that each load a session runs out of its budget as soon as one of cheap ones.
 
 A rate of 0 turns a budget off. Loopback and private addresses are counted like any other:
-a service reachable from a building's network has neighbours it cannot vouch for.
+a service reachable from a building's network has neighbours it cannot vouch for. Behind a
+reverse proxy (the fleet's nginx) every request comes from the proxy's address: with the
+proxy listed in ``MOHE_TRUSTED_PROXIES`` a request counts against the client its
+``X-Forwarded-For`` names (`TrustedProxies`), so one careless client does not spend
+everyone's budget.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Sequence
 
 #: A camera management write counts one more for every this many seconds it took.
 WRITE_TOKEN_S = 0.1
@@ -103,3 +108,35 @@ class AddressBudget:
 def retry_after_header(seconds: float) -> int:
     """The whole seconds a ``Retry-After`` header says (at least 1)."""
     return max(1, math.ceil(seconds))
+
+
+class TrustedProxies:
+    """The reverse proxies (addresses or CIDR networks) whose ``X-Forwarded-For`` is
+    believed: a request through one counts against the address the proxies forwarded it
+    for, the right-most entry of the header that is not itself a trusted proxy (entries to
+    its left are the client's to write, so they are never used)."""
+
+    def __init__(self, networks: Sequence[str] = ()) -> None:
+        self.networks = tuple(ipaddress.ip_network(n, strict=False) for n in networks)
+
+    def trusts(self, address: str) -> bool:
+        """Whether ``address`` is one of the proxies."""
+        if not self.networks:
+            return False
+        try:
+            ip = ipaddress.ip_address(address)
+        except ValueError:
+            return False
+        return any(ip in net for net in self.networks)
+
+    def client_of(self, peer: str, forwarded: Iterable[str]) -> str:
+        """The address a request from ``peer`` counts against, given the values of its
+        ``X-Forwarded-For`` headers: ``peer`` unless it is a trusted proxy."""
+        if not self.trusts(peer):
+            return peer
+        hops = [hop.strip() for value in forwarded for hop in value.split(",") if hop.strip()]
+        for hop in reversed(hops):
+            if not self.trusts(hop):
+                return hop[:64]
+        return peer
+

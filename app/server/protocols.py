@@ -51,7 +51,12 @@ from websockets.protocol import State
 from app.api.access_log import printable
 from app.api.guard import error_json
 from app.core.config import Settings
-from app.server.budget import WRITE_TOKEN_S, AddressBudget, retry_after_header
+from app.server.budget import (
+    WRITE_TOKEN_S,
+    AddressBudget,
+    TrustedProxies,
+    retry_after_header,
+)
 
 _CODES = {
     400: "bad_request", 403: "forbidden", 404: "not_found", 408: "request_timeout",
@@ -93,6 +98,8 @@ class ServerLimits:
         0, 1, setting="MOHE_MANAGE_RATE", burst_setting="MOHE_MANAGE_BURST"))
     #: Open HTTP connections by client address (WebSockets are counted as streams instead).
     open_by_client: Counter[str] = field(default_factory=Counter)
+    #: Reverse proxies whose X-Forwarded-For names the address the budgets count.
+    proxies: TrustedProxies = field(default_factory=TrustedProxies)
 
     @classmethod
     def from_settings(cls, settings: Settings, refused: Callable[[str], None]) -> ServerLimits:
@@ -108,6 +115,7 @@ class ServerLimits:
                                    burst_setting="MOHE_REFUSAL_BURST"),
             changes=AddressBudget(settings.manage_rate, settings.manage_burst,
                                   setting="MOHE_MANAGE_RATE", burst_setting="MOHE_MANAGE_BURST"),
+            proxies=TrustedProxies(settings.trusted_proxies),
         )
 
 
@@ -142,6 +150,9 @@ class GuardedH11Protocol(H11Protocol):
         self._body_timer: asyncio.TimerHandle | None = None
         self._upgraded = False
         self._address: str | None = None
+        #: The address the current request's budgets count: the peer, or the client a
+        #: trusted proxy forwarded it for (set from its head).
+        self._spender: str | None = None
         self._head_bytes = 0  # bytes of the current request's head seen so far
         self._tail = b""  # its last 3 bytes: a CRLFCRLF may straddle two reads
         self._line_end = -1  # where its request line ends, once seen
@@ -167,6 +178,8 @@ class GuardedH11Protocol(H11Protocol):
                 if 400 <= event.status_code < 500:
                     self._count_refusal()
                 self._charge_write()
+                if event.status_code >= 200:
+                    self._spender = None  # the next request on the connection says its own
             sent: bytes | None = emit(event)
             return sent
 
@@ -174,17 +187,19 @@ class GuardedH11Protocol(H11Protocol):
         conn.send = send  # type: ignore[method-assign, assignment]
 
     def _count_refusal(self) -> None:
-        if self._address is not None:
-            self.limits.refusals.spend(self._address)
+        spender = self._spender or self._address
+        if spender is not None:
+            self.limits.refusals.spend(spender)
 
     def _charge_write(self) -> None:
         """A management write being answered: one more of its address's changes for every
         WRITE_TOKEN_S it took."""
         started, self._write_started = self._write_started, None
-        if started is not None and self._address is not None:
+        spender = self._spender or self._address
+        if started is not None and spender is not None:
             took = self.loop.time() - started
             if took >= WRITE_TOKEN_S:
-                self.limits.changes.spend(self._address, float(int(took / WRITE_TOKEN_S)))
+                self.limits.changes.spend(spender, float(int(took / WRITE_TOKEN_S)))
 
     def _over_budget(self, event: h11.Request) -> bool:
         """Refuse (429) a request of an address over one of its budgets; True if refused.
@@ -192,6 +207,11 @@ class GuardedH11Protocol(H11Protocol):
         address = self._address
         if address is None:
             return False
+        if self.limits.proxies.trusts(address):
+            address = self.limits.proxies.client_of(address, (
+                value.decode("latin-1") for name, value in event.headers
+                if name == b"x-forwarded-for"))
+        self._spender = address
         refusals = self.limits.refusals
         wait = refusals.retry_after(address)
         if wait is not None:
@@ -258,7 +278,8 @@ class GuardedH11Protocol(H11Protocol):
                          f"{self.limits.max_connections_per_client} connections, the most one "
                          "address may (MOHE_MAX_CONNECTIONS_PER_CLIENT)")
             return
-        wait = self.limits.refusals.retry_after(address)
+        wait = (None if self.limits.proxies.trusts(address)  # its clients: per request
+                else self.limits.refusals.retry_after(address))
         if wait is not None:  # refused at once: not even its request line is read
             self._throttle("refusal_rate", wait, f"too many refused requests from {address}: "
                            "the most one address may have is "
@@ -484,8 +505,10 @@ class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
     #: Set by ``uvicorn_config``: the largest text message, and the refusal counter.
     text_limit_bytes: ClassVar[int | None] = None
     refusal_counters: ClassVar[tuple[Callable[[str], None], ...]] = ()
-    #: The addresses' refusal budget (MOHE_REFUSAL_RATE) its refusals are counted in.
+    #: The addresses' refusal budget (MOHE_REFUSAL_RATE) its refusals are counted in, and
+    #: the proxies whose X-Forwarded-For names the address.
     refusals: ClassVar[AddressBudget | None] = None
+    proxies: ClassVar[TrustedProxies] = TrustedProxies()
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -506,7 +529,10 @@ class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
     def _count_refusal(self) -> None:
         budget = self.refusals
         if budget is not None and self.client:
-            budget.spend(self.client[0])
+            request = getattr(self, "request", None)
+            forwarded = request.headers.get_all("X-Forwarded-For") if request is not None \
+                else ()
+            budget.spend(self.proxies.client_of(self.client[0], forwarded))
 
     def data_received(self, data: bytes) -> None:
         if self._refused:
@@ -615,6 +641,7 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: Any) -> uvicor
     ws = type("MoheWebSocketProtocol", (JsonWebSocketProtocol,), {
         "text_limit_bytes": int(settings.stream_max_text_kb * 1024),
         "refusal_counters": (refusal_counter(app),), "refusals": limits.refusals,
+        "proxies": limits.proxies,
     })
     install_log_filter()
     options: dict[str, Any] = {

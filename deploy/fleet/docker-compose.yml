@@ -25,6 +25,9 @@ x-mohe-env: &mohe-env
   MOHE_LEASE_TTL_S: "10"
   MOHE_MQTT_URL: mqtt://mosquitto:1883
   MOHE_LOG_LEVEL: info
+  # nginx's network (Docker's private pools): the per-address budgets count the client its
+  # X-Forwarded-For names, not nginx (the replicas publish no port of their own)
+  MOHE_TRUSTED_PROXIES: "172.16.0.0/12,192.168.0.0/16"
   # MOHE_API_KEY: change-me-please   # the same key on every replica
   # MOHE_MAX_CAMERAS: "150"          # what one replica may own
 

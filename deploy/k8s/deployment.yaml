@@ -63,6 +63,10 @@ spec:
               value: /app/seed-profiles
             - name: MOHE_ENVIRONMENT
               value: production
+            # The ingress controller's pod network (narrow it to yours): the per-address
+            # budgets then count the client its X-Forwarded-For names, not the ingress.
+            - name: MOHE_TRUSTED_PROXIES
+              value: "10.0.0.0/8"
             - name: MOHE_API_KEY
               valueFrom:
                 secretKeyRef:

@@ -23,7 +23,7 @@ from app.camera.store import profile_json
 from app.core.config import Settings
 from app.detection.detector import Detector
 from app.pipeline.detector_sessions import DetectorSpec
-from app.server.budget import AddressBudget
+from app.server.budget import AddressBudget, TrustedProxies
 
 KEY = "budget-test-key-0123456789"
 
@@ -85,6 +85,29 @@ def test_the_defaults_limit_and_zero_turns_them_off(monkeypatch: pytest.MonkeyPa
     monkeypatch.setenv("MOHE_REFUSAL_RATE", "0")
     off = Settings(_env_file=None)
     assert off.manage_rate == 0 and off.refusal_rate == 0
+
+
+def test_a_trusted_proxy_s_requests_count_against_the_client_it_forwarded_them_for() -> None:
+    proxies = TrustedProxies(["10.0.0.0/8", "127.0.0.1"])
+    # nginx appends the address it saw: the right-most hop that is not a proxy is the client.
+    assert proxies.client_of("10.1.2.3", ["203.0.113.9"]) == "203.0.113.9"
+    assert proxies.client_of("127.0.0.1", ["6.6.6.6, 203.0.113.9, 10.0.0.7"]) == "203.0.113.9"
+    # What the client wrote to the left of it is never believed, nor a header from a
+    # peer that is not a proxy.
+    assert proxies.client_of("198.51.100.1", ["203.0.113.9"]) == "198.51.100.1"
+    assert proxies.client_of("10.1.2.3", []) == "10.1.2.3"
+    assert not TrustedProxies().trusts("127.0.0.1")
+
+
+@pytest.mark.parametrize("value", ["10.0.0.0/33", "nginx", "1.2.3.4/8/1"])
+def test_a_trusted_proxy_that_is_not_an_address_is_refused_naming_the_setting(
+    value: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("MOHE_TRUSTED_PROXIES", f"127.0.0.1,{value}")
+    with pytest.raises(ValidationError, match="MOHE_TRUSTED_PROXIES"):
+        Settings(_env_file=None)
+    monkeypatch.setenv("MOHE_TRUSTED_PROXIES", "127.0.0.1, 10.0.0.0/8")
+    assert Settings(_env_file=None).trusted_proxies == ["127.0.0.1", "10.0.0.0/8"]
 
 
 # --- a real server on loopback ---------------------------------------------------------------
@@ -194,3 +217,27 @@ def test_a_slow_management_write_costs_more_of_the_budget_than_a_quick_one(
         assert admin.put("/cameras/slow", json=body).status_code == 201
         statuses = [admin.post("/cameras/reload").status_code for _ in range(2)]
     assert 429 in statuses, statuses
+
+
+def test_behind_a_trusted_proxy_one_client_s_flood_leaves_the_others_served(
+    calibrations: Path, app_for: Callable[..., FastAPI],
+) -> None:
+    """Through a proxy every request comes from its address: with the proxy trusted, the
+    client named by X-Forwarded-For is the one throttled, and another client through the
+    same proxy (the same connection, even) is served."""
+    settings = make_settings(calibrations, api_key=KEY, refusal_rate=RATE, refusal_burst=3,
+                             trusted_proxies=["127.0.0.4"])
+    with live_server(app_for(api_key=KEY), settings) as url, \
+            client_from(url, "127.0.0.4") as proxy:
+        flood = {"X-Forwarded-For": "203.0.113.9"}
+        other = {"X-Forwarded-For": "198.51.100.7", "X-API-Key": KEY}
+        assert [proxy.get("/cameras", headers=flood).status_code for _ in range(3)] == [401] * 3
+        assert_throttled(proxy.get("/cameras", headers=flood), "MOHE_REFUSAL_RATE")
+        assert "203.0.113.9" in proxy.get("/cameras", headers=flood).json()["detail"]
+        assert proxy.get("/cameras", headers=other).status_code == 200
+        # A client that is not a trusted proxy cannot pass its flood off as someone else's.
+        with client_from(url, "127.0.0.5") as direct:
+            spoofed = [direct.get("/cameras", headers={"X-Forwarded-For": f"192.0.2.{k}"})
+                       for k in range(4)]
+            assert [r.status_code for r in spoofed] == [401, 401, 401, 429]
+
