@@ -423,6 +423,27 @@ class CameraProfile(BaseModel):
         return value
 
     @model_validator(mode="after")
+    def _intrinsics_fit_the_image(self) -> Self:
+        # A principal point more than an image away from the image, or a focal length off
+        # by orders of magnitude, is no camera: refused here, before anything solves with K.
+        K = self.intrinsics.matrix()
+        w, h = self.image_size
+        side = float(max(w, h))
+        cx, cy = float(K[0, 2]), float(K[1, 2])
+        if not (-w <= cx <= 2 * w and -h <= cy <= 2 * h):
+            raise ValueError(
+                f"intrinsics: the principal point ({cx:.6g}, {cy:.6g}) px lies more than an "
+                f"image away from the {w}x{h} image_size")
+        for name, f in (("fx", float(K[0, 0])), ("fy", float(K[1, 1]))):
+            if not 0.01 * side <= f <= 1000 * side:
+                raise ValueError(
+                    f"intrinsics: {name} = {f:.6g} px is not a focal length of a {w}x{h} "
+                    f"camera (between {0.01 * side:g} and {1000 * side:g} px)")
+        if abs(float(K[0, 1])) > 10 * float(K[0, 0]):
+            raise ValueError(f"intrinsics: skew {float(K[0, 1]):.6g} is not a camera's")
+        return self
+
+    @model_validator(mode="after")
     def _calibration_applies(self) -> Self:
         c = self.calibration
         if c is None:

@@ -8,7 +8,7 @@ import json
 import math
 from typing import Any
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
@@ -59,6 +59,8 @@ def _replace(data: dict[str, Any], path: tuple[Any, ...], value: Any) -> dict[st
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(field=st.sampled_from(FIELDS), value=values)
+@example(field=("intrinsics", "cy"), value=-2.4919784421501915e+26)  # K singular in float64
+@example(field=("intrinsics", "fx"), value=1e-300)
 def test_any_field_value_loads_or_is_refused_by_name(field: tuple[Any, ...], value: Any) -> None:
     data = _replace(BASE, field, value)
     try:
@@ -72,3 +74,20 @@ def test_any_field_value_loads_or_is_refused_by_name(field: tuple[Any, ...], val
     assert all(math.isfinite(v) for v in geometry.K.ravel())
     again = CameraProfile.model_validate(json.loads(profile_json(profile)))
     assert profile_json(again) == profile_json(profile)
+
+
+def test_intrinsics_that_are_no_camera_of_the_image_are_refused_naming_them() -> None:
+    for update in ({"cy": -2.4919784421501915e+26}, {"cx": 5000.0}, {"fx": 1e-3},
+                   {"fy": 1e9}):
+        data = copy.deepcopy(BASE)
+        data["intrinsics"].update(update)
+        try:
+            CameraProfile.model_validate(data)
+        except ValidationError as exc:
+            assert "intrinsics" in str(exc) and "image" in str(exc), exc
+        else:
+            raise AssertionError(f"{update} was accepted")
+    wide = copy.deepcopy(BASE)  # a principal point off-centre, even outside: a crop
+    wide["intrinsics"].update({"cx": -200.0, "cy": 300.0})
+    CameraProfile.model_validate(wide)
+

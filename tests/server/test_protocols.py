@@ -103,16 +103,15 @@ def test_a_refused_text_message_is_read_on_only_so_far_before_the_connection_is_
     app_for: Callable[..., FastAPI],
 ) -> None:
     """The server closes at the header of a 19 MB text message and reads on only up to
-    REFUSED_DRAIN_BYTES of it (for its close frame to arrive), not the whole 19 MB."""
-    from app.server.protocols import REFUSED_DRAIN_BYTES
-
+    REFUSED_DRAIN_BYTES of it, or for REFUSED_DRAIN_S (for its close frame to arrive), then
+    cuts the connection: the sender never gets the whole 19 MB through."""
     with live_server(app_for()) as url, open_raw_stream(url) as sock:
         total = 19 << 20
         sock.sendall(bytes([0x81, 0x80 | 127]) + total.to_bytes(8, "big") + b"\x00" * 4)
-        sent, chunk = 0, b" " * (64 << 10)
+        sent, chunk, cut = 0, b" " * (64 << 10), False
         try:
             while sent < total:
                 sent += sock.send(chunk)
         except OSError:
-            pass  # cut off: the point
-    assert REFUSED_DRAIN_BYTES < sent < total
+            cut = True  # the point
+    assert cut and sent < total, sent
