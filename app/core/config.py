@@ -159,7 +159,7 @@ class Settings(BaseSettings):
         None, min_length=1, max_length=128, description="default: hostname plus a boot nonce"
     )
 
-    @field_validator("cors_origins", "providers", mode="before")
+    @field_validator("cors_origins", "providers", "trusted_proxies", mode="before")
     @classmethod
     def _split_origins(cls, value: object) -> object:
         if isinstance(value, str):
@@ -189,19 +189,16 @@ class Settings(BaseSettings):
                                  "[ipv6]:port or *.domain (no scheme, no path)")
         return [h.lower() for h in value]
 
-    @field_validator("trusted_proxies", mode="before")
+    @field_validator("trusted_proxies")
     @classmethod
-    def _proxy_networks(cls, value: object) -> object:
-        items = [v.strip() for v in value.split(",") if v.strip()] if isinstance(value, str) \
-            else value
-        if isinstance(items, list):
-            for item in items:
-                try:
-                    ipaddress.ip_network(str(item), strict=False)
-                except ValueError:
-                    raise ValueError(f"MOHE_TRUSTED_PROXIES: {str(item)[:60]!r} is not an IP "
-                                     "address or network (e.g. 10.0.0.0/8)") from None
-        return items
+    def _proxy_networks(cls, value: list[str]) -> list[str]:
+        for item in value:
+            try:
+                ipaddress.ip_network(item, strict=False)
+            except ValueError:
+                raise ValueError(f"MOHE_TRUSTED_PROXIES: {item[:60]!r} is not an IP "
+                                 "address or network (e.g. 10.0.0.0/8)") from None
+        return value
 
     @field_validator("refusal_rate", "manage_rate", mode="before")
     @classmethod
