@@ -92,10 +92,8 @@ class ServerLimits:
     refused: Callable[[str], None]
     #: Refused requests per address (MOHE_REFUSAL_RATE), and management writes
     #: (MOHE_MANAGE_RATE); off by default here, `from_settings` sets them.
-    refusals: AddressBudget = field(default_factory=lambda: AddressBudget(
-        0, 1, setting="MOHE_REFUSAL_RATE", burst_setting="MOHE_REFUSAL_BURST"))
-    changes: AddressBudget = field(default_factory=lambda: AddressBudget(
-        0, 1, setting="MOHE_MANAGE_RATE", burst_setting="MOHE_MANAGE_BURST"))
+    refusals: AddressBudget = field(default_factory=lambda: _budget("REFUSAL"))
+    changes: AddressBudget = field(default_factory=lambda: _budget("MANAGE"))
     #: Open HTTP connections by client address (WebSockets are counted as streams instead).
     open_by_client: Counter[str] = field(default_factory=Counter)
     #: Reverse proxies whose X-Forwarded-For names the address the budgets count.
@@ -110,13 +108,16 @@ class ServerLimits:
             body_timeout_s=settings.body_timeout_s,
             max_header_bytes=settings.max_header_kb * 1024,
             refused=refused,
-            refusals=AddressBudget(settings.refusal_rate, settings.refusal_burst,
-                                   setting="MOHE_REFUSAL_RATE",
-                                   burst_setting="MOHE_REFUSAL_BURST"),
-            changes=AddressBudget(settings.manage_rate, settings.manage_burst,
-                                  setting="MOHE_MANAGE_RATE", burst_setting="MOHE_MANAGE_BURST"),
+            refusals=_budget("REFUSAL", settings.refusal_rate, settings.refusal_burst),
+            changes=_budget("MANAGE", settings.manage_rate, settings.manage_burst),
             proxies=TrustedProxies(settings.trusted_proxies),
         )
+
+
+def _budget(name: str, rate: float = 0.0, burst: int = 1) -> AddressBudget:
+    """The per-address budget of MOHE_{name}_RATE and MOHE_{name}_BURST (0: no limit)."""
+    return AddressBudget(rate, burst, setting=f"MOHE_{name}_RATE",
+                         burst_setting=f"MOHE_{name}_BURST")
 
 
 #: Methods of a camera management write (under /cameras), counted in MOHE_MANAGE_RATE.
@@ -204,19 +205,15 @@ class GuardedH11Protocol(H11Protocol):
     def _over_budget(self, event: h11.Request) -> bool:
         """Refuse (429) a request of an address over one of its budgets; True if refused.
         A management write spends one of the address's changes."""
-        address = self._address
-        if address is None:
+        if self._address is None:
             return False
-        if self.limits.proxies.trusts(address):
-            address = self.limits.proxies.client_of(address, (
-                value.decode("latin-1") for name, value in event.headers
-                if name == b"x-forwarded-for"))
+        address = self.limits.proxies.client_of(self._address, (
+            value.decode("latin-1") for name, value in event.headers
+            if name == b"x-forwarded-for"))
         self._spender = address
-        refusals = self.limits.refusals
-        wait = refusals.retry_after(address)
+        wait = self.limits.refusals.retry_after(address)
         if wait is not None:
-            self._throttle("refusal_rate", wait, f"too many refused requests from {address}: "
-                           f"the most one address may have is {refusals.describe()}")
+            self._throttle_refusals(address, wait)
             return True
         if is_management_write(event.method, event.target):
             changes = self.limits.changes
@@ -229,6 +226,10 @@ class GuardedH11Protocol(H11Protocol):
                 return True
             self._write_started = self.loop.time()
         return False
+
+    def _throttle_refusals(self, address: str, wait_s: float) -> None:
+        self._throttle("refusal_rate", wait_s, f"too many refused requests from {address}: "
+                       f"the most one address may have is {self.limits.refusals.describe()}")
 
     def _throttle(self, limit: str, wait_s: float, detail: str) -> None:
         """Answer 429 with Retry-After and close, reading (and dropping) what the client
@@ -281,9 +282,7 @@ class GuardedH11Protocol(H11Protocol):
         wait = (None if self.limits.proxies.trusts(address)  # its clients: per request
                 else self.limits.refusals.retry_after(address))
         if wait is not None:  # refused at once: not even its request line is read
-            self._throttle("refusal_rate", wait, f"too many refused requests from {address}: "
-                           "the most one address may have is "
-                           f"{self.limits.refusals.describe()}")
+            self._throttle_refusals(address, wait)
             return
         self._arm_header_timer()
 
