@@ -202,15 +202,11 @@ def fold_pool_padding(path: Path) -> int:
     model = onnx.load(str(path))
     graph = model.graph
     constants = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
-    producer = {out: node for node in graph.node for out in node.output}
-    readers: dict[str, int] = {}
-    for node in graph.node:
-        for name in node.input:
-            readers[name] = readers.get(name, 0) + 1
+    producer, readers = _links(graph)
     folded = []
     for pool in graph.node:
         pad = producer.get(pool.input[0]) if pool.op_type == "MaxPool" else None
-        if pad is None or pad.op_type != "Pad" or readers[pad.output[0]] != 1:
+        if pad is None or pad.op_type != "Pad" or len(readers[pad.output[0]]) != 1:
             continue
         attrs = {a.name: onnx.helper.get_attribute_value(a) for a in pool.attribute}
         if attrs.get("auto_pad", b"NOTSET") != b"NOTSET" or any(attrs.get("pads", ())):
@@ -236,6 +232,16 @@ def fold_pool_padding(path: Path) -> int:
         _drop_unread_initializers(graph)  # the pads' own constants
         onnx.save(model, str(path))
     return len(folded)
+
+
+def _links(graph: Any) -> tuple[dict[str, Any], dict[str, list[Any]]]:
+    """An ONNX ``graph``'s node producing each tensor, and the nodes reading each."""
+    producer = {out: node for node in graph.node for out in node.output}
+    readers: dict[str, list[Any]] = {}
+    for node in graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    return producer, readers
 
 
 def _drop_unread_initializers(graph: Any) -> int:
@@ -264,11 +270,7 @@ def share_concat_scales(path: Path) -> int:
 
     model = onnx.load(str(path))
     graph = model.graph
-    producer = {out: node for node in graph.node for out in node.output}
-    readers: dict[str, list[Any]] = {}
-    for node in graph.node:
-        for name in node.input:
-            readers.setdefault(name, []).append(node)
+    producer, readers = _links(graph)
     shared = 0
     for concat in (n for n in graph.node if n.op_type == "Concat"):
         after = readers.get(concat.output[0], [])
