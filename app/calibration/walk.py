@@ -522,20 +522,28 @@ def _edge_direction(u: F64) -> tuple[F64, F64, float]:
     return centre, direction, float(np.sqrt(np.sum((centred @ direction) ** 2)))
 
 
+def _off_vertical(undistorted: F64, vanishing: F64) -> tuple[float, float] | None:
+    """(sine of the angle between an edge's direction and the direction from its centroid
+    to the vertical vanishing point (homogeneous, (3,)), the edge's spread along itself);
+    None when the vanishing point is the centroid."""
+    centre, direction, spread = _edge_direction(undistorted)
+    to_v = vanishing[:2] - centre * vanishing[2]
+    norm = float(np.linalg.norm(to_v))
+    if norm == 0.0:
+        return None
+    return (direction[0] * to_v[1] - direction[1] * to_v[0]) / norm, spread
+
+
 def _vertical_residuals(problem: _Problem, vanishing: F64, kappa: float) -> F64:
-    """One residual per plumb edge: the sine of the angle between its undistorted direction
-    and the direction from its centroid to the vertical vanishing point (homogeneous, (3,)),
-    in units of that angle's σ from ``line_sigma_px`` point noise (an edge counting, as for
+    """One residual per plumb edge: `_off_vertical`'s sine of its undistorted chain, in
+    units of that angle's σ from ``line_sigma_px`` point noise (an edge counting, as for
     the lens, as a few rows)."""
     out = np.zeros(len(problem.vertical_points))
     for i, pts in enumerate(problem.vertical_points):
-        centre, direction, spread = _edge_direction(problem.undistort(pts, kappa))
-        to_v = vanishing[:2] - centre * vanishing[2]
-        norm = float(np.linalg.norm(to_v))
-        if norm == 0.0:
-            continue
-        sine = (direction[0] * to_v[1] - direction[1] * to_v[0]) / norm
-        out[i] = sine * spread / (problem.line_sigma_px * math.sqrt(len(pts) / 8.0))
+        off = _off_vertical(problem.undistort(pts, kappa), vanishing)
+        if off is not None:
+            sine, spread = off
+            out[i] = sine * spread / (problem.line_sigma_px * math.sqrt(len(pts) / 8.0))
     return out
 
 
@@ -547,10 +555,8 @@ def _plumb_edges(problem: _Problem, x: F64) -> tuple[F64, ...]:
     limit = math.sin(math.radians(VERTICAL_EDGE_DEG))
     kept = []
     for pts in problem.line_points:
-        centre, direction, _ = _edge_direction(problem.undistort(pts, kappa))
-        to_v = vanishing[:2] - centre * vanishing[2]
-        norm = float(np.linalg.norm(to_v))
-        if norm > 0 and abs(direction[0] * to_v[1] - direction[1] * to_v[0]) / norm <= limit:
+        off = _off_vertical(problem.undistort(pts, kappa), vanishing)
+        if off is not None and abs(off[0]) <= limit:
             kept.append(pts)
     return tuple(kept)
 
