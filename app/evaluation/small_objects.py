@@ -115,16 +115,30 @@ def _tight(bgr: U8, mask: npt.NDArray[np.bool_], label: str, source: str) -> Cut
     return Cutout(label, np.ascontiguousarray(bgr[y0:y1, x0:x1]), mask[y0:y1, x0:x1], source)
 
 
+def _read(path: Path) -> U8:
+    """The BGR photo at ``path``; FileNotFoundError when it cannot be read."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise FileNotFoundError(f"{path}: cannot read the image")
+    return np.asarray(image, np.uint8)
+
+
+def _filled(shape: tuple[int, ...], polygons: Sequence[Sequence[tuple[int, int]]],
+            mask: U8 | None = None) -> U8:
+    """A (H, W) uint8 mask (``mask``, or a new one of ``shape``) with ``polygons`` filled."""
+    out = np.zeros(shape[:2], np.uint8) if mask is None else mask
+    for polygon in polygons:
+        cv2.fillPoly(out, [np.array(polygon, np.int32)], 255)
+    return out
+
+
 def sports_ball(samples: Path) -> Cutout:
     """The football of OpenCV's messi5.jpg (``samples``: the opencv-doc data folder)."""
-    image = cv2.imread(str(samples / "messi5.jpg"), cv2.IMREAD_COLOR)
-    if image is None:
-        raise FileNotFoundError(f"{samples / 'messi5.jpg'}: cannot read the image")
+    image = _read(samples / "messi5.jpg")
     cx, cy, r = _BALL_CIRCLE
     mask = np.zeros(image.shape[:2], np.uint8)
     cv2.circle(mask, (round(cx), round(cy)), round(r), 255, -1)
-    return _tight(np.asarray(image, np.uint8), mask > 0, "sports ball",
-                  "messi5.jpg (OpenCV samples, opencv-doc)")
+    return _tight(image, mask > 0, "sports ball", "messi5.jpg (OpenCV samples, opencv-doc)")
 
 
 def cup() -> Cutout:
@@ -136,31 +150,21 @@ def cup() -> Cutout:
     mask = np.zeros(bgr.shape[:2], np.uint8)
     (ex, ey), (ax, ay) = _CUP_RIM
     cv2.ellipse(mask, (ex, ey), (ax, ay), 0.0, 0.0, 360.0, 255, -1)
-    for polygon in (_CUP_BODY, _CUP_HANDLE):
-        cv2.fillPoly(mask, [np.array(polygon, np.int32)], 255)
+    _filled(bgr.shape, (_CUP_BODY, _CUP_HANDLE), mask)
     return _tight(bgr, mask > 0, "cup", "coffee (scikit-image data)")
 
 
 def bottle(samples: Path) -> Cutout:
     """The bottle of OpenCV's gsoc_forg_matches.jpg (``samples``: `opencv_samples.fetch`)."""
-    image = cv2.imread(str(samples / "gsoc_forg_matches.jpg"), cv2.IMREAD_COLOR)
-    if image is None:
-        raise FileNotFoundError(f"{samples / 'gsoc_forg_matches.jpg'}: cannot read the image")
-    mask = np.zeros(image.shape[:2], np.uint8)
-    cv2.fillPoly(mask, [np.array(_BOTTLE_OUTLINE, np.int32)], 255)
-    return _tight(np.asarray(image, np.uint8), mask > 0, "bottle",
+    image = _read(samples / "gsoc_forg_matches.jpg")
+    return _tight(image, _filled(image.shape, (_BOTTLE_OUTLINE,)) > 0, "bottle",
                   "gsoc_forg_matches.jpg (OpenCV documentation, opencv-doc)")
 
 
 def chair(photos: Path) -> Cutout:
     """The chair of GCompris's chair.webp (``photos``: `gcompris_photos.fetch`'s folder)."""
-    image = cv2.imread(str(photos / "chair.webp"), cv2.IMREAD_COLOR)
-    if image is None:
-        raise FileNotFoundError(f"{photos / 'chair.webp'}: cannot read the image")
-    mask = np.zeros(image.shape[:2], np.uint8)
-    for part in _CHAIR_PARTS:
-        cv2.fillPoly(mask, [np.array(part, np.int32)], 255)
-    return _tight(np.asarray(image, np.uint8), mask > 0, "chair",
+    image = _read(photos / "chair.webp")
+    return _tight(image, _filled(image.shape, _CHAIR_PARTS) > 0, "chair",
                   "chair.webp (GCompris, gcompris-qt-data)")
 
 
