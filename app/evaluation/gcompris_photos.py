@@ -3,18 +3,15 @@
 
 The package keeps each activity's images inside a Qt resource file
 (``usr/share/gcompris-qt/rcc/categorization.rcc``); `read_resources` reads that format
-(a tree of names over zlib- or zstd-compressed or stored blobs). `fetch` takes the photos
-it needs from the installed package when it is there, else downloads it once
-(``apt-get download``, 44 MB, nothing installed), and keeps only them and the activity's
-licence list (``README``) in ``HOME/var/gcompris-qt-data``.
+(a tree of names over zlib-compressed or stored blobs; a zstd-compressed one is refused).
+`fetch` takes the photo it needs from the installed package when it is there, else
+downloads it once (``apt-get download``, 44 MB, nothing installed), and keeps only it and
+the activity's licence list (``README``) in ``HOME/var/gcompris-qt-data``.
 
-The photos and their licences, as the package's README gives them (Wikimedia Commons):
-
-* ``chair.webp``: a white wooden chair on a plain background, Pierre Gencey, public domain
-  (File:Gabriel_00.jpg; Debian's copyright file still lists the activity's earlier
-  ``chair.jpg``, Dori, CC BY-SA 3.0: free either way);
-* ``volleyball.webp``: a beach-volleyball ball on white, Amada44, public domain
-  (File:Beach_volleyball_ball.png).
+The photo and its licence, as the package's README gives it (Wikimedia Commons):
+``chair.webp``, a white wooden chair on a plain background, Pierre Gencey, public domain
+(File:Gabriel_00.jpg; Debian's copyright file still lists the activity's earlier
+``chair.jpg``, Dori, CC BY-SA 3.0: free either way).
 """
 
 from __future__ import annotations
@@ -32,8 +29,8 @@ PACKAGE = "gcompris-qt-data"
 _RCC = Path("usr/share/gcompris-qt/rcc/categorization.rcc")
 SYSTEM_RCC = Path("/") / _RCC
 _FOLDER = "gcompris/src/activities/categorization/resource/images/others"
-#: The photos `small_objects` cuts out, and the activity's list of sources and licences.
-NEEDED = ("chair.webp", "volleyball.webp", "README")
+#: The photo `small_objects` cuts out, and the activity's list of sources and licences.
+NEEDED = ("chair.webp", "README")
 
 _DIRECTORY = 0x2
 _ZLIB = 0x1
