@@ -35,7 +35,7 @@ from app.calibration.auto import AutoOptions, Collected, ObservationCollector, f
 from app.calibration.errors import CalibrationError
 from app.calibration.plan import fitted_change, frame_lines, profile_lens_plan
 from app.calibration.verdict import judge_walk, verdict_sentence
-from app.calibration.walk import WalkFit
+from app.calibration.walk import WalkFit, fitted_hfov_deg
 from app.camera.edit import ProfileChangeError, apply_change
 from app.camera.store import DEFAULT_HISTORY, load_profile
 from app.core.errors import MoheError
@@ -232,8 +232,7 @@ class CalibrationSession:
             body["fit_error"] = str(exc)
             return body
         judged = judge_walk(fit, self.profile.image_size)
-        w, _ = self.profile.image_size
-        lens = fitted_lens(fit, int(w))
+        lens = fitted_lens(fit, self.profile.image_size)
         body["fit"] = {
             "height_m": round(fit.height_m, 4), "pitch_deg": round(fit.pitch_deg, 3),
             "roll_deg": round(fit.roll_deg, 3),
@@ -279,15 +278,15 @@ class CalibrationSession:
         return Committed(profile=profile, path=path, backup=backup, fit=fit)
 
 
-def fitted_lens(fit: WalkFit, image_width: int) -> dict[str, Any]:
+def fitted_lens(fit: WalkFit, image_size: tuple[int, int]) -> dict[str, Any]:
     """The lens a walk fit describes, for a client: focal length (px, fitted or given) and
     its horizontal field of view (degrees), each with its 1-σ when fitted (else None),
     whether the field-of-view prior set f, and the radial k1 (OpenCV's) ± σ when fitted."""
     f = fit.focal_px
     sigma = fit.sigma
     f_sigma = sigma.get("focal_px") if fit.focal_fitted else None
-    half = 0.5 * image_width
-    hfov = math.degrees(2.0 * math.atan(half / f))
+    half = 0.5 * image_size[0]
+    hfov = fitted_hfov_deg(fit, image_size)
     # d(hfov)/df = −w / (f² + w²/4) radians per pixel.
     hfov_sigma = (None if f_sigma is None
                   else math.degrees(2.0 * half / (f * f + half * half)) * f_sigma)

@@ -151,7 +151,7 @@ async def commit(
         "mount": {"height_m": round(fit.height_m, 4), "pitch_deg": round(fit.pitch_deg, 3),
                   "roll_deg": round(fit.roll_deg, 3)},
         "sigma": {k: round(v, 5) for k, v in fit.sigma.items()},
-        "lens": fitted_lens(fit, int(done.profile.image_size[0])),
+        "lens": fitted_lens(fit, done.profile.image_size),
         "observations": len(fit.inlier), "inliers": int(fit.inlier.sum()),
     }
 
