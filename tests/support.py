@@ -208,3 +208,14 @@ def open_raw_stream(url: str, path: str = "/stream?camera=scene") -> socket.sock
         answer += sock.recv(4096)
     assert answer.startswith(b"HTTP/1.1 101"), answer
     return sock
+
+
+class ManualClock:
+    """A clock a test moves by hand: calling it gives ``now`` (seconds)."""
+
+    def __init__(self, now: float = 100.0) -> None:
+        self.now = now
+
+    def __call__(self) -> float:
+        return self.now
+

@@ -10,7 +10,7 @@ import httpx
 import orjson
 import pytest
 from scenes import encode, render_person, scene_profile
-from support import live_server, make_settings
+from support import ManualClock, live_server, make_settings
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
@@ -22,14 +22,6 @@ from app.detection.detector import Detector
 KEY = "ticket-test-key-0123456789"
 
 
-class Clock:
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
 def test_a_ticket_redeems_once() -> None:
     book = TicketBook()
     ticket = book.issue()
@@ -39,7 +31,7 @@ def test_a_ticket_redeems_once() -> None:
 
 
 def test_a_ticket_expires() -> None:
-    clock = Clock()
+    clock = ManualClock()
     book = TicketBook(ttl_s=30.0, clock=clock)
     early, late = book.issue(), book.issue()
     clock.now += 29.9
@@ -49,7 +41,7 @@ def test_a_ticket_expires() -> None:
 
 
 def test_outstanding_tickets_are_bounded() -> None:
-    clock = Clock()
+    clock = ManualClock()
     book = TicketBook(clock=clock)
     first = book.issue()
     for _ in range(MAX_OUTSTANDING + 50):

@@ -6,17 +6,10 @@ import asyncio
 import time
 
 import pytest
+from support import ManualClock
 
 from app.fleet.client import connect
 from app.fleet.leases import LeaseManager
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.t = 1000.0
-
-    def __call__(self) -> float:
-        return self.t
 
 
 def test_one_holder_at_a_time_and_epochs_increase(redis_url: str) -> None:
@@ -62,18 +55,18 @@ def test_a_stale_holder_cannot_renew_or_release_after_another_acquired(redis_url
 def test_a_paused_holder_is_invalid_at_ttl_minus_margin_on_its_own_clock(redis_url: str) -> None:
     async def scenario() -> None:
         client = connect(redis_url)
-        clock = FakeClock()
+        clock = ManualClock(1000.0)
         a = LeaseManager(client, "rep-a", ttl_s=10, margin_s=2, clock=clock)
         lease = await a.acquire("cam1")
         assert lease is not None
-        clock.t += 7.99
+        clock.now += 7.99
         assert lease.valid() and lease.remaining_s() == pytest.approx(0.01)
-        clock.t += 0.01  # TTL - 2 s after the acquisition was sent
+        clock.now += 0.01  # TTL - 2 s after the acquisition was sent
         assert not lease.valid()
         # Redis still names us, but a holder past its deadline does not renew: it must stop.
         assert await a.holders(["cam1"]) == {"cam1": ("rep-a", 1)}
         assert not await a.renew(lease)
-        clock.t -= 5  # and a clock that seems to come back changes nothing
+        clock.now -= 5  # and a clock that seems to come back changes nothing
         assert not lease.valid()
         await client.aclose()
 
@@ -83,13 +76,13 @@ def test_a_paused_holder_is_invalid_at_ttl_minus_margin_on_its_own_clock(redis_u
 def test_a_renewal_moves_the_deadline_from_when_it_was_sent(redis_url: str) -> None:
     async def scenario() -> None:
         client = connect(redis_url)
-        clock = FakeClock()
+        clock = ManualClock(1000.0)
         a = LeaseManager(client, "rep-a", ttl_s=10, margin_s=2, clock=clock)
         lease = await a.acquire("cam1")
         assert lease is not None
-        clock.t += 5
+        clock.now += 5
         assert await a.renew(lease)
-        assert lease.deadline == pytest.approx(clock.t + 8)
+        assert lease.deadline == pytest.approx(clock.now + 8)
         ttl_ms = await client.pttl(a.lease_key("cam1"))
         assert 9000 < ttl_ms <= 10000
         await client.aclose()

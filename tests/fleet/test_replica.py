@@ -10,6 +10,7 @@ from collections.abc import Callable
 
 from fleet_redis import RedisServer
 from prometheus_client import CollectorRegistry, generate_latest
+from support import ManualClock
 
 from app.fleet.client import connect
 from app.fleet.leases import LeaseManager
@@ -239,19 +240,13 @@ def test_lease_metrics_are_exported_in_the_registry_given(redis_url: str) -> Non
 def test_a_paused_replica_stops_its_cameras_then_retakes_them_at_a_new_epoch(
     redis_url: str,
 ) -> None:
-    class Clock:
-        t = 100.0
-
-        def __call__(self) -> float:
-            return self.t
-
     async def scenario() -> None:
         cams = Cameras()
-        clock = Clock()
+        clock = ManualClock()
         a = _replica(redis_url, "rep-a", cams, clock=clock)
         await a.step()  # rounds driven by hand: no loop, no watchdog
         assert len(cams.running) == 8 and set(a.owned().values()) == {1}
-        clock.t += TTL_S - MARGIN_S  # the process was paused until its leases' deadline
+        clock.now += TTL_S - MARGIN_S  # the process was paused until its leases' deadline
         assert not a.may_measure("cam0")
         await a.step()
         assert {why for _, _, why in cams.lost} == {"expired"}

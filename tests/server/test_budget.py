@@ -17,7 +17,7 @@ import pytest
 from fastapi import FastAPI
 from pydantic import ValidationError
 from scenes import scene_profile
-from support import live_server, make_settings
+from support import ManualClock, live_server, make_settings
 
 from app.camera.store import profile_json
 from app.core.config import Settings
@@ -28,16 +28,8 @@ from app.server.budget import AddressBudget, TrustedProxies
 KEY = "budget-test-key-0123456789"
 
 
-class Clock:
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
 def test_a_bucket_gives_its_burst_then_refills_at_its_rate() -> None:
-    clock = Clock()
+    clock = ManualClock()
     budget = AddressBudget(2.0, 3, setting="MOHE_X_RATE", burst_setting="MOHE_X_BURST",
                            clock=clock)
     assert [budget.take("a") for _ in range(3)] == [None, None, None]
@@ -54,7 +46,7 @@ def test_a_bucket_gives_its_burst_then_refills_at_its_rate() -> None:
 def test_a_zero_rate_is_no_limit_and_addresses_are_forgotten_past_the_cap() -> None:
     off = AddressBudget(0, 1, setting="R", burst_setting="B")
     assert all(off.take("a") is None for _ in range(1000))
-    clock = Clock()
+    clock = ManualClock()
     budget = AddressBudget(1.0, 2, setting="R", burst_setting="B", clock=clock,
                            max_addresses=10)
     for k in range(100):
