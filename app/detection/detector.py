@@ -136,7 +136,7 @@ class InputLayout:
     """The cut of one frame size: for ``tiles`` its grid and whether the whole-frame pass
     joins it; for ``guided`` the (R, 4) frame px rectangles the regions run as, at
     ``scale`` (model px per frame px; ``side_px`` frame px per model-size tile), and the
-    (Z, 4) zoom regions."""
+    (Z, 5) zoom regions (x0 y0 x1 y1 frame px and zoom factor)."""
 
     width: int
     height: int
@@ -405,8 +405,9 @@ class Detector:
         image_bgr: (H, W, 3) uint8 BGR, as ``cv2.imdecode`` gives.
         regions: (R, 4) x0 y0 x1 y1 frame px run at native resolution in ``guided`` mode
             (None or empty: the whole-frame pass alone); ignored by the other modes.
-        zoom_regions: (Z, 4) frame px run at GUIDED_ZOOM in ``guided`` mode on a
-            dynamic-size model (ignored otherwise): where small objects are.
+        zoom_regions: (Z, 4) frame px run at GUIDED_ZOOM, or (Z, 5) with each one's whole
+            zoom factor, in ``guided`` mode on a dynamic-size model (ignored otherwise):
+            where small objects are.
         Returns Detections in frame px, timings_ms (preprocess, inference, postprocess) and
         the frame rectangles of the high-resolution inputs.
         """
@@ -502,9 +503,11 @@ class Detector:
     def _zoom_rects(
         self, zoom_regions: npt.ArrayLike | None, width: int, height: int
     ) -> I64:
-        """The zoom regions guided mode runs: none on a fixed-size model (its inputs are
-        model-size tiles at native resolution or coarser)."""
-        rects = _regions_array(zoom_regions, width, height)
+        """The zoom regions guided mode runs, (Z, 5): x0 y0 x1 y1 frame px and each one's
+        zoom (model px per frame px; GUIDED_ZOOM where ``zoom_regions`` has 4 columns).
+        None on a fixed-size model (its inputs are model-size tiles at native resolution
+        or coarser)."""
+        rects = _zoom_array(zoom_regions, width, height)
         return rects if self.info.dynamic_hw else rects[:0]
 
     def _layout(
@@ -531,7 +534,7 @@ class Detector:
         (416 x 256 for 16:9, not a letterboxed 416 x 416). A fixed-size model runs
         model-size tiles over the regions and the whole frame, one batch. The regions run
         at native resolution unless that would cost more than tiles mode (``_band_layout``).
-        The layout's zoom regions (dynamic-size models) run after them at GUIDED_ZOOM.
+        The layout's zoom regions (dynamic-size models) run after them, each at its zoom.
         """
         height, width = image.shape[:2]
         scale, side_px = layout.scale, layout.side_px
@@ -540,14 +543,14 @@ class Detector:
         if self.info.dynamic_hw:
             for x0, y0, x1, y1 in rects.tolist():
                 self._own_size_input(image[y0:y1, x0:x1], job, scale=scale, origin_px=(x0, y0))
-            zoomed = np.zeros((0, 4), np.int64) if zoom is None else zoom
-            for x0, y0, x1, y1 in zoomed.tolist():
-                self._own_size_input(image[y0:y1, x0:x1], job, scale=GUIDED_ZOOM,
+            zoomed = np.zeros((0, 5), np.int64) if zoom is None else zoom
+            for x0, y0, x1, y1, factor in zoomed.tolist():
+                self._own_size_input(image[y0:y1, x0:x1], job, scale=float(factor),
                                      origin_px=(x0, y0))
             if len(zoomed):
                 if not len(rects):
-                    side_px = round(min(self._fixed_hw) / GUIDED_ZOOM)
-                rects = np.concatenate([rects, zoomed]).astype(np.int64)
+                    side_px = round(min(self._fixed_hw) / float(zoomed[:, 4].max()))
+                rects = np.concatenate([rects, zoomed[:, :4]]).astype(np.int64)
                 job.zoom_count = len(zoomed)
             # The long side at the model size; the short side padded only to the stride.
             self._own_size_input(image, job, scale=self._whole_scale(width, height))
@@ -659,7 +662,7 @@ class Detector:
         regions: for ``guided``, the (R, 4) frame px rectangles ``prepare`` will be given
         (the camera's band); the plan is then exactly what runs. Without them it is the
         bound ``guided`` never exceeds: what ``tiles`` runs for the frame. zoom_regions: the
-        (Z, 4) rectangles ``prepare`` will run at GUIDED_ZOOM, on top of that.
+        (Z, 4) or (Z, 5) rectangles ``prepare`` will run upscaled, on top of that.
         Plans are kept by their arguments (at most ``_PLANS_KEPT``): every frame of a
         camera is planned once, not laid out anew.
         """
@@ -696,8 +699,8 @@ class Detector:
             return InputPlan(mode, len(layout.rects) + 1, *self._fixed_hw, layout=layout)
         shapes = [self._own_size_hw(y1 - y0, x1 - x0, layout.scale)
                   for x0, y0, x1, y1 in layout.rects.tolist()]
-        shapes += [self._own_size_hw(y1 - y0, x1 - x0, GUIDED_ZOOM)
-                   for x0, y0, x1, y1 in layout.zoom.tolist()]
+        shapes += [self._own_size_hw(y1 - y0, x1 - x0, float(factor))
+                   for x0, y0, x1, y1, factor in layout.zoom.tolist()]
         whole = self._own_size_hw(height, width, self._whole_scale(width, height))
         shapes.append(whole)
         return InputPlan(mode, len(shapes), *whole, shapes=tuple(shapes), layout=layout)
@@ -997,6 +1000,23 @@ def _regions_array(regions: npt.ArrayLike | None, width: int, height: int) -> I6
             f"regions must be non-empty x0 y0 x1 y1 rectangles inside the {width}x{height} "
             f"frame, got {rects[bad][0].tolist()}"
         )
+    return rects
+
+
+def _zoom_array(regions: npt.ArrayLike | None, width: int, height: int) -> I64:
+    """(Z, 5) int64 zoom regions: x0 y0 x1 y1 (checked as by `_regions_array`) and each
+    one's whole zoom factor >= 1; a (Z, 4) array runs every region at GUIDED_ZOOM."""
+    if regions is None or np.asarray(regions).size == 0:
+        return np.zeros((0, 5), np.int64)
+    rects = np.round(np.asarray(regions)).astype(np.int64)
+    if rects.ndim == 2 and rects.shape[1] == 4:
+        factor = np.full((len(rects), 1), round(GUIDED_ZOOM), np.int64)
+        rects = np.concatenate([rects, factor], axis=1)
+    if rects.ndim != 2 or rects.shape[1] != 5:
+        raise ValueError(f"zoom regions must have shape (Z, 4) or (Z, 5), got {rects.shape}")
+    if (rects[:, 4] < 1).any():
+        raise ValueError(f"zoom factors must be whole numbers >= 1, got {rects[:, 4].tolist()}")
+    _regions_array(rects[:, :4], width, height)
     return rects
 
 

@@ -132,12 +132,22 @@ def fill_tile_rows(
     return out
 
 
-#: Detector input pixels the zoom regions may add to a frame (at GUIDED_ZOOM); nearest rows
-#: first. Guided mode then costs about 0.5 + 0.5 M px on a 1280x720 camera, under tiles
-#: mode's 1.6 M and the default MOHE_MAX_WORK_MPX (4 M). Measured on `mohe eval scene`
-#: (INT8, a loaded 2-core machine): 1 M px raised the time per frame about 2.7x for 3 of
-#: 10 cups more, 0.5 M about 1.6x for 2 of 10; balls and the walker unchanged.
-ZOOM_BUDGET_PX = 500_000
+#: Detector input pixels the zoom regions may add to a frame, nearest rows first; never
+#: more than MOHE_MAX_WORK_MPX leaves beside the band and the whole-frame pass
+#: (`app.pipeline.plan.camera_zoom_regions`).
+ZOOM_BUDGET_PX = 4_000_000
+#: The zoom factors guided mode runs rows at (model px per frame px), least first: each
+#: row at the least one that brings the smallest named class to the detector's reliable
+#: size. Measured on `mohe eval scene` (INT8): 2x crops find 0.4 m chairs 10-15 m away that
+#: native resolution misses (scores 0.36-0.54 against 0.05-0.2); 20 cm objects 12.5-15 m
+#: away are 13-16 px, under the reliable size even at 2x.
+ZOOM_FACTORS = (2, 3)
+#: Rows past the largest factor's reach keep it while an object twice the class's typical
+#: height still reaches the reliable size there: a 0.2 m cup is 1.7x the typical cup.
+ZOOM_REACH = 2.0
+#: A native-resolution zoom region this much inside the guided band's rows is left out:
+#: the band runs those rows natively already.
+NATIVE_INSIDE_BAND = 0.75
 
 
 def typical_height_m(low_m: float, high_m: float) -> float:
@@ -153,31 +163,74 @@ def zoom_regions(
     height: int,
     small_height_m: float,
     *,
-    zoom: float,
+    model_px: int,
+    max_height_m: float | None = None,
+    factors: tuple[int, ...] = ZOOM_FACTORS,
     budget_px: int = ZOOM_BUDGET_PX,
+    band_rows: tuple[int, int] | None = None,
+    stride: int = 32,
 ) -> npt.NDArray[np.int64]:
-    """(K, 4) int64 frame px to run at ``zoom`` for a width x height frame of this camera
-    (K = 0 or 1): the rows where an object ``small_height_m`` tall is under the detector's
-    reliable size at native resolution but reaches it at ``zoom`` (farther, it is too small
-    either way; nearer, upscaling a well-sized object only blurs it), from the nearest
-    (lowest) row up as far as ``budget_px`` of detector input (area times zoom²) allows.
-    Cached like :func:`guided_regions`.
+    """(Z, 5) int64 rows to run upscaled for a width x height frame of this camera: x0 y0
+    x1 y1 frame px and the zoom factor, nearest rows first.
+
+    Each foot row gets the least zoom (1 = native resolution, then ``factors``) at which an
+    object ``small_height_m`` tall standing there reaches the detector's reliable size:
+    none where the whole-frame pass (the long side at ``model_px``) already sees it that
+    large, the largest factor also where only an object ZOOM_REACH times as tall reaches it
+    (farther, nothing of the class is found). One region per factor holds those feet and,
+    raised by `reach_heads`, the heads of objects up to ``max_height_m`` (the tallest
+    typical named class; None: ``small_height_m``) standing on them, narrowed to the ROI. A
+    native region NATIVE_INSIDE_BAND inside ``band_rows`` (the guided band's rows, which
+    run natively anyway) is left out.
+    Regions are taken nearest (lowest) first while their detector input (each side times
+    the zoom, padded to the model's ``stride``) fits ``budget_px``; the one that does not
+    fit is cut from the top (its farthest rows). Cached like :func:`guided_regions`.
     """
     scaled = geometry if (width, height) == geometry.image_size else geometry.scaled_to(
         width, height)
-    band = small_object_band(scaled, min_height_m=small_height_m,
-                             reliable_px=float(RELIABLE_HEIGHT_PX))
-    if not len(band):
-        band.setflags(write=False)
-        return band
-    x0, y0, x1, y1 = (int(v) for v in band[0])
-    hopeless = small_object_band(scaled, min_height_m=small_height_m,
-                                 reliable_px=RELIABLE_HEIGHT_PX / zoom)
-    if len(hopeless):  # feet above its lowest row stay small even zoomed; heads reach up
-        y0 = max(y0, int(hopeless[0, 3]) - RELIABLE_HEIGHT_PX)
-    rows = int(budget_px // max(1.0, (x1 - x0) * zoom * zoom))
-    out = np.array([[x0, max(y0, y1 - rows), x1, y1]], np.int64)
-    if rows <= 0:
-        out = out[:0]
+    free = scaled if scaled.roi is None else dataclasses.replace(scaled, roi=None)
+    reach_m = max_height_m or small_height_m
+    levels = (1, *factors)
+    reliable = [reliable_frame_px(width, height, model_px)]
+    reliable += [RELIABLE_HEIGHT_PX / z for z in levels]
+    reliable[-1] = RELIABLE_HEIGHT_PX / (levels[-1] * ZOOM_REACH)
+    # Lowest foot row where the object is under each size (frame px), -1: nowhere.
+    bands = [small_object_band(free, min_height_m=small_height_m, reliable_px=r)
+             for r in reliable]
+    bottoms = [int(b[0, 3]) if len(b) else -1 for b in bands]
+    rows: list[list[int]] = []
+    left = budget_px
+    for k, zoom in enumerate(levels):
+        lower, upper = bottoms[k], bottoms[k + 1]  # feet in (upper, lower]
+        if lower <= upper or lower < 0 or left <= 0:
+            continue
+        x0, x1 = int(bands[k][0, 0]), int(bands[k][0, 2])
+        # Heads of what needs this zoom: objects under the reliable size at the zoom
+        # below (ZOOM_REACH times it upscaled: a chair the cups' 3x rows hold is taller
+        # than a cup; natively, the whole-frame pass's reliable size).
+        head_px = reliable[k] * (ZOOM_REACH if zoom > 1 else 1.0)
+        region = np.array([[x0, max(0, math.floor(max(upper, 0) - head_px)), x1, lower]],
+                          np.int64)
+        region = fit_to_roi(scaled, region, max_height_m=reach_m)
+        if not len(region):
+            continue
+        x0, y0, x1, y1 = (int(v) for v in region[0])
+        if zoom == 1 and band_rows is not None:
+            inside = min(y1, band_rows[1]) - max(y0, band_rows[0])
+            if inside >= NATIVE_INSIDE_BAND * (y1 - y0):
+                continue
+        wide = _padded(x1 - x0, zoom, stride)
+        fit = (int(left // wide) // stride * stride) // zoom  # frame rows that fit
+        if fit < RELIABLE_HEIGHT_PX:
+            break
+        y0 = max(y0, y1 - fit)
+        left -= wide * _padded(y1 - y0, zoom, stride)
+        rows.append([x0, y0, x1, y1, zoom])
+    out = np.array(rows, np.int64).reshape(-1, 5)
     out.setflags(write=False)
     return out
+
+
+def _padded(side_px: int, zoom: int, stride: int) -> int:
+    """Model px of a ``side_px`` frame px side run at ``zoom``, padded to the stride."""
+    return -(-round(side_px * zoom) // stride) * stride

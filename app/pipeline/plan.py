@@ -250,23 +250,39 @@ def camera_zoom_regions(
     profile: CameraProfile, detector: DetectorLike, named: Sequence[str] | None,
     width: int, height: int,
 ) -> I64 | None:
-    """(Z, 4) int64 frame px ``guided`` runs upscaled (``GUIDED_ZOOM``): where the smallest
-    ``named`` class (the request's classes, else the profile's) is under the detector's
-    reliable size at native resolution, nearest rows first within ``ZOOM_BUDGET_PX``. None
-    when no named class is smaller than the height the band is planned for (a camera of
-    people and vehicles pays nothing extra) or the model has a fixed input size. The frame
-    must fit the camera (`fit_geometry`)."""
-    from app.detection.detector import GUIDED_ZOOM
-    from app.pipeline.guided import MIN_OBJECT_HEIGHT_M, typical_height_m, zoom_regions
+    """(Z, 5) int64 frame px and zoom factor of the rows ``guided`` runs upscaled
+    (`app.pipeline.guided.zoom_regions`): each row at the least zoom that brings the
+    smallest ``named`` class (the request's classes, else the profile's) to the detector's
+    reliable size, nearest rows first within ``ZOOM_BUDGET_PX`` and what MOHE_MAX_WORK_MPX
+    leaves beside the band and the whole-frame pass. None when no named class is smaller
+    than the height the band is planned for (a camera of people and vehicles pays nothing
+    extra) or the model has a fixed input size. The frame must fit the camera
+    (`fit_geometry`)."""
+    from app.core.config import get_settings
+    from app.pipeline.guided import (
+        MIN_OBJECT_HEIGHT_M,
+        ZOOM_BUDGET_PX,
+        typical_height_m,
+        zoom_regions,
+    )
     from app.pipeline.plausibility import rules_for
 
     if not named or not detector.info.dynamic_hw:
         return None
     rules = rules_for(profile, named)
-    typical = [typical_height_m(*bounds) for name in named
-               if (bounds := rules.ranges_m.get(name)) is not None]
     settings = profile.detector
     planned = (settings.min_object_height_m if settings else None) or MIN_OBJECT_HEIGHT_M
-    if not typical or min(typical) >= planned:
+    typical = [typical_height_m(*bounds) for name in named
+               if (bounds := rules.ranges_m.get(name)) is not None]
+    small = [t for t in typical if t < planned]
+    if not small:
         return None
-    return zoom_regions(profile.geometry(), width, height, min(typical), zoom=GUIDED_ZOOM)
+    band = camera_regions(profile, detector, width, height)
+    budget = min(ZOOM_BUDGET_PX,
+                 get_settings().max_work_px - detector.plan(width, height, "guided",
+                                                            band).pixels)
+    rows = (int(band[:, 1].min()), int(band[:, 3].max())) if len(band) else None
+    return zoom_regions(profile.geometry(), width, height, min(small),
+                        model_px=detector.info.input_size, max_height_m=max(small),
+                        budget_px=max(0, budget), band_rows=rows,
+                        stride=detector.info.stride)

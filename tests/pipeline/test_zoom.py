@@ -1,18 +1,23 @@
-"""Zoom where the requested classes are small: guided mode runs the rows where the smallest
-named class is under the detector's reliable size upscaled, and only there."""
+"""Zoom where the requested classes are small: guided mode runs each row where the smallest
+named class is under the detector's reliable size at the least zoom that brings it there,
+nearest rows first within the work limit, and a camera of people and vehicles pays nothing."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scenes import scene_profile
 
-from app.detection.detector import GUIDED_ZOOM, Detector
+from app.core.config import get_settings
+from app.detection.detector import RELIABLE_HEIGHT_PX, Detector
+from app.geometry.henet import estimate_heights_from_points
 from app.pipeline.estimate import prepare_frame
-from app.pipeline.guided import ZOOM_BUDGET_PX
+from app.pipeline.guided import typical_height_m, zoom_regions
 from app.pipeline.options import EstimateOptions
 from app.pipeline.plan import camera_regions, camera_zoom_regions, plan_image
 
 W, H = 1280, 720
+BALL_M = typical_height_m(0.05, 0.4)  # the smallest of person, bottle, sports ball
 
 
 def _zoom(detector: Detector, classes: list[str] | None) -> np.ndarray | None:
@@ -20,26 +25,56 @@ def _zoom(detector: Detector, classes: list[str] | None) -> np.ndarray | None:
     return camera_zoom_regions(profile, detector, classes, W, H)
 
 
+def _metres_of(px: float, foot_row: float) -> float:
+    """The height of a ``px`` tall box standing at ``foot_row`` mid-frame on the scene
+    camera."""
+    geometry = scene_profile().geometry()
+    foot = np.array([[W / 2, foot_row]])
+    return float(estimate_heights_from_points(foot, foot - [0.0, px], geometry,
+                                              sigma_px=0.0).height_m[0])
+
+
 def test_people_and_vehicles_pay_nothing_extra(detector: Detector) -> None:
     assert _zoom(detector, ["person", "car", "truck", "bus", "bicycle", "motorcycle"]) is None
     assert _zoom(detector, None) is None  # every class: the band as planned for people
 
 
-def test_small_named_classes_get_upscaled_rows_within_the_budget(detector: Detector) -> None:
+def test_each_row_runs_at_the_least_zoom_that_shows_the_smallest_class(
+    detector: Detector,
+) -> None:
     zoom = _zoom(detector, ["person", "bottle", "sports ball"])
-    assert zoom is not None and zoom.shape == (1, 4)
-    x0, y0, x1, y1 = zoom[0].tolist()
-    assert (x1 - x0) * (y1 - y0) * GUIDED_ZOOM**2 <= ZOOM_BUDGET_PX
-    # Nearest rows first: a 0.14 m ball on this camera (1.5 m up, 4° down, f 1000 px)
-    # reaches 32 px at about 4.4 m (foot row ~ 660) and 16 px at 8.8 m (row ~ 460).
-    assert 600 <= y1 <= 720 and y0 >= 300
+    assert zoom is not None and zoom.shape[1] == 5
+    factors = zoom[:, 4].tolist()
+    assert factors == sorted(factors) and set(factors) <= {1, 2, 3} and 3 in factors
+    # Nearest rows first: each zoom's nearest foot row lies above the one before.
+    assert (np.diff(zoom[:, 3]) < 0).all()
+    for x0, _y0, x1, y1, factor in zoom.tolist():
+        assert (x0, x1) == (0, W)
+        nearest = y1 - 9  # a foot sample (8 px grid) of the region's lowest feet
+        if factor > 1:  # a typical ball there is under the reliable size a zoom lower
+            assert _metres_of(RELIABLE_HEIGHT_PX / (factor - 1), nearest) > BALL_M
+        if factor < 3:  # and reaches it at this zoom
+            assert _metres_of(RELIABLE_HEIGHT_PX / factor, nearest) <= BALL_M * 1.05
+    # A 0.14 m ball 12 m ahead (foot row ~ 415) runs at 3x.
+    assert any(f == 3 and y0 < 415 < y1 for _, y0, _, y1, f in zoom.tolist())
+
+
+def test_the_zoom_stays_within_the_work_limit_and_keeps_the_nearest_rows(
+    detector: Detector,
+) -> None:
     profile = scene_profile().model_copy(update={"classes": None})
+    classes = ["person", "cup", "bottle", "sports ball", "chair"]
+    zoom = camera_zoom_regions(profile, detector, classes, W, H)
     band = camera_regions(profile, detector, W, H)
-    plain = detector.plan(W, H, "guided", band)
-    zoomed = detector.plan(W, H, "guided", band, zoom)
-    stride = detector.info.stride  # each input is padded to the stride
-    padded = [-(-round(side * GUIDED_ZOOM) // stride) * stride for side in (y1 - y0, x1 - x0)]
-    assert zoomed.pixels - plain.pixels == padded[0] * padded[1]
+    assert zoom is not None
+    assert detector.plan(W, H, "guided", band, zoom).pixels <= get_settings().max_work_px
+    geometry = profile.geometry()
+    whole = zoom_regions(geometry, W, H, 0.12, model_px=416, budget_px=10**9)
+    tight = zoom_regions(geometry, W, H, 0.12, model_px=416, budget_px=1_500_000)
+    assert len(tight) < len(whole) or (tight[-1, 1] > whole[-1, 1])
+    assert tight[0].tolist() == whole[0].tolist()  # the nearest rows are kept whole
+    with pytest.raises(ValueError, match="zoom factors"):
+        detector.plan(W, H, "guided", band, np.array([[0, 400, W, 500, 0]]))
 
 
 def test_the_zoom_rows_run_upscaled_and_what_ran_is_reported(detector: Detector) -> None:
@@ -49,13 +84,13 @@ def test_the_zoom_rows_run_upscaled_and_what_ran_is_reported(detector: Detector)
     job = prepare_frame(frame, plan_image(frame, profile, detector, options), detector)
     zoom = camera_zoom_regions(profile, detector, options.classes, W, H)
     assert zoom is not None
-    x0, y0, x1, y1 = zoom[0].tolist()
     shapes = [i.tensor.shape[2:] for i in job.prepared.inputs]
     stride = detector.info.stride
-    assert (-(-round((y1 - y0) * GUIDED_ZOOM) // stride) * stride,
-            -(-round((x1 - x0) * GUIDED_ZOOM) // stride) * stride) in shapes
     assert job.prepared.grid is not None
-    assert zoom[0].tolist() in job.prepared.grid.xyxy_px.tolist()
+    for x0, y0, x1, y1, factor in zoom.tolist():
+        assert (-(-round((y1 - y0) * factor) // stride) * stride,
+                -(-round((x1 - x0) * factor) // stride) * stride) in shapes
+        assert [x0, y0, x1, y1] in job.prepared.grid.xyxy_px.tolist()
     people = prepare_frame(
         frame, plan_image(frame, profile, detector, EstimateOptions(classes=["person"])), detector)
-    assert len(people.prepared.inputs) == len(job.prepared.inputs) - 1
+    assert len(people.prepared.inputs) == len(job.prepared.inputs) - len(zoom)
