@@ -138,10 +138,11 @@ def fill_tile_rows(
 ZOOM_BUDGET_PX = 4_000_000
 #: The zoom factors guided mode runs rows at (model px per frame px), least first: each
 #: row at the least one that brings the smallest named class to the detector's reliable
-#: size. Measured on `mohe eval scene` (INT8): 2x crops find 0.4 m chairs 10-15 m away that
-#: native resolution misses (scores 0.36-0.54 against 0.05-0.2); 20 cm objects 12.5-15 m
-#: away are 13-16 px, under the reliable size even at 2x.
-ZOOM_FACTORS = (2, 3)
+#: size. Measured on `mohe eval scene` (INT8): 2x finds 0.4 m chairs 10-15 m away that
+#: native resolution misses (chairs 7/20 -> 16/20); adding 3x for the farthest rows found
+#: no more (15/20) and made the knee-high person-like figures of the walker scene
+#: "bottles" (fire hydrant 0.56 / bottle 0.52) and a walker's helmet a "chair".
+ZOOM_FACTORS: tuple[int, ...] = (2,)
 #: Rows past the largest factor's reach keep it while an object twice the class's typical
 #: height still reaches the reliable size there: a 0.2 m cup is 1.7x the typical cup.
 ZOOM_REACH = 2.0
@@ -177,11 +178,12 @@ def zoom_regions(
     object ``small_height_m`` tall standing there reaches the detector's reliable size:
     none where the whole-frame pass (the long side at ``model_px``) already sees it that
     large, the largest factor also where only an object ZOOM_REACH times as tall reaches it
-    (farther, nothing of the class is found). One region per factor holds those feet and,
-    raised by `reach_heads`, the heads of objects up to ``max_height_m`` (the tallest
-    typical named class; None: ``small_height_m``) standing on them, narrowed to the ROI. A
-    native region NATIVE_INSIDE_BAND inside ``band_rows`` (the guided band's rows, which
-    run natively anyway) is left out.
+    (farther, nothing of the class is found). One region per zoom holds those feet and the
+    heads of what needs that zoom standing on them (objects under the reliable size at the
+    zoom below, ZOOM_REACH times it where upscaled), its columns narrowed to the objects
+    up to ``max_height_m`` (the tallest typical named class; None: ``small_height_m``)
+    standing in the ROI. A native region NATIVE_INSIDE_BAND inside ``band_rows`` (the
+    guided band's rows, which run natively anyway) is left out.
     Regions are taken nearest (lowest) first while their detector input (each side times
     the zoom, padded to the model's ``stride``) fits ``budget_px``; the one that does not
     fit is cut from the top (its farthest rows). Cached like :func:`guided_regions`.
@@ -204,13 +206,14 @@ def zoom_regions(
         lower, upper = bottoms[k], bottoms[k + 1]  # feet in (upper, lower]
         if lower <= upper or lower < 0 or left <= 0:
             continue
-        x0, x1 = int(bands[k][0, 0]), int(bands[k][0, 2])
+        x0, top, x1 = (int(v) for v in bands[k][0, :3])
         # Heads of what needs this zoom: objects under the reliable size at the zoom
-        # below (ZOOM_REACH times it upscaled: a chair the cups' 3x rows hold is taller
-        # than a cup; natively, the whole-frame pass's reliable size).
+        # below, ZOOM_REACH times it where upscaled (a chair on the cups' rows is taller
+        # than a cup).
         head_px = reliable[k] * (ZOOM_REACH if zoom > 1 else 1.0)
-        region = np.array([[x0, max(0, math.floor(max(upper, 0) - head_px)), x1, lower]],
-                          np.int64)
+        if upper >= 0:
+            top = max(top, math.floor(upper - head_px))
+        region = np.array([[x0, max(0, top), x1, lower]], np.int64)
         region = fit_to_roi(scaled, region, max_height_m=reach_m)
         if not len(region):
             continue

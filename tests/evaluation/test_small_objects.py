@@ -123,8 +123,9 @@ def test_balls_on_the_ground_are_measured_and_held_ones_are_not(
 def test_chairs_on_the_ground_are_measured_as_chairs_and_bottles_never_as_people(
     samples: Path, photos: Path, detector: Detector, camera: str
 ) -> None:
-    """A chair the detector sees is measured as a chair near its height; a bottle it calls
-    "person" (as NanoDet-m does with these 20 cm bottles) is no measured person."""
+    """Chairs 5-15 m away are found (the far ones in guided mode's 2x rows) and measured
+    as chairs near their height; a bottle the detector calls "person" (as NanoDet-m does
+    with these 20 cm bottles) is no measured person."""
     options = EstimateOptions(classes=list(so.SCENE_CLASSES))
     parts = []
     for profile, frame, truths in so.render_scenes(samples, REPO, photos):
@@ -135,7 +136,7 @@ def test_chairs_on_the_ground_are_measured_as_chairs_and_bottles_never_as_people
                                         result.heights.height_m))
     scores = so.merge_scores(parts)
     chair = scores["chair"]
-    assert chair.measured >= 2 and chair.false_objects == 0
+    assert chair.measured >= 7 and chair.false_objects == 0
     # Within the paper's own error for its 40 cm chair (+4.0 cm), each within 15 %: a box
     # may end at the rear legs, above the front leg's foot.
     assert chair.mae_cm <= 4.0
@@ -160,13 +161,14 @@ def test_size_labels_turn_no_junk_into_measured_objects(
 ) -> None:
     """The same boxes measured with the detector's labels alone (no runner-up classes)
     and with the size-aware labels: every object the runner-ups add is a real object
-    standing there (a ball, or a cup the size of a ball), measured within 10 % of its
-    height; nothing is measured where no object stands."""
+    standing there (a ball, or a cup the size of a ball), measured within 15 % of its
+    height (a 2x view of a cup may box it without its saucer foot); nothing is measured
+    where no object stands."""
     from app.detection.types import Detections
     from app.pipeline.estimate import measure
 
     options = EstimateOptions(classes=list(so.SCENE_CLASSES))
-    added = 0
+    right = wrong = 0
     for profile, frame, truths in so.render_scenes(samples, REPO, photos):
         if profile.id != camera:
             continue
@@ -181,9 +183,11 @@ def test_size_labels_turn_no_junk_into_measured_objects(
             box = size.detections.xyxy[i : i + 1].astype(float)
             if len(own_boxes) and box_iou(box, own_boxes).max() > 0.99:
                 continue
-            added += 1
             over = box_iou(box, truth_boxes)[0]
             k = int(np.argmax(over))
             assert over[k] >= so.MATCH_IOU and not truths[k].held
-            assert size.heights.height_m[i] == pytest.approx(truths[k].height_m, rel=0.1)
-    assert added <= 4
+            assert size.heights.height_m[i] == pytest.approx(truths[k].height_m, rel=0.15)
+            right += size.detections.labels[i] == truths[k].label
+            wrong += size.detections.labels[i] != truths[k].label
+    # Mostly the object's own class; the rest cups the detector scores as balls.
+    assert wrong <= 3 and right > wrong

@@ -44,8 +44,7 @@ def test_each_row_runs_at_the_least_zoom_that_shows_the_smallest_class(
 ) -> None:
     zoom = _zoom(detector, ["person", "bottle", "sports ball"])
     assert zoom is not None and zoom.shape[1] == 5
-    factors = zoom[:, 4].tolist()
-    assert factors == sorted(factors) and set(factors) <= {1, 2, 3} and 3 in factors
+    assert zoom[:, 4].tolist() == [1, 2]
     # Nearest rows first: each zoom's nearest foot row lies above the one before.
     assert (np.diff(zoom[:, 3]) < 0).all()
     for x0, _y0, x1, y1, factor in zoom.tolist():
@@ -53,10 +52,15 @@ def test_each_row_runs_at_the_least_zoom_that_shows_the_smallest_class(
         nearest = y1 - 9  # a foot sample (8 px grid) of the region's lowest feet
         if factor > 1:  # a typical ball there is under the reliable size a zoom lower
             assert _metres_of(RELIABLE_HEIGHT_PX / (factor - 1), nearest) > BALL_M
-        if factor < 3:  # and reaches it at this zoom
-            assert _metres_of(RELIABLE_HEIGHT_PX / factor, nearest) <= BALL_M * 1.05
-    # A 0.14 m ball 12 m ahead (foot row ~ 415) runs at 3x.
-    assert any(f == 3 and y0 < 415 < y1 for _, y0, _, y1, f in zoom.tolist())
+        # and reaches it at this zoom
+        assert _metres_of(RELIABLE_HEIGHT_PX / factor, nearest) <= BALL_M * 1.05
+    # A 0.14 m ball 12 m ahead (foot row ~ 415) runs at 2x.
+    assert any(f == 2 and y0 < 415 < y1 for _, y0, _, y1, f in zoom.tolist())
+    # With a 3x zoom allowed, the farthest of those rows run at 3x, above the 2x ones.
+    geometry = scene_profile().geometry()
+    three = zoom_regions(geometry, W, H, BALL_M, model_px=416, factors=(2, 3))
+    assert three[:, 4].tolist() == [1, 2, 3] and three[2, 3] < three[1, 3]
+    assert _metres_of(RELIABLE_HEIGHT_PX / 2, three[2, 3] - 9) > BALL_M
 
 
 def test_the_zoom_stays_within_the_work_limit_and_keeps_the_nearest_rows(
