@@ -158,8 +158,8 @@ class FramePlan:
     size, the guided regions, the detector input and the decode size.
 
     width, height: the frame as stored, px. regions: (R, 4) frame px guided runs at
-    native resolution, zoom: (Z, 4) frame px it runs upscaled (None: none, or another
-    mode). reduce_to: (w, h) px a JPEG need be decoded at (None: whole).
+    native resolution, zoom: (Z, 5) frame px and zoom factor it runs upscaled (None:
+    none, or another mode). reduce_to: (w, h) px a JPEG need be decoded at (None: whole).
     """
 
     options: FrameOptions
