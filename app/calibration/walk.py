@@ -73,6 +73,9 @@ SPLIT_SIGNIFICANCE = 2.0
 # Cauchy loss scale of the robust start and soft-L1 scale of the final fit, in σ.
 LOSS_SCALE = 2.0
 SOFT_L1_SCALE = 2.0
+# The covariance reads each residual's spread as ψ / (1 − leverage); leverage capped here
+# (an observation the fit passes through exactly says nothing of the noise).
+MAX_LEVERAGE = 0.9
 # Refusals: feet must span this share of the image rows, distances this ratio (p90 / p10),
 # and the second principal axis of the feet this share of the first (else roll is unseen).
 MIN_ROW_SPAN = 0.10
@@ -1129,8 +1132,7 @@ def _refine(
     data = res.fun[:n_data]
     scale = float(data @ data) / dof
     cov = _sandwich_covariance(sub, J, np.asarray(res.fun, dtype=np.float64), loss,
-                               SOFT_L1_SCALE if loss == "soft_l1" else LOSS_SCALE,
-                               n_data / dof)
+                               SOFT_L1_SCALE if loss == "soft_l1" else LOSS_SCALE)
     x = np.asarray(res.x, dtype=np.float64)
     full = x0.copy()
     full[:n_cam] = x[:n_cam]
@@ -1138,15 +1140,15 @@ def _refine(
     return full, cov, scale
 
 
-def _sandwich_covariance(problem: _Problem, J_loss: F64, r: F64, loss: str, c: float,
-                         small_sample: float) -> F64:
+def _sandwich_covariance(problem: _Problem, J_loss: F64, r: F64, loss: str, c: float) -> F64:
     """The robust (sandwich) covariance A⁻¹ B A⁻¹ of a fit with a soft-L1 or Cauchy loss.
 
     J_loss: scipy's Jacobian at the solution, scaled per residual for the loss (its JᵀJ is
     the cost's Gauss-Newton Hessian); r: the whitened residuals. With z = (r / c)², ψ the
     loss's influence and ψ' its slope: A = Σ ψ'(r) ∇r ∇rᵀ (the cost's curvature) and, for
-    the observations, B = Σ ψ(r)² ∇r ∇rᵀ (the spread their actual residuals give the
-    gradient, scaled by N / (N − P)): the noise's real size enters through the residuals,
+    the observations, B = Σ (ψ(r) / (1 − h))² ∇r ∇rᵀ (the spread their actual residuals
+    give the gradient, each corrected for its leverage h): the noise's real size enters
+    through the residuals,
     not through a variance factor, and rows the loss discounts count as much as it lets
     them. Priors (track heights, lens) count as information: B gets their A terms.
     """
@@ -1167,16 +1169,38 @@ def _sandwich_covariance(problem: _Problem, J_loss: F64, r: F64, loss: str, c: f
     if n_lines:
         data[len(r) - n_lines:] = True
     A = J.T @ (slope[:, None] * J)
-    B = (J[data].T @ ((psi[data] ** 2)[:, None] * J[data])) * small_sample
-    B += J[~data].T @ (slope[~data][:, None] * J[~data])
     # Columns scaled to unit norm before the inverse: the parameters' units differ by many
     # orders (pitch in radians, focal in px), and pinv's cut-off, relative to the largest
     # eigenvalue, otherwise zeroes a poorly determined focal length's direction.
     norms = np.sqrt(np.diag(A))
     norms = np.where(norms > 0, norms, 1.0)
     A_inv = np.linalg.pinv(A / np.outer(norms, norms))
+    # Each observation's leverage h = ψ' ∇rᵀ A⁻¹ ∇r: a residual the fit leans on is smaller
+    # than its noise by about (1 − h), so the spread is read from ψ / (1 − h) (the HC3,
+    # jackknife-like, sandwich): without it a walk of 10–30 rows and five or six unknowns
+    # states too small a σ for its camera height, pitch and k1.
+    leverage = np.clip(slope[data] * _quadratic_rows(J[data] / norms, A_inv, problem.n_camera),
+                       0.0, MAX_LEVERAGE)
+    B = J[data].T @ (((psi[data] / (1.0 - leverage)) ** 2)[:, None] * J[data])
+    B += J[~data].T @ (slope[~data][:, None] * J[~data])
     cov = A_inv @ (B / np.outer(norms, norms)) @ A_inv / np.outer(norms, norms)
     return np.asarray(0.5 * (cov + cov.T), dtype=np.float64)
+
+
+def _quadratic_rows(J: F64, M: F64, n_camera: int) -> F64:
+    """(N,) jᵢᵀ M jᵢ of each row of J (N, P) whose columns past ``n_camera`` (the tracks'
+    heights) hold at most one non-zero per row, as an observation's do: O(N · n_camera²)
+    however many tracks a video gives."""
+    cam = J[:, :n_camera]
+    out = np.einsum("ij,jk,ik->i", cam, M[:n_camera, :n_camera], cam)
+    if J.shape[1] > n_camera:
+        tracks = J[:, n_camera:]
+        t = np.argmax(np.abs(tracks), axis=1)
+        jt = tracks[np.arange(len(J)), t]
+        col = n_camera + t
+        out += 2.0 * jt * np.einsum("ij,ji->i", cam, M[:n_camera, col])
+        out += jt * jt * M[col, col]
+    return np.asarray(out, dtype=np.float64)
 
 
 def _subset(problem: _Problem, rows: Mask) -> tuple[_Problem, I64]:

@@ -97,6 +97,31 @@ def test_a_short_walk_with_outliers_states_a_sigma_of_its_inliers(seed: int) -> 
     assert fit.sigma["height_m"] / fit.height_m < 0.08
 
 
+def test_walks_of_15_to_20_rows_state_a_mount_sigma_that_covers_the_truth() -> None:
+    # 78 bench-like walks (barrel lens, gait, 20 % outliers) of 15–20 rows, focal given:
+    # five unknowns on so few rows lean on each residual, and a σ read from the residuals
+    # alone is too small. The camera height and pitch must fall within their stated 1σ
+    # about 68 % of the time and within 2σ about 95 %.
+    z = []
+    for seed in range(80):
+        rng = np.random.default_rng(1000 + seed)
+        cam = draw_camera(rng)
+        n = int(rng.integers(15, 21))
+        try:
+            walk = visible_walk(rng, cam, n, 1.75, noise_px=1.5, posture_m=0.017,
+                                outlier_share=0.2)
+        except RuntimeError:  # a camera that never sees the walker whole
+            continue
+        fit = fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.75, sigma_px=1.5,
+                       focal_px=cam.focal_px, fit_k1=True, split_check=False)
+        z.append(abs(fit.height_m - cam.height_m) / fit.sigma["height_m"])
+        z.append(abs(fit.pitch_deg - cam.pitch_deg) / fit.sigma["pitch_deg"])
+    within = np.asarray(z)
+    assert len(within) >= 140
+    assert np.mean(within <= 1.0) >= 0.66
+    assert np.mean(within <= 2.0) >= 0.93
+
+
 def test_people_outside_the_covered_depths_get_a_larger_sigma_and_the_verdict_says_so() -> None:
     _, _, fit = _barrel_fit()
     geometry = _profile_of(fit).geometry()
