@@ -12,12 +12,17 @@ focal fitted, for the σ of people outside the covered region; and "+ frame", th
 walks with a frame of the scene whose straight edges the fit gets (4 plumb edges, 2–6 m
 tall, and 3 lines on the ground, as chains through the lens with 0.7 px noise), and "+
 passers-by", the same walks with two more people of unknown height (10 views each, same
-noise, gait and outliers) whose tracks shape the geometry, as in ``auto``. Five
+noise, gait and outliers) whose tracks shape the geometry, as in ``auto``. Two rows walk
+as docs/calibration.md asks an installer to ("guide's walk": filmed from near to far,
+zig-zagging across the view in 3 legs, 40 frames kept evenly along it, as ``auto`` keeps at
+most 40 a track, with a frame of the scene), with the lens's focal length given (from its
+datasheet) and fitted. Five
 other people (1.50–1.95 m, 15 views each, the same noise and gait) are then measured with
 the fitted camera (method vertical, through the fitted lens); each one's height is the
 mean of their per-frame heights (the anchor's protocol), and its σ the calibration's σ at
 their median place (the fit's joint covariance of mount, focal length and k1, its model
-floor and coverage term, as HE-Net states it) with the per-frame scatter over √15.
+floor and coverage term, as HE-Net states it) with the per-frame scatter over √15. The
+camera height's own stated σ (its covariance and model floor) is scored too: "h in 1σ / 2σ".
 
     python -m bench.bench_walk [--trials 200] [--quick] [--baseline old_walk.py]
 
@@ -50,7 +55,7 @@ from app.geometry.henet import estimate_heights_from_points
 from app.geometry.pose import GroundPose
 from app.geometry.uncertainty import mount_geometry
 from bench._common import print_table, write_json
-from bench.walk_scenes import IMAGE_SIZE, Camera, Walk, scene_edges, visible_walk
+from bench.walk_scenes import IMAGE_SIZE, Camera, Walk, scene_edges, visible_walk, zigzag_walk
 
 OTHERS = 5
 OTHER_VIEWS = 15
@@ -58,7 +63,8 @@ POSTURE_M = 0.017
 K1_RANGE = (-0.35, 0.0)
 KAPPA_MIN = -0.12
 MODES = ("known focal", "fitted focal", "prior", "part view", "known focal + frame",
-         "fitted focal + frame", "known focal + passers-by", "fitted focal + passers-by")
+         "fitted focal + frame", "known focal + passers-by", "fitted focal + passers-by",
+         "guide's walk, known focal + frame", "guide's walk, fitted focal + frame")
 # "part view": the walker crosses only the far half of the ground in view (feet in these
 # shares of the image rows), the focal length fitted; the others walk everywhere, most of
 # them outside the region the calibration covered.
@@ -74,6 +80,12 @@ EDGE_NOISE_PX = 0.7
 # who shape the geometry as every track does in `mohe calibrate auto`.
 PASSERS = 2
 PASSER_VIEWS = 10
+# "guide's walk": the walk-through docs/calibration.md asks an installer for, filmed and
+# calibrated with `auto`: near to far, zig-zagging across the view in GUIDE_LEGS legs,
+# GUIDE_VIEWS frames kept evenly along it (auto's most per track), with a frame of the
+# scene; the lens from its datasheet (known focal) or not (fitted).
+GUIDE_VIEWS = 40
+GUIDE_LEGS = 3
 
 
 def draw_camera(rng: np.random.Generator) -> Camera:
@@ -188,10 +200,15 @@ def _trial(rng: np.random.Generator, mode: str, module: ModuleType) -> dict[str,
     else:
         walker = float(rng.uniform(1.60, 1.90))
         rows = PART_VIEW_ROWS if mode == "part view" else (1.0 / 3.0, 1.0)
-        walk = visible_walk(rng, camera, n, walker, noise_px=noise, outlier_share=0.2,
-                            posture_m=POSTURE_M, foot_rows=rows)
+        if mode.startswith("guide's walk"):
+            walk = zigzag_walk(rng, camera, walker, views=GUIDE_VIEWS, legs=GUIDE_LEGS,
+                               noise_px=noise, outlier_share=0.2, posture_m=POSTURE_M)
+            n = len(walk.foot_px)
+        else:
+            walk = visible_walk(rng, camera, n, walker, noise_px=noise, outlier_share=0.2,
+                                posture_m=POSTURE_M, foot_rows=rows)
         kwargs = {"height_m": walker, "fit_k1": True,
-                  "focal_px": camera.focal_px if mode.startswith("known focal") else None}
+                  "focal_px": camera.focal_px if "known focal" in mode else None}
         # Drawn from the camera alone: the walks and the others stay those without.
         extra = np.random.default_rng(int(camera.height_m * 1e9) % 2**32)
         if mode.endswith("+ frame"):
@@ -207,9 +224,12 @@ def _trial(rng: np.random.Generator, mode: str, module: ModuleType) -> dict[str,
     ms = (time.perf_counter() - start) * 1e3
     errors, z, extrapolation, z_plain = measure_others(rng, camera, fit, module)
     k1 = getattr(fit, "k1", None)
+    sigma_h = math.hypot(getattr(fit, "sigma", {}).get("height_m", math.nan),
+                         getattr(fit, "model_sigma_rel", 0.0) * fit.height_m)
     return {
         "refused": None, "ms": ms, "n": n,
         "height_err": fit.height_m / camera.height_m - 1.0,
+        "height_z": (fit.height_m - camera.height_m) / sigma_h if sigma_h > 0 else math.nan,
         "pitch_err": fit.pitch_deg - camera.pitch_deg,
         "k1_err": (0.0 if k1 is None else k1) - camera.k1,
         "others": errors, "z": z, "e": extrapolation, "z_plain": z_plain,
@@ -271,17 +291,19 @@ def main(argv: list[str] | None = None) -> int:
             ok = [r for r in results if r["refused"] is None]
             payload["modes"][f"{name}: {mode}"] = {"results": results}
             if not ok:
-                rows.append([name, mode, f"0/{trials}"] + ["-"] * 9)
+                rows.append([name, mode, f"0/{trials}"] + ["-"] * 10)
                 continue
             h = np.abs([r["height_err"] for r in ok]) * 100
             p = np.abs([r["pitch_err"] for r in ok])
             k1 = np.abs([r["k1_err"] for r in ok])
             others = np.abs([e for r in ok for e in r["others"]]) * 100
             z = np.abs([e for r in ok for e in r["z"]])
+            hz = np.abs([r.get("height_z", math.inf) for r in ok])
             rows.append([
                 name, mode, f"{len(ok)}/{trials}",
                 f"{np.median(h):.2f} / {np.percentile(h, 95):.2f}",
                 f"{100 * np.mean(h <= 2):.0f} %",
+                f"{100 * np.mean(hz <= 1):.0f} % / {100 * np.mean(hz <= 2):.0f} %",
                 f"{np.median(p):.2f} / {np.percentile(p, 90):.2f}",
                 f"{np.median(k1):.3f}",
                 f"{np.mean(others):.2f} / {np.percentile(others, 90):.2f}",
@@ -299,7 +321,8 @@ def main(argv: list[str] | None = None) -> int:
     print_table(
         f"walk calibration, {trials} random cameras per row: barrel k1 to −0.35, gait and "
         "posture 1.7 cm, pitch 10–25° (camera height |Δh| median / p95)",
-        ["fit", "heights", "calibrated", "|Δh| %", "≤ 2 %", "|Δpitch| ° med/p90", "|Δk1| med",
+        ["fit", "heights", "calibrated", "|Δh| %", "≤ 2 %", "h in 1σ / 2σ", "|Δpitch| ° med/p90",
+         "|Δk1| med",
          "others |e| % mean/p90", "≤ 2 %", "others in 1σ / 2σ", "ms"], rows)
     print_table(
         "others inside / outside the region the calibration covered (e > 0: nearer, farther "

@@ -130,8 +130,18 @@ def visible_walk(
     head = camera.distort(head) + rng.normal(0, noise_px, head.shape)
     foot = camera.distort(foot)
     foot = foot + rng.normal(0, noise_px, foot.shape)
+    outlier = _spoil(rng, head, foot, outlier_share, camera.image_size)
+    return Walk(head, foot, kept_heights, outlier)
+
+
+def _spoil(rng: np.random.Generator, head: F64, foot: F64, share: float,
+           image_size: tuple[int, int]) -> npt.NDArray[np.bool_]:
+    """Replace a share of the rows, in place, by a detector's mistakes (a head 15–80 px
+    off, a box cut to 55–85 % of the person, or a random pair); which rows."""
+    w, h = image_size
+    n = len(head)
     outlier = np.zeros(n, dtype=bool)
-    bad = rng.choice(n, size=round(outlier_share * n), replace=False)
+    bad = rng.choice(n, size=round(share * n), replace=False)
     outlier[bad] = True
     for i in bad.tolist():
         kind = rng.integers(3)
@@ -143,7 +153,7 @@ def visible_walk(
         else:
             foot[i] = [rng.uniform(0, w - 1), rng.uniform(h / 2, h - 1)]
             head[i] = foot[i] - [rng.uniform(-20, 20), rng.uniform(30, 300)]
-    return Walk(head, foot, kept_heights, outlier)
+    return outlier
 
 
 def scene_edges(
@@ -200,3 +210,92 @@ def scene_edges(
             out.append(camera.distort(chain) + rng.normal(0.0, noise_px, chain.shape))
             made += 1
     return out
+
+
+def zigzag_walk(
+    rng: np.random.Generator,
+    camera: Camera,
+    height_m: float,
+    *,
+    views: int = 40,
+    legs: int = 3,
+    noise_px: float = 1.5,
+    posture_m: float = 0.0,
+    outlier_share: float = 0.0,
+    foot_rows: tuple[float, float] = (1.0 / 3.0, 1.0),
+    side_share: float = 0.12,
+    max_distance_m: float = 60.0,
+) -> Walk:
+    """A walk-through as the calibration guide asks for one: from near the camera to far,
+    zig-zagging from one side of the view to the other, filmed, and ``views`` frames kept
+    evenly along the path (`mohe calibrate auto` keeps one each time the foot moves, up to
+    40 a track).
+
+    The path joins ``legs`` + 1 turning points on the ground, straight on the ground between
+    them: the first where the feet stand on the lowest row ``foot_rows`` allows (shares of
+    the image height) with the whole person in view, the last on its highest (no farther
+    than ``max_distance_m``), the rest
+    evenly between in image rows, alternately ``side_share`` of the width from the left and
+    from the right edge (a random side first). Frames where the person is not wholly in view
+    are not kept, as the detector's box would touch the border. Noise, posture scatter and
+    outliers as `visible_walk`.
+    """
+    w, h = camera.image_size
+    K_inv = np.linalg.inv(camera.K)
+    up = camera.pose.up
+
+    def ground(px: F64) -> F64:
+        rays = px @ K_inv[:, :2].T + K_inv[:, 2]
+        down = rays @ up
+        if np.any(down >= 0):
+            raise RuntimeError("a turning point of the walk is above the horizon")
+        return np.asarray((camera.pose.height_m / -down)[:, None] * rays, dtype=np.float64)
+
+    def whole(foot_px: F64) -> npt.NDArray[np.bool_]:
+        top = predict_head_px(foot_px, np.full(len(foot_px), height_m), camera.K, camera.pose)
+        return np.asarray((top[:, 0] >= 0) & (top[:, 0] <= w - 1) & (top[:, 1] >= 0)
+                          & (foot_px[:, 1] - top[:, 1] >= 25.0), dtype=np.bool_)
+
+    # The nearest row where a person near the side of the view is seen whole.
+    rows = np.linspace(min(foot_rows[1] * h, h - 1), foot_rows[0] * h, 200)
+    side = [side_share * (w - 1), (1.0 - side_share) * (w - 1)]
+    seen = whole(np.column_stack([np.full(len(rows), side[0]), rows])) & whole(
+        np.column_stack([np.full(len(rows), side[1]), rows]))
+    if not seen.any():
+        raise RuntimeError("camera sees too little ground for the walk")
+    near_row = float(rows[np.argmax(seen)])
+    # The farthest row within max_distance_m at both sides (nobody walks to the horizon).
+    far_rows = np.linspace(foot_rows[0] * h, near_row, 200)
+    near_enough = np.ones(len(far_rows), dtype=bool)
+    for u in side:
+        px = np.column_stack([np.full(len(far_rows), u), far_rows])
+        rays = px @ K_inv[:, :2].T + K_inv[:, 2]
+        down = rays @ up
+        distance = np.where(down < 0, camera.pose.height_m / np.where(down < 0, -down, 1.0)
+                            * np.linalg.norm(rays, axis=1), np.inf)
+        near_enough &= distance <= max_distance_m
+    far_row = float(far_rows[np.argmax(near_enough)]) if near_enough.any() else near_row
+    if far_row >= near_row - 0.1 * h:
+        raise RuntimeError("camera sees too little ground for the walk")
+    turn_rows = np.linspace(near_row, far_row, legs + 1)
+    first = int(rng.integers(2))
+    turns_px = np.column_stack([[side[(first + k) % 2] for k in range(legs + 1)], turn_rows])
+    turns = ground(turns_px)
+    # Points on the ground, evenly spaced in path length.
+    lengths = np.linalg.norm(np.diff(turns, axis=0), axis=1)
+    at = np.concatenate([[0.0], np.cumsum(lengths)])
+    s = np.linspace(0.0, at[-1], 10 * views)
+    path = np.column_stack([np.interp(s, at, turns[:, k]) for k in range(3)])
+    projected = path @ camera.K.T
+    foot_px = projected[:, :2] / projected[:, 2:3]
+    keep = np.flatnonzero(whole(foot_px))[:: 10]
+    if len(keep) < 5:
+        raise RuntimeError("camera sees too little of the walk")
+    foot = foot_px[keep]
+    n = len(foot)
+    seen_h = height_m + (rng.normal(0.0, posture_m, n) if posture_m > 0 else np.zeros(n))
+    head = predict_head_px(foot, seen_h, camera.K, camera.pose)
+    head = camera.distort(head) + rng.normal(0, noise_px, head.shape)
+    foot = camera.distort(foot) + rng.normal(0, noise_px, foot.shape)
+    outlier = _spoil(rng, head, foot, outlier_share, camera.image_size)
+    return Walk(head, foot, np.full(n, height_m), outlier)

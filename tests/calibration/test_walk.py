@@ -11,7 +11,7 @@ from app.calibration.walk import HeightPrior, fit_walk, predict_head_px
 from app.geometry.henet import estimate_heights_from_points
 from app.geometry.pose import GroundPose
 from app.geometry.uncertainty import calibration_height_sigma, mount_geometry
-from bench.walk_scenes import Camera, visible_walk
+from bench.walk_scenes import Camera, scene_edges, visible_walk, zigzag_walk
 
 SIZE = (1920, 1080)
 
@@ -258,3 +258,20 @@ def test_marks_outside_the_image_size_are_refused() -> None:
     walk = visible_walk(rng, small, 20, 1.7)
     with pytest.raises(CalibrationError, match=r"smaller image.*--image-size"):
         fit_walk(walk.head_px, walk.foot_px, SIZE, height_m=1.7)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_walk_the_guide_asks_for_calibrates_the_camera_within_one_percent(seed: int) -> None:
+    # docs/calibration.md: walk from near to far, zig-zagging across the view, filmed (40
+    # frames kept), the lens from its datasheet and a frame of the scene; a barrel lens,
+    # gait and a fifth of the boxes wrong.
+    from bench.bench_walk import draw_camera
+
+    rng = np.random.default_rng(seed)
+    cam = draw_camera(rng)
+    walk = zigzag_walk(rng, cam, 1.75, noise_px=1.5, posture_m=0.017, outlier_share=0.2)
+    fit = fit_walk(walk.head_px, walk.foot_px, cam.image_size, height_m=1.75, sigma_px=1.5,
+                   focal_px=cam.focal_px, fit_k1=True, lines=scene_edges(rng, cam))
+    assert len(walk.foot_px) >= 35
+    assert abs(fit.height_m / cam.height_m - 1.0) <= 0.01
+    assert abs(fit.pitch_deg - cam.pitch_deg) <= 0.5
