@@ -86,6 +86,11 @@ PASSER_VIEWS = 10
 # scene; the lens from its datasheet (known focal) or not (fitted).
 GUIDE_VIEWS = 40
 GUIDE_LEGS = 3
+# The third table: STRIP_PEOPLE more people per trial, each crossing the view along one strip
+# of the ground (feet within STRIP_ROWS of the image height), as people crossing a
+# pavement the walker never used: the test of the extrapolation term.
+STRIP_PEOPLE = 3
+STRIP_ROWS = 0.03
 
 
 def draw_camera(rng: np.random.Generator) -> Camera:
@@ -118,19 +123,33 @@ def _extrapolation(fit: Any, foot: np.ndarray, distance: float) -> float:
                                         fit.focal_px)[0])
 
 
-def measure_others(rng: np.random.Generator, camera: Camera, fit: Any,
-                   module: ModuleType) -> tuple[list[float], list[float], list[float], list[float]]:
+def measure_others(rng: np.random.Generator, camera: Camera, fit: Any, module: ModuleType,
+                   count: int = OTHERS, strip: bool = False,
+                   ) -> tuple[list[float], list[float], list[float], list[float]]:
     """(relative errors, z-scores, extrapolation e, z-scores without the extrapolation term)
-    of OTHERS people's mean heights with the fitted camera."""
+    of ``count`` people's mean heights with the fitted camera: walking anywhere in view, or
+    (``strip``) each crossing one strip of the ground (feet within STRIP_ROWS of the image
+    height about a random row), where every view of them is as far outside (or inside) the
+    covered region as their median one."""
     geometry = mount_geometry(camera.image_size, fit.K, fit.pose)
     undistort = _undistorter(fit, camera)
     inside_only = replace(fit, coverage={}) if is_dataclass(fit) and not isinstance(
         fit, type) else fit
     errors, z, extrapolation, z_plain = [], [], [], []
-    for _ in range(OTHERS):
+    for _ in range(count):
+        rows = (1.0 / 3.0, 1.0)
+        if strip:
+            top = float(rng.uniform(1.0 / 3.0, 1.0 - STRIP_ROWS))
+            rows = (top, top + STRIP_ROWS)
         true_h = float(rng.uniform(1.50, 1.95))
-        walk = visible_walk(rng, camera, OTHER_VIEWS, true_h, noise_px=float(rng.uniform(1, 2)),
-                            posture_m=POSTURE_M)
+        try:
+            walk = visible_walk(rng, camera, OTHER_VIEWS, true_h,
+                                noise_px=float(rng.uniform(1, 2)), posture_m=POSTURE_M,
+                                foot_rows=rows)
+        except RuntimeError:
+            if not strip:
+                raise
+            continue  # a strip the camera does not see whole people on
         foot, head = undistort(walk.foot_px), undistort(walk.head_px)
         est = estimate_heights_from_points(foot, head, geometry, method="vertical",
                                            sigma_px=0.0).height_m
@@ -223,6 +242,10 @@ def _trial(rng: np.random.Generator, mode: str, module: ModuleType) -> dict[str,
         return {"refused": str(exc)}
     ms = (time.perf_counter() - start) * 1e3
     errors, z, extrapolation, z_plain = measure_others(rng, camera, fit, module)
+    # Drawn apart from the trial's generator: the rows' other numbers stay as without.
+    crossers = np.random.default_rng(int(camera.height_m * 1e9 + 1) % 2**32)
+    strip_errors, strip_z, strip_e, strip_z_plain = measure_others(
+        crossers, camera, fit, module, count=STRIP_PEOPLE, strip=True)
     k1 = getattr(fit, "k1", None)
     sigma_h = math.hypot(getattr(fit, "sigma", {}).get("height_m", math.nan),
                          getattr(fit, "model_sigma_rel", 0.0) * fit.height_m)
@@ -233,16 +256,19 @@ def _trial(rng: np.random.Generator, mode: str, module: ModuleType) -> dict[str,
         "pitch_err": fit.pitch_deg - camera.pitch_deg,
         "k1_err": (0.0 if k1 is None else k1) - camera.k1,
         "others": errors, "z": z, "e": extrapolation, "z_plain": z_plain,
+        "strip_others": strip_errors, "strip_z": strip_z, "strip_e": strip_e,
+        "strip_z_plain": strip_z_plain,
     }
 
 
-def _coverage_cells(ok: list[dict[str, Any]]) -> list[str]:
-    """Table cells: the others inside and outside the covered region, within 1σ / 2σ."""
-    if not ok or "e" not in ok[0]:
+def _coverage_cells(ok: list[dict[str, Any]], prefix: str = "") -> list[str]:
+    """Table cells: the others (``prefix`` "strip_": the strip crossers) inside and outside
+    the covered region, within 1σ / 2σ."""
+    if not ok or prefix + "e" not in ok[0]:
         return ["-"] * 6
-    e = np.array([v for r in ok for v in r["e"]])
-    z = np.abs([v for r in ok for v in r["z"]])
-    z_plain = np.abs([v for r in ok for v in r["z_plain"]])
+    e = np.array([v for r in ok for v in r[prefix + "e"]])
+    z = np.abs([v for r in ok for v in r[prefix + "z"]])
+    z_plain = np.abs([v for r in ok for v in r[prefix + "z_plain"]])
     inside, outside = e <= 0, e > 0
 
     def within(values: np.ndarray) -> str:
@@ -283,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
         versions.insert(0, ("baseline", _load(args.baseline)))
     rows = []
     coverage_rows = []
+    strip_rows = []
     payload: dict[str, Any] = {"trials": trials, "seed": args.seed, "modes": {}}
     for name, module in versions:
         for mode in MODES:
@@ -312,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{np.median([r['ms'] for r in ok]):.0f}",
             ])
             coverage_rows.append([name, mode, *_coverage_cells(ok)])
+            strip_rows.append([name, mode, *_coverage_cells(ok, "strip_")])
             refusals: dict[str, int] = {}
             for r in results:
                 if r["refused"] is not None:
@@ -330,6 +358,11 @@ def main(argv: list[str] | None = None) -> int:
         f"extrapolation term ({100 * EXTRAPOLATION_REL:.0f} % of a height per unit of e)",
         ["fit", "heights", "inside", "in 1σ / 2σ", "outside", "e median/p90",
          "in 1σ / 2σ", "no e: in 1σ / 2σ"], coverage_rows)
+    print_table(
+        f"{STRIP_PEOPLE} more people a trial, each crossing one strip of the ground (feet within "
+        f"{100 * STRIP_ROWS:.0f} % of the image height), inside / outside the covered region",
+        ["fit", "heights", "inside", "in 1σ / 2σ", "outside", "e median/p90",
+         "in 1σ / 2σ", "no e: in 1σ / 2σ"], strip_rows)
     for mode, data in payload["modes"].items():
         for reason, count in data.get("refusals", {}).items():
             print(f"  refused ({mode}): {count} × {reason}")
