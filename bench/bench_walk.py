@@ -23,12 +23,16 @@ mean of their per-frame heights (the anchor's protocol), and its σ the calibrat
 their median place (the fit's joint covariance of mount, focal length and k1, its model
 floor and coverage term, as HE-Net states it) with the per-frame scatter over √15. The
 camera height's own stated σ (its covariance and model floor) is scored too: "h in 1σ / 2σ".
+The third table scores three more people a trial, each crossing one strip of the ground
+(feet within 3 % of the image height about a random row, as people crossing a pavement the
+walker never used), inside and outside the covered region, with and without the
+extrapolation term: every view of them is as far out as their median one.
 
     python -m bench.bench_walk [--trials 200] [--quick] [--baseline old_walk.py]
 
 Targets: camera height within 2 % in 95 % of trials with a known walker; other people
 within their 1σ 68 % of the time and within 2σ 95 %, inside the covered region and
-outside it (the second table). ``--baseline`` runs a walk module
+outside it (the second and third tables). ``--baseline`` runs a walk module
 of another version (its ``fit_walk`` with the arguments it takes) on the same scenes.
 Prints tables, writes bench/results/walk.json.
 """
