@@ -12,6 +12,9 @@ Layouts (B = batch; C = classes; N = anchors or cells):
 
 Every decoder keeps, per cell/anchor, the best class, and only where its score exceeds
 the confidence threshold, before any per-box work: that filter is what keeps decoding cheap.
+A low threshold (``conf=0`` passes every cell) would defeat it, so each decoder keeps at
+most ``limit`` cells per output (`MAX_CANDIDATES`, the best scores), like a detector's
+usual top-k before NMS: a frame at ``conf=0`` costs about what an ordinary one does.
 Of the cells that pass it also keeps the ``TOP_K`` best classes and their scores (the
 second opinions a size-aware relabelling weighs: a 20 cm "person" whose runner-up is
 "bottle"), found on those few hundred rows only.
@@ -33,6 +36,9 @@ LAYOUTS = ("nanodet", "yolov5", "yolov8", "nms")
 NANODET_REG_DIMS = (44, 32)  # 4 sides x 11 bins (this model), 4 x 8 (upstream reg_max 7)
 #: Classes (best first) whose scores each candidate box keeps.
 TOP_K = 3
+#: Candidate cells a decoder keeps per model output, best scores first (NanoDet's own
+#: nms_pre is 1000 per image).
+MAX_CANDIDATES = 1000
 
 
 @dataclass(frozen=True)
@@ -108,19 +114,34 @@ def _cxcywh_to_xyxy(b: F32) -> F32:
     return np.concatenate([b[:, :2] - half, b[:, :2] + half], axis=1).astype(np.float32)
 
 
+def _best_rows(best: F32, conf: float, limit: int) -> I64:
+    """Indices (M ≤ limit,) of the rows whose ``best`` score exceeds ``conf``, in order; the
+    ``limit`` best of them when more pass."""
+    rows = np.flatnonzero(best > conf)
+    if rows.size > limit:
+        rows = np.sort(rows[np.argpartition(-best[rows], limit - 1)[:limit]])
+    return rows.astype(np.int64)
+
+
 def _best_class(
-    scores: F32, conf: float
+    scores: F32, conf: float, limit: int = MAX_CANDIDATES
 ) -> tuple[I64, I64, F32, I64, I64, F32]:
     """scores (B, N, C) -> batch (M,), anchor (M,), best score (M,), best class (M,), top
-    classes (M, K) and their scores (M, K) where the best class score exceeds ``conf``.
+    classes (M, K) and their scores (M, K) where the best class score exceeds ``conf``, at
+    most ``limit`` cells (the best scores).
 
     The cells are found from one flat comparison, not a max over the class axis first: a
     reduction over 80 classes per cell is the slow part in numpy, and only a few hundred of
-    the (B·N) cells pass (1.0 -> 0.3 ms for 7040 cells of which 254 pass).
+    the (B·N) cells pass (1.0 -> 0.3 ms for 7040 cells of which 254 pass). When more than
+    ``limit`` scores pass (a threshold near 0), the per-cell maximum picks the cells.
     """
     batch, cells, classes = scores.shape
     flat = scores.reshape(batch * cells, classes)
-    rows = np.unique(np.flatnonzero(flat.reshape(-1) > conf) // classes)
+    hits = np.flatnonzero(flat.reshape(-1) > conf)
+    if hits.size > limit:
+        rows = _best_rows(flat.max(axis=1), conf, limit)
+    else:
+        rows = np.unique(hits // classes)
     passed = flat[rows]
     top_cls, top_score = top_classes(passed)
     return (
@@ -129,10 +150,12 @@ def _best_class(
     )
 
 
-def decode_yolov5(out: F32, conf: float) -> Candidates:
-    """(B, N, 5 + C) -> Candidates; score = objectness × class score."""
+def decode_yolov5(out: F32, conf: float, limit: int = MAX_CANDIDATES) -> Candidates:
+    """(B, N, 5 + C) -> Candidates; score = objectness × class score; at most ``limit``
+    anchors (the best objectness)."""
     obj = out[..., 4]
-    b, n = np.nonzero(obj > conf)  # a box can only pass if its objectness alone does
+    flat = _best_rows(obj.reshape(-1), conf, limit)  # a box passes only if its objectness does
+    b, n = flat // obj.shape[1], flat % obj.shape[1]
     rows = out[b, n]
     scores = rows[:, 5:] * rows[:, 4:5]
     top_cls, top_score = top_classes(scores)
@@ -143,17 +166,19 @@ def decode_yolov5(out: F32, conf: float) -> Candidates:
     )
 
 
-def decode_yolov8(out: F32, conf: float) -> Candidates:
-    """(B, 4 + C, N) -> Candidates."""
+def decode_yolov8(out: F32, conf: float, limit: int = MAX_CANDIDATES) -> Candidates:
+    """(B, 4 + C, N) -> Candidates, at most ``limit``."""
     cls_scores = out[:, 4:, :].transpose(0, 2, 1)
-    b, n, score, cls, top_cls, top_score = _best_class(cls_scores, conf)
+    b, n, score, cls, top_cls, top_score = _best_class(cls_scores, conf, limit)
     boxes = out[b, :4, n]
     return Candidates(b, _cxcywh_to_xyxy(boxes), score, cls, top_cls, top_score)
 
 
-def decode_nms(out: F32, conf: float) -> Candidates:
-    """(B, K, 6) -> Candidates (already suppressed by the model; NMS again is harmless)."""
-    b, k = np.nonzero(out[..., 4] > conf)
+def decode_nms(out: F32, conf: float, limit: int = MAX_CANDIDATES) -> Candidates:
+    """(B, K, 6) -> Candidates (already suppressed by the model; NMS again is harmless), at
+    most ``limit``."""
+    flat = _best_rows(out[..., 4].reshape(-1), conf, limit)
+    b, k = flat // out.shape[1], flat % out.shape[1]
     rows = out[b, k]
     return Candidates(
         b.astype(np.int64),
@@ -214,9 +239,11 @@ def split_nanodet_outputs(
 
 
 def decode_nanodet(
-    outs: Sequence[F32], input_hw: tuple[int, int], conf: float, num_classes: int | None
+    outs: Sequence[F32], input_hw: tuple[int, int], conf: float, num_classes: int | None,
+    limit: int = MAX_CANDIDATES,
 ) -> Candidates:
-    """NanoDet multi-output -> Candidates, for an input of ``input_hw`` (H, W) px."""
+    """NanoDet multi-output -> Candidates, for an input of ``input_hw`` (H, W) px; at most
+    ``limit`` per level."""
     scores, regs = split_nanodet_outputs(outs, num_classes)
     counts = tuple(s.shape[1] for s in scores)
     centres, strides, _ = _nanodet_cells(input_hw[0], input_hw[1], counts)
@@ -224,7 +251,8 @@ def decode_nanodet(
     # (tens of MB for a batch of tiles) only to keep a few hundred cells.
     offsets = np.cumsum((0, *counts[:-1]))
     picked = [
-        (_best_class(s, conf), r, int(o)) for s, r, o in zip(scores, regs, offsets, strict=True)
+        (_best_class(s, conf, limit), r, int(o))
+        for s, r, o in zip(scores, regs, offsets, strict=True)
     ]
     b = np.concatenate([p[0] for p, _, _ in picked])
     n = np.concatenate([p[1] + o for p, _, o in picked])
@@ -249,14 +277,16 @@ def decode(
     input_hw: tuple[int, int],
     conf: float,
     num_classes: int | None,
+    limit: int = MAX_CANDIDATES,
 ) -> Candidates:
-    """Dispatch to the decoder of ``layout``; boxes in model-input px."""
+    """Dispatch to the decoder of ``layout``; boxes in model-input px, at most ``limit``
+    per output (per level for NanoDet)."""
     if layout == "nanodet":
-        return decode_nanodet(outs, input_hw, conf, num_classes)
+        return decode_nanodet(outs, input_hw, conf, num_classes, limit)
     if layout == "yolov5":
-        return decode_yolov5(outs[0], conf)
+        return decode_yolov5(outs[0], conf, limit)
     if layout == "yolov8":
-        return decode_yolov8(outs[0], conf)
+        return decode_yolov8(outs[0], conf, limit)
     if layout == "nms":
-        return decode_nms(outs[0], conf)
+        return decode_nms(outs[0], conf, limit)
     raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
