@@ -77,6 +77,8 @@ class FrameScheduler:
         self.admitted: dict[Origin, int] = {"client": 0, "source": 0}
         #: Admissions in order (``client`` / ``source``), the last 256: what tests look at.
         self.history: deque[Origin] = deque(maxlen=256)
+        #: The address of each client frame admitted, in order, the last 256.
+        self.clients: deque[str | None] = deque(maxlen=256)
         self._waiting: dict[Origin, deque[_Waiter]] = {"client": deque(), "source": deque()}
         self._clients_in_row = 0
         #: Client slots held now, and the last admission, per client address.
@@ -128,6 +130,7 @@ class FrameScheduler:
         self.admitted[origin] += 1
         self.history.append(origin)
         if origin == "client":
+            self.clients.append(key)
             self._held[key] += 1
             self._last[key] = next(self._ticks)
 

@@ -22,6 +22,11 @@ reverse proxy (the fleet's nginx) every request comes from the proxy's address: 
 proxy listed in ``MOHE_TRUSTED_PROXIES`` a request counts against the client its
 ``X-Forwarded-For`` names (`TrustedProxies`), so one careless client does not spend
 everyone's budget.
+
+The same resolution names the client to the app (`ForwardedClient`, the ASGI layer
+`mohe serve` puts around it): the frame admission's fair turns, the per-address stream
+limits and the request log see the client a trusted proxy forwarded for, never an address
+an untrusted peer wrote in a header.
 """
 
 from __future__ import annotations
@@ -30,6 +35,8 @@ import ipaddress
 import math
 import time
 from collections.abc import Callable, Iterable, Sequence
+
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 #: A camera management write counts one more for every this many seconds it took.
 WRITE_TOKEN_S = 0.1
@@ -140,3 +147,29 @@ class TrustedProxies:
                 return hop[:64]
         return peer
 
+
+
+class ForwardedClient:
+    """ASGI layer: a request (or WebSocket) from a trusted proxy has the client its
+    ``X-Forwarded-For`` names as ``scope["client"]`` (and the proxy's ``X-Forwarded-Proto``
+    as its scheme); every other request keeps its peer. `TrustedProxies.client_of` is the
+    one resolution, shared with the budgets; with no proxy listed nothing changes, whatever
+    the headers say."""
+
+    def __init__(self, app: ASGIApp, proxies: TrustedProxies) -> None:
+        self.app = app
+        self.proxies = proxies
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        peer = scope.get("client")
+        if scope["type"] in ("http", "websocket") and peer and self.proxies.trusts(peer[0]):
+            headers: list[tuple[bytes, bytes]] = scope.get("headers", [])
+            forwarded = [v.decode("latin-1") for k, v in headers if k == b"x-forwarded-for"]
+            client = self.proxies.client_of(peer[0], forwarded)
+            scope = {**scope, "client": (client, 0) if client != peer[0] else peer}
+            proto = [v.decode("latin-1") for k, v in headers if k == b"x-forwarded-proto"]
+            scheme = proto[-1].split(",")[-1].strip().lower() if proto else ""
+            if scheme in ("http", "https"):
+                ws = scope["type"] == "websocket"
+                scope["scheme"] = {"http": "ws", "https": "wss"}[scheme] if ws else scheme
+        await self.app(scope, receive, send)

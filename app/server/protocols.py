@@ -54,6 +54,7 @@ from app.core.config import Settings
 from app.server.budget import (
     WRITE_TOKEN_S,
     AddressBudget,
+    ForwardedClient,
     TrustedProxies,
     retry_after_header,
 )
@@ -656,6 +657,9 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: Any) -> uvicor
         "ws_ping_timeout": settings.ws_ping_timeout_s,
         "http": http, "ws": ws,
         "h11_max_incomplete_event_size": limits.max_header_bytes,
+        # The client behind a proxy is MOHE_TRUSTED_PROXIES' to name (ForwardedClient), not
+        # uvicorn's: its default believes X-Forwarded-For from any loopback peer.
+        "proxy_headers": False,
         **overrides,
     }
-    return uvicorn.Config(app, **options)
+    return uvicorn.Config(ForwardedClient(app, limits.proxies), **options)
