@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -71,6 +72,14 @@ def _report_warm_up(url: str, future: asyncio.Future[None]) -> None:
     if exc is not None:
         log.error("warm-up failed, the service stays not ready: %s", exc)
     else:
+        # What startup built and still holds (modules, settings, the sessions' Python side:
+        # most of the heap's objects) is kept out of the cycle collector from here on, so a
+        # collection, the trimmer's after each peak included, walks only what requests made
+        # since: it holds the GIL (and the event loop) for about a millisecond instead of
+        # ~50 ms. Startup's garbage is collected first; a session freed later goes by its
+        # reference count, frozen or not.
+        gc.collect()
+        gc.freeze()
         log.info("mohe ready at %s (API docs at %s/docs)", url, url)
 
 
