@@ -120,7 +120,7 @@ def build_runtime(service: MeasureService, settings: Settings) -> Runtime:
     manager = SourceManager(
         backend=settings.source_backend, timeout_s=settings.source_timeout_s,
         backoff=Backoff(max_s=settings.source_retry_max_s), max_sources=settings.max_sources,
-        policy=SourcePolicy.from_settings(settings),
+        policy=SourcePolicy.from_settings(settings), nice=settings.background_nice,
     )
     mqtt = None
     if settings.mqtt_url:

@@ -121,6 +121,11 @@ class Settings(BaseSettings):
     max_result_header_kb: float = Field(8.0, gt=0, description="largest X-Mohe-Result header")
     exif_orientation: Literal["refuse", "sensor"] = "refuse"
     malloc_trim: bool = True
+    background_nice: int = Field(
+        10, ge=0, le=19, description="nice steps below the service's priority of the threads "
+        "doing work no client waits for (pulled sources: reading, decoding and measuring "
+        "their frames), so that a client's frame gets the CPU first (0: the same priority)",
+    )
     source_backend: Literal["opencv", "pyav"] = "opencv"
     source_timeout_s: float = Field(5.0, gt=0, le=120, description="source open/read timeout")
     source_retry_max_s: float = Field(30.0, gt=0, description="longest reconnect backoff")

@@ -272,19 +272,23 @@ class InferenceLanes:
             with self._lanes:
                 self._admitted -= 1
 
-    def run(self, job: FrameJob, detector: DetectorLike) -> InferenceOutputs:
+    def run(self, job: FrameJob, detector: DetectorLike, *,
+            background: bool = False) -> InferenceOutputs:
         """A frame's detector session run (on the inference executor).
 
         A frame alone in the service runs on the session with every thread (the lowest
         latency). When other frames are admitted too, runs go on the detector's shared
         session (fewer threads each), side by side: more frames per second on the same
         cores. A shared run waits for a lone one to end instead of squeezing in beside it:
-        three busy threads on two cores slow the lone run's every parallel step."""
+        three busy threads on two cores slow the lone run's every parallel step.
+        ``background`` (a pulled source's frame, on a lower-priority thread) always takes
+        the shared session: a client's frame arriving during its run never waits for it,
+        and its work stays on its own lower-priority thread."""
         if not getattr(detector, "has_shared_session", False):
             self.metrics.session_runs.labels("alone").inc()
             return infer_frame(job, detector)
         with self._lanes:
-            shared = self._admitted > 1 or self._shared_running > 0
+            shared = background or self._admitted > 1 or self._shared_running > 0
             if shared:
                 while self._alone_running:
                     self._lanes.wait()

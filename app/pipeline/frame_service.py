@@ -59,7 +59,7 @@ from app.pipeline.plan import (
     plan_image,
 )
 from app.pipeline.result_json import result_to_dict
-from app.pipeline.schedule import FrameScheduler, Origin
+from app.pipeline.schedule import FrameScheduler, Origin, background_executor
 
 if TYPE_CHECKING:
     from app.detection.detector import InferenceOutputs
@@ -154,10 +154,22 @@ class FrameService:
         #: admitted at once, so a frame never waits for one.
         self.workers = ThreadPoolExecutor(max_workers=settings.inference_workers + 1,
                                           thread_name_prefix="mohe-frame")
+        #: Where pulled source frames run instead (one thread each per source slot): at
+        #: MOHE_BACKGROUND_NICE steps below the service, so a client's frame gets the CPU
+        #: first (0: the same threads as clients' frames).
+        nice, source_slots = settings.background_nice, self.admission.source_slots
+        self.source_workers = (background_executor(source_slots, "mohe-frame-source", nice)
+                               if nice else self.workers)
+        self.source_executor = (background_executor(source_slots, "mohe-infer-source", nice)
+                                if nice else lanes.executor)
 
     def close(self) -> None:
         """Stop the frame threads (frames in flight are cancelled)."""
         self.workers.shutdown(wait=False, cancel_futures=True)
+        if self.source_workers is not self.workers:
+            self.source_workers.shutdown(wait=False, cancel_futures=True)
+        if self.source_executor is not self.lanes.executor:
+            self.source_executor.shutdown(wait=False, cancel_futures=True)
 
     def add_listener(self, listener: ResultListener) -> None:
         """Call ``listener(entry, measured)`` after every frame of a registered camera."""
@@ -335,7 +347,7 @@ class FrameService:
         if not isinstance(data, np.ndarray) and (pixels >= PEAK_FRAME_PX or len(data) >= 1 << 20):
             note_peak()  # trimmed (at the next tick) once this frame is freed
         stages = self._stages(data, entry, plan, tracker=tracker, annotate=annotate,
-                              tiles=tiles, stream=stream)
+                              tiles=tiles, stream=stream, origin=origin)
         # A large frame waits for the pixel budget before it takes an admission slot: while
         # one decodes, the others wait without holding the slots ordinary frames need.
         pixel_hold = (self.pixels.hold(pixels) if pixels > ORDINARY_FRAME_PX
@@ -366,15 +378,18 @@ class FrameService:
     def _stages(
         self, image: bytes | npt.NDArray[np.uint8], entry: CameraEntry, plan: FramePlan, *,
         tracker: TrackerLike | None, annotate: bool, tiles: bool = False,
-        stream: str | None = None,
+        stream: str | None = None, origin: Origin = "client",
     ) -> Generator[Hop, Any, Measured]:
         """The one sequence of a planned frame's stages, as hops: each yields (executor,
         work) and is sent the work's result; ``workers`` are the frame threads
-        (`run_async`), the inference executor the one the sessions run on. `run` does
+        (`run_async`), the inference executor the one the sessions run on, both the
+        lower-priority ones for a pulled source's frame (``origin`` ``source``), whose
+        session run never takes the lone lane a client's frame would wait for. `run` does
         every hop on the caller's thread."""
         detector = self.registry.detector_for(entry)
-        executor = self.lanes.executor
-        workers = self.workers
+        background = origin == "source"
+        executor = self.source_executor if background else self.lanes.executor
+        workers = self.source_workers if background else self.workers
         start = time.perf_counter()
 
         def prepare() -> FrameJob:
@@ -387,7 +402,8 @@ class FrameService:
                 else None
 
         job: FrameJob = yield workers, prepare
-        outputs = yield executor, functools.partial(self._infer, job, detector, entry)
+        outputs = yield executor, functools.partial(self._infer, job, detector, entry,
+                                                    background=background)
         result, pose_job = yield workers, functools.partial(detected, outputs)
         if pose_job is not None:
             # No people, no session run: the executor is not queued for nothing.
@@ -416,11 +432,12 @@ class FrameService:
         frame = decode_image(image, max_pixels=self.settings.max_pixels, reduce_to=reduce_to)
         return frame.bgr, (time.perf_counter() - start) * 1000.0, frame.reduced
 
-    def _infer(self, job: FrameJob, detector: DetectorLike, entry: CameraEntry) -> InferenceOutputs:
+    def _infer(self, job: FrameJob, detector: DetectorLike, entry: CameraEntry, *,
+               background: bool = False) -> InferenceOutputs:
         """The session run on its lane (`InferenceLanes.run`), a failure counted in
         mohe_inference_failures_total."""
         try:
-            return self.lanes.run(job, detector)
+            return self.lanes.run(job, detector, background=background)
         except InferenceFailed:
             self.metrics.failures.labels(entry.id).inc()
             raise

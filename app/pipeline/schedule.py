@@ -26,6 +26,10 @@ whose address holds the fewest slots now, then to the address admitted least rec
 then in arrival order. A client thus waits behind at most one frame per other address,
 however many requests or streams one address keeps waiting. Source frames are served in
 arrival order. Everything here runs on the event loop.
+
+Who gets the CPU: source frames (and their sources' reading and decoding) run on threads of
+their own at a lower OS priority (`lower_this_thread`, ``MOHE_BACKGROUND_NICE`` steps), so
+that an admitted client frame's threads are run first when both want a core.
 """
 
 from __future__ import annotations
@@ -33,8 +37,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import itertools
+import logging
+import os
+import sys
+import threading
 from collections import Counter, deque
 from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
 from contextvars import ContextVar
 from typing import Literal
 
@@ -43,6 +52,40 @@ Origin = Literal["client", "source"]
 #: The address of the client a frame is measured for (None: no client address, e.g. the
 #: CLI); the API sets it per request and stream, `FrameScheduler` shares slots by it.
 CLIENT: ContextVar[str | None] = ContextVar("mohe_client_address", default=None)
+
+log = logging.getLogger("mohe")
+
+
+def thread_nice(native_id: int | None = None) -> int:
+    """The nice value of a thread (default: the calling one); 0 where threads have none."""
+    if sys.platform != "linux":
+        return 0
+    return os.getpriority(os.PRIO_PROCESS, native_id or threading.get_native_id())
+
+
+def lower_this_thread(steps: int) -> bool:
+    """Run the calling thread ``steps`` nice steps below the service (its main thread; at
+    most 19), whatever it inherited; True when set. On Linux a thread's nice value is its
+    own and the threads it starts inherit it (a pool's threads are started by whichever
+    thread first submits to it); an unprivileged process cannot raise it back, so only a
+    thread that does background work and nothing else is lowered. Elsewhere (and for 0
+    steps) a no-op."""
+    if steps <= 0 or sys.platform != "linux":
+        return False
+    try:
+        service = os.getpriority(os.PRIO_PROCESS, os.getpid())
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), min(19, service + steps))
+    except OSError as exc:
+        log.warning("could not lower a background thread's priority: %s", exc)
+        return False
+    return True
+
+
+def background_executor(workers: int, name: str, steps: int) -> ThreadPoolExecutor:
+    """``workers`` threads named ``name``-N, each at ``steps`` nice steps below the
+    service (`lower_this_thread`), for work no client waits for."""
+    return ThreadPoolExecutor(max_workers=workers, thread_name_prefix=name,
+                              initializer=lower_this_thread, initargs=(steps,))
 
 
 class _Waiter:

@@ -139,15 +139,17 @@ class SourceManager:
     """Starts, stops and reports the sources of the service's cameras.
 
     backend: the decoder (``opencv`` or ``pyav``); timeout_s: open and read timeout;
-    backoff: reconnect delays; policy: which sources may be opened.
+    backoff: reconnect delays; policy: which sources may be opened; nice: nice steps
+    below the service of each source's reader thread (MOHE_BACKGROUND_NICE).
     """
 
     def __init__(
         self, *, backend: Backend = "opencv", timeout_s: float = 5.0,
         backoff: Backoff | None = None, max_sources: int | None = None,
-        policy: SourcePolicy = UNRESTRICTED,
+        policy: SourcePolicy = UNRESTRICTED, nice: int = 0,
     ) -> None:
         self.policy = policy
+        self.nice = nice
         self.backend = backend
         self.timeout_s = timeout_s
         self.backoff = backoff or Backoff()
@@ -191,7 +193,7 @@ class SourceManager:
         worker = SourceWorker(
             camera_id, config.url, loop=config.loop, fps=config.fps, backend=self.backend,
             timeout_s=self.timeout_s, backoff=self.backoff, admit_size=admit_size,
-            policy=self.policy,
+            policy=self.policy, nice=self.nice,
         ).start()
 
         async def run() -> None:

@@ -39,6 +39,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.core.urls import mask_url, source_kind
+from app.pipeline.schedule import lower_this_thread
 from app.sources.capture import Backend, Capture, SourceUnavailable, open_capture
 from app.sources.policy import CANNOT_OPEN, UNRESTRICTED, SourcePolicy, SourceRefused
 
@@ -187,8 +188,12 @@ class SourceWorker:
         max_failures: int | None = None,
         admit_size: AdmitSize | None = None,
         policy: SourcePolicy = UNRESTRICTED,
+        nice: int = 0,
     ) -> None:
         self.camera_id = camera_id
+        #: Nice steps the reader thread (and the decoder threads it starts) runs below the
+        #: service (MOHE_BACKGROUND_NICE): no client waits for its reading and decoding.
+        self.nice = nice
         self._url = url
         self.loop = loop
         self.status = SourceStatus(url=mask_url(url), fps_target=fps)
@@ -251,6 +256,7 @@ class SourceWorker:
         self.status.reason = reason
 
     def _run(self) -> None:
+        lower_this_thread(self.nice)  # before the decoder starts threads of its own
         try:
             self._is_file = source_kind(self._url) == "file"
             self._policy.check(self._url)

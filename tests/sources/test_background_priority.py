@@ -1,0 +1,133 @@
+"""Work no client waits for runs below the service's OS priority (MOHE_BACKGROUND_NICE):
+a pulled source's reader thread (reading and decoding every frame), and the measuring of
+its frames (their frame threads and their detector run, which takes the shared session so
+that a client's frame never waits out its run). A client's frame runs at the service's
+own priority, so when both want a core the client's goes first."""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import cast
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+from mjpeg import MjpegServer
+from scenes import encode, render_person, scene_profile
+from support import StandInDetector, make_settings
+
+from app.detection.detector import Detector, InferenceOutputs, InputPlan, PreparedFrame
+from app.pipeline.options import EstimateOptions
+from app.pipeline.plan import DetectorLike
+from app.pipeline.schedule import thread_nice
+from app.pipeline.service import MeasureService
+from app.sources.worker import SourceWorker
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="per-thread nice is Linux's")
+
+NICE = 7
+
+
+def _expected(base: int) -> int:
+    return min(19, base + NICE)
+
+
+class NiceRecorder(StandInDetector):
+    """The real detector, noting the nice value of the threads that prepare and run each
+    frame, and which session each run took; it has a shared session as the service's do."""
+
+    def __init__(self, inner: Detector) -> None:
+        super().__init__(inner)
+        self.seen: list[tuple[str, int]] = []
+        self.lock = threading.Lock()
+
+    @property
+    def has_shared_session(self) -> bool:
+        return True
+
+    def prepare(self, image_bgr: npt.NDArray[np.uint8], *, input_mode: str | None = None,
+                conf: float | None = None, regions: npt.ArrayLike | None = None,
+                plan: InputPlan | None = None) -> PreparedFrame:
+        with self.lock:
+            self.seen.append(("prepare", thread_nice()))
+        return super().prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions,
+                               plan=plan)
+
+    def infer(self, job: PreparedFrame, *, shared: bool = False) -> InferenceOutputs:
+        with self.lock:
+            self.seen.append(("shared" if shared else "alone", thread_nice()))
+        return super().infer(job, shared=shared)
+
+
+@pytest.fixture
+def mjpeg() -> Iterator[MjpegServer]:
+    frame = encode(render_person(scene_profile(scale=0.5), distance_m=7.0, height_m=1.75))
+    with MjpegServer([frame], fps=10.0) as server:
+        yield server
+
+
+def test_a_source_reader_thread_runs_below_the_service(mjpeg: MjpegServer) -> None:
+    base = thread_nice()
+    worker = SourceWorker("gate", mjpeg.url, fps=5.0, nice=NICE).start()
+    try:
+        deadline = time.monotonic() + 20
+        while worker.status.state != "live":
+            assert time.monotonic() < deadline, worker.status
+            time.sleep(0.05)
+        native_id = worker._thread.native_id
+        assert native_id is not None
+        assert thread_nice(native_id) == _expected(base)
+        assert thread_nice() == base  # the caller's own priority is untouched
+    finally:
+        worker.stop()
+
+
+def test_source_frames_run_below_the_service_and_client_frames_do_not(
+    calibrations: Path, detector: Detector, frame_jpeg: bytes
+) -> None:
+    recorder = NiceRecorder(detector)
+    service = MeasureService(make_settings(calibrations, background_nice=NICE),
+                             loader=lambda spec, s: cast(DetectorLike, recorder))
+    service.load()
+    entry = service.lookup("scene")
+    frame = render_person(scene_profile(), distance_m=7.0, height_m=1.75)
+    base = thread_nice()
+
+    async def scenario() -> None:
+        source = await service.run_async(frame, entry, EstimateOptions(), origin="source")
+        assert source.body["objects"]
+        source_seen = list(recorder.seen)
+        recorder.seen.clear()
+        client = await service.run_async(frame_jpeg, entry, EstimateOptions())
+        assert client.body["objects"]
+        # A source frame alone in the service still takes the shared session, on its own
+        # lower-priority threads; a client's frame alone takes the lone one at full priority.
+        assert source_seen == [("prepare", _expected(base)), ("shared", _expected(base))]
+        assert recorder.seen == [("prepare", base), ("alone", base)]
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        service.close()
+
+
+def test_background_nice_zero_keeps_source_frames_at_the_service_s_priority(
+    calibrations: Path, detector: Detector
+) -> None:
+    recorder = NiceRecorder(detector)
+    service = MeasureService(make_settings(calibrations, background_nice=0),
+                             loader=lambda spec, s: cast(DetectorLike, recorder))
+    service.load()
+    frame = render_person(scene_profile(), distance_m=7.0, height_m=1.75)
+    base = thread_nice()
+    try:
+        asyncio.run(service.run_async(frame, service.lookup("scene"), EstimateOptions(),
+                                      origin="source"))
+    finally:
+        service.close()
+    assert [nice for _, nice in recorder.seen] == [base, base]
