@@ -192,7 +192,9 @@ class DetectorSessions:
         return self.detectors.get(spec)
 
     def session(self, spec: DetectorSpec) -> DetectorLike:
-        """The cached session for ``spec``, loaded (once, under a lock) when missing."""
+        """The cached session for ``spec``, loaded (once, under a lock) when missing; another
+        input size of a model already loaded reuses its ONNX Runtime sessions
+        (`sibling`)."""
         detector = self.detectors.get(spec)
         if detector is not None:
             return detector
@@ -202,12 +204,27 @@ class DetectorSessions:
                 from app import __version__
 
                 self.check_spec(spec)
-                detector = self.loader(spec, self.settings)
+                detector = self.sibling(spec) or self.loader(spec, self.settings)
                 self.detectors = {**self.detectors, spec: detector}
                 self.metrics.model_info.labels(spec.model.stem).info(
                     {"name": spec.model.stem, "version": __version__}
                 )
         return detector
+
+    def sibling(self, spec: DetectorSpec) -> DetectorLike | None:
+        """``spec``'s detector made from a loaded one of the same model file, when the
+        model takes any input size (`Detector.resized`: the same sessions, no load); None
+        when there is none to make it from (the loader then loads it). Only for an input
+        size given: the model's default size is the loader's to work out."""
+        if spec.input_size is None:
+            return None
+        for loaded_spec, loaded in self.detectors.items():
+            resized = getattr(loaded, "resized", None)
+            if loaded_spec.model == spec.model and resized is not None \
+                    and getattr(loaded.info, "dynamic_hw", False):
+                made: DetectorLike = resized(spec.input_size)
+                return made
+        return None
 
     def keep_only(self, used: set[DetectorSpec]) -> list[DetectorSpec]:
         """Drop the sessions not in ``used`` (frames in flight keep theirs until they end);
