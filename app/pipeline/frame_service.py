@@ -59,7 +59,7 @@ from app.pipeline.plan import (
     plan_image,
 )
 from app.pipeline.result_json import result_to_dict
-from app.pipeline.schedule import FrameScheduler, Origin, background_executor
+from app.pipeline.schedule import FrameScheduler, Origin, background_executor, prestart
 
 if TYPE_CHECKING:
     from app.detection.detector import InferenceOutputs
@@ -154,6 +154,11 @@ class FrameService:
         #: admitted at once, so a frame never waits for one.
         self.workers = ThreadPoolExecutor(max_workers=settings.inference_workers + 1,
                                           thread_name_prefix="mohe-frame")
+        if settings.background_nice:
+            # Every thread of the clients' pools now, at the service's priority: frames on
+            # the lower-priority threads below hand work on to them.
+            prestart(self.workers, settings.inference_workers + 1)
+            prestart(lanes.executor, settings.inference_workers)
         #: Where pulled source frames run instead (one thread each per source slot): at
         #: MOHE_BACKGROUND_NICE steps below the service, so a client's frame gets the CPU
         #: first (0: the same threads as clients' frames).
@@ -162,6 +167,11 @@ class FrameService:
                                if nice else self.workers)
         self.source_executor = (background_executor(source_slots, "mohe-infer-source", nice)
                                 if nice else lanes.executor)
+        #: Where a frame over ORDINARY_FRAME_PX is decoded, prepared and finished: the same
+        #: lower priority, so a 50 MP upload's second of decoding takes the cores ordinary
+        #: frames leave, not theirs (its detector run is an ordinary one's, on the lanes).
+        self.large_workers = (background_executor(self.admission.slots, "mohe-frame-large",
+                                                  nice) if nice else self.workers)
 
     def close(self) -> None:
         """Stop the frame threads (frames in flight are cancelled)."""
@@ -170,6 +180,8 @@ class FrameService:
             self.source_workers.shutdown(wait=False, cancel_futures=True)
         if self.source_executor is not self.lanes.executor:
             self.source_executor.shutdown(wait=False, cancel_futures=True)
+        if self.large_workers is not self.workers:
+            self.large_workers.shutdown(wait=False, cancel_futures=True)
 
     def add_listener(self, listener: ResultListener) -> None:
         """Call ``listener(entry, measured)`` after every frame of a registered camera."""
@@ -384,12 +396,14 @@ class FrameService:
         work) and is sent the work's result; ``workers`` are the frame threads
         (`run_async`), the inference executor the one the sessions run on, both the
         lower-priority ones for a pulled source's frame (``origin`` ``source``), whose
-        session run never takes the lone lane a client's frame would wait for. `run` does
-        every hop on the caller's thread."""
+        session run never takes the lone lane a client's frame would wait for; a frame
+        over ORDINARY_FRAME_PX has lower-priority frame threads too. `run` does every hop
+        on the caller's thread."""
         detector = self.registry.detector_for(entry)
         background = origin == "source"
         executor = self.source_executor if background else self.lanes.executor
-        workers = self.source_workers if background else self.workers
+        workers = (self.source_workers if background else self.large_workers
+                   if plan.width * plan.height > ORDINARY_FRAME_PX else self.workers)
         start = time.perf_counter()
 
         def prepare() -> FrameJob:

@@ -81,6 +81,18 @@ def lower_this_thread(steps: int) -> bool:
     return True
 
 
+def prestart(executor: ThreadPoolExecutor, workers: int) -> ThreadPoolExecutor:
+    """Start all ``workers`` threads of ``executor`` now, from the calling thread: a pool
+    starts a thread from whichever thread submits to it, and the new thread inherits that
+    one's priority, so a frame handed on from a lower-priority thread would otherwise leave
+    a client pool with a lower-priority thread for good."""
+    barrier = threading.Barrier(workers + 1)
+    for _ in range(workers):
+        executor.submit(barrier.wait)
+    barrier.wait()
+    return executor
+
+
 def background_executor(workers: int, name: str, steps: int) -> ThreadPoolExecutor:
     """``workers`` threads named ``name``-N, each at ``steps`` nice steps below the
     service (`lower_this_thread`), for work no client waits for."""

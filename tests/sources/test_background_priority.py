@@ -131,3 +131,31 @@ def test_background_nice_zero_keeps_source_frames_at_the_service_s_priority(
     finally:
         service.close()
     assert [nice for _, nice in recorder.seen] == [base, base]
+
+
+def test_a_large_client_frame_decodes_below_the_service_and_an_ordinary_one_does_not(
+    calibrations: Path, detector: Detector, frame_jpeg: bytes
+) -> None:
+    """A frame over 4K UHD (here 5120x2880, a 16:9 upload) is decoded and prepared on the
+    lower-priority frame threads: its long decode takes the cores ordinary frames leave.
+    Its detector run is an ordinary frame's and keeps the service's priority."""
+    recorder = NiceRecorder(detector)
+    service = MeasureService(make_settings(calibrations, background_nice=NICE),
+                             loader=lambda spec, s: cast(DetectorLike, recorder))
+    service.load()
+    entry = service.lookup("scene")
+    large = encode(np.zeros((2880, 5120, 3), np.uint8))
+    base = thread_nice()
+
+    async def scenario() -> None:
+        await service.run_async(large, entry, EstimateOptions())
+        large_seen = list(recorder.seen)
+        recorder.seen.clear()
+        await service.run_async(frame_jpeg, entry, EstimateOptions())
+        assert large_seen == [("prepare", _expected(base)), ("alone", base)]
+        assert recorder.seen == [("prepare", base), ("alone", base)]
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        service.close()
