@@ -385,6 +385,11 @@ class FrameService:
         assert entry.profile is not None
         if size == tuple(entry.profile.image_size):
             return self.plan(data, entry, options, annotate=annotate)
+        if size is not None and size[0] * size[1] > ORDINARY_FRAME_PX:
+            # A large frame's planning is large-frame work: on its lower-priority threads.
+            return await asyncio.get_running_loop().run_in_executor(
+                self.large_workers, functools.partial(self.plan, data, entry, options,
+                                                      annotate=annotate))
         return await asyncio.to_thread(self.plan, data, entry, options, annotate=annotate)
 
     def _stages(

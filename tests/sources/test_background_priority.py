@@ -44,6 +44,7 @@ class NiceRecorder(StandInDetector):
     def __init__(self, inner: Detector) -> None:
         super().__init__(inner)
         self.seen: list[tuple[str, int]] = []
+        self.planned: list[tuple[tuple[int, int], int]] = []
         self.lock = threading.Lock()
 
     @property
@@ -57,6 +58,12 @@ class NiceRecorder(StandInDetector):
             self.seen.append(("prepare", thread_nice()))
         return super().prepare(image_bgr, input_mode=input_mode, conf=conf, regions=regions,
                                plan=plan)
+
+    def plan(self, width: int, height: int, input_mode: str | None = None,
+             regions: npt.ArrayLike | None = None) -> InputPlan:
+        with self.lock:
+            self.planned.append(((width, height), thread_nice()))
+        return super().plan(width, height, input_mode, regions)
 
     def infer(self, job: PreparedFrame, *, shared: bool = False) -> InferenceOutputs:
         with self.lock:
@@ -136,9 +143,9 @@ def test_background_nice_zero_keeps_source_frames_at_the_service_s_priority(
 def test_a_large_client_frame_decodes_below_the_service_and_an_ordinary_one_does_not(
     calibrations: Path, detector: Detector, frame_jpeg: bytes
 ) -> None:
-    """A frame over 4K UHD (here 5120x2880, a 16:9 upload) is decoded and prepared on the
-    lower-priority frame threads: its long decode takes the cores ordinary frames leave.
-    Its detector run is an ordinary frame's and keeps the service's priority."""
+    """A frame over 4K UHD (here 5120x2880, a 16:9 upload) is planned, decoded and prepared
+    on the lower-priority frame threads: its long decode takes the cores ordinary frames
+    leave. Its detector run is an ordinary frame's and keeps the service's priority."""
     recorder = NiceRecorder(detector)
     service = MeasureService(make_settings(calibrations, background_nice=NICE),
                              loader=lambda spec, s: cast(DetectorLike, recorder))
@@ -153,6 +160,7 @@ def test_a_large_client_frame_decodes_below_the_service_and_an_ordinary_one_does
         recorder.seen.clear()
         await service.run_async(frame_jpeg, entry, EstimateOptions())
         assert large_seen == [("prepare", _expected(base)), ("alone", base)]
+        assert ((5120, 2880), _expected(base)) in recorder.planned
         assert recorder.seen == [("prepare", base), ("alone", base)]
 
     try:
