@@ -373,9 +373,10 @@ class Detector:
         """This model at another fixed-mode input size, on the same ONNX Runtime sessions: a
         model with a dynamic height and width runs any size on one session, so a camera
         asking for another ``detector.input_size`` costs no session load (0.7-1.7 s of CPU
-        on two cores), no session memory and no threads. One warm-up run at the new size,
-        as `from_path` does. Raises ValueError for a size that is not a multiple of the
-        stride, or another size than a fixed-size model's own."""
+        on two cores), no session memory and no threads, and no warm-up run (the sessions
+        are warm; a new size's first frame plans its shapes). Raises ValueError for a size
+        that is not a multiple of the stride, or another size than a fixed-size model's
+        own."""
         stride = self.info.stride
         if not self.info.dynamic_hw:
             if (input_size, input_size) != self._fixed_hw:
@@ -387,10 +388,6 @@ class Detector:
             return self
         if input_size <= 0 or input_size % stride:
             raise ValueError(f"input_size must be a multiple of {stride}, got {input_size}")
-        zeros = np.zeros((1, 3, input_size, input_size), np.float32)
-        for session in (self._session, self._shared_session):
-            if session is not None:
-                session.run(None, {self._input_name: zeros})
         return type(self)(
             self._session, info=replace(self.info, input_size=input_size),
             class_names=self.class_names, input_mode=self.input_mode, conf=self.conf,
