@@ -15,6 +15,7 @@ lanes their runs take.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 import os
@@ -32,6 +33,7 @@ from app.core.metrics import Metrics
 from app.core.paths import POSE_MODEL, package_model_path, resolve_model
 from app.pipeline.estimate import FrameJob, infer_frame
 from app.pipeline.plan import DetectorLike
+from app.pipeline.schedule import prestart
 
 if TYPE_CHECKING:
     from app.detection.detector import InferenceOutputs
@@ -143,6 +145,12 @@ class DetectorSessions:
         self._loading = threading.Lock()
         self._pose: PoseEstimator | None = None
         self._pose_lock = threading.Lock()
+        #: The thread every session is loaded on, started here at the service's priority:
+        #: ONNX Runtime's threads inherit the priority of the thread that loads their
+        #: session, and a load asked for from a lower-priority thread (a pulled source's
+        #: frame, a large frame's) must not leave a session running below the others.
+        self._loader_thread = prestart(
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="mohe-load"), 1)
 
     def spec(self, profile: CameraProfile) -> DetectorSpec:
         """The session ``profile`` uses (`detector_spec` with MOHE_MODEL as the default)."""
@@ -204,7 +212,8 @@ class DetectorSessions:
                 from app import __version__
 
                 self.check_spec(spec)
-                detector = self.sibling(spec) or self.loader(spec, self.settings)
+                detector = self.sibling(spec) or self._loader_thread.submit(
+                    self.loader, spec, self.settings).result()
                 self.detectors = {**self.detectors, spec: detector}
                 self.metrics.model_info.labels(spec.model.stem).info(
                     {"name": spec.model.stem, "version": __version__}
@@ -249,11 +258,16 @@ class DetectorSessions:
             if self._pose is None:
                 from app.detection.pose import PoseEstimator
 
-                self._pose = PoseEstimator.from_path(
-                    pose_model_path(self.settings), intra_op_threads=self.settings.threads,
+                self._pose = self._loader_thread.submit(functools.partial(
+                    PoseEstimator.from_path, pose_model_path(self.settings),
+                    intra_op_threads=self.settings.threads,
                     providers=self.settings.providers or None,
-                )
+                )).result()
             return self._pose
+
+    def close(self) -> None:
+        """Stop the loading thread."""
+        self._loader_thread.shutdown(wait=False)
 
     def model_names(self) -> list[str]:
         """The loaded models by file stem: the detector sessions, and the pose model once a

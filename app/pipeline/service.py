@@ -130,3 +130,4 @@ class MeasureService:
         cancelled)."""
         self.lanes.close()
         self.frames.close()
+        self.sessions.close()

@@ -7,6 +7,7 @@ own priority, so when both want a core the client's goes first."""
 from __future__ import annotations
 
 import asyncio
+import os
 import sys
 import threading
 import time
@@ -21,10 +22,12 @@ from mjpeg import MjpegServer
 from scenes import encode, render_person, scene_profile
 from support import StandInDetector, make_settings
 
+from app.core.metrics import Metrics
 from app.detection.detector import Detector, InferenceOutputs, InputPlan, PreparedFrame
+from app.pipeline.detector_sessions import DetectorSessions, DetectorSpec, load_detector
 from app.pipeline.options import EstimateOptions
 from app.pipeline.plan import DetectorLike
-from app.pipeline.schedule import thread_nice
+from app.pipeline.schedule import lower_this_thread, thread_nice
 from app.pipeline.service import MeasureService
 from app.sources.worker import SourceWorker
 
@@ -167,3 +170,27 @@ def test_a_large_client_frame_decodes_below_the_service_and_an_ordinary_one_does
         asyncio.run(scenario())
     finally:
         service.close()
+
+
+def test_a_session_asked_for_by_a_lower_priority_thread_runs_at_the_service_s(
+    tmp_path: Path, nanodet_path: Path
+) -> None:
+    """ONNX Runtime's threads inherit the priority of the thread that loads their session:
+    every session loads on the sessions' own thread, at the service's priority, whoever
+    asks (here a thread at the background priority)."""
+    settings = make_settings(tmp_path, model=nanodet_path, threads=2, inference_workers=2)
+    sessions = DetectorSessions(settings, load_detector, Metrics())
+    base = thread_nice()
+    before = set(os.listdir("/proc/self/task"))
+
+    def ask() -> None:
+        assert lower_this_thread(NICE)
+        sessions.session(DetectorSpec(nanodet_path, None))
+
+    asker = threading.Thread(target=ask)
+    asker.start()
+    asker.join()
+    started = [int(t) for t in os.listdir("/proc/self/task") if t not in before]
+    assert started, "the session's intra-op threads"
+    assert [thread_nice(tid) for tid in started] == [base] * len(started)
+    sessions.close()
