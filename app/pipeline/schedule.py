@@ -27,9 +27,10 @@ then in arrival order. A client thus waits behind at most one frame per other ad
 however many requests or streams one address keeps waiting. Source frames are served in
 arrival order. Everything here runs on the event loop.
 
-Who gets the CPU: source frames (and their sources' reading and decoding) run on threads of
-their own at a lower OS priority (`lower_this_thread`, ``MOHE_BACKGROUND_NICE`` steps), so
-that an admitted client frame's threads are run first when both want a core.
+Who gets the CPU: source frames (and their sources' reading and decoding), and the decoding
+of frames over 4K UHD, run on threads of their own at a lower OS priority
+(`lower_this_thread`, ``MOHE_BACKGROUND_NICE`` steps), so that an ordinary client frame's
+threads are run first when both want a core.
 """
 
 from __future__ import annotations

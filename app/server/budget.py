@@ -148,7 +148,6 @@ class TrustedProxies:
         return peer
 
 
-
 class ForwardedClient:
     """ASGI layer: a request (or WebSocket) from a trusted proxy has the client its
     ``X-Forwarded-For`` names as ``scope["client"]`` (and the proxy's ``X-Forwarded-Proto``
