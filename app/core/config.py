@@ -219,6 +219,19 @@ class Settings(BaseSettings):
                              f"least 0 (0 turns the limit off), got {str(value)[:40]!r}")
         return rate
 
+    @field_validator("background_nice", mode="before")
+    @classmethod
+    def _nice_steps(cls, value: object) -> object:
+        try:
+            steps = int(str(value).strip())
+        except ValueError:
+            raise ValueError(f"MOHE_BACKGROUND_NICE must be a whole number of nice steps "
+                             f"from 0 to 19, got {str(value)[:40]!r}") from None
+        if not 0 <= steps <= 19:
+            raise ValueError(f"MOHE_BACKGROUND_NICE must be from 0 (the service's own "
+                             f"priority) to 19 (the lowest), got {steps}")
+        return steps
+
     @field_validator("log_level", mode="before")
     @classmethod
     def _lower_level(cls, value: object) -> object:

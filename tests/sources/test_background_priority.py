@@ -19,9 +19,11 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 from mjpeg import MjpegServer
+from pydantic import ValidationError
 from scenes import encode, render_person, scene_profile
 from support import StandInDetector, make_settings
 
+from app.core.config import Settings
 from app.core.metrics import Metrics
 from app.detection.detector import Detector, InferenceOutputs, InputPlan, PreparedFrame
 from app.pipeline.detector_sessions import DetectorSessions, DetectorSpec, load_detector
@@ -194,3 +196,14 @@ def test_a_session_asked_for_by_a_lower_priority_thread_runs_at_the_service_s(
     assert started, "the session's intra-op threads"
     assert [thread_nice(tid) for tid in started] == [base] * len(started)
     sessions.close()
+
+
+@pytest.mark.parametrize("value", ["20", "-1", "low"])
+def test_an_unusable_background_nice_is_refused_naming_the_setting(
+    value: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("MOHE_BACKGROUND_NICE", value)
+    with pytest.raises(ValidationError, match="MOHE_BACKGROUND_NICE"):
+        Settings(_env_file=None)
+    monkeypatch.setenv("MOHE_BACKGROUND_NICE", "0")
+    assert Settings(_env_file=None).background_nice == 0
