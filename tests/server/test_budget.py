@@ -10,19 +10,20 @@ import socket
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import httpx
 import pytest
 from fastapi import FastAPI
 from pydantic import ValidationError
 from scenes import scene_profile
-from support import ManualClock, live_server, make_settings
+from support import ManualClock, StandInDetector, live_server, make_settings
 
 from app.camera.store import profile_json
 from app.core.config import Settings
 from app.detection.detector import Detector
 from app.pipeline.detector_sessions import DetectorSpec
+from app.pipeline.plan import DetectorLike
 from app.server.budget import AddressBudget, TrustedProxies
 
 KEY = "budget-test-key-0123456789"
@@ -194,10 +195,11 @@ def test_a_slow_management_write_costs_more_of_the_budget_than_a_quick_one(
     """A PUT that loads a detector session for 0.35 s counts 1 + 3 of a burst of 5: the
     address has at most one write left, where three quick writes would have passed."""
 
-    def slow_sessions(spec: DetectorSpec, settings: Settings) -> Detector:
+    def slow_sessions(spec: DetectorSpec, settings: Settings) -> DetectorLike:
         if spec.input_size is not None:
             time.sleep(0.35)
-        return detector
+        # A stand-in, which has no other input sizes to give: every size is a load.
+        return cast(DetectorLike, StandInDetector(detector))
 
     settings = make_settings(calibrations, api_key=KEY, manage_rate=0.01, manage_burst=5)
     app = app_for(api_key=KEY, loader=slow_sessions)

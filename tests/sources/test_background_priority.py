@@ -192,7 +192,9 @@ def test_a_session_asked_for_by_a_lower_priority_thread_runs_at_the_service_s(
     asker = threading.Thread(target=ask)
     asker.start()
     asker.join()
-    started = [int(t) for t in os.listdir("/proc/self/task") if t not in before]
+    # The asker's own OS thread may outlive its join for a moment: it is not one of them.
+    started = [int(t) for t in os.listdir("/proc/self/task")
+               if t not in before and int(t) != asker.native_id]
     assert started, "the session's intra-op threads"
     assert [thread_nice(tid) for tid in started] == [base] * len(started)
     sessions.close()
