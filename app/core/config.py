@@ -121,6 +121,11 @@ class Settings(BaseSettings):
     max_result_header_kb: float = Field(8.0, gt=0, description="largest X-Mohe-Result header")
     exif_orientation: Literal["refuse", "sensor"] = "refuse"
     malloc_trim: bool = True
+    background_nice: int = Field(
+        10, ge=0, le=19, description="nice steps below the service's priority of the threads "
+        "doing work no client waits for (pulled sources: reading, decoding and measuring "
+        "their frames), so that a client's frame gets the CPU first (0: the same priority)",
+    )
     source_backend: Literal["opencv", "pyav"] = "opencv"
     source_timeout_s: float = Field(5.0, gt=0, le=120, description="source open/read timeout")
     source_retry_max_s: float = Field(30.0, gt=0, description="longest reconnect backoff")
@@ -213,6 +218,19 @@ class Settings(BaseSettings):
             raise ValueError(f"{name} must be a finite number of requests per second, at "
                              f"least 0 (0 turns the limit off), got {str(value)[:40]!r}")
         return rate
+
+    @field_validator("background_nice", mode="before")
+    @classmethod
+    def _nice_steps(cls, value: object) -> object:
+        try:
+            steps = int(str(value).strip())
+        except ValueError:
+            raise ValueError(f"MOHE_BACKGROUND_NICE must be a whole number of nice steps "
+                             f"from 0 to 19, got {str(value)[:40]!r}") from None
+        if not 0 <= steps <= 19:
+            raise ValueError(f"MOHE_BACKGROUND_NICE must be from 0 (the service's own "
+                             f"priority) to 19 (the lowest), got {steps}")
+        return steps
 
     @field_validator("log_level", mode="before")
     @classmethod

@@ -15,6 +15,7 @@ lanes their runs take.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 import os
@@ -32,6 +33,7 @@ from app.core.metrics import Metrics
 from app.core.paths import POSE_MODEL, package_model_path, resolve_model
 from app.pipeline.estimate import FrameJob, infer_frame
 from app.pipeline.plan import DetectorLike
+from app.pipeline.schedule import prestart
 
 if TYPE_CHECKING:
     from app.detection.detector import InferenceOutputs
@@ -143,6 +145,12 @@ class DetectorSessions:
         self._loading = threading.Lock()
         self._pose: PoseEstimator | None = None
         self._pose_lock = threading.Lock()
+        #: The thread every session is loaded on, started here at the service's priority:
+        #: ONNX Runtime's threads inherit the priority of the thread that loads their
+        #: session, and a load asked for from a lower-priority thread (a pulled source's
+        #: frame, a large frame's) must not leave a session running below the others.
+        self._loader_thread = prestart(
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="mohe-load"), 1)
 
     def spec(self, profile: CameraProfile) -> DetectorSpec:
         """The session ``profile`` uses (`detector_spec` with MOHE_MODEL as the default)."""
@@ -192,7 +200,9 @@ class DetectorSessions:
         return self.detectors.get(spec)
 
     def session(self, spec: DetectorSpec) -> DetectorLike:
-        """The cached session for ``spec``, loaded (once, under a lock) when missing."""
+        """The cached session for ``spec``, loaded (once, under a lock) when missing; another
+        input size of a model already loaded reuses its ONNX Runtime sessions
+        (`sibling`)."""
         detector = self.detectors.get(spec)
         if detector is not None:
             return detector
@@ -202,12 +212,28 @@ class DetectorSessions:
                 from app import __version__
 
                 self.check_spec(spec)
-                detector = self.loader(spec, self.settings)
+                detector = self.sibling(spec) or self._loader_thread.submit(
+                    self.loader, spec, self.settings).result()
                 self.detectors = {**self.detectors, spec: detector}
                 self.metrics.model_info.labels(spec.model.stem).info(
                     {"name": spec.model.stem, "version": __version__}
                 )
         return detector
+
+    def sibling(self, spec: DetectorSpec) -> DetectorLike | None:
+        """``spec``'s detector made from a loaded one of the same model file, when the
+        model takes any input size (`Detector.resized`: the same sessions, no load); None
+        when there is none to make it from (the loader then loads it). Only for an input
+        size given: the model's default size is the loader's to work out."""
+        if spec.input_size is None:
+            return None
+        for loaded_spec, loaded in self.detectors.items():
+            resized = getattr(loaded, "resized", None)
+            if loaded_spec.model == spec.model and resized is not None \
+                    and getattr(loaded.info, "dynamic_hw", False):
+                made: DetectorLike = resized(spec.input_size)
+                return made
+        return None
 
     def keep_only(self, used: set[DetectorSpec]) -> list[DetectorSpec]:
         """Drop the sessions not in ``used`` (frames in flight keep theirs until they end);
@@ -232,11 +258,16 @@ class DetectorSessions:
             if self._pose is None:
                 from app.detection.pose import PoseEstimator
 
-                self._pose = PoseEstimator.from_path(
-                    pose_model_path(self.settings), intra_op_threads=self.settings.threads,
+                self._pose = self._loader_thread.submit(functools.partial(
+                    PoseEstimator.from_path, pose_model_path(self.settings),
+                    intra_op_threads=self.settings.threads,
                     providers=self.settings.providers or None,
-                )
+                )).result()
             return self._pose
+
+    def close(self) -> None:
+        """Stop the loading thread."""
+        self._loader_thread.shutdown(wait=False)
 
     def model_names(self) -> list[str]:
         """The loaded models by file stem: the detector sessions, and the pose model once a
@@ -272,19 +303,23 @@ class InferenceLanes:
             with self._lanes:
                 self._admitted -= 1
 
-    def run(self, job: FrameJob, detector: DetectorLike) -> InferenceOutputs:
+    def run(self, job: FrameJob, detector: DetectorLike, *,
+            background: bool = False) -> InferenceOutputs:
         """A frame's detector session run (on the inference executor).
 
         A frame alone in the service runs on the session with every thread (the lowest
         latency). When other frames are admitted too, runs go on the detector's shared
         session (fewer threads each), side by side: more frames per second on the same
         cores. A shared run waits for a lone one to end instead of squeezing in beside it:
-        three busy threads on two cores slow the lone run's every parallel step."""
+        three busy threads on two cores slow the lone run's every parallel step.
+        ``background`` (a pulled source's frame, on a lower-priority thread) always takes
+        the shared session: a client's frame arriving during its run never waits for it,
+        and its work stays on its own lower-priority thread."""
         if not getattr(detector, "has_shared_session", False):
             self.metrics.session_runs.labels("alone").inc()
             return infer_frame(job, detector)
         with self._lanes:
-            shared = self._admitted > 1 or self._shared_running > 0
+            shared = background or self._admitted > 1 or self._shared_running > 0
             if shared:
                 while self._alone_running:
                     self._lanes.wait()
