@@ -60,7 +60,7 @@ def admit(
     # The mode that will run and, for guided, the camera's band: the budget is checked
     # against what will run.
     plan = plan_frame(options, detector, width, height,
-                      reducible=reducible and fmt == "jpeg")
+                      reducible=reducible and fmt == "jpeg", max_work_px=limits.max_work_px)
     work = plan.input
     if work.pixels > limits.max_work_px:
         raise PayloadTooLarge(

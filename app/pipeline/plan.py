@@ -194,19 +194,22 @@ def fit_geometry(profile: CameraProfile, width: int, height: int) -> CameraGeome
 
 def plan_frame(
     options: FrameOptions, detector: DetectorLike, width: int, height: int, *,
-    reducible: bool = False,
+    reducible: bool = False, max_work_px: int | None = None,
 ) -> FramePlan:
     """The plan of a ``width`` × ``height`` frame. ``reducible``: nothing but the detector
     looks at the decoded pixels (no drawing, no pose crops), so a fixed-mode JPEG may be
-    decoded at reduced size. InvalidOption for a frame size that does not fit the camera
-    or a mode this detector cannot run."""
+    decoded at reduced size. ``max_work_px``: the detector input pixels a frame may cost
+    (the service's limit; default MOHE_MAX_WORK_MPX), which the guided zoom stays within.
+    InvalidOption for a frame size that does not fit the camera or a mode this detector
+    cannot run."""
     profile = options.profile
     geometry = fit_geometry(profile, width, height)
     mode = options.input_mode
     regions = zoom = None
     if mode == "guided":
         regions = camera_regions(profile, detector, width, height)
-        zoom = camera_zoom_regions(profile, detector, options.classes, width, height)
+        zoom = camera_zoom_regions(profile, detector, options.classes, width, height,
+                                   max_work_px=max_work_px)
     try:
         if zoom is None:  # as every detector takes it
             planned = detector.plan(width, height, mode, regions)
@@ -248,16 +251,16 @@ def camera_regions(
 
 def camera_zoom_regions(
     profile: CameraProfile, detector: DetectorLike, named: Sequence[str] | None,
-    width: int, height: int,
+    width: int, height: int, *, max_work_px: int | None = None,
 ) -> I64 | None:
     """(Z, 5) int64 frame px and zoom factor of the rows ``guided`` runs upscaled
     (`app.pipeline.guided.zoom_regions`): each row at the least zoom that brings the
     smallest ``named`` class (the request's classes, else the profile's) to the detector's
-    reliable size, nearest rows first within ``ZOOM_BUDGET_PX`` and what MOHE_MAX_WORK_MPX
-    leaves beside the band and the whole-frame pass. None when no named class is smaller
-    than the height the band is planned for (a camera of people and vehicles pays nothing
-    extra) or the model has a fixed input size. The frame must fit the camera
-    (`fit_geometry`)."""
+    reliable size, nearest rows first within ``ZOOM_BUDGET_PX`` and what ``max_work_px``
+    (default MOHE_MAX_WORK_MPX) leaves beside the band and the whole-frame pass. None
+    when no named class is smaller than the height the band is planned for (a camera of
+    people and vehicles pays nothing extra) or the model has a fixed input size. The frame
+    must fit the camera (`fit_geometry`)."""
     from app.core.config import get_settings
     from app.pipeline.guided import (
         MIN_OBJECT_HEIGHT_M,
@@ -278,9 +281,9 @@ def camera_zoom_regions(
     if not small:
         return None
     band = camera_regions(profile, detector, width, height)
+    limit = get_settings().max_work_px if max_work_px is None else max_work_px
     budget = min(ZOOM_BUDGET_PX,
-                 get_settings().max_work_px - detector.plan(width, height, "guided",
-                                                            band).pixels)
+                 limit - detector.plan(width, height, "guided", band).pixels)
     rows = (int(band[:, 1].min()), int(band[:, 3].max())) if len(band) else None
     return zoom_regions(profile.geometry(), width, height, min(small),
                         model_px=detector.info.input_size, max_height_m=max(small),

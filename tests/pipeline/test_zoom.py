@@ -98,3 +98,26 @@ def test_the_zoom_rows_run_upscaled_and_what_ran_is_reported(detector: Detector)
     people = prepare_frame(
         frame, plan_image(frame, profile, detector, EstimateOptions(classes=["person"])), detector)
     assert len(people.prepared.inputs) == len(job.prepared.inputs) - len(zoom)
+
+
+def test_a_service_with_a_smaller_work_limit_zooms_less_instead_of_refusing_the_frame(
+    detector: Detector,
+) -> None:
+    """The zoom fits the limit the service admits frames with, not only the environment's
+    MOHE_MAX_WORK_MPX: a frame that would be refused as over the budget is admitted with
+    fewer zoomed rows, the nearest kept."""
+    from app.pipeline.admit import FrameLimits, admit
+    from app.pipeline.decode import ImageHeader
+    from app.pipeline.plan import frame_options
+
+    profile = scene_profile().model_copy(update={"classes": None})
+    options = frame_options(profile, EstimateOptions(classes=["person", "sports ball"]),
+                            detector.class_names)
+    header = ImageHeader("jpeg", W, H)
+    roomy = admit(header, options, detector, FrameLimits(10**9, 10**9))
+    band = detector.plan(W, H, "guided", camera_regions(profile, detector, W, H)).pixels
+    assert roomy.zoom is not None and roomy.input.pixels > band
+    limit = band + (roomy.input.pixels - band) // 2
+    tight = admit(header, options, detector, FrameLimits(10**9, limit))
+    assert tight.input.pixels <= limit
+    assert tight.zoom is not None and tight.zoom[0].tolist() == roomy.zoom[0].tolist()
