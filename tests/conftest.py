@@ -32,7 +32,7 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from scenes import astronaut_bgr, encode, render_person, scene_profile
-from support import REPO, live_server, make_settings, one_at_a_time, serving
+from support import REPO, RunMemo, live_server, make_settings, one_at_a_time, serving
 
 from app.api.app import create_app
 from app.camera.store import save_profile
@@ -51,6 +51,11 @@ Loader = Callable[[DetectorSpec, Settings], DetectorLike]
 # pytest-xdist's other worker a second spinning thread only burns CPU (about a quarter more
 # per frame here).
 os.environ.setdefault("MOHE_THREADS", "1")
+
+#: The detector runs of this test process, each distinct input run once (`support.RunMemo`):
+#: the suite sends the same frames again and again, and every app's warm-up runs the same
+#: blank frame per camera. Off for the tests marked ``every_run``.
+RUNS = RunMemo()
 
 
 @pytest.fixture(scope="session")
@@ -171,6 +176,8 @@ _CPU: dict[str, float] = {}
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Generator[
         None, object, object]:
+    # set-up, call and teardown: the module's servers a test starts run under its marks too
+    RUNS.enabled = item.get_closest_marker("every_run") is None
     if item.config.getoption("cpu_durations") is None:
         return (yield)
     start = _cpu_s()
@@ -232,6 +239,10 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 def pytest_configure(config: pytest.Config) -> None:
     config.stash[_STARTED] = time.monotonic()
+    config.addinivalue_line(
+        "markers", "every_run: every detector input goes to ONNX Runtime, none is answered "
+        "from the suite's memo of runs (tests of the runs themselves: sessions, lanes, memory)")
+    RUNS.install()
     # pytest-xdist's controller would hand the groups out by their number of tests, however
     # long each takes: the collection's order (`pytest_collection_modifyitems`) is kept.
     if getattr(config.option, "loadscopereorder", None):

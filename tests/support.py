@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import os
 import socket
 import tempfile
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -22,6 +24,7 @@ from fastapi.testclient import TestClient
 
 from app.core.config import Settings
 from app.core.paths import DEFAULT_MODEL_PATH
+from app.core.types import F32
 from app.detection.detector import (
     Detector,
     DetectorOutput,
@@ -129,6 +132,69 @@ def live_server(app: FastAPI, settings: Settings | None = None, **config: Any) -
         _SERVERS.pop(url, None)
         server.should_exit = True
         thread.join(timeout=10)
+
+
+class RunMemo:
+    """Each distinct detector input run once per test process: `install` puts this in front of
+    ``Detector._run`` (one ONNX Runtime ``session.run`` of a prepared input tensor), which
+    then answers from memory when the same model (its file's SHA-256 and providers), on the
+    same lane (its main session or its fewer-threads shared one), ran the same tensor
+    (shape, dtype and a SHA-1 of its bytes) before: the outputs are that run's, copied.
+
+    The suite sends the same frames many times (every app's warm-up runs one blank frame
+    per camera; a calibration's twelve walker frames are sent in five tests, each a 1280x720
+    frame in nine tiles), and what it checks is what the service does with the detections,
+    which are the real model's either way. A run is real when ``enabled`` is false (tests
+    marked ``every_run``: the detector's runs are what they check), and when the detector
+    has a memory shrink pending for that session (that run carries the run options).
+    At most ``max_bytes`` of outputs are kept, the least recently used dropped first."""
+
+    def __init__(self, max_bytes: int = 256 << 20) -> None:
+        self.enabled = True
+        self.max_bytes = max_bytes
+        self.hits = 0
+        self.misses = 0
+        self._outputs: OrderedDict[tuple[Any, ...], list[F32]] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def install(self) -> None:
+        """Answer every `Detector` of this process from the memo (while ``enabled``)."""
+        real = Detector._run
+        memo = self
+
+        def _run(detector: Detector, tensor: F32, session: Any = None) -> list[F32]:
+            lane = session if session is not None else detector._session
+            if not memo.enabled or id(lane) in detector._shrink_next:
+                return real(detector, tensor, session)
+            data = np.ascontiguousarray(tensor)
+            key = (detector.info.sha256, detector.info.providers,
+                   lane is detector._shared_session, data.shape, data.dtype.str,
+                   hashlib.sha1(data.data).digest())
+            with memo._lock:
+                known = memo._outputs.get(key)
+                if known is not None:
+                    memo._outputs.move_to_end(key)
+                    memo.hits += 1
+            if known is not None:
+                return [out.copy() for out in known]
+            outs = real(detector, tensor, session)
+            memo._keep(key, [out.copy() for out in outs])
+            return outs
+
+        setattr(Detector, "_run", _run)  # noqa: B010 (a method of the class, for every instance)
+
+    def _keep(self, key: tuple[Any, ...], outs: list[F32]) -> None:
+        size = sum(out.nbytes for out in outs)
+        with self._lock:
+            self.misses += 1
+            if size > self.max_bytes or key in self._outputs:
+                return
+            self._outputs[key] = outs
+            self._bytes += size
+            while self._bytes > self.max_bytes:
+                _, dropped = self._outputs.popitem(last=False)
+                self._bytes -= sum(out.nbytes for out in dropped)
 
 
 class StandInDetector:

@@ -69,6 +69,7 @@ def test_looping_video_file_is_measured_within_seconds(
 
 
 @pytest.mark.slow
+@pytest.mark.every_run  # the process's memory is measured: no memo of runs grows in it
 def test_mjpeg_camera_killed_and_restarted_comes_back_without_leaks(
     calibrations: Path, app_for: Callable[..., FastAPI]
 ) -> None:

@@ -12,7 +12,8 @@ from app.core.choices import INPUT_MODES
 from app.detection.boxes import box_iou
 from app.detection.detector import Detector
 
-pytestmark = pytest.mark.model
+#: every_run: the runs themselves are under test here (from several threads at once).
+pytestmark = [pytest.mark.model, pytest.mark.every_run]
 
 ASTRONAUT_PERSON_XYXY = np.array([[14, 14, 364, 507]], np.float32)
 

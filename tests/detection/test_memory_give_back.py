@@ -15,6 +15,8 @@ from app.core.memory import TRIMMER, Trimmer, malloc_trim
 from app.detection.detector import Detector
 
 MIB = 1 << 20
+#: every_run: the memory of real session runs is under test.
+pytestmark = pytest.mark.every_run
 
 
 def _rss_mib() -> float:

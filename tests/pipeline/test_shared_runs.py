@@ -18,6 +18,9 @@ from app.pipeline.detector_sessions import load_detector, shared_threads
 from app.pipeline.options import EstimateOptions
 from app.pipeline.service import MeasureService
 
+#: every_run: the two sessions' own runs are compared and counted.
+pytestmark = pytest.mark.every_run
+
 
 @pytest.fixture(scope="module")
 def street() -> np.ndarray:
