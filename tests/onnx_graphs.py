@@ -8,8 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-import onnx
-from onnx import TensorProto, helper, numpy_helper
 
 
 def constant_model(
@@ -21,6 +19,9 @@ def constant_model(
     metadata: Mapping[str, str] | None = None,
 ) -> Path:
     """Write a model with input ``images`` (batch, 3, H, W) whose outputs are ``outputs``."""
+    import onnx  # here: 0.7 s to import, which every pytest-xdist worker would pay collecting
+    from onnx import TensorProto, helper, numpy_helper
+
     nodes, outs = [], []
     for k, value in enumerate(outputs):
         name = f"out{k}"

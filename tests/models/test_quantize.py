@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 import sys
@@ -28,7 +29,10 @@ from app.models.quantize import (
 from app.pipeline.estimate import estimate_frame
 from app.pipeline.options import EstimateOptions
 
-pytest.importorskip("onnx")
+# Looked for, not imported: importing onnx costs 0.7 s, which every pytest-xdist worker
+# would pay while collecting; the tests that use it import it themselves.
+if importlib.util.find_spec("onnx") is None:
+    pytest.skip("onnx is not installed (the int8 extra)", allow_module_level=True)
 
 
 @pytest.fixture(scope="module")
