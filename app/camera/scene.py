@@ -34,6 +34,23 @@ def _person() -> U8:
     return person
 
 
+#: The ground texture's side, px.
+_GROUND_PX = 2000
+
+
+@cache
+def _ground_texture() -> U8:
+    """The (2000, 2000, 3) uint8 BGR ground: a grey checkerboard with noise of a fixed seed,
+    made once (its noise is most of a frame's rendering), read-only."""
+    rng = np.random.default_rng(7)
+    board = (np.indices((40, 40)).sum(axis=0) % 2).astype(np.uint8) * 60 + 80
+    tex = cv2.resize(board, (_GROUND_PX, _GROUND_PX), interpolation=cv2.INTER_NEAREST)
+    tex = np.clip(tex + rng.normal(0, 12, tex.shape), 0, 255).astype(np.uint8)
+    ground: U8 = np.asarray(cv2.cvtColor(tex, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
+    ground.setflags(write=False)
+    return ground
+
+
 def render_frame(
     profile: CameraProfile, *, distance_m: float = 7.0, height_m: float = 1.75
 ) -> U8:
@@ -44,20 +61,17 @@ def render_frame(
     width, height = geo.image_size
     pose = geo.pose
     # Ground texture: 2000 px over 80 m x 80 m, (i, j) -> ground (x, z) = (i/s - 40, 80 - j/s).
-    span_m, side_px = 80.0, 2000
+    span_m, side_px = 80.0, _GROUND_PX
     s = side_px / span_m
-    rng = np.random.default_rng(7)
-    board = (np.indices((40, 40)).sum(axis=0) % 2).astype(np.uint8) * 60 + 80
-    tex = cv2.resize(board, (side_px, side_px), interpolation=cv2.INTER_NEAREST)
-    tex = np.clip(tex + rng.normal(0, 12, tex.shape), 0, 255).astype(np.uint8)
+    tex = _ground_texture()
     tex_to_ground = np.array([[1 / s, 0, -span_m / 2], [0, -1 / s, span_m], [0, 0, 1]])
     ground_to_image = geo.K @ np.column_stack(
         [pose.right, pose.forward, -pose.height_m * pose.up]
     )
     warp = ground_to_image @ tex_to_ground
     frame = np.full((height, width, 3), (200, 170, 120), np.uint8)
-    ground = cv2.warpPerspective(cv2.cvtColor(tex, cv2.COLOR_GRAY2BGR), warp, (width, height))
-    mask = cv2.warpPerspective(np.full(tex.shape, 255, np.uint8), warp, (width, height)) > 0
+    ground = cv2.warpPerspective(tex, warp, (width, height))
+    mask = cv2.warpPerspective(np.full(tex.shape[:2], 255, np.uint8), warp, (width, height)) > 0
     frame[mask] = ground[mask]
     # The person: foot and head projected, the cut-out scaled to that pixel height.
     foot = pose.ground_to_camera(np.array([[0.0, distance_m]]))[0]
