@@ -1,7 +1,8 @@
 """Fixtures shared by the service tests: the real detector and apps built on it.
 
 Cost: an app costs about a CPU second to start (its warm-up runs the detector once per
-camera), so tests that only read from an app share one per module (`module_app_for`);
+camera; the memo of runs, `RUNS`, answers the same blank frames for the apps after the first
+of a process), so tests that only read from an app share one per module (`module_app_for`);
 tests that edit cameras or count frames get their own (`app_for`, `client`). Every
 profiles folder a test may edit is its own tmp folder. ``pytest --cpu-durations=N`` lists
 the N tests that took the most CPU seconds (this process plus the children it waited for),
@@ -14,7 +15,8 @@ most ``slow`` tests are handed out first, session fixtures start once per worker
 bind free loopback ports, and what a test writes goes to its tmp folder (screenshots to
 test-output/, one file per test). Set-ups that write a shared place take
 `support.one_at_a_time`; tests of several modules that must not overlap share an
-``xdist_group`` mark.
+``xdist_group`` mark. Each distinct detector input runs once per process (`RUNS`), except
+in tests marked ``every_run``.
 """
 
 from __future__ import annotations

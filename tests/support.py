@@ -159,8 +159,10 @@ class RunMemo:
         self._lock = threading.Lock()
 
     def install(self) -> None:
-        """Answer every `Detector` of this process from the memo (while ``enabled``)."""
+        """Answer every `Detector` of this process from the memo (while ``enabled``); once."""
         real = Detector._run
+        if getattr(real, "memo", None) is not None:
+            return
         memo = self
 
         def _run(detector: Detector, tensor: F32, session: Any = None) -> list[F32]:
@@ -182,6 +184,7 @@ class RunMemo:
             memo._keep(key, [out.copy() for out in outs])
             return outs
 
+        _run.memo = memo  # type: ignore[attr-defined]
         setattr(Detector, "_run", _run)  # noqa: B010 (a method of the class, for every instance)
 
     def _keep(self, key: tuple[Any, ...], outs: list[F32]) -> None:
