@@ -1,7 +1,8 @@
 """Fixtures shared by the service tests: the real detector and apps built on it.
 
 Cost: an app costs about a CPU second to start (its warm-up runs the detector once per
-camera), so tests that only read from an app share one per module (`module_app_for`);
+camera; the memo of runs, `RUNS`, answers the same blank frames for the apps after the first
+of a process), so tests that only read from an app share one per module (`module_app_for`);
 tests that edit cameras or count frames get their own (`app_for`, `client`). Every
 profiles folder a test may edit is its own tmp folder. ``pytest --cpu-durations=N`` lists
 the N tests that took the most CPU seconds (this process plus the children it waited for),
@@ -14,7 +15,8 @@ most ``slow`` tests are handed out first, session fixtures start once per worker
 bind free loopback ports, and what a test writes goes to its tmp folder (screenshots to
 test-output/, one file per test). Set-ups that write a shared place take
 `support.one_at_a_time`; tests of several modules that must not overlap share an
-``xdist_group`` mark.
+``xdist_group`` mark. Each distinct detector input runs once per process (`RUNS`), except
+in tests marked ``every_run``.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from scenes import astronaut_bgr, encode, render_person, scene_profile
-from support import REPO, live_server, make_settings, one_at_a_time, serving
+from support import REPO, RunMemo, live_server, make_settings, one_at_a_time, serving
 
 from app.api.app import create_app
 from app.camera.store import save_profile
@@ -51,6 +53,11 @@ Loader = Callable[[DetectorSpec, Settings], DetectorLike]
 # pytest-xdist's other worker a second spinning thread only burns CPU (about a quarter more
 # per frame here).
 os.environ.setdefault("MOHE_THREADS", "1")
+
+#: The detector runs of this test process, each distinct input run once (`support.RunMemo`):
+#: the suite sends the same frames again and again, and every app's warm-up runs the same
+#: blank frame per camera. Off for the tests marked ``every_run``.
+RUNS = RunMemo()
 
 
 @pytest.fixture(scope="session")
@@ -171,6 +178,8 @@ _CPU: dict[str, float] = {}
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Generator[
         None, object, object]:
+    # set-up, call and teardown: the module's servers a test starts run under its marks too
+    RUNS.enabled = item.get_closest_marker("every_run") is None
     if item.config.getoption("cpu_durations") is None:
         return (yield)
     start = _cpu_s()
@@ -232,6 +241,10 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 def pytest_configure(config: pytest.Config) -> None:
     config.stash[_STARTED] = time.monotonic()
+    config.addinivalue_line(
+        "markers", "every_run: every detector input goes to ONNX Runtime, none is answered "
+        "from the suite's memo of runs (tests of the runs themselves: sessions, lanes, memory)")
+    RUNS.install()
     # pytest-xdist's controller would hand the groups out by their number of tests, however
     # long each takes: the collection's order (`pytest_collection_modifyitems`) is kept.
     if getattr(config.option, "loadscopereorder", None):
