@@ -438,7 +438,7 @@ class CameraProfile(BaseModel):
             if not 0.01 * side <= f <= 1000 * side:
                 raise ValueError(
                     f"intrinsics: {name} = {f:.6g} px is not a focal length of a {w}x{h} "
-                    f"camera (between {0.01 * side:g} and {1000 * side:g} px)")
+                    f"image_size camera (between {0.01 * side:g} and {1000 * side:g} px)")
         if abs(float(K[0, 1])) > 10 * float(K[0, 0]):
             raise ValueError(f"intrinsics: skew {float(K[0, 1]):.6g} is not a camera's")
         return self

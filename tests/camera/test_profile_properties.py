@@ -61,6 +61,7 @@ def _replace(data: dict[str, Any], path: tuple[Any, ...], value: Any) -> dict[st
 @given(field=st.sampled_from(FIELDS), value=values)
 @example(field=("intrinsics", "cy"), value=-2.4919784421501915e+26)  # K singular in float64
 @example(field=("intrinsics", "fx"), value=1e-300)
+@example(field=("image_size",), value=[100001, 720])  # the focal length no longer fits
 def test_any_field_value_loads_or_is_refused_by_name(field: tuple[Any, ...], value: Any) -> None:
     data = _replace(BASE, field, value)
     try:
