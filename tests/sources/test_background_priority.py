@@ -76,6 +76,17 @@ class NiceRecorder(StandInDetector):
         return super().infer(job, shared=shared)
 
 
+def _recording_service(calibrations: Path, detector: Detector,
+                       nice: int) -> tuple[MeasureService, NiceRecorder]:
+    """A loaded service at MOHE_BACKGROUND_NICE ``nice`` whose detector records the nice
+    value of every thread that runs a stage."""
+    recorder = NiceRecorder(detector)
+    service = MeasureService(make_settings(calibrations, background_nice=nice),
+                             loader=lambda spec, s: cast(DetectorLike, recorder))
+    service.load()
+    return service, recorder
+
+
 @pytest.fixture
 def mjpeg() -> Iterator[MjpegServer]:
     frame = encode(render_person(scene_profile(scale=0.5), distance_m=7.0, height_m=1.75))
@@ -102,10 +113,7 @@ def test_a_source_reader_thread_runs_below_the_service(mjpeg: MjpegServer) -> No
 def test_source_frames_run_below_the_service_and_client_frames_do_not(
     calibrations: Path, detector: Detector, frame_jpeg: bytes
 ) -> None:
-    recorder = NiceRecorder(detector)
-    service = MeasureService(make_settings(calibrations, background_nice=NICE),
-                             loader=lambda spec, s: cast(DetectorLike, recorder))
-    service.load()
+    service, recorder = _recording_service(calibrations, detector, NICE)
     entry = service.lookup("scene")
     frame = render_person(scene_profile(), distance_m=7.0, height_m=1.75)
     base = thread_nice()
@@ -131,10 +139,7 @@ def test_source_frames_run_below_the_service_and_client_frames_do_not(
 def test_background_nice_zero_keeps_source_frames_at_the_service_s_priority(
     calibrations: Path, detector: Detector
 ) -> None:
-    recorder = NiceRecorder(detector)
-    service = MeasureService(make_settings(calibrations, background_nice=0),
-                             loader=lambda spec, s: cast(DetectorLike, recorder))
-    service.load()
+    service, recorder = _recording_service(calibrations, detector, 0)
     frame = render_person(scene_profile(), distance_m=7.0, height_m=1.75)
     base = thread_nice()
     try:
@@ -151,10 +156,7 @@ def test_a_large_client_frame_decodes_below_the_service_and_an_ordinary_one_does
     """A frame over 4K UHD (here 5120x2880, a 16:9 upload) is planned, decoded and prepared
     on the lower-priority frame threads: its long decode takes the cores ordinary frames
     leave. Its detector run is an ordinary frame's and keeps the service's priority."""
-    recorder = NiceRecorder(detector)
-    service = MeasureService(make_settings(calibrations, background_nice=NICE),
-                             loader=lambda spec, s: cast(DetectorLike, recorder))
-    service.load()
+    service, recorder = _recording_service(calibrations, detector, NICE)
     entry = service.lookup("scene")
     large = encode(np.zeros((2880, 5120, 3), np.uint8))
     base = thread_nice()
