@@ -74,6 +74,26 @@ def random_camera(rng: np.random.Generator, image_size: tuple[int, int] = IMAGE_
     return Camera(image_size, K, GroundPose.from_mount(h, pitch, roll), h, pitch, roll)
 
 
+def _ground_rays(camera: Camera, px: F64) -> tuple[F64, F64]:
+    """Undistorted pixels (N, 2) -> their rays K⁻¹·(u, v, 1) (N, 3) and the factor (N,) that
+    puts each ray on the ground (the foot there is factor × ray, metres in the camera's
+    frame); inf where the ray does not go down to the ground."""
+    K_inv = np.linalg.inv(camera.K)
+    rays = px @ K_inv[:, :2].T + K_inv[:, 2]
+    down = rays @ camera.pose.up
+    ahead = down < 0
+    return rays, np.where(ahead, camera.pose.height_m / np.where(ahead, -down, 1.0), np.inf)
+
+
+def _seen_whole(camera: Camera, foot_px: F64, head_px: F64,
+                min_height_px: float) -> npt.NDArray[np.bool_]:
+    """(N,) whether a person from ``foot_px`` to ``head_px`` (undistorted, (N, 2)) has the
+    head inside the image and stands at least ``min_height_px`` tall."""
+    w = camera.image_size[0]
+    return np.asarray((head_px[:, 0] >= 0) & (head_px[:, 0] <= w - 1) & (head_px[:, 1] >= 0)
+                      & (foot_px[:, 1] - head_px[:, 1] >= min_height_px), dtype=np.bool_)
+
+
 def visible_walk(
     rng: np.random.Generator,
     camera: Camera,
@@ -102,7 +122,6 @@ def visible_walk(
     head = np.zeros((0, 2))
     foot = np.zeros((0, 2))
     kept_heights = np.zeros(0)
-    K_inv = np.linalg.inv(camera.K)
     for _ in range(200):
         if len(foot) >= n:
             break
@@ -110,17 +129,13 @@ def visible_walk(
         lo, hi = (h / 3, h - 1) if foot_rows == (1.0 / 3.0, 1.0) else (
             foot_rows[0] * h, min(foot_rows[1] * h, h - 1))
         px = np.column_stack([rng.uniform(0, w - 1, m), rng.uniform(lo, hi, m)])
-        rays = px @ K_inv[:, :2].T + K_inv[:, 2]
-        down = rays @ camera.pose.up
-        ahead = down < 0
-        depth = np.where(ahead, camera.pose.height_m / np.where(ahead, -down, 1.0), np.inf)
-        ok = ahead & (depth * np.linalg.norm(rays, axis=1) < max_distance_m)
+        rays, depth = _ground_rays(camera, px)
+        ok = np.isfinite(depth) & (depth * np.linalg.norm(rays, axis=1) < max_distance_m)
         want = heights[len(foot):len(foot) + m]
         want = np.resize(want, m) if want.size else np.resize(heights, m)
         seen = want + rng.normal(0.0, posture_m, m) if posture_m > 0 else want
         top = predict_head_px(px, seen, camera.K, camera.pose)
-        ok &= (top[:, 0] >= 0) & (top[:, 0] <= w - 1) & (top[:, 1] >= 0)
-        ok &= (px[:, 1] - top[:, 1]) >= min_height_px
+        ok &= _seen_whole(camera, px, top, min_height_px)
         take = np.flatnonzero(ok)[: n - len(foot)]
         foot = np.concatenate([foot, px[take]])
         head = np.concatenate([head, top[take]])
@@ -172,7 +187,6 @@ def scene_edges(
     through the lens with ``noise_px`` noise, inside the image and at least
     ``min_length_share`` of its diagonal long (as `app.calibration.lines` keeps them)."""
     w, h = camera.image_size
-    K_inv = np.linalg.inv(camera.K)
     min_length = min_length_share * math.hypot(w, h)
     t = np.linspace(0.0, 1.0, points)
     out: list[F64] = []
@@ -182,15 +196,14 @@ def scene_edges(
             if made >= count:
                 break
             foot = np.array([[rng.uniform(0, w - 1), rng.uniform(h / 3, h - 1)]])
-            ray = foot @ K_inv[:, :2].T + K_inv[:, 2]
-            down = float(ray[0] @ camera.pose.up)
-            if down >= 0:
+            ray, depth = _ground_rays(camera, foot)
+            if not np.isfinite(depth[0]):
                 continue
             if kind == "plumb":
                 chain = predict_head_px(np.repeat(foot, points, axis=0),
                                         rng.uniform(2.0, 6.0) * t, camera.K, camera.pose)
             else:
-                start = camera.pose.height_m / -down * ray[0]
+                start = depth[0] * ray[0]
                 # A direction along the ground: the camera's axes projected onto it.
                 up = camera.pose.up
                 angle = rng.uniform(0, math.pi)
@@ -241,20 +254,16 @@ def zigzag_walk(
     outliers as `visible_walk`.
     """
     w, h = camera.image_size
-    K_inv = np.linalg.inv(camera.K)
-    up = camera.pose.up
 
     def ground(px: F64) -> F64:
-        rays = px @ K_inv[:, :2].T + K_inv[:, 2]
-        down = rays @ up
-        if np.any(down >= 0):
+        rays, depth = _ground_rays(camera, px)
+        if not np.isfinite(depth).all():
             raise RuntimeError("a turning point of the walk is above the horizon")
-        return np.asarray((camera.pose.height_m / -down)[:, None] * rays, dtype=np.float64)
+        return np.asarray(depth[:, None] * rays, dtype=np.float64)
 
     def whole(foot_px: F64) -> npt.NDArray[np.bool_]:
         top = predict_head_px(foot_px, np.full(len(foot_px), height_m), camera.K, camera.pose)
-        return np.asarray((top[:, 0] >= 0) & (top[:, 0] <= w - 1) & (top[:, 1] >= 0)
-                          & (foot_px[:, 1] - top[:, 1] >= 25.0), dtype=np.bool_)
+        return _seen_whole(camera, foot_px, top, 25.0)
 
     # The nearest row where a person near the side of the view is seen whole.
     rows = np.linspace(min(foot_rows[1] * h, h - 1), foot_rows[0] * h, 200)
@@ -268,12 +277,9 @@ def zigzag_walk(
     far_rows = np.linspace(foot_rows[0] * h, near_row, 200)
     near_enough = np.ones(len(far_rows), dtype=bool)
     for u in side:
-        px = np.column_stack([np.full(len(far_rows), u), far_rows])
-        rays = px @ K_inv[:, :2].T + K_inv[:, 2]
-        down = rays @ up
-        distance = np.where(down < 0, camera.pose.height_m / np.where(down < 0, -down, 1.0)
-                            * np.linalg.norm(rays, axis=1), np.inf)
-        near_enough &= distance <= max_distance_m
+        rays, depth = _ground_rays(camera, np.column_stack([np.full(len(far_rows), u),
+                                                            far_rows]))
+        near_enough &= depth * np.linalg.norm(rays, axis=1) <= max_distance_m
     far_row = float(far_rows[np.argmax(near_enough)]) if near_enough.any() else near_row
     if far_row >= near_row - 0.1 * h:
         raise RuntimeError("camera sees too little ground for the walk")
