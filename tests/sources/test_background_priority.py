@@ -7,6 +7,7 @@ own priority, so when both want a core the client's goes first."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import sys
 import threading
@@ -75,16 +76,26 @@ class NiceRecorder(StandInDetector):
             self.seen.append(("shared" if shared else "alone", thread_nice()))
         return super().infer(job, shared=shared)
 
+    def take(self) -> list[tuple[str, int]]:
+        """The stages seen so far, forgotten here."""
+        with self.lock:
+            seen, self.seen = self.seen, []
+        return seen
 
+
+@contextlib.contextmanager
 def _recording_service(calibrations: Path, detector: Detector,
-                       nice: int) -> tuple[MeasureService, NiceRecorder]:
+                       nice: int) -> Iterator[tuple[MeasureService, NiceRecorder]]:
     """A loaded service at MOHE_BACKGROUND_NICE ``nice`` whose detector records the nice
-    value of every thread that runs a stage."""
+    value of every thread that runs a stage; closed on the way out."""
     recorder = NiceRecorder(detector)
     service = MeasureService(make_settings(calibrations, background_nice=nice),
                              loader=lambda spec, s: cast(DetectorLike, recorder))
     service.load()
-    return service, recorder
+    try:
+        yield service, recorder
+    finally:
+        service.close()
 
 
 @pytest.fixture
@@ -113,41 +124,35 @@ def test_a_source_reader_thread_runs_below_the_service(mjpeg: MjpegServer) -> No
 def test_source_frames_run_below_the_service_and_client_frames_do_not(
     calibrations: Path, detector: Detector, frame_jpeg: bytes
 ) -> None:
-    service, recorder = _recording_service(calibrations, detector, NICE)
-    entry = service.lookup("scene")
     frame = render_person(scene_profile(), distance_m=7.0, height_m=1.75)
     base = thread_nice()
+    with _recording_service(calibrations, detector, NICE) as (service, recorder):
+        entry = service.lookup("scene")
 
-    async def scenario() -> None:
-        source = await service.run_async(frame, entry, EstimateOptions(), origin="source")
-        assert source.body["objects"]
-        source_seen = list(recorder.seen)
-        recorder.seen.clear()
-        client = await service.run_async(frame_jpeg, entry, EstimateOptions())
-        assert client.body["objects"]
-        # A source frame alone in the service still takes the shared session, on its own
-        # lower-priority threads; a client's frame alone takes the lone one at full priority.
-        assert source_seen == [("prepare", _expected(base)), ("shared", _expected(base))]
-        assert recorder.seen == [("prepare", base), ("alone", base)]
+        async def scenario() -> None:
+            source = await service.run_async(frame, entry, EstimateOptions(), origin="source")
+            assert source.body["objects"]
+            source_seen = recorder.take()
+            client = await service.run_async(frame_jpeg, entry, EstimateOptions())
+            assert client.body["objects"]
+            # A source frame alone in the service still takes the shared session, on its own
+            # lower-priority threads; a client's frame alone takes the lone one at full
+            # priority.
+            assert source_seen == [("prepare", _expected(base)), ("shared", _expected(base))]
+            assert recorder.take() == [("prepare", base), ("alone", base)]
 
-    try:
         asyncio.run(scenario())
-    finally:
-        service.close()
 
 
 def test_background_nice_zero_keeps_source_frames_at_the_service_s_priority(
     calibrations: Path, detector: Detector
 ) -> None:
-    service, recorder = _recording_service(calibrations, detector, 0)
     frame = render_person(scene_profile(), distance_m=7.0, height_m=1.75)
     base = thread_nice()
-    try:
+    with _recording_service(calibrations, detector, 0) as (service, recorder):
         asyncio.run(service.run_async(frame, service.lookup("scene"), EstimateOptions(),
                                       origin="source"))
-    finally:
-        service.close()
-    assert [nice for _, nice in recorder.seen] == [base, base]
+    assert [nice for _, nice in recorder.take()] == [base, base]
 
 
 def test_a_large_client_frame_decodes_below_the_service_and_an_ordinary_one_does_not(
@@ -156,24 +161,20 @@ def test_a_large_client_frame_decodes_below_the_service_and_an_ordinary_one_does
     """A frame over 4K UHD (here 5120x2880, a 16:9 upload) is planned, decoded and prepared
     on the lower-priority frame threads: its long decode takes the cores ordinary frames
     leave. Its detector run is an ordinary frame's and keeps the service's priority."""
-    service, recorder = _recording_service(calibrations, detector, NICE)
-    entry = service.lookup("scene")
     large = encode(np.zeros((2880, 5120, 3), np.uint8))
     base = thread_nice()
+    with _recording_service(calibrations, detector, NICE) as (service, recorder):
+        entry = service.lookup("scene")
 
-    async def scenario() -> None:
-        await service.run_async(large, entry, EstimateOptions())
-        large_seen = list(recorder.seen)
-        recorder.seen.clear()
-        await service.run_async(frame_jpeg, entry, EstimateOptions())
-        assert large_seen == [("prepare", _expected(base)), ("alone", base)]
-        assert ((5120, 2880), _expected(base)) in recorder.planned
-        assert recorder.seen == [("prepare", base), ("alone", base)]
+        async def scenario() -> None:
+            await service.run_async(large, entry, EstimateOptions())
+            large_seen = recorder.take()
+            await service.run_async(frame_jpeg, entry, EstimateOptions())
+            assert large_seen == [("prepare", _expected(base)), ("alone", base)]
+            assert ((5120, 2880), _expected(base)) in recorder.planned
+            assert recorder.take() == [("prepare", base), ("alone", base)]
 
-    try:
         asyncio.run(scenario())
-    finally:
-        service.close()
 
 
 def test_a_session_asked_for_by_a_lower_priority_thread_runs_at_the_service_s(
