@@ -325,18 +325,9 @@ class Detector:
         dynamic_hw = not (isinstance(h_dim, int) and isinstance(w_dim, int))
         dynamic_batch = not isinstance(batch_dim, int)
         stride = int(meta.get("stride", 32))
-        if not dynamic_hw:
-            if input_size is not None and (input_size, input_size) != (h_dim, w_dim):
-                raise ValueError(
-                    f"input_size={input_size}, but {model_path.name} has a fixed "
-                    f"{w_dim}x{h_dim} input; leave input_size unset or re-export it"
-                )
-            fixed_hw = (int(h_dim), int(w_dim))
-        else:
-            size = input_size or _metadata_size(meta) or _DEFAULT_DYNAMIC_SIZE_PX
-            if size % stride:
-                raise ValueError(f"input_size must be a multiple of {stride}, got {size}")
-            fixed_hw = (size, size)
+        fixed_hw = _fixed_mode_hw(
+            model_path.name, input_size, None if dynamic_hw else (int(h_dim), int(w_dim)),
+            stride, _metadata_size(meta) or _DEFAULT_DYNAMIC_SIZE_PX)
 
         # One warm-up run at the model size gives concrete output shapes (exports often
         # leave them symbolic) and takes the first-call cost out of the first frame.
@@ -377,21 +368,15 @@ class Detector:
         are warm; a new size's first frame plans its shapes). Raises ValueError for a size
         that is not a multiple of the stride, or another size than a fixed-size model's
         own."""
-        stride = self.info.stride
+        fixed_hw = _fixed_mode_hw(Path(self.info.path).name, input_size,
+                                  None if self.info.dynamic_hw else self._fixed_hw,
+                                  self.info.stride, input_size)
         if not self.info.dynamic_hw:
-            if (input_size, input_size) != self._fixed_hw:
-                h, w = self._fixed_hw
-                raise ValueError(
-                    f"input_size={input_size}, but {Path(self.info.path).name} has a fixed "
-                    f"{w}x{h} input; leave input_size unset or re-export it"
-                )
             return self
-        if input_size <= 0 or input_size % stride:
-            raise ValueError(f"input_size must be a multiple of {stride}, got {input_size}")
         return type(self)(
             self._session, info=replace(self.info, input_size=input_size),
             class_names=self.class_names, input_mode=self.input_mode, conf=self.conf,
-            iou=self.iou, max_det=self.max_det, fixed_hw=(input_size, input_size),
+            iou=self.iou, max_det=self.max_det, fixed_hw=fixed_hw,
             shrink=self.shrink, shared_session=self._shared_session,
         )
 
@@ -1027,6 +1012,23 @@ def _regions_array(regions: npt.ArrayLike | None, width: int, height: int) -> I6
             f"frame, got {rects[bad][0].tolist()}"
         )
     return rects
+
+
+def _fixed_mode_hw(name: str, input_size: int | None, model_hw: tuple[int, int] | None,
+                   stride: int, default: int) -> tuple[int, int]:
+    """The (H, W) px a model's fixed-mode input runs at: a fixed-size model's own
+    ``model_hw`` (another ``input_size`` refused), else ``input_size`` (``default`` when
+    unset) square. ValueError naming input_size for a size the model cannot take."""
+    if model_hw is not None:
+        if input_size is not None and (input_size, input_size) != model_hw:
+            h, w = model_hw
+            raise ValueError(f"input_size={input_size}, but {name} has a fixed {w}x{h} input; "
+                             "leave input_size unset or re-export it")
+        return model_hw
+    size = input_size or default
+    if size <= 0 or size % stride:
+        raise ValueError(f"input_size must be a multiple of {stride}, got {size}")
+    return (size, size)
 
 
 def _zoom_array(regions: npt.ArrayLike | None, width: int, height: int) -> I64:
