@@ -656,7 +656,7 @@ class Detector:
         """(height, width) px of an h x w region's own-size input at ``scale``: padded only
         to the stride."""
         s = self.info.stride
-        return math.ceil(round(h * scale) / s) * s, math.ceil(round(w * scale) / s) * s
+        return stride_padded(h, scale, s), stride_padded(w, scale, s)
 
     def plan(
         self,
@@ -1012,6 +1012,12 @@ def _regions_array(regions: npt.ArrayLike | None, width: int, height: int) -> I6
             f"frame, got {rects[bad][0].tolist()}"
         )
     return rects
+
+
+def stride_padded(side_px: int, scale: float, stride: int) -> int:
+    """Model px of a ``side_px`` frame px side of an own-size input at ``scale`` (model px
+    per frame px), padded up to the model's ``stride``."""
+    return -(-round(side_px * scale) // stride) * stride
 
 
 def _fixed_mode_hw(name: str, input_size: int | None, model_hw: tuple[int, int] | None,

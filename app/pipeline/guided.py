@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from app.detection.detector import RELIABLE_HEIGHT_PX
+from app.detection.detector import RELIABLE_HEIGHT_PX, stride_padded
 from app.geometry.band import fit_to_roi, reach_heads, small_object_band
 from app.geometry.camera import CameraGeometry
 from app.pipeline.plausibility import rules_for
@@ -222,18 +222,13 @@ def zoom_regions(
             inside = min(y1, band_rows[1]) - max(y0, band_rows[0])
             if inside >= NATIVE_INSIDE_BAND * (y1 - y0):
                 continue
-        wide = _padded(x1 - x0, zoom, stride)
+        wide = stride_padded(x1 - x0, zoom, stride)
         fit = (int(left // wide) // stride * stride) // zoom  # frame rows that fit
         if fit < RELIABLE_HEIGHT_PX:
             break
         y0 = max(y0, y1 - fit)
-        left -= wide * _padded(y1 - y0, zoom, stride)
+        left -= wide * stride_padded(y1 - y0, zoom, stride)
         rows.append([x0, y0, x1, y1, zoom])
     out = np.array(rows, np.int64).reshape(-1, 5)
     out.setflags(write=False)
     return out
-
-
-def _padded(side_px: int, zoom: int, stride: int) -> int:
-    """Model px of a ``side_px`` frame px side run at ``zoom``, padded to the stride."""
-    return -(-round(side_px * zoom) // stride) * stride
